@@ -1,0 +1,63 @@
+//! Command-line arguments (clap). Each subcommand's own arguments live beside its handler
+//! in `commands/<name>.rs`; this file holds the global options and the list of commands.
+
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "dce", version, about = "Depth-camera logs to collision images, training data and tiny latent codes")]
+pub struct Cli {
+    #[command(flatten)]
+    pub global: GlobalArgs,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Options shared by every command.
+#[derive(Debug, Clone, Args)]
+pub struct GlobalArgs {
+    /// Depths below this many metres are invalid.
+    #[arg(long, global = true, default_value_t = 0.2, value_name = "M")]
+    pub min_range: f32,
+    /// Depths beyond this many metres (and no-return pixels) are free out to this range.
+    #[arg(long, global = true, default_value_t = 10.0, value_name = "M")]
+    pub max_range: f32,
+    /// Turn per-frame problems (skipped frames) into an error.
+    #[arg(long, global = true)]
+    pub strict: bool,
+    /// Go past damaged chunks and records, keep what can be read and report what was lost.
+    #[arg(long, global = true)]
+    pub recover: bool,
+    /// No progress bars or summaries on stderr.
+    #[arg(long, short, global = true)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the whole method on built-in synthetic data: synth, collide, train, score, plots.
+    Demo(crate::commands::demo::Args),
+    /// Depth streams, intrinsics and channels of a log.
+    Info(crate::commands::info::Args),
+    /// Write a log of cluttered procedural depth scenes (ROS 2 Image + CameraInfo).
+    Synth(crate::commands::synth::Args),
+    /// Add a collision image channel for every depth frame.
+    Collide(crate::commands::collide::Args),
+    /// Convert a ROS 1 .bag or a ROS 2 bag folder to MCAP.
+    Convert(crate::commands::convert::Args),
+    /// Build an archivable training dataset from logs, or describe one.
+    #[command(subcommand)]
+    Dataset(crate::commands::dataset::DatasetCommand),
+    /// Train a collision encoder (DCE) or a vanilla VAE.
+    Train(crate::commands::train::Args),
+    /// Add latent (and reconstruction) channels for every depth frame.
+    Encode(crate::commands::encode::Args),
+    /// Bring a PyTorch checkpoint of this network into a dce model file.
+    ImportWeights(crate::commands::import_weights::Args),
+    /// Score models and baselines like the paper's tables.
+    Score(crate::commands::score::Args),
+    /// Stream comparison images, latents and scores to the rerun viewer.
+    #[cfg(feature = "rerun")]
+    View(crate::commands::view::Args),
+    /// Measure the speed of the kernels against the reference figures.
+    Bench(crate::commands::bench::Args),
+}

@@ -1,0 +1,33 @@
+//! dce: depth-camera logs to collision images, datasets and tiny latent codes.
+//!
+//! Data flows one way: log -> decoded depth frames -> collision / model -> encoded records -> log.
+//! - [`msg`] decodes and encodes messages (CDR, ROS 1, protobuf, JSON): the only place that knows wire formats.
+//! - [`log`] streams depth frames out of MCAP logs and bags and rewrites logs with new channels.
+//! - [`camera`], [`depth`], [`collision`], [`synth`], [`model`], [`kernels`], [`baselines`], [`metrics`]
+//!   are the math and know nothing about logs.
+//! - [`commands`] holds one module per subcommand; [`cli`] their arguments.
+
+pub mod baselines;
+pub mod bag;
+pub mod camera;
+pub mod cli;
+pub mod collision;
+pub mod commands;
+pub mod dataset;
+pub mod depth;
+pub mod error;
+pub mod kernels;
+pub mod log;
+pub mod metrics;
+pub mod model;
+pub mod msg;
+pub mod synth;
+#[cfg(feature = "rerun")]
+pub mod view;
+
+pub use camera::Intrinsics;
+pub use depth::{CollisionImage, DepthImage, PixelClass, PixelEncoding, RangeLimits};
+pub use error::{Error, Result};
+
+/// The dce version, written into every file dce makes.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
