@@ -8,6 +8,7 @@
 //! - [`commands`] holds one module per subcommand; [`cli`] their arguments.
 
 pub mod baselines;
+pub mod bench_util;
 pub mod bag;
 pub mod camera;
 pub mod cli;
