@@ -154,4 +154,9 @@ pub trait MessageSource: Send {
     fn profile(&self) -> &str;
     /// Messages in log-time order (or file order where the source has no index), memory bounded.
     fn messages(&mut self) -> Box<dyn Iterator<Item = crate::Result<SourceMessage<'static>>> + '_>;
+    /// What the user should be told about this source (read by scanning for lack of an index,
+    /// channels left without a schema, ...): one line each, for a reader to print as warnings.
+    fn warnings(&self) -> Vec<String> {
+        Vec::new()
+    }
 }
