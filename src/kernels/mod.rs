@@ -13,3 +13,96 @@
 //!   `step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()>`, and
 //!   `state_tensors(&self) -> Vec<(String, Tensor)>` / `load_state(&mut self, map)` so checkpoints
 //!   hold the moments and the step count.
+//!
+//! Shapes follow PyTorch exactly: conv2d gives `(H + 2 p - K) / s + 1` rows (floor), the transposed
+//! convolution `(H - 1) s - 2 p + K + output_padding`. Only f32 is supported.
+
+mod adam;
+pub mod reference;
+
+pub use adam::{Adam, AdamConfig};
+
+use candle_core::{bail, Result, Tensor};
+
+/// Stride, padding and output padding of a convolution, per axis, heights first: `(h, w)`.
+///
+/// `output_padding` only applies to transposed convolutions (PyTorch's `output_padding`: extra
+/// rows/columns at the bottom/right of the output) and must be smaller than the stride there;
+/// conv2d requires it to be zero.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvGeom {
+    pub stride: (usize, usize),
+    pub padding: (usize, usize),
+    pub output_padding: (usize, usize),
+}
+
+impl Default for ConvGeom {
+    fn default() -> Self {
+        ConvGeom { stride: (1, 1), padding: (0, 0), output_padding: (0, 0) }
+    }
+}
+
+impl ConvGeom {
+    /// The same stride and padding on both axes, no output padding (PyTorch's `Conv2d(.., s, p)`).
+    pub fn square(stride: usize, padding: usize) -> Self {
+        ConvGeom { stride: (stride, stride), padding: (padding, padding), output_padding: (0, 0) }
+    }
+
+    /// Per-axis stride and padding, no output padding.
+    pub fn new(stride: (usize, usize), padding: (usize, usize)) -> Self {
+        ConvGeom { stride, padding, output_padding: (0, 0) }
+    }
+
+    /// The same with output padding (transposed convolutions only).
+    pub fn with_output_padding(self, output_padding: (usize, usize)) -> Self {
+        ConvGeom { output_padding, ..self }
+    }
+
+    /// Output (height, width) of conv2d on an `h x w` input with a `kh x kw` kernel.
+    pub fn conv2d_out(&self, (h, w): (usize, usize), (kh, kw): (usize, usize)) -> Result<(usize, usize)> {
+        if self.stride.0 == 0 || self.stride.1 == 0 {
+            bail!("conv2d: stride {:?} must be at least 1", self.stride)
+        }
+        if self.output_padding != (0, 0) {
+            bail!("conv2d: output padding {:?} only applies to transposed convolutions", self.output_padding)
+        }
+        let (hp, wp) = (h + 2 * self.padding.0, w + 2 * self.padding.1);
+        if hp < kh || wp < kw || kh == 0 || kw == 0 {
+            bail!("conv2d: kernel {kh}x{kw} does not fit the padded input {hp}x{wp} (input {h}x{w}, padding {:?})", self.padding)
+        }
+        Ok(((hp - kh) / self.stride.0 + 1, (wp - kw) / self.stride.1 + 1))
+    }
+
+    /// Output (height, width) of conv_transpose2d on an `h x w` input with a `kh x kw` kernel.
+    pub fn conv_transpose2d_out(&self, (h, w): (usize, usize), (kh, kw): (usize, usize)) -> Result<(usize, usize)> {
+        let (sh, sw) = self.stride;
+        let (ph, pw) = self.padding;
+        let (oh, ow) = self.output_padding;
+        if sh == 0 || sw == 0 {
+            bail!("conv_transpose2d: stride {:?} must be at least 1", self.stride)
+        }
+        if oh >= sh || ow >= sw {
+            bail!("conv_transpose2d: output padding {:?} must be smaller than the stride {:?}", self.output_padding, self.stride)
+        }
+        if h == 0 || w == 0 || kh == 0 || kw == 0 {
+            bail!("conv_transpose2d: empty input {h}x{w} or kernel {kh}x{kw}")
+        }
+        let full_h = (h - 1) * sh + kh + oh;
+        let full_w = (w - 1) * sw + kw + ow;
+        if full_h <= 2 * ph || full_w <= 2 * pw {
+            bail!("conv_transpose2d: padding {:?} leaves no output for input {h}x{w}, kernel {kh}x{kw}", self.padding)
+        }
+        Ok((full_h - 2 * ph, full_w - 2 * pw))
+    }
+}
+
+/// 2D convolution (PyTorch `F.conv2d`): x (N, C, H, W), w (O, C, KH, KW), b (O).
+pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Result<Tensor> {
+    reference::conv2d(x, w, b, g)
+}
+
+/// 2D transposed convolution (PyTorch `F.conv_transpose2d`): x (N, C_in, H, W),
+/// w (C_in, C_out, KH, KW), b (C_out).
+pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Result<Tensor> {
+    reference::conv_transpose2d(x, w, b, g)
+}
