@@ -17,6 +17,25 @@
 //!   per schemas/jsonschema/dce.Latent.json), plus `decode_latent` for tests and readers.
 //! - `pub fn schema_for(family, kind: SchemaKind) -> (name, encoding, bytes)` giving the schema
 //!   record dce writes for an output channel, embedded from `schemas/` with include_bytes!.
+//!
+//! Also here: `message_encoding(family, kind)` (the channel message encoding that goes with
+//! `schema_for`), and `encode_image_big_endian` / `encode_camera_info_big_endian` for tests of
+//! big-endian CDR.
+//!
+//! Decoders never panic and never allocate by a length read from the message before checking
+//! it against the bytes that remain; errors are [`crate::Error::Decode`] naming the field, the
+//! byte offset and the lengths involved.
+
+mod cdr;
+mod json;
+mod protobuf;
+mod ros1;
+mod schemas;
+
+pub use json::{base64_decode, base64_encode};
+pub use schemas::{message_encoding, schema_for};
+
+use crate::Result;
 
 /// Which wire family a message belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -83,3 +102,130 @@ pub enum SchemaKind {
     CameraInfo,
     Latent,
 }
+
+/// The family of an image channel, from its schema name and message encoding; `None` when the
+/// channel is not an image dce knows.
+pub fn image_family(schema_name: &str, message_encoding: &str) -> Option<ImageFamily> {
+    match (schema_name, message_encoding) {
+        ("sensor_msgs/msg/Image" | "sensor_msgs/Image", "cdr") => Some(ImageFamily::Ros2Cdr),
+        ("sensor_msgs/Image" | "sensor_msgs/msg/Image", "ros1") => Some(ImageFamily::Ros1),
+        ("foxglove.RawImage", "protobuf") => Some(ImageFamily::FoxgloveProtobuf),
+        ("foxglove.RawImage", "json") => Some(ImageFamily::FoxgloveJson),
+        _ => None,
+    }
+}
+
+/// The family of a camera info channel (`sensor_msgs/msg/CameraInfo`, `sensor_msgs/CameraInfo`,
+/// `foxglove.CameraCalibration`), from its schema name and message encoding.
+pub fn camera_info_family(schema_name: &str, message_encoding: &str) -> Option<ImageFamily> {
+    match (schema_name, message_encoding) {
+        ("sensor_msgs/msg/CameraInfo" | "sensor_msgs/CameraInfo", "cdr") => {
+            Some(ImageFamily::Ros2Cdr)
+        }
+        ("sensor_msgs/CameraInfo" | "sensor_msgs/msg/CameraInfo", "ros1") => Some(ImageFamily::Ros1),
+        ("foxglove.CameraCalibration", "protobuf") => Some(ImageFamily::FoxgloveProtobuf),
+        ("foxglove.CameraCalibration", "json") => Some(ImageFamily::FoxgloveJson),
+        _ => None,
+    }
+}
+
+/// Decodes one image message; the pixels stay as bytes (see `DepthImage::from_pixels`).
+pub fn decode_image(family: ImageFamily, data: &[u8]) -> Result<RawImage> {
+    match family {
+        ImageFamily::Ros2Cdr => cdr::decode_image(data),
+        ImageFamily::Ros1 => ros1::decode_image(data),
+        ImageFamily::FoxgloveProtobuf => protobuf::decode_image(data),
+        ImageFamily::FoxgloveJson => json::decode_image(data),
+    }
+}
+
+/// Decodes one camera info / calibration message.
+pub fn decode_camera_info(family: ImageFamily, data: &[u8]) -> Result<CameraInfo> {
+    match family {
+        ImageFamily::Ros2Cdr => cdr::decode_camera_info(data),
+        ImageFamily::Ros1 => ros1::decode_camera_info(data),
+        ImageFamily::FoxgloveProtobuf => protobuf::decode_camera_info(data),
+        ImageFamily::FoxgloveJson => json::decode_camera_info(data),
+    }
+}
+
+/// Encodes an image in `family` (CDR little-endian for ROS 2). Foxglove images have no byte-order
+/// field and are little-endian by definition, so big-endian `16UC1`/`mono16`/`32FC1` pixels are
+/// swapped to little-endian there. ROS 1 and Foxglove drop the fields their format lacks (ROS 2
+/// and Foxglove have no `seq`, Foxglove no `is_bigendian`).
+pub fn encode_image(family: ImageFamily, image: &RawImage) -> Vec<u8> {
+    match family {
+        ImageFamily::Ros2Cdr => cdr::encode_image_with(image, false),
+        ImageFamily::Ros1 => ros1::encode_image(image),
+        ImageFamily::FoxgloveProtobuf => protobuf::encode_image(&little_endian(image).as_ref()),
+        ImageFamily::FoxgloveJson => json::encode_image(&little_endian(image).as_ref()),
+    }
+}
+
+/// Encodes camera info in `family`. Foxglove calibrations have no binning (read back as 0) and
+/// the region of interest is written as the full image in the ROS families.
+pub fn encode_camera_info(family: ImageFamily, info: &CameraInfo) -> Vec<u8> {
+    match family {
+        ImageFamily::Ros2Cdr => cdr::encode_camera_info_with(info, false),
+        ImageFamily::Ros1 => ros1::encode_camera_info(info),
+        ImageFamily::FoxgloveProtobuf => protobuf::encode_camera_info(info),
+        ImageFamily::FoxgloveJson => json::encode_camera_info(info),
+    }
+}
+
+/// A ROS 2 image as big-endian CDR (encapsulation `00 00`), as some DDS vendors write it.
+pub fn encode_image_big_endian(image: &RawImage) -> Vec<u8> {
+    cdr::encode_image_with(image, true)
+}
+
+/// ROS 2 camera info as big-endian CDR.
+pub fn encode_camera_info_big_endian(info: &CameraInfo) -> Vec<u8> {
+    cdr::encode_camera_info_with(info, true)
+}
+
+/// Encodes a latent code: ROS 2 CDR of `dce_msgs/msg/Latent`, ROS 1 serialization of
+/// `dce_msgs/Latent`, and for both Foxglove families JSON per `dce.Latent` (there is no
+/// published protobuf schema for it; [`message_encoding`] says `json`).
+pub fn encode_latent(family: ImageFamily, latent: &Latent) -> Vec<u8> {
+    match family {
+        ImageFamily::Ros2Cdr => cdr::encode_latent(latent),
+        ImageFamily::Ros1 => ros1::encode_latent(latent),
+        ImageFamily::FoxgloveProtobuf | ImageFamily::FoxgloveJson => json::encode_latent(latent),
+    }
+}
+
+/// Decodes a latent code written by [`encode_latent`] for the same family.
+pub fn decode_latent(family: ImageFamily, data: &[u8]) -> Result<Latent> {
+    match family {
+        ImageFamily::Ros2Cdr => cdr::decode_latent(data),
+        ImageFamily::Ros1 => ros1::decode_latent(data),
+        ImageFamily::FoxgloveProtobuf | ImageFamily::FoxgloveJson => json::decode_latent(data),
+    }
+}
+
+/// The image with little-endian pixels: borrowed when it already is (or its encoding has no
+/// multi-byte samples dce knows), swapped otherwise.
+fn little_endian(image: &RawImage) -> std::borrow::Cow<'_, RawImage> {
+    let sample_bytes = match image.encoding.as_str() {
+        "16UC1" | "mono16" | "16SC1" => 2,
+        "32FC1" | "32SC1" => 4,
+        "64FC1" => 8,
+        _ => 1,
+    };
+    if !image.is_bigendian || sample_bytes == 1 {
+        return std::borrow::Cow::Borrowed(image);
+    }
+    let mut swapped = image.clone();
+    swapped.is_bigendian = false;
+    // Swap row by row: padding at the end of a row need not be a whole number of samples.
+    let row_bytes = (image.width as usize).saturating_mul(sample_bytes);
+    let step = (image.step as usize).max(row_bytes).max(1);
+    for row in swapped.data.chunks_mut(step) {
+        let pixels = row_bytes.min(row.len());
+        row[..pixels].chunks_exact_mut(sample_bytes).for_each(|s| s.reverse());
+    }
+    std::borrow::Cow::Owned(swapped)
+}
+
+#[cfg(test)]
+mod tests;
