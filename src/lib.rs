@@ -22,6 +22,7 @@ pub mod log;
 pub mod metrics;
 pub mod model;
 pub mod msg;
+pub mod plot;
 pub mod synth;
 #[cfg(feature = "rerun")]
 pub mod view;
