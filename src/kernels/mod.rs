@@ -18,11 +18,13 @@
 //! convolution `(H - 1) s - 2 p + K + output_padding`. Only f32 is supported.
 
 mod adam;
+mod conv;
+mod im2col;
 pub mod reference;
 
 pub use adam::{Adam, AdamConfig};
 
-use candle_core::{bail, Result, Tensor};
+use candle_core::{bail, DType, Result, Tensor};
 
 /// Stride, padding and output padding of a convolution, per axis, heights first: `(h, w)`.
 ///
@@ -96,13 +98,78 @@ impl ConvGeom {
     }
 }
 
+fn fast_path(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> bool {
+    let ok = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
+    ok(x) && ok(w) && b.is_none_or(ok)
+}
+
+fn check_bias(b: Option<&Tensor>, channels: usize, what: &str) -> Result<()> {
+    match b {
+        Some(b) if b.dims() != [channels] => bail!("{what}: bias shape {:?}, expected [{channels}]", b.dims()),
+        _ => Ok(()),
+    }
+}
+
 /// 2D convolution (PyTorch `F.conv2d`): x (N, C, H, W), w (O, C, KH, KW), b (O).
+///
+/// On the CPU in f32 this is the fast custom op; elsewhere the candle reference.
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Result<Tensor> {
-    reference::conv2d(x, w, b, g)
+    if g.output_padding != (0, 0) {
+        bail!("conv2d: output padding {:?} only applies to transposed convolutions", g.output_padding)
+    }
+    let (ph, pw) = g.padding;
+    conv2d_padded(x, w, b, g.stride, [(ph, ph), (pw, pw)])
+}
+
+/// conv2d with separate padding before and after on each axis: `pad = [(top, bottom), (left,
+/// right)]` (PyTorch: `F.pad(x, (left, right, top, bottom))` then `F.conv2d`), without copying
+/// the input.
+pub fn conv2d_padded(x: &Tensor, w: &Tensor, b: Option<&Tensor>, stride: (usize, usize), pad: [(usize, usize); 2]) -> Result<Tensor> {
+    let (_, c, h, wd) = x.dims4()?;
+    let (o, wc, kh, kw) = w.dims4()?;
+    if wc != c {
+        bail!("conv2d: input has {c} channels, weight {:?} expects {wc}", w.dims())
+    }
+    check_bias(b, o, "conv2d")?;
+    let [(top, bottom), (left, right)] = pad;
+    if stride.0 == 0 || stride.1 == 0 {
+        bail!("conv2d: stride {stride:?} must be at least 1")
+    }
+    let (hp, wp) = (h + top + bottom, wd + left + right);
+    if hp < kh || wp < kw || kh == 0 || kw == 0 {
+        bail!("conv2d: kernel {kh}x{kw} does not fit the padded input {hp}x{wp} (input {h}x{wd}, padding {pad:?})")
+    }
+    let (oh, ow) = ((hp - kh) / stride.0 + 1, (wp - kw) / stride.1 + 1);
+    if !fast_path(x, w, b) {
+        let xp = if top == bottom && left == right {
+            x.clone()
+        } else {
+            x.pad_with_zeros(2, top, bottom)?.pad_with_zeros(3, left, right)?
+        };
+        let (ph, pw) = if top == bottom && left == right { (top, left) } else { (0, 0) };
+        return reference::conv2d(&xp, w, b, ConvGeom::new(stride, (ph, pw)));
+    }
+    let patch = im2col::Patch { c, h, w: wd, kh, kw, sh: stride.0, sw: stride.1, ph: top, pw: left, oh, ow };
+    conv::apply(conv::ConvOp { dir: conv::Direction::Forward, patch, grid_channels: o }, x, w, b)
 }
 
 /// 2D transposed convolution (PyTorch `F.conv_transpose2d`): x (N, C_in, H, W),
 /// w (C_in, C_out, KH, KW), b (C_out).
+///
+/// On the CPU in f32 this is the fast custom op; elsewhere the candle reference.
 pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Result<Tensor> {
-    reference::conv_transpose2d(x, w, b, g)
+    let (_, ci, h, wd) = x.dims4()?;
+    let (wci, co, kh, kw) = w.dims4()?;
+    if wci != ci {
+        bail!("conv_transpose2d: input has {ci} channels, weight {:?} expects {wci}", w.dims())
+    }
+    check_bias(b, co, "conv_transpose2d")?;
+    let (oh, ow) = g.conv_transpose2d_out((h, wd), (kh, kw))?;
+    if !fast_path(x, w, b) {
+        return reference::conv_transpose2d(x, w, b, g);
+    }
+    let (sh, sw) = g.stride;
+    let (ph, pw) = g.padding;
+    let patch = im2col::Patch { c: co, h: oh, w: ow, kh, kw, sh, sw, ph, pw, oh: h, ow: wd };
+    conv::apply(conv::ConvOp { dir: conv::Direction::Transposed, patch, grid_channels: ci }, x, w, b)
 }

@@ -1,0 +1,187 @@
+//! im2col / col2im with per-axis stride and padding, over whole rows of the output grid, and a
+//! checked single-threaded SGEMM on top of the `gemm` crate (the one candle uses).
+//!
+//! A convolution is described from the image side ([`Patch`]): an image of `c x h x w`, a
+//! `kh x kw` kernel moved with stride `(sh, sw)` over the image padded by `(ph, pw)` before,
+//! visiting an `oh x ow` grid. Positions outside the image read as zero, so the padding after
+//! the image is implied by the grid size (asymmetric padding needs no copy).
+//! The column matrix has `k = c*kh*kw` rows, ordered (channel, ky, kx) like PyTorch's weights,
+//! and one column per grid position.
+
+/// Geometry of a convolution seen from the image side (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Patch {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub sh: usize,
+    pub sw: usize,
+    pub ph: usize,
+    pub pw: usize,
+    pub oh: usize,
+    pub ow: usize,
+}
+
+impl Patch {
+    /// Rows of the column matrix.
+    pub fn k(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+    /// Grid positions (columns of the column matrix).
+    pub fn grid(&self) -> usize {
+        self.oh * self.ow
+    }
+    pub fn image_len(&self) -> usize {
+        self.c * self.h * self.w
+    }
+
+    /// Grid columns `[lo, hi)` whose tap `kx` lands inside the image.
+    fn x_range(&self, kx: usize) -> (usize, usize) {
+        Self::range(self.w, self.sw, self.pw, kx, self.ow)
+    }
+
+    fn range(len: usize, stride: usize, pad: usize, k: usize, out: usize) -> (usize, usize) {
+        let lo = if pad > k { (pad - k).div_ceil(stride) } else { 0 };
+        let hi = if len + pad > k { (len + pad - k).div_ceil(stride) } else { 0 };
+        let hi = hi.min(out);
+        (lo.min(hi), hi)
+    }
+
+    /// Image row of grid row `oy` at tap `ky`, if inside.
+    #[inline]
+    fn image_row(&self, oy: usize, ky: usize) -> Option<usize> {
+        (oy * self.sh + ky).checked_sub(self.ph).filter(|&iy| iy < self.h)
+    }
+}
+
+/// Columns of grid rows `[r0, r1)` of `img` (`c*h*w`) into `cols` (`k x (r1-r0)*ow`, row-major).
+pub(crate) fn im2col(p: &Patch, img: &[f32], r0: usize, r1: usize, cols: &mut [f32]) {
+    let t = (r1 - r0) * p.ow;
+    assert!(img.len() >= p.image_len() && cols.len() >= p.k() * t && r1 <= p.oh);
+    for c in 0..p.c {
+        let plane = &img[c * p.h * p.w..(c + 1) * p.h * p.w];
+        for ky in 0..p.kh {
+            for kx in 0..p.kw {
+                let row = (c * p.kh + ky) * p.kw + kx;
+                let dst = &mut cols[row * t..(row + 1) * t];
+                let (xlo, xhi) = p.x_range(kx);
+                for oy in r0..r1 {
+                    let d = &mut dst[(oy - r0) * p.ow..(oy - r0 + 1) * p.ow];
+                    let Some(iy) = p.image_row(oy, ky) else {
+                        d.fill(0.0);
+                        continue;
+                    };
+                    let src = &plane[iy * p.w..(iy + 1) * p.w];
+                    d[..xlo].fill(0.0);
+                    d[xhi..].fill(0.0);
+                    if xlo == xhi {
+                        continue;
+                    }
+                    let ix0 = xlo * p.sw + kx - p.pw;
+                    if p.sw == 1 {
+                        d[xlo..xhi].copy_from_slice(&src[ix0..ix0 + (xhi - xlo)]);
+                    } else {
+                        for (o, s) in d[xlo..xhi].iter_mut().zip(src[ix0..].iter().step_by(p.sw)) {
+                            *o = *s;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adds the columns of grid rows `[r0, r1)` (`cols`, rows `c0*kh*kw ..` of the full matrix,
+/// i.e. channels `[c0, c0 + channels)`) into `img`, which holds just those channels.
+pub(crate) fn col2im_add(p: &Patch, cols: &[f32], r0: usize, r1: usize, c0: usize, channels: usize, img: &mut [f32]) {
+    let t = (r1 - r0) * p.ow;
+    let plane_len = p.h * p.w;
+    assert!(img.len() >= channels * plane_len && cols.len() >= channels * p.kh * p.kw * t && r1 <= p.oh && c0 + channels <= p.c);
+    for c in 0..channels {
+        let plane = &mut img[c * plane_len..(c + 1) * plane_len];
+        for ky in 0..p.kh {
+            for kx in 0..p.kw {
+                let row = (c * p.kh + ky) * p.kw + kx;
+                let src = &cols[row * t..(row + 1) * t];
+                let (xlo, xhi) = p.x_range(kx);
+                if xlo == xhi {
+                    continue;
+                }
+                for oy in r0..r1 {
+                    let Some(iy) = p.image_row(oy, ky) else { continue };
+                    let s = &src[(oy - r0) * p.ow + xlo..(oy - r0) * p.ow + xhi];
+                    let d = &mut plane[iy * p.w..(iy + 1) * p.w];
+                    let ix0 = xlo * p.sw + kx - p.pw;
+                    if p.sw == 1 {
+                        for (o, v) in d[ix0..ix0 + s.len()].iter_mut().zip(s) {
+                            *o += *v;
+                        }
+                    } else {
+                        for (o, v) in d[ix0..].iter_mut().step_by(p.sw).zip(s) {
+                            *o += *v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A matrix view: element (i, j) at `data[i * rs + j * cs]`.
+#[derive(Clone, Copy)]
+pub(crate) struct Mat<'a> {
+    pub data: &'a [f32],
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl Mat<'_> {
+    fn covers(&self, rows: usize, cols: usize) -> bool {
+        rows == 0 || cols == 0 || (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// `dst (m x n) = [dst +] a (m x k) * b (k x n)`, single-threaded (callers parallelise over
+/// images and tiles). `dst` is row-major with row stride `dst_rs`. Bounds are checked.
+pub(crate) fn sgemm(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, a: Mat, b: Mat) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!((m - 1) * dst_rs + n <= dst.len() && n <= dst_rs, "sgemm: destination too small");
+    assert!(a.covers(m, k) && b.covers(k, n), "sgemm: operand too small");
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                dst[i * dst_rs..i * dst_rs + n].fill(0.0);
+            }
+        }
+        return;
+    }
+    // SAFETY: the asserts above keep every element the kernel touches inside the slices, and
+    // `dst` is borrowed mutably so it does not alias `a` or `b`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
