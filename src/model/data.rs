@@ -1,0 +1,495 @@
+//! Training data: (depth, collision) pairs streamed out of `dce collide` logs.
+//!
+//! A log holds depth frames on a topic `T` and their collision images on `T/collision`; a pair
+//! is the two frames with the same log time. Any number of logs (MCAP files, bags, or folders
+//! of them) make one [`TrainingSet`].
+//!
+//! - **Split**: each frame's split is decided by a hash of its log's content id (SHA-256 of the
+//!   file) and its log time ([`split_of`]): stable whatever the order or names of the logs, and
+//!   the same for every command that reads the set.
+//! - **Streaming, bounded memory**: the unit of reading is one chunk of one log
+//!   ([`crate::log::Log::frames_in_chunk`]). A training epoch reads the chunks in a shuffled
+//!   order into a shuffle buffer of a fixed number of pairs and draws pairs from it at random
+//!   ([`TrainingSet::shuffled`]); memory is the buffer plus one chunk, whatever the data size.
+//! - **Resizing**: pairs are resized on the fly to the network's input size (nearest, as the
+//!   authors did) with the intrinsics scaled, before they enter the buffer.
+//!
+//! A pair whose collision frame ended up in the neighbouring chunk is still found: unmatched
+//! depth frames are looked up in the chunks either side.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use sha2::{Digest, Sha256};
+
+use super::rng::Rng;
+use super::ModelKind;
+use crate::log::{FrameItem, Log, ReadOptions};
+use crate::{DepthImage, Error, Intrinsics, Result};
+
+/// Which part of the data a frame belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
+pub enum Split {
+    Train,
+    Test,
+}
+
+/// The split of the frame at `log_time_ns` of the log whose content id is `log_id`:
+/// SHA-256(log_id, log time as 8 little-endian bytes), its first 8 bytes (big-endian) as a
+/// fraction of 2^64, test below `test_fraction`.
+pub fn split_of(log_id: &[u8; 32], log_time_ns: u64, test_fraction: f64) -> Split {
+    let mut h = Sha256::new();
+    h.update(log_id);
+    h.update(log_time_ns.to_le_bytes());
+    let d = h.finalize();
+    let x = u64::from_be_bytes([d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7]]);
+    if (x as f64) < test_fraction * 18446744073709551616.0 {
+        Split::Test
+    } else {
+        Split::Train
+    }
+}
+
+/// The content id of a log: SHA-256 of the file, or for a bag folder of its files (relative
+/// name and bytes, in name order).
+pub fn content_id(path: &Path) -> Result<[u8; 32]> {
+    let mut h = Sha256::new();
+    if path.is_dir() {
+        let mut files = Vec::new();
+        collect_files(path, path, &mut files)?;
+        files.sort();
+        for rel in files {
+            h.update(rel.to_string_lossy().as_bytes());
+            h.update([0u8]);
+            let full = path.join(&rel);
+            let mut f = std::fs::File::open(&full).map_err(|e| Error::io(&full, e))?;
+            std::io::copy(&mut f, &mut h).map_err(|e| Error::io(&full, e))?;
+        }
+    } else {
+        let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        std::io::copy(&mut f, &mut h).map_err(|e| Error::io(path, e))?;
+    }
+    Ok(h.finalize().into())
+}
+
+fn collect_files(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let entry = entry.map_err(|e| Error::io(dir, e))?;
+        let p = entry.path();
+        if p.is_dir() {
+            collect_files(root, &p, out)?;
+        } else if let Ok(rel) = p.strip_prefix(root) {
+            out.push(rel.to_path_buf());
+        }
+    }
+    Ok(())
+}
+
+/// Expands the paths given on the command line: files and bags as they are; a folder that is
+/// not a bag gives its `.mcap` and `.bag` files and bag folders, in name order.
+pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() && !crate::bag::is_bag(p) {
+            let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| Error::io(p, e))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|e| {
+                    let ext = e.extension().and_then(|x| x.to_str()).unwrap_or("");
+                    (e.is_file() && (ext == "mcap" || ext == "bag")) || (e.is_dir() && crate::bag::is_bag(e))
+                })
+                .collect();
+            entries.sort();
+            if entries.is_empty() {
+                return Err(Error::usage(format!("{}: a folder with no .mcap or .bag logs in it", p.display())));
+            }
+            out.extend(entries);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    Ok(out)
+}
+
+/// How to read a training set.
+#[derive(Debug, Clone)]
+pub struct DataOptions {
+    /// Range limits, depth topics (empty: every depth stream), intrinsics override, recover.
+    pub read: ReadOptions,
+    /// A DCE needs collision images (`<T>/collision`); a VAE reads depth only.
+    pub kind: ModelKind,
+    pub test_fraction: f64,
+    /// (width, height) to resize pairs to; `None` keeps the frames' own size.
+    pub resize_to: Option<(u32, u32)>,
+}
+
+/// One log of a training set.
+#[derive(Debug)]
+pub struct Source {
+    pub path: PathBuf,
+    pub log: Log,
+    /// SHA-256 of the log ([`content_id`]).
+    pub id: [u8; 32],
+    /// The depth topics read (each with `<T>/collision` for a DCE).
+    pub depth_topics: Vec<String>,
+    pub chunks: usize,
+}
+
+/// A depth frame and what the network should reconstruct from it.
+#[derive(Debug, Clone)]
+pub struct Pair {
+    /// Index into [`TrainingSet::sources`].
+    pub source: usize,
+    pub topic: String,
+    pub log_time_ns: u64,
+    pub split: Split,
+    /// The depth frame (at the set's resize size, if any).
+    pub depth: DepthImage,
+    /// The collision image of the same size; `None` when the set was opened for a VAE.
+    pub collision: Option<DepthImage>,
+    /// The camera at the pair's size.
+    pub intrinsics: Intrinsics,
+}
+
+impl Pair {
+    /// What the network is trained to output: the collision image (DCE) or the depth (VAE).
+    pub fn target(&self, kind: ModelKind) -> &DepthImage {
+        match (kind, &self.collision) {
+            (ModelKind::Dce, Some(c)) => c,
+            _ => &self.depth,
+        }
+    }
+}
+
+/// One reading unit: a chunk of a log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Unit {
+    pub source: usize,
+    pub chunk: usize,
+}
+
+/// What reading went past, for the summary.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct ReadStats {
+    /// Frames the reader could not decode (reasons in `skipped_reasons`, the first few).
+    pub skipped_frames: u64,
+    pub skipped_reasons: Vec<String>,
+    /// Depth frames without a collision image at the same log time.
+    pub unpaired: u64,
+}
+
+/// Training data from any number of `dce collide` logs. See the module docs.
+#[derive(Debug)]
+pub struct TrainingSet {
+    sources: Vec<Source>,
+    opts: DataOptions,
+    fingerprint: String,
+    stats: Mutex<ReadStats>,
+}
+
+/// The collision topic of a depth topic.
+pub fn collision_topic(depth_topic: &str) -> String {
+    format!("{depth_topic}/collision")
+}
+
+impl TrainingSet {
+    /// Opens the logs (after [`expand_paths`]), finds their depth streams (and collision
+    /// topics for a DCE), and hashes each log for its content id.
+    pub fn open(paths: &[PathBuf], opts: DataOptions) -> Result<Self> {
+        if !(0.0..1.0).contains(&opts.test_fraction) {
+            return Err(Error::usage(format!("--test-fraction {}: need 0 <= f < 1", opts.test_fraction)));
+        }
+        let paths = expand_paths(paths)?;
+        if paths.is_empty() {
+            return Err(Error::usage("no training logs given"));
+        }
+        let mut sources = Vec::new();
+        for path in paths {
+            let log = Log::open(&path)?;
+            let streams = log.depth_streams(&opts.read)?;
+            let channels = log.channels()?;
+            let has = |t: &str| channels.iter().any(|c| c.topic == t && c.messages > 0);
+            let mut depth_topics = Vec::new();
+            let mut without = Vec::new();
+            for s in streams {
+                if opts.kind == ModelKind::Vae || has(&collision_topic(&s.topic)) {
+                    depth_topics.push(s.topic);
+                } else {
+                    without.push(s.topic);
+                }
+            }
+            if depth_topics.is_empty() {
+                return Err(Error::usage(format!(
+                    "{}: no collision images for depth topic(s) {} (expected {}): run `dce collide` on the log first",
+                    path.display(),
+                    without.join(", "),
+                    without.iter().map(|t| collision_topic(t)).collect::<Vec<_>>().join(", ")
+                )));
+            }
+            let chunks = log.chunk_count()?;
+            let id = content_id(&path)?;
+            sources.push(Source { path, log, id, depth_topics, chunks });
+        }
+        let mut h = Sha256::new();
+        h.update(b"dce-training-data-1");
+        h.update(opts.test_fraction.to_le_bytes());
+        h.update(opts.kind.name().as_bytes());
+        for s in &sources {
+            h.update(s.id);
+            for t in &s.depth_topics {
+                h.update(t.as_bytes());
+                h.update([0u8]);
+            }
+        }
+        let fingerprint = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+        Ok(TrainingSet { sources, opts, fingerprint, stats: Mutex::new(ReadStats::default()) })
+    }
+
+    pub fn sources(&self) -> &[Source] {
+        &self.sources
+    }
+
+    pub fn options(&self) -> &DataOptions {
+        &self.opts
+    }
+
+    /// SHA-256 (hex) over the logs' content ids, topics, kind and test fraction: the
+    /// `training_data` of a model trained on this set.
+    pub fn fingerprint(&self) -> &str {
+        &self.fingerprint
+    }
+
+    /// What reading has gone past so far.
+    pub fn stats(&self) -> ReadStats {
+        self.stats.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+
+    /// Every reading unit, in file order.
+    pub fn units(&self) -> Vec<Unit> {
+        self.sources.iter().enumerate().flat_map(|(source, s)| (0..s.chunks).map(move |chunk| Unit { source, chunk })).collect()
+    }
+
+    fn note_skipped(&self, reason: String) {
+        if let Ok(mut s) = self.stats.lock() {
+            s.skipped_frames += 1;
+            if s.skipped_reasons.len() < 5 {
+                s.skipped_reasons.push(reason);
+            }
+        }
+    }
+
+    /// Options for reading: min range 0 so that collision images keep values below the depth's
+    /// min range (the depth's own limit is applied afterwards).
+    fn raw_read_options(&self) -> ReadOptions {
+        let mut o = self.opts.read.clone();
+        o.limits.min_m = 0.0;
+        o
+    }
+
+    fn frames_of(&self, unit: Unit, topics: &[String]) -> Result<Vec<crate::log::DepthFrame>> {
+        let src = &self.sources[unit.source];
+        let items = src.log.frames_in_chunk(unit.chunk, topics, &self.raw_read_options())?;
+        let mut out = Vec::with_capacity(items.len());
+        for item in items {
+            match item {
+                FrameItem::Frame(f) => out.push(*f),
+                FrameItem::Skipped { topic, log_time_ns, reason } => {
+                    self.note_skipped(format!("{}: {topic} at {log_time_ns} ns: {reason}", src.path.display()))
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The pairs of one unit (all splits), in log-time order per topic.
+    pub fn read_unit(&self, unit: Unit) -> Result<Vec<Pair>> {
+        let src = self.sources.get(unit.source).ok_or_else(|| Error::usage(format!("no source {}", unit.source)))?;
+        let dce = self.opts.kind == ModelKind::Dce;
+        let mut topics = Vec::new();
+        for t in &src.depth_topics {
+            topics.push(t.clone());
+            if dce {
+                topics.push(collision_topic(t));
+            }
+        }
+        let frames = self.frames_of(unit, &topics)?;
+        let depth_of: HashMap<&str, &str> = src.depth_topics.iter().map(|t| (t.as_str(), t.as_str())).collect();
+        let mut depths = Vec::new();
+        // (depth topic, log time) -> collision image.
+        let mut collisions: HashMap<(String, u64), DepthImage> = HashMap::new();
+        for f in frames {
+            if depth_of.contains_key(f.topic.as_str()) {
+                depths.push(f);
+            } else if let Some(t) = f.topic.strip_suffix("/collision") {
+                collisions.insert((t.to_string(), f.log_time_ns), f.image);
+            }
+        }
+        if dce && depths.iter().any(|d| !collisions.contains_key(&(d.topic.clone(), d.log_time_ns))) {
+            let collision_topics: Vec<String> = src.depth_topics.iter().map(|t| collision_topic(t)).collect();
+            for neighbour in [unit.chunk.checked_add(1), unit.chunk.checked_sub(1)].into_iter().flatten() {
+                if neighbour >= src.chunks {
+                    continue;
+                }
+                for f in self.frames_of(Unit { source: unit.source, chunk: neighbour }, &collision_topics)? {
+                    if let Some(t) = f.topic.strip_suffix("/collision") {
+                        collisions.entry((t.to_string(), f.log_time_ns)).or_insert(f.image);
+                    }
+                }
+                if depths.iter().all(|d| collisions.contains_key(&(d.topic.clone(), d.log_time_ns))) {
+                    break;
+                }
+            }
+        }
+        let min_m = self.opts.read.limits.min_m;
+        let mut out = Vec::with_capacity(depths.len());
+        for f in depths {
+            let collision = if dce {
+                match collisions.remove(&(f.topic.clone(), f.log_time_ns)) {
+                    Some(c) => Some(c),
+                    None => {
+                        if let Ok(mut s) = self.stats.lock() {
+                            s.unpaired += 1;
+                        }
+                        continue;
+                    }
+                }
+            } else {
+                None
+            };
+            let mut depth = f.image;
+            for d in depth.depth_m.iter_mut() {
+                if *d < min_m {
+                    *d = 0.0;
+                }
+            }
+            if let Some(c) = &collision {
+                if (c.width, c.height) != (depth.width, depth.height) {
+                    self.note_skipped(format!(
+                        "{}: {} at {} ns: collision image is {}x{}, the depth {}x{}",
+                        src.path.display(),
+                        f.topic,
+                        f.log_time_ns,
+                        c.width,
+                        c.height,
+                        depth.width,
+                        depth.height
+                    ));
+                    continue;
+                }
+            }
+            let split = split_of(&src.id, f.log_time_ns, self.opts.test_fraction);
+            let mut pair = Pair { source: unit.source, topic: f.topic, log_time_ns: f.log_time_ns, split, depth, collision, intrinsics: f.intrinsics };
+            if let Some((w, h)) = self.opts.resize_to {
+                if (pair.depth.width, pair.depth.height) != (w, h) {
+                    pair.depth = pair.depth.resized_nearest(w, h);
+                    pair.collision = pair.collision.map(|c| c.resized_nearest(w, h));
+                    pair.intrinsics = pair.intrinsics.scaled_to(w, h);
+                }
+            }
+            out.push(pair);
+        }
+        Ok(out)
+    }
+
+    /// The pairs of `split` (`None`: all), in file order.
+    pub fn pairs(&self, split: Option<Split>) -> Pairs<'_> {
+        Pairs { set: self, units: self.units(), next: 0, queue: std::collections::VecDeque::new(), split, failed: false }
+    }
+
+    /// The pairs of `split` for one epoch, in an order drawn from `seed` and `epoch`: units in a
+    /// shuffled order into a buffer of `buffer` pairs, each pair drawn at random from it.
+    pub fn shuffled(&self, split: Split, seed: u64, epoch: u64, buffer: usize) -> Shuffled<'_> {
+        let mut units = self.units();
+        Rng::derive(seed, "units", &[epoch]).shuffle(&mut units);
+        Shuffled { set: self, split, units, next: 0, buffer: Vec::new(), capacity: buffer.max(1), rng: Rng::derive(seed, "buffer", &[epoch]), failed: false }
+    }
+}
+
+/// See [`TrainingSet::pairs`].
+pub struct Pairs<'a> {
+    set: &'a TrainingSet,
+    units: Vec<Unit>,
+    next: usize,
+    queue: std::collections::VecDeque<Pair>,
+    split: Option<Split>,
+    failed: bool,
+}
+
+impl Iterator for Pairs<'_> {
+    type Item = Result<Pair>;
+    fn next(&mut self) -> Option<Result<Pair>> {
+        loop {
+            if self.failed {
+                return None;
+            }
+            if let Some(p) = self.queue.pop_front() {
+                return Some(Ok(p));
+            }
+            let unit = *self.units.get(self.next)?;
+            self.next += 1;
+            match self.set.read_unit(unit) {
+                Ok(pairs) => self.queue.extend(pairs.into_iter().filter(|p| self.split.is_none_or(|s| s == p.split))),
+                Err(e) => {
+                    self.failed = true;
+                    return Some(Err(e));
+                }
+            }
+        }
+    }
+}
+
+/// See [`TrainingSet::shuffled`].
+pub struct Shuffled<'a> {
+    set: &'a TrainingSet,
+    split: Split,
+    units: Vec<Unit>,
+    next: usize,
+    buffer: Vec<Pair>,
+    capacity: usize,
+    rng: Rng,
+    failed: bool,
+}
+
+impl Iterator for Shuffled<'_> {
+    type Item = Result<Pair>;
+    fn next(&mut self) -> Option<Result<Pair>> {
+        if self.failed {
+            return None;
+        }
+        while self.buffer.len() < self.capacity && self.next < self.units.len() {
+            let unit = self.units[self.next];
+            self.next += 1;
+            match self.set.read_unit(unit) {
+                Ok(pairs) => self.buffer.extend(pairs.into_iter().filter(|p| p.split == self.split)),
+                Err(e) => {
+                    self.failed = true;
+                    return Some(Err(e));
+                }
+            }
+        }
+        if self.buffer.is_empty() {
+            return None;
+        }
+        let j = self.rng.below(self.buffer.len() as u64) as usize;
+        Some(Ok(self.buffer.swap_remove(j)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_is_stable_and_near_the_fraction() {
+        let id = [7u8; 32];
+        let n = 20000;
+        let test = (0..n).filter(|t| split_of(&id, *t * 33_333_333, 0.15) == Split::Test).count();
+        assert!((test as f64 / n as f64 - 0.15).abs() < 0.01, "{test}");
+        assert_eq!(split_of(&id, 5, 0.15), split_of(&id, 5, 0.15));
+        assert!((0..100).all(|t| split_of(&id, t, 0.0) == Split::Train));
+        // A different log gives a different assignment.
+        let other = [8u8; 32];
+        assert!((0..200).any(|t| split_of(&id, t, 0.5) != split_of(&other, t, 0.5)));
+    }
+}
