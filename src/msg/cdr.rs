@@ -119,6 +119,7 @@ impl<'a> CdrReader<'a> {
 
     /// A sequence length, checked against the bytes left for `item_size`-byte items.
     fn count(&mut self, item_size: usize, field: &str) -> Result<usize> {
+        self.align(4, field)?;
         let at = self.offset();
         let count = self.u32(field)? as usize;
         if item_size > 0 {
@@ -140,6 +141,7 @@ impl<'a> CdrReader<'a> {
 
     /// A string: u32 length including the terminating NUL, the bytes, the NUL.
     pub(crate) fn string(&mut self, field: &str) -> Result<String> {
+        self.align(4, field)?;
         let at = self.offset();
         let len = self.count(1, field)?;
         let bytes = self.take(len, field)?;

@@ -210,13 +210,16 @@ fn cdr_errors_name_field_offset_and_lengths() {
 
     let mut bytes = cdr_info_le_bytes();
     bytes[44..48].copy_from_slice(&100_000_000u32.to_le_bytes());
-    assert!(decode_err(decode_camera_info(ImageFamily::Ros2Cdr, &bytes))
-        .starts_with("CDR: field `d` at byte offset 44 has 100000000 items of 8 bytes"));
+    let reason = decode_err(decode_camera_info(ImageFamily::Ros2Cdr, &bytes));
+    assert!(
+        reason.starts_with("CDR: field `d` at byte offset 44 has 100000000 items of 8 bytes"),
+        "{reason}"
+    );
 
     let bytes = cdr_image_le_bytes();
     assert_eq!(
-        decode_err(decode_image(ImageFamily::Ros2Cdr, &bytes[..38])),
-        "CDR: field `step` at byte offset 40 needs 4 bytes but only 2 remain (message is 38 bytes)"
+        decode_err(decode_image(ImageFamily::Ros2Cdr, &bytes[..41])),
+        "CDR: field `step` at byte offset 40 needs 4 bytes but only 1 remain (message is 41 bytes)"
     );
 
     let mut bytes = cdr_image_le_bytes();
