@@ -18,13 +18,57 @@
 //!   file in the output's folder and renamed into place by `finish()`; `create(path, profile)`,
 //!   `add_channel(topic, family, SchemaKind, metadata) -> u16`, `write(channel, log_time, publish_time,
 //!   bytes)`, `write_metadata(name, map)`, `finish()`. Dropping it unfinished removes the temporary file.
+//!
+//! Added for chunk-level (shuffled) reading, e.g. by the trainer:
+//! - `Log::chunk_count(&self) -> Result<usize>`: the log's chunks; where a log has no chunks
+//!   (bags, unchunked MCAP) each run of 64 messages outside chunks counts as one pseudo-chunk.
+//! - `Log::frames_in_chunk(&self, chunk, topics: &[String], opts) -> Result<Vec<FrameItem>>`: the
+//!   frames of one chunk on `topics` (empty: the depth streams `opts` selects), in log-time order,
+//!   each `DepthFrame::index` the same as `frames()` gives it. MCAP chunks are read by seeking;
+//!   a bag's pseudo-chunk is read by skipping the messages before it (convert bags to MCAP first
+//!   for fast shuffled reading).
+//!
+//! Also here: `Log::lost()` (what `--recover` went past), [`ReadArgs`] (the reading options every
+//! command flattens), `rewrite::copy` (record-for-record copy, for `dce convert`), and
+//! [`interrupt`] (Ctrl-C while writing leaves no partial file).
+//!
+//! Reading conventions:
+//! - Order: frames of one chunk in log-time order, chunks in file order (log-time order for logs
+//!   recorded live). `DepthFrame::index` counts the messages of the topic in file order from 0,
+//!   skipped frames included.
+//! - Damage (bad magic, truncation, chunk CRC or decompression errors, bad record lengths) is an
+//!   `Error::Log` naming the file, the byte offset and the chunk; with `recover` the reader goes
+//!   past damaged chunks and records and `Log::lost()` / `RewriteSummary::lost` say what was lost.
+//! - Per-frame problems (undecodable message, not a depth encoding, data shorter than
+//!   step x height) are `FrameItem::Skipped`; with `ReadOptions::strict` they are errors.
+//! - Memory: one chunk (decompressed) per reader, and no record or chunk above 1 GiB is read.
 
 use std::borrow::Cow;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use crate::camera::Intrinsics;
 use crate::depth::{DepthImage, PixelEncoding, RangeLimits};
 use crate::msg::{Header, ImageFamily};
+use crate::{Error, Result};
+
+pub mod args;
+pub mod discovery;
+mod frames;
+pub mod interrupt;
+pub(crate) mod reader;
+pub(crate) mod records;
+pub mod rewrite;
+pub(crate) mod scan;
+pub mod writer;
+
+pub use args::ReadArgs;
+pub use frames::FrameIter;
+pub use writer::LogWriter;
+
+use reader::{GroupKind, McapReader, RecordStream, SourceReader};
+use scan::{Scan, SegmentLoc};
 
 /// `--intrinsics fx,fy,cx,cy` or `--hfov DEG`, which win over any camera info in the log.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -44,6 +88,8 @@ pub struct ReadOptions {
     pub intrinsics: IntrinsicsOverride,
     /// Go past damaged chunks and records instead of stopping at the first.
     pub recover: bool,
+    /// Per-frame problems are errors instead of [`FrameItem::Skipped`] (`--strict`).
+    pub strict: bool,
 }
 
 /// One decoded depth frame with where it came from.
@@ -158,5 +204,268 @@ pub trait MessageSource: Send {
     /// channels left without a schema, ...): one line each, for a reader to print as warnings.
     fn warnings(&self) -> Vec<String> {
         Vec::new()
+    }
+}
+
+/// A log opened for reading: an MCAP file or a bag. Reading passes are independent; the index
+/// one full pass builds (channels, counts, camera info, chunks) is kept for later calls.
+pub struct Log {
+    path: PathBuf,
+    /// `Some` for bags: the source opened by `open`, taken by the first pass (later passes
+    /// reopen the bag).
+    source: Option<Mutex<Option<Box<dyn MessageSource>>>>,
+    scan: Mutex<Option<(bool, Arc<Scan>)>>,
+    prefixes: Mutex<HashMap<String, Arc<Vec<u64>>>>,
+    lost: Arc<Mutex<Vec<String>>>,
+}
+
+impl std::fmt::Debug for Log {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Log").field("path", &self.path).field("bag", &self.source.is_some()).finish()
+    }
+}
+
+impl Log {
+    /// Opens an MCAP file, a ROS 1 `.bag` or a ROS 2 bag; checks the MCAP magic bytes at once.
+    pub fn open(path: &Path) -> Result<Log> {
+        if !path.exists() {
+            return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder")));
+        }
+        let source = if crate::bag::is_bag(path) {
+            Some(Mutex::new(Some(crate::bag::open(path)?)))
+        } else {
+            reader::open_mcap(path)?;
+            None
+        };
+        Ok(Log {
+            path: path.to_path_buf(),
+            source,
+            scan: Mutex::new(None),
+            prefixes: Mutex::new(HashMap::new()),
+            lost: Arc::new(Mutex::new(Vec::new())),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Whether the log is a bag (read through [`MessageSource`]) rather than an MCAP file.
+    pub fn is_bag(&self) -> bool {
+        self.source.is_some()
+    }
+
+    fn take_source(&self) -> Result<Box<dyn MessageSource>> {
+        let stored = self.source.as_ref().and_then(|m| m.lock().ok().and_then(|mut s| s.take()));
+        match stored {
+            Some(s) => Ok(s),
+            None => crate::bag::open(&self.path),
+        }
+    }
+
+    /// A fresh pass over every record of the data section.
+    pub(crate) fn stream(&self, recover: bool, want_attachments: bool) -> Result<RecordStream> {
+        Ok(match &self.source {
+            None => RecordStream::Mcap(McapReader::new(&self.path, recover, want_attachments)?),
+            Some(_) => RecordStream::Source(SourceReader::new(self.take_source()?, recover, 0, None)),
+        })
+    }
+
+    /// The index of the log (one full pass, kept). A pass without `recover` that succeeded
+    /// serves `recover` too: there was no damage.
+    pub(crate) fn scan(&self, recover: bool) -> Result<Arc<Scan>> {
+        if let Ok(guard) = self.scan.lock() {
+            if let Some((r, s)) = guard.as_ref() {
+                if *r == recover || !*r {
+                    return Ok(s.clone());
+                }
+            }
+        }
+        let stream = self.stream(recover, false)?;
+        let s = Arc::new(scan::build(&self.path, stream, self.source.is_some(), recover)?);
+        if let Ok(mut guard) = self.scan.lock() {
+            *guard = Some((recover, s.clone()));
+        }
+        Ok(s)
+    }
+
+    /// The MCAP profile of the log (`ros2`, `ros1`, ...; a bag's own).
+    pub fn profile(&self) -> Result<String> {
+        Ok(self.scan(false)?.profile.clone())
+    }
+
+    /// The depth streams `opts` selects (see [`discovery`]); an error when there is none.
+    /// Streams without intrinsics are returned with `intrinsics: None` and source `"none"`;
+    /// reading their frames fails with a message that says how to pass them.
+    pub fn depth_streams(&self, opts: &ReadOptions) -> Result<Vec<DepthStream>> {
+        let scan = self.scan(opts.recover)?;
+        Ok(discovery::depth_plans(&self.path, &scan, opts)?.iter().map(|p| p.to_stream()).collect())
+    }
+
+    /// An error for the first selected depth stream without intrinsics, saying how to pass
+    /// them (what reading its frames would fail with).
+    pub fn check_intrinsics(&self, opts: &ReadOptions) -> Result<()> {
+        let scan = self.scan(opts.recover)?;
+        for p in discovery::depth_plans(&self.path, &scan, opts)? {
+            p.require_intrinsics(&self.path)?;
+        }
+        Ok(())
+    }
+
+    /// Every channel with its message count, in order of appearance.
+    pub fn channels(&self) -> Result<Vec<ChannelSummary>> {
+        let recover = self.scan.lock().ok().and_then(|g| g.as_ref().map(|(r, _)| *r)).unwrap_or(false);
+        let scan = self.scan(recover)?;
+        Ok(scan
+            .channel_order
+            .iter()
+            .map(|id| {
+                let c = &scan.channels[id];
+                ChannelSummary {
+                    topic: c.topic.clone(),
+                    schema: scan.schema_name(c).to_string(),
+                    message_encoding: c.message_encoding.clone(),
+                    messages: scan.stats.get(id).map(|s| s.messages).unwrap_or(0),
+                }
+            })
+            .collect())
+    }
+
+    /// What `--recover` went past so far (damaged chunks, truncation), in words.
+    pub fn lost(&self) -> Vec<String> {
+        let mut out = self.scan.lock().ok().and_then(|g| g.as_ref().map(|(_, s)| s.lost.clone())).unwrap_or_default();
+        if let Ok(sink) = self.lost.lock() {
+            for l in sink.iter() {
+                if !out.contains(l) {
+                    out.push(l.clone());
+                }
+            }
+        }
+        out
+    }
+
+    fn frame_iter(&self, plans: Vec<discovery::StreamPlan>, opts: &ReadOptions) -> Result<FrameIter> {
+        for p in &plans {
+            p.require_intrinsics(&self.path)?;
+        }
+        let mut by_channel = HashMap::new();
+        for p in plans {
+            let p = Arc::new(p);
+            for id in &p.channel_ids {
+                by_channel.insert(*id, p.clone());
+            }
+        }
+        Ok(FrameIter {
+            path: self.path.clone(),
+            stream: self.stream(opts.recover, false)?,
+            plans: by_channel,
+            counters: HashMap::new(),
+            queue: Default::default(),
+            limits: opts.limits,
+            strict: opts.strict,
+            lost_sink: self.lost.clone(),
+            done: false,
+        })
+    }
+
+    /// Streams the frames of the depth streams `opts` selects (see the module docs for order,
+    /// damage and per-frame problems). Fails before the first frame when a stream has no
+    /// intrinsics.
+    pub fn frames(&self, opts: &ReadOptions) -> Result<FrameIter> {
+        let scan = self.scan(opts.recover)?;
+        let plans = discovery::depth_plans(&self.path, &scan, opts)?;
+        self.frame_iter(plans, opts)
+    }
+
+    /// Streams the frames of the named image topics (any depth encoding), e.g. `<T>/collision`.
+    pub fn image_frames(&self, topics: &[String], opts: &ReadOptions) -> Result<FrameIter> {
+        let scan = self.scan(opts.recover)?;
+        let plans = discovery::image_plans(&self.path, &scan, topics, opts)?;
+        self.frame_iter(plans, opts)
+    }
+
+    /// How many chunks (or pseudo-chunks) [`Log::frames_in_chunk`] can read.
+    pub fn chunk_count(&self) -> Result<usize> {
+        let recover = self.scan.lock().ok().and_then(|g| g.as_ref().map(|(r, _)| *r)).unwrap_or(false);
+        Ok(self.scan(recover)?.segments.len())
+    }
+
+    fn prefix(&self, scan: &Scan, topic: &str) -> Arc<Vec<u64>> {
+        if let Ok(mut cache) = self.prefixes.lock() {
+            return cache.entry(topic.to_string()).or_insert_with(|| Arc::new(scan.topic_prefix(topic))).clone();
+        }
+        Arc::new(scan.topic_prefix(topic))
+    }
+
+    /// The frames of chunk `chunk` on `topics` (empty: the depth streams `opts` selects), in
+    /// log-time order, numbered as [`Log::frames`] numbers them.
+    pub fn frames_in_chunk(&self, chunk: usize, topics: &[String], opts: &ReadOptions) -> Result<Vec<FrameItem>> {
+        let scan = self.scan(opts.recover)?;
+        let plans = if topics.is_empty() {
+            discovery::depth_plans(&self.path, &scan, opts)?
+        } else {
+            discovery::image_plans(&self.path, &scan, topics, opts)?
+        };
+        for p in &plans {
+            p.require_intrinsics(&self.path)?;
+        }
+        let Some(segment) = scan.segments.get(chunk) else {
+            return Err(Error::usage(format!(
+                "{}: chunk {chunk} does not exist (the log has {} chunks)",
+                self.path.display(),
+                scan.segments.len()
+            )));
+        };
+        let mut counters = HashMap::new();
+        let mut by_channel = HashMap::new();
+        for p in plans {
+            counters.insert(p.topic.clone(), self.prefix(&scan, &p.topic)[chunk]);
+            let p = Arc::new(p);
+            for id in &p.channel_ids {
+                by_channel.insert(*id, p.clone());
+            }
+        }
+        let mut items = Vec::new();
+        let mut stream = match segment.loc {
+            SegmentLoc::Chunk { offset, index } => RecordStream::Mcap(McapReader::at(&self.path, offset, index, opts.recover)?),
+            SegmentLoc::McapMessages { offset, .. } => RecordStream::Mcap(McapReader::at(&self.path, offset, 0, opts.recover)?),
+            SegmentLoc::SourceMessages { skip, count } => {
+                RecordStream::Source(SourceReader::new(self.take_source()?, opts.recover, skip, Some(count as u64)))
+            }
+        };
+        let mut messages_left = match segment.loc {
+            SegmentLoc::Chunk { .. } => u64::MAX,
+            SegmentLoc::McapMessages { count, .. } | SegmentLoc::SourceMessages { count, .. } => count as u64,
+        };
+        while messages_left > 0 {
+            let Some(group) = stream.next_group() else { break };
+            let group = group?;
+            let is_chunk = matches!(group.kind, GroupKind::Chunk { .. });
+            if let (GroupKind::Chunk { offset, .. }, SegmentLoc::Chunk { offset: wanted, .. }) = (&group.kind, &segment.loc) {
+                // With --recover a damaged chunk is passed over: do not read the next one instead.
+                if offset != wanted {
+                    break;
+                }
+            }
+            let n = group.records.iter().filter(|r| matches!(r, records::Rec::Message { .. })).count() as u64;
+            items.extend(frames::frames_of_group(&group, &by_channel, &mut counters, opts.limits));
+            if is_chunk {
+                break;
+            }
+            messages_left = messages_left.saturating_sub(n);
+        }
+        if let Ok(mut sink) = self.lost.lock() {
+            for l in stream.take_lost() {
+                if !sink.contains(&l) {
+                    sink.push(l);
+                }
+            }
+        }
+        let time = |i: &FrameItem| match i {
+            FrameItem::Frame(f) => f.log_time_ns,
+            FrameItem::Skipped { log_time_ns, .. } => *log_time_ns,
+        };
+        items.sort_by_key(time);
+        items.into_iter().map(|i| frames::strictly(i, opts.strict, &self.path)).collect()
     }
 }

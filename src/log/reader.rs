@@ -1,0 +1,503 @@
+//! The internal record iterator every reading path shares: MCAP files read record by record
+//! (one chunk in memory at a time, chunk CRCs and the data section CRC checked), and bag
+//! [`MessageSource`]s presented as the same records.
+//!
+//! Records come in [`Group`]s: all the records of one chunk, or one record outside chunks. A
+//! group is the unit of memory (a chunk is decompressed whole, its CRC checked before any of its
+//! records is used) and of chunk-level access.
+
+use std::fs::File;
+use std::io::{BufReader, Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver};
+
+use super::records::{self, op, op_name, Rec};
+use super::MessageSource;
+use crate::{Error, Result};
+
+/// The MCAP magic bytes.
+pub(crate) const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+
+/// The largest record or decompressed chunk dce loads (1 GiB): a bound on memory whatever a
+/// damaged or crafted length claims.
+pub(crate) const MAX_RECORD_BYTES: u64 = 1 << 30;
+
+/// Messages per pseudo-chunk where a log has no chunks (bags, unchunked MCAP).
+pub(crate) const MESSAGES_PER_PSEUDO_CHUNK: u32 = 64;
+
+/// Where a group came from.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) enum GroupKind {
+    /// A chunk record: its number (from 0 in file order), byte offset and message time range.
+    Chunk { index: usize, offset: u64, start_ns: u64, end_ns: u64 },
+    /// A record outside chunks, at this byte offset (for bags: the message ordinal).
+    TopLevel { offset: u64 },
+}
+
+/// The records of one chunk, or one record outside chunks.
+#[derive(Debug)]
+pub(crate) struct Group {
+    pub kind: GroupKind,
+    pub records: Vec<Rec>,
+}
+
+/// Reads an MCAP file's data section group by group.
+pub(crate) struct McapReader {
+    path: PathBuf,
+    file: BufReader<File>,
+    file_len: u64,
+    pos: u64,
+    chunks_seen: usize,
+    recover: bool,
+    want_attachments: bool,
+    data_crc: Option<crc32fast::Hasher>,
+    lost: Vec<String>,
+    done: bool,
+}
+
+fn io_err(path: &Path, e: std::io::Error) -> Error {
+    Error::io(path, e)
+}
+
+/// Opens `path` and checks the magic bytes. Shared by [`McapReader::new`] and `Log::open`.
+pub(crate) fn open_mcap(path: &Path) -> Result<(BufReader<File>, u64)> {
+    let file = File::open(path).map_err(|e| io_err(path, e))?;
+    let file_len = file.metadata().map_err(|e| io_err(path, e))?.len();
+    let mut file = BufReader::with_capacity(1 << 16, file);
+    if file_len < MAGIC.len() as u64 {
+        return Err(Error::log(
+            path,
+            format!("not an MCAP file: it is {file_len} bytes long, shorter than the 8 magic bytes"),
+        ));
+    }
+    let mut magic = [0u8; 8];
+    file.read_exact(&mut magic).map_err(|e| io_err(path, e))?;
+    if &magic != MAGIC {
+        return Err(Error::log(
+            path,
+            "not an MCAP file: bad magic bytes at offset 0 (expected \\x89MCAP0\\r\\n; a ROS 1 bag \
+             starts with #ROSBAG, a ROS 2 bag is a folder with metadata.yaml)",
+        ));
+    }
+    Ok((file, file_len))
+}
+
+impl McapReader {
+    /// Reads from the start of the data section, checking the data section CRC at its end.
+    pub fn new(path: &Path, recover: bool, want_attachments: bool) -> Result<Self> {
+        let (file, file_len) = open_mcap(path)?;
+        let mut data_crc = crc32fast::Hasher::new();
+        data_crc.update(MAGIC);
+        Ok(McapReader {
+            path: path.to_path_buf(),
+            file,
+            file_len,
+            pos: MAGIC.len() as u64,
+            chunks_seen: 0,
+            recover,
+            want_attachments,
+            data_crc: Some(data_crc),
+            lost: Vec::new(),
+            done: false,
+        })
+    }
+
+    /// Reads from a record boundary found before (chunk-level access): no data CRC check.
+    pub fn at(path: &Path, offset: u64, chunk_index: usize, recover: bool) -> Result<Self> {
+        let (mut file, file_len) = open_mcap(path)?;
+        file.seek(SeekFrom::Start(offset)).map_err(|e| io_err(path, e))?;
+        Ok(McapReader {
+            path: path.to_path_buf(),
+            file,
+            file_len,
+            pos: offset,
+            chunks_seen: chunk_index,
+            recover,
+            want_attachments: false,
+            data_crc: None,
+            lost: Vec::new(),
+            done: false,
+        })
+    }
+
+    /// What `recover` went past, in words.
+    pub fn take_lost(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.lost)
+    }
+
+    /// Damage: an error, or with `recover` a note in `lost` (then `Ok`).
+    fn damage(&mut self, what: String, fatal: bool) -> Result<()> {
+        if self.recover {
+            self.lost.push(what);
+            if fatal {
+                self.done = true;
+            }
+            Ok(())
+        } else {
+            self.done = true;
+            Err(Error::log(&self.path, format!("{what}; pass --recover to keep what can be read")))
+        }
+    }
+
+    fn read_exact_hashed(&mut self, buf: &mut [u8]) -> Result<()> {
+        self.file.read_exact(buf).map_err(|e| io_err(&self.path, e))?;
+        if let Some(h) = self.data_crc.as_mut() {
+            h.update(buf);
+        }
+        self.pos += buf.len() as u64;
+        Ok(())
+    }
+
+    /// Passes over `len` bytes (hashing them when the data CRC is checked).
+    fn skip_hashed(&mut self, len: u64) -> Result<()> {
+        if self.data_crc.is_none() {
+            self.file.seek_relative(len as i64).map_err(|e| io_err(&self.path, e))?;
+            self.pos += len;
+            return Ok(());
+        }
+        let mut left = len;
+        let mut buf = vec![0u8; 1 << 16];
+        while left > 0 {
+            let n = left.min(buf.len() as u64) as usize;
+            self.read_exact_hashed(&mut buf[..n])?;
+            left -= n as u64;
+        }
+        Ok(())
+    }
+
+    fn read_body(&mut self, len: u64) -> Result<Vec<u8>> {
+        // `len` was checked against the bytes left in the file and MAX_RECORD_BYTES.
+        let mut body = vec![0u8; len as usize];
+        self.read_exact_hashed(&mut body)?;
+        Ok(body)
+    }
+
+    /// The next group, `None` at the end of the data section.
+    pub fn next_group(&mut self) -> Option<Result<Group>> {
+        loop {
+            if self.done {
+                return None;
+            }
+            match self.step() {
+                Ok(Some(g)) => return Some(Ok(g)),
+                Ok(None) => continue,
+                Err(e) => return Some(Err(e)),
+            }
+        }
+    }
+
+    /// Reads one top-level record: `Ok(None)` when it yields nothing to the caller.
+    fn step(&mut self) -> Result<Option<Group>> {
+        let offset = self.pos;
+        let left = self.file_len - self.pos;
+        if left < 9 {
+            let what = if left == 0 {
+                format!(
+                    "the file ends at byte {offset} without a data end record: it is truncated \
+                     (was the recorder stopped abruptly?); everything before byte {offset} was read"
+                )
+            } else {
+                format!("the file is truncated {left} bytes into a record header at byte {offset}")
+            };
+            self.damage(what, true)?;
+            return Ok(None);
+        }
+        let mut head = [0u8; 9];
+        self.file.read_exact(&mut head).map_err(|e| io_err(&self.path, e))?;
+        self.pos += 9;
+        let opcode = head[0];
+        // The data section CRC covers every byte before the data end record.
+        if opcode != op::DATA_END {
+            if let Some(h) = self.data_crc.as_mut() {
+                h.update(&head);
+            }
+        }
+        let mut l = [0u8; 8];
+        l.copy_from_slice(&head[1..]);
+        let len = u64::from_le_bytes(l);
+        let left = self.file_len - self.pos;
+        if len > left {
+            let what = format!(
+                "{} record at byte {offset} claims {len} bytes but the file has only {left} more: \
+                 the file is truncated or the record length is damaged",
+                op_name(opcode)
+            );
+            self.damage(what, true)?;
+            return Ok(None);
+        }
+        let big = len > MAX_RECORD_BYTES;
+        match opcode {
+            op::DATA_END => {
+                let computed = self.data_crc.take().map(|h| h.finalize());
+                let body = self.read_body(len.min(64))?;
+                self.done = true;
+                if let (Some(computed), Ok(stored)) =
+                    (computed, records::Cursor::new(&body, "data end").u32("data_section_crc"))
+                {
+                    if stored != 0 && stored != computed && self.lost.is_empty() {
+                        self.damage(
+                            format!(
+                                "data section CRC mismatch (stored {stored:08x}, computed {computed:08x}): \
+                                 a record outside chunks is damaged"
+                            ),
+                            true,
+                        )?;
+                    }
+                }
+                Ok(None)
+            }
+            op::FOOTER => {
+                // A footer with no data end record before it: the data section is over.
+                self.done = true;
+                Ok(None)
+            }
+            op::CHUNK => {
+                let index = self.chunks_seen;
+                self.chunks_seen += 1;
+                if big {
+                    self.damage(format!("chunk {index} at byte {offset} claims {len} bytes, more than dce reads (1 GiB)"), false)?;
+                    self.skip_hashed(len)?;
+                    return Ok(None);
+                }
+                let body = self.read_body(len)?;
+                match read_chunk(&body) {
+                    Ok((start_ns, end_ns, records)) => Ok(Some(Group {
+                        kind: GroupKind::Chunk { index, offset, start_ns, end_ns },
+                        records,
+                    })),
+                    Err(reason) => {
+                        let times = records::parse_chunk(&body)
+                            .map(|(h, _)| format!(" (log time {} to {} ns)", h.message_start_time, h.message_end_time))
+                            .unwrap_or_default();
+                        self.damage(format!("chunk {index} at byte {offset}{times}: {reason}"), false)?;
+                        Ok(None)
+                    }
+                }
+            }
+            op::ATTACHMENT if !self.want_attachments => {
+                self.skip_hashed(len)?;
+                Ok(None)
+            }
+            op::HEADER | op::SCHEMA | op::CHANNEL | op::MESSAGE | op::ATTACHMENT | op::METADATA | 0x80..=0xff => {
+                if big {
+                    self.damage(
+                        format!("{} record at byte {offset} claims {len} bytes, more than dce reads (1 GiB)", op_name(opcode)),
+                        false,
+                    )?;
+                    self.skip_hashed(len)?;
+                    return Ok(None);
+                }
+                let body = self.read_body(len)?;
+                match records::parse(opcode, &body, false) {
+                    Ok(Some(rec)) => Ok(Some(Group { kind: GroupKind::TopLevel { offset }, records: vec![rec] })),
+                    Ok(None) => Ok(None),
+                    Err(reason) => {
+                        self.damage(format!("{} record at byte {offset}: {reason}", op_name(opcode)), false)?;
+                        Ok(None)
+                    }
+                }
+            }
+            _ => {
+                // Indexes and summary records that some writers put in the data section; dce
+                // writes its own. Unknown reserved opcodes are skipped as the spec asks.
+                self.skip_hashed(len)?;
+                Ok(None)
+            }
+        }
+    }
+}
+
+/// Decompresses a chunk body, checks its CRC and parses its records.
+fn read_chunk(body: &[u8]) -> std::result::Result<(u64, u64, Vec<Rec>), String> {
+    let (header, compressed) = records::parse_chunk(body)?;
+    if header.uncompressed_size > MAX_RECORD_BYTES {
+        return Err(format!(
+            "claims {} uncompressed bytes, more than dce reads (1 GiB)",
+            header.uncompressed_size
+        ));
+    }
+    let size = header.uncompressed_size as usize;
+    let decompressed: std::borrow::Cow<[u8]> = match header.compression.as_str() {
+        "" => std::borrow::Cow::Borrowed(compressed),
+        "zstd" => {
+            let dec = zstd::stream::read::Decoder::with_buffer(compressed)
+                .map_err(|e| format!("zstd: {e}"))?;
+            std::borrow::Cow::Owned(read_limited(dec, size).map_err(|e| format!("bad zstd data: {e}"))?)
+        }
+        "lz4" => {
+            let dec = lz4::Decoder::new(compressed).map_err(|e| format!("lz4: {e}"))?;
+            std::borrow::Cow::Owned(read_limited(dec, size).map_err(|e| format!("bad lz4 data: {e}"))?)
+        }
+        other => return Err(format!("unsupported chunk compression {other:?}")),
+    };
+    if decompressed.len() != size {
+        return Err(format!(
+            "decompresses to {} bytes, the chunk header says {size}",
+            decompressed.len()
+        ));
+    }
+    if header.uncompressed_crc != 0 {
+        let computed = crc32fast::hash(&decompressed);
+        if computed != header.uncompressed_crc {
+            return Err(format!(
+                "chunk CRC mismatch (stored {:08x}, computed {computed:08x})",
+                header.uncompressed_crc
+            ));
+        }
+    }
+    let mut out = Vec::new();
+    for (opcode, at, rec_body) in records::split_records(&decompressed)? {
+        match opcode {
+            op::SCHEMA | op::CHANNEL | op::MESSAGE | 0x80..=0xff => match records::parse(opcode, rec_body, true) {
+                Ok(Some(r)) => out.push(r),
+                Ok(None) => {}
+                Err(e) => return Err(format!("at byte {at} of its records: {e}")),
+            },
+            _ => {}
+        }
+    }
+    Ok((header.message_start_time, header.message_end_time, out))
+}
+
+/// Reads at most `size` bytes (and one more, to notice a longer stream) from a decoder.
+fn read_limited(dec: impl Read, size: usize) -> std::io::Result<Vec<u8>> {
+    // Grow as data arrives rather than trusting the claimed size for the allocation.
+    let mut out = Vec::with_capacity(size.min(64 << 20));
+    dec.take(size as u64 + 1).read_to_end(&mut out)?;
+    Ok(out)
+}
+
+/// A [`MessageSource`] read on its own thread (its message iterator borrows it), presented as
+/// groups of one record: a header, the schemas and channels, then the messages.
+pub(crate) struct SourceReader {
+    rx: Receiver<Result<Rec>>,
+    recover: bool,
+    lost: Vec<String>,
+    ordinal: u64,
+    done: bool,
+}
+
+impl SourceReader {
+    /// Starts reading `source` after skipping `skip` messages, stopping after `take` of them.
+    pub fn new(mut source: Box<dyn MessageSource>, recover: bool, skip: u64, take: Option<u64>) -> Self {
+        // A small bound keeps memory to a few messages ahead of the consumer.
+        let (tx, rx) = sync_channel::<Result<Rec>>(16);
+        std::thread::spawn(move || {
+            let profile = source.profile().to_string();
+            let _ = tx.send(Ok(Rec::Header { profile, library: format!("dce {}", crate::VERSION) }));
+            // Schemas get ids in order of first use; channels keep the source's ids.
+            let mut schema_ids: Vec<(String, String, Vec<u8>)> = Vec::new();
+            let channels = source.channels().to_vec();
+            for ch in &channels {
+                let schema_id = match &ch.schema {
+                    None => 0,
+                    Some(s) => {
+                        let key = (s.name.clone(), s.encoding.clone(), s.data.clone());
+                        match schema_ids.iter().position(|k| *k == key) {
+                            Some(i) => (i + 1) as u16,
+                            None => {
+                                schema_ids.push(key);
+                                let id = schema_ids.len() as u16;
+                                if tx
+                                    .send(Ok(Rec::Schema { id, name: s.name.clone(), encoding: s.encoding.clone(), data: s.data.clone() }))
+                                    .is_err()
+                                {
+                                    return;
+                                }
+                                id
+                            }
+                        }
+                    }
+                };
+                let rec = Rec::Channel {
+                    id: ch.id,
+                    schema_id,
+                    topic: ch.topic.clone(),
+                    message_encoding: ch.message_encoding.clone(),
+                    metadata: ch.metadata.clone(),
+                };
+                if tx.send(Ok(rec)).is_err() {
+                    return;
+                }
+            }
+            let mut n = 0u64;
+            for m in source.messages() {
+                let item = m.map(|m| {
+                    n += 1;
+                    Rec::Message {
+                        channel_id: m.channel_id,
+                        sequence: m.sequence,
+                        log_time: m.log_time_ns,
+                        publish_time: m.publish_time_ns,
+                        data: m.data.into_owned(),
+                    }
+                });
+                if matches!(item, Ok(_)) && n <= skip {
+                    continue;
+                }
+                if tx.send(item).is_err() {
+                    return;
+                }
+                if take.is_some_and(|t| n >= skip + t) {
+                    return;
+                }
+            }
+        });
+        SourceReader { rx, recover, lost: Vec::new(), ordinal: skip, done: false }
+    }
+
+    pub fn take_lost(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.lost)
+    }
+
+    pub fn next_group(&mut self) -> Option<Result<Group>> {
+        loop {
+            if self.done {
+                return None;
+            }
+            match self.rx.recv() {
+                Err(_) => {
+                    self.done = true;
+                    return None;
+                }
+                Ok(Ok(rec)) => {
+                    let offset = self.ordinal;
+                    if matches!(rec, Rec::Message { .. }) {
+                        self.ordinal += 1;
+                    }
+                    return Some(Ok(Group { kind: GroupKind::TopLevel { offset }, records: vec![rec] }));
+                }
+                Ok(Err(e)) => {
+                    if self.recover {
+                        self.lost.push(e.to_string());
+                        continue;
+                    }
+                    self.done = true;
+                    return Some(Err(e));
+                }
+            }
+        }
+    }
+}
+
+/// Either reader, so that discovery, frames and rewrite share one code path.
+pub(crate) enum RecordStream {
+    Mcap(McapReader),
+    Source(SourceReader),
+}
+
+impl RecordStream {
+    pub fn next_group(&mut self) -> Option<Result<Group>> {
+        match self {
+            RecordStream::Mcap(r) => r.next_group(),
+            RecordStream::Source(r) => r.next_group(),
+        }
+    }
+
+    pub fn take_lost(&mut self) -> Vec<String> {
+        match self {
+            RecordStream::Mcap(r) => r.take_lost(),
+            RecordStream::Source(r) => r.take_lost(),
+        }
+    }
+}
