@@ -1,0 +1,709 @@
+//! ROS 2 bags: a folder with `metadata.yaml` and its storage files (`.db3` sqlite3 and/or
+//! `.mcap`), or a lone `.db3` file.
+//!
+//! Messages are CDR. A channel's schema is the bag's stored definition where it has one (the
+//! `message_definitions` table of Iron and later `.db3` files, the schema records of `.mcap`
+//! files), else the bundled definition of a common type ([`super::defs`]), else none (with a
+//! warning). QoS profiles go to channel metadata under `offered_qos_profiles` and the type hash
+//! under `topic_type_hash`, as rosbag2's MCAP storage writes them.
+//!
+//! Files are read one after the other in the order `metadata.yaml` lists them (rosbag2 splits a
+//! recording into files by time), each in timestamp order. A `.db3` is read by a thread that
+//! hands rows over a small bounded queue, so memory holds a few messages, not the file.
+
+use std::borrow::Cow;
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufReader, Read, Seek};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
+
+use crate::log::{MessageSource, SourceChannel, SourceMessage, SourceSchema};
+use crate::{Error, Result};
+
+const SQLITE_MAGIC: &[u8] = b"SQLite format 3\0";
+
+/// How many decoded rows a `.db3` reader thread may run ahead of its consumer.
+const DB3_QUEUE: usize = 16;
+
+/// A single message decompressed past this is treated as damage (`compression_mode: message`).
+const MAX_MESSAGE_BYTES: usize = 1 << 31;
+
+/// Whether the file starts with the SQLite 3 magic.
+pub fn has_sqlite_magic(path: &Path) -> bool {
+    let mut head = [0u8; 16];
+    File::open(path).and_then(|mut f| f.read_exact(&mut head)).is_ok() && head == SQLITE_MAGIC
+}
+
+fn has_mcap_magic(path: &Path) -> bool {
+    let mut head = [0u8; 8];
+    File::open(path).and_then(|mut f| f.read_exact(&mut head)).is_ok() && head == mcap::MAGIC
+}
+
+/// How the bag compressed its data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Compression {
+    None,
+    /// Each message's bytes are a zstd frame.
+    MessageZstd,
+    /// Each storage file is zstd-compressed whole (decompressed to a temporary file to read).
+    FileZstd,
+}
+
+/// One storage file of the bag.
+enum Storage {
+    Db3 {
+        /// The file read (a temporary copy for `compression_mode: file`).
+        path: PathBuf,
+        /// The file as the user knows it, for messages.
+        shown: PathBuf,
+        /// topics.id -> channel id.
+        topic_channel: HashMap<i64, u16>,
+        /// Holds the decompressed copy of a `compression_mode: file` bag alive.
+        _temp: Option<tempfile::TempPath>,
+    },
+    Mcap {
+        path: PathBuf,
+        shown: PathBuf,
+        /// The file's channel id -> our channel id.
+        channel_map: HashMap<u16, u16>,
+        _temp: Option<tempfile::TempPath>,
+    },
+}
+
+impl Storage {
+    fn shown(&self) -> &Path {
+        match self {
+            Storage::Db3 { shown, .. } | Storage::Mcap { shown, .. } => shown,
+        }
+    }
+}
+
+/// A ROS 2 bag opened for reading.
+pub struct Ros2Bag {
+    path: PathBuf,
+    storages: Vec<Storage>,
+    channels: Vec<SourceChannel>,
+    compression: Compression,
+    warnings: Vec<String>,
+}
+
+impl std::fmt::Debug for Ros2Bag {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ros2Bag").field("path", &self.path).field("channels", &self.channels.len()).finish()
+    }
+}
+
+/// What `metadata.yaml` says about one topic (used where the storage file says less).
+#[derive(Debug, Default, Clone)]
+struct YamlTopic {
+    offered_qos_profiles: Option<String>,
+    type_description_hash: Option<String>,
+}
+
+/// The parts of `metadata.yaml` dce uses.
+#[derive(Debug, Default)]
+struct BagMetadata {
+    files: Vec<String>,
+    compression: Option<(String, String)>,
+    topics: HashMap<String, YamlTopic>,
+}
+
+fn parse_metadata(path: &Path, text: &str) -> Result<BagMetadata> {
+    use serde_yaml_ng::Value;
+    let root: Value = serde_yaml_ng::from_str(text).map_err(|e| {
+        let at = e.location().map(|l| format!("at byte {} (line {}): ", l.index(), l.line())).unwrap_or_default();
+        Error::log(path, format!("{at}not YAML: {e}"))
+    })?;
+    let info = root
+        .get("rosbag2_bagfile_information")
+        .ok_or_else(|| Error::log(path, "no 'rosbag2_bagfile_information' section: not a rosbag2 metadata.yaml"))?;
+    let text_of = |v: &Value| -> Option<String> {
+        match v {
+            Value::String(s) => Some(s.clone()),
+            Value::Null => None,
+            other => serde_yaml_ng::to_string(other).ok().map(|s| s.trim_end().to_string()),
+        }
+    };
+    let mut meta = BagMetadata::default();
+    // Newer bags list `files` (with per-file details); all list `relative_file_paths`.
+    if let Some(paths) = info.get("relative_file_paths").and_then(Value::as_sequence) {
+        for p in paths {
+            let p = p.as_str().ok_or_else(|| Error::log(path, "relative_file_paths holds a non-string entry"))?;
+            meta.files.push(p.to_string());
+        }
+    }
+    if meta.files.is_empty() {
+        if let Some(files) = info.get("files").and_then(Value::as_sequence) {
+            for f in files {
+                if let Some(p) = f.get("path").and_then(Value::as_str) {
+                    meta.files.push(p.to_string());
+                }
+            }
+        }
+    }
+    let mode = info.get("compression_mode").and_then(text_of).unwrap_or_default();
+    let format = info.get("compression_format").and_then(text_of).unwrap_or_default();
+    if !mode.is_empty() && !mode.eq_ignore_ascii_case("none") {
+        meta.compression = Some((mode, format));
+    }
+    if let Some(topics) = info.get("topics_with_message_count").and_then(Value::as_sequence) {
+        for t in topics {
+            let Some(m) = t.get("topic_metadata") else { continue };
+            let Some(name) = m.get("name").and_then(Value::as_str) else { continue };
+            let topic = YamlTopic {
+                offered_qos_profiles: m.get("offered_qos_profiles").and_then(text_of),
+                type_description_hash: m.get("type_description_hash").and_then(text_of).filter(|s| !s.is_empty()),
+            };
+            meta.topics.insert(name.to_string(), topic);
+        }
+    }
+    Ok(meta)
+}
+
+impl Ros2Bag {
+    /// Opens a bag folder through its `metadata.yaml`.
+    pub fn open_folder(folder: &Path) -> Result<Self> {
+        let yaml_path = folder.join("metadata.yaml");
+        if !yaml_path.is_file() {
+            let has_storage = std::fs::read_dir(folder)
+                .map_err(|e| Error::io(folder, e))?
+                .filter_map(|e| e.ok())
+                .any(|e| e.path().extension().is_some_and(|x| x == "db3" || x == "mcap"));
+            let hint = if has_storage {
+                ": open one of its .db3 files directly, or rebuild the metadata with `ros2 bag reindex`"
+            } else {
+                ""
+            };
+            return Err(Error::log(folder, format!("no metadata.yaml here, so this is not a ROS 2 bag folder{hint}")));
+        }
+        let text = std::fs::read_to_string(&yaml_path).map_err(|e| Error::io(&yaml_path, e))?;
+        let meta = parse_metadata(&yaml_path, &text)?;
+        if meta.files.is_empty() {
+            return Err(Error::log(&yaml_path, "lists no storage files (relative_file_paths is empty)"));
+        }
+        let compression = match &meta.compression {
+            None => Compression::None,
+            Some((mode, format)) => {
+                if !format.eq_ignore_ascii_case("zstd") {
+                    return Err(Error::log(
+                        &yaml_path,
+                        format!("unknown compression format '{format}' (mode '{mode}'): dce reads zstd"),
+                    ));
+                }
+                match mode.to_ascii_lowercase().as_str() {
+                    "message" => Compression::MessageZstd,
+                    "file" => Compression::FileZstd,
+                    other => return Err(Error::log(&yaml_path, format!("unknown compression mode '{other}'"))),
+                }
+            }
+        };
+        let mut bag = Ros2Bag { path: folder.to_path_buf(), storages: Vec::new(), channels: Vec::new(), compression, warnings: Vec::new() };
+        for relative in &meta.files {
+            let file = resolve_storage_file(folder, relative).ok_or_else(|| {
+                Error::log(&yaml_path, format!("lists storage file '{relative}', which is not in {}", folder.display()))
+            })?;
+            bag.add_storage(&file, &meta.topics)?;
+        }
+        Ok(bag)
+    }
+
+    /// Opens a lone `.db3` file (no `metadata.yaml` needed: its tables say everything).
+    pub fn open_db3(path: &Path) -> Result<Self> {
+        let mut bag = Ros2Bag {
+            path: path.to_path_buf(),
+            storages: Vec::new(),
+            channels: Vec::new(),
+            compression: Compression::None,
+            warnings: Vec::new(),
+        };
+        bag.add_storage(path, &HashMap::new())?;
+        Ok(bag)
+    }
+
+    /// Things the user should be told (schemaless channels, decompression to a temporary file).
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
+    }
+
+    fn add_storage(&mut self, file: &Path, yaml_topics: &HashMap<String, YamlTopic>) -> Result<()> {
+        let mut temp = None;
+        let mut read_path = file.to_path_buf();
+        if self.compression == Compression::FileZstd {
+            let decompressed = decompress_to_temp(file)?;
+            self.warnings.push(format!(
+                "{}: compressed whole (zstd): read from a decompressed temporary copy",
+                file.display()
+            ));
+            read_path = decompressed.to_path_buf();
+            temp = Some(decompressed);
+        }
+        if has_sqlite_magic(&read_path) {
+            let topic_channel = self.db3_channels(file, &read_path, yaml_topics)?;
+            self.storages.push(Storage::Db3 { path: read_path, shown: file.to_path_buf(), topic_channel, _temp: temp });
+        } else if has_mcap_magic(&read_path) {
+            let channel_map = self.mcap_channels(file, &read_path)?;
+            self.storages.push(Storage::Mcap { path: read_path, shown: file.to_path_buf(), channel_map, _temp: temp });
+        } else {
+            return Err(Error::log(file, "at byte 0: neither a sqlite3 (.db3) nor an MCAP storage file"));
+        }
+        Ok(())
+    }
+
+    /// The channel id for a topic, shared by every storage file that has it.
+    fn channel_for(&mut self, candidate: SourceChannel) -> Result<u16> {
+        if let Some(c) = self.channels.iter().find(|c| {
+            c.topic == candidate.topic
+                && c.message_encoding == candidate.message_encoding
+                && c.schema.as_ref().map(|s| &s.name) == candidate.schema.as_ref().map(|s| &s.name)
+        }) {
+            return Ok(c.id);
+        }
+        let id = u16::try_from(self.channels.len())
+            .map_err(|_| Error::log(&self.path, "more than 65535 topics: MCAP channel ids are 16 bits"))?;
+        self.channels.push(SourceChannel { id, ..candidate });
+        Ok(id)
+    }
+
+    fn db3_channels(&mut self, shown: &Path, path: &Path, yaml_topics: &HashMap<String, YamlTopic>) -> Result<HashMap<i64, u16>> {
+        let db = open_db(shown, path)?;
+        let sql = |e: rusqlite::Error| Error::log(shown, format!("sqlite: {e}"));
+        if !table_exists(&db, "topics").map_err(sql)? || !table_exists(&db, "messages").map_err(sql)? {
+            return Err(Error::log(shown, "a sqlite3 file without the 'topics' and 'messages' tables of a ROS 2 bag"));
+        }
+        let qos_col = if column_exists(&db, "topics", "offered_qos_profiles").map_err(sql)? { "offered_qos_profiles" } else { "NULL" };
+        let hash_col = if column_exists(&db, "topics", "type_description_hash").map_err(sql)? { "type_description_hash" } else { "NULL" };
+        let query = format!("SELECT id, name, type, serialization_format, {qos_col}, {hash_col} FROM topics ORDER BY id");
+        let mut stmt = db.prepare(&query).map_err(sql)?;
+        type TopicRow = (i64, String, String, String, Option<String>, Option<String>);
+        let rows: Vec<TopicRow> = stmt
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?, r.get(5)?)))
+            .map_err(sql)?
+            .collect::<rusqlite::Result<_>>()
+            .map_err(sql)?;
+        drop(stmt);
+
+        let mut stored: HashMap<String, (String, String)> = HashMap::new();
+        if table_exists(&db, "message_definitions").map_err(sql)? {
+            let mut stmt = db
+                .prepare("SELECT topic_type, encoding, encoded_message_definition FROM message_definitions ORDER BY id")
+                .map_err(sql)?;
+            let defs = stmt
+                .query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, String>(2)?)))
+                .map_err(sql)?;
+            for d in defs {
+                let (ty, encoding, text) = d.map_err(sql)?;
+                // rosbag2 stores an empty definition where it could not find one when recording.
+                if !text.is_empty() {
+                    stored.entry(ty).or_insert((encoding, text));
+                }
+            }
+        }
+
+        let mut map = HashMap::new();
+        for (topic_id, name, ty, format, qos, hash) in rows {
+            let yaml = yaml_topics.get(&name).cloned().unwrap_or_default();
+            let schema = match stored.get(&ty) {
+                Some((encoding, text)) => Some(SourceSchema { name: ty.clone(), encoding: encoding.clone(), data: text.clone().into_bytes() }),
+                None => match super::defs::definition(&ty) {
+                    Some(text) => Some(SourceSchema { name: ty.clone(), encoding: "ros2msg".into(), data: text.as_bytes().to_vec() }),
+                    None => {
+                        self.warnings.push(format!(
+                            "{}: topic {name} has type {ty}, whose definition neither the bag stores nor dce bundles: its channel is schemaless",
+                            shown.display()
+                        ));
+                        None
+                    }
+                },
+            };
+            let mut metadata = BTreeMap::new();
+            if let Some(q) = qos.or(yaml.offered_qos_profiles) {
+                metadata.insert("offered_qos_profiles".to_string(), q);
+            }
+            if let Some(h) = hash.filter(|h| !h.is_empty()).or(yaml.type_description_hash) {
+                metadata.insert("topic_type_hash".to_string(), h);
+            }
+            let encoding = if format.is_empty() { "cdr".to_string() } else { format };
+            let id = self.channel_for(SourceChannel { id: 0, topic: name, message_encoding: encoding, schema, metadata })?;
+            map.insert(topic_id, id);
+        }
+        Ok(map)
+    }
+
+    fn mcap_channels(&mut self, shown: &Path, path: &Path) -> Result<HashMap<u16, u16>> {
+        let file_channels = match read_mcap_summary(shown, path)? {
+            Some(summary) => {
+                let mut channels: Vec<_> = summary.channels.values().cloned().collect();
+                channels.sort_by_key(|c| c.id);
+                channels
+                    .into_iter()
+                    .map(|c| {
+                        let schema = c.schema.as_ref().map(|s| SourceSchema {
+                            name: s.name.clone(),
+                            encoding: s.encoding.clone(),
+                            data: s.data.to_vec(),
+                        });
+                        (c.id, SourceChannel { id: 0, topic: c.topic.clone(), message_encoding: c.message_encoding.clone(), schema, metadata: c.metadata.clone() })
+                    })
+                    .collect::<Vec<_>>()
+            }
+            None => {
+                self.warnings.push(format!("{}: MCAP without a summary (unfinished?): scanned for its channels", shown.display()));
+                scan_mcap_channels(shown, path)?
+            }
+        };
+        let mut map = HashMap::new();
+        for (file_id, channel) in file_channels {
+            let id = self.channel_for(channel)?;
+            map.insert(file_id, id);
+        }
+        Ok(map)
+    }
+
+    fn message_bytes(&self, shown: &Path, topic_channel: u16, log_time_ns: u64, data: Vec<u8>) -> Result<Vec<u8>> {
+        if self.compression != Compression::MessageZstd {
+            return Ok(data);
+        }
+        let decoder = zstd::stream::read::Decoder::with_buffer(&data[..]).map_err(|e| Error::log(shown, format!("zstd: {e}")))?;
+        let mut out = Vec::with_capacity(data.len().saturating_mul(4).min(64 << 20));
+        decoder.take(MAX_MESSAGE_BYTES as u64 + 1).read_to_end(&mut out).map_err(|e| {
+            let topic = self.channels.get(usize::from(topic_channel)).map(|c| c.topic.clone()).unwrap_or_default();
+            Error::Message { path: shown.to_path_buf(), topic, log_time_ns, reason: format!("damaged zstd message: {e}") }
+        })?;
+        if out.len() > MAX_MESSAGE_BYTES {
+            return Err(Error::log(shown, format!("a message decompresses to more than {MAX_MESSAGE_BYTES} bytes")));
+        }
+        Ok(out)
+    }
+}
+
+fn resolve_storage_file(folder: &Path, relative: &str) -> Option<PathBuf> {
+    let direct = folder.join(relative);
+    if direct.is_file() {
+        return Some(direct);
+    }
+    // Bags of the first ROS 2 releases list their files without the extension; a listed
+    // file may also carry a folder prefix that a moved bag no longer has.
+    let name = Path::new(relative).file_name()?;
+    for candidate in [folder.join(name), folder.join(format!("{relative}.db3")), folder.join(format!("{relative}.mcap"))] {
+        if candidate.is_file() {
+            return Some(candidate);
+        }
+    }
+    None
+}
+
+fn decompress_to_temp(file: &Path) -> Result<tempfile::TempPath> {
+    let input = File::open(file).map_err(|e| Error::io(file, e))?;
+    let mut temp = tempfile::NamedTempFile::new().map_err(|e| Error::io(std::env::temp_dir(), e))?;
+    zstd::stream::copy_decode(BufReader::new(input), temp.as_file_mut())
+        .map_err(|e| Error::log(file, format!("damaged zstd file: {e}")))?;
+    Ok(temp.into_temp_path())
+}
+
+fn open_db(shown: &Path, path: &Path) -> Result<rusqlite::Connection> {
+    use rusqlite::OpenFlags;
+    if !has_sqlite_magic(path) {
+        return Err(Error::log(shown, "at byte 0: not a sqlite3 file"));
+    }
+    rusqlite::Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX)
+        .map_err(|e| Error::log(shown, format!("sqlite: {e}")))
+}
+
+fn table_exists(db: &rusqlite::Connection, table: &str) -> rusqlite::Result<bool> {
+    db.query_row("SELECT EXISTS(SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?1)", [table], |r| r.get(0))
+}
+
+fn column_exists(db: &rusqlite::Connection, table: &str, column: &str) -> rusqlite::Result<bool> {
+    let n: i64 = db.query_row("SELECT COUNT(*) FROM pragma_table_info(?1) WHERE name = ?2", [table, column], |r| r.get(0))?;
+    Ok(n > 0)
+}
+
+fn mcap_err(shown: &Path, e: impl std::fmt::Display) -> Error {
+    Error::log(shown, format!("MCAP storage file: {e}"))
+}
+
+fn read_mcap_summary(shown: &Path, path: &Path) -> Result<Option<mcap::Summary>> {
+    let mut file = File::open(path).map_err(|e| Error::io(shown, e))?;
+    let mut reader = SummaryReader::new();
+    while let Some(event) = reader.next_event() {
+        match event {
+            Ok(SummaryReadEvent::ReadRequest(need)) => {
+                let n = file.read(reader.insert(need)).map_err(|e| Error::io(shown, e))?;
+                reader.notify_read(n);
+            }
+            Ok(SummaryReadEvent::SeekRequest(to)) => {
+                let pos = file.seek(to).map_err(|e| Error::io(shown, e))?;
+                reader.notify_seeked(pos);
+            }
+            // No footer / summary: the caller scans instead.
+            Err(_) => return Ok(None),
+        }
+    }
+    Ok(reader.finish())
+}
+
+/// Walks an MCAP from start to end with bounded memory, handing each record to `on_record`.
+fn walk_mcap(shown: &Path, path: &Path, mut on_record: impl FnMut(mcap::records::Record<'_>) -> Result<bool>) -> Result<()> {
+    let mut file = BufReader::new(File::open(path).map_err(|e| Error::io(shown, e))?);
+    let options = LinearReaderOptions::default().with_validate_chunk_crcs(true).with_skip_end_magic(false);
+    let mut reader = LinearReader::new_with_options(options);
+    loop {
+        let request = match reader.next_event() {
+            None => return Ok(()),
+            Some(Err(e)) => return Err(mcap_err(shown, e)),
+            Some(Ok(LinearReadEvent::ReadRequest(need))) => need,
+            Some(Ok(LinearReadEvent::Record { data, opcode })) => {
+                let record = mcap::parse_record(opcode, data).map_err(|e| mcap_err(shown, e))?;
+                if !on_record(record)? {
+                    return Ok(());
+                }
+                continue;
+            }
+        };
+        let n = file.read(reader.insert(request)).map_err(|e| Error::io(shown, e))?;
+        reader.notify_read(n);
+    }
+}
+
+fn scan_mcap_channels(shown: &Path, path: &Path) -> Result<Vec<(u16, SourceChannel)>> {
+    let mut schemas: HashMap<u16, SourceSchema> = HashMap::new();
+    let mut channels = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    // An unfinished file ends in the middle of a record: keep what came before.
+    let walked = walk_mcap(shown, path, |record| {
+        match record {
+            mcap::records::Record::Schema { header, data } => {
+                schemas.insert(header.id, SourceSchema { name: header.name, encoding: header.encoding, data: data.into_owned() });
+            }
+            mcap::records::Record::Channel(c) if seen.insert(c.id) => {
+                let schema = schemas.get(&c.schema_id).cloned();
+                channels.push((c.id, SourceChannel { id: 0, topic: c.topic, message_encoding: c.message_encoding, schema, metadata: c.metadata }));
+            }
+            _ => {}
+        }
+        Ok(true)
+    });
+    if let Err(e) = walked {
+        if channels.is_empty() {
+            return Err(e);
+        }
+    }
+    Ok(channels)
+}
+
+/// A message on its way out of a storage reader: (our channel id, log time, publish time, sequence, bytes).
+type Row = (u16, u64, u64, u32, Vec<u8>);
+
+/// Reads every message of one `.db3` in timestamp order, on its own thread.
+fn spawn_db3(shown: PathBuf, path: PathBuf, topic_channel: HashMap<i64, u16>) -> mpsc::Receiver<Result<Row>> {
+    let (tx, rx) = mpsc::sync_channel(DB3_QUEUE);
+    std::thread::spawn(move || {
+        let run = || -> Result<()> {
+            let sql = |e: rusqlite::Error| Error::log(&shown, format!("sqlite: {e}"));
+            let db = open_db(&shown, &path)?;
+            let mut stmt = db.prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id").map_err(sql)?;
+            let mut rows = stmt.query([]).map_err(sql)?;
+            let mut sequences: HashMap<u16, u32> = HashMap::new();
+            while let Some(row) = rows.next().map_err(sql)? {
+                let topic_id: i64 = row.get(0).map_err(sql)?;
+                let timestamp: i64 = row.get(1).map_err(sql)?;
+                let data: Vec<u8> = row.get(2).map_err(sql)?;
+                let channel = *topic_channel
+                    .get(&topic_id)
+                    .ok_or_else(|| Error::log(&shown, format!("a message of topic id {topic_id}, which the topics table does not have")))?;
+                let time_ns = u64::try_from(timestamp)
+                    .map_err(|_| Error::log(&shown, format!("a message with negative timestamp {timestamp}")))?;
+                let sequence = sequences.entry(channel).or_default();
+                let row = (channel, time_ns, time_ns, *sequence, data);
+                *sequence = sequence.wrapping_add(1);
+                if tx.send(Ok(row)).is_err() {
+                    return Ok(()); // the consumer stopped reading
+                }
+            }
+            Ok(())
+        };
+        if let Err(e) = run() {
+            let _ = tx.send(Err(e));
+        }
+    });
+    rx
+}
+
+/// Messages of the bag: storage files one after the other.
+struct Ros2Messages<'a> {
+    bag: &'a Ros2Bag,
+    next_storage: usize,
+    current: Option<Box<dyn Iterator<Item = Result<Row>> + 'a>>,
+    done: bool,
+}
+
+impl<'a> Ros2Messages<'a> {
+    fn open_storage(&self, storage: &'a Storage) -> Box<dyn Iterator<Item = Result<Row>> + 'a> {
+        match storage {
+            Storage::Db3 { path, shown, topic_channel, .. } => Box::new(spawn_db3(shown.clone(), path.clone(), topic_channel.clone()).into_iter()),
+            Storage::Mcap { path, shown, channel_map, .. } => Box::new(McapMessages::new(shown.clone(), path.clone(), channel_map.clone())),
+        }
+    }
+}
+
+impl Iterator for Ros2Messages<'_> {
+    type Item = Result<SourceMessage<'static>>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        while !self.done {
+            if let Some(current) = &mut self.current {
+                match current.next() {
+                    Some(Ok((channel_id, log_time_ns, publish_time_ns, sequence, data))) => {
+                        let shown = self.bag.storages.get(self.next_storage.wrapping_sub(1)).map(Storage::shown).unwrap_or(&self.bag.path);
+                        return Some(match self.bag.message_bytes(shown, channel_id, log_time_ns, data) {
+                            Ok(data) => Ok(SourceMessage { channel_id, sequence, log_time_ns, publish_time_ns, data: Cow::Owned(data) }),
+                            Err(e) => {
+                                self.done = true;
+                                Err(e)
+                            }
+                        });
+                    }
+                    Some(Err(e)) => {
+                        self.done = true;
+                        return Some(Err(e));
+                    }
+                    None => self.current = None,
+                }
+            }
+            let Some(storage) = self.bag.storages.get(self.next_storage) else {
+                self.done = true;
+                break;
+            };
+            self.next_storage += 1;
+            self.current = Some(self.open_storage(storage));
+        }
+        None
+    }
+}
+
+/// The messages of an MCAP storage file, read in chunks of bounded size, in file order.
+struct McapMessages {
+    shown: PathBuf,
+    path: PathBuf,
+    channel_map: HashMap<u16, u16>,
+    file: Option<BufReader<File>>,
+    reader: LinearReader,
+    done: bool,
+}
+
+impl McapMessages {
+    fn new(shown: PathBuf, path: PathBuf, channel_map: HashMap<u16, u16>) -> Self {
+        let options = LinearReaderOptions::default().with_validate_chunk_crcs(true);
+        McapMessages { shown, path, channel_map, file: None, reader: LinearReader::new_with_options(options), done: false }
+    }
+
+    fn step(&mut self) -> Result<Option<Row>> {
+        if self.file.is_none() {
+            self.file = Some(BufReader::new(File::open(&self.path).map_err(|e| Error::io(&self.shown, e))?));
+        }
+        loop {
+            let request = match self.reader.next_event() {
+                None => return Ok(None),
+                Some(Err(e)) => return Err(mcap_err(&self.shown, e)),
+                Some(Ok(LinearReadEvent::ReadRequest(need))) => need,
+                Some(Ok(LinearReadEvent::Record { data, opcode })) => {
+                    if opcode != mcap::records::op::MESSAGE {
+                        continue;
+                    }
+                    let record = mcap::parse_record(opcode, data).map_err(|e| mcap_err(&self.shown, e))?;
+                    if let mcap::records::Record::Message { header, data } = record {
+                        let channel = *self.channel_map.get(&header.channel_id).ok_or_else(|| {
+                            mcap_err(&self.shown, format!("a message on channel {}, which the file does not declare", header.channel_id))
+                        })?;
+                        return Ok(Some((channel, header.log_time, header.publish_time, header.sequence, data.into_owned())));
+                    }
+                    continue;
+                }
+            };
+            let file = self.file.as_mut().ok_or_else(|| mcap_err(&self.shown, "file closed"))?;
+            let n = file.read(self.reader.insert(request)).map_err(|e| Error::io(&self.shown, e))?;
+            self.reader.notify_read(n);
+        }
+    }
+}
+
+impl Iterator for McapMessages {
+    type Item = Result<Row>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.done {
+            return None;
+        }
+        let item = self.step().transpose();
+        if !matches!(item, Some(Ok(_))) {
+            self.done = true;
+        }
+        item
+    }
+}
+
+impl MessageSource for Ros2Bag {
+    fn channels(&self) -> &[SourceChannel] {
+        &self.channels
+    }
+
+    fn profile(&self) -> &str {
+        "ros2"
+    }
+
+    fn messages(&mut self) -> Box<dyn Iterator<Item = Result<SourceMessage<'static>>> + '_> {
+        Box::new(Ros2Messages { bag: self, next_storage: 0, current: None, done: false })
+    }
+
+    fn warnings(&self) -> Vec<String> {
+        self.warnings.clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metadata_yaml_gives_files_compression_and_qos() {
+        let text = r#"
+rosbag2_bagfile_information:
+  version: 9
+  storage_identifier: sqlite3
+  relative_file_paths:
+    - a_0.db3
+    - a_1.db3
+  compression_format: zstd
+  compression_mode: MESSAGE
+  topics_with_message_count:
+    - topic_metadata:
+        name: /x
+        type: std_msgs/msg/String
+        serialization_format: cdr
+        offered_qos_profiles:
+          - history: keep_last
+            depth: 5
+        type_description_hash: RIHS01_ab
+      message_count: 3
+"#;
+        let meta = parse_metadata(Path::new("m.yaml"), text).unwrap();
+        assert_eq!(meta.files, ["a_0.db3", "a_1.db3"]);
+        assert_eq!(meta.compression, Some(("MESSAGE".to_string(), "zstd".to_string())));
+        let x = &meta.topics["/x"];
+        assert!(x.offered_qos_profiles.as_deref().unwrap().contains("depth: 5"));
+        assert_eq!(x.type_description_hash.as_deref(), Some("RIHS01_ab"));
+    }
+
+    #[test]
+    fn bad_metadata_yaml_names_the_byte() {
+        let err = parse_metadata(Path::new("bag/metadata.yaml"), "rosbag2_bagfile_information:\n  files: [a\n").unwrap_err();
+        let text = err.to_string();
+        assert!(text.contains("bag/metadata.yaml") && text.contains("at byte"), "{text}");
+        let err = parse_metadata(Path::new("m.yaml"), "other: 1\n").unwrap_err();
+        assert!(err.to_string().contains("rosbag2_bagfile_information"));
+    }
+}
