@@ -27,7 +27,7 @@ fn records(path: &Path) -> Records {
     let mut out = Records::default();
     let flattener = mcap::read::ChunkFlattener::new_with_options(&buf, mcap::read::Options::ValidateChunkCrcs.into()).unwrap();
     for rec in flattener {
-        match rec.unwrap() {
+        match rec.unwrap_or_else(|e| panic!("{}: {e}", path.display())) {
             Record::Header(h) => out.header = Some((h.profile, h.library)),
             Record::Schema { header, data } => {
                 let v = (header.name, header.encoding, data.into_owned());
@@ -48,8 +48,43 @@ fn records(path: &Path) -> Records {
             _ => {}
         }
     }
-    // The output must also be a valid indexed MCAP.
-    mcap::Summary::read(&buf).unwrap();
+    out
+}
+
+/// An output of dce: its records, after checking that the mcap crate reads its summary.
+fn output_records(path: &Path) -> Records {
+    let buf = std::fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&buf).unwrap().expect("dce writes a summary");
+    assert!(summary.stats.is_some());
+    records(path)
+}
+
+/// The data-section records of a conformance file as its `.json` listing gives them.
+fn listed_records(json: &Path) -> Records {
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+    let mut out = Records::default();
+    for r in v["records"].as_array().unwrap() {
+        let f: BTreeMap<String, serde_json::Value> =
+            r["fields"].as_array().unwrap().iter().map(|p| (p[0].as_str().unwrap().to_string(), p[1].clone())).collect();
+        let s = |k: &str| f[k].as_str().unwrap().to_string();
+        let n = |k: &str| f[k].as_str().unwrap().parse::<u64>().unwrap();
+        let bytes = |k: &str| f[k].as_array().unwrap().iter().map(|b| b.as_str().unwrap().parse::<u8>().unwrap()).collect::<Vec<u8>>();
+        let map = |k: &str| f[k].as_object().unwrap().iter().map(|(a, b)| (a.clone(), b.as_str().unwrap().to_string())).collect::<BTreeMap<_, _>>();
+        match r["type"].as_str().unwrap() {
+            "Header" => out.header = Some((s("profile"), s("library"))),
+            "Schema" => {
+                out.schemas.insert(n("id") as u16, (s("name"), s("encoding"), bytes("data")));
+            }
+            "Channel" => {
+                out.channels.insert(n("id") as u16, (s("topic"), n("schema_id") as u16, s("message_encoding"), map("metadata")));
+            }
+            "Message" => out.messages.push((n("channel_id") as u16, n("sequence") as u32, n("log_time"), n("publish_time"), bytes("data"))),
+            "Attachment" => out.attachments.push((n("log_time"), n("create_time"), s("name"), s("media_type"), bytes("data"))),
+            "Metadata" => out.metadata.push((s("name"), map("metadata"))),
+            "DataEnd" => break,
+            _ => {}
+        }
+    }
     out
 }
 
@@ -81,8 +116,10 @@ fn every_record_of_the_conformance_corpus_survives() {
         let out = dir.path().join("out.mcap");
         let summary = rewrite::copy(f, &out, &ReadOptions::default(), &[], &pb)
             .unwrap_or_else(|e| panic!("{}: {e}", f.display()));
-        let (a, b) = (records(f), records(&out));
-        assert_eq!(a, b, "{}", f.display());
+        let listed = listed_records(&f.with_extension("json"));
+        let (a, b) = (records(f), output_records(&out));
+        assert_eq!(a, listed, "{}: the mcap crate reads the input as listed", f.display());
+        assert_eq!(b, listed, "{}: every listed record survives", f.display());
         assert!(summary.lost.is_empty());
         let n = a.schemas.len() + a.channels.len() + a.messages.len() + a.attachments.len() + a.metadata.len();
         assert!(summary.records_copied as usize >= n, "{}: {} copied, {n} distinct", f.display(), summary.records_copied);
@@ -109,7 +146,7 @@ fn derived_channels_follow_their_source_in_every_family() {
         assert_eq!((summary.frames, summary.messages_added), (5, 10));
         assert!(summary.skipped.is_empty() && summary.lost.is_empty());
 
-        let (a, b) = (records(&input), records(&output));
+        let (a, b) = (records(&input), output_records(&output));
         assert_eq!(a.header, b.header, "profile and library are copied");
         assert_eq!(a.attachments, b.attachments);
         assert_eq!(b.metadata[..a.metadata.len()], a.metadata[..]);
