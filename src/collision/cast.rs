@@ -1,0 +1,321 @@
+//! Exact ray casting of many axis-aligned cubes whose centres sit on the pixels of a depth
+//! image, from the camera at the origin.
+//!
+//! The cubes are grouped by where their centres project: a quadtree over the image whose leaves
+//! are blocks of [`LEAF`] x [`LEAF`] pixels and whose nodes hold the 3D bounding box of the cubes
+//! below them. Rays are cast in packets of [`TILE_W`] x [`TILE_H`] neighbouring pixels: a packet
+//! walks the tree nearest box first and skips every node that no ray of the packet can enter
+//! before the first hit it already has. Because neighbouring rays see nearly the same cubes, and a
+//! depth image puts nearly all its cubes behind the few nearest ones, a packet looks at a few
+//! hundred boxes instead of every cube: the result is still the exact first hit.
+//!
+//! The camera looks down +z and ray (a, b, 1) reaches depth t at (t a, t b, t), so a box's slab
+//! entries are its x and y bounds times 1/a and 1/b, and its z bounds themselves. Every x term of
+//! a packet depends on its column only and every y term on its row only, which keeps the packet
+//! test to a handful of vector instructions per row.
+
+use rayon::prelude::*;
+
+/// Leaf blocks are `LEAF` x `LEAF` pixels.
+pub(crate) const LEAF: usize = 4;
+/// Ray packets are `TILE_W` x `TILE_H` pixels (one 16-lane vector per row).
+pub(crate) const TILE_W: usize = 16;
+pub(crate) const TILE_H: usize = 8;
+
+/// x0, x1, y0, y1, z0, z1 of a box (already grown by the cube half-size).
+type Bounds = [f32; 6];
+
+const EMPTY: Bounds = [f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY];
+
+#[inline(always)]
+fn mn(a: f32, b: f32) -> f32 {
+    // Not f32::min: no NaN reaches here, and this compiles to one vminps.
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+#[inline(always)]
+fn mx(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+fn union(a: &Bounds, b: &Bounds) -> Bounds {
+    [mn(a[0], b[0]), mx(a[1], b[1]), mn(a[2], b[2]), mx(a[3], b[3]), mn(a[4], b[4]), mx(a[5], b[5])]
+}
+
+fn is_empty(b: &Bounds) -> bool {
+    b[0] > b[1]
+}
+
+/// Unit-z ray directions of a pixel grid: a per column, b per row, and their reciprocals.
+pub(crate) struct Rays {
+    pub a_f64: Vec<f64>,
+    pub b_f64: Vec<f64>,
+    inv_a: Vec<f32>,
+    inv_b: Vec<f32>,
+}
+
+impl Rays {
+    pub fn new(width: usize, height: usize, fx: f64, fy: f64, cx: f64, cy: f64) -> Self {
+        let a_f64: Vec<f64> = (0..width).map(|u| (u as f64 - cx) / fx).collect();
+        let b_f64: Vec<f64> = (0..height).map(|v| (v as f64 - cy) / fy).collect();
+        // A ray with a = 0 (the column through cx) would give 0 * inf = NaN against a box edge at
+        // x = 0; a tiny nonzero a gives the same slab up to 1e-30 m.
+        let inv = |d: &f64| (1.0 / if d.abs() < 1e-30 { 1e-30 } else { *d }) as f32;
+        let inv_a = a_f64.iter().map(inv).collect();
+        let inv_b = b_f64.iter().map(inv).collect();
+        Rays { a_f64, b_f64, inv_a, inv_b }
+    }
+}
+
+/// Cubes of one half-size centred on the back-projections of pixels, in a quadtree.
+pub(crate) struct CubeTree {
+    /// Cubes of leaf `i` are `cubes[leaf_start[i]..leaf_start[i + 1]]`.
+    leaf_start: Vec<u32>,
+    cubes: Vec<Bounds>,
+    /// `levels[0]` are the leaves (blocks of LEAF x LEAF pixels); the last level has one node.
+    levels: Vec<Level>,
+}
+
+struct Level {
+    width: usize,
+    height: usize,
+    bounds: Vec<Bounds>,
+}
+
+impl CubeTree {
+    /// Cubes of half-size `half_size_m` centred on every pixel whose `centre_depth_m` is finite
+    /// and > 0 (the point depth * (a, b, 1)); cubes that start beyond `beyond_m` are left out,
+    /// since no caller looks past it.
+    pub fn build(centre_depth_m: &[f32], width: usize, height: usize, rays: &Rays, half_size_m: f32, beyond_m: f32) -> Self {
+        let leaves_w = width.div_ceil(LEAF);
+        let leaves_h = height.div_ceil(LEAF);
+        // One block row of leaves per task: each yields its cubes and per-leaf counts.
+        let rows: Vec<(Vec<Bounds>, Vec<u32>, Vec<Bounds>)> = (0..leaves_h)
+            .into_par_iter()
+            .map(|ly| {
+                let mut cubes = Vec::new();
+                let mut counts = Vec::with_capacity(leaves_w);
+                let mut boxes = Vec::with_capacity(leaves_w);
+                for lx in 0..leaves_w {
+                    let before = cubes.len();
+                    let mut bounds = EMPTY;
+                    for v in ly * LEAF..((ly + 1) * LEAF).min(height) {
+                        let row = &centre_depth_m[v * width..(v + 1) * width];
+                        for u in lx * LEAF..((lx + 1) * LEAF).min(width) {
+                            let z = row[u];
+                            if !(z > 0.0 && z.is_finite()) || z - half_size_m >= beyond_m {
+                                continue;
+                            }
+                            // In f64, rounded outwards: the f32 cube always holds the true one,
+                            // so rounding can only take free space away (by an ulp), never add it.
+                            let (zd, r) = (z as f64, half_size_m as f64);
+                            let (x, y) = (zd * rays.a_f64[u], zd * rays.b_f64[v]);
+                            let lo = |c: f64| ((c - r) as f32).next_down();
+                            let hi = |c: f64| ((c + r) as f32).next_up();
+                            let c = [lo(x), hi(x), lo(y), hi(y), lo(zd), hi(zd)];
+                            bounds = union(&bounds, &c);
+                            cubes.push(c);
+                        }
+                    }
+                    counts.push((cubes.len() - before) as u32);
+                    boxes.push(bounds);
+                }
+                (cubes, counts, boxes)
+            })
+            .collect();
+        let total: usize = rows.iter().map(|r| r.0.len()).sum();
+        let mut cubes = Vec::with_capacity(total);
+        let mut leaf_start = Vec::with_capacity(leaves_w * leaves_h + 1);
+        let mut leaf_bounds = Vec::with_capacity(leaves_w * leaves_h);
+        leaf_start.push(0u32);
+        for (c, counts, boxes) in rows {
+            cubes.extend_from_slice(&c);
+            for n in counts {
+                let last = *leaf_start.last().unwrap_or(&0);
+                leaf_start.push(last + n);
+            }
+            leaf_bounds.extend_from_slice(&boxes);
+        }
+        let mut levels = vec![Level { width: leaves_w, height: leaves_h, bounds: leaf_bounds }];
+        while let Some(below) = levels.last().filter(|l| l.width > 1 || l.height > 1) {
+            let (w, h) = (below.width.div_ceil(2), below.height.div_ceil(2));
+            let mut bounds = vec![EMPTY; w * h];
+            for y in 0..below.height {
+                for x in 0..below.width {
+                    let up = &mut bounds[(y / 2) * w + x / 2];
+                    *up = union(up, &below.bounds[y * below.width + x]);
+                }
+            }
+            levels.push(Level { width: w, height: h, bounds });
+        }
+        CubeTree { leaf_start, cubes, levels }
+    }
+
+    /// Number of cubes in the tree.
+    #[allow(dead_code)]
+    pub fn len(&self) -> usize {
+        self.cubes.len()
+    }
+
+    /// Lowers each `best_m[pixel]` to the depth at which the pixel's ray first enters a cube,
+    /// where that is nearer. A pixel whose best is 0 is never touched (use it for pixels
+    /// that need no ray). `best_m` is row-major `width` x `height`, as the rays.
+    pub fn cast(&self, rays: &Rays, best_m: &mut [f32]) {
+        let width = rays.a_f64.len();
+        if width == 0 {
+            return;
+        }
+        best_m.par_chunks_mut(width * TILE_H).enumerate().for_each_init(
+            || Vec::with_capacity(256),
+            |stack, (tile_row, rows)| {
+                let v0 = tile_row * TILE_H;
+                let n_rows = rows.len() / width;
+                let mut inv_b = [1.0f32; TILE_H];
+                for r in 0..n_rows {
+                    inv_b[r] = rays.inv_b[v0 + r];
+                }
+                for u0 in (0..width).step_by(TILE_W) {
+                    let n_cols = (width - u0).min(TILE_W);
+                    let mut inv_a = [1.0f32; TILE_W];
+                    inv_a[..n_cols].copy_from_slice(&rays.inv_a[u0..u0 + n_cols]);
+                    // Lanes outside the image start at 0 so that nothing ever improves them.
+                    let mut best = [[0.0f32; TILE_W]; TILE_H];
+                    for r in 0..n_rows {
+                        best[r][..n_cols].copy_from_slice(&rows[r * width + u0..r * width + u0 + n_cols]);
+                    }
+                    self.cast_tile(&inv_a, &inv_b, &mut best, stack);
+                    for r in 0..n_rows {
+                        rows[r * width + u0..r * width + u0 + n_cols].copy_from_slice(&best[r][..n_cols]);
+                    }
+                }
+            },
+        );
+    }
+
+    fn cast_tile(&self, inv_a: &[f32; TILE_W], inv_b: &[f32; TILE_H], best: &mut [[f32; TILE_W]; TILE_H], stack: &mut Vec<(u32, u32, f32)>) {
+        let top = self.levels.len() - 1;
+        let mut worst = max_of(best);
+        if worst <= 0.0 {
+            return;
+        }
+        stack.clear();
+        for (i, b) in self.levels[top].bounds.iter().enumerate() {
+            if let Some(t) = first_entry(b, inv_a, inv_b, best) {
+                stack.push((top as u32, i as u32, t));
+            }
+        }
+        while let Some((level, node, entry)) = stack.pop() {
+            // Best only shrinks: a node no ray could enter before its best then cannot now.
+            if entry >= worst {
+                continue;
+            }
+            let level = level as usize;
+            let node = node as usize;
+            if level == 0 {
+                let cubes = &self.cubes[self.leaf_start[node] as usize..self.leaf_start[node + 1] as usize];
+                for c in cubes {
+                    lower_to_entry(c, inv_a, inv_b, best);
+                }
+                worst = max_of(best);
+                if worst <= 0.0 {
+                    return;
+                }
+                continue;
+            }
+            let below = &self.levels[level - 1];
+            let here_w = self.levels[level].width;
+            let (x, y) = (node % here_w, node / here_w);
+            let mut children: [(u32, f32); 4] = [(0, 0.0); 4];
+            let mut n = 0;
+            for cy in 2 * y..(2 * y + 2).min(below.height) {
+                for cx in 2 * x..(2 * x + 2).min(below.width) {
+                    let child = cy * below.width + cx;
+                    let b = &below.bounds[child];
+                    if is_empty(b) {
+                        continue;
+                    }
+                    if let Some(t) = first_entry(b, inv_a, inv_b, best) {
+                        children[n] = (child as u32, t);
+                        n += 1;
+                    }
+                }
+            }
+            // Farthest first on the stack, so the nearest is walked first.
+            let children = &mut children[..n];
+            children.sort_unstable_by(|p, q| q.1.total_cmp(&p.1));
+            for &(child, t) in children.iter() {
+                stack.push(((level - 1) as u32, child, t));
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn max_of(best: &[[f32; TILE_W]; TILE_H]) -> f32 {
+    let mut m = [0.0f32; TILE_W];
+    for row in best {
+        for i in 0..TILE_W {
+            m[i] = mx(m[i], row[i]);
+        }
+    }
+    m.iter().fold(0.0f32, |a, b| mx(a, *b))
+}
+
+/// Per column: the ray's entry and exit depths of the box's x and z slabs together.
+#[inline(always)]
+fn xz_slab(b: &Bounds, inv_a: &[f32; TILE_W]) -> ([f32; TILE_W], [f32; TILE_W]) {
+    let mut t_in = [0.0f32; TILE_W];
+    let mut t_out = [0.0f32; TILE_W];
+    for i in 0..TILE_W {
+        let t1 = b[0] * inv_a[i];
+        let t2 = b[1] * inv_a[i];
+        t_in[i] = mx(mn(t1, t2), b[4]);
+        t_out[i] = mn(mx(t1, t2), b[5]);
+    }
+    (t_in, t_out)
+}
+
+/// The smallest entry depth into the box over the rays whose best it would lower; None if none.
+#[inline(always)]
+fn first_entry(b: &Bounds, inv_a: &[f32; TILE_W], inv_b: &[f32; TILE_H], best: &[[f32; TILE_W]; TILE_H]) -> Option<f32> {
+    let (x_in, x_out) = xz_slab(b, inv_a);
+    let mut first = [f32::INFINITY; TILE_W];
+    for r in 0..TILE_H {
+        let t1 = b[2] * inv_b[r];
+        let t2 = b[3] * inv_b[r];
+        let (y_in, y_out) = (mn(t1, t2), mx(t1, t2));
+        for i in 0..TILE_W {
+            let t_in = mx(mx(x_in[i], y_in), 0.0);
+            let t_out = mn(x_out[i], y_out);
+            let lowers = t_in <= t_out && t_in < best[r][i];
+            first[i] = mn(first[i], if lowers { t_in } else { f32::INFINITY });
+        }
+    }
+    let t = first.iter().fold(f32::INFINITY, |a, b| mn(a, *b));
+    (t < f32::INFINITY).then_some(t)
+}
+
+/// Lowers each ray's best to its entry depth into the box where it enters nearer.
+#[inline(always)]
+fn lower_to_entry(b: &Bounds, inv_a: &[f32; TILE_W], inv_b: &[f32; TILE_H], best: &mut [[f32; TILE_W]; TILE_H]) {
+    let (x_in, x_out) = xz_slab(b, inv_a);
+    for r in 0..TILE_H {
+        let t1 = b[2] * inv_b[r];
+        let t2 = b[3] * inv_b[r];
+        let (y_in, y_out) = (mn(t1, t2), mx(t1, t2));
+        let row = &mut best[r];
+        for i in 0..TILE_W {
+            let t_in = mx(mx(x_in[i], y_in), 0.0);
+            let t_out = mn(x_out[i], y_out);
+            row[i] = mn(row[i], if t_in <= t_out { t_in } else { f32::INFINITY });
+        }
+    }
+}
