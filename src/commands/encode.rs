@@ -1,9 +1,149 @@
-//! Placeholder until this command lands.
+//! `dce encode IN OUT.mcap --model MODEL [--depth-topic T] [--no-recon]`: the latent code (and
+//! the reconstruction) of every depth frame, added to a copy of the log.
+//!
+//! For each depth frame on `T`: `<T>/latent` (mean and log-variance, the source header and the
+//! model id) and, unless `--no-recon`, `<T>/collision_recon` for a DCE (`<T>/depth_recon` for a
+//! VAE): 32FC1 metres at the frame's size (the network's output resized back, nearest).
+//! Everything else is copied record for record ([`crate::log::rewrite`]).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context as _;
+
 use super::{Context, Outcome};
+use crate::log::{rewrite, Derived, ReadArgs};
+use crate::model::{resize_nearest, Model};
+use crate::RangeLimits;
 
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// The log to read (MCAP or bag).
+    pub input: PathBuf,
+    /// The MCAP file to write (replaced atomically if it exists).
+    pub output: PathBuf,
+    /// The model file (from `dce train` or `dce import-weights`).
+    #[arg(long, value_name = "MODEL.safetensors")]
+    pub model: PathBuf,
+    /// Write only the latents, no reconstruction images.
+    #[arg(long)]
+    pub no_recon: bool,
+    /// Encode on the CPU even when dce was built with CUDA and a GPU is there.
+    #[arg(long)]
+    pub cpu: bool,
+    #[command(flatten)]
+    pub read: ReadArgs,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
 
-pub fn run(_args: &Args, _ctx: &Context) -> anyhow::Result<Outcome> {
-    anyhow::bail!("this command is not built yet")
+/// What an encode run did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EncodeSummary {
+    pub input: PathBuf,
+    pub output: PathBuf,
+    pub model: PathBuf,
+    pub model_id: String,
+    pub kind: crate::model::ModelKind,
+    pub latent: usize,
+    pub frames: u64,
+    pub messages_added: u64,
+    pub skipped: u64,
+    pub seconds: f64,
+    pub ms_per_frame: f64,
+    pub lost: Vec<String>,
+}
+
+pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
+    let started = Instant::now();
+    rewrite::check_not_input(&args.input, &args.output)?;
+    let device = super::train::pick_device(args.cpu);
+    let model = Model::load_on(&args.model, &device)?;
+    let meta = model.meta().clone();
+    // The network was trained with its own range limits: read the log with those, unless the
+    // user asked for others on purpose (then the preprocessing would not match).
+    if ctx.limits != RangeLimits::default() && ctx.limits != meta.limits {
+        anyhow::bail!(
+            "--min-range/--max-range {}/{} differ from the model's {}/{} ({}); leave them out to use the model's",
+            ctx.limits.min_m,
+            ctx.limits.max_m,
+            meta.limits.min_m,
+            meta.limits.max_m,
+            args.model.display()
+        );
+    }
+    let mut opts = args.read.to_options(ctx)?;
+    opts.limits = meta.limits;
+    let recon_suffix = meta.kind.reconstruction_suffix().to_string();
+    let model_id = model.id().to_string();
+    let with_recon = !args.no_recon;
+    let transform = |frame: &crate::log::DepthFrame| -> crate::Result<Vec<Derived>> {
+        let mut out = Vec::with_capacity(2);
+        if with_recon {
+            let e = model.encode_one(&frame.image)?;
+            out.push(Derived::Latent { suffix: "latent".into(), model_id: model_id.clone(), mean: e.mean, log_variance: e.log_variance });
+            let metres = resize_nearest(&e.reconstruction_m, model.input_size(), (frame.image.width, frame.image.height));
+            out.push(Derived::Image { suffix: recon_suffix.clone(), metres });
+        } else {
+            let (mut m, mut lv) = model.encode(std::slice::from_ref(&frame.image))?;
+            let (Some(mean), Some(log_variance)) = (m.pop(), lv.pop()) else {
+                return Err(crate::Error::Model("the encoder returned no latent".into()));
+            };
+            out.push(Derived::Latent { suffix: "latent".into(), model_id: model_id.clone(), mean, log_variance });
+        }
+        Ok(out)
+    };
+    let mut record = BTreeMap::new();
+    record.insert("model".to_string(), args.model.display().to_string());
+    record.insert("model_id".to_string(), model_id.clone());
+    record.insert("kind".to_string(), meta.kind.name().to_string());
+    record.insert("preset".to_string(), meta.preset.name());
+    record.insert("latent".to_string(), meta.latent.to_string());
+    record.insert("training_data".to_string(), meta.training_data.clone());
+    record.insert("reconstruction".to_string(), if with_recon { recon_suffix.clone() } else { "none".into() });
+    record.insert("dce_version".to_string(), crate::VERSION.to_string());
+    let progress = ctx.progress(None, "encoding");
+    let summary = rewrite::rewrite(&args.input, &args.output, &opts, &[("dce.encode".to_string(), record)], &transform, &progress)
+        .with_context(|| format!("encoding {} to {}", args.input.display(), args.output.display()))?;
+    progress.finish_and_clear();
+    let seconds = started.elapsed().as_secs_f64();
+    let out = EncodeSummary {
+        input: args.input.clone(),
+        output: args.output.clone(),
+        model: args.model.clone(),
+        model_id,
+        kind: meta.kind,
+        latent: meta.latent,
+        frames: summary.frames,
+        messages_added: summary.messages_added,
+        skipped: summary.skipped.len() as u64,
+        seconds,
+        ms_per_frame: if summary.frames > 0 { seconds * 1e3 / summary.frames as f64 } else { 0.0 },
+        lost: summary.lost.clone(),
+    };
+    ctx.say(format!(
+        "{} -> {}: {} frames encoded with {} model {} (latent {}, {}), {} messages added, {:.1} s ({:.1} ms/frame)",
+        args.input.display(),
+        args.output.display(),
+        out.frames,
+        meta.kind,
+        out.model_id,
+        meta.latent,
+        if with_recon { format!("with {recon_suffix}") } else { "no reconstruction".into() },
+        out.messages_added,
+        seconds,
+        out.ms_per_frame
+    ));
+    for (topic, t, reason) in summary.skipped.iter().take(5) {
+        ctx.say(format!("skipped: {topic} at {t} ns: {reason}"));
+    }
+    for lost in &summary.lost {
+        ctx.say(format!("lost: {lost}"));
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(if summary.skipped.is_empty() && summary.lost.is_empty() { Outcome::Success } else { Outcome::LostData })
 }

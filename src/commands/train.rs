@@ -1,9 +1,330 @@
-//! Placeholder until this command lands.
+//! `dce train DATA... --model dce|vae --latent N --preset small|paper --out MODEL.safetensors`:
+//! trains a collision encoder (or a vanilla VAE) on logs made by `dce collide`.
+//!
+//! A checkpoint (`MODEL.checkpoint.safetensors` unless `--checkpoint`) and the model are written
+//! atomically at every epoch end; `--resume CHECKPOINT` continues a run exactly. Ctrl-C writes a
+//! checkpoint and exits with code 130; a NaN loss stops with an error and keeps the last
+//! checkpoint. See [`crate::model::train`].
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context as _;
+use candle_core::Device;
+
 use super::{Context, Outcome};
+use crate::log::interrupt;
+use crate::log::ReadArgs;
+use crate::model::augment::AugmentOptions;
+use crate::model::data::{DataOptions, TrainingSet};
+use crate::model::train::{default_checkpoint_path, Event, OutputPaths, StopReason, TrainConfig, Trainer};
+use crate::model::{ModelKind, Preset};
+
+/// The model to train.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum KindArg {
+    /// Depth in, collision image out (the paper's DCE).
+    Dce,
+    /// Depth in, depth out (the vanilla VAE baseline).
+    Vae,
+}
+
+impl From<KindArg> for ModelKind {
+    fn from(k: KindArg) -> Self {
+        match k {
+            KindArg::Dce => ModelKind::Dce,
+            KindArg::Vae => ModelKind::Vae,
+        }
+    }
+}
 
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Training logs from `dce collide` (MCAP files, bags, or folders of them).
+    #[arg(required = true, value_name = "DATA")]
+    pub data: Vec<PathBuf>,
+    /// What to train [default: dce].
+    #[arg(long = "model", value_enum)]
+    pub kind: Option<KindArg>,
+    /// Latent size (the paper: 32, 64, 128, 256) [default: 64].
+    #[arg(long, value_name = "N")]
+    pub latent: Option<usize>,
+    /// Input size: paper (480x270), small (240x135) or WIDTHxHEIGHT [default: small].
+    #[arg(long, value_name = "PRESET")]
+    pub preset: Option<String>,
+    /// The model file to write (safetensors), at every epoch end and at the end.
+    #[arg(long, value_name = "MODEL.safetensors")]
+    pub out: PathBuf,
+    /// Epochs to train in all (a resumed run counts the ones already done).
+    #[arg(long, default_value_t = 50)]
+    pub epochs: u64,
+    /// Images per optimizer step [default: 16].
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Adam learning rate [default: 1e-4].
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Weight of the KL term (times latent / pixels) [default: 3].
+    #[arg(long)]
+    pub beta: Option<f64>,
+    /// Seed of every random choice (weights, order, augmentation, noise) [default: 0].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Stop after this many optimizer steps in all (a checkpoint is written).
+    #[arg(long, value_name = "N")]
+    pub max_steps: Option<u64>,
+    /// Continue the run saved in this checkpoint (same data; its settings are kept).
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub resume: Option<PathBuf>,
+    /// Where to write checkpoints [default: MODEL.checkpoint.safetensors, or the --resume file].
+    #[arg(long, value_name = "PATH")]
+    pub checkpoint: Option<PathBuf>,
+    /// Append one JSON object per step (step, epoch, loss, reconstruction, kl, images_per_s) and
+    /// per epoch (test loss) to this file.
+    #[arg(long, value_name = "FILE.jsonl")]
+    pub metrics: Option<PathBuf>,
+    /// Pairs held in the shuffle buffer (memory: about 8 bytes per pixel each) [default: 512].
+    #[arg(long, value_name = "N")]
+    pub shuffle_buffer: Option<usize>,
+    /// Augment: horizontal flips (centred cameras), invalid-pixel dropouts, depth noise.
+    #[arg(long)]
+    pub augment: bool,
+    /// Share of frames in the test split (by a hash of log and log time) [default: 0.15].
+    #[arg(long, value_name = "F")]
+    pub test_fraction: Option<f64>,
+    /// Robot radius in metres the collision images were made with, recorded in the model
+    /// [default: 0.2 for a DCE].
+    #[arg(long, value_name = "M")]
+    pub robot_radius: Option<f32>,
+    /// Train on the CPU even when dce was built with CUDA and a GPU is there.
+    #[arg(long)]
+    pub cpu: bool,
+    #[command(flatten)]
+    pub read: ReadArgs,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
 
-pub fn run(_args: &Args, _ctx: &Context) -> anyhow::Result<Outcome> {
-    anyhow::bail!("this command is not built yet")
+/// What a training run did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrainSummary {
+    pub model: PathBuf,
+    pub checkpoint: PathBuf,
+    pub kind: ModelKind,
+    pub preset: String,
+    pub latent: usize,
+    pub parameters: usize,
+    pub epochs_done: u64,
+    pub steps: u64,
+    pub stopped: StopReason,
+    pub last_loss: Option<f64>,
+    pub last_test_loss: Option<f64>,
+    pub train_pairs_per_epoch: Option<u64>,
+    pub images_per_s: f64,
+    pub seconds: f64,
+    pub training_data: String,
+    pub device: String,
+    pub skipped_frames: u64,
+    pub unpaired_frames: u64,
+}
+
+/// The device to train or infer on: CUDA when built with it and available, else the CPU.
+pub fn pick_device(force_cpu: bool) -> Device {
+    if force_cpu {
+        return Device::Cpu;
+    }
+    Device::cuda_if_available(0).unwrap_or(Device::Cpu)
+}
+
+fn device_name(d: &Device) -> String {
+    if d.is_cuda() { "cuda:0".into() } else { "cpu".into() }
+}
+
+/// Settings given on the command line that a resumed run would change: an error.
+fn check_same<T: PartialEq + std::fmt::Debug>(what: &str, given: Option<T>, saved: T) -> anyhow::Result<()> {
+    match given {
+        Some(g) if g != saved => anyhow::bail!("{what} {g:?} differs from the checkpoint's {saved:?}: a resumed run keeps its settings"),
+        _ => Ok(()),
+    }
+}
+
+pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
+    let started = Instant::now();
+    let device = pick_device(args.cpu);
+    let mut trainer = match &args.resume {
+        Some(path) => {
+            let t = Trainer::resume(path, &device).with_context(|| format!("resuming from {}", path.display()))?;
+            let c = t.config().clone();
+            check_same("--model", args.kind.map(ModelKind::from), c.kind)?;
+            check_same("--latent", args.latent, c.latent)?;
+            check_same("--preset", args.preset.as_deref().map(|p| Preset::parse(p).map(|p| p.name()).unwrap_or_else(|_| p.to_string())), c.preset.clone())?;
+            check_same("--batch", args.batch, c.batch)?;
+            check_same("--lr", args.lr, c.lr)?;
+            check_same("--beta", args.beta, c.beta)?;
+            check_same("--seed", args.seed, c.seed)?;
+            check_same("--shuffle-buffer", args.shuffle_buffer, c.shuffle_buffer)?;
+            check_same("--test-fraction", args.test_fraction, c.test_fraction)?;
+            check_same("--robot-radius", args.robot_radius.map(Some), c.robot_radius_m)?;
+            if args.augment != c.augment.is_some() {
+                anyhow::bail!("--augment {} differs from the checkpoint's ({}): a resumed run keeps its settings", args.augment, c.augment.is_some());
+            }
+            if c.limits != ctx.limits {
+                anyhow::bail!(
+                    "--min-range/--max-range {}/{} differ from the checkpoint's {}/{}",
+                    ctx.limits.min_m,
+                    ctx.limits.max_m,
+                    c.limits.min_m,
+                    c.limits.max_m
+                );
+            }
+            Some(t)
+        }
+        None => None,
+    };
+    let config = match &trainer {
+        Some(t) => t.config().clone(),
+        None => {
+            let kind = args.kind.map(ModelKind::from).unwrap_or(ModelKind::Dce);
+            let preset = Preset::parse(args.preset.as_deref().unwrap_or("small")).map_err(anyhow::Error::msg)?;
+            TrainConfig {
+                kind,
+                preset: preset.name(),
+                latent: args.latent.unwrap_or(64),
+                batch: args.batch.unwrap_or(16),
+                lr: args.lr.unwrap_or(1e-4),
+                beta: args.beta.unwrap_or(3.0),
+                seed: args.seed.unwrap_or(0),
+                shuffle_buffer: args.shuffle_buffer.unwrap_or(512),
+                augment: args.augment.then(AugmentOptions::standard),
+                robot_radius_m: match kind {
+                    ModelKind::Dce => Some(args.robot_radius.unwrap_or(0.2)),
+                    ModelKind::Vae => args.robot_radius,
+                },
+                limits: ctx.limits,
+                test_fraction: args.test_fraction.unwrap_or(0.15),
+            }
+        }
+    };
+    let preset = Preset::parse(&config.preset).map_err(anyhow::Error::msg)?;
+    let data = TrainingSet::open(
+        &args.data,
+        DataOptions { read: args.read.to_options(ctx)?, kind: config.kind, test_fraction: config.test_fraction, resize_to: Some(preset.size()) },
+    )
+    .context("opening the training data")?;
+    let mut trainer = match trainer.take() {
+        Some(t) => t,
+        None => Trainer::new(config.clone(), data.fingerprint(), &device)?,
+    };
+    let paths = OutputPaths {
+        model: args.out.clone(),
+        checkpoint: args.checkpoint.clone().or_else(|| args.resume.clone()).unwrap_or_else(|| default_checkpoint_path(&args.out)),
+        metrics: args.metrics.clone(),
+    };
+    if paths.checkpoint == paths.model {
+        anyhow::bail!("--checkpoint and --out are the same file {}", paths.model.display());
+    }
+    let arch = trainer.architecture().clone();
+    let (w, h) = preset.size();
+    ctx.say(format!(
+        "training a {} ({} parameters, latent {}, input {w}x{h}) on {} log(s), {} on {}{}",
+        config.kind,
+        arch.parameter_count(),
+        config.latent,
+        data.sources().len(),
+        if trainer.state().step > 0 { format!("resuming at step {} (epoch {})", trainer.state().step, trainer.state().epoch + 1) } else { "from scratch".into() },
+        device_name(&device),
+        if config.augment.is_some() { ", augmented" } else { "" }
+    ));
+
+    let steps_per_epoch = trainer.state().train_pairs_per_epoch.map(|n| n.div_ceil(config.batch as u64));
+    let total_steps = steps_per_epoch.map(|s| s * args.epochs).map(|t| args.max_steps.map_or(t, |m| m.min(t)));
+    let pb = ctx.progress(total_steps, "train");
+    pb.set_position(trainer.state().step);
+    let mut last_loss = None;
+    let (mut images, mut busy_s) = (0u64, 0.0f64);
+    // Signals stop the loop (which writes a checkpoint) instead of the process.
+    let _guard = interrupt::OutputGuard::new();
+    let result = trainer.run(&data, args.epochs, args.max_steps, &paths, &interrupt::requested, &mut |event| match event {
+        Event::Step(m) => {
+            last_loss = Some(m.loss);
+            images += m.batch_images as u64;
+            if m.images_per_s > 0.0 {
+                busy_s += m.batch_images as f64 / m.images_per_s;
+            }
+            pb.set_position(m.step);
+            pb.set_message(format!("epoch {} loss {:.2} {:.1} img/s", m.epoch, m.loss, m.images_per_s));
+        }
+        Event::Epoch(e) => {
+            if pb.length().is_none() {
+                let per_epoch = e.train_pairs.div_ceil(config.batch as u64);
+                let t = per_epoch * args.epochs;
+                pb.set_length(args.max_steps.map_or(t, |m| m.min(t)));
+            }
+            let test = match e.test_loss {
+                Some(t) => format!("test loss {t:.3} ({} pairs)", e.test_pairs),
+                None => "no test pairs".into(),
+            };
+            pb.suspend(|| ctx.say(format!("epoch {}/{}: train loss {:.3} ({} pairs), {test}", e.epoch, args.epochs, e.train_loss, e.train_pairs)));
+        }
+        Event::Checkpoint { .. } => {}
+    });
+    pb.finish_and_clear();
+    let stopped = match result {
+        Ok(s) => s,
+        Err(crate::Error::Interrupted) => {
+            ctx.say(format!(
+                "interrupted at step {}: checkpoint written to {}; continue with --resume {}",
+                trainer.state().step,
+                paths.checkpoint.display(),
+                paths.checkpoint.display()
+            ));
+            return Err(crate::Error::Interrupted.into());
+        }
+        Err(e) => return Err(anyhow::Error::new(e).context("training")),
+    };
+    let stats = data.stats();
+    let seconds = started.elapsed().as_secs_f64();
+    let summary = TrainSummary {
+        model: paths.model.clone(),
+        checkpoint: paths.checkpoint.clone(),
+        kind: config.kind,
+        preset: config.preset.clone(),
+        latent: config.latent,
+        parameters: arch.parameter_count(),
+        epochs_done: trainer.state().epoch,
+        steps: trainer.state().step,
+        stopped,
+        last_loss,
+        last_test_loss: trainer.state().last_test_loss,
+        train_pairs_per_epoch: trainer.state().train_pairs_per_epoch,
+        images_per_s: if busy_s > 0.0 { images as f64 / busy_s } else { 0.0 },
+        seconds,
+        training_data: data.fingerprint().to_string(),
+        device: device_name(&device),
+        skipped_frames: stats.skipped_frames,
+        unpaired_frames: stats.unpaired,
+    };
+    ctx.say(format!(
+        "{} -> {}: {} epoch(s), {} steps{}, last loss {}, test loss {}, {:.1} images/s, {:.1} s",
+        args.data.len(),
+        paths.model.display(),
+        summary.epochs_done,
+        summary.steps,
+        if stopped == StopReason::MaxSteps { " (--max-steps)" } else { "" },
+        last_loss.map_or("-".into(), |l| format!("{l:.3}")),
+        summary.last_test_loss.map_or("-".into(), |l| format!("{l:.3}")),
+        summary.images_per_s,
+        seconds
+    ));
+    for r in &stats.skipped_reasons {
+        ctx.say(format!("skipped: {r}"));
+    }
+    if stats.unpaired > 0 {
+        ctx.say(format!("{} depth frame(s) had no collision image at the same log time and were left out", stats.unpaired));
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    Ok(if stats.skipped_frames > 0 || stats.unpaired > 0 { Outcome::LostData } else { Outcome::Success })
 }

@@ -283,6 +283,16 @@ impl Model {
         Ok(self.encode_reconstruct(images)?.into_iter().map(|e| e.reconstruction_m).collect())
     }
 
+    /// Latent and reconstruction of one image (what `dce encode` does per frame).
+    pub fn encode_one(&self, image: &DepthImage) -> Result<Encoded> {
+        let x = self.input_tensor(std::slice::from_ref(image))?;
+        let (m, lv) = self.net.encode(&x)?;
+        let reconstruction_m = self.metres(&self.net.decode(&m)?)?.pop().unwrap_or_default();
+        let mean = m.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?;
+        let log_variance = lv.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?;
+        Ok(Encoded { mean, log_variance, reconstruction_m })
+    }
+
     /// Latents and reconstructions in one pass.
     pub fn encode_reconstruct(&self, images: &[DepthImage]) -> Result<Vec<Encoded>> {
         let mut out = Vec::with_capacity(images.len());
