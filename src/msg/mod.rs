@@ -157,8 +157,8 @@ pub fn encode_image(family: ImageFamily, image: &RawImage) -> Vec<u8> {
     match family {
         ImageFamily::Ros2Cdr => cdr::encode_image_with(image, false),
         ImageFamily::Ros1 => ros1::encode_image(image),
-        ImageFamily::FoxgloveProtobuf => protobuf::encode_image(&little_endian(image).as_ref()),
-        ImageFamily::FoxgloveJson => json::encode_image(&little_endian(image).as_ref()),
+        ImageFamily::FoxgloveProtobuf => protobuf::encode_image(little_endian(image).as_ref()),
+        ImageFamily::FoxgloveJson => json::encode_image(little_endian(image).as_ref()),
     }
 }
 
