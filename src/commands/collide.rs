@@ -1,9 +1,159 @@
-//! Placeholder until this command lands.
+//! `dce collide IN OUT.mcap --robot-radius R [--method exact|paper] [--depth-topic T ...]`:
+//! a copy of the log with, after every depth frame, its collision image on `<T>/collision`.
+//!
+//! Every input record is copied byte for byte (the log layer's rewrite path); each collision
+//! frame is a 32FC1 image in metres, in the input frame's message schema and family, with its
+//! header (stamp, frame id) and its log and publish times. A metadata record `dce.collision`
+//! says how the images were made (robot shape and radius, method, range limits, dce version).
+//! The output appears only when complete: an error or Ctrl-C leaves no file.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context as _;
+
 use super::{Context, Outcome};
+use crate::collision::{collision_image, CollisionMethod, RobotShape};
+use crate::log::{rewrite, Derived, DepthFrame, ReadArgs, RewriteSummary};
 
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// The log to read: an MCAP file, a ROS 1 .bag or a ROS 2 bag folder.
+    pub input: PathBuf,
+    /// The MCAP file to write (replaced atomically if it exists; never the input).
+    pub output: PathBuf,
+    /// Half the edge of the robot's axis-aligned cube, in metres (the paper uses 0.2).
+    #[arg(long = "robot-radius", value_name = "M")]
+    pub robot_radius_m: f32,
+    /// exact: first entry of each ray into the union of cubes around every valid pixel;
+    /// paper: the authors' approximation (Canny edges, every 5th edge as a cube, depth shortened by r).
+    #[arg(long, default_value = "exact", value_name = "METHOD")]
+    pub method: MethodArg,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub read: ReadArgs,
+}
 
-pub fn run(_args: &Args, _ctx: &Context) -> anyhow::Result<Outcome> {
-    anyhow::bail!("this command is not built yet")
+/// `--method`, as clap sees [`CollisionMethod`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    Exact,
+    Paper,
+}
+
+impl From<MethodArg> for CollisionMethod {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Exact => CollisionMethod::Exact,
+            MethodArg::Paper => CollisionMethod::Paper,
+        }
+    }
+}
+
+/// What `dce collide` did (the `--json` output).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct CollideSummary {
+    pub input: PathBuf,
+    pub output: PathBuf,
+    pub method: CollisionMethod,
+    pub robot_radius_m: f32,
+    pub frames: u64,
+    pub skipped: Vec<SkippedFrame>,
+    /// With `--recover`: what could not be read, in words.
+    pub lost: Vec<String>,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+}
+
+/// A depth frame that got no collision image, and why.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SkippedFrame {
+    pub topic: String,
+    pub log_time_ns: u64,
+    pub reason: String,
+}
+
+/// The `dce.collision` metadata record.
+pub fn metadata(robot: &RobotShape, method: CollisionMethod, limits: crate::RangeLimits) -> BTreeMap<String, String> {
+    let RobotShape::Cube { half_size_m } = robot;
+    BTreeMap::from([
+        ("robot_shape".to_string(), "cube".to_string()),
+        ("robot_radius_m".to_string(), half_size_m.to_string()),
+        ("method".to_string(), method.as_str().to_string()),
+        ("min_range_m".to_string(), limits.min_m.to_string()),
+        ("max_range_m".to_string(), limits.max_m.to_string()),
+        ("units".to_string(), "metres along the optical axis, 0 where the depth is invalid".to_string()),
+        ("dce_version".to_string(), crate::VERSION.to_string()),
+    ])
+}
+
+pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
+    let robot = RobotShape::cube(args.robot_radius_m).map_err(|e| anyhow::anyhow!("--robot-radius: {e}"))?;
+    let method = CollisionMethod::from(args.method);
+    let opts = args.read.to_options(ctx)?;
+    let limits = opts.limits;
+    let meta = vec![("dce.collision".to_string(), metadata(&robot, method, limits))];
+    let transform = move |f: &DepthFrame| -> crate::Result<Vec<Derived>> {
+        let image = collision_image(&f.image, &f.intrinsics, &robot, method, limits);
+        Ok(vec![Derived::Image { suffix: "collision".to_string(), metres: image.depth_m }])
+    };
+
+    let started = Instant::now();
+    let progress = ctx.progress(None, "collide");
+    let result = rewrite::rewrite(&args.input, &args.output, &opts, &meta, &transform, &progress);
+    progress.finish_and_clear();
+    let summary: RewriteSummary =
+        result.with_context(|| format!("collision images of {} into {}", args.input.display(), args.output.display()))?;
+    let seconds = started.elapsed().as_secs_f64();
+
+    let out = CollideSummary {
+        input: args.input.clone(),
+        output: args.output.clone(),
+        method,
+        robot_radius_m: args.robot_radius_m,
+        frames: summary.frames,
+        skipped: summary
+            .skipped
+            .iter()
+            .map(|(topic, log_time_ns, reason)| SkippedFrame { topic: topic.clone(), log_time_ns: *log_time_ns, reason: reason.clone() })
+            .collect(),
+        lost: summary.lost.clone(),
+        seconds,
+        frames_per_second: if seconds > 0.0 { summary.frames as f64 / seconds } else { 0.0 },
+    };
+    report(ctx, &out);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(if out.skipped.is_empty() && out.lost.is_empty() { Outcome::Success } else { Outcome::LostData })
+}
+
+fn report(ctx: &Context, s: &CollideSummary) {
+    ctx.say(format!(
+        "{} -> {}: {} collision images ({}, r = {} m) in {:.2} s, {:.1} frames/s",
+        s.input.display(),
+        s.output.display(),
+        s.frames,
+        s.method,
+        s.robot_radius_m,
+        s.seconds,
+        s.frames_per_second
+    ));
+    if !s.skipped.is_empty() {
+        // Group by reason: a log with a bad stream would otherwise print a line per frame.
+        let mut by_reason: BTreeMap<&str, (usize, &SkippedFrame)> = BTreeMap::new();
+        for f in &s.skipped {
+            by_reason.entry(f.reason.as_str()).or_insert((0, f)).0 += 1;
+        }
+        ctx.say(format!("skipped {} frames (no collision image written for them):", s.skipped.len()));
+        for (reason, (n, first)) in by_reason {
+            ctx.say(format!("  {n} x {reason} (first: topic {} at log time {} ns)", first.topic, first.log_time_ns));
+        }
+    }
+    for lost in &s.lost {
+        ctx.say(format!("lost: {lost}"));
+    }
 }
