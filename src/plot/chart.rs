@@ -22,6 +22,8 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
     /// Drawn dashed (e.g. the paper's reported values next to measured ones).
     pub dashed: bool,
+    /// The line's colour; `None` takes the next of [`PALETTE`] by position.
+    pub colour: Option<Rgb>,
 }
 
 /// How tick labels on the y axis read.
@@ -47,7 +49,7 @@ pub struct LineChart {
 }
 
 const TEXT: usize = 2;
-const GLYPH_H: i64 = 7 * TEXT as i64;
+const GLYPH_H: i64 = 8 * TEXT as i64;
 
 impl LineChart {
     /// A chart of `width` x `height` pixels with a log2 x axis and no series yet.
@@ -136,7 +138,7 @@ impl LineChart {
 
         // Series.
         for (i, s) in self.series.iter().enumerate() {
-            let colour = PALETTE[i % PALETTE.len()];
+            let colour = s.colour.unwrap_or(PALETTE[i % PALETTE.len()]);
             let mut pts: Vec<(f64, f64)> = s
                 .points
                 .iter()
@@ -161,7 +163,7 @@ impl LineChart {
         let lx = right + 16;
         let mut ly = top + 4;
         for (i, s) in self.series.iter().enumerate() {
-            let colour = PALETTE[i % PALETTE.len()];
+            let colour = s.colour.unwrap_or(PALETTE[i % PALETTE.len()]);
             let mid = (ly + GLYPH_H / 2) as f64;
             c.line((lx as f64, mid), ((lx + 30) as f64, mid), 2.5, s.dashed.then_some(5.0), colour);
             if s.dashed {
@@ -174,7 +176,9 @@ impl LineChart {
         }
 
         // Title and axis labels.
-        c.text_centred((left + right) / 2, 16, &self.title, TEXT, Rgb::BLACK);
+        // The title centred on the canvas, smaller if it would not fit.
+        let title_scale = if text_extent(&self.title, TEXT) + 20 <= self.width { TEXT } else { 1 };
+        c.text_centred(self.width as i64 / 2, 16, &self.title, title_scale, Rgb::BLACK);
         c.text_centred((left + right) / 2, bottom + 10 + GLYPH_H + 14, &self.x_label, TEXT, Rgb::BLACK);
         let label_w = text_extent(&self.y_label, TEXT) as i64;
         c.text(16, (top + bottom) / 2 + label_w / 2, &self.y_label, TEXT, Orientation::Vertical, Rgb::BLACK);
@@ -244,8 +248,8 @@ mod tests {
     #[test]
     fn renders_lines_of_the_series_colour() {
         let mut chart = LineChart::new("MSE", "latent size", "MSE");
-        chart.series.push(Series { name: "dce".into(), points: vec![(32.0, 800.0), (64.0, 500.0), (256.0, 400.0)], dashed: false });
-        chart.series.push(Series { name: "fft".into(), points: vec![(32.0, f64::NAN), (64.0, 1600.0)], dashed: true });
+        chart.series.push(Series { name: "dce".into(), points: vec![(32.0, 800.0), (64.0, 500.0), (256.0, 400.0)], dashed: false, colour: None });
+        chart.series.push(Series { name: "fft".into(), points: vec![(32.0, f64::NAN), (64.0, 1600.0)], dashed: true, colour: None });
         let c = chart.render();
         assert_eq!((c.width, c.height), (900, 540));
         let blue = c.rgb.chunks(3).filter(|p| p == &[0x1f, 0x77, 0xb4]).count();

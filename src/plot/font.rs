@@ -1,17 +1,24 @@
 //! A 5x7 bitmap font for printable ASCII, drawn by hand for the charts' labels, so plots need
-//! no font files or font crates. Each glyph is 7 rows of 5 columns, `#` on; characters outside
-//! the set draw as a box.
+//! no font files or font crates. Each glyph is 7 rows of 5 columns, `#` on, in a cell of 8 rows:
+//! the eighth holds the descenders of g, j, p, q and y. Characters outside the set draw as a box.
 
 /// Glyph width and height in font pixels; characters advance by `GLYPH_WIDTH + 1`.
 pub const GLYPH_WIDTH: usize = 5;
-pub const GLYPH_HEIGHT: usize = 7;
+pub const GLYPH_HEIGHT: usize = 8;
 
 /// The rows of `c`, top first, bit 4 = leftmost column.
 pub fn glyph(c: char) -> [u8; GLYPH_HEIGHT] {
-    let rows = GLYPHS.iter().find(|(g, _)| *g == c).map(|(_, r)| r).unwrap_or(&BOX);
+    let bits = |row: &str| row.bytes().fold(0u8, |acc, b| (acc << 1) | u8::from(b == b'#'));
     let mut out = [0u8; GLYPH_HEIGHT];
+    if let Some((_, rows)) = DESCENDERS.iter().find(|(g, _)| *g == c) {
+        for (o, row) in out.iter_mut().zip(rows.iter()) {
+            *o = bits(row);
+        }
+        return out;
+    }
+    let rows = GLYPHS.iter().find(|(g, _)| *g == c).map(|(_, r)| r).unwrap_or(&BOX);
     for (o, row) in out.iter_mut().zip(rows.iter()) {
-        *o = row.bytes().fold(0u8, |acc, b| (acc << 1) | u8::from(b == b'#'));
+        *o = bits(row);
     }
     out
 }
@@ -23,6 +30,18 @@ pub fn text_width(text: &str) -> usize {
 }
 
 const BOX: [&str; 7] = ["#####", "#...#", "#...#", "#...#", "#...#", "#...#", "#####"];
+
+/// Lower-case letters that reach below the baseline, in the full 8-row cell.
+#[rustfmt::skip]
+const DESCENDERS: &[(char, [&str; 8])] = &[
+    ('g', [".....", ".....", ".####", "#...#", "#...#", ".####", "....#", ".###."]),
+    ('j', ["...#.", ".....", "..##.", "...#.", "...#.", "...#.", "#..#.", ".##.."]),
+    ('p', [".....", ".....", "####.", "#...#", "#...#", "####.", "#....", "#...."]),
+    ('q', [".....", ".....", ".####", "#...#", "#...#", ".####", "....#", "....#"]),
+    ('y', [".....", ".....", "#...#", "#...#", "#...#", ".####", "....#", ".###."]),
+    (',', [".....", ".....", ".....", ".....", ".....", ".##..", "..#..", ".#..."]),
+    (';', [".....", ".....", ".##..", ".##..", ".....", ".##..", "..#..", ".#..."]),
+];
 
 #[rustfmt::skip]
 const GLYPHS: &[(char, [&str; 7])] = &[
@@ -136,7 +155,11 @@ mod tests {
         for c in ' '..='~' {
             assert!(GLYPHS.iter().any(|(g, _)| *g == c), "{c:?} missing");
         }
-        assert_eq!(glyph('-'), [0, 0, 0, 0b11111, 0, 0, 0]);
+        for (c, rows) in DESCENDERS {
+            assert!(rows.iter().all(|r| r.len() == GLYPH_WIDTH && r.bytes().all(|b| b == b'#' || b == b'.')), "{c:?}");
+        }
+        assert_eq!(glyph('-'), [0, 0, 0, 0b11111, 0, 0, 0, 0]);
+        assert_eq!(glyph('p')[7], 0b10000);
         assert_eq!(glyph('\u{263a}'), glyph('\u{263b}'));
         assert_eq!(text_width("ab"), 11);
     }

@@ -47,7 +47,7 @@ impl ImageGrid {
             .max(8);
         let title_scale = 2;
         let label_scale = if pw >= 200 { 2 } else { 1 };
-        let label_h = 7 * label_scale as i64;
+        let label_h = 8 * label_scale as i64;
         let row_h = label_h + 6 + ph as i64 + GAP;
         let bars_h = 80;
         let width = GAP + columns as i64 * (pw as i64 + GAP);
@@ -165,7 +165,7 @@ mod tests {
         assert!(c.width >= 3 * 120);
         // The error panel is all +1 m: the diverging map's red end.
         let x = (GAP + 2 * (120 + GAP) + 60) as usize;
-        let y = (16 + 14 + 16 + 7 + 6 + 30) as usize;
+        let y = (16 + 14 + 16 + 8 + 6 + 30) as usize;
         assert_eq!(c.get(x, y), Some(colormap::diverging(1.0)));
         assert_eq!(fit("a long title indeed", 60, 1), "a long t..");
         assert_eq!(fit("short", 60, 1), "short");

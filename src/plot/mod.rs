@@ -124,7 +124,7 @@ impl Canvas {
         self.fill_rect((x - r).round() as i64, (y - r).round() as i64, side, side, c);
     }
 
-    /// Text in the built-in 5x7 font, each font pixel `scale` pixels square, with its top-left
+    /// Text in the built-in 5x7 font (8-row cells), each font pixel `scale` pixels square, with its top-left
     /// corner at (x, y) (for vertical text: the bottom-left corner of the rotated text box).
     pub fn text(&mut self, x: i64, y: i64, text: &str, scale: usize, orientation: Orientation, c: Rgb) {
         let s = scale.max(1) as i64;
