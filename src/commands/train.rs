@@ -182,7 +182,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         }
         None => None,
     };
-    let config = match &trainer {
+    let mut config = match &trainer {
         Some(t) => t.config().clone(),
         None => {
             let kind = args.kind.map(ModelKind::from).unwrap_or(ModelKind::Dce);
@@ -212,6 +212,33 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         DataOptions { read: args.read.to_options(ctx)?, kind: config.kind, test_fraction: config.test_fraction, resize_to: Some(preset.size()) },
     )
     .context("opening the training data")?;
+    if config.kind == ModelKind::Dce {
+        for (path, max_m) in data.collision_max_ranges() {
+            if (max_m - config.limits.max_m).abs() > 1e-6 {
+                anyhow::bail!(
+                    "{}: its collision images were capped at {max_m} m (dce collide --max-range), training uses {} m; \
+                     pass --max-range {max_m}",
+                    path.display(),
+                    config.limits.max_m
+                );
+            }
+        }
+        match data.robot_radius_m()? {
+            Some(r) if trainer.is_some() && config.robot_radius_m != Some(r) => anyhow::bail!(
+                "the logs' collision images are for a robot radius of {r} m, the checkpoint's model was trained for {:?} m",
+                config.robot_radius_m
+            ),
+            Some(r) if args.robot_radius.is_some_and(|given| (given - r).abs() > 1e-6) => anyhow::bail!(
+                "--robot-radius {:?}: the logs' collision images were made for {r} m (their dce.collision record)",
+                args.robot_radius.unwrap_or_default()
+            ),
+            Some(r) => config.robot_radius_m = Some(r),
+            None if args.robot_radius.is_none() && trainer.is_none() => {
+                ctx.say("note: the logs do not say their robot radius (no dce.collision record); recording 0.2 m (--robot-radius)")
+            }
+            None => {}
+        }
+    }
     let mut trainer = match trainer.take() {
         Some(t) => t,
         None => Trainer::new(config.clone(), data.fingerprint(), &device)?,
@@ -306,8 +333,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         unpaired_frames: stats.unpaired,
     };
     ctx.say(format!(
-        "{} -> {}: {} epoch(s), {} steps{}, last loss {}, test loss {}, {:.1} images/s, {:.1} s",
-        args.data.len(),
+        "{} log(s) -> {}: {} epoch(s), {} steps{}, last loss {}, test loss {}, {:.1} images/s, {:.1} s",
+        data.sources().len(),
         paths.model.display(),
         summary.epochs_done,
         summary.steps,

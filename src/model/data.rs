@@ -112,6 +112,48 @@ pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// The `dce.collision` metadata record of an MCAP log (how `dce collide` made its collision
+/// images: `robot_radius_m`, `method`, `min_range_m`, `max_range_m`, ...), found through the
+/// summary's metadata index; `None` for bags, logs without a summary or without the record.
+pub fn collision_metadata(path: &Path) -> Result<Option<std::collections::BTreeMap<String, String>>> {
+    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    use std::io::{Read, Seek, SeekFrom};
+    if path.is_dir() {
+        return Ok(None);
+    }
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+    let mut reader = SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
+    while let Some(event) = reader.next_event() {
+        let Ok(event) = event else { return Ok(None) };
+        match event {
+            SummaryReadEvent::ReadRequest(n) => {
+                let read = f.read(reader.insert(n)).map_err(|e| Error::io(path, e))?;
+                reader.notify_read(read);
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                let pos = f.seek(to).map_err(|e| Error::io(path, e))?;
+                reader.notify_seeked(pos);
+            }
+        }
+    }
+    let Some(summary) = reader.finish() else { return Ok(None) };
+    for index in summary.metadata_indexes.iter().filter(|i| i.name == "dce.collision") {
+        // A metadata record is small; refuse absurd index lengths rather than allocate them.
+        if index.length < 9 || index.length > (16 << 20) || index.offset.saturating_add(index.length) > len {
+            continue;
+        }
+        let mut buf = vec![0u8; index.length as usize];
+        f.seek(SeekFrom::Start(index.offset)).and_then(|_| f.read_exact(&mut buf)).map_err(|e| Error::io(path, e))?;
+        let body_len = u64::from_le_bytes([buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8]]);
+        let Some(body) = buf.get(9..).filter(|b| b.len() as u64 >= body_len).map(|b| &b[..body_len as usize]) else { continue };
+        if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(buf[0], body) {
+            return Ok(Some(m.metadata));
+        }
+    }
+    Ok(None)
+}
+
 /// How to read a training set.
 #[derive(Debug, Clone)]
 pub struct DataOptions {
@@ -134,6 +176,8 @@ pub struct Source {
     /// The depth topics read (each with `<T>/collision` for a DCE).
     pub depth_topics: Vec<String>,
     pub chunks: usize,
+    /// The log's `dce.collision` record, if it has one ([`collision_metadata`]).
+    pub collision: Option<std::collections::BTreeMap<String, String>>,
 }
 
 /// A depth frame and what the network should reconstruct from it.
@@ -229,7 +273,8 @@ impl TrainingSet {
             }
             let chunks = log.chunk_count()?;
             let id = content_id(&path)?;
-            sources.push(Source { path, log, id, depth_topics, chunks });
+            let collision = collision_metadata(&path)?;
+            sources.push(Source { path, log, id, depth_topics, chunks, collision });
         }
         let mut h = Sha256::new();
         h.update(b"dce-training-data-1");
@@ -258,6 +303,38 @@ impl TrainingSet {
     /// `training_data` of a model trained on this set.
     pub fn fingerprint(&self) -> &str {
         &self.fingerprint
+    }
+
+    /// The robot radius the logs' collision images were made with, from their `dce.collision`
+    /// records: `Ok(None)` when no log says, an error when two logs disagree.
+    pub fn robot_radius_m(&self) -> Result<Option<f32>> {
+        let mut found: Option<(f32, &Path)> = None;
+        for s in &self.sources {
+            let Some(r) = s.collision.as_ref().and_then(|m| m.get("robot_radius_m")).and_then(|r| r.parse::<f32>().ok()) else { continue };
+            match found {
+                Some((r0, p0)) if (r0 - r).abs() > 1e-6 => {
+                    return Err(Error::usage(format!(
+                        "the logs' collision images were made for different robots: radius {r0} m in {}, {r} m in {}",
+                        p0.display(),
+                        s.path.display()
+                    )))
+                }
+                Some(_) => {}
+                None => found = Some((r, &s.path)),
+            }
+        }
+        Ok(found.map(|f| f.0))
+    }
+
+    /// The max range the logs' collision images were capped at, where their records say.
+    pub fn collision_max_ranges(&self) -> Vec<(PathBuf, f32)> {
+        self.sources
+            .iter()
+            .filter_map(|s| {
+                let m = s.collision.as_ref()?.get("max_range_m")?.parse::<f32>().ok()?;
+                Some((s.path.clone(), m))
+            })
+            .collect()
     }
 
     /// What reading has gone past so far.

@@ -31,6 +31,7 @@ pub use network::Network;
 
 /// What the network is trained to reconstruct.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ModelKind {
     /// Depth in, collision image out: the paper's deep collision encoder.
     Dce,
