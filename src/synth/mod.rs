@@ -1,1 +1,134 @@
-//! (being built)
+//! Built-in synthetic depth data: cluttered procedural scenes (trees with thin branches, window
+//! frames, open boxes and shelves, poles, fences, walls with openings, boulders, ground) ray cast
+//! with parry3d through a bounding volume hierarchy, so that every command can be tried without
+//! a simulator.
+//!
+//! Frames come in episodes of [`FRAMES_PER_SCENE`]: one scene, a camera moving 0.25 m per frame
+//! through it. Everything random is a function of (seed, episode) or (seed, frame, pixel), so a
+//! seed gives bit-identical frames whatever the thread count and whichever frames are asked for.
+//!
+//! The frames are raw depth, in metres along the optical axis: finite for a hit (it may be
+//! under min range or beyond max range), `f32::INFINITY` where the ray meets nothing within
+//! [`FAR_M`] (sky, far ground), `0.0` for a noise dropout. [`SynthFrame::canonical`] gives the
+//! [`DepthImage`] canonical form for given range limits.
+
+mod generate;
+mod noise;
+pub mod rng;
+mod scene;
+
+pub use generate::{Episode, FRAMES_PER_SCENE};
+pub use noise::NoiseModel;
+pub use scene::{render, CameraPose, Primitive, Scene};
+
+/// The parry3d vector type the scenes are built from (glam, f32).
+pub use parry3d::math::Vector;
+
+use crate::{DepthImage, Error, Intrinsics, RangeLimits, Result};
+use rng::{SplitMix64, Stream};
+
+/// Rays that meet nothing nearer than this count as no return.
+pub const FAR_M: f32 = 100.0;
+
+/// What to render.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SynthConfig {
+    pub width: u32,
+    pub height: u32,
+    /// Horizontal field of view in degrees (square pixels, principal point at the centre).
+    pub hfov_deg: f64,
+    pub seed: u64,
+    /// Stereo-like noise and dropouts on top of the exact depth.
+    pub noise: Option<NoiseModel>,
+}
+
+impl Default for SynthConfig {
+    /// The paper's camera: 480x270, 87 degrees, no noise.
+    fn default() -> Self {
+        SynthConfig { width: 480, height: 270, hfov_deg: 87.0, seed: 0, noise: None }
+    }
+}
+
+/// One rendered frame.
+#[derive(Debug, Clone)]
+pub struct SynthFrame {
+    pub index: u64,
+    /// Raw depth (see the module docs).
+    pub image: DepthImage,
+    pub intrinsics: Intrinsics,
+    pub pose: CameraPose,
+}
+
+impl SynthFrame {
+    /// The frame in the canonical form of [`DepthImage`] for `limits`.
+    pub fn canonical(&self, limits: RangeLimits) -> DepthImage {
+        let depth_m = self.image.depth_m.iter().map(|d| DepthImage::canonical(*d, limits)).collect();
+        DepthImage { width: self.image.width, height: self.image.height, depth_m }
+    }
+}
+
+/// A renderer of the synthetic frames of one configuration.
+#[derive(Debug, Clone)]
+pub struct Synth {
+    config: SynthConfig,
+    intrinsics: Intrinsics,
+}
+
+impl Synth {
+    pub fn new(config: SynthConfig) -> Result<Self> {
+        if config.width == 0 || config.height == 0 || config.width > 16384 || config.height > 16384 {
+            return Err(Error::usage(format!(
+                "image size {}x{}: width and height must be 1 to 16384",
+                config.width, config.height
+            )));
+        }
+        if !(config.hfov_deg > 1.0 && config.hfov_deg < 179.0) {
+            return Err(Error::usage(format!("--hfov {}: must be between 1 and 179 degrees", config.hfov_deg)));
+        }
+        let intrinsics = Intrinsics::from_hfov(config.width, config.height, config.hfov_deg);
+        Ok(Synth { config, intrinsics })
+    }
+
+    pub fn config(&self) -> &SynthConfig {
+        &self.config
+    }
+
+    pub fn intrinsics(&self) -> Intrinsics {
+        self.intrinsics
+    }
+
+    /// The scene and camera path of episode `episode` (frames `episode * FRAMES_PER_SCENE ..`).
+    pub fn episode(&self, episode: u64) -> Episode {
+        generate::episode(&mut SplitMix64::derive(self.config.seed, Stream::Scene, episode))
+    }
+
+    /// Frame `index`, built from scratch (prefer [`Synth::frames`] for runs of frames: it
+    /// builds each scene once).
+    pub fn frame(&self, index: u64) -> SynthFrame {
+        self.frame_in(&self.episode(index / FRAMES_PER_SCENE), index)
+    }
+
+    /// Frame `index` of `episode`, which must be episode `index / FRAMES_PER_SCENE`.
+    pub fn frame_in(&self, episode: &Episode, index: u64) -> SynthFrame {
+        let pose = episode.poses[(index % FRAMES_PER_SCENE) as usize];
+        let clean = render(&episode.scene, &pose, &self.intrinsics, FAR_M);
+        let image = match &self.config.noise {
+            Some(model) => model.apply(&clean, self.config.seed, index),
+            None => clean,
+        };
+        SynthFrame { index, image, intrinsics: self.intrinsics, pose }
+    }
+
+    /// Frames `start .. start + count` in order, each scene built once.
+    pub fn frames(&self, start: u64, count: u64) -> impl Iterator<Item = SynthFrame> + '_ {
+        let mut current: Option<(u64, Episode)> = None;
+        (start..start.saturating_add(count)).map(move |index| {
+            let e = index / FRAMES_PER_SCENE;
+            if current.as_ref().map(|(k, _)| *k) != Some(e) {
+                current = Some((e, self.episode(e)));
+            }
+            let (_, episode) = current.as_ref().expect("episode set just above");
+            self.frame_in(episode, index)
+        })
+    }
+}
