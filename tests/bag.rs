@@ -202,7 +202,7 @@ fn a_bag_without_index_is_scanned_with_a_warning() {
 fn a_cut_recording_yields_what_is_whole_then_an_error_naming_the_offset() {
     let bytes = std::fs::read(fixture("depth_bz2.bag")).unwrap();
     let data = unindexed(&bytes);
-    let last_chunk = records(&data).into_iter().filter(|r| r.3 == 5).last().unwrap();
+    let last_chunk = records(&data).into_iter().rfind(|r| r.3 == 5).unwrap();
     let cut = last_chunk.1 + last_chunk.2 / 2;
     let (_dir, path) = temp_copy("cut.bag", &data[..cut]);
     let mut source = bag::open(&path).unwrap();
@@ -339,4 +339,20 @@ fn ros2_folder_damage_is_named() {
             }
         }
     }
+}
+
+#[test]
+fn ros2_zstd_compressed_bags_read_as_their_plain_bytes() {
+    let plain = expected_messages(&expected("ros2_db3_defs"));
+    for name in ["ros2_zstd_message", "ros2_zstd_file"] {
+        let exp = expected(name);
+        let mut source = bag::open(&fixture(name)).unwrap();
+        let got = read_all(source.as_mut());
+        assert_eq!(got, expected_messages(&exp), "{name}");
+        // The same messages as the uncompressed bag written from the same content.
+        assert_eq!(got, plain, "{name}");
+        assert!(channel(source.channels(), "/camera/depth/image_raw").schema.is_some());
+    }
+    let file_bag = bag::open(&fixture("ros2_zstd_file")).unwrap();
+    assert!(file_bag.warnings().iter().any(|w| w.contains("temporary")), "{:?}", file_bag.warnings());
 }

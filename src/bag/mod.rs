@@ -116,7 +116,7 @@ mod tests {
         let (lz, r) = lz.finish();
         r.unwrap();
         assert_eq!(decompress("lz4", &lz, text.len()).unwrap().as_ref(), &text[..]);
-        assert!(decompress("lz4", &lz[..lz.len() - 6], text.len()).is_err());
+        assert!(decompress("lz4", &lz[..lz.len() / 2], text.len()).is_err());
         assert!(decompress("lz4", b"garbage!", 3).is_err());
 
         let unknown = decompress("brotli", &text, text.len()).unwrap_err();

@@ -747,3 +747,82 @@ impl MessageSource for Ros1Bag {
         self.warnings.clone()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn field(name: &str, value: &[u8]) -> Vec<u8> {
+        let mut out = ((name.len() + 1 + value.len()) as u32).to_le_bytes().to_vec();
+        out.extend_from_slice(name.as_bytes());
+        out.push(b'=');
+        out.extend_from_slice(value);
+        out
+    }
+
+    fn record(fields: &[Vec<u8>], data: &[u8]) -> Vec<u8> {
+        let header: Vec<u8> = fields.concat();
+        let mut out = (header.len() as u32).to_le_bytes().to_vec();
+        out.extend_from_slice(&header);
+        out.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        out.extend_from_slice(data);
+        out
+    }
+
+    fn time(sec: u32, nsec: u32) -> Vec<u8> {
+        [sec.to_le_bytes(), nsec.to_le_bytes()].concat()
+    }
+
+    /// An unclosed recording as rosbag's C++ writer leaves it: index_pos 0, a chunk whose
+    /// header was never filled in (empty), then loose connection and message records.
+    fn unclosed_bag() -> Vec<u8> {
+        let mut bag = MAGIC.to_vec();
+        let mut header = record(&[field("op", &[OP_BAG_HEADER]), field("index_pos", &0u64.to_le_bytes()), field("conn_count", &0u32.to_le_bytes()), field("chunk_count", &0u32.to_le_bytes())], &[]);
+        let pad = 4096 - header.len();
+        header.truncate(header.len() - 4);
+        header.extend_from_slice(&(pad as u32).to_le_bytes());
+        header.extend(std::iter::repeat_n(b' ', pad));
+        bag.extend(header);
+        bag.extend(record(&[field("op", &[OP_CHUNK]), field("compression", b"none"), field("size", &0u32.to_le_bytes())], &[]));
+        let conn_header = [field("topic", b"/chatter"), field("type", b"std_msgs/String"), field("md5sum", b"992ce8a1687cec8c8bd883ec73ca41d1"), field("message_definition", b"string data\n"), field("callerid", b"/talker")].concat();
+        bag.extend(record(&[field("op", &[OP_CONNECTION]), field("conn", &7u32.to_le_bytes()), field("topic", b"/chatter")], &conn_header));
+        for i in 0..3u32 {
+            let msg = [5u32.to_le_bytes().to_vec(), format!("hi {i}!").into_bytes()].concat();
+            bag.extend(record(&[field("op", &[OP_MESSAGE_DATA]), field("conn", &7u32.to_le_bytes()), field("time", &time(100 + i, 5))], &msg));
+        }
+        bag
+    }
+
+    #[test]
+    fn loose_records_of_an_unclosed_recording_are_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("unclosed.bag");
+        std::fs::write(&path, unclosed_bag()).unwrap();
+        let mut bag = Ros1Bag::open(&path).unwrap();
+        assert!(bag.warnings()[0].contains("no index"));
+        let channel = &bag.channels()[0];
+        assert_eq!((channel.id, channel.topic.as_str()), (7, "/chatter"));
+        assert_eq!(channel.schema.as_ref().unwrap().data, b"string data\n");
+        assert_eq!(channel.metadata["callerid"], "/talker");
+        let messages: Vec<_> = bag.messages().map(|m| m.unwrap()).collect();
+        assert_eq!(messages.len(), 3);
+        assert_eq!(messages[2].log_time_ns, 102_000_000_005);
+        assert_eq!(messages[2].sequence, 2);
+        assert_eq!(&messages[1].data[4..], b"hi 1!");
+    }
+
+    #[test]
+    fn malformed_headers_are_reasons_not_panics() {
+        assert!(Fields::parse(&[1, 0]).unwrap_err().contains("cut short"));
+        assert!(Fields::parse(&[9, 0, 0, 0, b'a']).unwrap_err().contains("9 bytes"));
+        assert!(Fields::parse(&[3, 0, 0, 0, b'a', b'b', b'c']).unwrap_err().contains("'='"));
+        let f = Fields::parse(&field("op", &[2, 3])).unwrap();
+        assert!(f.op().unwrap_err().contains("expected 1"));
+        assert!(f.u32("conn").unwrap_err().contains("no 'conn'"));
+        let mut records = ChunkRecords::new(&[200, 0, 0, 0, 1, 2]);
+        let (at, reason) = records.next().unwrap().unwrap_err();
+        assert_eq!(at, 0);
+        assert!(reason.contains("claims 200 bytes"), "{reason}");
+        assert!(records.next().is_none());
+    }
+}

@@ -388,12 +388,9 @@ fn resolve_storage_file(folder: &Path, relative: &str) -> Option<PathBuf> {
     // Bags of the first ROS 2 releases list their files without the extension; a listed
     // file may also carry a folder prefix that a moved bag no longer has.
     let name = Path::new(relative).file_name()?;
-    for candidate in [folder.join(name), folder.join(format!("{relative}.db3")), folder.join(format!("{relative}.mcap"))] {
-        if candidate.is_file() {
-            return Some(candidate);
-        }
-    }
-    None
+    [folder.join(name), folder.join(format!("{relative}.db3")), folder.join(format!("{relative}.mcap"))]
+        .into_iter()
+        .find(|candidate| candidate.is_file())
 }
 
 fn decompress_to_temp(file: &Path) -> Result<tempfile::TempPath> {
