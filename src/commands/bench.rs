@@ -1,9 +1,409 @@
-//! Placeholder until this command lands.
+//! `dce bench`: how fast the network trains and encodes on this machine, layer by layer and as a
+//! whole, next to PyTorch (`benches/dce_torch.py`, run in the same invocation when python3 and
+//! torch are installed), with the ratios.
+
+use std::io::Write;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context as _};
+use candle_core::{Device, Tensor, Var};
+
 use super::{Context, Outcome};
+use crate::bench_util::measure;
+use crate::kernels::bench::{paper_layers, time_layer, Implementation, LayerSpec, LayerTiming};
+use crate::kernels::{Adam, AdamConfig};
+use crate::model::{Architecture, Network};
 
-#[derive(Debug, clap::Args)]
-pub struct Args {}
+/// The PyTorch model (a copy of shared/reference/dce_torch.py) and the per-layer timer.
+const DCE_TORCH_PY: &str = include_str!("../../benches/dce_torch.py");
+const TORCH_LAYERS_PY: &str = include_str!("../../benches/torch_layers.py");
 
-pub fn run(_args: &Args, _ctx: &Context) -> anyhow::Result<Outcome> {
-    anyhow::bail!("this command is not built yet")
+/// Options of `dce bench` (also built by `cargo bench --bench kernels`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// Batch size of the training step and of the per-layer table.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Training steps timed, after one warm-up step.
+    #[arg(long, default_value_t = 5)]
+    pub steps: usize,
+    /// Latent size of the network (paper preset, 270x480 input).
+    #[arg(long, default_value_t = 32)]
+    pub latent: usize,
+    /// Runs per timing in the per-layer table and for the encode latency (medians are reported).
+    #[arg(long, default_value_t = 5)]
+    pub runs: usize,
+    /// Also time candle's own convolution ops per layer (slow: seconds per layer).
+    #[arg(long)]
+    pub stock: bool,
+    /// Skip the per-layer table.
+    #[arg(long)]
+    pub no_layers: bool,
+    /// Skip PyTorch even when it is installed.
+    #[arg(long)]
+    pub no_torch: bool,
+    /// Python interpreter for the PyTorch comparison.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// Print one JSON object on stdout instead of the tables.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl Default for Args {
+    fn default() -> Self {
+        Args { batch: 16, steps: 5, latent: 32, runs: 5, stock: false, no_layers: false, no_torch: false, python: "python3".into(), json: false }
+    }
+}
+
+/// One row of the per-layer table.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LayerRow {
+    pub layer: LayerSpec,
+    pub output: (usize, usize),
+    /// Forward multiply-adds for the whole batch, in billions.
+    pub gmac: f64,
+    pub kernels: LayerTiming,
+    pub candle: Option<LayerTiming>,
+    pub torch_forward_ms: Option<f64>,
+    pub torch_backward_ms: Option<f64>,
+}
+
+/// Whole-network figures of one implementation.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct NetworkFigures {
+    pub train_images_per_s: f64,
+    pub encode_ms: f64,
+    pub encode_decode_ms: f64,
+}
+
+/// Everything `dce bench` measured.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Report {
+    pub batch: usize,
+    pub steps: usize,
+    pub latent: usize,
+    pub threads: usize,
+    pub layers: Vec<LayerRow>,
+    pub dce: NetworkFigures,
+    pub torch: Option<NetworkFigures>,
+    /// Why PyTorch was not run, when it was not.
+    pub torch_note: Option<String>,
+    /// dce / PyTorch training images/s (>= 1 is as fast or faster).
+    pub train_ratio: Option<f64>,
+    /// dce / PyTorch encode latency (<= 1 is as fast or faster).
+    pub encode_ratio: Option<f64>,
+    /// dce / PyTorch encode + decode latency (<= 1 is as fast or faster).
+    pub encode_decode_ratio: Option<f64>,
+}
+
+pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
+    let report = report(args, ctx)?;
+    let mut out = std::io::stdout().lock();
+    if args.json {
+        serde_json::to_writer_pretty(&mut out, &report)?;
+        writeln!(out)?;
+    } else {
+        write!(out, "{}", render(&report))?;
+    }
+    ctx.say(summary(&report));
+    Ok(Outcome::Success)
+}
+
+/// Runs the benchmark described by `args`.
+pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
+    if args.batch == 0 || args.steps == 0 || args.latent == 0 || args.runs == 0 {
+        bail!("--batch, --steps, --latent and --runs must be at least 1");
+    }
+    let torch_dir = tempfile::tempdir().context("temporary folder for the PyTorch scripts")?;
+    let torch_note = if args.no_torch { Some("--no-torch".to_string()) } else { torch_missing(&args.python) };
+    let use_torch = torch_note.is_none();
+    if use_torch {
+        std::fs::write(torch_dir.path().join("dce_torch.py"), DCE_TORCH_PY)?;
+        std::fs::write(torch_dir.path().join("torch_layers.py"), TORCH_LAYERS_PY)?;
+    }
+
+    let mut layers = Vec::new();
+    if !args.no_layers {
+        let specs = paper_layers();
+        let torch_layers = if use_torch {
+            ctx.say("timing the layers in PyTorch ...");
+            Some(torch_layer_times(&args.python, torch_dir.path(), &specs, args.batch, args.runs)?)
+        } else {
+            None
+        };
+        let pb = ctx.progress(Some(specs.len() as u64), "layers");
+        let budget = Duration::from_secs(3);
+        for spec in specs {
+            pb.set_message(spec.name.to_string());
+            let kernels = time_layer(&spec, args.batch, Implementation::Kernels, args.runs, budget)?;
+            let candle = if args.stock { Some(time_layer(&spec, args.batch, Implementation::Candle, args.runs.min(3), budget)?) } else { None };
+            let (tf, tb) = match torch_layers.as_ref().and_then(|t| t.iter().find(|r| r.0 == spec.name)) {
+                Some(r) => (Some(r.1), Some(r.2)),
+                None => (None, None),
+            };
+            layers.push(LayerRow {
+                output: spec.output()?,
+                gmac: spec.macs()? as f64 * args.batch as f64 / 1e9,
+                layer: spec,
+                kernels,
+                candle,
+                torch_forward_ms: tf,
+                torch_backward_ms: tb,
+            });
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+    }
+
+    ctx.say("timing the network ...");
+    let dce = network_figures(args)?;
+    let torch = if use_torch {
+        ctx.say("timing the network in PyTorch ...");
+        Some(torch_network(&args.python, torch_dir.path(), args)?)
+    } else {
+        None
+    };
+    let ratio = |a: f64, b: f64| if b > 0.0 { Some(a / b) } else { None };
+    Ok(Report {
+        batch: args.batch,
+        steps: args.steps,
+        latent: args.latent,
+        threads: rayon::current_num_threads(),
+        layers,
+        train_ratio: torch.as_ref().and_then(|t| ratio(dce.train_images_per_s, t.train_images_per_s)),
+        encode_ratio: torch.as_ref().and_then(|t| ratio(dce.encode_ms, t.encode_ms)),
+        encode_decode_ratio: torch.as_ref().and_then(|t| ratio(dce.encode_decode_ms, t.encode_decode_ms)),
+        dce,
+        torch,
+        torch_note,
+    })
+}
+
+/// Training images/s at `args.batch` and the batch-1 encode latencies of the paper network.
+fn network_figures(args: &Args) -> anyhow::Result<NetworkFigures> {
+    let dev = Device::Cpu;
+    let arch = Architecture::derive(270, 480, args.latent)?;
+    let vars: Vec<(String, Var)> = Network::init_params(&arch, 0, &dev)?
+        .into_iter()
+        .map(|(n, t)| Ok((n, Var::from_tensor(&t)?)))
+        .collect::<candle_core::Result<_>>()?;
+    let net = Network::new(arch, vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect())?;
+    let mut opt = Adam::new(vars, AdamConfig { lr: 1e-4, ..Default::default() })?;
+    let x = Tensor::rand(0f32, 1f32, (args.batch, 1, 270, 480), &dev)?;
+    let target = Tensor::rand(0f32, 1f32, (args.batch, 1, 270, 480), &dev)?;
+    let eps = Tensor::randn(0f32, 1f32, (args.batch, args.latent), &dev)?;
+    let mut step = || -> anyhow::Result<()> {
+        let loss = net.loss(&x, &target, Some(&eps), 3.0)?;
+        let grads = loss.total.backward()?;
+        opt.step(&grads)?;
+        Ok(())
+    };
+    step()?;
+    let t0 = Instant::now();
+    for _ in 0..args.steps {
+        step()?;
+    }
+    let train_images_per_s = (args.batch * args.steps) as f64 / t0.elapsed().as_secs_f64();
+
+    let x1 = x.narrow(0, 0, 1)?;
+    let budget = Duration::from_secs(5);
+    let runs = args.runs.max(20);
+    let mut err = None;
+    let encode = measure(runs, budget, || {
+        if let Err(e) = net.encode(&x1) {
+            err = Some(e);
+        }
+    });
+    let full = measure(runs, budget, || {
+        if let Err(e) = net.encode(&x1).and_then(|(m, _)| net.decode(&m)) {
+            err = Some(e);
+        }
+    });
+    if let Some(e) = err {
+        return Err(e.into());
+    }
+    Ok(NetworkFigures { train_images_per_s, encode_ms: encode.median_ms, encode_decode_ms: full.median_ms })
+}
+
+/// `None` when `python` can import torch; otherwise why not.
+fn torch_missing(python: &str) -> Option<String> {
+    match Command::new(python).args(["-c", "import torch, numpy"]).stdout(Stdio::null()).stderr(Stdio::null()).status() {
+        Ok(s) if s.success() => None,
+        Ok(_) => Some(format!("{python} cannot import torch and numpy (pip install torch numpy)")),
+        Err(e) => Some(format!("{python} not found ({e})")),
+    }
+}
+
+fn run_python(python: &str, dir: &Path, script: &str, args: &[String], stdin: Option<&str>) -> anyhow::Result<String> {
+    let mut child = Command::new(python)
+        .arg(dir.join(script))
+        .args(args)
+        .stdin(if stdin.is_some() { Stdio::piped() } else { Stdio::null() })
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .with_context(|| format!("running {python} {script}"))?;
+    if let (Some(input), Some(mut pipe)) = (stdin, child.stdin.take()) {
+        pipe.write_all(input.as_bytes())?;
+    }
+    let out = child.wait_with_output()?;
+    if !out.status.success() {
+        bail!("{python} {script} failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// (name, forward ms, backward ms) per layer in PyTorch.
+fn torch_layer_times(python: &str, dir: &Path, specs: &[LayerSpec], batch: usize, runs: usize) -> anyhow::Result<Vec<(String, f64, f64)>> {
+    let input = serde_json::json!({ "batch": batch, "runs": runs, "layers": specs }).to_string();
+    let out = run_python(python, dir, "torch_layers.py", &[], Some(&input))?;
+    out.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).with_context(|| format!("torch_layers.py printed {l:?}"))?;
+            let f = |k: &str| v[k].as_f64().with_context(|| format!("torch_layers.py: no {k} in {l:?}"));
+            Ok((v["name"].as_str().unwrap_or_default().to_string(), f("forward_ms")?, f("backward_ms")?))
+        })
+        .collect()
+}
+
+/// Runs dce_torch.py and reads its "train: X images/s" and "encode X ms, encode+decode Y ms".
+fn torch_network(python: &str, dir: &Path, args: &Args) -> anyhow::Result<NetworkFigures> {
+    let a = [
+        "--latent".to_string(),
+        args.latent.to_string(),
+        "--batch".to_string(),
+        args.batch.to_string(),
+        "--steps".to_string(),
+        args.steps.to_string(),
+    ];
+    let out = run_python(python, dir, "dce_torch.py", &a, None)?;
+    parse_torch_output(&out).with_context(|| format!("dce_torch.py printed:\n{out}"))
+}
+
+fn number_before(text: &str, unit: &str) -> Option<f64> {
+    let end = text.find(unit)?;
+    text[..end].split_whitespace().last()?.parse().ok()
+}
+
+fn number_after(text: &str, key: &str) -> Option<f64> {
+    let start = text.find(key)? + key.len();
+    text[start..].split_whitespace().next()?.parse().ok()
+}
+
+/// The figures of dce_torch.py's output.
+pub fn parse_torch_output(out: &str) -> anyhow::Result<NetworkFigures> {
+    let train = out.lines().find(|l| l.starts_with("train:")).context("no train: line")?;
+    let infer = out.lines().find(|l| l.starts_with("inference")).context("no inference line")?;
+    Ok(NetworkFigures {
+        train_images_per_s: number_before(train, "images/s").context("train images/s")?,
+        encode_ms: number_after(infer, "encode ").context("encode ms")?,
+        encode_decode_ms: number_after(infer, "encode+decode ").context("encode+decode ms")?,
+    })
+}
+
+fn opt_ms(v: Option<f64>) -> String {
+    v.map(|v| format!("{v:9.1}")).unwrap_or_else(|| format!("{:>9}", "-"))
+}
+
+fn opt_ratio(v: Option<f64>) -> String {
+    v.map(|v| format!("{v:6.2}")).unwrap_or_else(|| format!("{:>6}", "-"))
+}
+
+/// The report as text tables (medians in ms).
+pub fn render(r: &Report) -> String {
+    let mut s = String::new();
+    use std::fmt::Write as _;
+    if !r.layers.is_empty() {
+        let _ = writeln!(s, "Per layer, batch {} (median ms; ratio = dce / PyTorch, lower is faster)", r.batch);
+        let _ = writeln!(
+            s,
+            "{:13} {:>14} {:>6} | {:>9} {:>9} | {:>9} {:>9} | {:>9} {:>9} | {:>6} {:>6}",
+            "layer", "output", "GMAC", "dce fwd", "dce bwd", "candle f", "candle b", "torch fwd", "torch bwd", "fwd x", "bwd x"
+        );
+        let (mut sum_f, mut sum_b, mut sum_tf, mut sum_tb) = (0.0, 0.0, 0.0, 0.0);
+        for row in &r.layers {
+            let (f, b) = (row.kernels.forward.median_ms, row.kernels.backward.median_ms);
+            sum_f += f;
+            sum_b += b;
+            sum_tf += row.torch_forward_ms.unwrap_or(0.0);
+            sum_tb += row.torch_backward_ms.unwrap_or(0.0);
+            let out = format!("{}x{}x{}", row.layer.out_channels, row.output.0, row.output.1);
+            let _ = writeln!(
+                s,
+                "{:13} {:>14} {:6.2} | {:9.1} {:9.1} | {} {} | {} {} | {} {}",
+                row.layer.name,
+                out,
+                row.gmac,
+                f,
+                b,
+                opt_ms(row.candle.as_ref().map(|c| c.forward.median_ms)),
+                opt_ms(row.candle.as_ref().map(|c| c.backward.median_ms)),
+                opt_ms(row.torch_forward_ms),
+                opt_ms(row.torch_backward_ms),
+                opt_ratio(row.torch_forward_ms.map(|t| f / t)),
+                opt_ratio(row.torch_backward_ms.map(|t| b / t)),
+            );
+        }
+        let has_torch = r.layers.iter().any(|l| l.torch_forward_ms.is_some());
+        let _ = writeln!(
+            s,
+            "{:13} {:>14} {:>6} | {:9.1} {:9.1} | {:>9} {:>9} | {} {} | {} {}",
+            "total",
+            "",
+            "",
+            sum_f,
+            sum_b,
+            "",
+            "",
+            opt_ms(has_torch.then_some(sum_tf)),
+            opt_ms(has_torch.then_some(sum_tb)),
+            opt_ratio(has_torch.then(|| sum_f / sum_tf)),
+            opt_ratio(has_torch.then(|| sum_b / sum_tb)),
+        );
+        let _ = writeln!(s);
+    }
+    let _ = writeln!(s, "Paper network (270x480, latent {}), {} threads", r.latent, r.threads);
+    let _ = writeln!(s, "{:34} {:>10} {:>10} {:>8}", "", "dce", "PyTorch", "ratio");
+    let t = r.torch.as_ref();
+    let line = |s: &mut String, what: &str, a: f64, b: Option<f64>, ratio: Option<f64>, unit: &str| {
+        let b = b.map(|v| format!("{v:10.2}")).unwrap_or_else(|| format!("{:>10}", "-"));
+        let _ = writeln!(s, "{:34} {:10.2} {} {}  {unit}", what, a, b, opt_ratio(ratio));
+    };
+    line(&mut s, &format!("training, batch {} (images/s)", r.batch), r.dce.train_images_per_s, t.map(|t| t.train_images_per_s), r.train_ratio, "(>= 1 is faster)");
+    line(&mut s, "encode, batch 1 (ms)", r.dce.encode_ms, t.map(|t| t.encode_ms), r.encode_ratio, "(<= 1 is faster)");
+    line(&mut s, "encode + decode, batch 1 (ms)", r.dce.encode_decode_ms, t.map(|t| t.encode_decode_ms), r.encode_decode_ratio, "(<= 1 is faster)");
+    if let Some(note) = &r.torch_note {
+        let _ = writeln!(s, "PyTorch not run: {note}");
+    }
+    s
+}
+
+fn summary(r: &Report) -> String {
+    match (r.train_ratio, r.encode_ratio, r.encode_decode_ratio) {
+        (Some(t), Some(e), Some(f)) => format!(
+            "dce vs PyTorch: training {:.2}x the images/s, encode {:.2}x and encode+decode {:.2}x the latency",
+            t, e, f
+        ),
+        _ => format!(
+            "training {:.2} images/s, encode {:.2} ms, encode+decode {:.2} ms",
+            r.dce.train_images_per_s, r.dce.encode_ms, r.dce.encode_decode_ms
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_dce_torch_output() {
+        let out = "params 11.42 M, threads 2\ntrain: 10.3 images/s (batch 16)\ninference batch 1: encode 24.76 ms, encode+decode 12.57 ms\n";
+        let f = parse_torch_output(out).unwrap();
+        assert_eq!((f.train_images_per_s, f.encode_ms, f.encode_decode_ms), (10.3, 24.76, 12.57));
+        assert!(parse_torch_output("train: fast\n").is_err());
+    }
 }

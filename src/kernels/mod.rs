@@ -18,6 +18,7 @@
 //! convolution `(H - 1) s - 2 p + K + output_padding`. Only f32 is supported.
 
 mod adam;
+pub mod bench;
 mod conv;
 mod im2col;
 pub mod reference;
