@@ -222,3 +222,27 @@ fn synth_refuses_bad_options_and_leaves_nothing() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("no/such/dir"), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+#[test]
+fn committed_sample_is_what_synth_makes() {
+    use dce::log::{FrameItem, Log, ReadOptions};
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/synth-4.mcap");
+    assert!(std::fs::metadata(&path).unwrap().len() < 2_000_000);
+    let log = Log::open(&path).unwrap();
+    let opts = ReadOptions::default();
+    let streams = log.depth_streams(&opts).unwrap();
+    assert_eq!(streams.len(), 1);
+    assert_eq!((streams[0].width, streams[0].height, streams[0].frames), (480, 270, 4));
+    // `dce synth samples/synth-4.mcap --frames 4 --seed 0` (samples/README.md). Compared with a
+    // tolerance rather than bit for bit: another CPU's libm may round a sin or ln differently.
+    let synth = Synth::new(SynthConfig::default()).unwrap();
+    let mut i = 0;
+    for item in log.frames(&opts).unwrap() {
+        let FrameItem::Frame(f) = item.unwrap() else { panic!("frame {i} skipped") };
+        let want = synth.frame(i).canonical(opts.limits);
+        let same = f.image.depth_m.iter().zip(&want.depth_m).filter(|(a, b)| a == b || (*a - *b).abs() < 1e-4).count();
+        assert!(same as f64 > 0.99 * want.depth_m.len() as f64, "frame {i}: {same} of {} pixels agree", want.depth_m.len());
+        i += 1;
+    }
+    assert_eq!(i, 4);
+}

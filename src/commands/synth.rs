@@ -46,8 +46,10 @@ pub struct Args {
     /// Seed: the same seed and options give the same log, byte for byte.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Image width in pixels.
     #[arg(long, default_value_t = 480)]
     pub width: u32,
+    /// Image height in pixels.
     #[arg(long, default_value_t = 270)]
     pub height: u32,
     /// Horizontal field of view in degrees (square pixels, principal point at the image centre).
