@@ -239,6 +239,8 @@ fn ctrl_c_writes_a_checkpoint_and_exits_130() {
     let (code, _, err) = dce(&["train", s(&log), "--out", s(&out), "--resume", s(&ckpt), "--epochs", "1000", "--max-steps", &(done + 2).to_string(), "--metrics", s(&jsonl), "-q"]);
     assert_eq!(code, 0, "{err}");
     let (steps, _) = metrics(&jsonl);
-    assert_eq!(steps.last().unwrap().0, done + 2);
+    let numbers: Vec<u64> = steps.iter().map(|s| s.0).collect();
+    assert_eq!(numbers, (1..=done + 2).collect::<Vec<_>>(), "one line per step, none repeated");
     assert!(Model::load(&out).is_ok());
+    assert_eq!(Model::load(&ckpt).unwrap().meta().latent, 4, "a checkpoint loads as a model too");
 }

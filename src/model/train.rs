@@ -303,6 +303,33 @@ impl Trainer {
         Ok((Some((sum / n_f, rec / n_f, kl / n_f)), n))
     }
 
+    /// Drops the lines of a metrics file past this run's checkpoint (steps after it, epochs not
+    /// finished in it: what a run that later failed or was killed wrote), so that a resumed run
+    /// appends to a file that reads like one uninterrupted run.
+    fn trim_metrics(&self, path: &Path) -> Result<()> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let mut kept = String::with_capacity(text.len());
+        for line in text.lines() {
+            let v: serde_json::Value = match serde_json::from_str(line) {
+                Ok(v) => v,
+                Err(_) => continue,
+            };
+            let keep = if v.get("loss").is_some() {
+                v.get("step").and_then(|s| s.as_u64()).is_some_and(|s| s <= self.state.step)
+            } else {
+                v.get("epoch").and_then(|e| e.as_u64()).is_some_and(|e| e <= self.state.epoch)
+            };
+            if keep {
+                kept.push_str(line);
+                kept.push('\n');
+            }
+        }
+        if kept.len() != text.len() {
+            io::write_atomically(path, kept.as_bytes())?;
+        }
+        Ok(())
+    }
+
     /// Trains until `epochs` epochs are done or the global step reaches `max_steps`.
     /// `stop` is polled before every step (Ctrl-C): a checkpoint is written and
     /// [`Error::Interrupted`] returned.
@@ -326,6 +353,9 @@ impl Trainer {
         let mut metrics = match &paths.metrics {
             Some(p) => {
                 let resuming = self.state.step > 0 || self.state.epoch > 0;
+                if resuming && p.exists() {
+                    self.trim_metrics(p)?;
+                }
                 let f = std::fs::OpenOptions::new()
                     .create(true)
                     .append(resuming)
