@@ -86,6 +86,8 @@ fn conversion_keeps_every_message_and_channel() {
         ("ros2_db3_defs", "ros2"),
         ("ros2_db3_nodefs", "ros2"),
         ("ros2_mcap", "ros2"),
+        ("ros2_zstd_message", "ros2"),
+        ("ros2_zstd_file", "ros2"),
     ] {
         let out = dir.path().join(format!("{name}.mcap"));
         let run = convert(&fixture(name), &out);
@@ -126,7 +128,7 @@ fn conversion_keeps_every_message_and_channel() {
 
 /// How many outputs exist after converting fixture `name` in the order of the test above.
 fn summary_files(name: &str) -> usize {
-    ["depth_none.bag", "depth_bz2.bag", "depth_lz4.bag", "ros2_db3_defs", "ros2_db3_nodefs", "ros2_mcap"]
+    ["depth_none.bag", "depth_bz2.bag", "depth_lz4.bag", "ros2_db3_defs", "ros2_db3_nodefs", "ros2_mcap", "ros2_zstd_message", "ros2_zstd_file"]
         .iter()
         .position(|n| *n == name)
         .unwrap()
@@ -239,6 +241,12 @@ fn damaged_bags_fail_clearly_and_leave_no_output() {
     assert_eq!(summary["lost"].as_array().unwrap().len(), 1);
     let (_, _, messages) = read_mcap(&out);
     assert!(!messages.is_empty() && messages.len() as u64 == summary["messages"].as_u64().unwrap());
+
+    // The output must not replace the input.
+    let run = convert(&input, &input);
+    assert_eq!(run.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("would replace the bag"));
+    assert!(std::fs::metadata(&input).unwrap().len() > 0);
 
     // Not a bag at all, and a missing bag.
     let mcap_in = dir.path().join("recovered.mcap");

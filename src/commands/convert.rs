@@ -124,6 +124,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             args.input.display()
         );
     }
+    let same_file = |a: &Path, b: &Path| matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y);
+    if same_file(&args.input, &args.output) {
+        anyhow::bail!("{}: the output would replace the bag being read; give another output path", args.output.display());
+    }
     let started = Instant::now();
     let mut source = crate::bag::open(&args.input)?;
     for warning in source.warnings() {
