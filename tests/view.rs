@@ -1,0 +1,215 @@
+//! `dce view --save`: the binary records small logs to .rrd files, read back with the rerun
+//! crate's own decoder (`ChunkStore::from_rrd_reader`): entity paths, archetypes, image sizes,
+//! pixel values, timelines and the blueprint.
+#![cfg(feature = "rerun")]
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::process::Command;
+
+use dce::collision::{collision_image, CollisionMethod, RobotShape};
+use dce::log::{FrameItem, Log, ReadOptions};
+use rerun::components::{ImageBuffer, ImageFormat};
+use rerun::{ChunkStore, ChunkStoreConfig};
+
+const FIXTURE: &str = "tests/fixtures/interop/ros2_32fc1.mcap";
+const TOPIC: &str = "/camera/depth/image_rect_raw";
+const TOPIC_BE: &str = "/camera_be/depth/image_rect_raw";
+
+fn dce(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_dce")).args(args).output().expect("running dce")
+}
+
+fn ok(args: &[&str]) {
+    let o = dce(args);
+    assert!(o.status.success(), "dce {args:?} failed: {}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// What one entity holds, gathered over every chunk of the recording store.
+#[derive(Debug, Default)]
+struct Entity {
+    /// (archetype, component) pairs, e.g. ("rerun.archetypes.DepthImage", "DepthImage:buffer").
+    components: BTreeSet<(String, String)>,
+    /// Timeline name to every time logged on it.
+    times: BTreeMap<String, BTreeSet<i64>>,
+    /// (width, height) of every image format logged.
+    sizes: BTreeSet<(u32, u32)>,
+    /// The first image buffer logged at the smallest frame (bytes).
+    buffers: BTreeMap<i64, Vec<u8>>,
+    /// Scalars by frame.
+    scalars: BTreeMap<i64, f64>,
+}
+
+struct Recording {
+    entities: BTreeMap<String, Entity>,
+    blueprints: usize,
+}
+
+fn read_rrd(path: &Path) -> Recording {
+    let mut file = std::fs::File::open(path).unwrap();
+    let stores = ChunkStore::from_rrd_reader(&ChunkStoreConfig::default(), &mut file).expect("decoding the .rrd");
+    let mut entities: BTreeMap<String, Entity> = BTreeMap::new();
+    let mut blueprints = 0;
+    let mut recordings = 0;
+    for (id, store) in &stores {
+        if id.is_blueprint() {
+            blueprints += 1;
+            continue;
+        }
+        recordings += 1;
+        for chunk in store.iter_physical_chunks() {
+            let e = entities.entry(chunk.entity_path().to_string()).or_default();
+            let frames: Vec<i64> = chunk.timelines().iter().find(|(n, _)| n.as_str() == "frame").map(|(_, t)| t.times_raw().to_vec()).unwrap_or_default();
+            for (name, column) in chunk.timelines() {
+                e.times.entry(name.as_str().to_string()).or_default().extend(column.times_raw().iter().copied());
+            }
+            for d in chunk.component_descriptors() {
+                let archetype = d.archetype.map(|a| a.as_str().to_string()).unwrap_or_default();
+                e.components.insert((archetype, d.component.as_str().to_string()));
+                let c = d.component.as_str();
+                if c.ends_with(":format") {
+                    for batch in chunk.iter_component::<ImageFormat>(d.component) {
+                        for f in batch.as_slice() {
+                            e.sizes.insert((f.width, f.height));
+                        }
+                    }
+                }
+                if c.ends_with(":buffer") {
+                    for (i, batch) in chunk.iter_component::<ImageBuffer>(d.component).enumerate() {
+                        if let (Some(b), Some(frame)) = (batch.as_slice().first(), frames.get(i)) {
+                            e.buffers.entry(*frame).or_insert_with(|| b.0 .0.to_vec());
+                        }
+                    }
+                }
+                if c == "Scalars:scalars" {
+                    for (i, batch) in chunk.iter_component::<rerun::components::Scalar>(d.component).enumerate() {
+                        if let (Some(s), Some(frame)) = (batch.as_slice().first(), frames.get(i)) {
+                            e.scalars.insert(*frame, s.0 .0);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    assert_eq!(recordings, 1, "one recording store");
+    Recording { entities, blueprints }
+}
+
+fn f32s(bytes: &[u8]) -> Vec<f32> {
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+}
+
+fn has(e: &Entity, archetype: &str, component: &str) -> bool {
+    e.components.contains(&(format!("rerun.archetypes.{archetype}"), component.to_string()))
+}
+
+#[test]
+fn records_truth_from_the_log_and_baselines() {
+    let dir = tempfile::tempdir().unwrap();
+    let collided = dir.path().join("c.mcap");
+    let rrd = dir.path().join("out/view.rrd");
+    std::fs::create_dir_all(rrd.parent().unwrap()).unwrap();
+    ok(&["collide", FIXTURE, collided.to_str().unwrap(), "--robot-radius", "0.2"]);
+    ok(&["view", collided.to_str().unwrap(), "--save", rrd.to_str().unwrap(), "--latent", "8"]);
+    // Atomic: only the finished file is left in its folder.
+    let left: Vec<_> = std::fs::read_dir(rrd.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(left, vec![std::ffi::OsString::from("view.rrd")]);
+
+    let rec = read_rrd(&rrd);
+    assert_eq!(rec.blueprints, 1, "the blueprint travels with the recording");
+    for topic in [TOPIC, TOPIC_BE] {
+        let e = |rel: &str| rec.entities.get(&format!("{topic}/{rel}")).unwrap_or_else(|| panic!("no entity {topic}/{rel}: {:?}", rec.entities.keys()));
+        assert!(has(e("camera"), "Pinhole", "Pinhole:image_from_camera"));
+        assert!(has(e("camera"), "Pinhole", "Pinhole:resolution"));
+        for image in ["depth", "collision", "fft", "fft/collision", "wavelet", "wavelet/collision"] {
+            let x = e(&format!("camera/{image}"));
+            assert!(has(x, "DepthImage", "DepthImage:buffer"), "{topic}/camera/{image}: {:?}", x.components);
+            assert!(has(x, "DepthImage", "DepthImage:meter"));
+            assert_eq!(x.sizes, BTreeSet::from([(8, 6)]), "{image}");
+            assert_eq!(x.times["frame"], BTreeSet::from([0, 1, 2]), "{image}");
+            assert_eq!(x.times["message_log_time"], BTreeSet::from([1_000_000_000, 1_100_000_000, 1_200_000_000]));
+        }
+        for image in ["fft", "fft/collision", "wavelet", "wavelet/collision"] {
+            let x = e(&format!("camera/error/{image}"));
+            assert!(has(x, "Image", "Image:buffer"), "{image}: {:?}", x.components);
+            assert_eq!(x.sizes, BTreeSet::from([(8, 6)]));
+            assert_eq!(x.buffers[&0].len(), 8 * 6 * 3, "RGB");
+            for metric in ["mse_255", "mae_m", "over_claim"] {
+                let s = e(&format!("metrics/{image}/{metric}"));
+                assert!(has(s, "Scalars", "Scalars:scalars"));
+                assert_eq!(s.scalars.len(), 3, "{image}/{metric}: one value per frame");
+                assert!(s.scalars.values().all(|v| v.is_finite() && *v >= 0.0));
+            }
+        }
+        assert!(has(e("points"), "Points3D", "Points3D:positions"));
+        assert!(has(&rec.entities[topic], "ViewCoordinates", "ViewCoordinates:xyz"), "{:?}", rec.entities[topic].components);
+        assert!(rec.entities.keys().all(|k| !k.contains("latent")), "no model, no latent");
+    }
+
+    // Pixels: the depth as dce reads it (no return at max range) and the log's collision image.
+    let log = Log::open(Path::new(FIXTURE)).unwrap();
+    let opts = ReadOptions { depth_topics: vec![TOPIC.to_string()], ..Default::default() };
+    let first = log.frames(&opts).unwrap().find_map(|i| match i.unwrap() {
+        FrameItem::Frame(f) => Some(f),
+        _ => None,
+    });
+    let f = first.expect("a frame");
+    let depth = f32s(&rec.entities[&format!("{TOPIC}/camera/depth")].buffers[&0]);
+    assert_eq!(depth, dce::baselines::baseline_input(&f.image, 10.0));
+    let robot = RobotShape::cube(0.2).unwrap();
+    let truth = collision_image(&f.image, &f.intrinsics, &robot, CollisionMethod::Exact, Default::default()).depth_m;
+    let logged = f32s(&rec.entities[&format!("{TOPIC}/camera/collision")].buffers[&0]);
+    assert_eq!(logged, truth);
+    // The FFT's MSE scalar is that of the logged reconstruction against the depth.
+    let fft = f32s(&rec.entities[&format!("{TOPIC}/camera/fft")].buffers[&0]);
+    let mut sums = dce::metrics::ErrorSums::new(10.0);
+    sums.add_image(&fft, &depth).unwrap();
+    let mse = rec.entities[&format!("{TOPIC}/metrics/fft/mse_255")].scalars[&0];
+    assert!((mse - sums.summary().mse_255.unwrap()).abs() < 1e-9 * mse.max(1.0));
+}
+
+#[test]
+fn computes_truth_with_robot_radius_and_limits_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("r.rrd");
+    ok(&[
+        "view", FIXTURE, "--save", rrd.to_str().unwrap(), "--robot-radius", "0.3", "--baselines", "fft", "--latent", "4",
+        "--max-frames", "2", "--depth-topic", TOPIC,
+    ]);
+    let rec = read_rrd(&rrd);
+    let collision = &rec.entities[&format!("{TOPIC}/camera/collision")];
+    assert_eq!(collision.times["frame"], BTreeSet::from([0, 1]));
+    assert!(!rec.entities.keys().any(|k| k.starts_with(TOPIC_BE)), "only the selected topic");
+    assert!(!rec.entities.keys().any(|k| k.contains("wavelet")), "only the fft baseline");
+    let log = Log::open(Path::new(FIXTURE)).unwrap();
+    let opts = ReadOptions { depth_topics: vec![TOPIC.to_string()], ..Default::default() };
+    let f = match log.frames(&opts).unwrap().next().unwrap().unwrap() {
+        FrameItem::Frame(f) => f,
+        other => panic!("{other:?}"),
+    };
+    let robot = RobotShape::cube(0.3).unwrap();
+    let truth = collision_image(&f.image, &f.intrinsics, &robot, CollisionMethod::Exact, Default::default()).depth_m;
+    assert_eq!(f32s(&collision.buffers[&0]), truth);
+}
+
+#[test]
+fn sinks_are_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("x.rrd");
+    // No sink, or two: usage errors.
+    assert_eq!(dce(&["view", FIXTURE]).status.code(), Some(2));
+    assert_eq!(dce(&["view", FIXTURE, "--save", rrd.to_str().unwrap(), "--spawn"]).status.code(), Some(2));
+    // Never the input.
+    let o = dce(&["view", FIXTURE, "--save", FIXTURE]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("input"));
+    // A missing log names it and leaves no file.
+    let o = dce(&["view", "/nonexistent/x.mcap", "--save", rrd.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/x.mcap"));
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "no partial or temporary file");
+    // --spawn without the viewer on PATH: says how to install it.
+    let o = Command::new(env!("CARGO_BIN_EXE_dce")).args(["view", FIXTURE, "--spawn"]).env("PATH", dir.path()).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("pip install rerun-sdk==0.36.3"), "{}", String::from_utf8_lossy(&o.stderr));
+}
