@@ -171,32 +171,62 @@ fn run(
     };
 
     let mut stream = log.stream(opts.recover, true)?;
-    let mut counters: HashMap<String, u64> = HashMap::new();
-    let mut batch: Vec<Item> = Vec::new();
-    let (mut batch_frames, mut batch_bytes) = (0usize, 0usize);
-    while let Some(group) = stream.next_group() {
-        let group = group?;
-        for rec in group.records {
-            batch_bytes += rec_bytes(&rec);
-            match (&rec, transform) {
-                (Rec::Message { channel_id, .. }, Some(_)) if by_channel.contains_key(channel_id) => {
-                    let plan = by_channel[channel_id].clone();
-                    let c = counters.entry(plan.topic.clone()).or_insert(0);
-                    let index = *c;
-                    *c += 1;
-                    batch.push(Item::Frame { plan, index, rec });
-                    batch_frames += 1;
+    // Two stages: this thread reads and transforms a batch (on rayon's threads) while a writer
+    // thread compresses and writes the one before. At most two batches are in memory.
+    let (written, read_result) = std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Batch>(1);
+        let writer = scope.spawn(move || -> Result<State> {
+            for (items, outcomes) in rx {
+                st.write_batch(items, outcomes)?;
+            }
+            Ok(st)
+        });
+        let read_result = (|| -> Result<()> {
+            let mut counters: HashMap<String, u64> = HashMap::new();
+            let mut batch: Vec<Item> = Vec::new();
+            let (mut batch_frames, mut batch_bytes) = (0usize, 0usize);
+            let send = |batch: Vec<Item>| -> Result<bool> {
+                if super::interrupt::requested() {
+                    return Err(Error::Interrupted);
                 }
-                _ => batch.push(Item::Copy(rec)),
+                let outcomes = compute(&batch, transform, opts, input);
+                // A closed channel means the writer stopped on an error: it reports it.
+                Ok(tx.send((batch, outcomes)).is_ok())
+            };
+            while let Some(group) = stream.next_group() {
+                let group = group?;
+                for rec in group.records {
+                    batch_bytes += rec_bytes(&rec);
+                    match (&rec, transform) {
+                        (Rec::Message { channel_id, .. }, Some(_)) if by_channel.contains_key(channel_id) => {
+                            let plan = by_channel[channel_id].clone();
+                            let c = counters.entry(plan.topic.clone()).or_insert(0);
+                            let index = *c;
+                            *c += 1;
+                            batch.push(Item::Frame { plan, index, rec });
+                            batch_frames += 1;
+                        }
+                        _ => batch.push(Item::Copy(rec)),
+                    }
+                    if batch_frames >= BATCH_FRAMES || batch_bytes >= BATCH_BYTES {
+                        if !send(std::mem::take(&mut batch))? {
+                            return Ok(());
+                        }
+                        batch_frames = 0;
+                        batch_bytes = 0;
+                    }
+                }
             }
-            if batch_frames >= BATCH_FRAMES || batch_bytes >= BATCH_BYTES {
-                st.flush(std::mem::take(&mut batch), transform)?;
-                batch_frames = 0;
-                batch_bytes = 0;
-            }
-        }
-    }
-    st.flush(batch, transform)?;
+            send(batch)?;
+            Ok(())
+        })();
+        drop(tx);
+        let st = writer.join().unwrap_or_else(|_| Err(Error::log(output, "internal: the writer thread panicked")));
+        (st, read_result)
+    });
+    // The writer's error is the cause when both failed (reading stops when the writer does).
+    let mut st = written?;
+    read_result?;
     for (name, map) in metadata {
         let m = mcap::records::Metadata { name: name.clone(), metadata: map.clone() };
         st.w.write_metadata(&m).map_err(|e| mcap_err(output, e))?;
@@ -218,6 +248,23 @@ fn rec_bytes(rec: &Rec) -> usize {
     match rec {
         Rec::Message { data, .. } | Rec::Attachment { data, .. } | Rec::Schema { data, .. } | Rec::Private { data, .. } => data.len() + 64,
         _ => 256,
+    }
+}
+
+/// A batch of records with what became of its frames.
+type Batch = (Vec<Item>, Vec<Option<Result<Outcome>>>);
+
+/// Decodes and transforms the frames of a batch in parallel.
+fn compute(batch: &[Item], transform: Option<Transform<'_>>, opts: &ReadOptions, input: &Path) -> Vec<Option<Result<Outcome>>> {
+    match transform {
+        Some(t) => batch
+            .par_iter()
+            .map(|item| match item {
+                Item::Frame { plan, index, rec } => Some(process(plan, *index, rec, opts, input, t)),
+                Item::Copy(_) => None,
+            })
+            .collect(),
+        None => batch.iter().map(|_| None).collect(),
     }
 }
 
@@ -276,24 +323,8 @@ fn process(plan: &StreamPlan, index: u64, rec: &Rec, opts: &ReadOptions, input: 
 }
 
 impl State<'_> {
-    fn flush(&mut self, batch: Vec<Item>, transform: Option<Transform<'_>>) -> Result<()> {
-        if batch.is_empty() {
-            return Ok(());
-        }
-        if super::interrupt::requested() {
-            return Err(Error::Interrupted);
-        }
+    fn write_batch(&mut self, batch: Vec<Item>, outcomes: Vec<Option<Result<Outcome>>>) -> Result<()> {
         let (opts, input) = (self.opts, self.input);
-        let outcomes: Vec<Option<Result<Outcome>>> = match transform {
-            Some(t) => batch
-                .par_iter()
-                .map(|item| match item {
-                    Item::Frame { plan, index, rec } => Some(process(plan, *index, rec, opts, input, t)),
-                    Item::Copy(_) => None,
-                })
-                .collect(),
-            None => batch.iter().map(|_| None).collect(),
-        };
         for (item, outcome) in batch.into_iter().zip(outcomes) {
             match item {
                 Item::Copy(rec) => self.copy(rec)?,
