@@ -223,3 +223,25 @@ fn test_split_and_errors() {
     let out = dce(&["score", &f.root.join("dce32.safetensors").display().to_string(), "--all"]);
     assert!(!out.status.success());
 }
+
+#[test]
+fn demo_runs_end_to_end_at_a_tiny_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let o = dce(&["demo", "--out", &out.display().to_string(), "--frames", "24", "--steps", "1", "--preset", "64x36", "--latent", "32"]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    // Every step printed its command line, and the summary lists what was written.
+    for cmd in ["$ dce synth", "$ dce collide", "$ dce train", "--model vae", "$ dce score"] {
+        assert!(stderr.contains(cmd), "{cmd}: {stderr}");
+    }
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("score.json"), "{stdout}");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("score.json")).unwrap()).unwrap();
+    assert_eq!(json["split"], "test");
+    assert_eq!(json["models"].as_array().unwrap().len(), 2);
+    let methods: Vec<&str> = json["table2"].as_array().unwrap().iter().map(|r| r["method"].as_str().unwrap()).collect();
+    assert!(methods.contains(&"dce") && methods.contains(&"P(vae)") && methods.contains(&"P(fft)"), "{methods:?}");
+    assert!(out.join("plots/table2_mse.png").exists());
+    assert!(out.join("dce-64x36-32.safetensors").exists());
+}

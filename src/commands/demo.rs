@@ -1,9 +1,188 @@
-//! Placeholder until this command lands.
+//! `dce demo [--out DIR] [--frames N] [--steps N]`: the whole method on built-in synthetic data,
+//! in a few minutes on a laptop CPU: synth a log, collide it, train a small DCE and a small VAE
+//! briefly, score them against the FFT and wavelet baselines, write plots, and say where
+//! everything went.
+//!
+//! Each step runs the real subcommand (parsed from the same command line a user would type,
+//! printed as it runs), so the demo is also a worked example of the CLI.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context as _;
+use clap::Parser as _;
+
 use super::{Context, Outcome};
+use crate::cli::{Cli, Command};
 
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Folder for everything the demo writes (created; files in it are replaced).
+    #[arg(long, default_value = "dce-demo", value_name = "DIR")]
+    pub out: PathBuf,
+    /// Synthetic frames to make (8 per scene); about 20 % of them are the test split that is scored.
+    #[arg(long, default_value_t = 160)]
+    pub frames: u64,
+    /// Optimizer steps (batches of 8) to train each model for.
+    #[arg(long, default_value_t = 120)]
+    pub steps: u64,
+    /// Latent size of the two models.
+    #[arg(long, default_value_t = 64)]
+    pub latent: usize,
+    /// Network input size: the frames are made at this size (small = 240x135, or WIDTHxHEIGHT).
+    #[arg(long, default_value = "small", value_name = "PRESET")]
+    pub preset: String,
+    /// Seed of the synthetic scenes and of training.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
 
-pub fn run(_args: &Args, _ctx: &Context) -> anyhow::Result<Outcome> {
-    anyhow::bail!("this command is not built yet")
+/// Share of frames held out for scoring (train and score agree on it).
+const TEST_FRACTION: f64 = 0.2;
+
+/// Runs one dce command line (without the leading `dce`), as the user would type it.
+fn step(ctx: &Context, what: &str, words: &[String]) -> anyhow::Result<Outcome> {
+    ctx.say(format!("\n== {what}\n$ dce {}", words.iter().map(|w| shell_word(w)).collect::<Vec<_>>().join(" ")));
+    let mut argv = vec!["dce".to_string()];
+    if ctx.quiet {
+        argv.push("--quiet".into());
+    }
+    argv.extend(words.iter().cloned());
+    let cli = Cli::try_parse_from(&argv).with_context(|| format!("the demo's own command line for {what}"))?;
+    let started = Instant::now();
+    let outcome = match &cli.command {
+        Command::Synth(a) => super::synth::run(a, ctx),
+        Command::Collide(a) => super::collide::run(a, ctx),
+        Command::Train(a) => super::train::run(a, ctx),
+        Command::Score(a) => super::score::run(a, ctx),
+        other => anyhow::bail!("the demo does not run {other:?}"),
+    }
+    .with_context(|| format!("demo step: {what}"))?;
+    ctx.say(format!("   ({:.1} s)", started.elapsed().as_secs_f64()));
+    Ok(outcome)
+}
+
+fn shell_word(w: &str) -> String {
+    if w.chars().all(|c| c.is_ascii_alphanumeric() || "-_./,=:".contains(c)) {
+        w.to_string()
+    } else {
+        format!("'{}'", w.replace('\'', "'\\''"))
+    }
+}
+
+/// A command line from its words.
+fn words(parts: &[&dyn std::fmt::Display]) -> Vec<String> {
+    parts.iter().map(|p| p.to_string()).collect()
+}
+
+pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
+    let started = Instant::now();
+    if args.frames < 8 {
+        anyhow::bail!("--frames {}: the demo needs at least 8 frames (one scene) to have a test split", args.frames);
+    }
+    if args.steps == 0 {
+        anyhow::bail!("--steps 0: the models need at least one training step");
+    }
+    let preset = crate::model::Preset::parse(&args.preset).map_err(anyhow::Error::msg)?;
+    let (w, h) = preset.size();
+    let dir = &args.out;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let synth_log = dir.join("synth.mcap");
+    let collided = dir.join("collided.mcap");
+    let dce_model = dir.join(format!("dce-{}-{}.safetensors", preset.name(), args.latent));
+    let vae_model = dir.join(format!("vae-{}-{}.safetensors", preset.name(), args.latent));
+    let plots = dir.join("plots");
+    let (json, markdown, csv) = (dir.join("score.json"), dir.join("score.md"), dir.join("score.csv"));
+    let mut lost = false;
+
+    let outcome = step(
+        ctx,
+        "1/5 synthetic depth log (cluttered procedural scenes)",
+        &words(&[&"synth", &synth_log.display(), &"--frames", &args.frames, &"--width", &w, &"--height", &h, &"--seed", &args.seed, &"--noise"]),
+    )?;
+    lost |= outcome == Outcome::LostData;
+    let outcome = step(
+        ctx,
+        "2/5 collision images (exact, robot radius 0.2 m)",
+        &words(&[&"collide", &synth_log.display(), &collided.display(), &"--robot-radius", &"0.2"]),
+    )?;
+    lost |= outcome == Outcome::LostData;
+    for (kind, model) in [("dce", &dce_model), ("vae", &vae_model)] {
+        let outcome = step(
+            ctx,
+            &format!("{} train a small {} (latent {}, {} steps)", if kind == "dce" { "3/5" } else { "4/5" }, kind.to_uppercase(), args.latent, args.steps),
+            &words(&[
+                &"train",
+                &collided.display(),
+                &"--model",
+                &kind,
+                &"--latent",
+                &args.latent,
+                &"--preset",
+                &preset.name(),
+                &"--batch",
+                &"8",
+                &"--lr",
+                &"0.0003",
+                &"--max-steps",
+                &args.steps,
+                &"--seed",
+                &args.seed,
+                &"--test-fraction",
+                &TEST_FRACTION,
+                &"--out",
+                &model.display(),
+            ]),
+        )?;
+        lost |= outcome == Outcome::LostData;
+    }
+    let outcome = step(
+        ctx,
+        "5/5 score like the paper's tables (test split), with plots",
+        &words(&[
+            &"score",
+            &collided.display(),
+            &"--models",
+            &dce_model.display(),
+            &vae_model.display(),
+            &"--latent-dims",
+            &"32,64,128,256",
+            &"--test-fraction",
+            &TEST_FRACTION,
+            &"--grid-latent",
+            &args.latent,
+            &"--json",
+            &json.display(),
+            &"--markdown",
+            &markdown.display(),
+            &"--csv",
+            &csv.display(),
+            &"--plots",
+            &plots.display(),
+        ]),
+    )?;
+    lost |= outcome == Outcome::LostData;
+
+    let mut written = vec![
+        (synth_log.clone(), "synthetic depth log (ROS 2 Image + CameraInfo)"),
+        (collided.clone(), "the same log with <topic>/collision images"),
+        (dce_model.clone(), "the DCE (depth -> collision image); try: dce encode collided.mcap out.mcap --model ..."),
+        (vae_model.clone(), "the vanilla VAE (depth -> depth)"),
+        (json.clone(), "scores as JSON"),
+        (markdown.clone(), "both tables next to the paper's numbers"),
+        (csv.clone(), "scores as CSV"),
+        (plots.clone(), "MSE and over-claim charts, image grids (frame_*.png)"),
+    ];
+    written.retain(|(p, _)| p.exists());
+    // The checkpoints train leaves beside the models.
+    ctx.say(format!("\ndemo finished in {:.0} s; everything is in {}:", started.elapsed().as_secs_f64(), dir.display()));
+    for (path, what) in &written {
+        println!("  {:<40} {}", path.display(), what);
+    }
+    println!(
+        "The models trained for only {} steps: they show the pipeline, not the paper's numbers \
+         (docs/reproduction.md has a real run).",
+        args.steps
+    );
+    Ok(if lost { Outcome::LostData } else { Outcome::Success })
 }
