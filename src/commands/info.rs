@@ -90,6 +90,9 @@ fn table(rows: &[Vec<String>]) -> String {
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let opts = args.read.to_options(ctx)?;
     let log = Log::open(&args.log)?;
+    for w in log.warnings() {
+        ctx.say(format!("warning: {}: {w}", args.log.display()));
+    }
     let streams = log.depth_streams(&opts)?;
     log.check_intrinsics(&opts)?;
     let channels = log.channels()?;

@@ -217,6 +217,7 @@ pub struct Log {
     scan: Mutex<Option<(bool, Arc<Scan>)>>,
     prefixes: Mutex<HashMap<String, Arc<Vec<u64>>>>,
     lost: Arc<Mutex<Vec<String>>>,
+    warnings: Vec<String>,
 }
 
 impl std::fmt::Debug for Log {
@@ -231,8 +232,11 @@ impl Log {
         if !path.exists() {
             return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder")));
         }
+        let mut warnings = Vec::new();
         let source = if crate::bag::is_bag(path) {
-            Some(Mutex::new(Some(crate::bag::open(path)?)))
+            let s = crate::bag::open(path)?;
+            warnings = s.warnings();
+            Some(Mutex::new(Some(s)))
         } else {
             reader::open_mcap(path)?;
             None
@@ -243,7 +247,13 @@ impl Log {
             scan: Mutex::new(None),
             prefixes: Mutex::new(HashMap::new()),
             lost: Arc::new(Mutex::new(Vec::new())),
+            warnings,
         })
+    }
+
+    /// What the reader of a bag wants the user told (no index, channels without a schema, ...).
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
     }
 
     pub fn path(&self) -> &Path {

@@ -160,12 +160,24 @@ impl LogWriter {
 
     /// Writes one message; sequence numbers count up per channel from 0.
     pub fn write(&mut self, channel: u16, log_time_ns: u64, publish_time_ns: u64, bytes: &[u8]) -> Result<()> {
-        if super::interrupt::requested() {
-            return Err(Error::Interrupted);
-        }
         let seq = self.sequences.entry(channel).or_insert(0);
         let sequence = *seq;
         *seq = seq.wrapping_add(1);
+        self.write_with_sequence(channel, sequence, log_time_ns, publish_time_ns, bytes)
+    }
+
+    /// Writes one message with the sequence number it had at its source (e.g. a bag's).
+    pub fn write_with_sequence(
+        &mut self,
+        channel: u16,
+        sequence: u32,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        bytes: &[u8],
+    ) -> Result<()> {
+        if super::interrupt::requested() {
+            return Err(Error::Interrupted);
+        }
         let path = self.path();
         let header = mcap::records::MessageHeader { channel_id: channel, sequence, log_time: log_time_ns, publish_time: publish_time_ns };
         self.w()?.write_to_known_channel(&header, bytes).map_err(|e| mcap_err(&path, e))?;
