@@ -213,3 +213,67 @@ fn sinks_are_checked() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("pip install rerun-sdk==0.36.3"), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// A DCE and a VAE with random weights (80x60 input, latent 16) written as model files.
+fn tiny_models(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    use candle_core::Device;
+    use dce::model::{io, Architecture, ModelKind, ModelMeta, Network, Preset};
+    let arch = Architecture::derive(60, 80, 16).unwrap();
+    let mut paths = Vec::new();
+    for (kind, seed) in [(ModelKind::Dce, 3), (ModelKind::Vae, 4)] {
+        let params = Network::init_params(&arch, seed, &Device::Cpu).unwrap();
+        let meta = ModelMeta {
+            kind,
+            preset: Preset::Custom { width: 80, height: 60 },
+            latent: 16,
+            input_width: 80,
+            input_height: 60,
+            robot_radius_m: Some(0.2),
+            limits: dce::RangeLimits::default(),
+            training_data: "test".into(),
+            dce_version: dce::VERSION.into(),
+        };
+        let path = dir.join(format!("{}.safetensors", kind.name()));
+        io::write(&path, &meta, &params, &BTreeMap::new()).unwrap();
+        paths.push(path);
+    }
+    (paths[0].clone(), paths[1].clone())
+}
+
+#[test]
+fn records_models_and_their_latents() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dce_path, vae_path) = tiny_models(dir.path());
+    let rrd = dir.path().join("m.rrd");
+    ok(&[
+        "view", FIXTURE, "--save", rrd.to_str().unwrap(), "--model", dce_path.to_str().unwrap(), "--vae", vae_path.to_str().unwrap(),
+        "--baselines", "none", "--depth-topic", TOPIC,
+    ]);
+    let rec = read_rrd(&rrd);
+    let e = |rel: &str| rec.entities.get(&format!("{TOPIC}/{rel}")).unwrap_or_else(|| panic!("no {rel}: {:?}", rec.entities.keys()));
+    for image in ["dce", "vae/recon", "vae/collision"] {
+        let x = e(&format!("camera/{image}"));
+        assert!(has(x, "DepthImage", "DepthImage:buffer"));
+        assert_eq!(x.sizes, BTreeSet::from([(8, 6)]), "reconstructions come back at the frame's size");
+        assert!(has(e(&format!("camera/error/{image}")), "Image", "Image:buffer"));
+        assert_eq!(e(&format!("metrics/{image}/mae_m")).scalars.len(), 3);
+    }
+    for name in ["dce", "vae"] {
+        assert!(has(e(&format!("latent/{name}")), "BarChart", "BarChart:values"), "{name}");
+        assert_eq!(e(&format!("latent/{name}")).times["frame"], BTreeSet::from([0, 1, 2]));
+    }
+    // The DCE image is the model's reconstruction, resized back (nearest) to 8x6.
+    let log = Log::open(Path::new(FIXTURE)).unwrap();
+    let opts = ReadOptions { depth_topics: vec![TOPIC.to_string()], ..Default::default() };
+    let f = match log.frames(&opts).unwrap().next().unwrap().unwrap() {
+        FrameItem::Frame(f) => f,
+        other => panic!("{other:?}"),
+    };
+    let model = dce::model::Model::load(&dce_path).unwrap();
+    let recon = model.reconstruct(std::slice::from_ref(&f.image)).unwrap().remove(0);
+    let want = dce::model::resize_nearest(&recon, model.input_size(), (8, 6));
+    let got = f32s(&e("camera/dce").buffers[&0]);
+    assert_eq!(got.len(), want.len());
+    assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5), "{got:?} vs {want:?}");
+    assert!(!rec.entities.keys().any(|k| k.contains("fft") || k.contains("wavelet")), "--baselines none");
+}
