@@ -1,1 +1,173 @@
-//! (being built)
+//! Datasets to archive: many logs turned into one MCAP of (depth, collision, camera info) frames
+//! with their train/test split and their provenance, readable without the people who made it.
+//!
+//! Layout of a dataset (ROS 2 CDR, zstd chunks, profile `ros2`):
+//! - `/dce/depth`: `sensor_msgs/msg/Image` 32FC1 metres (invalid 0, no return NaN);
+//! - `/dce/depth/collision`: its collision image (32FC1 metres, 0 where the depth is invalid).
+//!   This is the stable collision topic: `<depth topic>/collision` is how `dce train` pairs a
+//!   depth frame with its collision image, so the dataset trains as it is;
+//! - `/dce/camera_info`: `sensor_msgs/msg/CameraInfo` of the (possibly resized) frame;
+//! - `/dce/split`: one JSON message per frame at the same log time, see [`SplitRecord`].
+//!
+//! Log times: sources overlap in time, so frame times are re-based: source `k`'s frames lie at
+//! `k * SOURCE_GAP_NS + (source log time - first log time of the source)`; the original log time
+//! is in the split message. Metadata records: [`META_DATASET`], [`META_STATS`], one
+//! `dce.dataset.source.<k>` per source, and `dce.collision` (as `dce collide` writes it).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use crate::{Error, Result};
+
+/// Topic of the depth images.
+pub const DEPTH_TOPIC: &str = "/dce/depth";
+/// Topic of the collision images (`<DEPTH_TOPIC>/collision`).
+pub const COLLISION_TOPIC: &str = "/dce/depth/collision";
+/// Topic of the camera info.
+pub const CAMERA_INFO_TOPIC: &str = "/dce/camera_info";
+/// Topic of the per-frame split messages.
+pub const SPLIT_TOPIC: &str = "/dce/split";
+/// Gap between the time bases of consecutive sources: 10^6 s.
+pub const SOURCE_GAP_NS: u64 = 1_000_000_000_000_000;
+/// Metadata record: what the dataset is and how it was built.
+pub const META_DATASET: &str = "dce.dataset";
+/// Metadata record: frame counts and value statistics.
+pub const META_STATS: &str = "dce.dataset.stats";
+/// Prefix of the per-source metadata records (`dce.dataset.source.0`, ...).
+pub const META_SOURCE_PREFIX: &str = "dce.dataset.source.";
+
+/// JSON schema of the split messages.
+pub const SPLIT_SCHEMA: &str = r#"{"type":"object","properties":{"split":{"type":"string","enum":["train","test"]},"source":{"type":"integer","description":"index of the source log (metadata dce.dataset.source.<k>)"},"source_topic":{"type":"string"},"source_log_time_ns":{"type":"integer"}},"required":["split","source","source_log_time_ns"]}"#;
+
+/// The message on [`SPLIT_TOPIC`] for each frame.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SplitRecord {
+    /// `train` or `test`.
+    pub split: String,
+    /// Index of the source log.
+    pub source: usize,
+    /// The depth topic in the source log.
+    pub source_topic: String,
+    /// The frame's log time in the source log.
+    pub source_log_time_ns: u64,
+}
+
+/// Upper edges of the distance bands of the histograms, in metres: 0-2, 2-5, 5-max, then free.
+pub const BAND_EDGES_M: [f32; 2] = [2.0, 5.0];
+/// Names of the histogram bins.
+pub const BAND_NAMES: [&str; 5] = ["invalid", "0-2m", "2-5m", "5m-max", "free"];
+
+/// Pixel counts by band: invalid, 0-2 m, 2-5 m, 5 m-max range, free (no return / at max range).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Histogram(pub [u64; 5]);
+
+impl Histogram {
+    /// Counts `values` (canonical: 0 invalid, +inf or >= `max_m` free).
+    pub fn add(&mut self, values: &[f32], max_m: f32) {
+        for &v in values {
+            let bin = if !(v > 0.0) {
+                0
+            } else if v >= max_m {
+                4
+            } else if v < BAND_EDGES_M[0] {
+                1
+            } else if v < BAND_EDGES_M[1] {
+                2
+            } else {
+                3
+            };
+            self.0[bin] += 1;
+        }
+    }
+
+    /// Adds another histogram.
+    pub fn merge(&mut self, other: &Histogram) {
+        for (a, b) in self.0.iter_mut().zip(other.0.iter()) {
+            *a += b;
+        }
+    }
+
+    /// All pixels counted.
+    pub fn total(&self) -> u64 {
+        self.0.iter().sum()
+    }
+
+    /// The shares of each bin (0 when empty).
+    pub fn shares(&self) -> [f64; 5] {
+        let t = self.total().max(1) as f64;
+        self.0.map(|n| n as f64 / t)
+    }
+
+    /// `a,b,c,d,e` for a metadata value.
+    pub fn to_text(&self) -> String {
+        self.0.iter().map(|n| n.to_string()).collect::<Vec<_>>().join(",")
+    }
+
+    /// Parses [`Histogram::to_text`].
+    pub fn parse(text: &str) -> Option<Histogram> {
+        let parts: Vec<u64> = text.split(',').map(|p| p.trim().parse().ok()).collect::<Option<_>>()?;
+        let arr: [u64; 5] = parts.try_into().ok()?;
+        Some(Histogram(arr))
+    }
+}
+
+/// Every metadata record of an MCAP file (name -> map; a repeated name keeps the first), read
+/// through the summary's metadata index without decoding messages.
+pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, BTreeMap<String, String>>> {
+    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+    let mut reader = SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
+    while let Some(event) = reader.next_event() {
+        let event = event.map_err(|e| Error::log(path, format!("reading the summary: {e}")))?;
+        match event {
+            SummaryReadEvent::ReadRequest(n) => {
+                let read = f.read(reader.insert(n)).map_err(|e| Error::io(path, e))?;
+                reader.notify_read(read);
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                let pos = f.seek(to).map_err(|e| Error::io(path, e))?;
+                reader.notify_seeked(pos);
+            }
+        }
+    }
+    let summary = reader.finish().ok_or_else(|| Error::log(path, "no summary section (not a finished dce dataset)"))?;
+    let mut out = BTreeMap::new();
+    for index in &summary.metadata_indexes {
+        // A metadata record is small; refuse absurd index lengths rather than allocate them.
+        if index.length < 9 || index.length > (16 << 20) || index.offset.saturating_add(index.length) > len {
+            return Err(Error::log(path, format!("metadata index {:?}: bad offset/length", index.name)));
+        }
+        let mut buf = vec![0u8; index.length as usize];
+        f.seek(SeekFrom::Start(index.offset)).and_then(|_| f.read_exact(&mut buf)).map_err(|e| Error::io(path, e))?;
+        let body_len = u64::from_le_bytes([buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8]]);
+        let body = buf
+            .get(9..)
+            .filter(|b| b.len() as u64 >= body_len)
+            .map(|b| &b[..body_len as usize])
+            .ok_or_else(|| Error::log(path, format!("metadata {:?} at byte {}: truncated", index.name, index.offset)))?;
+        match mcap::parse_record(buf[0], body) {
+            Ok(mcap::records::Record::Metadata(m)) => {
+                out.entry(m.name).or_insert(m.metadata);
+            }
+            _ => return Err(Error::log(path, format!("metadata {:?} at byte {}: not a metadata record", index.name, index.offset))),
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histogram_bands_and_text() {
+        let mut h = Histogram::default();
+        h.add(&[0.0, 1.0, 1.99, 2.0, 4.9, 5.0, 9.9, 10.0, f32::INFINITY, f32::NAN], 10.0);
+        assert_eq!(h.0, [2, 2, 2, 2, 2]);
+        assert_eq!(Histogram::parse(&h.to_text()), Some(h));
+        assert_eq!(Histogram::parse("1,2"), None);
+        assert!((h.shares()[0] - 0.2).abs() < 1e-12);
+    }
+}
