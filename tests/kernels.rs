@@ -313,3 +313,44 @@ fn adam_state_errors_are_clear() {
     assert!(err.contains("adam.step"), "{err}");
     assert!(Adam::new(vec![], AdamConfig { beta1: 1.0, ..Default::default() }).is_err());
 }
+
+/// Output and input gradients of `f` against `g` (candle's ops), for sum(y * gy).
+fn compare_elementwise(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> R<Tensor>, g: impl Fn(&[Tensor]) -> R<Tensor>, what: &str) {
+    let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let (y1, y2) = (f(&ts).unwrap(), g(&ts).unwrap());
+    assert_close(&y1, &y2, &format!("{what} output"));
+    let gy = randn(y1.dims());
+    let g1 = (&y1 * &gy).unwrap().sum_all().unwrap().backward().unwrap();
+    let g2 = (&y2 * &gy).unwrap().sum_all().unwrap().backward().unwrap();
+    for (i, t) in ts.iter().enumerate() {
+        match (g1.get(t), g2.get(t)) {
+            (Some(a), Some(b)) => assert_close(a, b, &format!("{what} gradient {i}")),
+            (None, None) => {}
+            (a, b) => panic!("{what} gradient {i}: present {} vs {}", a.is_some(), b.is_some()),
+        }
+    }
+}
+
+#[test]
+fn elementwise_ops_match_candle() {
+    let shape = [3, 5, 17, 23];
+    let (a, b) = (randn(&shape), randn(&shape));
+    compare_elementwise(&[a.clone()], |t| kernels::elu(&t[0], 1.0), |t| t[0].elu(1.0), "elu");
+    compare_elementwise(&[a.clone()], |t| kernels::elu(&t[0], 0.5), |t| t[0].elu(0.5), "elu alpha 0.5");
+    compare_elementwise(&[a.clone()], |t| kernels::relu(&t[0]), |t| t[0].relu(), "relu");
+    compare_elementwise(&[a.clone(), b.clone()], |t| kernels::add_elu(&t[0], &t[1], 1.0), |t| (&t[0] + &t[1])?.elu(1.0), "add_elu");
+    // The target of the loss: zeros and negatives are masked out.
+    let target = (Tensor::rand(0f32, 1f32, &shape, &Device::Cpu).unwrap() - 0.3).unwrap();
+    compare_elementwise(
+        &[a.clone()],
+        |t| kernels::sigmoid_masked_sse(&t[0], &target),
+        |t| {
+            let mask = target.gt(0.0)?.to_dtype(DType::F32)?;
+            ((candle_nn::ops::sigmoid(&t[0])? - &target)? * mask)?.sqr()?.sum((1, 2, 3))
+        },
+        "sigmoid_masked_sse",
+    );
+    assert!(kernels::add_elu(&a, &randn(&[3, 5, 17, 22]), 1.0).is_err());
+    assert!(kernels::sigmoid_masked_sse(&a, &randn(&[3, 5, 17, 22])).is_err());
+}

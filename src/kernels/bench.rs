@@ -157,3 +157,39 @@ pub fn time_layer(spec: &LayerSpec, batch: usize, imp: Implementation, runs: usi
     }
     Ok(LayerTiming { forward: fwd, backward: bwd })
 }
+
+/// The kernels' parts for one layer, in ms (median): forward, input gradient, weight gradient,
+/// bias gradient. For finding where a layer's time goes; not part of the reports.
+#[doc(hidden)]
+pub fn time_parts(spec: &LayerSpec, batch: usize, runs: usize) -> Result<[f64; 4]> {
+    use super::conv::{bias_grad, matmul_col2im, patches_matmul, patches_weight_grad};
+    use super::im2col::Patch;
+    let (h, w) = spec.input;
+    let (oh, ow) = spec.output()?;
+    let (kh, kw) = spec.kernel;
+    let (sh, sw) = spec.stride;
+    let (ph, pw) = spec.padding;
+    let (ci, co) = (spec.in_channels, spec.out_channels);
+    let x: Vec<f32> = (0..batch * ci * h * w).map(|i| ((i * 7919) % 1000) as f32 * 1e-3).collect();
+    let y: Vec<f32> = (0..batch * co * oh * ow).map(|i| ((i * 104729) % 1000) as f32 * 1e-3).collect();
+    let wt: Vec<f32> = (0..ci * co * kh * kw).map(|i| ((i * 31) % 100) as f32 * 1e-3).collect();
+    let budget = Duration::from_secs(2);
+    let t = |f: &mut dyn FnMut()| measure(runs, budget, f).median_ms;
+    Ok(if spec.transposed {
+        let p = Patch { c: co, h: oh, w: ow, kh, kw, sh, sw, ph, pw, oh: h, ow: w };
+        [
+            t(&mut || drop(matmul_col2im(&p, batch, &x, &wt, ci, None))),
+            t(&mut || drop(patches_matmul(&p, batch, &y, &wt, ci, None))),
+            t(&mut || drop(patches_weight_grad(&p, batch, &y, &x, ci))),
+            t(&mut || drop(bias_grad(batch, co, oh * ow, &y))),
+        ]
+    } else {
+        let p = Patch { c: ci, h, w, kh, kw, sh, sw, ph, pw, oh, ow };
+        [
+            t(&mut || drop(patches_matmul(&p, batch, &x, &wt, co, None))),
+            t(&mut || drop(matmul_col2im(&p, batch, &y, &wt, co, None))),
+            t(&mut || drop(patches_weight_grad(&p, batch, &x, &y, co))),
+            t(&mut || drop(bias_grad(batch, co, oh * ow, &y))),
+        ]
+    })
+}

@@ -20,10 +20,12 @@
 mod adam;
 pub mod bench;
 mod conv;
+mod elementwise;
 mod im2col;
 pub mod reference;
 
 pub use adam::{Adam, AdamConfig};
+pub use elementwise::{add_elu, elu, relu, sigmoid_masked_sse};
 
 use candle_core::{bail, DType, Result, Tensor};
 

@@ -1,0 +1,257 @@
+//! Element-wise work of the network as multi-threaded custom ops with one-pass backward:
+//! candle's own CPU element-wise ops run on one thread, and its ELU backward takes about eight
+//! passes over the tensor. Results equal candle's `elu`, `relu`, `a + b` then `elu`, and the
+//! masked squared error of a sigmoid.
+
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+const CHUNK: usize = 1 << 15;
+
+fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else { bail!("{what}: f32 expected") };
+    let Some((a, b)) = l.contiguous_offsets() else { bail!("{what}: contiguous tensor expected") };
+    Ok(&v[a..b])
+}
+
+/// Runs `f` on the f32 contents of `t` (made contiguous first when needed).
+fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*s else { bail!("kernels: CPU tensor expected") };
+    f(slice(cpu, l, "kernels")?)
+}
+
+fn map1(x: &[f32], f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(o, x)| {
+        for (o, &x) in o.iter_mut().zip(x) {
+            *o = f(x);
+        }
+    });
+    out
+}
+
+fn map2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
+    let mut out = vec![0f32; a.len()];
+    out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK)).zip(b.par_chunks(CHUNK)).for_each(|((o, a), b)| {
+        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+            *o = f(a, b);
+        }
+    });
+    out
+}
+
+fn is_fast(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == candle_core::DType::F32
+}
+
+#[derive(Clone, Copy)]
+enum Act {
+    Elu(f32),
+    Relu,
+}
+
+impl Act {
+    #[inline]
+    fn f(self, x: f32) -> f32 {
+        match self {
+            Act::Elu(alpha) => {
+                if x > 0.0 {
+                    x
+                } else {
+                    alpha * x.exp_m1()
+                }
+            }
+            Act::Relu => x.max(0.0),
+        }
+    }
+
+    /// The derivative from the output `y`.
+    #[inline]
+    fn df(self, y: f32) -> f32 {
+        match self {
+            Act::Elu(alpha) => {
+                if y > 0.0 {
+                    1.0
+                } else {
+                    y + alpha
+                }
+            }
+            Act::Relu => {
+                if y > 0.0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+        }
+    }
+
+    /// `grad * f'(y)` as a tensor shaped like `like`.
+    fn grad(self, res: &Tensor, grad: &Tensor) -> Result<Tensor> {
+        let v = with_f32(res, |y| with_f32(grad, |g| Ok(map2(y, g, |y, g| g * self.df(y)))))?;
+        Tensor::from_vec(v, res.shape(), res.device())
+    }
+}
+
+struct Activation(Act);
+
+impl CustomOp1 for Activation {
+    fn name(&self) -> &'static str {
+        match self.0 {
+            Act::Elu(_) => "dce-elu",
+            Act::Relu => "dce-relu",
+        }
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let a = self.0;
+        Ok((CpuStorage::F32(map1(slice(s, l, self.name())?, |x| a.f(x))), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(self.0.grad(res, grad)?))
+    }
+}
+
+/// ELU (`alpha * (exp(x) - 1)` below zero), as candle's `Tensor::elu`, multi-threaded.
+pub fn elu(x: &Tensor, alpha: f64) -> Result<Tensor> {
+    if !is_fast(x) {
+        return x.elu(alpha);
+    }
+    x.contiguous()?.apply_op1(Activation(Act::Elu(alpha as f32)))
+}
+
+/// ReLU, as candle's `Tensor::relu`, multi-threaded.
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    if !is_fast(x) {
+        return x.relu();
+    }
+    x.contiguous()?.apply_op1(Activation(Act::Relu))
+}
+
+struct AddElu(f32);
+
+impl CustomOp2 for AddElu {
+    fn name(&self) -> &'static str {
+        "dce-add-elu"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            bail!("add_elu: shapes {:?} and {:?} differ", l1.dims(), l2.dims())
+        }
+        let act = Act::Elu(self.0);
+        let out = map2(slice(s1, l1, "add_elu")?, slice(s2, l2, "add_elu")?, |a, b| act.f(a + b));
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(&self, a: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        if !a.track_op() && !b.track_op() {
+            return Ok((None, None));
+        }
+        let g = Act::Elu(self.0).grad(res, grad)?;
+        Ok((a.track_op().then(|| g.clone()), b.track_op().then_some(g)))
+    }
+}
+
+/// `elu(a + b)` in one pass (the residual joins of the encoder).
+pub fn add_elu(a: &Tensor, b: &Tensor, alpha: f64) -> Result<Tensor> {
+    if a.dims() != b.dims() {
+        bail!("add_elu: shapes {:?} and {:?} differ", a.dims(), b.dims())
+    }
+    if !is_fast(a) || !is_fast(b) {
+        return (a + b)?.elu(alpha);
+    }
+    a.contiguous()?.apply_op2(&b.contiguous()?, AddElu(alpha as f32))
+}
+
+struct MaskedSse;
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+impl CustomOp2 for MaskedSse {
+    fn name(&self) -> &'static str {
+        "dce-sigmoid-masked-sse"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() || l1.dims().is_empty() {
+            bail!("sigmoid_masked_sse: shapes {:?} and {:?} differ", l1.dims(), l2.dims())
+        }
+        let n = l1.dims()[0];
+        let (logits, target) = (slice(s1, l1, "sigmoid_masked_sse")?, slice(s2, l2, "sigmoid_masked_sse")?);
+        let per = if n == 0 { 0 } else { logits.len() / n };
+        let sums: Vec<f32> = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let (l, t) = (&logits[i * per..(i + 1) * per], &target[i * per..(i + 1) * per]);
+                let partial: f64 = l
+                    .par_chunks(CHUNK)
+                    .zip(t.par_chunks(CHUNK))
+                    .map(|(l, t)| {
+                        let mut s = 0f32;
+                        for (&l, &t) in l.iter().zip(t) {
+                            if t > 0.0 {
+                                let e = sigmoid(l) - t;
+                                s += e * e;
+                            }
+                        }
+                        s as f64
+                    })
+                    .sum();
+                partial as f32
+            })
+            .collect();
+        Ok((CpuStorage::F32(sums), Shape::from(n)))
+    }
+
+    /// The target is detached by [`sigmoid_masked_sse`]: only the logits get a gradient.
+    fn bwd(&self, logits: &Tensor, target: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        if !logits.track_op() {
+            return Ok((None, None));
+        }
+        let n = logits.dim(0)?;
+        let g = grad.to_vec1::<f32>()?;
+        let v = with_f32(logits, |l| {
+            with_f32(target, |t| {
+                let per = if n == 0 { 0 } else { l.len() / n };
+                let mut out = vec![0f32; l.len()];
+                out.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, o)| {
+                    let start = ci * CHUNK;
+                    for (j, o) in o.iter_mut().enumerate() {
+                        let i = start + j;
+                        let tv = t[i];
+                        *o = if tv > 0.0 {
+                            let s = sigmoid(l[i]);
+                            2.0 * g[i / per] * (s - tv) * s * (1.0 - s)
+                        } else {
+                            0.0
+                        };
+                    }
+                });
+                Ok(out)
+            })
+        })?;
+        Ok((Some(Tensor::from_vec(v, logits.shape(), logits.device())?), None))
+    }
+}
+
+/// Per image (first axis), the sum over pixels with `target > 0` of `(sigmoid(logits) - target)^2`:
+/// the reconstruction term of the loss in one pass, with the gradient for the logits only.
+pub fn sigmoid_masked_sse(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
+    if logits.dims() != target.dims() || logits.rank() == 0 {
+        bail!("sigmoid_masked_sse: shapes {:?} and {:?} differ", logits.dims(), target.dims())
+    }
+    if !is_fast(logits) || !is_fast(target) {
+        let mask = target.gt(0.0)?.to_dtype(logits.dtype())?;
+        let err = ((candle_nn::ops::sigmoid(logits)? - target)? * mask)?;
+        let dims: Vec<usize> = (1..logits.rank()).collect();
+        return err.sqr()?.sum(dims);
+    }
+    logits.contiguous()?.apply_op2(&target.contiguous()?.detach(), MaskedSse)
+}
