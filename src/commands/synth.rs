@@ -69,6 +69,14 @@ pub struct Args {
     pub json: bool,
 }
 
+/// One frame's messages, ready to write.
+struct Encoded {
+    index: u64,
+    log_time_ns: u64,
+    image: Vec<u8>,
+    info: Vec<u8>,
+}
+
 /// `/a/b/image_raw` -> `/a/b/camera_info`.
 pub fn camera_info_topic(image_topic: &str) -> String {
     match image_topic.rfind('/') {
@@ -161,7 +169,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let pb = ctx.progress(Some(args.frames), "synth");
     let intrinsics = synth.intrinsics();
     let bpp = pixel_encoding.bytes_per_pixel() as u32;
-    for frame in synth.frames(0, args.frames) {
+    let encode = |frame: crate::synth::SynthFrame| -> Encoded {
         let log_time_ns = EPOCH_NS + frame.index * FRAME_PERIOD_NS;
         let header = Header {
             seq: 0,
@@ -178,13 +186,36 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             step: frame.image.width * bpp,
             data: encode_pixels(&frame.image.depth_m, args.encoding),
         };
-        let at = |what: &str| format!("writing {what} of frame {} (log time {log_time_ns}) to {}", frame.index, out.display());
-        log.write(image_channel, log_time_ns, log_time_ns, &msg::encode_image(ImageFamily::Ros2Cdr, &image))
-            .with_context(|| at(&args.topic))?;
-        let info = camera_info(&intrinsics, header);
-        log.write(info_channel, log_time_ns, log_time_ns, &msg::encode_camera_info(ImageFamily::Ros2Cdr, &info))
-            .with_context(|| at(&info_topic))?;
-        pb.inc(1);
+        Encoded {
+            index: frame.index,
+            log_time_ns,
+            image: msg::encode_image(ImageFamily::Ros2Cdr, &image),
+            info: msg::encode_camera_info(ImageFamily::Ros2Cdr, &camera_info(&intrinsics, header)),
+        }
+    };
+    // Rendering and encoding on one thread (itself parallel over rows), writing and chunk
+    // compression on this one: the two overlap. A short queue bounds the memory.
+    let written: anyhow::Result<()> = std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Encoded>(2);
+        scope.spawn(move || {
+            for frame in synth.frames(0, args.frames) {
+                // The writer hung up (an error or an interrupt): stop rendering.
+                if tx.send(encode(frame)).is_err() {
+                    break;
+                }
+            }
+        });
+        for e in rx {
+            let at = |what: &str| format!("writing {what} of frame {} (log time {}) to {}", e.index, e.log_time_ns, out.display());
+            log.write(image_channel, e.log_time_ns, e.log_time_ns, &e.image).with_context(|| at(&args.topic))?;
+            log.write(info_channel, e.log_time_ns, e.log_time_ns, &e.info).with_context(|| at(&info_topic))?;
+            pb.inc(1);
+        }
+        Ok(())
+    });
+    written?;
+    if log.messages() != 2 * args.frames {
+        anyhow::bail!("{}: wrote {} of {} messages", out.display(), log.messages(), 2 * args.frames);
     }
     log.finish().with_context(|| format!("finishing {}", out.display()))?;
     pb.finish_and_clear();

@@ -58,7 +58,7 @@ impl SplitMix64 {
     #[inline]
     pub fn int(&mut self, lo: u32, hi: u32) -> u32 {
         let span = (hi - lo) as u64 + 1;
-        lo + ((self.next_u64() >> 32) * span >> 32) as u32
+        lo + (((self.next_u64() >> 32) * span) >> 32) as u32
     }
 
     #[inline]
