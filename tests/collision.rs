@@ -146,6 +146,29 @@ fn exact_matches_brute_force_on_sampled_pixels_of_full_frames() {
 }
 
 #[test]
+fn exact_matches_brute_force_on_synth_frames() {
+    let limits = LIMITS;
+    // Small synth frames in full, and sampled pixels of a full-size one.
+    let small = dce::synth::Synth::new(dce::synth::SynthConfig { width: 96, height: 54, seed: 3, ..Default::default() }).unwrap();
+    for i in [0u64, 9, 23] {
+        let f = small.frame(i);
+        let d = f.canonical(limits);
+        for r in [0.1, 0.2] {
+            assert_matches_reference(&format!("synth frame {i}"), &d, &f.intrinsics, r);
+        }
+    }
+    let full = dce::synth::Synth::new(dce::synth::SynthConfig::default()).unwrap();
+    let f = full.frame(14);
+    let d = f.canonical(limits);
+    let pixels: Vec<usize> = (0..d.depth_m.len()).step_by(397).collect();
+    let fast = exact(&d, &f.intrinsics, 0.2);
+    let slow = brute_force_at(&d, &f.intrinsics, 0.2, limits, &pixels);
+    for (&i, s) in pixels.iter().zip(&slow) {
+        assert!(fast[i] <= s + 1e-5 && fast[i] >= s - 1e-3, "pixel {i}: fast {} reference {s}", fast[i]);
+    }
+}
+
+#[test]
 fn zero_radius_reproduces_the_depth() {
     let cam = small_camera(96, 54);
     let d = scenes::cluttered(&cam, 7, 30, 0.05);

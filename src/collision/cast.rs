@@ -10,17 +10,19 @@
 //! hundred boxes instead of every cube: the result is still the exact first hit.
 //!
 //! The camera looks down +z and ray (a, b, 1) reaches depth t at (t a, t b, t), so a box's slab
-//! entries are its x and y bounds times 1/a and 1/b, and its z bounds themselves. Every x term of
-//! a packet depends on its column only and every y term on its row only, which keeps the packet
-//! test to a handful of vector instructions per row.
+//! entries are its x and y bounds times 1/a and 1/b, and its z bounds themselves: a dozen vector
+//! instructions per box for a whole packet.
 
 use rayon::prelude::*;
 
+
 /// Leaf blocks are `LEAF` x `LEAF` pixels.
 pub(crate) const LEAF: usize = 4;
-/// Ray packets are `TILE_W` x `TILE_H` pixels (one 16-lane vector per row).
-pub(crate) const TILE_W: usize = 16;
-pub(crate) const TILE_H: usize = 8;
+/// Ray packets are `TILE_W` x `TILE_H` pixels (two 16-lane vectors). Measured on synthetic
+/// frames: 8x4 and 4x4 need about 0.6x the time of 16x8 (narrower packets order their boxes
+/// better for every ray), and 4-pixel leaves beat 2-pixel ones (fewer nodes).
+pub(crate) const TILE_W: usize = 8;
+pub(crate) const TILE_H: usize = 4;
 
 /// x0, x1, y0, y1, z0, z1 of a box (already grown by the cube half-size).
 type Bounds = [f32; 6];
@@ -95,8 +97,10 @@ impl CubeTree {
     /// and > 0 (the point depth * (a, b, 1)); cubes that start beyond `beyond_m` are left out,
     /// since no caller looks past it.
     pub fn build(centre_depth_m: &[f32], width: usize, height: usize, rays: &Rays, half_size_m: f32, beyond_m: f32) -> Self {
-        let leaves_w = width.div_ceil(LEAF);
-        let leaves_h = height.div_ceil(LEAF);
+
+        let leaf_px = LEAF;
+        let leaves_w = width.div_ceil(leaf_px);
+        let leaves_h = height.div_ceil(leaf_px);
         // One block row of leaves per task: each yields its cubes and per-leaf counts.
         let rows: Vec<(Vec<Bounds>, Vec<u32>, Vec<Bounds>)> = (0..leaves_h)
             .into_par_iter()
@@ -107,9 +111,9 @@ impl CubeTree {
                 for lx in 0..leaves_w {
                     let before = cubes.len();
                     let mut bounds = EMPTY;
-                    for v in ly * LEAF..((ly + 1) * LEAF).min(height) {
+                    for v in ly * leaf_px..((ly + 1) * leaf_px).min(height) {
                         let row = &centre_depth_m[v * width..(v + 1) * width];
-                        for u in lx * LEAF..((lx + 1) * LEAF).min(width) {
+                        for u in lx * leaf_px..((lx + 1) * leaf_px).min(width) {
                             let z = row[u];
                             if !(z > 0.0 && z.is_finite()) || z - half_size_m >= beyond_m {
                                 continue;
@@ -169,46 +173,52 @@ impl CubeTree {
     /// where that is nearer. A pixel whose best is 0 is never touched (use it for pixels
     /// that need no ray). `best_m` is row-major `width` x `height`, as the rays.
     pub fn cast(&self, rays: &Rays, best_m: &mut [f32]) {
+        self.cast_packets::<TILE_W, { TILE_W * TILE_H }>(rays, best_m)
+    }
+
+    /// [`Self::cast`] in packets of `TW` x `L / TW` rays.
+    fn cast_packets<const TW: usize, const L: usize>(&self, rays: &Rays, best_m: &mut [f32]) {
+        let th = L / TW;
         let width = rays.a_f64.len();
         if width == 0 {
             return;
         }
-        best_m.par_chunks_mut(width * TILE_H).enumerate().for_each_init(
+        best_m.par_chunks_mut(width * th).enumerate().for_each_init(
             || Vec::with_capacity(256),
             |stack, (tile_row, rows)| {
-                let v0 = tile_row * TILE_H;
+                let v0 = tile_row * th;
                 let n_rows = rows.len() / width;
-                let mut inv_b = [1.0f32; TILE_H];
-                for r in 0..n_rows {
-                    inv_b[r] = rays.inv_b[v0 + r];
-                }
-                for u0 in (0..width).step_by(TILE_W) {
-                    let n_cols = (width - u0).min(TILE_W);
-                    let mut inv_a = [1.0f32; TILE_W];
-                    inv_a[..n_cols].copy_from_slice(&rays.inv_a[u0..u0 + n_cols]);
+                for u0 in (0..width).step_by(TW) {
+                    let n_cols = (width - u0).min(TW);
                     // Lanes outside the image start at 0 so that nothing ever improves them.
-                    let mut best = [[0.0f32; TILE_W]; TILE_H];
+                    let mut p = Packet::<L> { inv_a: [1.0; L], inv_b: [1.0; L], best: [0.0; L] };
                     for r in 0..n_rows {
-                        best[r][..n_cols].copy_from_slice(&rows[r * width + u0..r * width + u0 + n_cols]);
+                        for c in 0..n_cols {
+                            p.inv_a[r * TW + c] = rays.inv_a[u0 + c];
+                            p.inv_b[r * TW + c] = rays.inv_b[v0 + r];
+                            p.best[r * TW + c] = rows[r * width + u0 + c];
+                        }
                     }
-                    self.cast_tile(&inv_a, &inv_b, &mut best, stack);
+                    self.cast_packet(&mut p, stack);
                     for r in 0..n_rows {
-                        rows[r * width + u0..r * width + u0 + n_cols].copy_from_slice(&best[r][..n_cols]);
+                        for c in 0..n_cols {
+                            rows[r * width + u0 + c] = p.best[r * TW + c];
+                        }
                     }
                 }
             },
         );
     }
 
-    fn cast_tile(&self, inv_a: &[f32; TILE_W], inv_b: &[f32; TILE_H], best: &mut [[f32; TILE_W]; TILE_H], stack: &mut Vec<(u32, u32, f32)>) {
+    fn cast_packet<const L: usize>(&self, p: &mut Packet<L>, stack: &mut Vec<(u32, u32, f32)>) {
         let top = self.levels.len() - 1;
-        let mut worst = max_of(best);
+        let mut worst = p.worst();
         if worst <= 0.0 {
             return;
         }
         stack.clear();
         for (i, b) in self.levels[top].bounds.iter().enumerate() {
-            if let Some(t) = first_entry(b, inv_a, inv_b, best) {
+            if let Some(t) = p.first_entry(b) {
                 stack.push((top as u32, i as u32, t));
             }
         }
@@ -222,9 +232,9 @@ impl CubeTree {
             if level == 0 {
                 let cubes = &self.cubes[self.leaf_start[node] as usize..self.leaf_start[node + 1] as usize];
                 for c in cubes {
-                    lower_to_entry(c, inv_a, inv_b, best);
+                    p.lower_to_entry(c);
                 }
-                worst = max_of(best);
+                worst = p.worst();
                 if worst <= 0.0 {
                     return;
                 }
@@ -242,7 +252,7 @@ impl CubeTree {
                     if is_empty(b) {
                         continue;
                     }
-                    if let Some(t) = first_entry(b, inv_a, inv_b, best) {
+                    if let Some(t) = p.first_entry(b) {
                         children[n] = (child as u32, t);
                         n += 1;
                     }
@@ -258,64 +268,48 @@ impl CubeTree {
     }
 }
 
-#[inline(always)]
-fn max_of(best: &[[f32; TILE_W]; TILE_H]) -> f32 {
-    let mut m = [0.0f32; TILE_W];
-    for row in best {
-        for i in 0..TILE_W {
-            m[i] = mx(m[i], row[i]);
+/// A packet of rays: per lane 1/a, 1/b and the nearest hit so far.
+struct Packet<const L: usize> {
+    inv_a: [f32; L],
+    inv_b: [f32; L],
+    best: [f32; L],
+}
+
+impl<const L: usize> Packet<L> {
+    #[inline(always)]
+    fn worst(&self) -> f32 {
+        self.best.iter().fold(0.0f32, |a, b| mx(a, *b))
+    }
+
+    /// Entry and exit depth of each lane's ray into the box (entry > exit: a miss).
+    #[inline(always)]
+    fn slabs(&self, b: &Bounds, i: usize) -> (f32, f32) {
+        let (x1, x2) = (b[0] * self.inv_a[i], b[1] * self.inv_a[i]);
+        let (y1, y2) = (b[2] * self.inv_b[i], b[3] * self.inv_b[i]);
+        let t_in = mx(mx(mn(x1, x2), mn(y1, y2)), mx(b[4], 0.0));
+        let t_out = mn(mn(mx(x1, x2), mx(y1, y2)), b[5]);
+        (t_in, t_out)
+    }
+
+    /// The smallest entry depth into the box over the rays whose best it would lower; None if none.
+    #[inline(always)]
+    fn first_entry(&self, b: &Bounds) -> Option<f32> {
+        let mut first = [f32::INFINITY; L];
+        for i in 0..L {
+            let (t_in, t_out) = self.slabs(b, i);
+            first[i] = if t_in <= t_out && t_in < self.best[i] { t_in } else { f32::INFINITY };
         }
+        let t = first.iter().fold(f32::INFINITY, |a, b| mn(a, *b));
+        (t < f32::INFINITY).then_some(t)
     }
-    m.iter().fold(0.0f32, |a, b| mx(a, *b))
-}
 
-/// Per column: the ray's entry and exit depths of the box's x and z slabs together.
-#[inline(always)]
-fn xz_slab(b: &Bounds, inv_a: &[f32; TILE_W]) -> ([f32; TILE_W], [f32; TILE_W]) {
-    let mut t_in = [0.0f32; TILE_W];
-    let mut t_out = [0.0f32; TILE_W];
-    for i in 0..TILE_W {
-        let t1 = b[0] * inv_a[i];
-        let t2 = b[1] * inv_a[i];
-        t_in[i] = mx(mn(t1, t2), b[4]);
-        t_out[i] = mn(mx(t1, t2), b[5]);
-    }
-    (t_in, t_out)
-}
-
-/// The smallest entry depth into the box over the rays whose best it would lower; None if none.
-#[inline(always)]
-fn first_entry(b: &Bounds, inv_a: &[f32; TILE_W], inv_b: &[f32; TILE_H], best: &[[f32; TILE_W]; TILE_H]) -> Option<f32> {
-    let (x_in, x_out) = xz_slab(b, inv_a);
-    let mut first = [f32::INFINITY; TILE_W];
-    for r in 0..TILE_H {
-        let t1 = b[2] * inv_b[r];
-        let t2 = b[3] * inv_b[r];
-        let (y_in, y_out) = (mn(t1, t2), mx(t1, t2));
-        for i in 0..TILE_W {
-            let t_in = mx(mx(x_in[i], y_in), 0.0);
-            let t_out = mn(x_out[i], y_out);
-            let lowers = t_in <= t_out && t_in < best[r][i];
-            first[i] = mn(first[i], if lowers { t_in } else { f32::INFINITY });
-        }
-    }
-    let t = first.iter().fold(f32::INFINITY, |a, b| mn(a, *b));
-    (t < f32::INFINITY).then_some(t)
-}
-
-/// Lowers each ray's best to its entry depth into the box where it enters nearer.
-#[inline(always)]
-fn lower_to_entry(b: &Bounds, inv_a: &[f32; TILE_W], inv_b: &[f32; TILE_H], best: &mut [[f32; TILE_W]; TILE_H]) {
-    let (x_in, x_out) = xz_slab(b, inv_a);
-    for r in 0..TILE_H {
-        let t1 = b[2] * inv_b[r];
-        let t2 = b[3] * inv_b[r];
-        let (y_in, y_out) = (mn(t1, t2), mx(t1, t2));
-        let row = &mut best[r];
-        for i in 0..TILE_W {
-            let t_in = mx(mx(x_in[i], y_in), 0.0);
-            let t_out = mn(x_out[i], y_out);
-            row[i] = mn(row[i], if t_in <= t_out { t_in } else { f32::INFINITY });
+    /// Lowers each ray's best to its entry depth into the box where it enters nearer.
+    #[inline(always)]
+    fn lower_to_entry(&mut self, b: &Bounds) {
+        for i in 0..L {
+            let (t_in, t_out) = self.slabs(b, i);
+            self.best[i] = mn(self.best[i], if t_in <= t_out { t_in } else { f32::INFINITY });
         }
     }
 }
+
