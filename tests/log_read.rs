@@ -11,11 +11,11 @@ fn frames(log: &Log, opts: &ReadOptions) -> Vec<FrameItem> {
     log.frames(opts).unwrap().collect::<Result<Vec<_>, _>>().unwrap()
 }
 
-fn only_frames(items: Vec<FrameItem>) -> Vec<Box<dce::log::DepthFrame>> {
+fn only_frames(items: Vec<FrameItem>) -> Vec<dce::log::DepthFrame> {
     items
         .into_iter()
         .map(|i| match i {
-            FrameItem::Frame(f) => f,
+            FrameItem::Frame(f) => *f,
             FrameItem::Skipped { reason, .. } => panic!("skipped: {reason}"),
         })
         .collect()

@@ -109,7 +109,12 @@ impl StreamPlan {
             frames: self.frames,
             first_log_time_ns: self.first_ns,
             last_log_time_ns: self.last_ns,
-            intrinsics: self.intrinsics.at(self.first_ns.unwrap_or(0), width, height),
+            // No decodable image: no size to give intrinsics for.
+            intrinsics: if width == 0 || height == 0 {
+                None
+            } else {
+                self.intrinsics.at(self.first_ns.unwrap_or(0), width, height)
+            },
             intrinsics_source: self.intrinsics.source().to_string(),
             camera_info_topic: self.intrinsics.camera_info_topic(),
         }

@@ -432,7 +432,7 @@ impl SourceReader {
                         data: m.data.into_owned(),
                     }
                 });
-                if matches!(item, Ok(_)) && n <= skip {
+                if item.is_ok() && n <= skip {
                     continue;
                 }
                 if tx.send(item).is_err() {

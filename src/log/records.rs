@@ -227,8 +227,11 @@ pub(crate) fn parse_chunk(body: &[u8]) -> Result<(ChunkHeader, &[u8]), String> {
     Ok((ChunkHeader { message_start_time, message_end_time, uncompressed_size, uncompressed_crc, compression }, records))
 }
 
-/// Splits a buffer of records (a chunk's contents) into (opcode, offset, body) triples.
-pub(crate) fn split_records(buf: &[u8]) -> Result<Vec<(u8, usize, &[u8])>, String> {
+/// A record inside a buffer: opcode, byte offset, body.
+pub(crate) type RawRecord<'a> = (u8, usize, &'a [u8]);
+
+/// Splits a buffer of records (a chunk's contents) into its records.
+pub(crate) fn split_records(buf: &[u8]) -> Result<Vec<RawRecord<'_>>, String> {
     let mut out = Vec::new();
     let mut pos = 0usize;
     while pos < buf.len() {
