@@ -143,6 +143,7 @@ fn too_small(input: (usize, usize), layer: &str) -> Error {
 }
 
 /// A main-branch convolution: the paper's padding on both axes.
+#[allow(clippy::too_many_arguments)]
 fn conv(
     name: &'static str,
     in_channels: usize,
@@ -194,7 +195,9 @@ fn skip_conv(
 
 /// Output paddings (op2, op4, op6, op7) of one axis and the decoder's output on it.
 fn decoder_output_paddings(grid: usize, target: usize) -> Option<([usize; 4], usize)> {
-    let mut best: Option<((usize, usize, [usize; 4]), usize)> = None;
+    // ((overshoot, op4, ops), output)
+    type Candidate = ((usize, usize, [usize; 4]), usize);
+    let mut best: Option<Candidate> = None;
     for op2 in 0..2 {
         for op4 in 0..4 {
             for op6 in 0..2 {
@@ -217,6 +220,7 @@ fn decoder_output_paddings(grid: usize, target: usize) -> Option<([usize; 4], us
     best.map(|((_, _, ops), out)| (ops, out))
 }
 
+#[allow(clippy::too_many_arguments)]
 fn deconv(
     name: &'static str,
     in_channels: usize,

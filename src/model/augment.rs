@@ -137,6 +137,6 @@ mod tests {
         let (sn, sf) = (spread(&xn), spread(&xf));
         assert!((sn - 0.005).abs() < 0.002, "{sn}");
         assert!((sf - 0.32).abs() < 0.05, "{sf}");
-        assert!(xn.depth_m.iter().any(|d| *d == 0.0), "dropout bands leave invalid pixels");
+        assert!(xn.depth_m.contains(&0.0), "dropout bands leave invalid pixels");
     }
 }

@@ -180,7 +180,8 @@ pub fn write(path: &Path, meta: &ModelMeta, tensors: &[(String, Tensor)], extra_
     for (k, v) in extra_header {
         header.insert(k.clone(), v.clone());
     }
-    let owned: Vec<(String, (Dtype, Vec<usize>, Vec<u8>))> =
+    type Owned = (Dtype, Vec<usize>, Vec<u8>);
+    let owned: Vec<(String, Owned)> =
         tensors.iter().map(|(n, t)| Ok((n.clone(), tensor_bytes(t)?))).collect::<Result<_>>()?;
     let views: Vec<(String, TensorView<'_>)> = owned
         .iter()

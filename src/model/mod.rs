@@ -151,6 +151,9 @@ pub struct Model {
     id: String,
 }
 
+/// Latent means and log-variances, one vector per image.
+pub type Latents = (Vec<Vec<f32>>, Vec<Vec<f32>>);
+
 /// Images run through the network at once inside [`Model`]'s methods (bounds memory).
 const INFERENCE_BATCH: usize = 16;
 
@@ -242,7 +245,7 @@ impl Model {
 
     /// Latent means and log-variances of depth images (any size: resized to the input size,
     /// nearest, first).
-    pub fn encode(&self, images: &[DepthImage]) -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>)> {
+    pub fn encode(&self, images: &[DepthImage]) -> Result<Latents> {
         let mut means = Vec::with_capacity(images.len());
         let mut logvars = Vec::with_capacity(images.len());
         for batch in images.chunks(INFERENCE_BATCH) {

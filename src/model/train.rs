@@ -62,6 +62,9 @@ pub struct TrainState {
     pub last_test_loss: Option<f64>,
 }
 
+/// Mean (loss, reconstruction, KL) over the test split.
+pub type TestLoss = (f64, f64, f64);
+
 #[derive(serde::Serialize, serde::Deserialize)]
 struct CheckpointHeader {
     config: TrainConfig,
@@ -266,8 +269,9 @@ impl Trainer {
         Ok((network::batch_tensor(&b.inputs, h, w, &self.device)?, network::batch_tensor(&b.targets, h, w, &self.device)?))
     }
 
-    /// Mean loss over the test split (z = mean), or `None` without test pairs.
-    pub fn evaluate(&self, data: &TrainingSet) -> Result<(Option<(f64, f64, f64)>, u64)> {
+    /// Mean (loss, reconstruction, KL) over the test split (z = mean), `None` without test
+    /// pairs, and the number of test pairs.
+    pub fn evaluate(&self, data: &TrainingSet) -> Result<(Option<TestLoss>, u64)> {
         let (mut sum, mut rec, mut kl, mut n) = (0.0, 0.0, 0.0, 0u64);
         let mut pending: Vec<Pair> = Vec::new();
         let mut run = |pending: &mut Vec<Pair>| -> Result<()> {
