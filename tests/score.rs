@@ -244,4 +244,6 @@ fn demo_runs_end_to_end_at_a_tiny_size() {
     assert!(methods.contains(&"dce") && methods.contains(&"P(vae)") && methods.contains(&"P(fft)"), "{methods:?}");
     assert!(out.join("plots/table2_mse.png").exists());
     assert!(out.join("dce-64x36-32.safetensors").exists());
+    // With rerun built in, the demo also records; without it, it says nothing about rerun.
+    assert_eq!(out.join("demo.rrd").exists(), cfg!(feature = "rerun"), "{stderr}");
 }

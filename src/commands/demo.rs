@@ -1,7 +1,7 @@
 //! `dce demo [--out DIR] [--frames N] [--steps N]`: the whole method on built-in synthetic data,
 //! in a few minutes on a laptop CPU: synth a log, collide it, train a small DCE and a small VAE
-//! briefly, score them against the FFT and wavelet baselines, write plots, and say where
-//! everything went.
+//! briefly, score them against the FFT and wavelet baselines, write plots and (with the `rerun`
+//! feature) a rerun recording, and say where everything went.
 //!
 //! Each step runs the real subcommand (parsed from the same command line a user would type,
 //! printed as it runs), so the demo is also a worked example of the CLI.
@@ -37,6 +37,12 @@ pub struct Args {
     pub seed: u64,
 }
 
+/// Steps the demo runs (the rerun recording is the sixth where dce has rerun).
+const TOTAL: usize = if cfg!(feature = "rerun") { 6 } else { 5 };
+/// Frames the rerun recording holds.
+#[cfg(feature = "rerun")]
+const RECORDED_FRAMES: u64 = 64;
+
 /// Share of frames held out for scoring (train and score agree on it).
 const TEST_FRACTION: f64 = 0.2;
 
@@ -55,6 +61,8 @@ fn step(ctx: &Context, what: &str, words: &[String]) -> anyhow::Result<Outcome> 
         Command::Collide(a) => super::collide::run(a, ctx),
         Command::Train(a) => super::train::run(a, ctx),
         Command::Score(a) => super::score::run(a, ctx),
+        #[cfg(feature = "rerun")]
+        Command::View(a) => super::view::run(a, ctx),
         other => anyhow::bail!("the demo does not run {other:?}"),
     }
     .with_context(|| format!("demo step: {what}"))?;
@@ -97,20 +105,20 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
 
     let outcome = step(
         ctx,
-        "1/5 synthetic depth log (cluttered procedural scenes)",
+        &format!("1/{TOTAL} synthetic depth log (cluttered procedural scenes)"),
         &words(&[&"synth", &synth_log.display(), &"--frames", &args.frames, &"--width", &w, &"--height", &h, &"--seed", &args.seed, &"--noise"]),
     )?;
     lost |= outcome == Outcome::LostData;
     let outcome = step(
         ctx,
-        "2/5 collision images (exact, robot radius 0.2 m)",
+        &format!("2/{TOTAL} collision images (exact, robot radius 0.2 m)"),
         &words(&[&"collide", &synth_log.display(), &collided.display(), &"--robot-radius", &"0.2"]),
     )?;
     lost |= outcome == Outcome::LostData;
     for (kind, model) in [("dce", &dce_model), ("vae", &vae_model)] {
         let outcome = step(
             ctx,
-            &format!("{} train a small {} (latent {}, {} steps)", if kind == "dce" { "3/5" } else { "4/5" }, kind.to_uppercase(), args.latent, args.steps),
+            &format!("{} train a small {} (latent {}, {} steps)", if kind == "dce" { format!("3/{TOTAL}") } else { format!("4/{TOTAL}") }, kind.to_uppercase(), args.latent, args.steps),
             &words(&[
                 &"train",
                 &collided.display(),
@@ -138,7 +146,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     }
     let outcome = step(
         ctx,
-        "5/5 score like the paper's tables (test split), with plots",
+        &format!("5/{TOTAL} score like the paper's tables (test split), with plots"),
         &words(&[
             &"score",
             &collided.display(),
@@ -162,6 +170,30 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         ]),
     )?;
     lost |= outcome == Outcome::LostData;
+    #[cfg(feature = "rerun")]
+    let recording = {
+        let rrd = dir.join("demo.rrd");
+        let outcome = step(
+            ctx,
+            &format!("6/{TOTAL} rerun recording of the first {RECORDED_FRAMES} frames (open with: rerun {})", rrd.display()),
+            &words(&[
+                &"view",
+                &collided.display(),
+                &"--model",
+                &dce_model.display(),
+                &"--vae",
+                &vae_model.display(),
+                &"--latent",
+                &args.latent,
+                &"--max-frames",
+                &RECORDED_FRAMES,
+                &"--save",
+                &rrd.display(),
+            ]),
+        )?;
+        lost |= outcome == Outcome::LostData;
+        rrd
+    };
 
     let mut written = vec![
         (synth_log.clone(), "synthetic depth log (ROS 2 Image + CameraInfo)"),
@@ -173,8 +205,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         (csv.clone(), "scores as CSV"),
         (plots.clone(), "MSE and over-claim charts, image grids (frame_*.png)"),
     ];
+    #[cfg(feature = "rerun")]
+    written.push((recording, "rerun recording: depth, truth, reconstructions, error maps, latents, scores"));
     written.retain(|(p, _)| p.exists());
-    // The checkpoints train leaves beside the models.
     ctx.say(format!("\ndemo finished in {:.0} s; everything is in {}:", started.elapsed().as_secs_f64(), dir.display()));
     for (path, what) in &written {
         println!("  {:<40} {}", path.display(), what);
