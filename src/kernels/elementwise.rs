@@ -190,7 +190,9 @@ impl CustomOp2 for MaskedSse {
             .into_par_iter()
             .map(|i| {
                 let (l, t) = (&logits[i * per..(i + 1) * per], &target[i * per..(i + 1) * per]);
-                let partial: f64 = l
+                // Chunk sums collected in order, then added in order: the same bits every run
+                // (a parallel reduction would depend on how the work was split).
+                let partials: Vec<f64> = l
                     .par_chunks(CHUNK)
                     .zip(t.par_chunks(CHUNK))
                     .map(|(l, t)| {
@@ -203,8 +205,8 @@ impl CustomOp2 for MaskedSse {
                         }
                         s as f64
                     })
-                    .sum();
-                partial as f32
+                    .collect();
+                partials.iter().sum::<f64>() as f32
             })
             .collect();
         Ok((CpuStorage::F32(sums), Shape::from(n)))
