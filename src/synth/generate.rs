@@ -13,8 +13,9 @@ use super::scene::{CameraPose, Primitive, Scene};
 pub const FRAMES_PER_SCENE: u64 = 8;
 /// How far the camera moves between frames.
 const STEP_M: Real = 0.25;
-/// No solid comes nearer than this to any camera position of the path.
-const CLEARANCE_M: Real = 0.35;
+/// No solid comes nearer than this to any camera position of the path: just over the paper's
+/// robot radius (0.2 m), so that some views are near misses with pixels under min range.
+const CLEARANCE_M: Real = 0.25;
 /// Objects are placed out to this distance from the start of the path.
 const SCENE_RADIUS_M: Real = 22.0;
 
@@ -58,7 +59,7 @@ pub fn episode(rng: &mut SplitMix64) -> Episode {
     if rng.chance(0.7) {
         for _ in 0..rng.int(1, 3) {
             let kind = [Kind::Tree, Kind::Pole, Kind::Frame, Kind::Box, Kind::Boulder][rng.int(0, 4) as usize];
-            let distance = rng.range(0.7, 2.2);
+            let distance = rng.range(0.5, 2.2);
             placer.place(rng, kind, start, heading, Some(distance));
         }
     }
