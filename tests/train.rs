@@ -163,7 +163,7 @@ fn resume_reproduces_the_losses_of_an_uninterrupted_run() {
     assert_eq!(code, 0, "{err}");
     let ckpt = p("b.checkpoint.safetensors");
     let (code, _, err) = dce(&[
-        "train", s(&log), "--out", s(&p("b.safetensors")), "--resume", s(&ckpt), "--epochs", "3", "--metrics", s(&p("b.jsonl")), "--augment", "-q",
+        "train", s(&log), "--out", s(&p("b.safetensors")), "--resume", s(&ckpt), "--epochs", "3", "--metrics", s(&p("b.jsonl")), "-q",
     ]);
     assert_eq!(code, 0, "{err}");
     let (resumed, resumed_epochs) = metrics(&p("b.jsonl"));

@@ -166,10 +166,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             check_same("--shuffle-buffer", args.shuffle_buffer, c.shuffle_buffer)?;
             check_same("--test-fraction", args.test_fraction, c.test_fraction)?;
             check_same("--robot-radius", args.robot_radius.map(Some), c.robot_radius_m)?;
-            if args.augment != c.augment.is_some() {
-                anyhow::bail!("--augment {} differs from the checkpoint's ({}): a resumed run keeps its settings", args.augment, c.augment.is_some());
+            if args.augment && c.augment.is_none() {
+                anyhow::bail!("--augment: the checkpoint's run trains without augmentation, and a resumed run keeps its settings");
             }
-            if c.limits != ctx.limits {
+            if ctx.limits != crate::RangeLimits::default() && c.limits != ctx.limits {
                 anyhow::bail!(
                     "--min-range/--max-range {}/{} differ from the checkpoint's {}/{}",
                     ctx.limits.min_m,
@@ -209,7 +209,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let preset = Preset::parse(&config.preset).map_err(anyhow::Error::msg)?;
     let data = TrainingSet::open(
         &args.data,
-        DataOptions { read: args.read.to_options(ctx)?, kind: config.kind, test_fraction: config.test_fraction, resize_to: Some(preset.size()) },
+        DataOptions { read: crate::log::ReadOptions { limits: config.limits, ..args.read.to_options(ctx)? }, kind: config.kind, test_fraction: config.test_fraction, resize_to: Some(preset.size()) },
     )
     .context("opening the training data")?;
     if config.kind == ModelKind::Dce {
