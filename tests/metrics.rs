@@ -2,6 +2,8 @@
 
 use dce::metrics::{ErrorSums, DISTANCE_BANDS, OVER_CLAIM_MARGIN_M};
 
+const ONE_GREY_LEVEL_M: f32 = 10.0 / 255.0;
+
 fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= 1e-6 * b.abs().max(1.0)
 }
@@ -32,18 +34,27 @@ fn hand_made_image() {
 #[test]
 fn one_grey_level_of_error_is_mse_one_on_the_paper_scale() {
     let truth = vec![5.0f32; 64];
-    let prediction: Vec<f32> = truth.iter().enumerate().map(|(i, t)| if i % 2 == 0 { t + 10.0 / 255.0 } else { t - 10.0 / 255.0 }).collect();
+    let prediction: Vec<f32> = truth.iter().enumerate().map(|(i, t)| if i % 2 == 0 { t + ONE_GREY_LEVEL_M } else { t - ONE_GREY_LEVEL_M }).collect();
     let mut sums = ErrorSums::new(10.0);
     sums.add_image(&prediction, &truth).unwrap();
     let s = sums.summary();
     assert!((s.mse_255.unwrap() - 1.0).abs() < 1e-5, "{:?}", s.mse_255);
-    // Under the margin both ways: no over-claims.
-    assert!(10.0 / 255.0 < OVER_CLAIM_MARGIN_M);
+    // 3.9 cm is under the 5 cm margin both ways: no over-claims.
     assert_eq!(s.over_claim, Some(0.0));
     // With a 20 m max range the same metres are half as many grey levels: a quarter of the MSE.
     let mut wide = ErrorSums::new(20.0);
     wide.add_image(&prediction, &truth).unwrap();
     assert!((wide.summary().mse_255.unwrap() - 0.25).abs() < 1e-5);
+}
+
+#[test]
+fn over_claims_start_past_the_margin() {
+    let truth = [3.0f32, 3.0, 3.0];
+    let prediction = [3.0 + OVER_CLAIM_MARGIN_M * 0.9, 3.0 + OVER_CLAIM_MARGIN_M * 1.1, 1.0];
+    let mut sums = ErrorSums::new(10.0);
+    sums.add_image(&prediction, &truth).unwrap();
+    // Only the second is too far; claiming less free space (the third) is never an over-claim.
+    assert!(close(sums.summary().over_claim.unwrap(), 1.0 / 3.0));
 }
 
 #[test]

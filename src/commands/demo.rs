@@ -209,8 +209,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     written.push((recording, "rerun recording: depth, truth, reconstructions, error maps, latents, scores"));
     written.retain(|(p, _)| p.exists());
     ctx.say(format!("\ndemo finished in {:.0} s; everything is in {}:", started.elapsed().as_secs_f64(), dir.display()));
+    let width = written.iter().map(|(p, _)| p.display().to_string().len()).max().unwrap_or(0);
     for (path, what) in &written {
-        println!("  {:<40} {}", path.display(), what);
+        println!("  {:<width$}  {}", path.display().to_string(), what);
     }
     println!(
         "The models trained for only {} steps: they show the pipeline, not the paper's numbers \

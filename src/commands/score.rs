@@ -230,6 +230,9 @@ struct Setup {
     grid_latent: usize,
 }
 
+/// What one frame adds: its sums per row, and its grid images when asked.
+type FrameScore = (Vec<(Key, ErrorSums)>, Option<GridFrame>);
+
 /// Images kept for a frame's grid.
 struct GridFrame {
     title: String,
@@ -380,7 +383,7 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
             model_outputs.push(out.into_iter().map(|o| resize_nearest(&o, m.input_size(), (w, h))).collect());
         }
         let first_index = frames;
-        let results: Vec<(Vec<(Key, ErrorSums)>, Option<GridFrame>)> = batch
+        let results: Vec<FrameScore> = batch
             .par_iter()
             .enumerate()
             .map(|(i, pair)| {
@@ -512,7 +515,7 @@ fn score_frame(
     compressors: &[Compressor],
     setup: &Setup,
     want_grid: bool,
-) -> anyhow::Result<(Vec<(Key, ErrorSums)>, Option<GridFrame>)> {
+) -> anyhow::Result<FrameScore> {
     let max = setup.limits.max_m;
     let (w, h) = (pair.depth.width, pair.depth.height);
     let depth_truth = baseline_input(&pair.depth, max);

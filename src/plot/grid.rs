@@ -73,7 +73,7 @@ impl ImageGrid {
         let y = top + self.rows.len() as i64 * row_h + 8;
         let bar_w = 320;
         let max = self.depth_max_m;
-        colour_bar(&mut c, GAP, y, bar_w, "depth (m), grey = invalid", 0.0, max, |t| colormap::viridis(t));
+        colour_bar(&mut c, GAP, y, bar_w, "depth (m), grey = invalid", (0.0, max), colormap::viridis);
         if let Some(limit) = self.error_limit_m {
             colour_bar(
                 &mut c,
@@ -81,8 +81,7 @@ impl ImageGrid {
                 y,
                 bar_w,
                 "error (m), red = claims more free space",
-                -limit,
-                limit,
+                (-limit, limit),
                 |t| colormap::diverging(2.0 * t - 1.0),
             );
         }
@@ -107,7 +106,7 @@ fn draw_panel(panel: &Panel, w: usize, h: usize) -> Canvas {
     c
 }
 
-fn colour_bar(c: &mut Canvas, x: i64, y: i64, w: i64, label: &str, lo: f32, hi: f32, colour: impl Fn(f32) -> Rgb) {
+fn colour_bar(c: &mut Canvas, x: i64, y: i64, w: i64, label: &str, (lo, hi): (f32, f32), colour: impl Fn(f32) -> Rgb) {
     let h = 16;
     for i in 0..w {
         let t = i as f32 / (w - 1).max(1) as f32;
