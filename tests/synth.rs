@@ -208,6 +208,7 @@ fn synth_refuses_bad_options_and_leaves_nothing() {
     let exe = env!("CARGO_BIN_EXE_dce");
     for (args, needle) in [
         (vec!["--frames", "0"], "--frames 0"),
+        (vec!["--frames", "99999999999"], "at most"),
         (vec!["--width", "0"], "width"),
         (vec!["--hfov", "200"], "--hfov"),
         (vec!["--topic", "no_slash"], "--topic"),

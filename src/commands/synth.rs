@@ -23,6 +23,8 @@ use crate::{Intrinsics, PixelEncoding};
 pub const EPOCH_NS: u64 = 1_704_067_200_000_000_000;
 /// 10 Hz.
 pub const FRAME_PERIOD_NS: u64 = 100_000_000;
+/// The most frames one log may hold.
+pub const MAX_FRAMES: u64 = 1_000_000_000;
 /// The optical frame the images are in (x right, y down, z forward).
 pub const FRAME_ID: &str = "camera_depth_optical_frame";
 
@@ -127,6 +129,10 @@ pub fn camera_info(k: &Intrinsics, header: Header) -> CameraInfo {
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     if args.frames == 0 {
         anyhow::bail!("--frames 0: nothing to write, ask for at least one frame");
+    }
+    // Keeps log times (10 Hz from 2024) far from u64 overflow; a billion frames is ~3 years of log.
+    if args.frames > MAX_FRAMES {
+        anyhow::bail!("--frames {}: at most {MAX_FRAMES} frames per log", args.frames);
     }
     if !args.topic.starts_with('/') || args.topic.ends_with('/') || args.topic.contains("//") {
         anyhow::bail!("--topic {:?}: expected an absolute ROS topic name such as /camera/depth/image_raw", args.topic);
