@@ -22,17 +22,34 @@ fn main() {
     let synth = Synth::new(SynthConfig::default()).expect("the default synth config is valid");
     let n = if quick { 8 } else { 32 };
     // Frames spread over several episodes (scenes).
-    let synth_frames: Vec<DepthImage> = (0..n).map(|i| synth.frame(i * 7).canonical(limits)).collect();
+    let synth_frames: Vec<DepthImage> = (0..n)
+        .map(|i| synth.frame(i * 7).canonical(limits))
+        .collect();
     let cam = Intrinsics::paper();
-    let analytic: Vec<DepthImage> = (0..8).map(|s| scenes::cluttered(&cam, 1000 + s, 40, 0.01)).collect();
-    println!("collision images, 270x480, r = 0.2 m, {} threads", rayon::current_num_threads());
-    for (name, frames, cam) in [("synth", &synth_frames, synth.intrinsics()), ("analytic", &analytic, cam)] {
-        for (method, warp) in [(CollisionMethod::Exact, WARP_EXACT_MS), (CollisionMethod::Paper, WARP_PAPER_MS)] {
+    let analytic: Vec<DepthImage> = (0..8)
+        .map(|s| scenes::cluttered(&cam, 1000 + s, 40, 0.01))
+        .collect();
+    println!(
+        "collision images, 270x480, r = 0.2 m, {} threads",
+        rayon::current_num_threads()
+    );
+    for (name, frames, cam) in [
+        ("synth", &synth_frames, synth.intrinsics()),
+        ("analytic", &analytic, cam),
+    ] {
+        for (method, warp) in [
+            (CollisionMethod::Exact, WARP_EXACT_MS),
+            (CollisionMethod::Paper, WARP_PAPER_MS),
+        ] {
             let mut i = 0;
-            let t = measure(if quick { 20 } else { 100 }, Duration::from_secs(if quick { 3 } else { 10 }), || {
-                i += 1;
-                collision_image(&frames[i % frames.len()], &cam, &robot, method, limits)
-            });
+            let t = measure(
+                if quick { 20 } else { 100 },
+                Duration::from_secs(if quick { 3 } else { 10 }),
+                || {
+                    i += 1;
+                    collision_image(&frames[i % frames.len()], &cam, &robot, method, limits)
+                },
+            );
             println!(
                 "{name:8} {method:5}: {t}  | Warp {:.0}-{:.0} ms: {:.0}x-{:.0}x faster",
                 warp.0,

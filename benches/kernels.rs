@@ -9,11 +9,21 @@ use dce::commands::bench::{render, report, Args};
 use dce::commands::Context;
 
 fn main() -> anyhow::Result<()> {
-    let mut args = Args { stock: std::env::var_os("DCE_BENCH_STOCK").is_some(), ..Args::default() };
+    let mut args = Args {
+        stock: std::env::var_os("DCE_BENCH_STOCK").is_some(),
+        ..Args::default()
+    };
     if let Ok(s) = std::env::var("DCE_BENCH_STEPS") {
-        args.steps = s.parse().map_err(|_| anyhow::anyhow!("DCE_BENCH_STEPS={s:?}: expected a number"))?;
+        args.steps = s
+            .parse()
+            .map_err(|_| anyhow::anyhow!("DCE_BENCH_STEPS={s:?}: expected a number"))?;
     }
-    let ctx = Context { limits: Default::default(), strict: false, recover: false, quiet: false };
+    let ctx = Context {
+        limits: Default::default(),
+        strict: false,
+        recover: false,
+        quiet: false,
+    };
     let r = report(&args, &ctx)?;
     if std::env::var_os("DCE_BENCH_JSON").is_some() {
         println!("{}", serde_json::to_string_pretty(&r)?);

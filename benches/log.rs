@@ -18,9 +18,27 @@ const FRAMES: u32 = 200;
 fn write(path: &std::path::Path) {
     let mut w = LogWriter::create(path, "ros2").unwrap();
     let none = BTreeMap::new();
-    let depth = w.add_channel("/cam/depth/image_raw", ImageFamily::Ros2Cdr, SchemaKind::Image, &none).unwrap();
-    let info = w.add_channel("/cam/depth/camera_info", ImageFamily::Ros2Cdr, SchemaKind::CameraInfo, &none).unwrap();
-    let mut ci = CameraInfo { width: W, height: H, ..Default::default() };
+    let depth = w
+        .add_channel(
+            "/cam/depth/image_raw",
+            ImageFamily::Ros2Cdr,
+            SchemaKind::Image,
+            &none,
+        )
+        .unwrap();
+    let info = w
+        .add_channel(
+            "/cam/depth/camera_info",
+            ImageFamily::Ros2Cdr,
+            SchemaKind::CameraInfo,
+            &none,
+        )
+        .unwrap();
+    let mut ci = CameraInfo {
+        width: W,
+        height: H,
+        ..Default::default()
+    };
     ci.k = [252.9, 0.0, 240.0, 0.0, 252.9, 135.0, 0.0, 0.0, 1.0];
     let ci = msg::encode_camera_info(ImageFamily::Ros2Cdr, &ci);
     for i in 0..FRAMES {
@@ -36,16 +54,31 @@ fn write(path: &std::path::Path) {
                 data.extend_from_slice(&d.to_le_bytes());
             }
         }
-        let img = RawImage { header: Header { stamp_sec: i as i64, ..Default::default() }, height: H, width: W, encoding: "32FC1".into(), is_bigendian: false, step: W * 4, data };
+        let img = RawImage {
+            header: Header {
+                stamp_sec: i as i64,
+                ..Default::default()
+            },
+            height: H,
+            width: W,
+            encoding: "32FC1".into(),
+            is_bigendian: false,
+            step: W * 4,
+            data,
+        };
         let t = 1_000_000_000 + i as u64 * 33_000_000;
         w.write(info, t, t, &ci).unwrap();
-        w.write(depth, t, t, &msg::encode_image(ImageFamily::Ros2Cdr, &img)).unwrap();
+        w.write(depth, t, t, &msg::encode_image(ImageFamily::Ros2Cdr, &img))
+            .unwrap();
     }
     w.finish().unwrap();
 }
 
 fn identity(f: &dce::log::DepthFrame) -> dce::Result<Vec<Derived>> {
-    Ok(vec![Derived::Image { suffix: "collision".into(), metres: f.image.depth_m.clone() }])
+    Ok(vec![Derived::Image {
+        suffix: "collision".into(),
+        metres: f.image.depth_m.clone(),
+    }])
 }
 
 fn main() {
@@ -56,29 +89,61 @@ fn main() {
     println!("log bench: {FRAMES} frames of {W}x{H} 32FC1 ({mb:.0} MB of pixels), {threads} rayon threads");
 
     let t = measure(5, Duration::from_secs(30), || write(&path));
-    println!("write (LogWriter, zstd): {t}; {:.0} frames/s, {:.0} MB/s", FRAMES as f64 / t.median_ms * 1e3, mb / t.median_ms * 1e3);
+    println!(
+        "write (LogWriter, zstd): {t}; {:.0} frames/s, {:.0} MB/s",
+        FRAMES as f64 / t.median_ms * 1e3,
+        mb / t.median_ms * 1e3
+    );
     let file_mb = std::fs::metadata(&path).unwrap().len() as f64 / 1e6;
-    println!("file: {file_mb:.1} MB ({:.2} of the pixel bytes)", file_mb / mb);
+    println!(
+        "file: {file_mb:.1} MB ({:.2} of the pixel bytes)",
+        file_mb / mb
+    );
 
     let opts = ReadOptions::default();
-    let t = measure(5, Duration::from_secs(30), || Log::open(&path).unwrap().depth_streams(&opts).unwrap().len());
-    println!("index pass (open + depth_streams): {t}; {:.0} MB/s", mb / t.median_ms * 1e3);
+    let t = measure(5, Duration::from_secs(30), || {
+        Log::open(&path)
+            .unwrap()
+            .depth_streams(&opts)
+            .unwrap()
+            .len()
+    });
+    println!(
+        "index pass (open + depth_streams): {t}; {:.0} MB/s",
+        mb / t.median_ms * 1e3
+    );
 
     let log = Log::open(&path).unwrap();
     log.depth_streams(&opts).unwrap();
     let t = measure(5, Duration::from_secs(30), || {
-        log.frames(&opts).unwrap().filter(|f| matches!(f, Ok(FrameItem::Frame(_)))).count()
+        log.frames(&opts)
+            .unwrap()
+            .filter(|f| matches!(f, Ok(FrameItem::Frame(_))))
+            .count()
     });
-    println!("frames (decode + canonical pixels, index cached): {t}; {:.0} frames/s", FRAMES as f64 / t.median_ms * 1e3);
+    println!(
+        "frames (decode + canonical pixels, index cached): {t}; {:.0} frames/s",
+        FRAMES as f64 / t.median_ms * 1e3
+    );
 
     let chunks = log.chunk_count().unwrap();
     let t = measure(5, Duration::from_secs(30), || {
-        (0..chunks).rev().map(|c| log.frames_in_chunk(c, &[], &opts).unwrap().len()).sum::<usize>()
+        (0..chunks)
+            .rev()
+            .map(|c| log.frames_in_chunk(c, &[], &opts).unwrap().len())
+            .sum::<usize>()
     });
-    println!("frames_in_chunk over all {chunks} chunks, last to first: {t}; {:.0} frames/s", FRAMES as f64 / t.median_ms * 1e3);
+    println!(
+        "frames_in_chunk over all {chunks} chunks, last to first: {t}; {:.0} frames/s",
+        FRAMES as f64 / t.median_ms * 1e3
+    );
 
     let out = dir.path().join("out.mcap");
     let pb = indicatif::ProgressBar::hidden();
-    let t = measure(5, Duration::from_secs(60), || rewrite::rewrite(&path, &out, &opts, &[], &identity, &pb).unwrap().frames);
+    let t = measure(5, Duration::from_secs(60), || {
+        rewrite::rewrite(&path, &out, &opts, &[], &identity, &pb)
+            .unwrap()
+            .frames
+    });
     println!("rewrite + one 32FC1 channel (identity transform, includes the index pass): {t}; {:.0} frames/s", FRAMES as f64 / t.median_ms * 1e3);
 }

@@ -11,13 +11,19 @@ fn main() {
     let threads = rayon::current_num_threads();
     println!("synth bench: 480x270, 87 deg, {threads} rayon threads");
     for noise in [false, true] {
-        let config = SynthConfig { noise: noise.then(Default::default), ..SynthConfig::default() };
+        let config = SynthConfig {
+            noise: noise.then(Default::default),
+            ..SynthConfig::default()
+        };
         let synth = Synth::new(config).expect("valid config");
         // A run of 4 scenes (32 frames), so scene building is counted as `dce synth` pays it.
         let frames = 4 * FRAMES_PER_SCENE;
         let mut start = 0;
         let t = measure(10, Duration::from_secs(20), || {
-            let n = synth.frames(start, frames).map(|f| f.image.depth_m.len()).sum::<usize>();
+            let n = synth
+                .frames(start, frames)
+                .map(|f| f.image.depth_m.len())
+                .sum::<usize>();
             start += frames;
             n
         });
@@ -36,6 +42,9 @@ fn main() {
         e += 1;
         synth.episode(e).scene.primitives().len()
     });
-    let prims: usize = (0..20).map(|e| synth.episode(e).scene.primitives().len()).sum::<usize>() / 20;
+    let prims: usize = (0..20)
+        .map(|e| synth.episode(e).scene.primitives().len())
+        .sum::<usize>()
+        / 20;
     println!("scene build: {t} per scene (~{prims} primitives)");
 }

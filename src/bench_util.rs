@@ -14,7 +14,11 @@ pub struct Timing {
 
 impl std::fmt::Display for Timing {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "median {:.3} ms (min {:.3}, max {:.3}, {} runs)", self.median_ms, self.min_ms, self.max_ms, self.runs)
+        write!(
+            f,
+            "median {:.3} ms (min {:.3}, max {:.3}, {} runs)",
+            self.median_ms, self.min_ms, self.max_ms, self.runs
+        )
     }
 }
 
@@ -30,6 +34,15 @@ pub fn measure<T>(runs: usize, budget: Duration, mut f: impl FnMut() -> T) -> Ti
     }
     ms.sort_by(|a, b| a.total_cmp(b));
     let n = ms.len();
-    let median = if n % 2 == 1 { ms[n / 2] } else { 0.5 * (ms[n / 2 - 1] + ms[n / 2]) };
-    Timing { runs: n, min_ms: ms[0], median_ms: median, max_ms: ms[n - 1] }
+    let median = if n % 2 == 1 {
+        ms[n / 2]
+    } else {
+        0.5 * (ms[n / 2 - 1] + ms[n / 2])
+    };
+    Timing {
+        runs: n,
+        min_ms: ms[0],
+        median_ms: median,
+        max_ms: ms[n - 1],
+    }
 }

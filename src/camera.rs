@@ -17,13 +17,27 @@ pub struct Intrinsics {
 impl Intrinsics {
     /// The camera of the paper: 480x270, fx = fy = 252.91646, cx = 240, cy = 135.
     pub fn paper() -> Self {
-        Intrinsics { width: 480, height: 270, fx: 252.91646, fy: 252.91646, cx: 240.0, cy: 135.0 }
+        Intrinsics {
+            width: 480,
+            height: 270,
+            fx: 252.91646,
+            fy: 252.91646,
+            cx: 240.0,
+            cy: 135.0,
+        }
     }
 
     /// Square pixels, principal point at the image centre (w/2, h/2), horizontal field of view in degrees.
     pub fn from_hfov(width: u32, height: u32, hfov_deg: f64) -> Self {
         let f = (width as f64 / 2.0) / (hfov_deg.to_radians() / 2.0).tan();
-        Intrinsics { width, height, fx: f, fy: f, cx: width as f64 / 2.0, cy: height as f64 / 2.0 }
+        Intrinsics {
+            width,
+            height,
+            fx: f,
+            fy: f,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+        }
     }
 
     /// Horizontal field of view in degrees.
@@ -48,7 +62,14 @@ impl Intrinsics {
     pub fn scaled_to(&self, width: u32, height: u32) -> Self {
         let sx = width as f64 / self.width as f64;
         let sy = height as f64 / self.height as f64;
-        Intrinsics { width, height, fx: self.fx * sx, fy: self.fy * sy, cx: self.cx * sx, cy: self.cy * sy }
+        Intrinsics {
+            width,
+            height,
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: self.cx * sx,
+            cy: self.cy * sy,
+        }
     }
 
     /// Parses `fx,fy,cx,cy` (the `--intrinsics` option) for an image of the given size.
@@ -57,13 +78,24 @@ impl Intrinsics {
             .split(',')
             .map(|s| s.trim().parse::<f64>())
             .collect::<Result<_, _>>()
-            .map_err(|_| crate::Error::usage(format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy")))?;
+            .map_err(|_| {
+                crate::Error::usage(format!(
+                    "--intrinsics {text:?}: expected four numbers fx,fy,cx,cy"
+                ))
+            })?;
         if v.len() != 4 || v[0] <= 0.0 || v[1] <= 0.0 || v.iter().any(|x| !x.is_finite()) {
             return Err(crate::Error::usage(format!(
                 "--intrinsics {text:?}: expected four finite numbers fx,fy,cx,cy with fx, fy > 0"
             )));
         }
-        Ok(Intrinsics { width, height, fx: v[0], fy: v[1], cx: v[2], cy: v[3] })
+        Ok(Intrinsics {
+            width,
+            height,
+            fx: v[0],
+            fy: v[1],
+            cx: v[2],
+            cy: v[3],
+        })
     }
 }
 

@@ -4,7 +4,11 @@
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Debug, Parser)]
-#[command(name = "dce", version, about = "Depth-camera logs to collision images, training data and tiny latent codes")]
+#[command(
+    name = "dce",
+    version,
+    about = "Depth-camera logs to collision images, training data and tiny latent codes"
+)]
 pub struct Cli {
     #[command(flatten)]
     pub global: GlobalArgs,

@@ -17,7 +17,10 @@ pub struct RangeLimits {
 
 impl Default for RangeLimits {
     fn default() -> Self {
-        RangeLimits { min_m: 0.2, max_m: 10.0 }
+        RangeLimits {
+            min_m: 0.2,
+            max_m: 10.0,
+        }
     }
 }
 
@@ -77,7 +80,11 @@ pub struct DepthImage {
 impl DepthImage {
     /// An image of all-invalid pixels.
     pub fn new(width: u32, height: u32) -> Self {
-        DepthImage { width, height, depth_m: vec![0.0; width as usize * height as usize] }
+        DepthImage {
+            width,
+            height,
+            depth_m: vec![0.0; width as usize * height as usize],
+        }
     }
 
     /// Classifies a depth in metres as read from a 32FC1 pixel (or a 16-bit pixel / 1000).
@@ -115,7 +122,11 @@ impl DepthImage {
 
     /// Share of pixels that are valid (a return within range).
     pub fn valid_fraction(&self) -> f64 {
-        let n = self.depth_m.iter().filter(|d| Self::class_of(**d) == PixelClass::Valid).count();
+        let n = self
+            .depth_m
+            .iter()
+            .filter(|d| Self::class_of(**d) == PixelClass::Valid)
+            .count();
         n as f64 / self.depth_m.len().max(1) as f64
     }
 
@@ -132,7 +143,9 @@ impl DepthImage {
         let bpp = encoding.bytes_per_pixel();
         let row = (width as u64) * bpp as u64;
         if width == 0 || height == 0 {
-            return Err(Error::decode(format!("image is {width}x{height}: no pixels")));
+            return Err(Error::decode(format!(
+                "image is {width}x{height}: no pixels"
+            )));
         }
         if (step as u64) < row {
             return Err(Error::decode(format!(
@@ -154,17 +167,33 @@ impl DepthImage {
             match encoding {
                 PixelEncoding::Float32Metres => out.extend(r.chunks_exact(4).map(|b| {
                     let b = [b[0], b[1], b[2], b[3]];
-                    let d = if is_bigendian { f32::from_be_bytes(b) } else { f32::from_le_bytes(b) };
+                    let d = if is_bigendian {
+                        f32::from_be_bytes(b)
+                    } else {
+                        f32::from_le_bytes(b)
+                    };
                     Self::canonical(d, limits)
                 })),
                 _ => out.extend(r.chunks_exact(2).map(|b| {
                     let b = [b[0], b[1]];
-                    let mm = if is_bigendian { u16::from_be_bytes(b) } else { u16::from_le_bytes(b) };
-                    if mm == 0 { 0.0 } else { Self::canonical(mm as f32 / 1000.0, limits) }
+                    let mm = if is_bigendian {
+                        u16::from_be_bytes(b)
+                    } else {
+                        u16::from_le_bytes(b)
+                    };
+                    if mm == 0 {
+                        0.0
+                    } else {
+                        Self::canonical(mm as f32 / 1000.0, limits)
+                    }
                 })),
             }
         }
-        Ok(DepthImage { width, height, depth_m: out })
+        Ok(DepthImage {
+            width,
+            height,
+            depth_m: out,
+        })
     }
 
     /// Nearest-neighbour resize (as the authors did): output pixel u' samples u = floor(u' * w / w').
@@ -180,7 +209,11 @@ impl DepthImage {
                 out.push(self.get(su, sv));
             }
         }
-        DepthImage { width, height, depth_m: out }
+        DepthImage {
+            width,
+            height,
+            depth_m: out,
+        }
     }
 }
 
@@ -221,10 +254,39 @@ mod tests {
     #[test]
     fn decodes_16bit_with_stride_and_byte_order() {
         // 2x2, step 6 (2 bytes of padding per row), big-endian millimetres.
-        let data = [0x0b, 0xb8, 0x00, 0x00, 0xff, 0xff, 0x00, 0x64, 0x27, 0x10, 0xee, 0xee];
-        let img = DepthImage::from_pixels(&data, 2, 2, 6, PixelEncoding::Uint16Millimetres, true, RangeLimits::default()).unwrap();
+        let data = [
+            0x0b, 0xb8, 0x00, 0x00, 0xff, 0xff, 0x00, 0x64, 0x27, 0x10, 0xee, 0xee,
+        ];
+        let img = DepthImage::from_pixels(
+            &data,
+            2,
+            2,
+            6,
+            PixelEncoding::Uint16Millimetres,
+            true,
+            RangeLimits::default(),
+        )
+        .unwrap();
         assert_eq!(img.depth_m, vec![3.0, 0.0, 0.0, 10.0]);
-        assert!(DepthImage::from_pixels(&data[..11], 2, 2, 6, PixelEncoding::Uint16Millimetres, true, RangeLimits::default()).is_err());
-        assert!(DepthImage::from_pixels(&data, 4, 2, 6, PixelEncoding::Uint16Millimetres, true, RangeLimits::default()).is_err());
+        assert!(DepthImage::from_pixels(
+            &data[..11],
+            2,
+            2,
+            6,
+            PixelEncoding::Uint16Millimetres,
+            true,
+            RangeLimits::default()
+        )
+        .is_err());
+        assert!(DepthImage::from_pixels(
+            &data,
+            4,
+            2,
+            6,
+            PixelEncoding::Uint16Millimetres,
+            true,
+            RangeLimits::default()
+        )
+        .is_err());
     }
 }

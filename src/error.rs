@@ -43,10 +43,16 @@ pub enum Error {
 
 impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io {
+            path: path.into(),
+            source,
+        }
     }
     pub fn log(path: impl Into<PathBuf>, reason: impl Into<String>) -> Self {
-        Error::Log { path: path.into(), reason: reason.into() }
+        Error::Log {
+            path: path.into(),
+            reason: reason.into(),
+        }
     }
     pub fn decode(reason: impl Into<String>) -> Self {
         Error::Decode(reason.into())

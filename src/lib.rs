@@ -7,9 +7,9 @@
 //!   are the math and know nothing about logs.
 //! - [`commands`] holds one module per subcommand; [`cli`] their arguments.
 
+pub mod bag;
 pub mod baselines;
 pub mod bench_util;
-pub mod bag;
 pub mod camera;
 pub mod cli;
 pub mod collision;

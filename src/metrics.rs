@@ -34,13 +34,28 @@ pub struct DistanceBand {
 /// The bands MAE is broken down by: 0-2, 2-5 and 5-10 m (the last includes max range and
 /// anything beyond it when `--max-range` is larger than 10 m).
 pub const DISTANCE_BANDS: [DistanceBand; 3] = [
-    DistanceBand { name: "0-2", from_m: 0.0, to_m: 2.0 },
-    DistanceBand { name: "2-5", from_m: 2.0, to_m: 5.0 },
-    DistanceBand { name: "5-10", from_m: 5.0, to_m: f32::INFINITY },
+    DistanceBand {
+        name: "0-2",
+        from_m: 0.0,
+        to_m: 2.0,
+    },
+    DistanceBand {
+        name: "2-5",
+        from_m: 2.0,
+        to_m: 5.0,
+    },
+    DistanceBand {
+        name: "5-10",
+        from_m: 5.0,
+        to_m: f32::INFINITY,
+    },
 ];
 
 fn band_of(truth_m: f32) -> usize {
-    DISTANCE_BANDS.iter().position(|b| truth_m < b.to_m).unwrap_or(DISTANCE_BANDS.len() - 1)
+    DISTANCE_BANDS
+        .iter()
+        .position(|b| truth_m < b.to_m)
+        .unwrap_or(DISTANCE_BANDS.len() - 1)
 }
 
 /// Sums over frames of the errors of one method against one truth. Add frames with
@@ -171,7 +186,10 @@ impl ErrorSums {
                 .enumerate()
                 .map(|(b, band)| {
                     let n = self.band_pixels[b];
-                    (band.name.to_string(), (n > 0).then(|| self.band_sum_abs_m[b] / n as f64))
+                    (
+                        band.name.to_string(),
+                        (n > 0).then(|| self.band_sum_abs_m[b] / n as f64),
+                    )
                 })
                 .collect(),
             band_pixels: DISTANCE_BANDS

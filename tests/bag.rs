@@ -9,7 +9,9 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/bags")
+        .join(name)
 }
 
 fn expected(name: &str) -> Value {
@@ -18,17 +20,29 @@ fn expected(name: &str) -> Value {
 }
 
 fn sha(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// (topic, log time, sha256, len) of every message, in the order the source yields them.
 fn read_all(source: &mut dyn MessageSource) -> Vec<(String, u64, String, usize)> {
-    let topics: std::collections::HashMap<u16, String> = source.channels().iter().map(|c| (c.id, c.topic.clone())).collect();
+    let topics: std::collections::HashMap<u16, String> = source
+        .channels()
+        .iter()
+        .map(|c| (c.id, c.topic.clone()))
+        .collect();
     let mut out = Vec::new();
     for m in source.messages() {
         let m = m.unwrap();
         assert_eq!(m.publish_time_ns, m.log_time_ns);
-        out.push((topics[&m.channel_id].clone(), m.log_time_ns, sha(&m.data), m.data.len()));
+        out.push((
+            topics[&m.channel_id].clone(),
+            m.log_time_ns,
+            sha(&m.data),
+            m.data.len(),
+        ));
     }
     out
 }
@@ -57,7 +71,10 @@ fn open_err(path: &Path) -> String {
 }
 
 fn channel<'a>(channels: &'a [SourceChannel], topic: &str) -> &'a SourceChannel {
-    channels.iter().find(|c| c.topic == topic).unwrap_or_else(|| panic!("no channel {topic}"))
+    channels
+        .iter()
+        .find(|c| c.topic == topic)
+        .unwrap_or_else(|| panic!("no channel {topic}"))
 }
 
 fn temp_copy(name: &str, bytes: &[u8]) -> (tempfile::TempDir, PathBuf) {
@@ -75,25 +92,46 @@ fn ros1_bags_read_every_message_byte_for_byte_in_time_order() {
         assert!(bag::is_bag(&path));
         let mut source = bag::open(&path).unwrap();
         assert_eq!(source.profile(), "ros1");
-        assert!(source.warnings().is_empty(), "{name}: {:?}", source.warnings());
+        assert!(
+            source.warnings().is_empty(),
+            "{name}: {:?}",
+            source.warnings()
+        );
         let channels = source.channels().to_vec();
         assert_eq!(channels.len(), exp["channels"].as_array().unwrap().len());
         for c in exp["channels"].as_array().unwrap() {
             let ch = channel(&channels, c["topic"].as_str().unwrap());
-            let schema = ch.schema.as_ref().expect("ros1 channels carry their definition");
-            assert_eq!(schema.name, c["type"].as_str().unwrap().replace("/msg/", "/"));
+            let schema = ch
+                .schema
+                .as_ref()
+                .expect("ros1 channels carry their definition");
+            assert_eq!(
+                schema.name,
+                c["type"].as_str().unwrap().replace("/msg/", "/")
+            );
             assert_eq!(schema.encoding, "ros1msg");
-            assert_eq!(sha(&schema.data), c["msgdef_sha256"].as_str().unwrap(), "{name} {}", ch.topic);
+            assert_eq!(
+                sha(&schema.data),
+                c["msgdef_sha256"].as_str().unwrap(),
+                "{name} {}",
+                ch.topic
+            );
             assert_eq!(ch.message_encoding, "ros1");
             assert_eq!(ch.metadata["md5sum"], c["md5sum"].as_str().unwrap());
             assert_eq!(ch.metadata["callerid"], c["callerid"].as_str().unwrap());
-            assert_eq!(ch.metadata.get("latching").map(String::as_str), c["latching"].as_u64().map(|_| "1"));
+            assert_eq!(
+                ch.metadata.get("latching").map(String::as_str),
+                c["latching"].as_u64().map(|_| "1")
+            );
             assert!(!ch.metadata.contains_key("message_definition"));
         }
         // rosbags' reader merges by time too; the fixture's chunks overlap in time (a late topic).
         assert_eq!(read_all(source.as_mut()), expected_messages(&exp), "{name}");
         // A second pass reads the same again.
-        assert_eq!(read_all(source.as_mut()).len(), exp["messages"].as_array().unwrap().len());
+        assert_eq!(
+            read_all(source.as_mut()).len(),
+            exp["messages"].as_array().unwrap().len()
+        );
     }
 }
 
@@ -114,7 +152,10 @@ fn ros2_db3_with_stored_definitions() {
         assert_eq!(sha(&schema.data), c["msgdef_sha256"].as_str().unwrap());
         assert_eq!(ch.message_encoding, "cdr");
         let qos = &ch.metadata["offered_qos_profiles"];
-        assert!(qos.contains("depth: 5") && qos.contains("reliability: reliable"), "{qos}");
+        assert!(
+            qos.contains("depth: 5") && qos.contains("reliability: reliable"),
+            "{qos}"
+        );
         assert!(ch.metadata["topic_type_hash"].starts_with("RIHS01_"));
     }
     assert_eq!(read_all(source.as_mut()), expected_messages(&exp));
@@ -125,10 +166,21 @@ fn ros2_db3_without_definitions_uses_bundled_ones_else_schemaless() {
     let exp = expected("ros2_db3_nodefs");
     let mut source = bag::open(&fixture("ros2_db3_nodefs")).unwrap();
     let channels = source.channels().to_vec();
-    let image = channel(&channels, "/camera/depth/image_raw").schema.as_ref().unwrap();
+    let image = channel(&channels, "/camera/depth/image_raw")
+        .schema
+        .as_ref()
+        .unwrap();
     assert_eq!(image.name, "sensor_msgs/msg/Image");
-    assert_eq!(image.data, bag::defs::definition("sensor_msgs/msg/Image").unwrap().as_bytes());
-    let info = channel(&channels, "/camera/depth/camera_info").schema.as_ref().unwrap();
+    assert_eq!(
+        image.data,
+        bag::defs::definition("sensor_msgs/msg/Image")
+            .unwrap()
+            .as_bytes()
+    );
+    let info = channel(&channels, "/camera/depth/camera_info")
+        .schema
+        .as_ref()
+        .unwrap();
     assert!(String::from_utf8_lossy(&info.data).contains("float64[9] k"));
     assert!(channel(&channels, "/tf").schema.is_some());
     let blob = channel(&channels, "/blob");
@@ -136,7 +188,11 @@ fn ros2_db3_without_definitions_uses_bundled_ones_else_schemaless() {
     assert_eq!(blob.message_encoding, "cdr");
     let warnings = source.warnings();
     assert_eq!(warnings.len(), 1, "{warnings:?}");
-    assert!(warnings[0].contains("/blob") && warnings[0].contains("dce_test_msgs/msg/Blob") && warnings[0].contains("schemaless"));
+    assert!(
+        warnings[0].contains("/blob")
+            && warnings[0].contains("dce_test_msgs/msg/Blob")
+            && warnings[0].contains("schemaless")
+    );
     assert_eq!(read_all(source.as_mut()), expected_messages(&exp));
 }
 
@@ -147,27 +203,42 @@ fn ros2_mcap_storage_and_lone_db3() {
     let channels = source.channels().to_vec();
     for c in exp["channels"].as_array().unwrap() {
         let ch = channel(&channels, c["topic"].as_str().unwrap());
-        assert_eq!(sha(&ch.schema.as_ref().unwrap().data), c["msgdef_sha256"].as_str().unwrap());
+        assert_eq!(
+            sha(&ch.schema.as_ref().unwrap().data),
+            c["msgdef_sha256"].as_str().unwrap()
+        );
         assert!(ch.metadata.contains_key("offered_qos_profiles"));
     }
     // MCAP storage is read in file order (rosbag2 writes it in receive order); this fixture
     // has a topic stamped late, so compare as sets.
-    assert_eq!(sorted(read_all(source.as_mut())), sorted(expected_messages(&exp)));
+    assert_eq!(
+        sorted(read_all(source.as_mut())),
+        sorted(expected_messages(&exp))
+    );
 
     // A .db3 by itself (no metadata.yaml) is a bag too; its metadata.yaml is a way in as well.
     let db3 = fixture("ros2_db3_defs/ros2_db3_defs.db3");
     assert!(bag::is_bag(&db3));
     let mut lone = bag::open(&db3).unwrap();
-    assert_eq!(read_all(lone.as_mut()), expected_messages(&expected("ros2_db3_defs")));
+    assert_eq!(
+        read_all(lone.as_mut()),
+        expected_messages(&expected("ros2_db3_defs"))
+    );
     let mut via_yaml = bag::open(&fixture("ros2_db3_defs/metadata.yaml")).unwrap();
-    assert_eq!(read_all(via_yaml.as_mut()).len(), expected_messages(&expected("ros2_db3_defs")).len());
+    assert_eq!(
+        read_all(via_yaml.as_mut()).len(),
+        expected_messages(&expected("ros2_db3_defs")).len()
+    );
 }
 
 /// The bag header's `index_pos` field: (offset of its 8 value bytes, value).
 fn index_pos(bytes: &[u8]) -> (usize, u64) {
     let key = b"index_pos=";
     let at = bytes.windows(key.len()).position(|w| w == key).unwrap() + key.len();
-    (at, u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap()))
+    (
+        at,
+        u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap()),
+    )
 }
 
 /// What an unclosed recording leaves: the data without the index, `index_pos` 0.
@@ -190,11 +261,20 @@ fn a_bag_without_index_is_scanned_with_a_warning() {
         let (_dir, path) = temp_copy(name, &unindexed(&bytes));
         let mut source = bag::open(&path).unwrap();
         let warnings = source.warnings();
-        assert!(warnings.iter().any(|w| w.contains("no index") && w.contains(name)), "{warnings:?}");
+        assert!(
+            warnings
+                .iter()
+                .any(|w| w.contains("no index") && w.contains(name)),
+            "{warnings:?}"
+        );
         assert_eq!(source.channels().len(), 5);
         // File order, not time order: the same messages all the same.
         let got = read_all(source.as_mut());
-        assert_eq!(sorted(got), sorted(expected_messages(&expected(name))), "{name}");
+        assert_eq!(
+            sorted(got),
+            sorted(expected_messages(&expected(name))),
+            "{name}"
+        );
     }
 }
 
@@ -206,18 +286,29 @@ fn a_cut_recording_yields_what_is_whole_then_an_error_naming_the_offset() {
     let cut = last_chunk.1 + last_chunk.2 / 2;
     let (_dir, path) = temp_copy("cut.bag", &data[..cut]);
     let mut source = bag::open(&path).unwrap();
-    assert!(source.warnings().iter().any(|w| w.contains("at byte")), "{:?}", source.warnings());
+    assert!(
+        source.warnings().iter().any(|w| w.contains("at byte")),
+        "{:?}",
+        source.warnings()
+    );
     let items: Vec<_> = source.messages().collect();
     let (good, bad): (Vec<_>, Vec<_>) = items.into_iter().partition(|m| m.is_ok());
     assert!(good.len() > 10 && good.len() < expected_messages(&expected("depth_bz2.bag")).len());
     assert_eq!(bad.len(), 1);
     let text = bad.into_iter().next().unwrap().unwrap_err().to_string();
-    assert!(text.contains("cut.bag") && text.contains("at byte") && text.contains("truncated"), "{text}");
+    assert!(
+        text.contains("cut.bag") && text.contains("at byte") && text.contains("truncated"),
+        "{text}"
+    );
 
     // A closed bag cut short: its index is gone, so it is scanned, with the same outcome.
     let (_dir2, path2) = temp_copy("cut2.bag", &bytes[..bytes.len() / 2]);
     let mut source = bag::open(&path2).unwrap();
-    assert!(source.warnings().iter().any(|w| w.contains("scanning")), "{:?}", source.warnings());
+    assert!(
+        source.warnings().iter().any(|w| w.contains("scanning")),
+        "{:?}",
+        source.warnings()
+    );
     let results: Vec<_> = source.messages().collect();
     assert!(results.iter().any(|r| r.is_ok()));
     assert!(results.last().unwrap().is_err());
@@ -234,7 +325,11 @@ fn records(bytes: &[u8]) -> Vec<(usize, usize, usize, u8)> {
             break;
         }
         let header = &bytes[start + 4..data_at - 4];
-        let op = header.windows(4).position(|w| w == b"op=\x05").map(|_| 5).unwrap_or(0);
+        let op = header
+            .windows(4)
+            .position(|w| w == b"op=\x05")
+            .map(|_| 5)
+            .unwrap_or(0);
         let data_len = u32::from_le_bytes(bytes[data_at - 4..data_at].try_into().unwrap()) as usize;
         out.push((start, data_at, data_len, op));
         start = data_at + data_len;
@@ -244,7 +339,11 @@ fn records(bytes: &[u8]) -> Vec<(usize, usize, usize, u8)> {
 
 /// (record start, data offset) of the first chunk.
 fn first_chunk(bytes: &[u8]) -> (usize, usize) {
-    records(bytes).into_iter().find(|r| r.3 == 5).map(|r| (r.0, r.1)).unwrap()
+    records(bytes)
+        .into_iter()
+        .find(|r| r.3 == 5)
+        .map(|r| (r.0, r.1))
+        .unwrap()
 }
 
 #[test]
@@ -256,10 +355,18 @@ fn damaged_chunks_are_errors_naming_file_and_offset() {
     flipped[data_at + 40] ^= 0x55;
     let (_d1, path) = temp_copy("flipped.bag", &flipped);
     let mut source = bag::open(&path).unwrap();
-    let err = source.messages().find_map(|m| m.err()).expect("a damaged chunk is an error");
+    let err = source
+        .messages()
+        .find_map(|m| m.err())
+        .expect("a damaged chunk is an error");
     let text = err.to_string();
     assert!(matches!(err, dce::Error::Log { .. }));
-    assert!(text.contains("flipped.bag") && text.contains(&format!("at byte {chunk_at}")) && text.contains("bz2"), "{text}");
+    assert!(
+        text.contains("flipped.bag")
+            && text.contains(&format!("at byte {chunk_at}"))
+            && text.contains("bz2"),
+        "{text}"
+    );
 
     let mut unknown = bytes.clone();
     let key = b"compression=bz2";
@@ -268,7 +375,10 @@ fn damaged_chunks_are_errors_naming_file_and_offset() {
     let (_d2, path) = temp_copy("unknown.bag", &unknown);
     let mut source = bag::open(&path).unwrap();
     let text = source.messages().find_map(|m| m.err()).unwrap().to_string();
-    assert!(text.contains("unknown compression 'xz9'") && text.contains(&format!("at byte {chunk_at}")), "{text}");
+    assert!(
+        text.contains("unknown compression 'xz9'") && text.contains(&format!("at byte {chunk_at}")),
+        "{text}"
+    );
 
     // A chunk length claiming more than the file holds: checked before allocating.
     let mut long = bytes.clone();
@@ -294,7 +404,12 @@ fn every_truncation_and_garbage_is_an_error_or_messages_never_a_panic() {
             }
         }
     }
-    for garbage in [&b""[..], b"#ROSBAG V1.2\n", b"#ROSBAG V2.0\n\xff\xff\xff\xff", b"hello, not a bag at all"] {
+    for garbage in [
+        &b""[..],
+        b"#ROSBAG V1.2\n",
+        b"#ROSBAG V2.0\n\xff\xff\xff\xff",
+        b"hello, not a bag at all",
+    ] {
         std::fs::write(&path, garbage).unwrap();
         let err = open_err(&path);
         assert!(err.contains("t.bag"), "{err}");
@@ -307,19 +422,35 @@ fn every_truncation_and_garbage_is_an_error_or_messages_never_a_panic() {
 fn ros2_folder_damage_is_named() {
     // No metadata.yaml.
     let dir = tempfile::tempdir().unwrap();
-    std::fs::copy(fixture("ros2_db3_defs/ros2_db3_defs.db3"), dir.path().join("x.db3")).unwrap();
+    std::fs::copy(
+        fixture("ros2_db3_defs/ros2_db3_defs.db3"),
+        dir.path().join("x.db3"),
+    )
+    .unwrap();
     let text = open_err(dir.path());
-    assert!(text.contains("no metadata.yaml") && text.contains(".db3 files directly"), "{text}");
+    assert!(
+        text.contains("no metadata.yaml") && text.contains(".db3 files directly"),
+        "{text}"
+    );
 
     // metadata.yaml naming a file that is not there.
     let yaml = std::fs::read_to_string(fixture("ros2_db3_defs/metadata.yaml")).unwrap();
     std::fs::write(dir.path().join("metadata.yaml"), &yaml).unwrap();
     let text = open_err(dir.path());
-    assert!(text.contains("metadata.yaml") && text.contains("ros2_db3_defs.db3"), "{text}");
+    assert!(
+        text.contains("metadata.yaml") && text.contains("ros2_db3_defs.db3"),
+        "{text}"
+    );
 
     // Unknown compression.
-    std::fs::rename(dir.path().join("x.db3"), dir.path().join("ros2_db3_defs.db3")).unwrap();
-    let lz = yaml.replace("compression_format: ''", "compression_format: lz77").replace("compression_mode: ''", "compression_mode: FILE");
+    std::fs::rename(
+        dir.path().join("x.db3"),
+        dir.path().join("ros2_db3_defs.db3"),
+    )
+    .unwrap();
+    let lz = yaml
+        .replace("compression_format: ''", "compression_format: lz77")
+        .replace("compression_mode: ''", "compression_mode: FILE");
     std::fs::write(dir.path().join("metadata.yaml"), lz).unwrap();
     let text = open_err(dir.path());
     assert!(text.contains("unknown compression format 'lz77'"), "{text}");
@@ -327,9 +458,16 @@ fn ros2_folder_damage_is_named() {
     // A storage file that is not sqlite, and a sqlite file cut short.
     std::fs::write(dir.path().join("metadata.yaml"), &yaml).unwrap();
     let db = std::fs::read(fixture("ros2_db3_defs/ros2_db3_defs.db3")).unwrap();
-    std::fs::write(dir.path().join("ros2_db3_defs.db3"), b"not sqlite at all, sorry").unwrap();
+    std::fs::write(
+        dir.path().join("ros2_db3_defs.db3"),
+        b"not sqlite at all, sorry",
+    )
+    .unwrap();
     let text = open_err(dir.path());
-    assert!(text.contains("ros2_db3_defs.db3") && text.contains("at byte 0"), "{text}");
+    assert!(
+        text.contains("ros2_db3_defs.db3") && text.contains("at byte 0"),
+        "{text}"
+    );
     for cut in [100, 4096, 12288, db.len() - 1000] {
         std::fs::write(dir.path().join("ros2_db3_defs.db3"), &db[..cut]).unwrap();
         if let Ok(mut source) = bag::open(dir.path()) {
@@ -351,8 +489,14 @@ fn ros2_zstd_compressed_bags_read_as_their_plain_bytes() {
         assert_eq!(got, expected_messages(&exp), "{name}");
         // The same messages as the uncompressed bag written from the same content.
         assert_eq!(got, plain, "{name}");
-        assert!(channel(source.channels(), "/camera/depth/image_raw").schema.is_some());
+        assert!(channel(source.channels(), "/camera/depth/image_raw")
+            .schema
+            .is_some());
     }
     let file_bag = bag::open(&fixture("ros2_zstd_file")).unwrap();
-    assert!(file_bag.warnings().iter().any(|w| w.contains("temporary")), "{:?}", file_bag.warnings());
+    assert!(
+        file_bag.warnings().iter().any(|w| w.contains("temporary")),
+        "{:?}",
+        file_bag.warnings()
+    );
 }

@@ -3,7 +3,9 @@
 
 use std::path::PathBuf;
 
-use dce::baselines::{baseline_input, fft::FftCompressor, wavelet::WaveletCompressor, Baseline, Compressor};
+use dce::baselines::{
+    baseline_input, fft::FftCompressor, wavelet::WaveletCompressor, Baseline, Compressor,
+};
 use dce::DepthImage;
 
 fn fixture_dir() -> PathBuf {
@@ -27,10 +29,16 @@ fn scenes() -> Vec<Scene> {
         .unwrap()
         .iter()
         .map(|s| {
-            let (width, height) = (s["width"].as_u64().unwrap() as usize, s["height"].as_u64().unwrap() as usize);
+            let (width, height) = (
+                s["width"].as_u64().unwrap() as usize,
+                s["height"].as_u64().unwrap() as usize,
+            );
             let bytes = std::fs::read(fixture_dir().join(s["file"].as_str().unwrap())).unwrap();
             assert_eq!(bytes.len(), width * height * 2);
-            let input_m = bytes.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]]) as f32 / 1000.0).collect();
+            let input_m = bytes
+                .chunks_exact(2)
+                .map(|b| u16::from_le_bytes([b[0], b[1]]) as f32 / 1000.0)
+                .collect();
             Scene {
                 name: s["name"].as_str().unwrap().to_string(),
                 width,
@@ -44,7 +52,11 @@ fn scenes() -> Vec<Scene> {
 }
 
 fn mse(a: &[f32], b: &[f32]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum::<f64>() / a.len() as f64
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum::<f64>()
+        / a.len() as f64
 }
 
 /// Relative L2 distance between two pixel sets.
@@ -67,7 +79,11 @@ fn check(baseline: Baseline) {
         let compressor = Compressor::new(baseline, scene.width, scene.height).unwrap();
         let outputs = compressor.compress_many(&scene.input_m, &latents).unwrap();
         for (latent, out) in latents.iter().zip(&outputs) {
-            let r = scene.results.iter().find(|r| r["method"] == method && r["latent"] == *latent as u64).unwrap();
+            let r = scene
+                .results
+                .iter()
+                .find(|r| r["method"] == method && r["latent"] == *latent as u64)
+                .unwrap();
             assert_eq!(out.len(), scene.width * scene.height);
             let want_mse = r["mse_m2"].as_f64().unwrap();
             let got_mse = mse(out, &scene.input_m);
@@ -78,8 +94,17 @@ fn check(baseline: Baseline) {
             );
             let want_sum = r["sum_m"].as_f64().unwrap();
             let got_sum: f64 = out.iter().map(|x| *x as f64).sum();
-            assert!((got_sum - want_sum).abs() <= 0.005 * want_sum.abs(), "{} {method} n={latent}: sum {got_sum} vs {want_sum}", scene.name);
-            let want_pixels: Vec<f64> = r["sub_m"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            assert!(
+                (got_sum - want_sum).abs() <= 0.005 * want_sum.abs(),
+                "{} {method} n={latent}: sum {got_sum} vs {want_sum}",
+                scene.name
+            );
+            let want_pixels: Vec<f64> = r["sub_m"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
             let got_pixels: Vec<f64> = (0..scene.height)
                 .step_by(scene.stride)
                 .flat_map(|v| (0..scene.width).step_by(scene.stride).map(move |u| (v, u)))
@@ -87,7 +112,12 @@ fn check(baseline: Baseline) {
                 .collect();
             assert_eq!(got_pixels.len(), want_pixels.len());
             let rel = relative_l2(&got_pixels, &want_pixels);
-            assert!(rel <= 0.005, "{} {method} n={latent}: pixels differ by {:.4} % (L2)", scene.name, rel * 100.0);
+            assert!(
+                rel <= 0.005,
+                "{} {method} n={latent}: pixels differ by {:.4} % (L2)",
+                scene.name,
+                rel * 100.0
+            );
             checked += 1;
         }
     }
@@ -106,11 +136,22 @@ fn wavelet_agrees_with_pywavelets() {
 
 #[test]
 fn wavelet_depth_is_pywt_full_depth() {
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture_dir().join("reference.json")).unwrap()).unwrap();
+    let json: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture_dir().join("reference.json")).unwrap(),
+    )
+    .unwrap();
     for s in json["scenes"].as_array().unwrap() {
-        let c = WaveletCompressor::new(s["width"].as_u64().unwrap() as usize, s["height"].as_u64().unwrap() as usize).unwrap();
-        for r in s["results"].as_array().unwrap().iter().filter(|r| r["method"] == "wavelet") {
+        let c = WaveletCompressor::new(
+            s["width"].as_u64().unwrap() as usize,
+            s["height"].as_u64().unwrap() as usize,
+        )
+        .unwrap();
+        for r in s["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|r| r["method"] == "wavelet")
+        {
             assert_eq!(c.levels() as u64, r["wavelet_level"].as_u64().unwrap());
         }
     }
@@ -121,9 +162,14 @@ fn more_coefficients_never_hurt() {
     let scene = &scenes()[1];
     for baseline in Baseline::ALL {
         let c = Compressor::new(baseline, scene.width, scene.height).unwrap();
-        let outs = c.compress_many(&scene.input_m, &[16, 32, 64, 128, 256, 1024]).unwrap();
+        let outs = c
+            .compress_many(&scene.input_m, &[16, 32, 64, 128, 256, 1024])
+            .unwrap();
         let errors: Vec<f64> = outs.iter().map(|o| mse(o, &scene.input_m)).collect();
-        assert!(errors.windows(2).all(|w| w[1] <= w[0] + 1e-9), "{baseline}: {errors:?}");
+        assert!(
+            errors.windows(2).all(|w| w[1] <= w[0] + 1e-9),
+            "{baseline}: {errors:?}"
+        );
     }
 }
 
@@ -142,8 +188,16 @@ fn compress_many_equals_one_at_a_time() {
 fn baseline_input_from_a_depth_image() {
     // The fixture scenes are preprocessed already; a canonical DepthImage gets there the same way.
     let scene = &scenes()[0];
-    let canonical: Vec<f32> = scene.input_m.iter().map(|&d| if d >= 10.0 { f32::INFINITY } else { d }).collect();
-    let image = DepthImage { width: scene.width as u32, height: scene.height as u32, depth_m: canonical };
+    let canonical: Vec<f32> = scene
+        .input_m
+        .iter()
+        .map(|&d| if d >= 10.0 { f32::INFINITY } else { d })
+        .collect();
+    let image = DepthImage {
+        width: scene.width as u32,
+        height: scene.height as u32,
+        depth_m: canonical,
+    };
     assert_eq!(baseline_input(&image, 10.0), scene.input_m);
 }
 

@@ -11,23 +11,40 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/bags")
+        .join(name)
 }
 
 fn expected(name: &str) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(fixture(&format!("{name}.expected.json"))).unwrap()).unwrap()
+    serde_json::from_str(
+        &std::fs::read_to_string(fixture(&format!("{name}.expected.json"))).unwrap(),
+    )
+    .unwrap()
 }
 
 fn sha(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 fn dce(args: &[&std::ffi::OsStr]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_dce")).args(args).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_dce"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 fn convert(input: &Path, output: &Path) -> std::process::Output {
-    dce(&["--quiet".as_ref(), "convert".as_ref(), input.as_os_str(), output.as_os_str(), "--json".as_ref()])
+    dce(&[
+        "--quiet".as_ref(),
+        "convert".as_ref(),
+        input.as_os_str(),
+        output.as_os_str(),
+        "--json".as_ref(),
+    ])
 }
 
 /// The output's profile, channels by topic (schema name, schema encoding, message encoding,
@@ -35,7 +52,19 @@ fn convert(input: &Path, output: &Path) -> std::process::Output {
 #[allow(clippy::type_complexity)]
 fn read_mcap(
     path: &Path,
-) -> (String, HashMap<String, (String, String, String, std::collections::BTreeMap<String, String>)>, Vec<(String, u64, u64, String, usize)>) {
+) -> (
+    String,
+    HashMap<
+        String,
+        (
+            String,
+            String,
+            String,
+            std::collections::BTreeMap<String, String>,
+        ),
+    >,
+    Vec<(String, u64, u64, String, usize)>,
+) {
     let bytes = std::fs::read(path).unwrap();
     let mut profile = String::new();
     for record in mcap::read::LinearReader::new(&bytes).unwrap() {
@@ -49,8 +78,15 @@ fn read_mcap(
         .channels
         .values()
         .map(|c| {
-            let (name, enc) = c.schema.as_ref().map(|s| (s.name.clone(), s.encoding.clone())).unwrap_or_default();
-            (c.topic.clone(), (name, enc, c.message_encoding.clone(), c.metadata.clone()))
+            let (name, enc) = c
+                .schema
+                .as_ref()
+                .map(|s| (s.name.clone(), s.encoding.clone()))
+                .unwrap_or_default();
+            (
+                c.topic.clone(),
+                (name, enc, c.message_encoding.clone(), c.metadata.clone()),
+            )
         })
         .collect();
     let options = mcap::read::Options::ValidateChunkCrcs.into();
@@ -58,7 +94,13 @@ fn read_mcap(
         .unwrap()
         .map(|m| {
             let m = m.unwrap();
-            (m.channel.topic.clone(), m.log_time, m.publish_time, sha(&m.data), m.data.len())
+            (
+                m.channel.topic.clone(),
+                m.log_time,
+                m.publish_time,
+                sha(&m.data),
+                m.data.len(),
+            )
         })
         .collect();
     (profile, channels, messages)
@@ -71,7 +113,13 @@ fn expected_messages(exp: &Value) -> Vec<(String, u64, u64, String, usize)> {
         .iter()
         .map(|m| {
             let t = m["log_time_ns"].as_u64().unwrap();
-            (m["topic"].as_str().unwrap().to_string(), t, t, m["sha256"].as_str().unwrap().to_string(), m["len"].as_u64().unwrap() as usize)
+            (
+                m["topic"].as_str().unwrap().to_string(),
+                t,
+                t,
+                m["sha256"].as_str().unwrap().to_string(),
+                m["len"].as_u64().unwrap() as usize,
+            )
         })
         .collect()
 }
@@ -91,10 +139,17 @@ fn conversion_keeps_every_message_and_channel() {
     ] {
         let out = dir.path().join(format!("{name}.mcap"));
         let run = convert(&fixture(name), &out);
-        assert!(run.status.success(), "{name}: {}", String::from_utf8_lossy(&run.stderr));
+        assert!(
+            run.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
         let summary: Value = serde_json::from_slice(&run.stdout).unwrap();
         let exp = expected(name);
-        assert_eq!(summary["messages"].as_u64().unwrap() as usize, exp["messages"].as_array().unwrap().len());
+        assert_eq!(
+            summary["messages"].as_u64().unwrap() as usize,
+            exp["messages"].as_array().unwrap().len()
+        );
 
         let (got_profile, channels, messages) = read_mcap(&out);
         assert_eq!(got_profile, profile, "{name}");
@@ -109,29 +164,64 @@ fn conversion_keeps_every_message_and_channel() {
         }
         assert_eq!(channels.len(), exp["channels"].as_array().unwrap().len());
         for c in exp["channels"].as_array().unwrap() {
-            let (schema, schema_encoding, message_encoding, metadata) = &channels[c["topic"].as_str().unwrap()];
+            let (schema, schema_encoding, message_encoding, metadata) =
+                &channels[c["topic"].as_str().unwrap()];
             let ty = c["type"].as_str().unwrap();
             if profile == "ros1" {
-                assert_eq!((schema.as_str(), schema_encoding.as_str(), message_encoding.as_str()), (ty.replace("/msg/", "/").as_str(), "ros1msg", "ros1"));
+                assert_eq!(
+                    (
+                        schema.as_str(),
+                        schema_encoding.as_str(),
+                        message_encoding.as_str()
+                    ),
+                    (ty.replace("/msg/", "/").as_str(), "ros1msg", "ros1")
+                );
                 assert_eq!(metadata["md5sum"], c["md5sum"].as_str().unwrap());
                 assert_eq!(metadata["callerid"], "/dce_fixture_camera");
             } else if ty == "dce_test_msgs/msg/Blob" {
-                assert_eq!((schema.as_str(), message_encoding.as_str()), ("", "cdr"), "schemaless");
+                assert_eq!(
+                    (schema.as_str(), message_encoding.as_str()),
+                    ("", "cdr"),
+                    "schemaless"
+                );
             } else {
-                assert_eq!((schema.as_str(), schema_encoding.as_str(), message_encoding.as_str()), (ty, "ros2msg", "cdr"));
-                assert!(metadata["offered_qos_profiles"].contains("history"), "{metadata:?}");
+                assert_eq!(
+                    (
+                        schema.as_str(),
+                        schema_encoding.as_str(),
+                        message_encoding.as_str()
+                    ),
+                    (ty, "ros2msg", "cdr")
+                );
+                assert!(
+                    metadata["offered_qos_profiles"].contains("history"),
+                    "{metadata:?}"
+                );
             }
         }
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), summary_files(name), "no temporary files left");
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            summary_files(name),
+            "no temporary files left"
+        );
     }
 }
 
 /// How many outputs exist after converting fixture `name` in the order of the test above.
 fn summary_files(name: &str) -> usize {
-    ["depth_none.bag", "depth_bz2.bag", "depth_lz4.bag", "ros2_db3_defs", "ros2_db3_nodefs", "ros2_mcap", "ros2_zstd_message", "ros2_zstd_file"]
-        .iter()
-        .position(|n| *n == name)
-        .unwrap()
+    [
+        "depth_none.bag",
+        "depth_bz2.bag",
+        "depth_lz4.bag",
+        "ros2_db3_defs",
+        "ros2_db3_nodefs",
+        "ros2_mcap",
+        "ros2_zstd_message",
+        "ros2_zstd_file",
+    ]
+    .iter()
+    .position(|n| *n == name)
+    .unwrap()
         + 1
 }
 
@@ -141,10 +231,22 @@ fn info_on_the_bag_and_on_the_converted_mcap_agree() {
     for name in ["depth_bz2.bag", "ros2_db3_defs"] {
         let out = dir.path().join(format!("{name}.mcap"));
         assert!(convert(&fixture(name), &out).status.success());
-        let bag_info = dce(&["info".as_ref(), "--json".as_ref(), fixture(name).as_os_str()]);
-        assert!(bag_info.status.success(), "{}", String::from_utf8_lossy(&bag_info.stderr));
+        let bag_info = dce(&[
+            "info".as_ref(),
+            "--json".as_ref(),
+            fixture(name).as_os_str(),
+        ]);
+        assert!(
+            bag_info.status.success(),
+            "{}",
+            String::from_utf8_lossy(&bag_info.stderr)
+        );
         let mcap_info = dce(&["info".as_ref(), "--json".as_ref(), out.as_os_str()]);
-        assert!(mcap_info.status.success(), "{}", String::from_utf8_lossy(&mcap_info.stderr));
+        assert!(
+            mcap_info.status.success(),
+            "{}",
+            String::from_utf8_lossy(&mcap_info.stderr)
+        );
         let a: Value = serde_json::from_slice(&bag_info.stdout).unwrap();
         let b: Value = serde_json::from_slice(&mcap_info.stdout).unwrap();
         assert_eq!(a, b, "{name}");
@@ -161,9 +263,20 @@ fn info_on_the_bag_and_on_the_converted_mcap_agree() {
 
 #[test]
 fn frames_decode_to_the_pixels_written() {
-    let pixels: Value = serde_json::from_str(&std::fs::read_to_string(fixture("pixels.json")).unwrap()).unwrap();
-    let f32_bits: Vec<u32> = pixels["f32_frame0_bits"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
-    let u16_mm: Vec<u16> = pixels["u16_frame0_mm"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u16).collect();
+    let pixels: Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture("pixels.json")).unwrap()).unwrap();
+    let f32_bits: Vec<u32> = pixels["f32_frame0_bits"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
+    let u16_mm: Vec<u16> = pixels["u16_frame0_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u16)
+        .collect();
     let dir = tempfile::tempdir().unwrap();
     for name in ["depth_lz4.bag", "ros2_db3_nodefs"] {
         let out = dir.path().join(format!("{name}.mcap"));
@@ -184,19 +297,28 @@ fn frames_decode_to_the_pixels_written() {
         let (from_bag, from_mcap) = (&frames_of[0], &frames_of[1]);
         for (a, b) in from_bag.iter().zip(from_mcap) {
             assert_eq!((&a.0, a.1), (&b.0, b.1));
-            let same = a.2.iter().zip(&b.2).all(|(x, y)| x.to_bits() == y.to_bits());
+            let same =
+                a.2.iter()
+                    .zip(&b.2)
+                    .all(|(x, y)| x.to_bits() == y.to_bits());
             assert!(same, "{name} {} at {}: pixels differ", a.0, a.1);
         }
         // And they are what the fixture script wrote: finite depths in metres as written,
         // 16UC1 millimetres / 1000.
-        let first_f32 = from_bag.iter().find(|f| f.0 == "/camera/depth/image_raw").unwrap();
+        let first_f32 = from_bag
+            .iter()
+            .find(|f| f.0 == "/camera/depth/image_raw")
+            .unwrap();
         for (got, bits) in first_f32.2.iter().zip(&f32_bits) {
             let written = f32::from_bits(*bits);
             if written.is_finite() && written > 0.0 {
                 assert_eq!(*got, written);
             }
         }
-        let first_u16 = from_bag.iter().find(|f| f.0 == "/camera/depth/image_rect_raw").unwrap();
+        let first_u16 = from_bag
+            .iter()
+            .find(|f| f.0 == "/camera/depth/image_rect_raw")
+            .unwrap();
         for (got, mm) in first_u16.2.iter().zip(&u16_mm) {
             if *mm > 0 {
                 assert!((got - *mm as f32 / 1000.0).abs() < 1e-6, "{got} vs {mm} mm");
@@ -218,7 +340,11 @@ fn damaged_bags_fail_clearly_and_leave_no_output() {
     for (name, data, needle) in [
         ("unknown.bag", unknown, "unknown compression 'zip'"),
         ("truncated.bag", truncated, "truncated"),
-        ("garbage.bag", b"#ROSBAG V2.0\nnonsense".to_vec(), "at byte 13"),
+        (
+            "garbage.bag",
+            b"#ROSBAG V2.0\nnonsense".to_vec(),
+            "at byte 13",
+        ),
     ] {
         let input = dir.path().join(name);
         std::fs::write(&input, data).unwrap();
@@ -226,17 +352,39 @@ fn damaged_bags_fail_clearly_and_leave_no_output() {
         let run = convert(&input, &out);
         assert_eq!(run.status.code(), Some(1), "{name}");
         let stderr = String::from_utf8_lossy(&run.stderr);
-        assert!(stderr.contains(name) && stderr.contains(needle), "{name}: {stderr}");
+        assert!(
+            stderr.contains(name) && stderr.contains(needle),
+            "{name}: {stderr}"
+        );
         assert!(!out.exists(), "{name}: no output on failure");
-        let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains("out.mcap")).collect();
-        assert!(leftovers.is_empty(), "{name}: temporary files left: {leftovers:?}");
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().contains("out.mcap"))
+            .collect();
+        assert!(
+            leftovers.is_empty(),
+            "{name}: temporary files left: {leftovers:?}"
+        );
     }
 
     // With --recover the whole messages before the damage are kept, the exit code says data was lost.
     let input = dir.path().join("truncated.bag");
     let out = dir.path().join("recovered.mcap");
-    let run = dce(&["--quiet".as_ref(), "--recover".as_ref(), "convert".as_ref(), input.as_os_str(), out.as_os_str(), "--json".as_ref()]);
-    assert_eq!(run.status.code(), Some(3), "{}", String::from_utf8_lossy(&run.stderr));
+    let run = dce(&[
+        "--quiet".as_ref(),
+        "--recover".as_ref(),
+        "convert".as_ref(),
+        input.as_os_str(),
+        out.as_os_str(),
+        "--json".as_ref(),
+    ]);
+    assert_eq!(
+        run.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     let summary: Value = serde_json::from_slice(&run.stdout).unwrap();
     assert_eq!(summary["lost"].as_array().unwrap().len(), 1);
     let (_, _, messages) = read_mcap(&out);
@@ -253,7 +401,10 @@ fn damaged_bags_fail_clearly_and_leave_no_output() {
     let run = convert(&mcap_in, &dir.path().join("again.mcap"));
     assert_eq!(run.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&run.stderr).contains("not a bag"));
-    let run = convert(&dir.path().join("missing.bag"), &dir.path().join("again.mcap"));
+    let run = convert(
+        &dir.path().join("missing.bag"),
+        &dir.path().join("again.mcap"),
+    );
     assert_eq!(run.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&run.stderr).contains("missing.bag"));
 }

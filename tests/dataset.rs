@@ -6,8 +6,15 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn dce(args: &[&str]) -> (i32, String, String) {
-    let o = Command::new(env!("CARGO_BIN_EXE_dce")).args(args).output().unwrap();
-    (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+    let o = Command::new(env!("CARGO_BIN_EXE_dce"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
 }
 
 fn s(p: &Path) -> &str {
@@ -16,7 +23,21 @@ fn s(p: &Path) -> &str {
 
 fn synth(dir: &Path, name: &str, seed: &str, w: &str, h: &str, enc: &str, frames: &str) -> PathBuf {
     let out = dir.join(name);
-    let (code, _, err) = dce(&["synth", s(&out), "--frames", frames, "--seed", seed, "--width", w, "--height", h, "--encoding", enc, "-q"]);
+    let (code, _, err) = dce(&[
+        "synth",
+        s(&out),
+        "--frames",
+        frames,
+        "--seed",
+        seed,
+        "--width",
+        w,
+        "--height",
+        h,
+        "--encoding",
+        enc,
+        "-q",
+    ]);
     assert_eq!(code, 0, "{err}");
     out
 }
@@ -38,7 +59,10 @@ fn contents(path: &Path) -> (BTreeMap<u64, serde_json::Value>, BTreeMap<String, 
 
 fn sha256_hex(path: &Path) -> String {
     use sha2::Digest;
-    sha2::Sha256::digest(std::fs::read(path).unwrap()).iter().map(|b| format!("{b:02x}")).collect()
+    sha2::Sha256::digest(std::fs::read(path).unwrap())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 #[test]
@@ -50,7 +74,19 @@ fn build_info_rebuild_and_train() {
     let build = |inputs: &[&Path]| {
         let mut args = vec!["dataset", "build"];
         args.extend(inputs.iter().map(|p| s(p)));
-        args.extend(["-o", s(&out), "--robot-radius", "0.2", "--resize", "64x36", "--min-valid", "0", "--test-fraction", "0.4", "-q"]);
+        args.extend([
+            "-o",
+            s(&out),
+            "--robot-radius",
+            "0.2",
+            "--resize",
+            "64x36",
+            "--min-valid",
+            "0",
+            "--test-fraction",
+            "0.4",
+            "-q",
+        ]);
         let (code, _, err) = dce(&args);
         assert_eq!(code, 0, "{err}");
         std::fs::read(&out).unwrap()
@@ -59,7 +95,12 @@ fn build_info_rebuild_and_train() {
 
     // Contents: 12 frames, four messages each, splits as the rule says.
     let (splits, counts) = contents(&out);
-    for t in ["/dce/depth", "/dce/depth/collision", "/dce/camera_info", "/dce/split"] {
+    for t in [
+        "/dce/depth",
+        "/dce/depth/collision",
+        "/dce/camera_info",
+        "/dce/split",
+    ] {
         assert_eq!(counts.get(t), Some(&12), "{t}: {counts:?}");
     }
     let ids = [sha256_hex(&a), sha256_hex(&b)];
@@ -67,10 +108,22 @@ fn build_info_rebuild_and_train() {
     for (t, rec) in &splits {
         let k = rec["source"].as_u64().unwrap() as usize;
         assert!(*t / dce::dataset::SOURCE_GAP_NS == k as u64);
-        let id: [u8; 32] = (0..32).map(|i| u8::from_str_radix(&ids[k][2 * i..2 * i + 2], 16).unwrap()).collect::<Vec<_>>().try_into().unwrap();
-        let want = dce::model::data::split_of(&id, rec["source_log_time_ns"].as_u64().unwrap(), 0.4);
+        let id: [u8; 32] = (0..32)
+            .map(|i| u8::from_str_radix(&ids[k][2 * i..2 * i + 2], 16).unwrap())
+            .collect::<Vec<_>>()
+            .try_into()
+            .unwrap();
+        let want =
+            dce::model::data::split_of(&id, rec["source_log_time_ns"].as_u64().unwrap(), 0.4);
         let got = rec["split"].as_str().unwrap();
-        assert_eq!(got, if want == dce::model::data::Split::Test { "test" } else { "train" });
+        assert_eq!(
+            got,
+            if want == dce::model::data::Split::Test {
+                "test"
+            } else {
+                "train"
+            }
+        );
         n_test += (got == "test") as u64;
     }
 
@@ -88,8 +141,16 @@ fn build_info_rebuild_and_train() {
     assert_eq!(srcs[0]["sha256"], ids[0].as_str());
     assert_eq!(srcs[1]["sha256"], ids[1].as_str());
     assert_eq!(srcs[0]["path"], s(&a));
-    assert_eq!(srcs[1]["size_bytes"], std::fs::metadata(&b).unwrap().len().to_string());
-    let depth_pixels: u64 = info["depth_bands"].as_object().unwrap().values().map(|v| v["pixels"].as_u64().unwrap()).sum();
+    assert_eq!(
+        srcs[1]["size_bytes"],
+        std::fs::metadata(&b).unwrap().len().to_string()
+    );
+    let depth_pixels: u64 = info["depth_bands"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v["pixels"].as_u64().unwrap())
+        .sum();
     assert_eq!(depth_pixels, 12 * 64 * 36);
     let (code, text, _) = dce(&["dataset", "info", s(&out)]);
     assert_eq!(code, 0);
@@ -104,7 +165,12 @@ fn build_info_rebuild_and_train() {
     assert_ne!(sha256_hex(&a), ids[0]);
     build(&[&a, &b]);
     let (splits2, _) = contents(&out);
-    let of_b = |m: &BTreeMap<u64, serde_json::Value>| m.values().filter(|r| r["source"] == 1).cloned().collect::<Vec<_>>();
+    let of_b = |m: &BTreeMap<u64, serde_json::Value>| {
+        m.values()
+            .filter(|r| r["source"] == 1)
+            .cloned()
+            .collect::<Vec<_>>()
+    };
     assert_eq!(of_b(&splits2), of_b(&splits));
     let (_, json, _) = dce(&["dataset", "info", s(&out), "--json"]);
     let info2: serde_json::Value = serde_json::from_str(&json).unwrap();
@@ -113,7 +179,23 @@ fn build_info_rebuild_and_train() {
 
     // dce train reads the dataset as it is.
     let model = dir.path().join("m.safetensors");
-    let (code, _, err) = dce(&["train", s(&out), "--out", s(&model), "--preset", "64x36", "--latent", "4", "--batch", "2", "--epochs", "1", "--max-steps", "1", "-q"]);
+    let (code, _, err) = dce(&[
+        "train",
+        s(&out),
+        "--out",
+        s(&model),
+        "--preset",
+        "64x36",
+        "--latent",
+        "4",
+        "--batch",
+        "2",
+        "--epochs",
+        "1",
+        "--max-steps",
+        "1",
+        "-q",
+    ]);
     assert_eq!(code, 0, "{err}");
     assert!(model.exists());
 }
@@ -122,7 +204,15 @@ fn build_info_rebuild_and_train() {
 fn bad_inputs_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("set.mcap");
-    let (code, _, err) = dce(&["dataset", "build", s(&dir.path().join("missing.mcap")), "-o", s(&out), "--robot-radius", "0.2"]);
+    let (code, _, err) = dce(&[
+        "dataset",
+        "build",
+        s(&dir.path().join("missing.mcap")),
+        "-o",
+        s(&out),
+        "--robot-radius",
+        "0.2",
+    ]);
     assert_eq!(code, 1);
     assert!(err.contains("missing.mcap"), "{err}");
     assert!(!out.exists());

@@ -40,8 +40,15 @@ fn messages(path: &Path) -> HashMap<String, Vec<(u64, Vec<u8>, String)>> {
     let mut out: HashMap<String, Vec<(u64, Vec<u8>, String)>> = HashMap::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
-        let schema = m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default();
-        out.entry(m.channel.topic.clone()).or_default().push((m.log_time, m.data.to_vec(), schema));
+        let schema = m
+            .channel
+            .schema
+            .as_ref()
+            .map(|s| s.name.clone())
+            .unwrap_or_default();
+        out.entry(m.channel.topic.clone())
+            .or_default()
+            .push((m.log_time, m.data.to_vec(), schema));
     }
     out
 }
@@ -55,7 +62,15 @@ fn encode_adds_latents_and_reconstructions_at_the_frame_size() {
     // The network reads 64x48: frames are resized to it and reconstructions back to 80x60.
     write_model(&model_path, ModelKind::Dce, 64, 48, 8);
     let output = dir.path().join("out.mcap");
-    let (code, stdout, err) = dce(&["encode", s(&input), s(&output), "--model", s(&model_path), "--json", "-q"]);
+    let (code, stdout, err) = dce(&[
+        "encode",
+        s(&input),
+        s(&output),
+        "--model",
+        s(&model_path),
+        "--json",
+        "-q",
+    ]);
     assert_eq!(code, 0, "{err}");
     let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(summary["frames"], 4);
@@ -90,9 +105,19 @@ fn encode_adds_latents_and_reconstructions_at_the_frame_size() {
         assert_eq!(latent.mean, want.mean);
         assert_eq!(latent.log_variance, want.log_variance);
         let image = msg::decode_image(ImageFamily::Ros2Cdr, &recons[i].1).unwrap();
-        assert_eq!((image.width, image.height, image.encoding.as_str()), (80, 60, "32FC1"));
-        let metres: Vec<f32> = image.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-        assert_eq!(metres, dce::model::resize_nearest(&want.reconstruction_m, (64, 48), (80, 60)));
+        assert_eq!(
+            (image.width, image.height, image.encoding.as_str()),
+            (80, 60, "32FC1")
+        );
+        let metres: Vec<f32> = image
+            .data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        assert_eq!(
+            metres,
+            dce::model::resize_nearest(&want.reconstruction_m, (64, 48), (80, 60))
+        );
         assert!(metres.iter().all(|m| (0.0..=10.0).contains(m)));
     }
     assert!(temp_leftovers(dir.path()).is_empty());
@@ -106,7 +131,15 @@ fn no_recon_writes_latents_only_and_a_vae_reconstructs_depth() {
     let dce_model = dir.path().join("dce.safetensors");
     write_model(&dce_model, ModelKind::Dce, 64, 48, 4);
     let out = dir.path().join("a.mcap");
-    let (code, _, err) = dce(&["encode", s(&input), s(&out), "--model", s(&dce_model), "--no-recon", "-q"]);
+    let (code, _, err) = dce(&[
+        "encode",
+        s(&input),
+        s(&out),
+        "--model",
+        s(&dce_model),
+        "--no-recon",
+        "-q",
+    ]);
     assert_eq!(code, 0, "{err}");
     let m = messages(&out);
     assert_eq!(m["/cam/depth/latent"].len(), 2);
@@ -115,7 +148,16 @@ fn no_recon_writes_latents_only_and_a_vae_reconstructs_depth() {
     let vae_model = dir.path().join("vae.safetensors");
     write_model(&vae_model, ModelKind::Vae, 64, 48, 4);
     let out = dir.path().join("b.mcap");
-    let (code, _, err) = dce(&["encode", s(&input), s(&out), "--model", s(&vae_model), "--depth-topic", DEPTH, "-q"]);
+    let (code, _, err) = dce(&[
+        "encode",
+        s(&input),
+        s(&out),
+        "--model",
+        s(&vae_model),
+        "--depth-topic",
+        DEPTH,
+        "-q",
+    ]);
     assert_eq!(code, 0, "{err}");
     let m = messages(&out);
     assert_eq!(m["/cam/depth/depth_recon"].len(), 2);
@@ -132,17 +174,34 @@ fn bad_models_and_mismatched_limits_are_clear_errors() {
     std::fs::write(&bad, b"not a model at all, just text").unwrap();
     let (code, _, err) = dce(&["encode", s(&input), s(&out), "--model", s(&bad)]);
     assert_eq!(code, 1);
-    assert!(err.contains("bad.safetensors") && err.contains("not a model file"), "{err}");
+    assert!(
+        err.contains("bad.safetensors") && err.contains("not a model file"),
+        "{err}"
+    );
     // A log handed over as the model.
     let (code, _, err) = dce(&["encode", s(&input), s(&out), "--model", s(&input)]);
     assert_eq!(code, 1);
-    assert!(err.contains("in.mcap") && err.contains("not a model file"), "{err}");
+    assert!(
+        err.contains("in.mcap") && err.contains("not a model file"),
+        "{err}"
+    );
 
     let model = dir.path().join("m.safetensors");
     write_model(&model, ModelKind::Dce, 64, 48, 4);
-    let (code, _, err) = dce(&["encode", s(&input), s(&out), "--model", s(&model), "--max-range", "5"]);
+    let (code, _, err) = dce(&[
+        "encode",
+        s(&input),
+        s(&out),
+        "--model",
+        s(&model),
+        "--max-range",
+        "5",
+    ]);
     assert_eq!(code, 1);
-    assert!(err.contains("--max-range") && err.contains("model's"), "{err}");
+    assert!(
+        err.contains("--max-range") && err.contains("model's"),
+        "{err}"
+    );
     assert!(!out.exists());
     assert!(temp_leftovers(dir.path()).is_empty());
 }

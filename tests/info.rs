@@ -17,7 +17,8 @@ fn interop() -> PathBuf {
 }
 
 fn expected() -> Value {
-    serde_json::from_str(&std::fs::read_to_string(interop().join("expected.json")).unwrap()).unwrap()
+    serde_json::from_str(&std::fs::read_to_string(interop().join("expected.json")).unwrap())
+        .unwrap()
 }
 
 fn info_json(path: &Path) -> Value {
@@ -39,25 +40,61 @@ fn info_json_matches_the_independent_writers() {
     for (name, want) in files {
         let got = info_json(&interop().join(name));
         // Every channel with its count.
-        let key = |c: &Value| (c["topic"].as_str().unwrap().to_string(), c["schema"].as_str().unwrap().to_string(), c["message_encoding"].as_str().unwrap().to_string(), c["messages"].as_u64().unwrap());
-        let got_ch: BTreeSet<_> = got["channels"].as_array().unwrap().iter().map(key).collect();
-        let want_ch: BTreeSet<_> = want["channels"].as_array().unwrap().iter().map(key).collect();
+        let key = |c: &Value| {
+            (
+                c["topic"].as_str().unwrap().to_string(),
+                c["schema"].as_str().unwrap().to_string(),
+                c["message_encoding"].as_str().unwrap().to_string(),
+                c["messages"].as_u64().unwrap(),
+            )
+        };
+        let got_ch: BTreeSet<_> = got["channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(key)
+            .collect();
+        let want_ch: BTreeSet<_> = want["channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(key)
+            .collect();
         assert_eq!(got_ch, want_ch, "{name}");
         // Every depth stream, nothing else.
         let streams = got["depth_streams"].as_array().unwrap();
         let images = want["images"].as_array().unwrap();
         assert_eq!(streams.len(), images.len(), "{name}");
         for img in images {
-            let s = streams.iter().find(|s| s["topic"] == img["topic"]).unwrap_or_else(|| panic!("{name}: {}", img["topic"]));
-            for k in ["schema", "message_encoding", "encoding", "width", "height", "camera_info_topic"] {
+            let s = streams
+                .iter()
+                .find(|s| s["topic"] == img["topic"])
+                .unwrap_or_else(|| panic!("{name}: {}", img["topic"]));
+            for k in [
+                "schema",
+                "message_encoding",
+                "encoding",
+                "width",
+                "height",
+                "camera_info_topic",
+            ] {
                 assert_eq!(s[k], img[k], "{name} {} {k}", img["topic"]);
             }
-            assert_eq!(s["frames"].as_u64().unwrap() as usize, img["frames"].as_array().unwrap().len(), "{name}");
+            assert_eq!(
+                s["frames"].as_u64().unwrap() as usize,
+                img["frames"].as_array().unwrap().len(),
+                "{name}"
+            );
             for k in ["fx", "fy", "cx", "cy"] {
                 assert!(close(&s[k], &img[k]), "{name} {k}: {} vs {}", s[k], img[k]);
             }
             assert_eq!(s["intrinsics_source"], "camera_info");
-            let times: Vec<u64> = img["frames"].as_array().unwrap().iter().map(|f| f["log_time_ns"].as_u64().unwrap()).collect();
+            let times: Vec<u64> = img["frames"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|f| f["log_time_ns"].as_u64().unwrap())
+                .collect();
             assert_eq!(s["first_log_time_ns"].as_u64(), times.iter().min().copied());
             assert_eq!(s["last_log_time_ns"].as_u64(), times.iter().max().copied());
         }
@@ -65,8 +102,21 @@ fn info_json_matches_the_independent_writers() {
         for s in streams {
             let keys: BTreeSet<&str> = s.as_object().unwrap().keys().map(String::as_str).collect();
             let want_keys: BTreeSet<&str> = [
-                "topic", "schema", "message_encoding", "encoding", "width", "height", "frames", "fx", "fy", "cx", "cy",
-                "camera_info_topic", "first_log_time_ns", "last_log_time_ns", "intrinsics_source",
+                "topic",
+                "schema",
+                "message_encoding",
+                "encoding",
+                "width",
+                "height",
+                "frames",
+                "fx",
+                "fy",
+                "cx",
+                "cy",
+                "camera_info_topic",
+                "first_log_time_ns",
+                "last_log_time_ns",
+                "intrinsics_source",
             ]
             .into();
             assert_eq!(keys, want_keys);
@@ -80,7 +130,11 @@ fn frames_of_the_interop_fixtures_have_the_recorded_pixels_and_headers() {
     let limits = RangeLimits::default();
     for (name, want) in exp["files"].as_object().unwrap() {
         let log = Log::open(&interop().join(name)).unwrap();
-        let frames: Vec<FrameItem> = log.frames(&ReadOptions::default()).unwrap().collect::<Result<_, _>>().unwrap();
+        let frames: Vec<FrameItem> = log
+            .frames(&ReadOptions::default())
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
         for img in want["images"].as_array().unwrap() {
             let topic = img["topic"].as_str().unwrap();
             let encoding = img["encoding"].as_str().unwrap();
@@ -88,7 +142,9 @@ fn frames_of_the_interop_fixtures_have_the_recorded_pixels_and_headers() {
                 .iter()
                 .filter_map(|f| match f {
                     FrameItem::Frame(f) if f.topic == topic => Some(&**f),
-                    FrameItem::Skipped { topic: t, reason, .. } if t == topic => panic!("{name} {topic}: {reason}"),
+                    FrameItem::Skipped {
+                        topic: t, reason, ..
+                    } if t == topic => panic!("{name} {topic}: {reason}"),
                     _ => None,
                 })
                 .collect();
@@ -100,7 +156,10 @@ fn frames_of_the_interop_fixtures_have_the_recorded_pixels_and_headers() {
                 assert_eq!(f.publish_time_ns, w["publish_time_ns"].as_u64().unwrap());
                 assert_eq!(f.sequence as u64, w["sequence"].as_u64().unwrap());
                 assert_eq!(f.header.stamp_sec, w["stamp_sec"].as_i64().unwrap());
-                assert_eq!(f.header.stamp_nsec as u64, w["stamp_nsec"].as_u64().unwrap());
+                assert_eq!(
+                    f.header.stamp_nsec as u64,
+                    w["stamp_nsec"].as_u64().unwrap()
+                );
                 assert_eq!(f.header.frame_id, img["frame_id"].as_str().unwrap());
                 assert_eq!(f.header.seq as u64, w["seq"].as_u64().unwrap());
                 assert_eq!(f.encoding.ros_name(), encoding);
@@ -122,7 +181,10 @@ fn frames_of_the_interop_fixtures_have_the_recorded_pixels_and_headers() {
                     .collect();
                 assert_eq!(f.image.depth_m.len(), want_px.len());
                 for (i, (a, b)) in f.image.depth_m.iter().zip(&want_px).enumerate() {
-                    assert!(a.to_bits() == b.to_bits(), "{name} {topic} frame {k} pixel {i}: {a} vs {b}");
+                    assert!(
+                        a.to_bits() == b.to_bits(),
+                        "{name} {topic} frame {k} pixel {i}: {a} vs {b}"
+                    );
                 }
             }
         }
@@ -136,17 +198,36 @@ fn human_form_lists_streams_intrinsics_and_other_channels() {
     let o = dce(&["info", path.to_str().unwrap()]);
     let (out, err) = text(&o);
     assert_eq!(o.status.code(), Some(0), "{err}");
-    assert!(out.contains("\"ros2\" profile, 4 channels, 20 messages"), "{out}");
-    assert!(out.contains(&format!("depth streams:\n  {DEPTH}\n")), "{out}");
+    assert!(
+        out.contains("\"ros2\" profile, 4 channels, 20 messages"),
+        "{out}"
+    );
+    assert!(
+        out.contains(&format!("depth streams:\n  {DEPTH}\n")),
+        "{out}"
+    );
     assert!(out.contains("sensor_msgs/msg/Image (cdr), 32FC1 8x6, 5 frames, log time 1.000000000 .. 1.400000000 s"), "{out}");
     assert!(out.contains(&format!("intrinsics fx 100.000 fy 101.000 cx 4.000 cy 3.000 (4.6 deg horizontal field of view), from camera info {INFO}")), "{out}");
     let other = out.split("other channels:").nth(1).unwrap();
-    assert!(other.contains("/cam/color/image_raw") && other.contains("/chatter") && other.contains(INFO), "{out}");
+    assert!(
+        other.contains("/cam/color/image_raw")
+            && other.contains("/chatter")
+            && other.contains(INFO),
+        "{out}"
+    );
     assert!(!other.contains(&format!("{DEPTH} ")), "{out}");
     // --depth-topic and --intrinsics reach the reader.
     let v = info_json(&path);
     assert_eq!(v["depth_streams"].as_array().unwrap().len(), 1);
-    let o = dce(&["info", "--json", "--depth-topic", "/cam/color/image_raw", "--intrinsics", "5,6,1,1", path.to_str().unwrap()]);
+    let o = dce(&[
+        "info",
+        "--json",
+        "--depth-topic",
+        "/cam/color/image_raw",
+        "--intrinsics",
+        "5,6,1,1",
+        path.to_str().unwrap(),
+    ]);
     let v: Value = serde_json::from_str(&text(&o).0).unwrap();
     assert_eq!(v["depth_streams"][0]["encoding"], Value::Null);
     assert_eq!(v["depth_streams"][0]["fx"], 5.0);

@@ -11,8 +11,13 @@ use dce::kernels::{self, reference, Adam, AdamConfig, ConvGeom};
 type R<T> = candle_core::Result<T>;
 
 fn fixture(name: &str) -> HashMap<String, Tensor> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/kernels").join(name);
-    Tensor::read_npz(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).into_iter().collect()
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/kernels")
+        .join(name);
+    Tensor::read_npz(&path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .into_iter()
+        .collect()
 }
 
 /// Largest difference relative to the largest magnitude of `want`.
@@ -21,7 +26,10 @@ fn rel_err(got: &Tensor, want: &Tensor) -> f32 {
     let g = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let w = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
-    g.iter().zip(&w).fold(0f32, |m, (a, b)| m.max((a - b).abs())) / scale
+    g.iter()
+        .zip(&w)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()))
+        / scale
 }
 
 fn assert_close(got: &Tensor, want: &Tensor, what: &str) {
@@ -37,8 +45,18 @@ struct Run {
     db: Tensor,
 }
 
-fn run(x: &Tensor, w: &Tensor, b: &Tensor, gy: Option<&Tensor>, f: impl Fn(&Tensor, &Tensor, &Tensor) -> R<Tensor>) -> (Run, Tensor) {
-    let (xv, wv, bv) = (Var::from_tensor(x).unwrap(), Var::from_tensor(w).unwrap(), Var::from_tensor(b).unwrap());
+fn run(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    gy: Option<&Tensor>,
+    f: impl Fn(&Tensor, &Tensor, &Tensor) -> R<Tensor>,
+) -> (Run, Tensor) {
+    let (xv, wv, bv) = (
+        Var::from_tensor(x).unwrap(),
+        Var::from_tensor(w).unwrap(),
+        Var::from_tensor(b).unwrap(),
+    );
     let y = f(xv.as_tensor(), wv.as_tensor(), bv.as_tensor()).unwrap();
     let gy = match gy {
         Some(g) => g.clone(),
@@ -46,7 +64,15 @@ fn run(x: &Tensor, w: &Tensor, b: &Tensor, gy: Option<&Tensor>, f: impl Fn(&Tens
     };
     let grads = (&y * &gy).unwrap().sum_all().unwrap().backward().unwrap();
     let get = |v: &Var| grads.get(v.as_tensor()).expect("gradient missing").clone();
-    (Run { dx: get(&xv), dw: get(&wv), db: get(&bv), y: y.detach() }, gy)
+    (
+        Run {
+            dx: get(&xv),
+            dw: get(&wv),
+            db: get(&bv),
+            y: y.detach(),
+        },
+        gy,
+    )
 }
 
 fn compare(got: &Run, want: &Run, what: &str) {
@@ -57,34 +83,54 @@ fn compare(got: &Run, want: &Run, what: &str) {
 }
 
 fn geom_of(f: &HashMap<String, Tensor>, name: &str) -> Vec<usize> {
-    f[&format!("{name}.geom")].to_dtype(DType::I64).unwrap().to_vec1::<i64>().unwrap().into_iter().map(|v| v as usize).collect()
+    f[&format!("{name}.geom")]
+        .to_dtype(DType::I64)
+        .unwrap()
+        .to_vec1::<i64>()
+        .unwrap()
+        .into_iter()
+        .map(|v| v as usize)
+        .collect()
 }
 
 fn torch_run(f: &HashMap<String, Tensor>, name: &str) -> Run {
     let t = |k: &str| f[&format!("{name}.{k}")].clone();
-    Run { y: t("y"), dx: t("dx"), dw: t("dw"), db: t("db") }
+    Run {
+        y: t("y"),
+        dx: t("dx"),
+        dw: t("dw"),
+        db: t("db"),
+    }
 }
 
 #[test]
 fn conv2d_matches_pytorch() {
     let f = fixture("conv.npz");
-    let names = ["conv_a", "conv_b", "conv_c", "conv_d", "conv_e", "conv_f", "conv_g"];
+    let names = [
+        "conv_a", "conv_b", "conv_c", "conv_d", "conv_e", "conv_f", "conv_g",
+    ];
     for name in names {
         let t = |k: &str| f[&format!("{name}.{k}")].clone();
         let g = geom_of(&f, name);
         let (stride, pad) = ((g[0], g[1]), [(g[2], g[3]), (g[4], g[5])]);
         let want = torch_run(&f, name);
-        let (fast, _) = run(&t("x"), &t("w"), &t("b"), Some(&t("gy")), |x, w, b| kernels::conv2d_padded(x, w, Some(b), stride, pad));
+        let (fast, _) = run(&t("x"), &t("w"), &t("b"), Some(&t("gy")), |x, w, b| {
+            kernels::conv2d_padded(x, w, Some(b), stride, pad)
+        });
         compare(&fast, &want, &format!("{name} fast"));
         // The candle reference takes symmetric padding only; pad explicitly otherwise.
         let (refr, _) = run(&t("x"), &t("w"), &t("b"), Some(&t("gy")), |x, w, b| {
-            let x = x.pad_with_zeros(2, pad[0].0, pad[0].1)?.pad_with_zeros(3, pad[1].0, pad[1].1)?;
+            let x = x
+                .pad_with_zeros(2, pad[0].0, pad[0].1)?
+                .pad_with_zeros(3, pad[1].0, pad[1].1)?;
             reference::conv2d(&x, w, Some(b), ConvGeom::new(stride, (0, 0)))
         });
         compare(&refr, &want, &format!("{name} candle reference"));
         if pad[0].0 == pad[0].1 && pad[1].0 == pad[1].1 {
             let geom = ConvGeom::new(stride, (pad[0].0, pad[1].0));
-            let (contract, _) = run(&t("x"), &t("w"), &t("b"), Some(&t("gy")), |x, w, b| kernels::conv2d(x, w, Some(b), geom));
+            let (contract, _) = run(&t("x"), &t("w"), &t("b"), Some(&t("gy")), |x, w, b| {
+                kernels::conv2d(x, w, Some(b), geom)
+            });
             compare(&contract, &want, &format!("{name} conv2d"));
         }
     }
@@ -93,14 +139,20 @@ fn conv2d_matches_pytorch() {
 #[test]
 fn conv_transpose2d_matches_pytorch() {
     let f = fixture("conv.npz");
-    for name in ["deconv_a", "deconv_b", "deconv_c", "deconv_d", "deconv_e", "deconv_f"] {
+    for name in [
+        "deconv_a", "deconv_b", "deconv_c", "deconv_d", "deconv_e", "deconv_f",
+    ] {
         let t = |k: &str| f[&format!("{name}.{k}")].clone();
         let g = geom_of(&f, name);
         let geom = ConvGeom::new((g[0], g[1]), (g[2], g[3])).with_output_padding((g[4], g[5]));
         let want = torch_run(&f, name);
-        let (fast, _) = run(&t("x"), &t("w"), &t("b"), Some(&t("gy")), |x, w, b| kernels::conv_transpose2d(x, w, Some(b), geom));
+        let (fast, _) = run(&t("x"), &t("w"), &t("b"), Some(&t("gy")), |x, w, b| {
+            kernels::conv_transpose2d(x, w, Some(b), geom)
+        });
         compare(&fast, &want, &format!("{name} fast"));
-        let (refr, _) = run(&t("x"), &t("w"), &t("b"), Some(&t("gy")), |x, w, b| reference::conv_transpose2d(x, w, Some(b), geom));
+        let (refr, _) = run(&t("x"), &t("w"), &t("b"), Some(&t("gy")), |x, w, b| {
+            reference::conv_transpose2d(x, w, Some(b), geom)
+        });
         compare(&refr, &want, &format!("{name} candle reference"));
     }
 }
@@ -109,7 +161,10 @@ fn conv_transpose2d_matches_pytorch() {
 struct Lcg(u64);
 impl Lcg {
     fn below(&mut self, n: usize) -> usize {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((self.0 >> 33) % n as u64) as usize
     }
     fn pick<T: Copy>(&mut self, v: &[T]) -> T {
@@ -138,8 +193,12 @@ fn conv2d_matches_candle_on_random_shapes() {
         let geom = ConvGeom::new(stride, padding);
         let (x, wt, b) = (randn(&[n, c, h, w]), randn(&[o, c, kh, kw]), randn(&[o]));
         let what = format!("conv2d n{n} c{c} {h}x{w} o{o} k{kh}x{kw} {geom:?}");
-        let (fast, gy) = run(&x, &wt, &b, None, |x, w, b| kernels::conv2d(x, w, Some(b), geom));
-        let (want, _) = run(&x, &wt, &b, Some(&gy), |x, w, b| reference::conv2d(x, w, Some(b), geom));
+        let (fast, gy) = run(&x, &wt, &b, None, |x, w, b| {
+            kernels::conv2d(x, w, Some(b), geom)
+        });
+        let (want, _) = run(&x, &wt, &b, Some(&gy), |x, w, b| {
+            reference::conv2d(x, w, Some(b), geom)
+        });
         compare(&fast, &want, &what);
     }
 }
@@ -160,10 +219,18 @@ fn conv_transpose2d_matches_candle_on_random_shapes() {
             continue;
         }
         cases += 1;
-        let (x, wt, b) = (randn(&[n, ci, h, w]), randn(&[ci, co, kh, kw]), randn(&[co]));
+        let (x, wt, b) = (
+            randn(&[n, ci, h, w]),
+            randn(&[ci, co, kh, kw]),
+            randn(&[co]),
+        );
         let what = format!("conv_transpose2d n{n} ci{ci} {h}x{w} co{co} k{kh}x{kw} {geom:?}");
-        let (fast, gy) = run(&x, &wt, &b, None, |x, w, b| kernels::conv_transpose2d(x, w, Some(b), geom));
-        let (want, _) = run(&x, &wt, &b, Some(&gy), |x, w, b| reference::conv_transpose2d(x, w, Some(b), geom));
+        let (fast, gy) = run(&x, &wt, &b, None, |x, w, b| {
+            kernels::conv_transpose2d(x, w, Some(b), geom)
+        });
+        let (want, _) = run(&x, &wt, &b, Some(&gy), |x, w, b| {
+            reference::conv_transpose2d(x, w, Some(b), geom)
+        });
         compare(&fast, &want, &what);
     }
 }
@@ -178,7 +245,13 @@ fn convolutions_without_bias_match_with_zero_bias() {
     assert_close(&a, &b, "conv2d without bias");
     let wt = randn(&[3, 4, 4, 4]);
     let a = kernels::conv_transpose2d(&x, &wt, None, g).unwrap();
-    let b = kernels::conv_transpose2d(&x, &wt, Some(&Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap()), g).unwrap();
+    let b = kernels::conv_transpose2d(
+        &x,
+        &wt,
+        Some(&Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap()),
+        g,
+    )
+    .unwrap();
     assert_close(&a, &b, "conv_transpose2d without bias");
 }
 
@@ -189,7 +262,13 @@ fn network_input_gets_no_gradient() {
     let x = randn(&[2, 1, 20, 30]);
     let w = Var::from_tensor(&randn(&[4, 1, 5, 5])).unwrap();
     let b = Var::from_tensor(&randn(&[4])).unwrap();
-    let y = kernels::conv2d(&x, w.as_tensor(), Some(b.as_tensor()), ConvGeom::square(2, 2)).unwrap();
+    let y = kernels::conv2d(
+        &x,
+        w.as_tensor(),
+        Some(b.as_tensor()),
+        ConvGeom::square(2, 2),
+    )
+    .unwrap();
     let grads = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
     assert!(grads.get(&x).is_none(), "the network input got a gradient");
     assert!(grads.get(w.as_tensor()).is_some() && grads.get(b.as_tensor()).is_some());
@@ -200,33 +279,78 @@ fn bad_shapes_are_errors() {
     let x = randn(&[1, 3, 8, 8]);
     let err = kernels::conv2d(&x, &randn(&[2, 4, 3, 3]), None, ConvGeom::square(1, 1)).unwrap_err();
     assert!(err.to_string().contains("channels"), "{err}");
-    let err = kernels::conv2d(&x, &randn(&[2, 3, 11, 11]), None, ConvGeom::square(1, 1)).unwrap_err();
+    let err =
+        kernels::conv2d(&x, &randn(&[2, 3, 11, 11]), None, ConvGeom::square(1, 1)).unwrap_err();
     assert!(err.to_string().contains("does not fit"), "{err}");
-    let err = kernels::conv2d(&x, &randn(&[2, 3, 3, 3]), None, ConvGeom::square(1, 1).with_output_padding((1, 0))).unwrap_err();
+    let err = kernels::conv2d(
+        &x,
+        &randn(&[2, 3, 3, 3]),
+        None,
+        ConvGeom::square(1, 1).with_output_padding((1, 0)),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("output padding"), "{err}");
-    let err = kernels::conv_transpose2d(&x, &randn(&[3, 2, 3, 3]), None, ConvGeom::square(2, 0).with_output_padding((2, 0))).unwrap_err();
+    let err = kernels::conv_transpose2d(
+        &x,
+        &randn(&[3, 2, 3, 3]),
+        None,
+        ConvGeom::square(2, 0).with_output_padding((2, 0)),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("smaller than the stride"), "{err}");
-    let err = kernels::conv2d(&x, &randn(&[2, 3, 3, 3]), Some(&randn(&[3])), ConvGeom::square(1, 1)).unwrap_err();
+    let err = kernels::conv2d(
+        &x,
+        &randn(&[2, 3, 3, 3]),
+        Some(&randn(&[3])),
+        ConvGeom::square(1, 1),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("bias"), "{err}");
 }
 
 fn adam_run(f: &HashMap<String, Tensor>, tag: &str, wd: f64) -> Vec<Vec<f32>> {
-    let vars: Vec<(String, Var)> =
-        ["p1", "p2"].iter().map(|p| (p.to_string(), Var::from_tensor(&f[&format!("{tag}.{p}.init")]).unwrap())).collect();
-    let cfg = AdamConfig { lr: 1e-2, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: wd };
+    let vars: Vec<(String, Var)> = ["p1", "p2"]
+        .iter()
+        .map(|p| {
+            (
+                p.to_string(),
+                Var::from_tensor(&f[&format!("{tag}.{p}.init")]).unwrap(),
+            )
+        })
+        .collect();
+    let cfg = AdamConfig {
+        lr: 1e-2,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        weight_decay: wd,
+    };
     let mut opt = Adam::new(vars.clone(), cfg).unwrap();
     let mut out = Vec::new();
     for step in 0..3 {
         let mut grads = GradStore::default();
         for (name, v) in &vars {
-            grads.insert(v.as_tensor(), f[&format!("{tag}.{name}.grad{step}")].clone());
+            grads.insert(
+                v.as_tensor(),
+                f[&format!("{tag}.{name}.grad{step}")].clone(),
+            );
         }
         opt.step(&grads).unwrap();
         for (name, v) in &vars {
             let want = &f[&format!("{tag}.{name}.after{step}")];
             let got = v.as_tensor();
-            let d = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(d <= 1e-6, "adam {tag} step {step} {name}: differs from torch.optim.Adam by {d:e}");
+            let d = (got - want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                d <= 1e-6,
+                "adam {tag} step {step} {name}: differs from torch.optim.Adam by {d:e}"
+            );
             out.push(got.flatten_all().unwrap().to_vec1::<f32>().unwrap());
         }
     }
@@ -246,7 +370,14 @@ fn adam_first_step_by_hand() {
     // up to eps: each parameter moves by almost exactly lr against its gradient.
     let theta = Var::from_vec(vec![1.0f32, -2.0, 0.5, 3.0], 4, &Device::Cpu).unwrap();
     let g = Tensor::from_vec(vec![0.5f32, -0.25, 2.0, 0.0], 4, &Device::Cpu).unwrap();
-    let mut opt = Adam::new(vec![("t".into(), theta.clone())], AdamConfig { lr: 0.1, ..Default::default() }).unwrap();
+    let mut opt = Adam::new(
+        vec![("t".into(), theta.clone())],
+        AdamConfig {
+            lr: 0.1,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let mut grads = GradStore::default();
     grads.insert(theta.as_tensor(), g);
     opt.step(&grads).unwrap();
@@ -264,20 +395,49 @@ fn adam_state_round_trip_resumes_bit_for_bit() {
     let path = dir.path().join("state.safetensors");
     let make = || {
         vec![
-            ("a".to_string(), Var::from_vec((0..300).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>(), (20, 15), &Device::Cpu).unwrap()),
-            ("b".to_string(), Var::from_vec((0..40000).map(|i| (i as f32 * 0.11).cos()).collect::<Vec<_>>(), 40000, &Device::Cpu).unwrap()),
+            (
+                "a".to_string(),
+                Var::from_vec(
+                    (0..300)
+                        .map(|i| (i as f32 * 0.37).sin())
+                        .collect::<Vec<_>>(),
+                    (20, 15),
+                    &Device::Cpu,
+                )
+                .unwrap(),
+            ),
+            (
+                "b".to_string(),
+                Var::from_vec(
+                    (0..40000)
+                        .map(|i| (i as f32 * 0.11).cos())
+                        .collect::<Vec<_>>(),
+                    40000,
+                    &Device::Cpu,
+                )
+                .unwrap(),
+            ),
         ]
     };
     let grad = |vars: &[(String, Var)], step: usize| {
         let mut g = GradStore::default();
         for (i, (_, v)) in vars.iter().enumerate() {
             let n = v.elem_count();
-            let vals: Vec<f32> = (0..n).map(|j| ((j * 7 + step * 13 + i) as f32 * 0.013).sin()).collect();
-            g.insert(v.as_tensor(), Tensor::from_vec(vals, v.shape(), &Device::Cpu).unwrap());
+            let vals: Vec<f32> = (0..n)
+                .map(|j| ((j * 7 + step * 13 + i) as f32 * 0.013).sin())
+                .collect();
+            g.insert(
+                v.as_tensor(),
+                Tensor::from_vec(vals, v.shape(), &Device::Cpu).unwrap(),
+            );
         }
         g
     };
-    let cfg = AdamConfig { lr: 1e-3, weight_decay: 0.01, ..Default::default() };
+    let cfg = AdamConfig {
+        lr: 1e-3,
+        weight_decay: 0.01,
+        ..Default::default()
+    };
     let first = make();
     let mut opt = Adam::new(first.clone(), cfg).unwrap();
     for step in 0..2 {
@@ -287,16 +447,39 @@ fn adam_state_round_trip_resumes_bit_for_bit() {
     candle_core::safetensors::save(&state, &path).unwrap();
 
     // A fresh optimizer over a copy of the parameters, restored from the file.
-    let second: Vec<(String, Var)> =
-        first.iter().map(|(n, v)| (n.clone(), Var::from_tensor(&v.as_tensor().copy().unwrap()).unwrap())).collect();
+    let second: Vec<(String, Var)> = first
+        .iter()
+        .map(|(n, v)| {
+            (
+                n.clone(),
+                Var::from_tensor(&v.as_tensor().copy().unwrap()).unwrap(),
+            )
+        })
+        .collect();
     let mut resumed = Adam::new(second.clone(), cfg).unwrap();
-    resumed.load_state(&candle_core::safetensors::load(&path, &Device::Cpu).unwrap()).unwrap();
+    resumed
+        .load_state(&candle_core::safetensors::load(&path, &Device::Cpu).unwrap())
+        .unwrap();
     assert_eq!(resumed.step_count(), 2);
     opt.step(&grad(&first, 2)).unwrap();
     resumed.step(&grad(&second, 2)).unwrap();
     for ((_, a), (_, b)) in first.iter().zip(&second) {
-        let (a, b) = (a.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap());
-        assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "resumed step differs");
+        let (a, b) = (
+            a.as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap(),
+            b.as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap(),
+        );
+        assert!(
+            a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+            "resumed step differs"
+        );
     }
 }
 
@@ -305,18 +488,36 @@ fn adam_state_errors_are_clear() {
     let v = Var::zeros((3, 2), DType::F32, &Device::Cpu).unwrap();
     let mut opt = Adam::new(vec![("w".into(), v)], AdamConfig::default()).unwrap();
     let mut state: HashMap<String, Tensor> = opt.state_tensors().unwrap().into_iter().collect();
-    state.insert("adam.m.w".into(), Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap());
+    state.insert(
+        "adam.m.w".into(),
+        Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap(),
+    );
     let err = opt.load_state(&state).unwrap_err().to_string();
     assert!(err.contains("adam.m.w") && err.contains("shape"), "{err}");
     state.remove("adam.step");
     let err = opt.load_state(&state).unwrap_err().to_string();
     assert!(err.contains("adam.step"), "{err}");
-    assert!(Adam::new(vec![], AdamConfig { beta1: 1.0, ..Default::default() }).is_err());
+    assert!(Adam::new(
+        vec![],
+        AdamConfig {
+            beta1: 1.0,
+            ..Default::default()
+        }
+    )
+    .is_err());
 }
 
 /// Output and input gradients of `f` against `g` (candle's ops), for sum(y * gy).
-fn compare_elementwise(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> R<Tensor>, g: impl Fn(&[Tensor]) -> R<Tensor>, what: &str) {
-    let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+fn compare_elementwise(
+    inputs: &[Tensor],
+    f: impl Fn(&[Tensor]) -> R<Tensor>,
+    g: impl Fn(&[Tensor]) -> R<Tensor>,
+    what: &str,
+) {
+    let vars: Vec<Var> = inputs
+        .iter()
+        .map(|t| Var::from_tensor(t).unwrap())
+        .collect();
     let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
     let (y1, y2) = (f(&ts).unwrap(), g(&ts).unwrap());
     assert_close(&y1, &y2, &format!("{what} output"));
@@ -327,7 +528,11 @@ fn compare_elementwise(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> R<Tensor>, g:
         match (g1.get(t), g2.get(t)) {
             (Some(a), Some(b)) => assert_close(a, b, &format!("{what} gradient {i}")),
             (None, None) => {}
-            (a, b) => panic!("{what} gradient {i}: present {} vs {}", a.is_some(), b.is_some()),
+            (a, b) => panic!(
+                "{what} gradient {i}: present {} vs {}",
+                a.is_some(),
+                b.is_some()
+            ),
         }
     }
 }
@@ -336,10 +541,30 @@ fn compare_elementwise(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> R<Tensor>, g:
 fn elementwise_ops_match_candle() {
     let shape = [3, 5, 17, 23];
     let (a, b) = (randn(&shape), randn(&shape));
-    compare_elementwise(&[a.clone()], |t| kernels::elu(&t[0], 1.0), |t| t[0].elu(1.0), "elu");
-    compare_elementwise(&[a.clone()], |t| kernels::elu(&t[0], 0.5), |t| t[0].elu(0.5), "elu alpha 0.5");
-    compare_elementwise(&[a.clone()], |t| kernels::relu(&t[0]), |t| t[0].relu(), "relu");
-    compare_elementwise(&[a.clone(), b.clone()], |t| kernels::add_elu(&t[0], &t[1], 1.0), |t| (&t[0] + &t[1])?.elu(1.0), "add_elu");
+    compare_elementwise(
+        &[a.clone()],
+        |t| kernels::elu(&t[0], 1.0),
+        |t| t[0].elu(1.0),
+        "elu",
+    );
+    compare_elementwise(
+        &[a.clone()],
+        |t| kernels::elu(&t[0], 0.5),
+        |t| t[0].elu(0.5),
+        "elu alpha 0.5",
+    );
+    compare_elementwise(
+        &[a.clone()],
+        |t| kernels::relu(&t[0]),
+        |t| t[0].relu(),
+        "relu",
+    );
+    compare_elementwise(
+        &[a.clone(), b.clone()],
+        |t| kernels::add_elu(&t[0], &t[1], 1.0),
+        |t| (&t[0] + &t[1])?.elu(1.0),
+        "add_elu",
+    );
     // The target of the loss: zeros and negatives are masked out.
     let target = (Tensor::rand(0f32, 1f32, &shape, &Device::Cpu).unwrap() - 0.3).unwrap();
     compare_elementwise(
@@ -347,7 +572,9 @@ fn elementwise_ops_match_candle() {
         |t| kernels::sigmoid_masked_sse(&t[0], &target),
         |t| {
             let mask = target.gt(0.0)?.to_dtype(DType::F32)?;
-            ((candle_nn::ops::sigmoid(&t[0])? - &target)? * mask)?.sqr()?.sum((1, 2, 3))
+            ((candle_nn::ops::sigmoid(&t[0])? - &target)? * mask)?
+                .sqr()?
+                .sum((1, 2, 3))
         },
         "sigmoid_masked_sse",
     );

@@ -34,7 +34,17 @@ fn hand_made_image() {
 #[test]
 fn one_grey_level_of_error_is_mse_one_on_the_paper_scale() {
     let truth = vec![5.0f32; 64];
-    let prediction: Vec<f32> = truth.iter().enumerate().map(|(i, t)| if i % 2 == 0 { t + ONE_GREY_LEVEL_M } else { t - ONE_GREY_LEVEL_M }).collect();
+    let prediction: Vec<f32> = truth
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            if i % 2 == 0 {
+                t + ONE_GREY_LEVEL_M
+            } else {
+                t - ONE_GREY_LEVEL_M
+            }
+        })
+        .collect();
     let mut sums = ErrorSums::new(10.0);
     sums.add_image(&prediction, &truth).unwrap();
     let s = sums.summary();
@@ -50,7 +60,11 @@ fn one_grey_level_of_error_is_mse_one_on_the_paper_scale() {
 #[test]
 fn over_claims_start_past_the_margin() {
     let truth = [3.0f32, 3.0, 3.0];
-    let prediction = [3.0 + OVER_CLAIM_MARGIN_M * 0.9, 3.0 + OVER_CLAIM_MARGIN_M * 1.1, 1.0];
+    let prediction = [
+        3.0 + OVER_CLAIM_MARGIN_M * 0.9,
+        3.0 + OVER_CLAIM_MARGIN_M * 1.1,
+        1.0,
+    ];
     let mut sums = ErrorSums::new(10.0);
     sums.add_image(&prediction, &truth).unwrap();
     // Only the second is too far; claiming less free space (the third) is never an over-claim.
@@ -75,8 +89,20 @@ fn pooled_over_pixels_but_image_sse_averaged_over_images() {
 fn merging_equals_adding_everything_to_one() {
     let frames: Vec<(Vec<f32>, Vec<f32>)> = (0..6)
         .map(|k| {
-            let truth: Vec<f32> = (0..50).map(|i| if (i + k) % 7 == 0 { 0.0 } else { 0.3 + ((i * 13 + k * 5) % 97) as f32 * 0.1 }).collect();
-            let pred: Vec<f32> = truth.iter().enumerate().map(|(i, t)| t + ((i as f32 + k as f32) * 0.7).sin() * 0.4).collect();
+            let truth: Vec<f32> = (0..50)
+                .map(|i| {
+                    if (i + k) % 7 == 0 {
+                        0.0
+                    } else {
+                        0.3 + ((i * 13 + k * 5) % 97) as f32 * 0.1
+                    }
+                })
+                .collect();
+            let pred: Vec<f32> = truth
+                .iter()
+                .enumerate()
+                .map(|(i, t)| t + ((i as f32 + k as f32) * 0.7).sin() * 0.4)
+                .collect();
             (pred, truth)
         })
         .collect();
@@ -87,7 +113,11 @@ fn merging_equals_adding_everything_to_one() {
     let mut a = ErrorSums::new(10.0);
     let mut b = ErrorSums::new(10.0);
     for (i, (p, t)) in frames.iter().enumerate() {
-        if i < 2 { a.add_image(p, t).unwrap() } else { b.add_image(p, t).unwrap() }
+        if i < 2 {
+            a.add_image(p, t).unwrap()
+        } else {
+            b.add_image(p, t).unwrap()
+        }
     }
     a.merge(&b).unwrap();
     let (x, y) = (a.summary(), all.summary());
@@ -95,7 +125,10 @@ fn merging_equals_adding_everything_to_one() {
     assert!(close(x.mse_255.unwrap(), y.mse_255.unwrap()));
     assert!(close(x.over_claim.unwrap(), y.over_claim.unwrap()));
     for band in DISTANCE_BANDS {
-        assert_eq!(x.band_mae_m(band.name).is_some(), y.band_mae_m(band.name).is_some());
+        assert_eq!(
+            x.band_mae_m(band.name).is_some(),
+            y.band_mae_m(band.name).is_some()
+        );
         if let (Some(p), Some(q)) = (x.band_mae_m(band.name), y.band_mae_m(band.name)) {
             assert!(close(p, q));
         }
@@ -106,7 +139,8 @@ fn merging_equals_adding_everything_to_one() {
 #[test]
 fn no_return_predictions_read_as_max_range_and_nan_as_zero() {
     let mut sums = ErrorSums::new(10.0);
-    sums.add_image(&[f32::INFINITY, f32::NAN], &[10.0, 2.0]).unwrap();
+    sums.add_image(&[f32::INFINITY, f32::NAN], &[10.0, 2.0])
+        .unwrap();
     let s = sums.summary();
     assert!(close(s.mae_m.unwrap(), 1.0));
     assert_eq!(s.over_claim, Some(0.0));

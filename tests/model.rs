@@ -12,7 +12,10 @@ use dce::{DepthImage, RangeLimits};
 use support::*;
 
 fn npz(name: &str) -> HashMap<String, Tensor> {
-    Tensor::read_npz(fixture(name)).unwrap().into_iter().collect()
+    Tensor::read_npz(fixture(name))
+        .unwrap()
+        .into_iter()
+        .collect()
 }
 
 fn meta(kind: ModelKind, preset: Preset, latent: usize) -> ModelMeta {
@@ -47,19 +50,32 @@ fn check_parity(model: &Model, expected: &HashMap<String, Tensor>, tol: f32) {
     let max_m = model.meta().limits.max_m;
     for (i, e) in encoded.iter().enumerate() {
         for (j, (a, b)) in e.mean.iter().zip(&mean[i]).enumerate() {
-            assert!(close(*a, *b, tol), "image {i} mean[{j}]: candle {a}, PyTorch {b}");
+            assert!(
+                close(*a, *b, tol),
+                "image {i} mean[{j}]: candle {a}, PyTorch {b}"
+            );
         }
         for (j, (a, b)) in e.log_variance.iter().zip(&logvar[i]).enumerate() {
-            assert!(close(*a, *b, tol), "image {i} log_variance[{j}]: candle {a}, PyTorch {b}");
+            assert!(
+                close(*a, *b, tol),
+                "image {i} log_variance[{j}]: candle {a}, PyTorch {b}"
+            );
         }
         assert_eq!(e.reconstruction_m.len(), (w * h) as usize);
         for (k, &px) in index.iter().enumerate() {
             let a = e.reconstruction_m[px as usize] / max_m;
             let b = recon[i][k];
-            assert!((a - b).abs() <= tol, "image {i} pixel {px}: candle {a}, PyTorch {b}");
+            assert!(
+                (a - b).abs() <= tol,
+                "image {i} pixel {px}: candle {a}, PyTorch {b}"
+            );
         }
         let sum: f64 = e.reconstruction_m.iter().map(|m| (*m / max_m) as f64).sum();
-        assert!((sum - sums[i]).abs() <= tol as f64 * sums[i], "image {i} sum: candle {sum}, PyTorch {}", sums[i]);
+        assert!(
+            (sum - sums[i]).abs() <= tol as f64 * sums[i],
+            "image {i} sum: candle {sum}, PyTorch {}",
+            sums[i]
+        );
     }
 }
 
@@ -67,13 +83,20 @@ fn check_parity(model: &Model, expected: &HashMap<String, Tensor>, tol: f32) {
 fn paper_preset_matches_pytorch_reference_within_1e4() {
     let arch = Architecture::derive(270, 480, 64).unwrap();
     let net = Network::new(arch.clone(), formula_params(&arch, false)).unwrap();
-    let model = Model::from_network(meta(ModelKind::Dce, Preset::Paper, 64), net, Device::Cpu, "formula".into());
+    let model = Model::from_network(
+        meta(ModelKind::Dce, Preset::Paper, 64),
+        net,
+        Device::Cpu,
+        "formula".into(),
+    );
     check_parity(&model, &npz("paper_parity.npz"), 1e-4);
 }
 
 fn gunzip_fixture(name: &str, dir: &std::path::Path) -> std::path::PathBuf {
     let mut bytes = Vec::new();
-    flate2::read::GzDecoder::new(std::fs::File::open(fixture(name)).unwrap()).read_to_end(&mut bytes).unwrap();
+    flate2::read::GzDecoder::new(std::fs::File::open(fixture(name)).unwrap())
+        .read_to_end(&mut bytes)
+        .unwrap();
     let out = dir.join(name.trim_end_matches(".gz"));
     std::fs::write(&out, bytes).unwrap();
     out
@@ -84,7 +107,14 @@ fn a_real_pytorch_checkpoint_imports_and_matches() {
     let dir = tempfile::tempdir().unwrap();
     let pth = gunzip_fixture("tiny.pth.gz", dir.path());
     let out = dir.path().join("tiny.safetensors");
-    let (code, _, err) = dce(&["import-weights", pth.to_str().unwrap(), out.to_str().unwrap(), "--preset", "64x48", "-q"]);
+    let (code, _, err) = dce(&[
+        "import-weights",
+        pth.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--preset",
+        "64x48",
+        "-q",
+    ]);
     assert_eq!(code, 0, "{err}");
     let model = Model::load(&out).unwrap();
     assert_eq!(model.meta().latent, 8, "latent size read from the shapes");
@@ -95,19 +125,42 @@ fn a_real_pytorch_checkpoint_imports_and_matches() {
     let arch = model.meta().architecture().unwrap();
     let want: HashMap<String, Tensor> = formula_params(&arch, true).into_iter().collect();
     for (name, t) in model.network().params() {
-        let diff = (&t - &want[&name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff = (&t - &want[&name])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert_eq!(diff, 0.0, "{name}");
     }
     check_parity(&model, &npz("tiny_parity.npz"), 1e-4);
 
     // Without --preset the decoder's size fits neither named preset: a clear error.
-    let (code, _, err) = dce(&["import-weights", pth.to_str().unwrap(), dir.path().join("x.safetensors").to_str().unwrap()]);
+    let (code, _, err) = dce(&[
+        "import-weights",
+        pth.to_str().unwrap(),
+        dir.path().join("x.safetensors").to_str().unwrap(),
+    ]);
     assert_ne!(code, 0);
-    assert!(err.contains("neither the paper nor the small preset"), "{err}");
+    assert!(
+        err.contains("neither the paper nor the small preset"),
+        "{err}"
+    );
     // The wrong size: the mismatching tensor is named.
-    let (code, _, err) = dce(&["import-weights", pth.to_str().unwrap(), dir.path().join("y.safetensors").to_str().unwrap(), "--preset", "small"]);
+    let (code, _, err) = dce(&[
+        "import-weights",
+        pth.to_str().unwrap(),
+        dir.path().join("y.safetensors").to_str().unwrap(),
+        "--preset",
+        "small",
+    ]);
     assert_ne!(code, 0);
-    assert!(err.contains("img_decoder.dense1.weight") || err.contains("encoder.dense0.weight"), "{err}");
+    assert!(
+        err.contains("img_decoder.dense1.weight") || err.contains("encoder.dense0.weight"),
+        "{err}"
+    );
     assert!(!dir.path().join("y.safetensors").exists());
 }
 
@@ -115,8 +168,14 @@ fn a_real_pytorch_checkpoint_imports_and_matches() {
 fn shapes_for_each_preset() {
     for (w, h, latent) in [(480u32, 270u32, 32usize), (240, 135, 64), (101, 77, 16)] {
         let arch = Architecture::derive(h as usize, w as usize, latent).unwrap();
-        let net = Network::new(arch.clone(), Network::init_params(&arch, 1, &Device::Cpu).unwrap()).unwrap();
-        let images: Vec<Vec<f32>> = (0..2).map(|i| network::input_values(&formula_depth(w, h, i), 10.0)).collect();
+        let net = Network::new(
+            arch.clone(),
+            Network::init_params(&arch, 1, &Device::Cpu).unwrap(),
+        )
+        .unwrap();
+        let images: Vec<Vec<f32>> = (0..2)
+            .map(|i| network::input_values(&formula_depth(w, h, i), 10.0))
+            .collect();
         let x = network::batch_tensor(&images, h as usize, w as usize, &Device::Cpu).unwrap();
         let (mean, logvar) = net.encode(&x).unwrap();
         assert_eq!(mean.dims(), &[2, latent]);
@@ -131,9 +190,14 @@ fn shapes_for_each_preset() {
 #[test]
 fn loss_is_the_masked_sum_plus_weighted_kl() {
     let arch = Architecture::derive(48, 64, 4).unwrap();
-    let net = Network::new(arch.clone(), Network::init_params(&arch, 2, &Device::Cpu).unwrap()).unwrap();
+    let net = Network::new(
+        arch.clone(),
+        Network::init_params(&arch, 2, &Device::Cpu).unwrap(),
+    )
+    .unwrap();
     let depth = formula_depth(64, 48, 0);
-    let x = network::batch_tensor(&[network::input_values(&depth, 10.0)], 48, 64, &Device::Cpu).unwrap();
+    let x = network::batch_tensor(&[network::input_values(&depth, 10.0)], 48, 64, &Device::Cpu)
+        .unwrap();
     let mut target = network::target_values(&depth, 10.0);
     for t in target.iter_mut().step_by(3) {
         *t = 0.0; // ignored by the loss
@@ -141,20 +205,45 @@ fn loss_is_the_masked_sum_plus_weighted_kl() {
     let t = network::batch_tensor(std::slice::from_ref(&target), 48, 64, &Device::Cpu).unwrap();
     let loss = net.loss(&x, &t, None, 3.0).unwrap();
     let (mean, logvar) = net.encode(&x).unwrap();
-    let probs = candle_nn::ops::sigmoid(&net.decode(&mean).unwrap()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let rec: f64 = probs.iter().zip(&target).filter(|(_, t)| **t > 0.0).map(|(p, t)| ((p - t) as f64).powi(2)).sum();
-    let (m, lv) = (mean.flatten_all().unwrap().to_vec1::<f32>().unwrap(), logvar.flatten_all().unwrap().to_vec1::<f32>().unwrap());
-    let kl: f64 = m.iter().zip(&lv).map(|(m, lv)| -0.5 * (1.0 + *lv as f64 - (*m as f64).powi(2) - (*lv as f64).exp())).sum();
+    let probs = candle_nn::ops::sigmoid(&net.decode(&mean).unwrap())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let rec: f64 = probs
+        .iter()
+        .zip(&target)
+        .filter(|(_, t)| **t > 0.0)
+        .map(|(p, t)| ((p - t) as f64).powi(2))
+        .sum();
+    let (m, lv) = (
+        mean.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        logvar.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+    );
+    let kl: f64 = m
+        .iter()
+        .zip(&lv)
+        .map(|(m, lv)| -0.5 * (1.0 + *lv as f64 - (*m as f64).powi(2) - (*lv as f64).exp()))
+        .sum();
     let total = rec + kl * 3.0 * 4.0 / (48.0 * 64.0);
     let got = loss.total.to_scalar::<f32>().unwrap() as f64;
-    assert!((got - total).abs() < 1e-3 * total.abs().max(1.0), "{got} vs {total}");
-    assert!((loss.reconstruction.to_scalar::<f32>().unwrap() as f64 - rec).abs() < 1e-3 * rec.max(1.0));
+    assert!(
+        (got - total).abs() < 1e-3 * total.abs().max(1.0),
+        "{got} vs {total}"
+    );
+    assert!(
+        (loss.reconstruction.to_scalar::<f32>().unwrap() as f64 - rec).abs() < 1e-3 * rec.max(1.0)
+    );
 }
 
 #[test]
 fn save_and_load_give_identical_outputs() {
     let dir = tempfile::tempdir().unwrap();
-    let preset = Preset::Custom { width: 80, height: 60 };
+    let preset = Preset::Custom {
+        width: 80,
+        height: 60,
+    };
     let arch = Architecture::derive(60, 80, 16).unwrap();
     let params = Network::init_params(&arch, 5, &Device::Cpu).unwrap();
     let net = Network::new(arch, params.clone()).unwrap();
@@ -166,7 +255,9 @@ fn save_and_load_give_identical_outputs() {
     assert_eq!(loaded.meta(), &m);
     assert_eq!(loaded.id().len(), 12);
     let images: Vec<DepthImage> = (0..3).map(|i| formula_depth(80, 60, i)).collect();
-    let before = Model::from_network(m.clone(), net, Device::Cpu, "x".into()).encode_reconstruct(&images).unwrap();
+    let before = Model::from_network(m.clone(), net, Device::Cpu, "x".into())
+        .encode_reconstruct(&images)
+        .unwrap();
     let after = loaded.encode_reconstruct(&images).unwrap();
     assert_eq!(before, after, "bit-identical after a round trip");
     // A frame of another size is resized to the input first.
@@ -175,7 +266,11 @@ fn save_and_load_give_identical_outputs() {
     let back = dce::model::resize_nearest(&after[0].reconstruction_m, (80, 60), (160, 120));
     assert_eq!(back.len(), 160 * 120);
     assert_eq!(back[0], after[0].reconstruction_m[0]);
-    assert!(loaded.require_kind(ModelKind::Dce, "dce score").unwrap_err().to_string().contains("needs a dce model"));
+    assert!(loaded
+        .require_kind(ModelKind::Dce, "dce score")
+        .unwrap_err()
+        .to_string()
+        .contains("needs a dce model"));
 }
 
 #[test]
@@ -184,25 +279,57 @@ fn bad_and_mismatched_model_files_are_clear_errors() {
     let p = |n: &str| dir.path().join(n);
     let err = |path: &std::path::Path| Model::load(path).unwrap_err().to_string();
 
-    std::fs::write(p("garbage.safetensors"), b"\x89MCAP0\r\nthis is not a model").unwrap();
+    std::fs::write(
+        p("garbage.safetensors"),
+        b"\x89MCAP0\r\nthis is not a model",
+    )
+    .unwrap();
     let e = err(&p("garbage.safetensors"));
-    assert!(e.contains("garbage.safetensors") && e.contains("not a model file"), "{e}");
+    assert!(
+        e.contains("garbage.safetensors") && e.contains("not a model file"),
+        "{e}"
+    );
     std::fs::write(p("short"), b"abc").unwrap();
     assert!(err(&p("short")).contains("too short"));
     assert!(err(&p("missing.safetensors")).contains("missing.safetensors"));
 
     // A safetensors file without dce's metadata.
     let t = Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap();
-    candle_core::safetensors::save(&HashMap::from([("w".to_string(), t)]), p("plain.safetensors")).unwrap();
+    candle_core::safetensors::save(
+        &HashMap::from([("w".to_string(), t)]),
+        p("plain.safetensors"),
+    )
+    .unwrap();
     let e = err(&p("plain.safetensors"));
-    assert!(e.contains("not a dce model file") && e.contains("import-weights"), "{e}");
+    assert!(
+        e.contains("not a dce model file") && e.contains("import-weights"),
+        "{e}"
+    );
 
     // Metadata that says latent 32 over tensors of latent 16.
     let arch = Architecture::derive(60, 80, 16).unwrap();
     let params = Network::init_params(&arch, 5, &Device::Cpu).unwrap();
-    io::write(&p("liar.safetensors"), &meta(ModelKind::Dce, Preset::Custom { width: 80, height: 60 }, 32), &params, &BTreeMap::new()).unwrap();
+    io::write(
+        &p("liar.safetensors"),
+        &meta(
+            ModelKind::Dce,
+            Preset::Custom {
+                width: 80,
+                height: 60,
+            },
+            32,
+        ),
+        &params,
+        &BTreeMap::new(),
+    )
+    .unwrap();
     let e = err(&p("liar.safetensors"));
-    assert!(e.contains("liar.safetensors") && e.contains("encoder.dense1.weight") && e.contains("[32, 512]"), "{e}");
+    assert!(
+        e.contains("liar.safetensors")
+            && e.contains("encoder.dense1.weight")
+            && e.contains("[32, 512]"),
+        "{e}"
+    );
 
     // A size the header contradicts.
     let mut m = meta(ModelKind::Dce, Preset::Small, 16);
@@ -214,13 +341,25 @@ fn bad_and_mismatched_model_files_are_clear_errors() {
     // A PyTorch checkpoint handed straight to a command that wants a model file.
     let pth = dir.path().join("tiny.pth");
     let mut bytes = Vec::new();
-    flate2::read::GzDecoder::new(std::fs::File::open(fixture("tiny.pth.gz")).unwrap()).read_to_end(&mut bytes).unwrap();
+    flate2::read::GzDecoder::new(std::fs::File::open(fixture("tiny.pth.gz")).unwrap())
+        .read_to_end(&mut bytes)
+        .unwrap();
     std::fs::write(&pth, bytes).unwrap();
     let e = err(&pth);
-    assert!(e.contains("tiny.pth") && e.contains("not a model file"), "{e}");
+    assert!(
+        e.contains("tiny.pth") && e.contains("not a model file"),
+        "{e}"
+    );
 
     // import-weights on something that is not a checkpoint.
-    let (code, _, stderr) = dce(&["import-weights", p("plain.safetensors").to_str().unwrap(), p("o.safetensors").to_str().unwrap()]);
+    let (code, _, stderr) = dce(&[
+        "import-weights",
+        p("plain.safetensors").to_str().unwrap(),
+        p("o.safetensors").to_str().unwrap(),
+    ]);
     assert_ne!(code, 0);
-    assert!(stderr.contains("plain.safetensors") && stderr.contains("not a PyTorch checkpoint"), "{stderr}");
+    assert!(
+        stderr.contains("plain.safetensors") && stderr.contains("not a PyTorch checkpoint"),
+        "{stderr}"
+    );
 }

@@ -38,7 +38,12 @@ fn read_all(file: &str) -> Vec<Record> {
             let m = m.unwrap();
             Record {
                 topic: m.channel.topic.clone(),
-                schema: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                schema: m
+                    .channel
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default(),
                 message_encoding: m.channel.message_encoding.clone(),
                 log_time: m.log_time,
                 publish_time: m.publish_time,
@@ -50,11 +55,20 @@ fn read_all(file: &str) -> Vec<Record> {
 }
 
 fn family_name(family: ImageFamily) -> String {
-    serde_json::to_value(family).unwrap().as_str().unwrap().to_string()
+    serde_json::to_value(family)
+        .unwrap()
+        .as_str()
+        .unwrap()
+        .to_string()
 }
 
 fn f64s(value: &Value) -> Vec<f64> {
-    value.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()
+    value
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect()
 }
 
 fn u64_of(value: &Value) -> u64 {
@@ -95,7 +109,11 @@ fn interop_fixtures_decode_to_the_written_values() {
         }
         for channel in entry["channels"].as_array().unwrap() {
             let topic = channel["topic"].as_str().unwrap();
-            assert_eq!(counts.get(topic).copied(), Some(u64_of(&channel["messages"])), "{file} {topic}");
+            assert_eq!(
+                counts.get(topic).copied(),
+                Some(u64_of(&channel["messages"])),
+                "{file} {topic}"
+            );
         }
 
         for want in entry["images"].as_array().unwrap() {
@@ -108,7 +126,10 @@ fn interop_fixtures_decode_to_the_written_values() {
                     .unwrap_or_else(|| panic!("{file} {topic}: no image family"));
                 assert_eq!(family_name(family), want["family"].as_str().unwrap());
                 assert_eq!(record.schema, want["schema"].as_str().unwrap());
-                assert_eq!(record.message_encoding, want["message_encoding"].as_str().unwrap());
+                assert_eq!(
+                    record.message_encoding,
+                    want["message_encoding"].as_str().unwrap()
+                );
                 assert_eq!(record.log_time, u64_of(&frame["log_time_ns"]));
                 assert_eq!(record.publish_time, u64_of(&frame["publish_time_ns"]));
                 assert_eq!(record.sequence as u64, u64_of(&frame["sequence"]));
@@ -123,18 +144,28 @@ fn interop_fixtures_decode_to_the_written_values() {
                 assert_eq!(image.height as u64, u64_of(&want["height"]));
                 assert_eq!(image.step as u64, u64_of(&want["step"]));
                 assert_eq!(image.is_bigendian, want["is_bigendian"].as_bool().unwrap());
-                assert_eq!(image.data.len() as u64, image.step as u64 * image.height as u64);
+                assert_eq!(
+                    image.data.len() as u64,
+                    image.step as u64 * image.height as u64
+                );
                 assert_eq!(image.header.frame_id, want["frame_id"].as_str().unwrap());
                 assert_eq!(image.header.seq as u64, u64_of(&frame["seq"]));
                 assert_eq!(image.header.stamp_sec as u64, u64_of(&frame["stamp_sec"]));
                 assert_eq!(image.header.stamp_nsec as u64, u64_of(&frame["stamp_nsec"]));
-                let bits: Vec<u64> =
-                    frame["sample_bits"].as_array().unwrap().iter().map(u64_of).collect();
+                let bits: Vec<u64> = frame["sample_bits"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(u64_of)
+                    .collect();
                 assert_eq!(sample_bits(&image), bits, "{file} {topic}");
                 // Row padding is the writer's, untouched.
                 let pad = u64_of(&want["padding_byte"]) as u8;
-                let row_bytes = image.width as usize * if image.encoding == "32FC1" { 4 } else { 2 };
-                assert!(image.data[row_bytes..image.step as usize].iter().all(|&b| b == pad));
+                let row_bytes =
+                    image.width as usize * if image.encoding == "32FC1" { 4 } else { 2 };
+                assert!(image.data[row_bytes..image.step as usize]
+                    .iter()
+                    .all(|&b| b == pad));
 
                 // Re-encoding in the same family gives back the same message (the Foxglove
                 // fixtures are little-endian, so nothing is swapped).
@@ -146,7 +177,11 @@ fn interop_fixtures_decode_to_the_written_values() {
         for want in entry["camera_infos"].as_array().unwrap() {
             let topic = want["topic"].as_str().unwrap();
             let got: Vec<&Record> = records.iter().filter(|r| r.topic == topic).collect();
-            assert_eq!(got.len() as u64, u64_of(&want["messages"]), "{file} {topic}");
+            assert_eq!(
+                got.len() as u64,
+                u64_of(&want["messages"]),
+                "{file} {topic}"
+            );
             for record in got {
                 let family = msg::camera_info_family(&record.schema, &record.message_encoding)
                     .unwrap_or_else(|| panic!("{file} {topic}: no camera info family"));
@@ -156,7 +191,10 @@ fn interop_fixtures_decode_to_the_written_values() {
                     .unwrap_or_else(|e| panic!("{file} {topic}: {e}"));
                 assert_eq!(info.width as u64, u64_of(&want["width"]));
                 assert_eq!(info.height as u64, u64_of(&want["height"]));
-                assert_eq!(info.distortion_model, want["distortion_model"].as_str().unwrap());
+                assert_eq!(
+                    info.distortion_model,
+                    want["distortion_model"].as_str().unwrap()
+                );
                 assert_eq!(info.d, f64s(&want["d"]));
                 assert_eq!(info.k.to_vec(), f64s(&want["k"]));
                 assert_eq!(info.r.to_vec(), f64s(&want["r"]));
@@ -174,13 +212,19 @@ fn interop_fixtures_decode_to_the_written_values() {
 /// The decoded pixels classify as REP 118 says (through the depth module's own decoder).
 #[test]
 fn interop_pixels_classify_per_rep_118() {
-    let limits = RangeLimits { min_m: 0.2, max_m: 10.0 };
+    let limits = RangeLimits {
+        min_m: 0.2,
+        max_m: 10.0,
+    };
     let records = read_all("ros2_32fc1.mcap");
     let big_endian = records
         .iter()
         .find(|r| r.topic == "/camera_be/depth/image_rect_raw")
         .expect("big-endian topic");
-    let little_endian = records.iter().find(|r| r.topic == "/camera/depth/image_rect_raw").unwrap();
+    let little_endian = records
+        .iter()
+        .find(|r| r.topic == "/camera/depth/image_rect_raw")
+        .unwrap();
     let mut depths = Vec::new();
     for record in [little_endian, big_endian] {
         let image = msg::decode_image(ImageFamily::Ros2Cdr, &record.data).unwrap();
@@ -225,7 +269,11 @@ fn interop_pixels_classify_per_rep_118() {
         // Row 0: 0 mm, 65535 mm, 150 mm, 20000 mm, 10000 mm.
         let classes: Vec<PixelClass> = (0..5).map(|u| depth.class(u, 0)).collect();
         use PixelClass::*;
-        assert_eq!(classes, [Invalid, NoReturn, Invalid, NoReturn, Valid], "{topic}");
+        assert_eq!(
+            classes,
+            [Invalid, NoReturn, Invalid, NoReturn, Valid],
+            "{topic}"
+        );
         assert_eq!(depth.get(4, 0), 10.0);
         assert_eq!(depth.get(5, 0), (500.0 + 37.0 * 5.0) / 1000.0);
     }
@@ -247,8 +295,14 @@ fn written_schemas_map_back_to_their_family() {
         let (name, _, _) = msg::schema_for(family, SchemaKind::CameraInfo);
         let encoding = msg::message_encoding(family, SchemaKind::CameraInfo);
         assert_eq!(msg::camera_info_family(name, encoding), Some(family));
-        let info = CameraInfo { width: 4, height: 3, k: [1.0; 9], ..CameraInfo::default() };
-        let back = msg::decode_camera_info(family, &msg::encode_camera_info(family, &info)).unwrap();
+        let info = CameraInfo {
+            width: 4,
+            height: 3,
+            k: [1.0; 9],
+            ..CameraInfo::default()
+        };
+        let back =
+            msg::decode_camera_info(family, &msg::encode_camera_info(family, &info)).unwrap();
         assert_eq!(back.k, info.k);
     }
 }
@@ -278,9 +332,16 @@ fn embedded_ros_schemas_match_the_fixture_writers_fields() {
             _ => continue,
         };
         let (name, encoding, ours) = msg::schema_for(ImageFamily::Ros2Cdr, kind);
-        assert_eq!((name, encoding), (schema.name.as_str(), schema.encoding.as_str()));
+        assert_eq!(
+            (name, encoding),
+            (schema.name.as_str(), schema.encoding.as_str())
+        );
         let theirs = std::str::from_utf8(&schema.data).unwrap();
-        assert_eq!(fields(std::str::from_utf8(ours).unwrap()), fields(theirs), "{name}");
+        assert_eq!(
+            fields(std::str::from_utf8(ours).unwrap()),
+            fields(theirs),
+            "{name}"
+        );
         checked += 1;
     }
     assert_eq!(checked, 2);
@@ -290,7 +351,12 @@ fn embedded_ros_schemas_match_the_fixture_writers_fields() {
 /// per family, with the values `make_fixtures.py --verify-dce` checks through the independent
 /// decoders (mcap-ros2-support, mcap-ros1-support/genpy, protobuf with dce's descriptor sets).
 fn dce_written_messages() -> Vec<(String, ImageFamily, SchemaKind, Vec<u8>)> {
-    let header = msg::Header { seq: 5, stamp_sec: 12, stamp_nsec: 34, frame_id: "dce_cam".into() };
+    let header = msg::Header {
+        seq: 5,
+        stamp_sec: 12,
+        stamp_nsec: 34,
+        frame_id: "dce_cam".into(),
+    };
     let image = RawImage {
         header: header.clone(),
         height: 2,
@@ -326,14 +392,24 @@ fn dce_written_messages() -> Vec<(String, ImageFamily, SchemaKind, Vec<u8>)> {
     ];
     let mut out = Vec::new();
     for (prefix, family) in families {
-        out.push((format!("/{prefix}/image"), family, SchemaKind::Image, msg::encode_image(family, &image)));
+        out.push((
+            format!("/{prefix}/image"),
+            family,
+            SchemaKind::Image,
+            msg::encode_image(family, &image),
+        ));
         out.push((
             format!("/{prefix}/camera_info"),
             family,
             SchemaKind::CameraInfo,
             msg::encode_camera_info(family, &info),
         ));
-        out.push((format!("/{prefix}/latent"), family, SchemaKind::Latent, msg::encode_latent(family, &latent)));
+        out.push((
+            format!("/{prefix}/latent"),
+            family,
+            SchemaKind::Latent,
+            msg::encode_latent(family, &latent),
+        ));
     }
     out
 }
@@ -345,7 +421,12 @@ fn write_dce_written(path: &std::path::Path) {
         let (name, encoding, schema) = msg::schema_for(family, kind);
         let schema_id = writer.add_schema(name, encoding, schema).unwrap();
         let channel = writer
-            .add_channel(schema_id, &topic, msg::message_encoding(family, kind), &BTreeMap::new())
+            .add_channel(
+                schema_id,
+                &topic,
+                msg::message_encoding(family, kind),
+                &BTreeMap::new(),
+            )
             .unwrap();
         let header = mcap::records::MessageHeader {
             channel_id: channel,
@@ -375,12 +456,25 @@ fn dce_written_messages_match_the_golden_file() {
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
     for (record, (topic, family, kind, data)) in records.iter().zip(&want) {
         assert_eq!(&record.topic, topic);
-        assert_eq!(record.message_encoding, msg::message_encoding(*family, *kind));
-        assert!(&record.data == data, "{topic}: dce now encodes different bytes");
+        assert_eq!(
+            record.message_encoding,
+            msg::message_encoding(*family, *kind)
+        );
+        assert!(
+            &record.data == data,
+            "{topic}: dce now encodes different bytes"
+        );
         let (name, encoding, schema) = msg::schema_for(*family, *kind);
-        let channel = summary.channels.values().find(|c| &c.topic == topic).unwrap();
+        let channel = summary
+            .channels
+            .values()
+            .find(|c| &c.topic == topic)
+            .unwrap();
         let written = channel.schema.as_ref().unwrap();
-        assert_eq!((written.name.as_str(), written.encoding.as_str()), (name, encoding));
+        assert_eq!(
+            (written.name.as_str(), written.encoding.as_str()),
+            (name, encoding)
+        );
         assert!(&written.data[..] == schema, "{topic}: schema file changed");
     }
 }

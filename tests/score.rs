@@ -18,23 +18,54 @@ const H: u32 = 54;
 const TOPIC: &str = "/camera/depth/image_raw";
 
 fn f32_bytes(values: &[f32]) -> Vec<u8> {
-    values.iter().flat_map(|v| (if v.is_finite() { *v } else { f32::NAN }).to_le_bytes()).collect()
+    values
+        .iter()
+        .flat_map(|v| (if v.is_finite() { *v } else { f32::NAN }).to_le_bytes())
+        .collect()
 }
 
 /// A log as `dce collide` leaves it: depth, camera info, and `<T>/collision` at the same times.
 fn collided_log(path: &Path, frames: u64) {
-    let synth = Synth::new(SynthConfig { width: W, height: H, hfov_deg: 87.0, seed: 7, noise: None }).unwrap();
+    let synth = Synth::new(SynthConfig {
+        width: W,
+        height: H,
+        hfov_deg: 87.0,
+        seed: 7,
+        noise: None,
+    })
+    .unwrap();
     let cam = synth.intrinsics();
     let limits = RangeLimits::default();
     let robot = RobotShape::cube(0.2).unwrap();
     let mut log = LogWriter::create(path, "ros2").unwrap();
     let none = BTreeMap::new();
-    let depth_ch = log.add_channel(TOPIC, ImageFamily::Ros2Cdr, SchemaKind::Image, &none).unwrap();
-    let info_ch = log.add_channel("/camera/depth/camera_info", ImageFamily::Ros2Cdr, SchemaKind::CameraInfo, &none).unwrap();
-    let coll_ch = log.add_channel(&format!("{TOPIC}/collision"), ImageFamily::Ros2Cdr, SchemaKind::Image, &none).unwrap();
+    let depth_ch = log
+        .add_channel(TOPIC, ImageFamily::Ros2Cdr, SchemaKind::Image, &none)
+        .unwrap();
+    let info_ch = log
+        .add_channel(
+            "/camera/depth/camera_info",
+            ImageFamily::Ros2Cdr,
+            SchemaKind::CameraInfo,
+            &none,
+        )
+        .unwrap();
+    let coll_ch = log
+        .add_channel(
+            &format!("{TOPIC}/collision"),
+            ImageFamily::Ros2Cdr,
+            SchemaKind::Image,
+            &none,
+        )
+        .unwrap();
     for frame in synth.frames(0, frames) {
         let t = 1_000_000_000 + frame.index * 100_000_000;
-        let header = Header { seq: 0, stamp_sec: (t / 1_000_000_000) as i64, stamp_nsec: (t % 1_000_000_000) as u32, frame_id: "cam".into() };
+        let header = Header {
+            seq: 0,
+            stamp_sec: (t / 1_000_000_000) as i64,
+            stamp_nsec: (t % 1_000_000_000) as u32,
+            frame_id: "cam".into(),
+        };
         let image = |data: Vec<u8>| RawImage {
             header: header.clone(),
             height: H,
@@ -44,7 +75,16 @@ fn collided_log(path: &Path, frames: u64) {
             step: W * 4,
             data,
         };
-        log.write(depth_ch, t, t, &msg::encode_image(ImageFamily::Ros2Cdr, &image(f32_bytes(&frame.image.depth_m)))).unwrap();
+        log.write(
+            depth_ch,
+            t,
+            t,
+            &msg::encode_image(
+                ImageFamily::Ros2Cdr,
+                &image(f32_bytes(&frame.image.depth_m)),
+            ),
+        )
+        .unwrap();
         let info = CameraInfo {
             header: header.clone(),
             height: H,
@@ -53,14 +93,28 @@ fn collided_log(path: &Path, frames: u64) {
             d: vec![0.0; 5],
             k: [cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0],
             r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+            p: [
+                cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
             binning_x: 0,
             binning_y: 0,
         };
-        log.write(info_ch, t, t, &msg::encode_camera_info(ImageFamily::Ros2Cdr, &info)).unwrap();
+        log.write(
+            info_ch,
+            t,
+            t,
+            &msg::encode_camera_info(ImageFamily::Ros2Cdr, &info),
+        )
+        .unwrap();
         let canonical = frame.canonical(limits);
         let collision = collision_image(&canonical, &cam, &robot, CollisionMethod::Exact, limits);
-        log.write(coll_ch, t, t, &msg::encode_image(ImageFamily::Ros2Cdr, &image(f32_bytes(&collision.depth_m)))).unwrap();
+        log.write(
+            coll_ch,
+            t,
+            t,
+            &msg::encode_image(ImageFamily::Ros2Cdr, &image(f32_bytes(&collision.depth_m))),
+        )
+        .unwrap();
     }
     log.finish().unwrap();
 }
@@ -72,7 +126,10 @@ fn model_file(path: &Path, kind: ModelKind, latent: usize) {
     let params = Network::init_params(&arch, 1, &candle_core::Device::Cpu).unwrap();
     let meta = ModelMeta {
         kind,
-        preset: Preset::Custom { width: w, height: h },
+        preset: Preset::Custom {
+            width: w,
+            height: h,
+        },
         latent,
         input_width: w,
         input_height: h,
@@ -85,7 +142,10 @@ fn model_file(path: &Path, kind: ModelKind, latent: usize) {
 }
 
 fn dce(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_dce")).args(args).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_dce"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 struct Fixture {
@@ -101,7 +161,11 @@ fn fixture() -> Fixture {
     collided_log(&log, 6);
     model_file(&root.join("dce32.safetensors"), ModelKind::Dce, 32);
     model_file(&root.join("vae32.safetensors"), ModelKind::Vae, 32);
-    Fixture { _dir: dir, root, log }
+    Fixture {
+        _dir: dir,
+        root,
+        log,
+    }
 }
 
 #[test]
@@ -133,28 +197,64 @@ fn json_csv_markdown_and_plots() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains("Table 1") && stdout.contains("Table 2"), "{stdout}");
+    assert!(
+        stdout.contains("Table 1") && stdout.contains("Table 2"),
+        "{stdout}"
+    );
 
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("score.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("score.json")).unwrap()).unwrap();
     assert_eq!(json["frames"], 6);
     assert_eq!(json["split"], "all");
     assert_eq!(json["size"], serde_json::json!([W, H]));
     let rows = |t: &str| -> Vec<(String, u64)> {
-        json[t].as_array().unwrap().iter().map(|r| (r["method"].as_str().unwrap().to_string(), r["latent"].as_u64().unwrap())).collect()
+        json[t]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| {
+                (
+                    r["method"].as_str().unwrap().to_string(),
+                    r["latent"].as_u64().unwrap(),
+                )
+            })
+            .collect()
     };
     let s = |m: &str, n: u64| (m.to_string(), n);
-    assert_eq!(rows("table1"), vec![s("vae", 32), s("wavelet", 32), s("wavelet", 64), s("fft", 32), s("fft", 64)]);
+    assert_eq!(
+        rows("table1"),
+        vec![
+            s("vae", 32),
+            s("wavelet", 32),
+            s("wavelet", 64),
+            s("fft", 32),
+            s("fft", 64)
+        ]
+    );
     assert_eq!(
         rows("table2"),
-        vec![s("dce", 32), s("P(vae)", 32), s("P(wavelet)", 32), s("P(wavelet)", 64), s("P(fft)", 32), s("P(fft)", 64)]
+        vec![
+            s("dce", 32),
+            s("P(vae)", 32),
+            s("P(wavelet)", 32),
+            s("P(wavelet)", 64),
+            s("P(fft)", 32),
+            s("P(fft)", 64)
+        ]
     );
     for table in ["table1", "table2"] {
         for r in json[table].as_array().unwrap() {
             for key in ["mse_255", "mse_m2", "mae_m", "image_sse_unit", "over_claim"] {
-                assert!(r[key].as_f64().is_some_and(|v| v.is_finite() && v >= 0.0), "{table} {r}: {key}");
+                assert!(
+                    r[key].as_f64().is_some_and(|v| v.is_finite() && v >= 0.0),
+                    "{table} {r}: {key}"
+                );
             }
             let mse_m2 = r["mse_m2"].as_f64().unwrap();
-            assert!((r["mse_255"].as_f64().unwrap() - mse_m2 * 25.5 * 25.5).abs() < 1e-6 * mse_m2.max(1.0) * 650.25);
+            assert!(
+                (r["mse_255"].as_f64().unwrap() - mse_m2 * 25.5 * 25.5).abs()
+                    < 1e-6 * mse_m2.max(1.0) * 650.25
+            );
             let bands = r["mae_by_band_m"].as_object().unwrap();
             assert_eq!(bands.keys().collect::<Vec<_>>(), vec!["0-2", "2-5", "5-10"]);
             assert_eq!(r["frames"], 6);
@@ -171,20 +271,42 @@ fn json_csv_markdown_and_plots() {
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines[0], dce::commands::score::CSV_HEADER);
     assert_eq!(lines.len(), 1 + 5 + 6);
-    assert!(lines.iter().skip(1).all(|l| l.split(',').count() == lines[0].split(',').count()), "{csv}");
+    assert!(
+        lines
+            .iter()
+            .skip(1)
+            .all(|l| l.split(',').count() == lines[0].split(',').count()),
+        "{csv}"
+    );
     let md = std::fs::read_to_string(p("score.md")).unwrap();
-    assert!(md.contains("## Table 1") && md.contains("| P(fft) | 64 |"), "{md}");
+    assert!(
+        md.contains("## Table 1") && md.contains("| P(fft) | 64 |"),
+        "{md}"
+    );
 
-    for (name, size) in [("table1_mse.png", Some((900, 540))), ("table2_over_claim.png", Some((900, 540))), ("frame_0.png", None), ("frame_1.png", None)] {
-        let file = std::fs::File::open(f.root.join("plots").join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let mut reader = png::Decoder::new(std::io::BufReader::new(file)).read_info().unwrap();
+    for (name, size) in [
+        ("table1_mse.png", Some((900, 540))),
+        ("table2_over_claim.png", Some((900, 540))),
+        ("frame_0.png", None),
+        ("frame_1.png", None),
+    ] {
+        let file = std::fs::File::open(f.root.join("plots").join(name))
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+            .read_info()
+            .unwrap();
         let mut buf = vec![0; reader.output_buffer_size().unwrap()];
         let info = reader.next_frame(&mut buf).unwrap();
         if let Some((w, h)) = size {
             assert_eq!((info.width, info.height), (w, h), "{name}");
         } else {
             // Four rows of 240-pixel panels, five columns (truth + dce, P(vae), P(wavelet), P(fft)).
-            assert!(info.width >= 5 * 240 && info.height >= 4 * (240 * H / W), "{name}: {}x{}", info.width, info.height);
+            assert!(
+                info.width >= 5 * 240 && info.height >= 4 * (240 * H / W),
+                "{name}: {}x{}",
+                info.width,
+                info.height
+            );
         }
     }
     assert!(!f.root.join("plots/frame_2.png").exists());
@@ -195,9 +317,19 @@ fn test_split_and_errors() {
     let f = fixture();
     let log = f.log.display().to_string();
     // 6 frames at a 15 % test share may leave the split empty: either way the answer is clear.
-    let out = dce(&["score", &log, "--baselines", "fft", "--latent-dims", "32", "--json", &f.root.join("t.json").display().to_string()]);
+    let out = dce(&[
+        "score",
+        &log,
+        "--baselines",
+        "fft",
+        "--latent-dims",
+        "32",
+        "--json",
+        &f.root.join("t.json").display().to_string(),
+    ]);
     if out.status.success() {
-        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(f.root.join("t.json")).unwrap()).unwrap();
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(f.root.join("t.json")).unwrap()).unwrap();
         assert_eq!(json["split"], "test");
         assert!(json["frames"].as_u64().unwrap() < 6);
     } else {
@@ -205,9 +337,27 @@ fn test_split_and_errors() {
         assert!(stderr.contains("--all"), "{stderr}");
     }
     // Every frame of the test split at a test share of 0.99 is most of them; --max-frames caps it.
-    let out = dce(&["score", &log, "--test-fraction", "0.99", "--max-frames", "2", "--baselines", "wavelet", "--latent-dims", "32", "--json", &f.root.join("m.json").display().to_string()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(f.root.join("m.json")).unwrap()).unwrap();
+    let out = dce(&[
+        "score",
+        &log,
+        "--test-fraction",
+        "0.99",
+        "--max-frames",
+        "2",
+        "--baselines",
+        "wavelet",
+        "--latent-dims",
+        "32",
+        "--json",
+        &f.root.join("m.json").display().to_string(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.root.join("m.json")).unwrap()).unwrap();
     assert_eq!(json["frames"], 2);
 
     let out = dce(&["score", &log, "--all", "--baselines", "dct"]);
@@ -220,7 +370,11 @@ fn test_split_and_errors() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nope.safetensors"));
     // A log without collision images cannot be scored against them.
-    let out = dce(&["score", &f.root.join("dce32.safetensors").display().to_string(), "--all"]);
+    let out = dce(&[
+        "score",
+        &f.root.join("dce32.safetensors").display().to_string(),
+        "--all",
+    ]);
     assert!(!out.status.success());
 }
 
@@ -228,22 +382,53 @@ fn test_split_and_errors() {
 fn demo_runs_end_to_end_at_a_tiny_size() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
-    let o = dce(&["demo", "--out", &out.display().to_string(), "--frames", "24", "--steps", "1", "--preset", "64x36", "--latent", "32"]);
+    let o = dce(&[
+        "demo",
+        "--out",
+        &out.display().to_string(),
+        "--frames",
+        "24",
+        "--steps",
+        "1",
+        "--preset",
+        "64x36",
+        "--latent",
+        "32",
+    ]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
     // Every step printed its command line, and the summary lists what was written.
-    for cmd in ["$ dce synth", "$ dce collide", "$ dce train", "--model vae", "$ dce score"] {
+    for cmd in [
+        "$ dce synth",
+        "$ dce collide",
+        "$ dce train",
+        "--model vae",
+        "$ dce score",
+    ] {
         assert!(stderr.contains(cmd), "{cmd}: {stderr}");
     }
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("score.json"), "{stdout}");
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("score.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("score.json")).unwrap()).unwrap();
     assert_eq!(json["split"], "test");
     assert_eq!(json["models"].as_array().unwrap().len(), 2);
-    let methods: Vec<&str> = json["table2"].as_array().unwrap().iter().map(|r| r["method"].as_str().unwrap()).collect();
-    assert!(methods.contains(&"dce") && methods.contains(&"P(vae)") && methods.contains(&"P(fft)"), "{methods:?}");
+    let methods: Vec<&str> = json["table2"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["method"].as_str().unwrap())
+        .collect();
+    assert!(
+        methods.contains(&"dce") && methods.contains(&"P(vae)") && methods.contains(&"P(fft)"),
+        "{methods:?}"
+    );
     assert!(out.join("plots/table2_mse.png").exists());
     assert!(out.join("dce-64x36-32.safetensors").exists());
     // With rerun built in, the demo also records; without it, it says nothing about rerun.
-    assert_eq!(out.join("demo.rrd").exists(), cfg!(feature = "rerun"), "{stderr}");
+    assert_eq!(
+        out.join("demo.rrd").exists(),
+        cfg!(feature = "rerun"),
+        "{stderr}"
+    );
 }

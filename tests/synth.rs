@@ -1,12 +1,21 @@
 //! The synthetic scenes: determinism, plausible content, sizes, exact geometry; and `dce synth`
 //! end to end (the log it writes read back through the frame reader).
 
-use dce::synth::{render, CameraPose, Primitive, Scene, Synth, SynthConfig, Vector, FAR_M, FRAMES_PER_SCENE};
+use dce::synth::{
+    render, CameraPose, Primitive, Scene, Synth, SynthConfig, Vector, FAR_M, FRAMES_PER_SCENE,
+};
 use dce::{DepthImage, Intrinsics, RangeLimits};
 
 fn small(seed: u64) -> Synth {
     // A quarter of the paper's camera keeps the debug-build tests quick.
-    Synth::new(SynthConfig { width: 120, height: 68, hfov_deg: 87.0, seed, noise: None }).unwrap()
+    Synth::new(SynthConfig {
+        width: 120,
+        height: 68,
+        hfov_deg: 87.0,
+        seed,
+        noise: None,
+    })
+    .unwrap()
 }
 
 fn bits(img: &DepthImage) -> Vec<u32> {
@@ -18,15 +27,29 @@ fn same_seed_same_frames_whatever_the_threads_and_order() {
     let synth = small(11);
     let run: Vec<Vec<u32>> = synth.frames(0, 10).map(|f| bits(&f.image)).collect();
     // One thread, frames asked for one at a time and out of order.
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-    let single: Vec<Vec<u32>> = pool.install(|| (0..10).rev().map(|i| bits(&small(11).frame(i).image)).collect());
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let single: Vec<Vec<u32>> = pool.install(|| {
+        (0..10)
+            .rev()
+            .map(|i| bits(&small(11).frame(i).image))
+            .collect()
+    });
     let single: Vec<Vec<u32>> = single.into_iter().rev().collect();
     assert_eq!(run, single);
     // With noise too.
     let noisy = |threads: usize| {
-        let cfg = SynthConfig { noise: Some(Default::default()), ..*small(11).config() };
+        let cfg = SynthConfig {
+            noise: Some(Default::default()),
+            ..*small(11).config()
+        };
         let s = Synth::new(cfg).unwrap();
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         pool.install(|| s.frames(6, 3).map(|f| bits(&f.image)).collect::<Vec<_>>())
     };
     assert_eq!(noisy(1), noisy(3));
@@ -36,8 +59,17 @@ fn same_seed_same_frames_whatever_the_threads_and_order() {
 fn different_seeds_differ() {
     let a = small(1).frame(0);
     let b = small(2).frame(0);
-    let differing = a.image.depth_m.iter().zip(&b.image.depth_m).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
-    assert!(differing > a.image.depth_m.len() / 4, "only {differing} pixels differ");
+    let differing = a
+        .image
+        .depth_m
+        .iter()
+        .zip(&b.image.depth_m)
+        .filter(|(x, y)| x.to_bits() != y.to_bits())
+        .count();
+    assert!(
+        differing > a.image.depth_m.len() / 4,
+        "only {differing} pixels differ"
+    );
     // Frames of one path differ from each other too (the camera moves).
     let c = small(1).frame(1);
     assert_ne!(bits(&a.image), bits(&c.image));
@@ -55,32 +87,72 @@ fn content_is_plausible() {
             let c = f.canonical(limits);
             valid.push(c.valid_fraction());
             total += f.image.depth_m.len();
-            let n = f.image.depth_m.iter().filter(|d| d.is_finite() && **d < 2.0).count();
+            let n = f
+                .image
+                .depth_m
+                .iter()
+                .filter(|d| d.is_finite() && **d < 2.0)
+                .count();
             near += n;
             far_or_none += f.image.depth_m.iter().filter(|d| **d > 10.0).count();
             if n > f.image.depth_m.len() / 100 {
                 cluttered_frames += 1;
             }
-            assert!(f.image.depth_m.iter().all(|d| *d == f32::INFINITY || (d.is_finite() && *d > 0.0 && *d < FAR_M)));
+            assert!(f
+                .image
+                .depth_m
+                .iter()
+                .all(|d| *d == f32::INFINITY || (d.is_finite() && *d > 0.0 && *d < FAR_M)));
         }
     }
     let mean = valid.iter().sum::<f64>() / valid.len() as f64;
-    assert!((0.3..0.98).contains(&mean), "mean valid share {mean}: {valid:?}");
+    assert!(
+        (0.3..0.98).contains(&mean),
+        "mean valid share {mean}: {valid:?}"
+    );
     assert!(valid.iter().all(|v| *v > 0.02 && *v < 0.999), "{valid:?}");
-    assert!(far_or_none as f64 > 0.02 * total as f64, "beyond 10 m or no hit: {far_or_none} of {total}");
-    assert!(near as f64 > 0.01 * total as f64, "nearer than 2 m: {near} of {total}");
-    assert!(cluttered_frames >= 3, "frames with close obstacles: {cluttered_frames} of {}", valid.len());
+    assert!(
+        far_or_none as f64 > 0.02 * total as f64,
+        "beyond 10 m or no hit: {far_or_none} of {total}"
+    );
+    assert!(
+        near as f64 > 0.01 * total as f64,
+        "nearer than 2 m: {near} of {total}"
+    );
+    assert!(
+        cluttered_frames >= 3,
+        "frames with close obstacles: {cluttered_frames} of {}",
+        valid.len()
+    );
 }
 
 #[test]
 fn odd_sizes_render_at_their_size() {
-    let synth = Synth::new(SynthConfig { width: 37, height: 23, hfov_deg: 70.0, seed: 5, noise: Some(Default::default()) }).unwrap();
+    let synth = Synth::new(SynthConfig {
+        width: 37,
+        height: 23,
+        hfov_deg: 70.0,
+        seed: 5,
+        noise: Some(Default::default()),
+    })
+    .unwrap();
     let f = synth.frame(3);
-    assert_eq!((f.image.width, f.image.height, f.image.depth_m.len()), (37, 23, 37 * 23));
+    assert_eq!(
+        (f.image.width, f.image.height, f.image.depth_m.len()),
+        (37, 23, 37 * 23)
+    );
     assert_eq!(f.intrinsics, Intrinsics::from_hfov(37, 23, 70.0));
     assert!(f.image.depth_m.iter().any(|d| d.is_finite()));
-    assert!(Synth::new(SynthConfig { width: 0, ..SynthConfig::default() }).is_err());
-    assert!(Synth::new(SynthConfig { hfov_deg: 180.0, ..SynthConfig::default() }).is_err());
+    assert!(Synth::new(SynthConfig {
+        width: 0,
+        ..SynthConfig::default()
+    })
+    .is_err());
+    assert!(Synth::new(SynthConfig {
+        hfov_deg: 180.0,
+        ..SynthConfig::default()
+    })
+    .is_err());
 }
 
 /// The analytic depth of the ground z = 0 along pixel (u, v): the ray R (x, y, 1) from height h
@@ -106,7 +178,10 @@ fn ground_pixels_match_the_plane() {
             let d = img.get(u, v);
             match ground_depth(&pose, &k, u, v).filter(|g| *g < FAR_M as f64) {
                 Some(g) => {
-                    assert!((d as f64 - g).abs() < 1e-3, "pixel ({u}, {v}): {d} vs plane {g}");
+                    assert!(
+                        (d as f64 - g).abs() < 1e-3,
+                        "pixel ({u}, {v}): {d} vs plane {g}"
+                    );
                     checked += 1;
                 }
                 None => assert_eq!(d, f32::INFINITY, "pixel ({u}, {v}) above the horizon"),
@@ -122,10 +197,16 @@ fn ground_pixels_match_the_plane() {
     for f in synth.frames(0, 4) {
         for v in 0..f.image.height {
             for u in 0..f.image.width {
-                if let Some(g) = ground_depth(&f.pose, &f.intrinsics, u, v).filter(|g| *g < FAR_M as f64) {
+                if let Some(g) =
+                    ground_depth(&f.pose, &f.intrinsics, u, v).filter(|g| *g < FAR_M as f64)
+                {
                     below += 1;
                     let d = f.image.get(u, v) as f64;
-                    assert!(d <= g + 1e-3, "pixel ({u}, {v}) of frame {}: {d} behind the ground at {g}", f.index);
+                    assert!(
+                        d <= g + 1e-3,
+                        "pixel ({u}, {v}) of frame {}: {d} behind the ground at {g}",
+                        f.index
+                    );
                     if (d - g).abs() < 1e-3 {
                         on_ground += 1;
                     }
@@ -133,7 +214,10 @@ fn ground_pixels_match_the_plane() {
             }
         }
     }
-    assert!(on_ground > below / 5, "{on_ground} of {below} pixels below the horizon are ground");
+    assert!(
+        on_ground > below / 5,
+        "{on_ground} of {below} pixels below the horizon are ground"
+    );
 }
 
 #[test]
@@ -144,9 +228,18 @@ fn thin_branches_and_cavities_show_up() {
     let pose = CameraPose::looking(Vector::new(0.0, 0.0, 1.0), 0.0, 0.0, 0.0);
     let thin = Primitive::capsule(Vector::new(3.0, 0.0, 0.0), Vector::new(3.0, 0.0, 3.0), 0.01);
     let img = render(&Scene::new(vec![thin], false), &pose, &k, FAR_M);
-    let hits = (0..k.width).filter(|u| img.get(*u, 100).is_finite()).count();
+    let hits = (0..k.width)
+        .filter(|u| img.get(*u, 100).is_finite())
+        .count();
     assert!((1..=3).contains(&hits), "{hits}");
-    assert!(((0..k.width).map(|u| img.get(u, 100)).fold(f32::INFINITY, f32::min) - 2.99).abs() < 0.01);
+    assert!(
+        ((0..k.width)
+            .map(|u| img.get(u, 100))
+            .fold(f32::INFINITY, f32::min)
+            - 2.99)
+            .abs()
+            < 0.01
+    );
 }
 
 #[test]
@@ -159,7 +252,9 @@ fn synth_log_reads_back() {
         let o = std::process::Command::new(exe)
             .arg("synth")
             .arg(path)
-            .args(["--frames", "3", "--width", "40", "--height", "24", "--seed", "9"])
+            .args([
+                "--frames", "3", "--width", "40", "--height", "24", "--seed", "9",
+            ])
             .args(extra)
             .output()
             .unwrap();
@@ -173,22 +268,44 @@ fn synth_log_reads_back() {
     let streams = log.depth_streams(&opts).unwrap();
     assert_eq!(streams.len(), 1);
     let s = &streams[0];
-    assert_eq!((s.topic.as_str(), s.width, s.height, s.frames), ("/camera/depth/image_raw", 40, 24, 3));
-    assert_eq!(s.camera_info_topic.as_deref(), Some("/camera/depth/camera_info"));
+    assert_eq!(
+        (s.topic.as_str(), s.width, s.height, s.frames),
+        ("/camera/depth/image_raw", 40, 24, 3)
+    );
+    assert_eq!(
+        s.camera_info_topic.as_deref(),
+        Some("/camera/depth/camera_info")
+    );
     let k = s.intrinsics.unwrap();
     let want = Intrinsics::from_hfov(40, 24, 87.0);
     assert!((k.fx - want.fx).abs() < 1e-9 && k.cx == want.cx && k.cy == want.cy);
 
-    let synth = Synth::new(SynthConfig { width: 40, height: 24, seed: 9, ..SynthConfig::default() }).unwrap();
-    let frames: Vec<_> = log.frames(&opts).unwrap().collect::<Result<Vec<_>, _>>().unwrap();
+    let synth = Synth::new(SynthConfig {
+        width: 40,
+        height: 24,
+        seed: 9,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let frames: Vec<_> = log
+        .frames(&opts)
+        .unwrap()
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap();
     assert_eq!(frames.len(), 3);
     let mut last = 0;
     for (i, item) in frames.iter().enumerate() {
-        let FrameItem::Frame(f) = item else { panic!("frame {i} skipped: {item:?}") };
+        let FrameItem::Frame(f) = item else {
+            panic!("frame {i} skipped: {item:?}")
+        };
         assert_eq!(f.header.frame_id, "camera_depth_optical_frame");
         assert!(f.log_time_ns > last);
         last = f.log_time_ns;
-        assert_eq!(f.image, synth.frame(i as u64).canonical(opts.limits), "frame {i}");
+        assert_eq!(
+            f.image,
+            synth.frame(i as u64).canonical(opts.limits),
+            "frame {i}"
+        );
     }
 
     // Same options, same bytes; 16UC1 gives millimetres.
@@ -199,7 +316,10 @@ fn synth_log_reads_back() {
     run(&["--encoding", "16UC1", "--noise"], &mm);
     let log = Log::open(&mm).unwrap();
     let streams = log.depth_streams(&opts).unwrap();
-    assert_eq!(streams[0].encoding, Some(dce::PixelEncoding::Uint16Millimetres));
+    assert_eq!(
+        streams[0].encoding,
+        Some(dce::PixelEncoding::Uint16Millimetres)
+    );
 }
 
 #[test]
@@ -214,14 +334,34 @@ fn synth_refuses_bad_options_and_leaves_nothing() {
         (vec!["--topic", "no_slash"], "--topic"),
     ] {
         let out = dir.path().join("bad.mcap");
-        let o = std::process::Command::new(exe).arg("synth").arg(&out).args(&args).output().unwrap();
+        let o = std::process::Command::new(exe)
+            .arg("synth")
+            .arg(&out)
+            .args(&args)
+            .output()
+            .unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success() && err.contains(needle), "{args:?}: {err}");
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "{args:?} left a file");
+        assert!(
+            !o.status.success() && err.contains(needle),
+            "{args:?}: {err}"
+        );
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            0,
+            "{args:?} left a file"
+        );
     }
-    let o = std::process::Command::new(exe).arg("synth").arg(dir.path().join("no/such/dir/x.mcap")).output().unwrap();
+    let o = std::process::Command::new(exe)
+        .arg("synth")
+        .arg(dir.path().join("no/such/dir/x.mcap"))
+        .output()
+        .unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("no/such/dir"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("no/such/dir"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }
 
 #[test]
@@ -233,16 +373,31 @@ fn committed_sample_is_what_synth_makes() {
     let opts = ReadOptions::default();
     let streams = log.depth_streams(&opts).unwrap();
     assert_eq!(streams.len(), 1);
-    assert_eq!((streams[0].width, streams[0].height, streams[0].frames), (480, 270, 4));
+    assert_eq!(
+        (streams[0].width, streams[0].height, streams[0].frames),
+        (480, 270, 4)
+    );
     // `dce synth samples/synth-4.mcap --frames 4 --seed 0` (samples/README.md). Compared with a
     // tolerance rather than bit for bit: another CPU's libm may round a sin or ln differently.
     let synth = Synth::new(SynthConfig::default()).unwrap();
     let mut i = 0;
     for item in log.frames(&opts).unwrap() {
-        let FrameItem::Frame(f) = item.unwrap() else { panic!("frame {i} skipped") };
+        let FrameItem::Frame(f) = item.unwrap() else {
+            panic!("frame {i} skipped")
+        };
         let want = synth.frame(i).canonical(opts.limits);
-        let same = f.image.depth_m.iter().zip(&want.depth_m).filter(|(a, b)| a == b || (*a - *b).abs() < 1e-4).count();
-        assert!(same as f64 > 0.99 * want.depth_m.len() as f64, "frame {i}: {same} of {} pixels agree", want.depth_m.len());
+        let same = f
+            .image
+            .depth_m
+            .iter()
+            .zip(&want.depth_m)
+            .filter(|(a, b)| a == b || (*a - *b).abs() < 1e-4)
+            .count();
+        assert!(
+            same as f64 > 0.99 * want.depth_m.len() as f64,
+            "frame {i}: {same} of {} pixels agree",
+            want.depth_m.len()
+        );
         i += 1;
     }
     assert_eq!(i, 4);

@@ -23,7 +23,14 @@ fn metrics(path: &Path) -> (Vec<(u64, f64)>, Vec<serde_json::Value>) {
     for line in text.lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
         if v.get("loss").is_some() {
-            for key in ["step", "epoch", "loss", "reconstruction", "kl", "images_per_s"] {
+            for key in [
+                "step",
+                "epoch",
+                "loss",
+                "reconstruction",
+                "kl",
+                "images_per_s",
+            ] {
                 assert!(v.get(key).is_some(), "{key} missing in {line}");
             }
             steps.push((v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()));
@@ -45,20 +52,37 @@ fn pairs_are_found_across_chunks_and_split_by_hash() {
     write_log(&a, 0, 7, 640, 480, true);
     let b = dir.path().join("b.mcap");
     write_log(&b, 20, 3, 64, 48, true);
-    let opts = |f: f64, resize: Option<(u32, u32)>| DataOptions { read: ReadOptions::default(), kind: ModelKind::Dce, test_fraction: f, resize_to: resize };
+    let opts = |f: f64, resize: Option<(u32, u32)>| DataOptions {
+        read: ReadOptions::default(),
+        kind: ModelKind::Dce,
+        test_fraction: f,
+        resize_to: resize,
+    };
     let set = TrainingSet::open(&[a.clone(), b.clone()], opts(0.3, Some((120, 68)))).unwrap();
-    assert!(set.sources()[0].chunks >= 3, "chunks: {}", set.sources()[0].chunks);
+    assert!(
+        set.sources()[0].chunks >= 3,
+        "chunks: {}",
+        set.sources()[0].chunks
+    );
     let all: Vec<_> = set.pairs(None).map(|p| p.unwrap()).collect();
     assert_eq!(all.len(), 10, "every depth frame paired: {:?}", set.stats());
     assert_eq!(set.stats().unpaired, 0);
     for p in &all {
         let c = p.collision.as_ref().unwrap();
-        assert_eq!((p.depth.width, p.depth.height, c.width, c.height), (120, 68, 120, 68));
+        assert_eq!(
+            (p.depth.width, p.depth.height, c.width, c.height),
+            (120, 68, 120, 68)
+        );
         assert_eq!(p.intrinsics.width, 120);
         // The pair is the collision image of this very frame (the stand-in is depth - 0.3 at most).
         let frame = ((p.log_time_ns - log_time(0)) / 100_000_000) as u32;
         let (w, h) = if p.source == 0 { (640, 480) } else { (64, 48) };
-        let want = dce::DepthImage { width: w, height: h, depth_m: scene_collision(&scene_depth(frame, w, h), w, h) }.resized_nearest(120, 68);
+        let want = dce::DepthImage {
+            width: w,
+            height: h,
+            depth_m: scene_collision(&scene_depth(frame, w, h), w, h),
+        }
+        .resized_nearest(120, 68);
         assert_eq!(c.depth_m, want.depth_m, "frame {frame}");
     }
     let test = all.iter().filter(|p| p.split == Split::Test).count();
@@ -72,7 +96,11 @@ fn pairs_are_found_across_chunks_and_split_by_hash() {
     x.sort_by_key(|k| k.0);
     y.sort_by_key(|k| k.0);
     assert_eq!(x, y);
-    let order = |epoch| set.shuffled(Split::Train, 1, epoch, 4).map(|p| p.unwrap().log_time_ns).collect::<Vec<_>>();
+    let order = |epoch| {
+        set.shuffled(Split::Train, 1, epoch, 4)
+            .map(|p| p.unwrap().log_time_ns)
+            .collect::<Vec<_>>()
+    };
     let (e0, e1) = (order(0), order(1));
     assert_eq!(e0.len(), all.len() - test);
     assert_eq!(order(0), e0, "reproducible");
@@ -90,10 +118,42 @@ fn logs_without_collision_images_are_refused_for_a_dce_but_train_a_vae() {
     let log = dir.path().join("depth_only.mcap");
     write_log(&log, 0, 4, 64, 48, false);
     let out = dir.path().join("m.safetensors");
-    let (code, _, err) = dce(&["train", s(&log), "--out", s(&out), "--preset", "64x48", "--latent", "4", "--epochs", "1"]);
+    let (code, _, err) = dce(&[
+        "train",
+        s(&log),
+        "--out",
+        s(&out),
+        "--preset",
+        "64x48",
+        "--latent",
+        "4",
+        "--epochs",
+        "1",
+    ]);
     assert_ne!(code, 0);
-    assert!(err.contains("depth_only.mcap") && err.contains("/cam/depth/collision") && err.contains("dce collide"), "{err}");
-    let (code, _, err) = dce(&["train", s(&log), "--model", "vae", "--out", s(&out), "--preset", "64x48", "--latent", "4", "--epochs", "1", "--test-fraction", "0", "-q"]);
+    assert!(
+        err.contains("depth_only.mcap")
+            && err.contains("/cam/depth/collision")
+            && err.contains("dce collide"),
+        "{err}"
+    );
+    let (code, _, err) = dce(&[
+        "train",
+        s(&log),
+        "--model",
+        "vae",
+        "--out",
+        s(&out),
+        "--preset",
+        "64x48",
+        "--latent",
+        "4",
+        "--epochs",
+        "1",
+        "--test-fraction",
+        "0",
+        "-q",
+    ]);
     assert_eq!(code, 0, "{err}");
     let m = Model::load(&out).unwrap();
     assert_eq!(m.meta().kind, ModelKind::Vae);
@@ -108,8 +168,26 @@ fn loss_falls_when_overfitting_eight_frames() {
     let out = dir.path().join("m.safetensors");
     let jsonl = dir.path().join("m.jsonl");
     let (code, stdout, err) = dce(&[
-        "train", s(&log), "--out", s(&out), "--preset", SMALL, "--latent", "16", "--batch", "8", "--epochs", "30",
-        "--test-fraction", "0", "--lr", "1e-3", "--metrics", s(&jsonl), "--json", "-q",
+        "train",
+        s(&log),
+        "--out",
+        s(&out),
+        "--preset",
+        SMALL,
+        "--latent",
+        "16",
+        "--batch",
+        "8",
+        "--epochs",
+        "30",
+        "--test-fraction",
+        "0",
+        "--lr",
+        "1e-3",
+        "--metrics",
+        s(&jsonl),
+        "--json",
+        "-q",
     ]);
     assert_eq!(code, 0, "{err}");
     let (steps, epochs) = metrics(&jsonl);
@@ -134,8 +212,26 @@ fn loss_falls_when_overfitting_eight_frames() {
 
 fn train_args<'a>(log: &'a Path, out: &'a Path, jsonl: &'a Path) -> Vec<&'a str> {
     vec![
-        "train", s(log), "--out", s(out), "--preset", "64x48", "--latent", "8", "--batch", "3", "--shuffle-buffer", "4",
-        "--test-fraction", "0.25", "--augment", "--seed", "7", "--metrics", s(jsonl), "-q",
+        "train",
+        s(log),
+        "--out",
+        s(out),
+        "--preset",
+        "64x48",
+        "--latent",
+        "8",
+        "--batch",
+        "3",
+        "--shuffle-buffer",
+        "4",
+        "--test-fraction",
+        "0.25",
+        "--augment",
+        "--seed",
+        "7",
+        "--metrics",
+        s(jsonl),
+        "-q",
     ]
 }
 
@@ -146,7 +242,12 @@ fn resume_reproduces_the_losses_of_an_uninterrupted_run() {
     write_log(&log, 0, 10, 64, 48, true);
     let p = |n: &str| dir.path().join(n);
 
-    let (a_out, a_jsonl, b_out, b_jsonl) = (p("a.safetensors"), p("a.jsonl"), p("b.safetensors"), p("b.jsonl"));
+    let (a_out, a_jsonl, b_out, b_jsonl) = (
+        p("a.safetensors"),
+        p("a.jsonl"),
+        p("b.safetensors"),
+        p("b.jsonl"),
+    );
     let mut args = train_args(&log, &a_out, &a_jsonl);
     args.extend(["--epochs", "3"]);
     let (code, _, err) = dce(&args);
@@ -163,30 +264,82 @@ fn resume_reproduces_the_losses_of_an_uninterrupted_run() {
     assert_eq!(code, 0, "{err}");
     let ckpt = p("b.checkpoint.safetensors");
     let (code, _, err) = dce(&[
-        "train", s(&log), "--out", s(&p("b.safetensors")), "--resume", s(&ckpt), "--epochs", "3", "--metrics", s(&p("b.jsonl")), "-q",
+        "train",
+        s(&log),
+        "--out",
+        s(&p("b.safetensors")),
+        "--resume",
+        s(&ckpt),
+        "--epochs",
+        "3",
+        "--metrics",
+        s(&p("b.jsonl")),
+        "-q",
     ]);
     assert_eq!(code, 0, "{err}");
     let (resumed, resumed_epochs) = metrics(&p("b.jsonl"));
     assert_eq!(resumed, full, "the same steps with the same losses");
-    let tl = |e: &[serde_json::Value]| e.iter().map(|v| v["test_loss"].as_f64().unwrap()).collect::<Vec<_>>();
+    let tl = |e: &[serde_json::Value]| {
+        e.iter()
+            .map(|v| v["test_loss"].as_f64().unwrap())
+            .collect::<Vec<_>>()
+    };
     assert_eq!(tl(&resumed_epochs), tl(&full_epochs));
     // Same weights at the end.
-    let (a, b) = (Model::load(&p("a.safetensors")).unwrap(), Model::load(&p("b.safetensors")).unwrap());
-    let img = dce::DepthImage { width: 64, height: 48, depth_m: scene_depth(3, 64, 48) };
-    assert_eq!(a.encode(std::slice::from_ref(&img)).unwrap(), b.encode(std::slice::from_ref(&img)).unwrap());
+    let (a, b) = (
+        Model::load(&p("a.safetensors")).unwrap(),
+        Model::load(&p("b.safetensors")).unwrap(),
+    );
+    let img = dce::DepthImage {
+        width: 64,
+        height: 48,
+        depth_m: scene_depth(3, 64, 48),
+    };
+    assert_eq!(
+        a.encode(std::slice::from_ref(&img)).unwrap(),
+        b.encode(std::slice::from_ref(&img)).unwrap()
+    );
 
     // A resumed run keeps its settings; a changed one is refused.
-    let (code, _, err) = dce(&["train", s(&log), "--out", s(&p("c.safetensors")), "--resume", s(&ckpt), "--latent", "16", "--augment"]);
+    let (code, _, err) = dce(&[
+        "train",
+        s(&log),
+        "--out",
+        s(&p("c.safetensors")),
+        "--resume",
+        s(&ckpt),
+        "--latent",
+        "16",
+        "--augment",
+    ]);
     assert_ne!(code, 0);
     assert!(err.contains("--latent") && err.contains("differs"), "{err}");
     // Other data: refused with the fingerprints.
     let other = p("other.mcap");
     write_log(&other, 50, 4, 64, 48, true);
-    let (code, _, err) = dce(&["train", s(&other), "--out", s(&p("c.safetensors")), "--resume", s(&ckpt), "--augment", "--epochs", "4"]);
+    let (code, _, err) = dce(&[
+        "train",
+        s(&other),
+        "--out",
+        s(&p("c.safetensors")),
+        "--resume",
+        s(&ckpt),
+        "--augment",
+        "--epochs",
+        "4",
+    ]);
     assert_ne!(code, 0);
     assert!(err.contains("other data"), "{err}");
     // A model file is not a checkpoint.
-    let (code, _, err) = dce(&["train", s(&log), "--out", s(&p("c.safetensors")), "--resume", s(&p("a.safetensors")), "--augment"]);
+    let (code, _, err) = dce(&[
+        "train",
+        s(&log),
+        "--out",
+        s(&p("c.safetensors")),
+        "--resume",
+        s(&p("a.safetensors")),
+        "--augment",
+    ]);
     assert_ne!(code, 0);
     assert!(err.contains("not a training checkpoint"), "{err}");
 }
@@ -198,11 +351,28 @@ fn a_nan_loss_stops_training_with_a_clear_error() {
     write_log(&log, 0, 4, 64, 48, true);
     let out = dir.path().join("m.safetensors");
     let (code, _, err) = dce(&[
-        "train", s(&log), "--out", s(&out), "--preset", "64x48", "--latent", "4", "--batch", "1", "--epochs", "5", "--lr", "1e12",
-        "--test-fraction", "0",
+        "train",
+        s(&log),
+        "--out",
+        s(&out),
+        "--preset",
+        "64x48",
+        "--latent",
+        "4",
+        "--batch",
+        "1",
+        "--epochs",
+        "5",
+        "--lr",
+        "1e12",
+        "--test-fraction",
+        "0",
     ]);
     assert_eq!(code, 1, "{err}");
-    assert!(err.contains("the loss is") && err.contains("step") && err.contains("--lr"), "{err}");
+    assert!(
+        err.contains("the loss is") && err.contains("step") && err.contains("--lr"),
+        "{err}"
+    );
     assert!(!out.exists(), "no model from a diverged run");
     assert!(temp_leftovers(dir.path()).is_empty());
 }
@@ -215,17 +385,37 @@ fn ctrl_c_writes_a_checkpoint_and_exits_130() {
     let out = dir.path().join("m.safetensors");
     let jsonl = dir.path().join("m.jsonl");
     let child = std::process::Command::new(env!("CARGO_BIN_EXE_dce"))
-        .args(["train", s(&log), "--out", s(&out), "--preset", "64x48", "--latent", "4", "--batch", "1", "--epochs", "1000"])
+        .args([
+            "train",
+            s(&log),
+            "--out",
+            s(&out),
+            "--preset",
+            "64x48",
+            "--latent",
+            "4",
+            "--batch",
+            "1",
+            "--epochs",
+            "1000",
+        ])
         .args(["--test-fraction", "0", "--metrics", s(&jsonl), "-q"])
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
     let started = std::time::Instant::now();
-    while std::fs::read_to_string(&jsonl).map(|t| t.lines().count()).unwrap_or(0) < 3 {
+    while std::fs::read_to_string(&jsonl)
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+        < 3
+    {
         assert!(started.elapsed().as_secs() < 120, "training did not start");
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
-    let ok = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let ok = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
     assert!(ok.success());
     let output = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&output.stderr);
@@ -236,11 +426,33 @@ fn ctrl_c_writes_a_checkpoint_and_exits_130() {
     let (steps, _) = metrics(&jsonl);
     let done = steps.last().unwrap().0;
     // The checkpoint continues where the run stopped.
-    let (code, _, err) = dce(&["train", s(&log), "--out", s(&out), "--resume", s(&ckpt), "--epochs", "1000", "--max-steps", &(done + 2).to_string(), "--metrics", s(&jsonl), "-q"]);
+    let (code, _, err) = dce(&[
+        "train",
+        s(&log),
+        "--out",
+        s(&out),
+        "--resume",
+        s(&ckpt),
+        "--epochs",
+        "1000",
+        "--max-steps",
+        &(done + 2).to_string(),
+        "--metrics",
+        s(&jsonl),
+        "-q",
+    ]);
     assert_eq!(code, 0, "{err}");
     let (steps, _) = metrics(&jsonl);
     let numbers: Vec<u64> = steps.iter().map(|s| s.0).collect();
-    assert_eq!(numbers, (1..=done + 2).collect::<Vec<_>>(), "one line per step, none repeated");
+    assert_eq!(
+        numbers,
+        (1..=done + 2).collect::<Vec<_>>(),
+        "one line per step, none repeated"
+    );
     assert!(Model::load(&out).is_ok());
-    assert_eq!(Model::load(&ckpt).unwrap().meta().latent, 4, "a checkpoint loads as a model too");
+    assert_eq!(
+        Model::load(&ckpt).unwrap().meta().latent,
+        4,
+        "a checkpoint loads as a model too"
+    );
 }

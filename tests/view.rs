@@ -17,12 +17,19 @@ const TOPIC: &str = "/camera/depth/image_rect_raw";
 const TOPIC_BE: &str = "/camera_be/depth/image_rect_raw";
 
 fn dce(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_dce")).args(args).output().expect("running dce")
+    Command::new(env!("CARGO_BIN_EXE_dce"))
+        .args(args)
+        .output()
+        .expect("running dce")
 }
 
 fn ok(args: &[&str]) {
     let o = dce(args);
-    assert!(o.status.success(), "dce {args:?} failed: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "dce {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }
 
 /// What one entity holds, gathered over every chunk of the recording store.
@@ -47,7 +54,8 @@ struct Recording {
 
 fn read_rrd(path: &Path) -> Recording {
     let mut file = std::fs::File::open(path).unwrap();
-    let stores = ChunkStore::from_rrd_reader(&ChunkStoreConfig::default(), &mut file).expect("decoding the .rrd");
+    let stores = ChunkStore::from_rrd_reader(&ChunkStoreConfig::default(), &mut file)
+        .expect("decoding the .rrd");
     let mut entities: BTreeMap<String, Entity> = BTreeMap::new();
     let mut blueprints = 0;
     let mut recordings = 0;
@@ -59,13 +67,25 @@ fn read_rrd(path: &Path) -> Recording {
         recordings += 1;
         for chunk in store.iter_physical_chunks() {
             let e = entities.entry(chunk.entity_path().to_string()).or_default();
-            let frames: Vec<i64> = chunk.timelines().iter().find(|(n, _)| n.as_str() == "frame").map(|(_, t)| t.times_raw().to_vec()).unwrap_or_default();
+            let frames: Vec<i64> = chunk
+                .timelines()
+                .iter()
+                .find(|(n, _)| n.as_str() == "frame")
+                .map(|(_, t)| t.times_raw().to_vec())
+                .unwrap_or_default();
             for (name, column) in chunk.timelines() {
-                e.times.entry(name.as_str().to_string()).or_default().extend(column.times_raw().iter().copied());
+                e.times
+                    .entry(name.as_str().to_string())
+                    .or_default()
+                    .extend(column.times_raw().iter().copied());
             }
             for d in chunk.component_descriptors() {
-                let archetype = d.archetype.map(|a| a.as_str().to_string()).unwrap_or_default();
-                e.components.insert((archetype, d.component.as_str().to_string()));
+                let archetype = d
+                    .archetype
+                    .map(|a| a.as_str().to_string())
+                    .unwrap_or_default();
+                e.components
+                    .insert((archetype, d.component.as_str().to_string()));
                 let c = d.component.as_str();
                 if c.ends_with(":format") {
                     for batch in chunk.iter_component::<ImageFormat>(d.component) {
@@ -82,7 +102,10 @@ fn read_rrd(path: &Path) -> Recording {
                     }
                 }
                 if c == "Scalars:scalars" {
-                    for (i, batch) in chunk.iter_component::<rerun::components::Scalar>(d.component).enumerate() {
+                    for (i, batch) in chunk
+                        .iter_component::<rerun::components::Scalar>(d.component)
+                        .enumerate()
+                    {
                         if let (Some(s), Some(frame)) = (batch.as_slice().first(), frames.get(i)) {
                             e.scalars.insert(*frame, s.0 .0);
                         }
@@ -92,15 +115,24 @@ fn read_rrd(path: &Path) -> Recording {
         }
     }
     assert_eq!(recordings, 1, "one recording store");
-    Recording { entities, blueprints }
+    Recording {
+        entities,
+        blueprints,
+    }
 }
 
 fn f32s(bytes: &[u8]) -> Vec<f32> {
-    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+    bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
 }
 
 fn has(e: &Entity, archetype: &str, component: &str) -> bool {
-    e.components.contains(&(format!("rerun.archetypes.{archetype}"), component.to_string()))
+    e.components.contains(&(
+        format!("rerun.archetypes.{archetype}"),
+        component.to_string(),
+    ))
 }
 
 #[test]
@@ -109,29 +141,70 @@ fn records_truth_from_the_log_and_baselines() {
     let collided = dir.path().join("c.mcap");
     let rrd = dir.path().join("out/view.rrd");
     std::fs::create_dir_all(rrd.parent().unwrap()).unwrap();
-    ok(&["collide", FIXTURE, collided.to_str().unwrap(), "--robot-radius", "0.2"]);
-    ok(&["view", collided.to_str().unwrap(), "--save", rrd.to_str().unwrap(), "--latent", "8"]);
+    ok(&[
+        "collide",
+        FIXTURE,
+        collided.to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+    ]);
+    ok(&[
+        "view",
+        collided.to_str().unwrap(),
+        "--save",
+        rrd.to_str().unwrap(),
+        "--latent",
+        "8",
+    ]);
     // Atomic: only the finished file is left in its folder.
-    let left: Vec<_> = std::fs::read_dir(rrd.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let left: Vec<_> = std::fs::read_dir(rrd.parent().unwrap())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(left, vec![std::ffi::OsString::from("view.rrd")]);
 
     let rec = read_rrd(&rrd);
-    assert_eq!(rec.blueprints, 1, "the blueprint travels with the recording");
+    assert_eq!(
+        rec.blueprints, 1,
+        "the blueprint travels with the recording"
+    );
     for topic in [TOPIC, TOPIC_BE] {
-        let e = |rel: &str| rec.entities.get(&format!("{topic}/{rel}")).unwrap_or_else(|| panic!("no entity {topic}/{rel}: {:?}", rec.entities.keys()));
+        let e = |rel: &str| {
+            rec.entities
+                .get(&format!("{topic}/{rel}"))
+                .unwrap_or_else(|| panic!("no entity {topic}/{rel}: {:?}", rec.entities.keys()))
+        };
         assert!(has(e("camera"), "Pinhole", "Pinhole:image_from_camera"));
         assert!(has(e("camera"), "Pinhole", "Pinhole:resolution"));
-        for image in ["depth", "collision", "fft", "fft/collision", "wavelet", "wavelet/collision"] {
+        for image in [
+            "depth",
+            "collision",
+            "fft",
+            "fft/collision",
+            "wavelet",
+            "wavelet/collision",
+        ] {
             let x = e(&format!("camera/{image}"));
-            assert!(has(x, "DepthImage", "DepthImage:buffer"), "{topic}/camera/{image}: {:?}", x.components);
+            assert!(
+                has(x, "DepthImage", "DepthImage:buffer"),
+                "{topic}/camera/{image}: {:?}",
+                x.components
+            );
             assert!(has(x, "DepthImage", "DepthImage:meter"));
             assert_eq!(x.sizes, BTreeSet::from([(8, 6)]), "{image}");
             assert_eq!(x.times["frame"], BTreeSet::from([0, 1, 2]), "{image}");
-            assert_eq!(x.times["message_log_time"], BTreeSet::from([1_000_000_000, 1_100_000_000, 1_200_000_000]));
+            assert_eq!(
+                x.times["message_log_time"],
+                BTreeSet::from([1_000_000_000, 1_100_000_000, 1_200_000_000])
+            );
         }
         for image in ["fft", "fft/collision", "wavelet", "wavelet/collision"] {
             let x = e(&format!("camera/error/{image}"));
-            assert!(has(x, "Image", "Image:buffer"), "{image}: {:?}", x.components);
+            assert!(
+                has(x, "Image", "Image:buffer"),
+                "{image}: {:?}",
+                x.components
+            );
             assert_eq!(x.sizes, BTreeSet::from([(8, 6)]));
             assert_eq!(x.buffers[&0].len(), 8 * 6 * 3, "RGB");
             for metric in ["mse_255", "mae_m", "over_claim"] {
@@ -142,13 +215,27 @@ fn records_truth_from_the_log_and_baselines() {
             }
         }
         assert!(has(e("points"), "Points3D", "Points3D:positions"));
-        assert!(has(&rec.entities[topic], "ViewCoordinates", "ViewCoordinates:xyz"), "{:?}", rec.entities[topic].components);
-        assert!(rec.entities.keys().all(|k| !k.contains("latent")), "no model, no latent");
+        assert!(
+            has(
+                &rec.entities[topic],
+                "ViewCoordinates",
+                "ViewCoordinates:xyz"
+            ),
+            "{:?}",
+            rec.entities[topic].components
+        );
+        assert!(
+            rec.entities.keys().all(|k| !k.contains("latent")),
+            "no model, no latent"
+        );
     }
 
     // Pixels: the depth as dce reads it (no return at max range) and the log's collision image.
     let log = Log::open(Path::new(FIXTURE)).unwrap();
-    let opts = ReadOptions { depth_topics: vec![TOPIC.to_string()], ..Default::default() };
+    let opts = ReadOptions {
+        depth_topics: vec![TOPIC.to_string()],
+        ..Default::default()
+    };
     let first = log.frames(&opts).unwrap().find_map(|i| match i.unwrap() {
         FrameItem::Frame(f) => Some(f),
         _ => None,
@@ -157,7 +244,14 @@ fn records_truth_from_the_log_and_baselines() {
     let depth = f32s(&rec.entities[&format!("{TOPIC}/camera/depth")].buffers[&0]);
     assert_eq!(depth, dce::baselines::baseline_input(&f.image, 10.0));
     let robot = RobotShape::cube(0.2).unwrap();
-    let truth = collision_image(&f.image, &f.intrinsics, &robot, CollisionMethod::Exact, Default::default()).depth_m;
+    let truth = collision_image(
+        &f.image,
+        &f.intrinsics,
+        &robot,
+        CollisionMethod::Exact,
+        Default::default(),
+    )
+    .depth_m;
     let logged = f32s(&rec.entities[&format!("{TOPIC}/camera/collision")].buffers[&0]);
     assert_eq!(logged, truth);
     // The FFT's MSE scalar is that of the logged reconstruction against the depth.
@@ -173,22 +267,50 @@ fn computes_truth_with_robot_radius_and_limits_frames() {
     let dir = tempfile::tempdir().unwrap();
     let rrd = dir.path().join("r.rrd");
     ok(&[
-        "view", FIXTURE, "--save", rrd.to_str().unwrap(), "--robot-radius", "0.3", "--baselines", "fft", "--latent", "4",
-        "--max-frames", "2", "--depth-topic", TOPIC,
+        "view",
+        FIXTURE,
+        "--save",
+        rrd.to_str().unwrap(),
+        "--robot-radius",
+        "0.3",
+        "--baselines",
+        "fft",
+        "--latent",
+        "4",
+        "--max-frames",
+        "2",
+        "--depth-topic",
+        TOPIC,
     ]);
     let rec = read_rrd(&rrd);
     let collision = &rec.entities[&format!("{TOPIC}/camera/collision")];
     assert_eq!(collision.times["frame"], BTreeSet::from([0, 1]));
-    assert!(!rec.entities.keys().any(|k| k.starts_with(TOPIC_BE)), "only the selected topic");
-    assert!(!rec.entities.keys().any(|k| k.contains("wavelet")), "only the fft baseline");
+    assert!(
+        !rec.entities.keys().any(|k| k.starts_with(TOPIC_BE)),
+        "only the selected topic"
+    );
+    assert!(
+        !rec.entities.keys().any(|k| k.contains("wavelet")),
+        "only the fft baseline"
+    );
     let log = Log::open(Path::new(FIXTURE)).unwrap();
-    let opts = ReadOptions { depth_topics: vec![TOPIC.to_string()], ..Default::default() };
+    let opts = ReadOptions {
+        depth_topics: vec![TOPIC.to_string()],
+        ..Default::default()
+    };
     let f = match log.frames(&opts).unwrap().next().unwrap().unwrap() {
         FrameItem::Frame(f) => f,
         other => panic!("{other:?}"),
     };
     let robot = RobotShape::cube(0.3).unwrap();
-    let truth = collision_image(&f.image, &f.intrinsics, &robot, CollisionMethod::Exact, Default::default()).depth_m;
+    let truth = collision_image(
+        &f.image,
+        &f.intrinsics,
+        &robot,
+        CollisionMethod::Exact,
+        Default::default(),
+    )
+    .depth_m;
     assert_eq!(f32s(&collision.buffers[&0]), truth);
 }
 
@@ -198,20 +320,42 @@ fn sinks_are_checked() {
     let rrd = dir.path().join("x.rrd");
     // No sink, or two: usage errors.
     assert_eq!(dce(&["view", FIXTURE]).status.code(), Some(2));
-    assert_eq!(dce(&["view", FIXTURE, "--save", rrd.to_str().unwrap(), "--spawn"]).status.code(), Some(2));
+    assert_eq!(
+        dce(&["view", FIXTURE, "--save", rrd.to_str().unwrap(), "--spawn"])
+            .status
+            .code(),
+        Some(2)
+    );
     // Never the input.
     let o = dce(&["view", FIXTURE, "--save", FIXTURE]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("input"));
     // A missing log names it and leaves no file.
-    let o = dce(&["view", "/nonexistent/x.mcap", "--save", rrd.to_str().unwrap()]);
+    let o = dce(&[
+        "view",
+        "/nonexistent/x.mcap",
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/x.mcap"));
-    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "no partial or temporary file");
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        0,
+        "no partial or temporary file"
+    );
     // --spawn without the viewer on PATH: says how to install it.
-    let o = Command::new(env!("CARGO_BIN_EXE_dce")).args(["view", FIXTURE, "--spawn"]).env("PATH", dir.path()).output().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_dce"))
+        .args(["view", FIXTURE, "--spawn"])
+        .env("PATH", dir.path())
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("pip install rerun-sdk==0.36.3"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("pip install rerun-sdk==0.36.3"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }
 
 /// A DCE and a VAE with random weights (80x60 input, latent 16) written as model files.
@@ -224,7 +368,10 @@ fn tiny_models(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
         let params = Network::init_params(&arch, seed, &Device::Cpu).unwrap();
         let meta = ModelMeta {
             kind,
-            preset: Preset::Custom { width: 80, height: 60 },
+            preset: Preset::Custom {
+                width: 80,
+                height: 60,
+            },
             latent: 16,
             input_width: 80,
             input_height: 60,
@@ -246,34 +393,76 @@ fn records_models_and_their_latents() {
     let (dce_path, vae_path) = tiny_models(dir.path());
     let rrd = dir.path().join("m.rrd");
     ok(&[
-        "view", FIXTURE, "--save", rrd.to_str().unwrap(), "--model", dce_path.to_str().unwrap(), "--vae", vae_path.to_str().unwrap(),
-        "--baselines", "none", "--depth-topic", TOPIC,
+        "view",
+        FIXTURE,
+        "--save",
+        rrd.to_str().unwrap(),
+        "--model",
+        dce_path.to_str().unwrap(),
+        "--vae",
+        vae_path.to_str().unwrap(),
+        "--baselines",
+        "none",
+        "--depth-topic",
+        TOPIC,
     ]);
     let rec = read_rrd(&rrd);
-    let e = |rel: &str| rec.entities.get(&format!("{TOPIC}/{rel}")).unwrap_or_else(|| panic!("no {rel}: {:?}", rec.entities.keys()));
+    let e = |rel: &str| {
+        rec.entities
+            .get(&format!("{TOPIC}/{rel}"))
+            .unwrap_or_else(|| panic!("no {rel}: {:?}", rec.entities.keys()))
+    };
     for image in ["dce", "vae/recon", "vae/collision"] {
         let x = e(&format!("camera/{image}"));
         assert!(has(x, "DepthImage", "DepthImage:buffer"));
-        assert_eq!(x.sizes, BTreeSet::from([(8, 6)]), "reconstructions come back at the frame's size");
-        assert!(has(e(&format!("camera/error/{image}")), "Image", "Image:buffer"));
+        assert_eq!(
+            x.sizes,
+            BTreeSet::from([(8, 6)]),
+            "reconstructions come back at the frame's size"
+        );
+        assert!(has(
+            e(&format!("camera/error/{image}")),
+            "Image",
+            "Image:buffer"
+        ));
         assert_eq!(e(&format!("metrics/{image}/mae_m")).scalars.len(), 3);
     }
     for name in ["dce", "vae"] {
-        assert!(has(e(&format!("latent/{name}")), "BarChart", "BarChart:values"), "{name}");
-        assert_eq!(e(&format!("latent/{name}")).times["frame"], BTreeSet::from([0, 1, 2]));
+        assert!(
+            has(e(&format!("latent/{name}")), "BarChart", "BarChart:values"),
+            "{name}"
+        );
+        assert_eq!(
+            e(&format!("latent/{name}")).times["frame"],
+            BTreeSet::from([0, 1, 2])
+        );
     }
     // The DCE image is the model's reconstruction, resized back (nearest) to 8x6.
     let log = Log::open(Path::new(FIXTURE)).unwrap();
-    let opts = ReadOptions { depth_topics: vec![TOPIC.to_string()], ..Default::default() };
+    let opts = ReadOptions {
+        depth_topics: vec![TOPIC.to_string()],
+        ..Default::default()
+    };
     let f = match log.frames(&opts).unwrap().next().unwrap().unwrap() {
         FrameItem::Frame(f) => f,
         other => panic!("{other:?}"),
     };
     let model = dce::model::Model::load(&dce_path).unwrap();
-    let recon = model.reconstruct(std::slice::from_ref(&f.image)).unwrap().remove(0);
+    let recon = model
+        .reconstruct(std::slice::from_ref(&f.image))
+        .unwrap()
+        .remove(0);
     let want = dce::model::resize_nearest(&recon, model.input_size(), (8, 6));
     let got = f32s(&e("camera/dce").buffers[&0]);
     assert_eq!(got.len(), want.len());
-    assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5), "{got:?} vs {want:?}");
-    assert!(!rec.entities.keys().any(|k| k.contains("fft") || k.contains("wavelet")), "--baselines none");
+    assert!(
+        got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
+        "{got:?} vs {want:?}"
+    );
+    assert!(
+        !rec.entities
+            .keys()
+            .any(|k| k.contains("fft") || k.contains("wavelet")),
+        "--baselines none"
+    );
 }

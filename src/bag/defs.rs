@@ -75,7 +75,10 @@ pub fn definition(type_name: &str) -> Option<&'static str> {
         [pkg, name] => format!("{pkg}/msg/{name}"),
         _ => type_name.to_string(),
     };
-    BUNDLED.iter().find(|(name, _)| *name == full).map(|(_, text)| *text)
+    BUNDLED
+        .iter()
+        .find(|(name, _)| *name == full)
+        .map(|(_, text)| *text)
 }
 
 #[cfg(test)]
@@ -86,9 +89,15 @@ mod tests {
     fn depth_camera_types_are_bundled_with_their_dependencies() {
         let image = definition("sensor_msgs/msg/Image").expect("Image");
         assert!(image.starts_with("std_msgs/Header header\n"), "{image}");
-        assert!(image.contains("\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"), "{image}");
+        assert!(
+            image.contains("\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"),
+            "{image}"
+        );
         let info = definition("sensor_msgs/CameraInfo").expect("CameraInfo");
-        assert!(info.contains("float64[9] k") && info.contains("MSG: sensor_msgs/RegionOfInterest"), "{info}");
+        assert!(
+            info.contains("float64[9] k") && info.contains("MSG: sensor_msgs/RegionOfInterest"),
+            "{info}"
+        );
         let tf = definition("tf2_msgs/msg/TFMessage").expect("TFMessage");
         assert!(tf.contains("MSG: geometry_msgs/Quaternion"), "{tf}");
         assert!(definition("my_msgs/msg/Unknown").is_none());

@@ -33,7 +33,10 @@ pub fn is_bag(path: &Path) -> bool {
     if path.file_name().is_some_and(|n| n == "metadata.yaml") {
         return true;
     }
-    matches!(path.extension().and_then(|e| e.to_str()), Some("bag") | Some("db3")) || ros1::has_magic(path)
+    matches!(
+        path.extension().and_then(|e| e.to_str()),
+        Some("bag") | Some("db3")
+    ) || ros1::has_magic(path)
 }
 
 /// Opens a bag as a message source.
@@ -49,7 +52,10 @@ pub fn open(path: &Path) -> crate::Result<Box<dyn MessageSource>> {
         return Ok(Box::new(ros2::Ros2Bag::open_folder(folder)?));
     }
     if !path.exists() {
-        return Err(crate::Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder")));
+        return Err(crate::Error::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder"),
+        ));
     }
     if path.extension().is_some_and(|e| e == "db3") || ros2::has_sqlite_magic(path) {
         return Ok(Box::new(ros2::Ros2Bag::open_db3(path)?));
@@ -62,7 +68,11 @@ pub fn open(path: &Path) -> crate::Result<Box<dyn MessageSource>> {
 /// `compression` is the ROS 1 chunk name (`none`, `bz2`, `lz4`) or `zstd` (ROS 2 bags). The
 /// output never grows past `size` (plus one byte, to notice a lying header), and memory is
 /// reserved as data actually comes out, so a header claiming gigabytes costs nothing.
-pub(crate) fn decompress<'a>(compression: &str, data: &'a [u8], size: usize) -> Result<Cow<'a, [u8]>, String> {
+pub(crate) fn decompress<'a>(
+    compression: &str,
+    data: &'a [u8],
+    size: usize,
+) -> Result<Cow<'a, [u8]>, String> {
     let out = match compression {
         "none" | "" => Cow::Borrowed(data),
         "bz2" => Cow::Owned(read_bounded(bzip2::read::BzDecoder::new(data), size)?),
@@ -71,14 +81,25 @@ pub(crate) fn decompress<'a>(compression: &str, data: &'a [u8], size: usize) -> 
             Cow::Owned(read_bounded(decoder, size)?)
         }
         "zstd" => {
-            let decoder = zstd::stream::read::Decoder::with_buffer(data).map_err(|e| format!("zstd: {e}"))?;
+            let decoder =
+                zstd::stream::read::Decoder::with_buffer(data).map_err(|e| format!("zstd: {e}"))?;
             Cow::Owned(read_bounded(decoder, size)?)
         }
-        other => return Err(format!("unknown compression '{other}' (dce reads none, bz2, lz4 and zstd)")),
+        other => {
+            return Err(format!(
+                "unknown compression '{other}' (dce reads none, bz2, lz4 and zstd)"
+            ))
+        }
     };
     if out.len() != size {
-        let got = if out.len() > size { format!("more than {size}") } else { out.len().to_string() };
-        return Err(format!("decompresses to {got} bytes, the header says {size} (damaged?)"));
+        let got = if out.len() > size {
+            format!("more than {size}")
+        } else {
+            out.len().to_string()
+        };
+        return Err(format!(
+            "decompresses to {got} bytes, the header says {size} (damaged?)"
+        ));
     }
     Ok(out)
 }
@@ -104,7 +125,10 @@ mod tests {
         let mut bz = bzip2::write::BzEncoder::new(Vec::new(), bzip2::Compression::best());
         bz.write_all(&text).unwrap();
         let bz = bz.finish().unwrap();
-        assert_eq!(decompress("bz2", &bz, text.len()).unwrap().as_ref(), &text[..]);
+        assert_eq!(
+            decompress("bz2", &bz, text.len()).unwrap().as_ref(),
+            &text[..]
+        );
         let short = decompress("bz2", &bz, text.len() - 1).unwrap_err();
         assert!(short.contains("more than"), "{short}");
         let long = decompress("bz2", &bz, text.len() + 5).unwrap_err();
@@ -115,12 +139,18 @@ mod tests {
         lz.write_all(&text).unwrap();
         let (lz, r) = lz.finish();
         r.unwrap();
-        assert_eq!(decompress("lz4", &lz, text.len()).unwrap().as_ref(), &text[..]);
+        assert_eq!(
+            decompress("lz4", &lz, text.len()).unwrap().as_ref(),
+            &text[..]
+        );
         assert!(decompress("lz4", &lz[..lz.len() / 2], text.len()).is_err());
         assert!(decompress("lz4", b"garbage!", 3).is_err());
 
         let unknown = decompress("brotli", &text, text.len()).unwrap_err();
-        assert!(unknown.contains("unknown compression 'brotli'"), "{unknown}");
+        assert!(
+            unknown.contains("unknown compression 'brotli'"),
+            "{unknown}"
+        );
         assert!(decompress("none", &text, text.len() + 1).is_err());
     }
 

@@ -48,12 +48,15 @@ impl Fields {
         let mut fields = BTreeMap::new();
         let mut rest = bytes;
         while !rest.is_empty() {
-            let (len_bytes, tail) = rest
-                .split_first_chunk::<4>()
-                .ok_or_else(|| format!("header field length cut short ({} bytes left)", rest.len()))?;
+            let (len_bytes, tail) = rest.split_first_chunk::<4>().ok_or_else(|| {
+                format!("header field length cut short ({} bytes left)", rest.len())
+            })?;
             let len = u32::from_le_bytes(*len_bytes) as usize;
             if len > tail.len() {
-                return Err(format!("header field of {len} bytes, only {} left in the header", tail.len()));
+                return Err(format!(
+                    "header field of {len} bytes, only {} left in the header",
+                    tail.len()
+                ));
             }
             let (field, tail) = tail.split_at(len);
             let eq = field
@@ -69,14 +72,20 @@ impl Fields {
     }
 
     fn bytes(&self, name: &str) -> std::result::Result<&[u8], String> {
-        self.0.get(name).map(Vec::as_slice).ok_or_else(|| format!("header has no '{name}' field"))
+        self.0
+            .get(name)
+            .map(Vec::as_slice)
+            .ok_or_else(|| format!("header has no '{name}' field"))
     }
 
     fn fixed<const N: usize>(&self, name: &str) -> std::result::Result<[u8; N], String> {
         let bytes = self.bytes(name)?;
-        bytes
-            .try_into()
-            .map_err(|_| format!("header field '{name}' has {} bytes, expected {N}", bytes.len()))
+        bytes.try_into().map_err(|_| {
+            format!(
+                "header field '{name}' has {} bytes, expected {N}",
+                bytes.len()
+            )
+        })
     }
 
     fn op(&self) -> std::result::Result<u8, String> {
@@ -143,14 +152,20 @@ pub struct Ros1Bag {
 
 impl std::fmt::Debug for Ros1Bag {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Ros1Bag").field("path", &self.path).field("channels", &self.channels.len()).finish()
+        f.debug_struct("Ros1Bag")
+            .field("path", &self.path)
+            .field("channels", &self.channels.len())
+            .finish()
     }
 }
 
 /// Whether the file starts with the ROS 1 bag magic.
 pub fn has_magic(path: &Path) -> bool {
     let mut head = [0u8; MAGIC.len()];
-    File::open(path).and_then(|mut f| f.read_exact(&mut head)).is_ok() && head == MAGIC
+    File::open(path)
+        .and_then(|mut f| f.read_exact(&mut head))
+        .is_ok()
+        && head == MAGIC
 }
 
 impl Ros1Bag {
@@ -166,16 +181,24 @@ impl Ros1Bag {
             first_record: 0,
             channels: Vec::new(),
             channel_of_conn: HashMap::new(),
-            plan: Plan::Scan { end: file_len, damage: None },
+            plan: Plan::Scan {
+                end: file_len,
+                damage: None,
+            },
             warnings: Vec::new(),
         };
         let mut magic = [0u8; MAGIC.len()];
-        bag.file.read_exact(&mut magic).map_err(|_| bag.err(0, "too short to be a ROS 1 bag"))?;
+        bag.file
+            .read_exact(&mut magic)
+            .map_err(|_| bag.err(0, "too short to be a ROS 1 bag"))?;
         bag.at = MAGIC.len() as u64;
         if magic != MAGIC {
             if magic.starts_with(b"#ROSBAG V") {
                 let version = String::from_utf8_lossy(&magic[9..]).trim().to_string();
-                return Err(bag.err(0, format!("ROS bag format version {version}: dce reads format 2.0")));
+                return Err(bag.err(
+                    0,
+                    format!("ROS bag format version {version}: dce reads format 2.0"),
+                ));
             }
             return Err(bag.err(0, "not a ROS 1 bag (no '#ROSBAG V2.0' magic)"));
         }
@@ -183,10 +206,15 @@ impl Ros1Bag {
         let (header, end) = bag.read_record_with_end(offset)?;
         let op = header.fields.op().map_err(|r| bag.err(offset, r))?;
         if op != OP_BAG_HEADER {
-            return Err(bag.err(offset, format!("first record has op {op:#04x}, expected the bag header (0x03)")));
+            return Err(bag.err(
+                offset,
+                format!("first record has op {op:#04x}, expected the bag header (0x03)"),
+            ));
         }
         bag.first_record = end;
-        let field = |r: std::result::Result<u64, String>| r.map_err(|reason| Error::log(path, format!("bag header at byte {offset}: {reason}")));
+        let field = |r: std::result::Result<u64, String>| {
+            r.map_err(|reason| Error::log(path, format!("bag header at byte {offset}: {reason}")))
+        };
         let index_pos = field(header.fields.u64("index_pos"))?;
         let conn_count = field(header.fields.u32("conn_count").map(u64::from))?;
         let chunk_count = field(header.fields.u32("chunk_count").map(u64::from))?;
@@ -201,7 +229,9 @@ impl Ros1Bag {
             match bag.read_index(index_pos, conn_count, chunk_count) {
                 Ok(chunks) => bag.plan = Plan::Indexed(chunks),
                 Err(e) => {
-                    bag.warnings.push(format!("{e}; reading the bag by scanning instead, in file order"));
+                    bag.warnings.push(format!(
+                        "{e}; reading the bag by scanning instead, in file order"
+                    ));
                     bag.channels.clear();
                     bag.channel_of_conn.clear();
                     bag.scan()?;
@@ -228,19 +258,27 @@ impl Ros1Bag {
 
     fn read_record_with_end(&mut self, offset: u64) -> Result<(Record, u64)> {
         if self.at != offset {
-            self.file.seek(SeekFrom::Start(offset)).map_err(|e| Error::io(&self.path, e))?;
+            self.file
+                .seek(SeekFrom::Start(offset))
+                .map_err(|e| Error::io(&self.path, e))?;
         }
         // Until this read succeeds the buffered position is unknown.
         self.at = u64::MAX;
         let remaining = self.file_len.saturating_sub(offset);
         if remaining < 4 {
-            return Err(self.err(offset, format!("record cut short: the file ends {remaining} bytes after it starts")));
+            return Err(self.err(
+                offset,
+                format!("record cut short: the file ends {remaining} bytes after it starts"),
+            ));
         }
         let header_len = self.read_u32(offset)?;
         if header_len > MAX_HEADER_LEN || u64::from(header_len) + 8 > remaining {
             return Err(self.err(
                 offset,
-                format!("record header claims {header_len} bytes, the file has {} left", remaining.saturating_sub(4)),
+                format!(
+                    "record header claims {header_len} bytes, the file has {} left",
+                    remaining.saturating_sub(4)
+                ),
             ));
         }
         let mut header = vec![0u8; header_len as usize];
@@ -259,7 +297,14 @@ impl Ros1Bag {
         self.read_exact(offset, &mut data)?;
         let end = data_at + 4 + u64::from(data_len);
         self.at = end;
-        Ok((Record { offset, fields, data }, end))
+        Ok((
+            Record {
+                offset,
+                fields,
+                data,
+            },
+            end,
+        ))
     }
 
     fn read_u32(&mut self, offset: u64) -> Result<u32> {
@@ -269,11 +314,18 @@ impl Ros1Bag {
     }
 
     fn read_exact(&mut self, offset: u64, buf: &mut [u8]) -> Result<()> {
-        self.file.read_exact(buf).map_err(|e| self.err(offset, format!("record cut short: {e}")))
+        self.file
+            .read_exact(buf)
+            .map_err(|e| self.err(offset, format!("record cut short: {e}")))
     }
 
     /// Reads the connections and chunk infos at `index_pos`.
-    fn read_index(&mut self, index_pos: u64, conn_count: u64, chunk_count: u64) -> Result<Vec<ChunkInfo>> {
+    fn read_index(
+        &mut self,
+        index_pos: u64,
+        conn_count: u64,
+        chunk_count: u64,
+    ) -> Result<Vec<ChunkInfo>> {
         if index_pos < self.first_record || index_pos >= self.file_len {
             return Err(self.err(
                 index_pos,
@@ -288,7 +340,11 @@ impl Ros1Bag {
             match op {
                 OP_CONNECTION => self.add_connection(&record)?,
                 OP_CHUNK_INFO => chunks.push(self.chunk_info(&record)?),
-                other => return Err(self.err(offset, format!("index holds a record with op {other:#04x}"))),
+                other => {
+                    return Err(
+                        self.err(offset, format!("index holds a record with op {other:#04x}"))
+                    )
+                }
             }
             offset = end;
         }
@@ -304,7 +360,13 @@ impl Ros1Bag {
         }
         for chunk in &chunks {
             if chunk.offset < self.first_record || chunk.offset >= index_pos {
-                return Err(self.err(index_pos, format!("chunk info points at byte {}, outside the data", chunk.offset)));
+                return Err(self.err(
+                    index_pos,
+                    format!(
+                        "chunk info points at byte {}, outside the data",
+                        chunk.offset
+                    ),
+                ));
             }
         }
         chunks.sort_by_key(|c| (c.start_ns, c.offset));
@@ -315,7 +377,10 @@ impl Ros1Bag {
         let at = |r: String| self.err(record.offset, format!("chunk info: {r}"));
         let version = record.fields.u32("ver").map_err(at)?;
         if version != 1 {
-            return Err(self.err(record.offset, format!("chunk info version {version}, dce reads version 1")));
+            return Err(self.err(
+                record.offset,
+                format!("chunk info version {version}, dce reads version 1"),
+            ));
         }
         let offset = record.fields.u64("chunk_pos").map_err(at)?;
         let start_ns = record.fields.time_ns("start_time").map_err(at)?;
@@ -324,7 +389,11 @@ impl Ros1Bag {
         if count.checked_mul(8) != Some(record.data.len()) {
             return Err(self.err(
                 record.offset,
-                format!("chunk info lists {count} connections in {} bytes, expected {}", record.data.len(), count.saturating_mul(8)),
+                format!(
+                    "chunk info lists {count} connections in {} bytes, expected {}",
+                    record.data.len(),
+                    count.saturating_mul(8)
+                ),
             ));
         }
         let mut counts = BTreeMap::new();
@@ -334,7 +403,12 @@ impl Ros1Bag {
             let n = u32::from_le_bytes(n.try_into().unwrap_or_default());
             counts.insert(conn, n);
         }
-        Ok(ChunkInfo { offset, start_ns, end_ns, counts })
+        Ok(ChunkInfo {
+            offset,
+            start_ns,
+            end_ns,
+            counts,
+        })
     }
 
     /// Makes a channel of a connection record (once per connection id).
@@ -349,7 +423,10 @@ impl Ros1Bag {
             return Ok(());
         }
         if self.channels.len() >= usize::from(u16::MAX) {
-            return Err(self.err(offset, "more than 65535 connections: MCAP channel ids are 16 bits"));
+            return Err(self.err(
+                offset,
+                "more than 65535 connections: MCAP channel ids are 16 bits",
+            ));
         }
         if channel.schema.is_none() {
             self.warnings.push(format!(
@@ -387,25 +464,40 @@ impl Ros1Bag {
                         }
                     }
                     OP_MESSAGE_DATA | OP_INDEX_DATA | OP_CHUNK_INFO | OP_BAG_HEADER => {}
-                    other => return Err(self.err(offset, format!("unknown record op {other:#04x}"))),
+                    other => {
+                        return Err(self.err(offset, format!("unknown record op {other:#04x}")))
+                    }
                 }
                 Ok(end)
             });
             match step {
                 Ok(end) => offset = end,
                 Err(e) => {
-                    self.warnings.push(format!("{e}: the messages before it are read, the rest is lost"));
+                    self.warnings.push(format!(
+                        "{e}: the messages before it are read, the rest is lost"
+                    ));
                     damage = Some(e.to_string());
                     break;
                 }
             }
         }
-        self.plan = Plan::Scan { end: offset, damage };
+        self.plan = Plan::Scan {
+            end: offset,
+            damage,
+        };
         Ok(())
     }
 
-    fn chunk_err(&self, chunk_offset: u64, inner_offset: usize, reason: impl std::fmt::Display) -> Error {
-        self.err(chunk_offset, format!("chunk, at byte {inner_offset} of its uncompressed records: {reason}"))
+    fn chunk_err(
+        &self,
+        chunk_offset: u64,
+        inner_offset: usize,
+        reason: impl std::fmt::Display,
+    ) -> Error {
+        self.err(
+            chunk_offset,
+            format!("chunk, at byte {inner_offset} of its uncompressed records: {reason}"),
+        )
     }
 
     /// The uncompressed records of a chunk record, checked against the size its header gives.
@@ -422,7 +514,10 @@ impl Ros1Bag {
         let record = self.read_record_at(offset)?;
         let op = record.fields.op().map_err(|r| self.err(offset, r))?;
         if op != OP_CHUNK {
-            return Err(self.err(offset, format!("the index points at a record with op {op:#04x}, not a chunk")));
+            return Err(self.err(
+                offset,
+                format!("the index points at a record with op {op:#04x}, not a chunk"),
+            ));
         }
         self.chunk_messages(&record)
     }
@@ -431,8 +526,11 @@ impl Ros1Bag {
         let data = self.decompress_chunk(record)?;
         let mut messages = Vec::new();
         for inner in ChunkRecords::new(&data) {
-            let (inner_offset, fields, payload) = inner.map_err(|(at, r)| self.chunk_err(record.offset, at, r))?;
-            let op = fields.op().map_err(|r| self.chunk_err(record.offset, inner_offset, r))?;
+            let (inner_offset, fields, payload) =
+                inner.map_err(|(at, r)| self.chunk_err(record.offset, at, r))?;
+            let op = fields
+                .op()
+                .map_err(|r| self.chunk_err(record.offset, inner_offset, r))?;
             match op {
                 OP_MESSAGE_DATA => {
                     let (time_ns, channel) = self
@@ -445,7 +543,11 @@ impl Ros1Bag {
                     // gathered by the scan. Either way this one is known already.
                 }
                 other => {
-                    return Err(self.chunk_err(record.offset, inner_offset, format!("unexpected record op {other:#04x} in a chunk")))
+                    return Err(self.chunk_err(
+                        record.offset,
+                        inner_offset,
+                        format!("unexpected record op {other:#04x} in a chunk"),
+                    ))
                 }
             }
         }
@@ -465,10 +567,14 @@ impl Ros1Bag {
 }
 
 /// The topic, schema and metadata of a connection record.
-fn connection_channel(fields: &Fields, data: &[u8]) -> std::result::Result<(u32, SourceChannel), String> {
+fn connection_channel(
+    fields: &Fields,
+    data: &[u8],
+) -> std::result::Result<(u32, SourceChannel), String> {
     let conn = fields.u32("conn")?;
     let topic = fields.string("topic")?;
-    let id = u16::try_from(conn).map_err(|_| format!("connection id {conn} does not fit a 16-bit MCAP channel id"))?;
+    let id = u16::try_from(conn)
+        .map_err(|_| format!("connection id {conn} does not fit a 16-bit MCAP channel id"))?;
     let header = Fields::parse(data).map_err(|r| format!("connection header: {r}"))?;
     let mut metadata = BTreeMap::new();
     let mut msg_type = None;
@@ -483,8 +589,21 @@ fn connection_channel(fields: &Fields, data: &[u8]) -> std::result::Result<(u32,
         }
     }
     let msg_type = msg_type.ok_or_else(|| format!("connection {conn} on {topic} has no 'type'"))?;
-    let schema = definition.map(|data| SourceSchema { name: msg_type, encoding: "ros1msg".into(), data });
-    Ok((conn, SourceChannel { id, topic, message_encoding: "ros1".into(), schema, metadata }))
+    let schema = definition.map(|data| SourceSchema {
+        name: msg_type,
+        encoding: "ros1msg".into(),
+        data,
+    });
+    Ok((
+        conn,
+        SourceChannel {
+            id,
+            topic,
+            message_encoding: "ros1".into(),
+            schema,
+            metadata,
+        },
+    ))
 }
 
 /// The records of an uncompressed chunk: `(offset in chunk, header fields, data)` or the offset
@@ -497,13 +616,20 @@ struct ChunkRecords<'a> {
 
 impl<'a> ChunkRecords<'a> {
     fn new(data: &'a [u8]) -> Self {
-        ChunkRecords { data, pos: 0, failed: false }
+        ChunkRecords {
+            data,
+            pos: 0,
+            failed: false,
+        }
     }
 
     fn take(&mut self, n: usize, what: &str) -> std::result::Result<&'a [u8], String> {
         let rest = self.data.get(self.pos..).unwrap_or_default();
         if n > rest.len() {
-            return Err(format!("{what} claims {n} bytes, {} left in the chunk", rest.len()));
+            return Err(format!(
+                "{what} claims {n} bytes, {} left in the chunk",
+                rest.len()
+            ));
         }
         self.pos += n;
         Ok(&rest[..n])
@@ -580,22 +706,44 @@ impl IndexedMessages<'_> {
         // The index is checked against what the chunk holds, so damage that still decompresses
         // (or an index of another file) is found instead of silently losing messages.
         let mut counts: BTreeMap<u32, u32> = BTreeMap::new();
-        let conn_of: HashMap<u16, u32> = self.bag.channel_of_conn.iter().map(|(&c, &i)| (self.bag.channels[i].id, c)).collect();
+        let conn_of: HashMap<u16, u32> = self
+            .bag
+            .channel_of_conn
+            .iter()
+            .map(|(&c, &i)| (self.bag.channels[i].id, c))
+            .collect();
         for (i, (time_ns, channel, data)) in messages.into_iter().enumerate() {
             if time_ns < chunk.start_ns || time_ns > chunk.end_ns {
                 return Err(self.bag.err(
                     chunk.offset,
-                    format!("chunk holds a message at {time_ns} ns, outside the index's {}..{} ns", chunk.start_ns, chunk.end_ns),
+                    format!(
+                        "chunk holds a message at {time_ns} ns, outside the index's {}..{} ns",
+                        chunk.start_ns, chunk.end_ns
+                    ),
                 ));
             }
-            *counts.entry(conn_of.get(&channel).copied().unwrap_or_default()).or_default() += 1;
-            self.pending.push(Reverse(Pending { time_ns, order: (index, i), channel, data }));
+            *counts
+                .entry(conn_of.get(&channel).copied().unwrap_or_default())
+                .or_default() += 1;
+            self.pending.push(Reverse(Pending {
+                time_ns,
+                order: (index, i),
+                channel,
+                data,
+            }));
         }
-        let expected: BTreeMap<u32, u32> = chunk.counts.iter().filter(|(_, &n)| n > 0).map(|(&c, &n)| (c, n)).collect();
+        let expected: BTreeMap<u32, u32> = chunk
+            .counts
+            .iter()
+            .filter(|(_, &n)| n > 0)
+            .map(|(&c, &n)| (c, n))
+            .collect();
         if counts != expected {
             return Err(self.bag.err(
                 chunk.offset,
-                format!("chunk holds messages per connection {counts:?}, the index says {expected:?}"),
+                format!(
+                    "chunk holds messages per connection {counts:?}, the index says {expected:?}"
+                ),
             ));
         }
         Ok(())
@@ -611,7 +759,10 @@ impl Iterator for IndexedMessages<'_> {
         }
         // Load every chunk that may hold a message earlier than the earliest one waiting.
         while self.next_chunk < self.chunks.len()
-            && self.pending.peek().is_none_or(|Reverse(p)| self.chunks[self.next_chunk].start_ns <= p.time_ns)
+            && self
+                .pending
+                .peek()
+                .is_none_or(|Reverse(p)| self.chunks[self.next_chunk].start_ns <= p.time_ns)
         {
             let index = self.next_chunk;
             self.next_chunk += 1;
@@ -656,7 +807,10 @@ impl ScannedMessages<'_> {
             let batch = match op {
                 OP_CHUNK => self.bag.chunk_messages(&record)?,
                 OP_MESSAGE_DATA => {
-                    let (time_ns, channel) = self.bag.message_header(&record.fields).map_err(|r| self.bag.err(offset, r))?;
+                    let (time_ns, channel) = self
+                        .bag
+                        .message_header(&record.fields)
+                        .map_err(|r| self.bag.err(offset, r))?;
                     vec![(time_ns, channel, record.data)]
                 }
                 _ => continue,
@@ -694,7 +848,10 @@ impl Iterator for ScannedMessages<'_> {
                 Ok(true) => continue,
                 Ok(false) => {
                     self.done = true;
-                    return self.damage.take().map(|reason| Err(Error::log(&self.bag.path, reason)));
+                    return self
+                        .damage
+                        .take()
+                        .map(|reason| Err(Error::log(&self.bag.path, reason)));
                 }
                 Err(e) => {
                     self.done = true;
@@ -753,7 +910,9 @@ mod tests {
     use super::*;
 
     fn field(name: &str, value: &[u8]) -> Vec<u8> {
-        let mut out = ((name.len() + 1 + value.len()) as u32).to_le_bytes().to_vec();
+        let mut out = ((name.len() + 1 + value.len()) as u32)
+            .to_le_bytes()
+            .to_vec();
         out.extend_from_slice(name.as_bytes());
         out.push(b'=');
         out.extend_from_slice(value);
@@ -777,18 +936,54 @@ mod tests {
     /// header was never filled in (empty), then loose connection and message records.
     fn unclosed_bag() -> Vec<u8> {
         let mut bag = MAGIC.to_vec();
-        let mut header = record(&[field("op", &[OP_BAG_HEADER]), field("index_pos", &0u64.to_le_bytes()), field("conn_count", &0u32.to_le_bytes()), field("chunk_count", &0u32.to_le_bytes())], &[]);
+        let mut header = record(
+            &[
+                field("op", &[OP_BAG_HEADER]),
+                field("index_pos", &0u64.to_le_bytes()),
+                field("conn_count", &0u32.to_le_bytes()),
+                field("chunk_count", &0u32.to_le_bytes()),
+            ],
+            &[],
+        );
         let pad = 4096 - header.len();
         header.truncate(header.len() - 4);
         header.extend_from_slice(&(pad as u32).to_le_bytes());
         header.extend(std::iter::repeat_n(b' ', pad));
         bag.extend(header);
-        bag.extend(record(&[field("op", &[OP_CHUNK]), field("compression", b"none"), field("size", &0u32.to_le_bytes())], &[]));
-        let conn_header = [field("topic", b"/chatter"), field("type", b"std_msgs/String"), field("md5sum", b"992ce8a1687cec8c8bd883ec73ca41d1"), field("message_definition", b"string data\n"), field("callerid", b"/talker")].concat();
-        bag.extend(record(&[field("op", &[OP_CONNECTION]), field("conn", &7u32.to_le_bytes()), field("topic", b"/chatter")], &conn_header));
+        bag.extend(record(
+            &[
+                field("op", &[OP_CHUNK]),
+                field("compression", b"none"),
+                field("size", &0u32.to_le_bytes()),
+            ],
+            &[],
+        ));
+        let conn_header = [
+            field("topic", b"/chatter"),
+            field("type", b"std_msgs/String"),
+            field("md5sum", b"992ce8a1687cec8c8bd883ec73ca41d1"),
+            field("message_definition", b"string data\n"),
+            field("callerid", b"/talker"),
+        ]
+        .concat();
+        bag.extend(record(
+            &[
+                field("op", &[OP_CONNECTION]),
+                field("conn", &7u32.to_le_bytes()),
+                field("topic", b"/chatter"),
+            ],
+            &conn_header,
+        ));
         for i in 0..3u32 {
             let msg = [5u32.to_le_bytes().to_vec(), format!("hi {i}!").into_bytes()].concat();
-            bag.extend(record(&[field("op", &[OP_MESSAGE_DATA]), field("conn", &7u32.to_le_bytes()), field("time", &time(100 + i, 5))], &msg));
+            bag.extend(record(
+                &[
+                    field("op", &[OP_MESSAGE_DATA]),
+                    field("conn", &7u32.to_le_bytes()),
+                    field("time", &time(100 + i, 5)),
+                ],
+                &msg,
+            ));
         }
         bag
     }
@@ -814,8 +1009,12 @@ mod tests {
     #[test]
     fn malformed_headers_are_reasons_not_panics() {
         assert!(Fields::parse(&[1, 0]).unwrap_err().contains("cut short"));
-        assert!(Fields::parse(&[9, 0, 0, 0, b'a']).unwrap_err().contains("9 bytes"));
-        assert!(Fields::parse(&[3, 0, 0, 0, b'a', b'b', b'c']).unwrap_err().contains("'='"));
+        assert!(Fields::parse(&[9, 0, 0, 0, b'a'])
+            .unwrap_err()
+            .contains("9 bytes"));
+        assert!(Fields::parse(&[3, 0, 0, 0, b'a', b'b', b'c'])
+            .unwrap_err()
+            .contains("'='"));
         let f = Fields::parse(&field("op", &[2, 3])).unwrap();
         assert!(f.op().unwrap_err().contains("expected 1"));
         assert!(f.u32("conn").unwrap_err().contains("no 'conn'"));

@@ -35,12 +35,18 @@ const MAX_MESSAGE_BYTES: usize = 1 << 31;
 /// Whether the file starts with the SQLite 3 magic.
 pub fn has_sqlite_magic(path: &Path) -> bool {
     let mut head = [0u8; 16];
-    File::open(path).and_then(|mut f| f.read_exact(&mut head)).is_ok() && head == SQLITE_MAGIC
+    File::open(path)
+        .and_then(|mut f| f.read_exact(&mut head))
+        .is_ok()
+        && head == SQLITE_MAGIC
 }
 
 fn has_mcap_magic(path: &Path) -> bool {
     let mut head = [0u8; 8];
-    File::open(path).and_then(|mut f| f.read_exact(&mut head)).is_ok() && head == mcap::MAGIC
+    File::open(path)
+        .and_then(|mut f| f.read_exact(&mut head))
+        .is_ok()
+        && head == mcap::MAGIC
 }
 
 /// How the bag compressed its data.
@@ -93,7 +99,10 @@ pub struct Ros2Bag {
 
 impl std::fmt::Debug for Ros2Bag {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Ros2Bag").field("path", &self.path).field("channels", &self.channels.len()).finish()
+        f.debug_struct("Ros2Bag")
+            .field("path", &self.path)
+            .field("channels", &self.channels.len())
+            .finish()
     }
 }
 
@@ -115,24 +124,34 @@ struct BagMetadata {
 fn parse_metadata(path: &Path, text: &str) -> Result<BagMetadata> {
     use serde_yaml_ng::Value;
     let root: Value = serde_yaml_ng::from_str(text).map_err(|e| {
-        let at = e.location().map(|l| format!("at byte {} (line {}): ", l.index(), l.line())).unwrap_or_default();
+        let at = e
+            .location()
+            .map(|l| format!("at byte {} (line {}): ", l.index(), l.line()))
+            .unwrap_or_default();
         Error::log(path, format!("{at}not YAML: {e}"))
     })?;
-    let info = root
-        .get("rosbag2_bagfile_information")
-        .ok_or_else(|| Error::log(path, "no 'rosbag2_bagfile_information' section: not a rosbag2 metadata.yaml"))?;
+    let info = root.get("rosbag2_bagfile_information").ok_or_else(|| {
+        Error::log(
+            path,
+            "no 'rosbag2_bagfile_information' section: not a rosbag2 metadata.yaml",
+        )
+    })?;
     let text_of = |v: &Value| -> Option<String> {
         match v {
             Value::String(s) => Some(s.clone()),
             Value::Null => None,
-            other => serde_yaml_ng::to_string(other).ok().map(|s| s.trim_end().to_string()),
+            other => serde_yaml_ng::to_string(other)
+                .ok()
+                .map(|s| s.trim_end().to_string()),
         }
     };
     let mut meta = BagMetadata::default();
     // Newer bags list `files` (with per-file details); all list `relative_file_paths`.
     if let Some(paths) = info.get("relative_file_paths").and_then(Value::as_sequence) {
         for p in paths {
-            let p = p.as_str().ok_or_else(|| Error::log(path, "relative_file_paths holds a non-string entry"))?;
+            let p = p
+                .as_str()
+                .ok_or_else(|| Error::log(path, "relative_file_paths holds a non-string entry"))?;
             meta.files.push(p.to_string());
         }
     }
@@ -145,18 +164,34 @@ fn parse_metadata(path: &Path, text: &str) -> Result<BagMetadata> {
             }
         }
     }
-    let mode = info.get("compression_mode").and_then(text_of).unwrap_or_default();
-    let format = info.get("compression_format").and_then(text_of).unwrap_or_default();
+    let mode = info
+        .get("compression_mode")
+        .and_then(text_of)
+        .unwrap_or_default();
+    let format = info
+        .get("compression_format")
+        .and_then(text_of)
+        .unwrap_or_default();
     if !mode.is_empty() && !mode.eq_ignore_ascii_case("none") {
         meta.compression = Some((mode, format));
     }
-    if let Some(topics) = info.get("topics_with_message_count").and_then(Value::as_sequence) {
+    if let Some(topics) = info
+        .get("topics_with_message_count")
+        .and_then(Value::as_sequence)
+    {
         for t in topics {
-            let Some(m) = t.get("topic_metadata") else { continue };
-            let Some(name) = m.get("name").and_then(Value::as_str) else { continue };
+            let Some(m) = t.get("topic_metadata") else {
+                continue;
+            };
+            let Some(name) = m.get("name").and_then(Value::as_str) else {
+                continue;
+            };
             let topic = YamlTopic {
                 offered_qos_profiles: m.get("offered_qos_profiles").and_then(text_of),
-                type_description_hash: m.get("type_description_hash").and_then(text_of).filter(|s| !s.is_empty()),
+                type_description_hash: m
+                    .get("type_description_hash")
+                    .and_then(text_of)
+                    .filter(|s| !s.is_empty()),
             };
             meta.topics.insert(name.to_string(), topic);
         }
@@ -172,18 +207,28 @@ impl Ros2Bag {
             let has_storage = std::fs::read_dir(folder)
                 .map_err(|e| Error::io(folder, e))?
                 .filter_map(|e| e.ok())
-                .any(|e| e.path().extension().is_some_and(|x| x == "db3" || x == "mcap"));
+                .any(|e| {
+                    e.path()
+                        .extension()
+                        .is_some_and(|x| x == "db3" || x == "mcap")
+                });
             let hint = if has_storage {
                 ": open one of its .db3 files directly, or rebuild the metadata with `ros2 bag reindex`"
             } else {
                 ""
             };
-            return Err(Error::log(folder, format!("no metadata.yaml here, so this is not a ROS 2 bag folder{hint}")));
+            return Err(Error::log(
+                folder,
+                format!("no metadata.yaml here, so this is not a ROS 2 bag folder{hint}"),
+            ));
         }
         let text = std::fs::read_to_string(&yaml_path).map_err(|e| Error::io(&yaml_path, e))?;
         let meta = parse_metadata(&yaml_path, &text)?;
         if meta.files.is_empty() {
-            return Err(Error::log(&yaml_path, "lists no storage files (relative_file_paths is empty)"));
+            return Err(Error::log(
+                &yaml_path,
+                "lists no storage files (relative_file_paths is empty)",
+            ));
         }
         let compression = match &meta.compression {
             None => Compression::None,
@@ -191,20 +236,39 @@ impl Ros2Bag {
                 if !format.eq_ignore_ascii_case("zstd") {
                     return Err(Error::log(
                         &yaml_path,
-                        format!("unknown compression format '{format}' (mode '{mode}'): dce reads zstd"),
+                        format!(
+                            "unknown compression format '{format}' (mode '{mode}'): dce reads zstd"
+                        ),
                     ));
                 }
                 match mode.to_ascii_lowercase().as_str() {
                     "message" => Compression::MessageZstd,
                     "file" => Compression::FileZstd,
-                    other => return Err(Error::log(&yaml_path, format!("unknown compression mode '{other}'"))),
+                    other => {
+                        return Err(Error::log(
+                            &yaml_path,
+                            format!("unknown compression mode '{other}'"),
+                        ))
+                    }
                 }
             }
         };
-        let mut bag = Ros2Bag { path: folder.to_path_buf(), storages: Vec::new(), channels: Vec::new(), compression, warnings: Vec::new() };
+        let mut bag = Ros2Bag {
+            path: folder.to_path_buf(),
+            storages: Vec::new(),
+            channels: Vec::new(),
+            compression,
+            warnings: Vec::new(),
+        };
         for relative in &meta.files {
             let file = resolve_storage_file(folder, relative).ok_or_else(|| {
-                Error::log(&yaml_path, format!("lists storage file '{relative}', which is not in {}", folder.display()))
+                Error::log(
+                    &yaml_path,
+                    format!(
+                        "lists storage file '{relative}', which is not in {}",
+                        folder.display()
+                    ),
+                )
             })?;
             bag.add_storage(&file, &meta.topics)?;
         }
@@ -243,12 +307,25 @@ impl Ros2Bag {
         }
         if has_sqlite_magic(&read_path) {
             let topic_channel = self.db3_channels(file, &read_path, yaml_topics)?;
-            self.storages.push(Storage::Db3 { path: read_path, shown: file.to_path_buf(), topic_channel, _temp: temp });
+            self.storages.push(Storage::Db3 {
+                path: read_path,
+                shown: file.to_path_buf(),
+                topic_channel,
+                _temp: temp,
+            });
         } else if has_mcap_magic(&read_path) {
             let channel_map = self.mcap_channels(file, &read_path)?;
-            self.storages.push(Storage::Mcap { path: read_path, shown: file.to_path_buf(), channel_map, _temp: temp });
+            self.storages.push(Storage::Mcap {
+                path: read_path,
+                shown: file.to_path_buf(),
+                channel_map,
+                _temp: temp,
+            });
         } else {
-            return Err(Error::log(file, "at byte 0: neither a sqlite3 (.db3) nor an MCAP storage file"));
+            return Err(Error::log(
+                file,
+                "at byte 0: neither a sqlite3 (.db3) nor an MCAP storage file",
+            ));
         }
         Ok(())
     }
@@ -262,25 +339,56 @@ impl Ros2Bag {
         }) {
             return Ok(c.id);
         }
-        let id = u16::try_from(self.channels.len())
-            .map_err(|_| Error::log(&self.path, "more than 65535 topics: MCAP channel ids are 16 bits"))?;
+        let id = u16::try_from(self.channels.len()).map_err(|_| {
+            Error::log(
+                &self.path,
+                "more than 65535 topics: MCAP channel ids are 16 bits",
+            )
+        })?;
         self.channels.push(SourceChannel { id, ..candidate });
         Ok(id)
     }
 
-    fn db3_channels(&mut self, shown: &Path, path: &Path, yaml_topics: &HashMap<String, YamlTopic>) -> Result<HashMap<i64, u16>> {
+    fn db3_channels(
+        &mut self,
+        shown: &Path,
+        path: &Path,
+        yaml_topics: &HashMap<String, YamlTopic>,
+    ) -> Result<HashMap<i64, u16>> {
         let db = open_db(shown, path)?;
         let sql = |e: rusqlite::Error| Error::log(shown, format!("sqlite: {e}"));
-        if !table_exists(&db, "topics").map_err(sql)? || !table_exists(&db, "messages").map_err(sql)? {
-            return Err(Error::log(shown, "a sqlite3 file without the 'topics' and 'messages' tables of a ROS 2 bag"));
+        if !table_exists(&db, "topics").map_err(sql)?
+            || !table_exists(&db, "messages").map_err(sql)?
+        {
+            return Err(Error::log(
+                shown,
+                "a sqlite3 file without the 'topics' and 'messages' tables of a ROS 2 bag",
+            ));
         }
-        let qos_col = if column_exists(&db, "topics", "offered_qos_profiles").map_err(sql)? { "offered_qos_profiles" } else { "NULL" };
-        let hash_col = if column_exists(&db, "topics", "type_description_hash").map_err(sql)? { "type_description_hash" } else { "NULL" };
+        let qos_col = if column_exists(&db, "topics", "offered_qos_profiles").map_err(sql)? {
+            "offered_qos_profiles"
+        } else {
+            "NULL"
+        };
+        let hash_col = if column_exists(&db, "topics", "type_description_hash").map_err(sql)? {
+            "type_description_hash"
+        } else {
+            "NULL"
+        };
         let query = format!("SELECT id, name, type, serialization_format, {qos_col}, {hash_col} FROM topics ORDER BY id");
         let mut stmt = db.prepare(&query).map_err(sql)?;
         type TopicRow = (i64, String, String, String, Option<String>, Option<String>);
         let rows: Vec<TopicRow> = stmt
-            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?, r.get(5)?)))
+            .query_map([], |r| {
+                Ok((
+                    r.get(0)?,
+                    r.get(1)?,
+                    r.get(2)?,
+                    r.get(3)?,
+                    r.get(4)?,
+                    r.get(5)?,
+                ))
+            })
             .map_err(sql)?
             .collect::<rusqlite::Result<_>>()
             .map_err(sql)?;
@@ -292,7 +400,13 @@ impl Ros2Bag {
                 .prepare("SELECT topic_type, encoding, encoded_message_definition FROM message_definitions ORDER BY id")
                 .map_err(sql)?;
             let defs = stmt
-                .query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, String>(2)?)))
+                .query_map([], |r| {
+                    Ok((
+                        r.get::<_, String>(0)?,
+                        r.get::<_, String>(1)?,
+                        r.get::<_, String>(2)?,
+                    ))
+                })
                 .map_err(sql)?;
             for d in defs {
                 let (ty, encoding, text) = d.map_err(sql)?;
@@ -307,9 +421,17 @@ impl Ros2Bag {
         for (topic_id, name, ty, format, qos, hash) in rows {
             let yaml = yaml_topics.get(&name).cloned().unwrap_or_default();
             let schema = match stored.get(&ty) {
-                Some((encoding, text)) => Some(SourceSchema { name: ty.clone(), encoding: encoding.clone(), data: text.clone().into_bytes() }),
+                Some((encoding, text)) => Some(SourceSchema {
+                    name: ty.clone(),
+                    encoding: encoding.clone(),
+                    data: text.clone().into_bytes(),
+                }),
                 None => match super::defs::definition(&ty) {
-                    Some(text) => Some(SourceSchema { name: ty.clone(), encoding: "ros2msg".into(), data: text.as_bytes().to_vec() }),
+                    Some(text) => Some(SourceSchema {
+                        name: ty.clone(),
+                        encoding: "ros2msg".into(),
+                        data: text.as_bytes().to_vec(),
+                    }),
                     None => {
                         self.warnings.push(format!(
                             "{}: topic {name} has type {ty}, whose definition neither the bag stores nor dce bundles: its channel is schemaless",
@@ -323,11 +445,24 @@ impl Ros2Bag {
             if let Some(q) = qos.or(yaml.offered_qos_profiles) {
                 metadata.insert("offered_qos_profiles".to_string(), q);
             }
-            if let Some(h) = hash.filter(|h| !h.is_empty()).or(yaml.type_description_hash) {
+            if let Some(h) = hash
+                .filter(|h| !h.is_empty())
+                .or(yaml.type_description_hash)
+            {
                 metadata.insert("topic_type_hash".to_string(), h);
             }
-            let encoding = if format.is_empty() { "cdr".to_string() } else { format };
-            let id = self.channel_for(SourceChannel { id: 0, topic: name, message_encoding: encoding, schema, metadata })?;
+            let encoding = if format.is_empty() {
+                "cdr".to_string()
+            } else {
+                format
+            };
+            let id = self.channel_for(SourceChannel {
+                id: 0,
+                topic: name,
+                message_encoding: encoding,
+                schema,
+                metadata,
+            })?;
             map.insert(topic_id, id);
         }
         Ok(map)
@@ -346,12 +481,24 @@ impl Ros2Bag {
                             encoding: s.encoding.clone(),
                             data: s.data.to_vec(),
                         });
-                        (c.id, SourceChannel { id: 0, topic: c.topic.clone(), message_encoding: c.message_encoding.clone(), schema, metadata: c.metadata.clone() })
+                        (
+                            c.id,
+                            SourceChannel {
+                                id: 0,
+                                topic: c.topic.clone(),
+                                message_encoding: c.message_encoding.clone(),
+                                schema,
+                                metadata: c.metadata.clone(),
+                            },
+                        )
                     })
                     .collect::<Vec<_>>()
             }
             None => {
-                self.warnings.push(format!("{}: MCAP without a summary (unfinished?): scanned for its channels", shown.display()));
+                self.warnings.push(format!(
+                    "{}: MCAP without a summary (unfinished?): scanned for its channels",
+                    shown.display()
+                ));
                 scan_mcap_channels(shown, path)?
             }
         };
@@ -363,18 +510,40 @@ impl Ros2Bag {
         Ok(map)
     }
 
-    fn message_bytes(&self, shown: &Path, topic_channel: u16, log_time_ns: u64, data: Vec<u8>) -> Result<Vec<u8>> {
+    fn message_bytes(
+        &self,
+        shown: &Path,
+        topic_channel: u16,
+        log_time_ns: u64,
+        data: Vec<u8>,
+    ) -> Result<Vec<u8>> {
         if self.compression != Compression::MessageZstd {
             return Ok(data);
         }
-        let decoder = zstd::stream::read::Decoder::with_buffer(&data[..]).map_err(|e| Error::log(shown, format!("zstd: {e}")))?;
+        let decoder = zstd::stream::read::Decoder::with_buffer(&data[..])
+            .map_err(|e| Error::log(shown, format!("zstd: {e}")))?;
         let mut out = Vec::with_capacity(data.len().saturating_mul(4).min(64 << 20));
-        decoder.take(MAX_MESSAGE_BYTES as u64 + 1).read_to_end(&mut out).map_err(|e| {
-            let topic = self.channels.get(usize::from(topic_channel)).map(|c| c.topic.clone()).unwrap_or_default();
-            Error::Message { path: shown.to_path_buf(), topic, log_time_ns, reason: format!("damaged zstd message: {e}") }
-        })?;
+        decoder
+            .take(MAX_MESSAGE_BYTES as u64 + 1)
+            .read_to_end(&mut out)
+            .map_err(|e| {
+                let topic = self
+                    .channels
+                    .get(usize::from(topic_channel))
+                    .map(|c| c.topic.clone())
+                    .unwrap_or_default();
+                Error::Message {
+                    path: shown.to_path_buf(),
+                    topic,
+                    log_time_ns,
+                    reason: format!("damaged zstd message: {e}"),
+                }
+            })?;
         if out.len() > MAX_MESSAGE_BYTES {
-            return Err(Error::log(shown, format!("a message decompresses to more than {MAX_MESSAGE_BYTES} bytes")));
+            return Err(Error::log(
+                shown,
+                format!("a message decompresses to more than {MAX_MESSAGE_BYTES} bytes"),
+            ));
         }
         Ok(out)
     }
@@ -388,14 +557,19 @@ fn resolve_storage_file(folder: &Path, relative: &str) -> Option<PathBuf> {
     // Bags of the first ROS 2 releases list their files without the extension; a listed
     // file may also carry a folder prefix that a moved bag no longer has.
     let name = Path::new(relative).file_name()?;
-    [folder.join(name), folder.join(format!("{relative}.db3")), folder.join(format!("{relative}.mcap"))]
-        .into_iter()
-        .find(|candidate| candidate.is_file())
+    [
+        folder.join(name),
+        folder.join(format!("{relative}.db3")),
+        folder.join(format!("{relative}.mcap")),
+    ]
+    .into_iter()
+    .find(|candidate| candidate.is_file())
 }
 
 fn decompress_to_temp(file: &Path) -> Result<tempfile::TempPath> {
     let input = File::open(file).map_err(|e| Error::io(file, e))?;
-    let mut temp = tempfile::NamedTempFile::new().map_err(|e| Error::io(std::env::temp_dir(), e))?;
+    let mut temp =
+        tempfile::NamedTempFile::new().map_err(|e| Error::io(std::env::temp_dir(), e))?;
     zstd::stream::copy_decode(BufReader::new(input), temp.as_file_mut())
         .map_err(|e| Error::log(file, format!("damaged zstd file: {e}")))?;
     Ok(temp.into_temp_path())
@@ -406,16 +580,27 @@ fn open_db(shown: &Path, path: &Path) -> Result<rusqlite::Connection> {
     if !has_sqlite_magic(path) {
         return Err(Error::log(shown, "at byte 0: not a sqlite3 file"));
     }
-    rusqlite::Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX)
-        .map_err(|e| Error::log(shown, format!("sqlite: {e}")))
+    rusqlite::Connection::open_with_flags(
+        path,
+        OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+    )
+    .map_err(|e| Error::log(shown, format!("sqlite: {e}")))
 }
 
 fn table_exists(db: &rusqlite::Connection, table: &str) -> rusqlite::Result<bool> {
-    db.query_row("SELECT EXISTS(SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?1)", [table], |r| r.get(0))
+    db.query_row(
+        "SELECT EXISTS(SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?1)",
+        [table],
+        |r| r.get(0),
+    )
 }
 
 fn column_exists(db: &rusqlite::Connection, table: &str, column: &str) -> rusqlite::Result<bool> {
-    let n: i64 = db.query_row("SELECT COUNT(*) FROM pragma_table_info(?1) WHERE name = ?2", [table, column], |r| r.get(0))?;
+    let n: i64 = db.query_row(
+        "SELECT COUNT(*) FROM pragma_table_info(?1) WHERE name = ?2",
+        [table, column],
+        |r| r.get(0),
+    )?;
     Ok(n > 0)
 }
 
@@ -429,7 +614,9 @@ fn read_mcap_summary(shown: &Path, path: &Path) -> Result<Option<mcap::Summary>>
     while let Some(event) = reader.next_event() {
         match event {
             Ok(SummaryReadEvent::ReadRequest(need)) => {
-                let n = file.read(reader.insert(need)).map_err(|e| Error::io(shown, e))?;
+                let n = file
+                    .read(reader.insert(need))
+                    .map_err(|e| Error::io(shown, e))?;
                 reader.notify_read(n);
             }
             Ok(SummaryReadEvent::SeekRequest(to)) => {
@@ -444,9 +631,15 @@ fn read_mcap_summary(shown: &Path, path: &Path) -> Result<Option<mcap::Summary>>
 }
 
 /// Walks an MCAP from start to end with bounded memory, handing each record to `on_record`.
-fn walk_mcap(shown: &Path, path: &Path, mut on_record: impl FnMut(mcap::records::Record<'_>) -> Result<bool>) -> Result<()> {
+fn walk_mcap(
+    shown: &Path,
+    path: &Path,
+    mut on_record: impl FnMut(mcap::records::Record<'_>) -> Result<bool>,
+) -> Result<()> {
     let mut file = BufReader::new(File::open(path).map_err(|e| Error::io(shown, e))?);
-    let options = LinearReaderOptions::default().with_validate_chunk_crcs(true).with_skip_end_magic(false);
+    let options = LinearReaderOptions::default()
+        .with_validate_chunk_crcs(true)
+        .with_skip_end_magic(false);
     let mut reader = LinearReader::new_with_options(options);
     loop {
         let request = match reader.next_event() {
@@ -461,7 +654,9 @@ fn walk_mcap(shown: &Path, path: &Path, mut on_record: impl FnMut(mcap::records:
                 continue;
             }
         };
-        let n = file.read(reader.insert(request)).map_err(|e| Error::io(shown, e))?;
+        let n = file
+            .read(reader.insert(request))
+            .map_err(|e| Error::io(shown, e))?;
         reader.notify_read(n);
     }
 }
@@ -474,11 +669,27 @@ fn scan_mcap_channels(shown: &Path, path: &Path) -> Result<Vec<(u16, SourceChann
     let walked = walk_mcap(shown, path, |record| {
         match record {
             mcap::records::Record::Schema { header, data } => {
-                schemas.insert(header.id, SourceSchema { name: header.name, encoding: header.encoding, data: data.into_owned() });
+                schemas.insert(
+                    header.id,
+                    SourceSchema {
+                        name: header.name,
+                        encoding: header.encoding,
+                        data: data.into_owned(),
+                    },
+                );
             }
             mcap::records::Record::Channel(c) if seen.insert(c.id) => {
                 let schema = schemas.get(&c.schema_id).cloned();
-                channels.push((c.id, SourceChannel { id: 0, topic: c.topic, message_encoding: c.message_encoding, schema, metadata: c.metadata }));
+                channels.push((
+                    c.id,
+                    SourceChannel {
+                        id: 0,
+                        topic: c.topic,
+                        message_encoding: c.message_encoding,
+                        schema,
+                        metadata: c.metadata,
+                    },
+                ));
             }
             _ => {}
         }
@@ -496,13 +707,19 @@ fn scan_mcap_channels(shown: &Path, path: &Path) -> Result<Vec<(u16, SourceChann
 type Row = (u16, u64, u64, u32, Vec<u8>);
 
 /// Reads every message of one `.db3` in timestamp order, on its own thread.
-fn spawn_db3(shown: PathBuf, path: PathBuf, topic_channel: HashMap<i64, u16>) -> mpsc::Receiver<Result<Row>> {
+fn spawn_db3(
+    shown: PathBuf,
+    path: PathBuf,
+    topic_channel: HashMap<i64, u16>,
+) -> mpsc::Receiver<Result<Row>> {
     let (tx, rx) = mpsc::sync_channel(DB3_QUEUE);
     std::thread::spawn(move || {
         let run = || -> Result<()> {
             let sql = |e: rusqlite::Error| Error::log(&shown, format!("sqlite: {e}"));
             let db = open_db(&shown, &path)?;
-            let mut stmt = db.prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id").map_err(sql)?;
+            let mut stmt = db
+                .prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
+                .map_err(sql)?;
             let mut rows = stmt.query([]).map_err(sql)?;
             let mut sequences: HashMap<u16, u32> = HashMap::new();
             while let Some(row) = rows.next().map_err(sql)? {
@@ -512,8 +729,12 @@ fn spawn_db3(shown: PathBuf, path: PathBuf, topic_channel: HashMap<i64, u16>) ->
                 let channel = *topic_channel
                     .get(&topic_id)
                     .ok_or_else(|| Error::log(&shown, format!("a message of topic id {topic_id}, which the topics table does not have")))?;
-                let time_ns = u64::try_from(timestamp)
-                    .map_err(|_| Error::log(&shown, format!("a message with negative timestamp {timestamp}")))?;
+                let time_ns = u64::try_from(timestamp).map_err(|_| {
+                    Error::log(
+                        &shown,
+                        format!("a message with negative timestamp {timestamp}"),
+                    )
+                })?;
                 let sequence = sequences.entry(channel).or_default();
                 let row = (channel, time_ns, time_ns, *sequence, data);
                 *sequence = sequence.wrapping_add(1);
@@ -541,8 +762,24 @@ struct Ros2Messages<'a> {
 impl<'a> Ros2Messages<'a> {
     fn open_storage(&self, storage: &'a Storage) -> Box<dyn Iterator<Item = Result<Row>> + 'a> {
         match storage {
-            Storage::Db3 { path, shown, topic_channel, .. } => Box::new(spawn_db3(shown.clone(), path.clone(), topic_channel.clone()).into_iter()),
-            Storage::Mcap { path, shown, channel_map, .. } => Box::new(McapMessages::new(shown.clone(), path.clone(), channel_map.clone())),
+            Storage::Db3 {
+                path,
+                shown,
+                topic_channel,
+                ..
+            } => {
+                Box::new(spawn_db3(shown.clone(), path.clone(), topic_channel.clone()).into_iter())
+            }
+            Storage::Mcap {
+                path,
+                shown,
+                channel_map,
+                ..
+            } => Box::new(McapMessages::new(
+                shown.clone(),
+                path.clone(),
+                channel_map.clone(),
+            )),
         }
     }
 }
@@ -555,14 +792,27 @@ impl Iterator for Ros2Messages<'_> {
             if let Some(current) = &mut self.current {
                 match current.next() {
                     Some(Ok((channel_id, log_time_ns, publish_time_ns, sequence, data))) => {
-                        let shown = self.bag.storages.get(self.next_storage.wrapping_sub(1)).map(Storage::shown).unwrap_or(&self.bag.path);
-                        return Some(match self.bag.message_bytes(shown, channel_id, log_time_ns, data) {
-                            Ok(data) => Ok(SourceMessage { channel_id, sequence, log_time_ns, publish_time_ns, data: Cow::Owned(data) }),
-                            Err(e) => {
-                                self.done = true;
-                                Err(e)
-                            }
-                        });
+                        let shown = self
+                            .bag
+                            .storages
+                            .get(self.next_storage.wrapping_sub(1))
+                            .map(Storage::shown)
+                            .unwrap_or(&self.bag.path);
+                        return Some(
+                            match self.bag.message_bytes(shown, channel_id, log_time_ns, data) {
+                                Ok(data) => Ok(SourceMessage {
+                                    channel_id,
+                                    sequence,
+                                    log_time_ns,
+                                    publish_time_ns,
+                                    data: Cow::Owned(data),
+                                }),
+                                Err(e) => {
+                                    self.done = true;
+                                    Err(e)
+                                }
+                            },
+                        );
                     }
                     Some(Err(e)) => {
                         self.done = true;
@@ -595,12 +845,21 @@ struct McapMessages {
 impl McapMessages {
     fn new(shown: PathBuf, path: PathBuf, channel_map: HashMap<u16, u16>) -> Self {
         let options = LinearReaderOptions::default().with_validate_chunk_crcs(true);
-        McapMessages { shown, path, channel_map, file: None, reader: LinearReader::new_with_options(options), done: false }
+        McapMessages {
+            shown,
+            path,
+            channel_map,
+            file: None,
+            reader: LinearReader::new_with_options(options),
+            done: false,
+        }
     }
 
     fn step(&mut self) -> Result<Option<Row>> {
         if self.file.is_none() {
-            self.file = Some(BufReader::new(File::open(&self.path).map_err(|e| Error::io(&self.shown, e))?));
+            self.file = Some(BufReader::new(
+                File::open(&self.path).map_err(|e| Error::io(&self.shown, e))?,
+            ));
         }
         loop {
             let request = match self.reader.next_event() {
@@ -611,18 +870,37 @@ impl McapMessages {
                     if opcode != mcap::records::op::MESSAGE {
                         continue;
                     }
-                    let record = mcap::parse_record(opcode, data).map_err(|e| mcap_err(&self.shown, e))?;
+                    let record =
+                        mcap::parse_record(opcode, data).map_err(|e| mcap_err(&self.shown, e))?;
                     if let mcap::records::Record::Message { header, data } = record {
-                        let channel = *self.channel_map.get(&header.channel_id).ok_or_else(|| {
-                            mcap_err(&self.shown, format!("a message on channel {}, which the file does not declare", header.channel_id))
-                        })?;
-                        return Ok(Some((channel, header.log_time, header.publish_time, header.sequence, data.into_owned())));
+                        let channel =
+                            *self.channel_map.get(&header.channel_id).ok_or_else(|| {
+                                mcap_err(
+                                    &self.shown,
+                                    format!(
+                                        "a message on channel {}, which the file does not declare",
+                                        header.channel_id
+                                    ),
+                                )
+                            })?;
+                        return Ok(Some((
+                            channel,
+                            header.log_time,
+                            header.publish_time,
+                            header.sequence,
+                            data.into_owned(),
+                        )));
                     }
                     continue;
                 }
             };
-            let file = self.file.as_mut().ok_or_else(|| mcap_err(&self.shown, "file closed"))?;
-            let n = file.read(self.reader.insert(request)).map_err(|e| Error::io(&self.shown, e))?;
+            let file = self
+                .file
+                .as_mut()
+                .ok_or_else(|| mcap_err(&self.shown, "file closed"))?;
+            let n = file
+                .read(self.reader.insert(request))
+                .map_err(|e| Error::io(&self.shown, e))?;
             self.reader.notify_read(n);
         }
     }
@@ -653,7 +931,12 @@ impl MessageSource for Ros2Bag {
     }
 
     fn messages(&mut self) -> Box<dyn Iterator<Item = Result<SourceMessage<'static>>> + '_> {
-        Box::new(Ros2Messages { bag: self, next_storage: 0, current: None, done: false })
+        Box::new(Ros2Messages {
+            bag: self,
+            next_storage: 0,
+            current: None,
+            done: false,
+        })
     }
 
     fn warnings(&self) -> Vec<String> {
@@ -689,17 +972,31 @@ rosbag2_bagfile_information:
 "#;
         let meta = parse_metadata(Path::new("m.yaml"), text).unwrap();
         assert_eq!(meta.files, ["a_0.db3", "a_1.db3"]);
-        assert_eq!(meta.compression, Some(("MESSAGE".to_string(), "zstd".to_string())));
+        assert_eq!(
+            meta.compression,
+            Some(("MESSAGE".to_string(), "zstd".to_string()))
+        );
         let x = &meta.topics["/x"];
-        assert!(x.offered_qos_profiles.as_deref().unwrap().contains("depth: 5"));
+        assert!(x
+            .offered_qos_profiles
+            .as_deref()
+            .unwrap()
+            .contains("depth: 5"));
         assert_eq!(x.type_description_hash.as_deref(), Some("RIHS01_ab"));
     }
 
     #[test]
     fn bad_metadata_yaml_names_the_byte() {
-        let err = parse_metadata(Path::new("bag/metadata.yaml"), "rosbag2_bagfile_information:\n  files: [a\n").unwrap_err();
+        let err = parse_metadata(
+            Path::new("bag/metadata.yaml"),
+            "rosbag2_bagfile_information:\n  files: [a\n",
+        )
+        .unwrap_err();
         let text = err.to_string();
-        assert!(text.contains("bag/metadata.yaml") && text.contains("at byte"), "{text}");
+        assert!(
+            text.contains("bag/metadata.yaml") && text.contains("at byte"),
+            "{text}"
+        );
         let err = parse_metadata(Path::new("m.yaml"), "other: 1\n").unwrap_err();
         assert!(err.to_string().contains("rosbag2_bagfile_information"));
     }

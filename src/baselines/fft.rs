@@ -52,7 +52,9 @@ impl FftCompressor {
     /// Plans the row and column transforms for `width` x `height` images.
     pub fn new(width: usize, height: usize) -> Result<Self> {
         if width == 0 || height == 0 {
-            return Err(Error::usage(format!("fft baseline: image is {width}x{height}: no pixels")));
+            return Err(Error::usage(format!(
+                "fft baseline: image is {width}x{height}: no pixels"
+            )));
         }
         let mut planner = FftPlanner::<f64>::new();
         Ok(FftCompressor {
@@ -69,12 +71,19 @@ impl FftCompressor {
     pub fn spectrum(&self, input_m: &[f32]) -> Result<Spectrum> {
         check_input("fft baseline", input_m, self.width, self.height)?;
         let (w, h) = (self.width, self.height);
-        let mut rows: Vec<Complex<f64>> = input_m.iter().map(|&x| Complex::new(x as f64, 0.0)).collect();
+        let mut rows: Vec<Complex<f64>> = input_m
+            .iter()
+            .map(|&x| Complex::new(x as f64, 0.0))
+            .collect();
         transform_chunks(&self.row_forward, &mut rows, w);
         let mut columns = vec![Complex::new(0.0, 0.0); w * h];
         transpose(&rows, &mut columns, w, h);
         transform_chunks(&self.col_forward, &mut columns, h);
-        Ok(Spectrum { width: w, height: h, coefficients: columns })
+        Ok(Spectrum {
+            width: w,
+            height: h,
+            coefficients: columns,
+        })
     }
 
     /// Reconstructions at each latent size `n` (keeping `n / 2` coefficients), transforming once.
@@ -91,7 +100,10 @@ impl FftCompressor {
 
     /// The reconstruction at one latent size.
     pub fn compress(&self, input_m: &[f32], latent: usize) -> Result<Vec<f32>> {
-        Ok(self.compress_many(input_m, &[latent])?.pop().unwrap_or_default())
+        Ok(self
+            .compress_many(input_m, &[latent])?
+            .pop()
+            .unwrap_or_default())
     }
 
     fn invert_kept(&self, spectrum: &Spectrum, kept: &[usize]) -> Vec<f32> {
@@ -103,10 +115,14 @@ impl FftCompressor {
             touched[i / h] = true;
         }
         // Columns without a kept coefficient stay zero through the inverse: skip them.
-        columns.par_chunks_mut(h).zip(touched.par_iter()).filter(|(_, t)| **t).for_each_init(
-            || vec![Complex::new(0.0, 0.0); self.col_inverse.get_inplace_scratch_len()],
-            |scratch, (column, _)| self.col_inverse.process_with_scratch(column, scratch),
-        );
+        columns
+            .par_chunks_mut(h)
+            .zip(touched.par_iter())
+            .filter(|(_, t)| **t)
+            .for_each_init(
+                || vec![Complex::new(0.0, 0.0); self.col_inverse.get_inplace_scratch_len()],
+                |scratch, (column, _)| self.col_inverse.process_with_scratch(column, scratch),
+            );
         let mut rows = vec![Complex::new(0.0, 0.0); w * h];
         transpose(&columns, &mut rows, h, w);
         transform_chunks(&self.row_inverse, &mut rows, w);
@@ -127,19 +143,21 @@ fn transform_chunks(fft: &Arc<dyn Fft<f64>>, data: &mut [Complex<f64>], len: usi
 /// both sides stay in cache; parallel over tiles of output rows.
 fn transpose(src: &[Complex<f64>], dst: &mut [Complex<f64>], cols: usize, rows: usize) {
     const TILE: usize = 32;
-    dst.par_chunks_mut(rows * TILE).enumerate().for_each(|(tile, out)| {
-        let c0 = tile * TILE;
-        let c1 = (c0 + TILE).min(cols);
-        for r0 in (0..rows).step_by(TILE) {
-            let r1 = (r0 + TILE).min(rows);
-            for c in c0..c1 {
-                let o = &mut out[(c - c0) * rows..(c - c0 + 1) * rows];
-                for r in r0..r1 {
-                    o[r] = src[r * cols + c];
+    dst.par_chunks_mut(rows * TILE)
+        .enumerate()
+        .for_each(|(tile, out)| {
+            let c0 = tile * TILE;
+            let c1 = (c0 + TILE).min(cols);
+            for r0 in (0..rows).step_by(TILE) {
+                let r1 = (r0 + TILE).min(rows);
+                for c in c0..c1 {
+                    let o = &mut out[(c - c0) * rows..(c - c0 + 1) * rows];
+                    for r in r0..r1 {
+                        o[r] = src[r * cols + c];
+                    }
                 }
             }
-        }
-    });
+        });
 }
 
 #[cfg(test)]
@@ -177,7 +195,11 @@ mod tests {
             assert!((a - b).abs() < 1e-5);
         }
         let mean = img.iter().sum::<f32>() / img.len() as f32;
-        assert!(out[1].iter().all(|x| (x - mean).abs() < 1e-5), "{:?}", out[1]);
+        assert!(
+            out[1].iter().all(|x| (x - mean).abs() < 1e-5),
+            "{:?}",
+            out[1]
+        );
     }
 
     #[test]

@@ -16,7 +16,9 @@ pub mod fft;
 pub mod wavelet;
 
 /// A baseline method by name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Baseline {
     Fft,
@@ -48,7 +50,9 @@ impl std::str::FromStr for Baseline {
         match s.trim().to_ascii_lowercase().as_str() {
             "fft" => Ok(Baseline::Fft),
             "wavelet" | "wavelets" | "db1" => Ok(Baseline::Wavelet),
-            other => Err(Error::usage(format!("unknown baseline {other:?}: expected fft or wavelet"))),
+            other => Err(Error::usage(format!(
+                "unknown baseline {other:?}: expected fft or wavelet"
+            ))),
         }
     }
 }
@@ -82,7 +86,9 @@ impl Compressor {
     pub fn new(baseline: Baseline, width: usize, height: usize) -> Result<Self> {
         Ok(match baseline {
             Baseline::Fft => Compressor::Fft(fft::FftCompressor::new(width, height)?),
-            Baseline::Wavelet => Compressor::Wavelet(wavelet::WaveletCompressor::new(width, height)?),
+            Baseline::Wavelet => {
+                Compressor::Wavelet(wavelet::WaveletCompressor::new(width, height)?)
+            }
         })
     }
 
@@ -118,7 +124,9 @@ pub(crate) fn largest_indices(magnitude: &[f64], keep: usize) -> Vec<usize> {
     }
     let mut idx: Vec<u32> = (0..magnitude.len() as u32).collect();
     let by_size_desc = |a: &u32, b: &u32| {
-        magnitude[*b as usize].total_cmp(&magnitude[*a as usize]).then(a.cmp(b))
+        magnitude[*b as usize]
+            .total_cmp(&magnitude[*a as usize])
+            .then(a.cmp(b))
     };
     if keep < idx.len() {
         idx.select_nth_unstable_by(keep - 1, by_size_desc);
@@ -158,7 +166,11 @@ mod tests {
 
     #[test]
     fn preprocesses_like_the_paper() {
-        let img = DepthImage { width: 4, height: 1, depth_m: vec![f32::INFINITY, 0.0, 3.5, 12.0] };
+        let img = DepthImage {
+            width: 4,
+            height: 1,
+            depth_m: vec![f32::INFINITY, 0.0, 3.5, 12.0],
+        };
         assert_eq!(baseline_input(&img, 10.0), vec![10.0, 0.0, 3.5, 10.0]);
     }
 

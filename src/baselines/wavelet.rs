@@ -48,7 +48,9 @@ impl WaveletCompressor {
     /// `None` is the full depth. The authors' sister project used `level = 7`.
     pub fn with_level(width: usize, height: usize, level: Option<usize>) -> Result<Self> {
         if width == 0 || height == 0 {
-            return Err(Error::usage(format!("wavelet baseline: image is {width}x{height}: no pixels")));
+            return Err(Error::usage(format!(
+                "wavelet baseline: image is {width}x{height}: no pixels"
+            )));
         }
         let max_level = dwt_max_level(width.min(height), 2);
         let levels = match level {
@@ -72,7 +74,13 @@ impl WaveletCompressor {
             detail_offsets.push(offset);
             offset += 3 * h * w;
         }
-        Ok(WaveletCompressor { width, height, sizes, detail_offsets, total: offset })
+        Ok(WaveletCompressor {
+            width,
+            height,
+            sizes,
+            detail_offsets,
+            total: offset,
+        })
     }
 
     /// How many levels the decomposition has.
@@ -202,7 +210,10 @@ impl WaveletCompressor {
 
     /// The reconstruction at one latent size.
     pub fn compress(&self, input_m: &[f32], latent: usize) -> Result<Vec<f32>> {
-        Ok(self.compress_many(input_m, &[latent])?.pop().unwrap_or_default())
+        Ok(self
+            .compress_many(input_m, &[latent])?
+            .pop()
+            .unwrap_or_default())
     }
 }
 
@@ -239,7 +250,9 @@ mod tests {
         let c = WaveletCompressor::with_level(3, 3, Some(1)).unwrap();
         let img: Vec<f32> = (0..9).map(|x| x as f32).collect();
         let k = c.decompose(&img).unwrap();
-        let want = [4.0, 7.0, 13.0, 16.0, -3.0, -3.0, 0.0, 0.0, -1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let want = [
+            4.0, 7.0, 13.0, 16.0, -3.0, -3.0, 0.0, 0.0, -1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        ];
         assert_eq!(k.len(), want.len());
         for (g, w) in k.iter().zip(want) {
             assert!((g - w).abs() < 1e-12, "{k:?}");
@@ -267,7 +280,11 @@ mod tests {
         // 4x8 decomposes twice to a 1x2 approximation: its two coefficients are by far the largest,
         // and alone they give each 4x4 half its mean.
         let out = c.compress(&img, 2).unwrap();
-        let left: f32 = (0..4).flat_map(|v| (0..4).map(move |u| v * 8 + u)).map(|i| img[i]).sum::<f32>() / 16.0;
+        let left: f32 = (0..4)
+            .flat_map(|v| (0..4).map(move |u| v * 8 + u))
+            .map(|i| img[i])
+            .sum::<f32>()
+            / 16.0;
         assert!((out[0] - left).abs() < 1e-4, "{} vs {left}", out[0]);
     }
 }

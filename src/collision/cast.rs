@@ -15,7 +15,6 @@
 
 use rayon::prelude::*;
 
-
 /// Leaf blocks are `LEAF` x `LEAF` pixels.
 pub(crate) const LEAF: usize = 4;
 /// Ray packets are `TILE_W` x `TILE_H` pixels (two 16-lane vectors). Measured on synthetic
@@ -27,7 +26,14 @@ pub(crate) const TILE_H: usize = 4;
 /// x0, x1, y0, y1, z0, z1 of a box (already grown by the cube half-size).
 type Bounds = [f32; 6];
 
-const EMPTY: Bounds = [f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY];
+const EMPTY: Bounds = [
+    f32::INFINITY,
+    f32::NEG_INFINITY,
+    f32::INFINITY,
+    f32::NEG_INFINITY,
+    f32::INFINITY,
+    f32::NEG_INFINITY,
+];
 
 #[inline(always)]
 fn mn(a: f32, b: f32) -> f32 {
@@ -49,7 +55,14 @@ fn mx(a: f32, b: f32) -> f32 {
 }
 
 fn union(a: &Bounds, b: &Bounds) -> Bounds {
-    [mn(a[0], b[0]), mx(a[1], b[1]), mn(a[2], b[2]), mx(a[3], b[3]), mn(a[4], b[4]), mx(a[5], b[5])]
+    [
+        mn(a[0], b[0]),
+        mx(a[1], b[1]),
+        mn(a[2], b[2]),
+        mx(a[3], b[3]),
+        mn(a[4], b[4]),
+        mx(a[5], b[5]),
+    ]
 }
 
 fn is_empty(b: &Bounds) -> bool {
@@ -73,7 +86,12 @@ impl Rays {
         let inv = |d: &f64| (1.0 / if d.abs() < 1e-30 { 1e-30 } else { *d }) as f32;
         let inv_a = a_f64.iter().map(inv).collect();
         let inv_b = b_f64.iter().map(inv).collect();
-        Rays { a_f64, b_f64, inv_a, inv_b }
+        Rays {
+            a_f64,
+            b_f64,
+            inv_a,
+            inv_b,
+        }
     }
 }
 
@@ -96,8 +114,14 @@ impl CubeTree {
     /// Cubes of half-size `half_size_m` centred on every pixel whose `centre_depth_m` is finite
     /// and > 0 (the point depth * (a, b, 1)); cubes that start beyond `beyond_m` are left out,
     /// since no caller looks past it.
-    pub fn build(centre_depth_m: &[f32], width: usize, height: usize, rays: &Rays, half_size_m: f32, beyond_m: f32) -> Self {
-
+    pub fn build(
+        centre_depth_m: &[f32],
+        width: usize,
+        height: usize,
+        rays: &Rays,
+        half_size_m: f32,
+        beyond_m: f32,
+    ) -> Self {
         let leaf_px = LEAF;
         let leaves_w = width.div_ceil(leaf_px);
         let leaves_h = height.div_ceil(leaf_px);
@@ -148,7 +172,11 @@ impl CubeTree {
             }
             leaf_bounds.extend_from_slice(&boxes);
         }
-        let mut levels = vec![Level { width: leaves_w, height: leaves_h, bounds: leaf_bounds }];
+        let mut levels = vec![Level {
+            width: leaves_w,
+            height: leaves_h,
+            bounds: leaf_bounds,
+        }];
         while let Some(below) = levels.last().filter(|l| l.width > 1 || l.height > 1) {
             let (w, h) = (below.width.div_ceil(2), below.height.div_ceil(2));
             let mut bounds = vec![EMPTY; w * h];
@@ -158,9 +186,17 @@ impl CubeTree {
                     *up = union(up, &below.bounds[y * below.width + x]);
                 }
             }
-            levels.push(Level { width: w, height: h, bounds });
+            levels.push(Level {
+                width: w,
+                height: h,
+                bounds,
+            });
         }
-        CubeTree { leaf_start, cubes, levels }
+        CubeTree {
+            leaf_start,
+            cubes,
+            levels,
+        }
     }
 
     /// Number of cubes in the tree.
@@ -191,7 +227,11 @@ impl CubeTree {
                 for u0 in (0..width).step_by(TW) {
                     let n_cols = (width - u0).min(TW);
                     // Lanes outside the image start at 0 so that nothing ever improves them.
-                    let mut p = Packet::<L> { inv_a: [1.0; L], inv_b: [1.0; L], best: [0.0; L] };
+                    let mut p = Packet::<L> {
+                        inv_a: [1.0; L],
+                        inv_b: [1.0; L],
+                        best: [0.0; L],
+                    };
                     for r in 0..n_rows {
                         for c in 0..n_cols {
                             p.inv_a[r * TW + c] = rays.inv_a[u0 + c];
@@ -230,7 +270,8 @@ impl CubeTree {
             let level = level as usize;
             let node = node as usize;
             if level == 0 {
-                let cubes = &self.cubes[self.leaf_start[node] as usize..self.leaf_start[node + 1] as usize];
+                let cubes =
+                    &self.cubes[self.leaf_start[node] as usize..self.leaf_start[node + 1] as usize];
                 for c in cubes {
                     p.lower_to_entry(c);
                 }
@@ -297,7 +338,11 @@ impl<const L: usize> Packet<L> {
         let mut first = [f32::INFINITY; L];
         for i in 0..L {
             let (t_in, t_out) = self.slabs(b, i);
-            first[i] = if t_in <= t_out && t_in < self.best[i] { t_in } else { f32::INFINITY };
+            first[i] = if t_in <= t_out && t_in < self.best[i] {
+                t_in
+            } else {
+                f32::INFINITY
+            };
         }
         let t = first.iter().fold(f32::INFINITY, |a, b| mn(a, *b));
         (t < f32::INFINITY).then_some(t)
@@ -308,8 +353,10 @@ impl<const L: usize> Packet<L> {
     fn lower_to_entry(&mut self, b: &Bounds) {
         for i in 0..L {
             let (t_in, t_out) = self.slabs(b, i);
-            self.best[i] = mn(self.best[i], if t_in <= t_out { t_in } else { f32::INFINITY });
+            self.best[i] = mn(
+                self.best[i],
+                if t_in <= t_out { t_in } else { f32::INFINITY },
+            );
         }
     }
 }
-

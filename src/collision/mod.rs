@@ -37,7 +37,9 @@ impl RobotShape {
     /// A cube of the given half-size (the `--robot-radius`), which must be finite and >= 0.
     pub fn cube(half_size_m: f32) -> Result<Self> {
         if !(half_size_m.is_finite() && half_size_m >= 0.0) {
-            return Err(Error::usage(format!("robot radius {half_size_m} m: need a finite number >= 0")));
+            return Err(Error::usage(format!(
+                "robot radius {half_size_m} m: need a finite number >= 0"
+            )));
         }
         Ok(RobotShape::Cube { half_size_m })
     }
@@ -45,7 +47,9 @@ impl RobotShape {
     /// The half-size in metres (a bad value counts as 0).
     pub fn half_size_m(&self) -> f32 {
         match *self {
-            RobotShape::Cube { half_size_m } if half_size_m.is_finite() && half_size_m > 0.0 => half_size_m,
+            RobotShape::Cube { half_size_m } if half_size_m.is_finite() && half_size_m > 0.0 => {
+                half_size_m
+            }
             RobotShape::Cube { .. } => 0.0,
         }
     }
@@ -83,7 +87,9 @@ impl std::str::FromStr for CollisionMethod {
         match s {
             "exact" => Ok(CollisionMethod::Exact),
             "paper" => Ok(CollisionMethod::Paper),
-            _ => Err(Error::usage(format!("collision method {s:?}: expected exact or paper"))),
+            _ => Err(Error::usage(format!(
+                "collision method {s:?}: expected exact or paper"
+            ))),
         }
     }
 }
@@ -101,13 +107,23 @@ fn camera_for(depth: &DepthImage, cam: &Intrinsics) -> Intrinsics {
 /// The collision image of `depth` for `robot`, seen through `cam` (scaled to the image's size
 /// if it describes another resolution). Metres along the optical axis, in `[0, max range]`;
 /// 0 where the input pixel is invalid.
-pub fn collision_image(depth: &DepthImage, cam: &Intrinsics, robot: &RobotShape, method: CollisionMethod, limits: RangeLimits) -> CollisionImage {
+pub fn collision_image(
+    depth: &DepthImage,
+    cam: &Intrinsics,
+    robot: &RobotShape,
+    method: CollisionMethod,
+    limits: RangeLimits,
+) -> CollisionImage {
     let cam = camera_for(depth, cam);
     let depth_m = match method {
         CollisionMethod::Exact => exact(depth, &cam, robot.half_size_m(), limits),
         CollisionMethod::Paper => paper::paper(depth, &cam, robot.half_size_m(), limits),
     };
-    CollisionImage { width: depth.width, height: depth.height, depth_m }
+    CollisionImage {
+        width: depth.width,
+        height: depth.height,
+        depth_m,
+    }
 }
 
 fn exact(depth: &DepthImage, cam: &Intrinsics, half_size_m: f32, limits: RangeLimits) -> Vec<f32> {
@@ -142,14 +158,25 @@ fn exact(depth: &DepthImage, cam: &Intrinsics, half_size_m: f32, limits: RangeLi
 /// obstacle cube, in f64. The reference the fast method is tested against; O(pixels^2),
 /// for small images only.
 #[doc(hidden)]
-pub fn brute_force(depth: &DepthImage, cam: &Intrinsics, half_size_m: f64, limits: RangeLimits) -> Vec<f32> {
+pub fn brute_force(
+    depth: &DepthImage,
+    cam: &Intrinsics,
+    half_size_m: f64,
+    limits: RangeLimits,
+) -> Vec<f32> {
     let all: Vec<usize> = (0..depth.depth_m.len()).collect();
     brute_force_at(depth, cam, half_size_m, limits, &all)
 }
 
 /// [`brute_force`] for the given pixels (row-major indices) only.
 #[doc(hidden)]
-pub fn brute_force_at(depth: &DepthImage, cam: &Intrinsics, half_size_m: f64, limits: RangeLimits, pixels: &[usize]) -> Vec<f32> {
+pub fn brute_force_at(
+    depth: &DepthImage,
+    cam: &Intrinsics,
+    half_size_m: f64,
+    limits: RangeLimits,
+    pixels: &[usize],
+) -> Vec<f32> {
     let cam = camera_for(depth, cam);
     let (w, h) = (depth.width as usize, depth.height as usize);
     let ray = |u: usize, v: usize| ((u as f64 - cam.cx) / cam.fx, (v as f64 - cam.cy) / cam.fy);
@@ -220,12 +247,31 @@ mod tests {
     #[test]
     fn exact_matches_brute_force_on_a_small_step() {
         let cam = Intrinsics::from_hfov(40, 30, 87.0);
-        let d = scene(40, 30, |u, v| if u < 17 { 1.5 } else if v < 5 { f32::INFINITY } else if u == 30 { 0.0 } else { 4.0 + 0.05 * v as f32 });
+        let d = scene(40, 30, |u, v| {
+            if u < 17 {
+                1.5
+            } else if v < 5 {
+                f32::INFINITY
+            } else if u == 30 {
+                0.0
+            } else {
+                4.0 + 0.05 * v as f32
+            }
+        });
         let limits = RangeLimits::default();
-        let fast = collision_image(&d, &cam, &RobotShape::Cube { half_size_m: 0.2 }, CollisionMethod::Exact, limits);
+        let fast = collision_image(
+            &d,
+            &cam,
+            &RobotShape::Cube { half_size_m: 0.2 },
+            CollisionMethod::Exact,
+            limits,
+        );
         let slow = brute_force(&d, &cam, 0.2, limits);
         for (i, (f, s)) in fast.depth_m.iter().zip(&slow).enumerate() {
-            assert!(*f <= s + 1e-5 && *f >= s - 1e-3, "pixel {i}: fast {f} reference {s}");
+            assert!(
+                *f <= s + 1e-5 && *f >= s - 1e-3,
+                "pixel {i}: fast {f} reference {s}"
+            );
         }
     }
 

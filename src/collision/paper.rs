@@ -45,8 +45,18 @@ pub fn paper_cube_pixels(depth: &DepthImage, limits: RangeLimits) -> Vec<usize> 
         .step_by(EDGE_STRIDE)
         .filter_map(|(i, _)| {
             let (u, v) = (i % w, i / w);
-            let (u_lo1, u_hi1, u_lo2, u_hi2) = (u.saturating_sub(1), (u + 1).min(w - 1), u.saturating_sub(2), (u + 2).min(w - 1));
-            let (v_lo1, v_hi1, v_lo2, v_hi2) = (v.saturating_sub(1), (v + 1).min(h - 1), v.saturating_sub(2), (v + 2).min(h - 1));
+            let (u_lo1, u_hi1, u_lo2, u_hi2) = (
+                u.saturating_sub(1),
+                (u + 1).min(w - 1),
+                u.saturating_sub(2),
+                (u + 2).min(w - 1),
+            );
+            let (v_lo1, v_hi1, v_lo2, v_hi2) = (
+                v.saturating_sub(1),
+                (v + 1).min(h - 1),
+                v.saturating_sub(2),
+                (v + 2).min(h - 1),
+            );
             let candidates = [
                 (u, v),
                 (u, v_lo1),
@@ -70,7 +80,12 @@ pub fn paper_cube_pixels(depth: &DepthImage, limits: RangeLimits) -> Vec<usize> 
         .collect()
 }
 
-pub(super) fn paper(depth: &DepthImage, cam: &Intrinsics, half_size_m: f32, limits: RangeLimits) -> Vec<f32> {
+pub(super) fn paper(
+    depth: &DepthImage,
+    cam: &Intrinsics,
+    half_size_m: f32,
+    limits: RangeLimits,
+) -> Vec<f32> {
     let (w, h) = (depth.width as usize, depth.height as usize);
     let max_m = limits.max_m;
     let mut centres = vec![0.0f32; w * h];

@@ -20,12 +20,26 @@ impl Rng {
 }
 
 enum Shape {
-    Box { lo: [f64; 3], hi: [f64; 3] },
-    Sphere { c: [f64; 3], r: f64 },
+    Box {
+        lo: [f64; 3],
+        hi: [f64; 3],
+    },
+    Sphere {
+        c: [f64; 3],
+        r: f64,
+    },
     /// Vertical cylinder (along y) of radius r around (x, z), from y0 down to y1.
-    Pole { x: f64, z: f64, r: f64, y0: f64, y1: f64 },
+    Pole {
+        x: f64,
+        z: f64,
+        r: f64,
+        y0: f64,
+        y1: f64,
+    },
     /// The plane y = height (the camera looks along +z with y down).
-    Ground { height: f64 },
+    Ground {
+        height: f64,
+    },
 }
 
 impl Shape {
@@ -52,7 +66,9 @@ impl Shape {
                 let dc = d[0] * c[0] + d[1] * c[1] + d[2] * c[2];
                 let cc = c[0] * c[0] + c[1] * c[1] + c[2] * c[2];
                 let disc = dc * dc - dd * (cc - r * r);
-                (disc >= 0.0).then(|| (dc - disc.sqrt()) / dd).filter(|t| *t > 0.0)
+                (disc >= 0.0)
+                    .then(|| (dc - disc.sqrt()) / dd)
+                    .filter(|t| *t > 0.0)
             }
             Shape::Pole { x, z, r, y0, y1 } => {
                 let a = d[0] * d[0] + d[2] * d[2];
@@ -80,19 +96,42 @@ pub fn cluttered(cam: &Intrinsics, seed: u64, objects: usize, dropout: f64) -> D
         let x = rng.range(-0.9, 0.9) * z;
         match k % 3 {
             0 => {
-                let s = [rng.range(0.1, 1.5), rng.range(0.1, 2.0), rng.range(0.1, 1.5)];
+                let s = [
+                    rng.range(0.1, 1.5),
+                    rng.range(0.1, 2.0),
+                    rng.range(0.1, 1.5),
+                ];
                 let y = rng.range(-1.0, 1.2);
-                shapes.push(Shape::Box { lo: [x - s[0], y - s[1], z], hi: [x + s[0], y, z + s[2]] });
+                shapes.push(Shape::Box {
+                    lo: [x - s[0], y - s[1], z],
+                    hi: [x + s[0], y, z + s[2]],
+                });
             }
-            1 => shapes.push(Shape::Sphere { c: [x, rng.range(-0.5, 1.2), z], r: rng.range(0.1, 0.8) }),
-            _ => shapes.push(Shape::Pole { x, z, r: rng.range(0.01, 0.1), y0: rng.range(-3.0, 0.5), y1: 1.2 }),
+            1 => shapes.push(Shape::Sphere {
+                c: [x, rng.range(-0.5, 1.2), z],
+                r: rng.range(0.1, 0.8),
+            }),
+            _ => shapes.push(Shape::Pole {
+                x,
+                z,
+                r: rng.range(0.01, 0.1),
+                y0: rng.range(-3.0, 0.5),
+                y1: 1.2,
+            }),
         }
     }
     let mut img = DepthImage::new(cam.width, cam.height);
     for v in 0..cam.height {
         for u in 0..cam.width {
-            let d = [(u as f64 - cam.cx) / cam.fx, (v as f64 - cam.cy) / cam.fy, 1.0];
-            let t = shapes.iter().filter_map(|s| s.hit(d)).fold(f64::INFINITY, f64::min);
+            let d = [
+                (u as f64 - cam.cx) / cam.fx,
+                (v as f64 - cam.cy) / cam.fy,
+                1.0,
+            ];
+            let t = shapes
+                .iter()
+                .filter_map(|s| s.hit(d))
+                .fold(f64::INFINITY, f64::min);
             let px = &mut img.depth_m[(v * cam.width + u) as usize];
             *px = if rng.next_f64() < dropout {
                 0.0

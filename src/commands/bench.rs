@@ -54,7 +54,17 @@ pub struct Args {
 
 impl Default for Args {
     fn default() -> Self {
-        Args { batch: 16, steps: 5, latent: 32, runs: 5, stock: false, no_layers: false, no_torch: false, python: "python3".into(), json: false }
+        Args {
+            batch: 16,
+            steps: 5,
+            latent: 32,
+            runs: 5,
+            stock: false,
+            no_layers: false,
+            no_torch: false,
+            python: "python3".into(),
+            json: false,
+        }
     }
 }
 
@@ -118,7 +128,11 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         bail!("--batch, --steps, --latent and --runs must be at least 1");
     }
     let torch_dir = tempfile::tempdir().context("temporary folder for the PyTorch scripts")?;
-    let torch_note = if args.no_torch { Some("--no-torch".to_string()) } else { torch_missing(&args.python) };
+    let torch_note = if args.no_torch {
+        Some("--no-torch".to_string())
+    } else {
+        torch_missing(&args.python)
+    };
     let use_torch = torch_note.is_none();
     if use_torch {
         std::fs::write(torch_dir.path().join("dce_torch.py"), DCE_TORCH_PY)?;
@@ -130,7 +144,13 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         let specs = paper_layers();
         let torch_layers = if use_torch {
             ctx.say("timing the layers in PyTorch ...");
-            Some(torch_layer_times(&args.python, torch_dir.path(), &specs, args.batch, args.runs)?)
+            Some(torch_layer_times(
+                &args.python,
+                torch_dir.path(),
+                &specs,
+                args.batch,
+                args.runs,
+            )?)
         } else {
             None
         };
@@ -138,9 +158,28 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         let budget = Duration::from_secs(3);
         for spec in specs {
             pb.set_message(spec.name.to_string());
-            let kernels = time_layer(&spec, args.batch, Implementation::Kernels, args.runs, budget)?;
-            let candle = if args.stock { Some(time_layer(&spec, args.batch, Implementation::Candle, args.runs.min(3), budget)?) } else { None };
-            let (tf, tb) = match torch_layers.as_ref().and_then(|t| t.iter().find(|r| r.0 == spec.name)) {
+            let kernels = time_layer(
+                &spec,
+                args.batch,
+                Implementation::Kernels,
+                args.runs,
+                budget,
+            )?;
+            let candle = if args.stock {
+                Some(time_layer(
+                    &spec,
+                    args.batch,
+                    Implementation::Candle,
+                    args.runs.min(3),
+                    budget,
+                )?)
+            } else {
+                None
+            };
+            let (tf, tb) = match torch_layers
+                .as_ref()
+                .and_then(|t| t.iter().find(|r| r.0 == spec.name))
+            {
                 Some(r) => (Some(r.1), Some(r.2)),
                 None => (None, None),
             };
@@ -173,9 +212,15 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         latent: args.latent,
         threads: rayon::current_num_threads(),
         layers,
-        train_ratio: torch.as_ref().and_then(|t| ratio(dce.train_images_per_s, t.train_images_per_s)),
-        encode_ratio: torch.as_ref().and_then(|t| ratio(dce.encode_ms, t.encode_ms)),
-        encode_decode_ratio: torch.as_ref().and_then(|t| ratio(dce.encode_decode_ms, t.encode_decode_ms)),
+        train_ratio: torch
+            .as_ref()
+            .and_then(|t| ratio(dce.train_images_per_s, t.train_images_per_s)),
+        encode_ratio: torch
+            .as_ref()
+            .and_then(|t| ratio(dce.encode_ms, t.encode_ms)),
+        encode_decode_ratio: torch
+            .as_ref()
+            .and_then(|t| ratio(dce.encode_decode_ms, t.encode_decode_ms)),
         dce,
         torch,
         torch_note,
@@ -190,8 +235,19 @@ fn network_figures(args: &Args) -> anyhow::Result<NetworkFigures> {
         .into_iter()
         .map(|(n, t)| Ok((n, Var::from_tensor(&t)?)))
         .collect::<candle_core::Result<_>>()?;
-    let net = Network::new(arch, vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect())?;
-    let mut opt = Adam::new(vars, AdamConfig { lr: 1e-4, ..Default::default() })?;
+    let net = Network::new(
+        arch,
+        vars.iter()
+            .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+            .collect(),
+    )?;
+    let mut opt = Adam::new(
+        vars,
+        AdamConfig {
+            lr: 1e-4,
+            ..Default::default()
+        },
+    )?;
     let x = Tensor::rand(0f32, 1f32, (args.batch, 1, 270, 480), &dev)?;
     let target = Tensor::rand(0f32, 1f32, (args.batch, 1, 270, 480), &dev)?;
     let eps = Tensor::randn(0f32, 1f32, (args.batch, args.latent), &dev)?;
@@ -225,23 +281,44 @@ fn network_figures(args: &Args) -> anyhow::Result<NetworkFigures> {
     if let Some(e) = err {
         return Err(e.into());
     }
-    Ok(NetworkFigures { train_images_per_s, encode_ms: encode.median_ms, encode_decode_ms: full.median_ms })
+    Ok(NetworkFigures {
+        train_images_per_s,
+        encode_ms: encode.median_ms,
+        encode_decode_ms: full.median_ms,
+    })
 }
 
 /// `None` when `python` can import torch; otherwise why not.
 fn torch_missing(python: &str) -> Option<String> {
-    match Command::new(python).args(["-c", "import torch, numpy"]).stdout(Stdio::null()).stderr(Stdio::null()).status() {
+    match Command::new(python)
+        .args(["-c", "import torch, numpy"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+    {
         Ok(s) if s.success() => None,
-        Ok(_) => Some(format!("{python} cannot import torch and numpy (pip install torch numpy)")),
+        Ok(_) => Some(format!(
+            "{python} cannot import torch and numpy (pip install torch numpy)"
+        )),
         Err(e) => Some(format!("{python} not found ({e})")),
     }
 }
 
-fn run_python(python: &str, dir: &Path, script: &str, args: &[String], stdin: Option<&str>) -> anyhow::Result<String> {
+fn run_python(
+    python: &str,
+    dir: &Path,
+    script: &str,
+    args: &[String],
+    stdin: Option<&str>,
+) -> anyhow::Result<String> {
     let mut child = Command::new(python)
         .arg(dir.join(script))
         .args(args)
-        .stdin(if stdin.is_some() { Stdio::piped() } else { Stdio::null() })
+        .stdin(if stdin.is_some() {
+            Stdio::piped()
+        } else {
+            Stdio::null()
+        })
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -251,21 +328,38 @@ fn run_python(python: &str, dir: &Path, script: &str, args: &[String], stdin: Op
     }
     let out = child.wait_with_output()?;
     if !out.status.success() {
-        bail!("{python} {script} failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+        bail!(
+            "{python} {script} failed: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
     }
     Ok(String::from_utf8_lossy(&out.stdout).into_owned())
 }
 
 /// (name, forward ms, backward ms) per layer in PyTorch.
-fn torch_layer_times(python: &str, dir: &Path, specs: &[LayerSpec], batch: usize, runs: usize) -> anyhow::Result<Vec<(String, f64, f64)>> {
+fn torch_layer_times(
+    python: &str,
+    dir: &Path,
+    specs: &[LayerSpec],
+    batch: usize,
+    runs: usize,
+) -> anyhow::Result<Vec<(String, f64, f64)>> {
     let input = serde_json::json!({ "batch": batch, "runs": runs, "layers": specs }).to_string();
     let out = run_python(python, dir, "torch_layers.py", &[], Some(&input))?;
     out.lines()
         .filter(|l| !l.trim().is_empty())
         .map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).with_context(|| format!("torch_layers.py printed {l:?}"))?;
-            let f = |k: &str| v[k].as_f64().with_context(|| format!("torch_layers.py: no {k} in {l:?}"));
-            Ok((v["name"].as_str().unwrap_or_default().to_string(), f("forward_ms")?, f("backward_ms")?))
+            let v: serde_json::Value = serde_json::from_str(l)
+                .with_context(|| format!("torch_layers.py printed {l:?}"))?;
+            let f = |k: &str| {
+                v[k].as_f64()
+                    .with_context(|| format!("torch_layers.py: no {k} in {l:?}"))
+            };
+            Ok((
+                v["name"].as_str().unwrap_or_default().to_string(),
+                f("forward_ms")?,
+                f("backward_ms")?,
+            ))
         })
         .collect()
 }
@@ -296,8 +390,14 @@ fn number_after(text: &str, key: &str) -> Option<f64> {
 
 /// The figures of dce_torch.py's output.
 pub fn parse_torch_output(out: &str) -> anyhow::Result<NetworkFigures> {
-    let train = out.lines().find(|l| l.starts_with("train:")).context("no train: line")?;
-    let infer = out.lines().find(|l| l.starts_with("inference")).context("no inference line")?;
+    let train = out
+        .lines()
+        .find(|l| l.starts_with("train:"))
+        .context("no train: line")?;
+    let infer = out
+        .lines()
+        .find(|l| l.starts_with("inference"))
+        .context("no inference line")?;
     Ok(NetworkFigures {
         train_images_per_s: number_before(train, "images/s").context("train images/s")?,
         encode_ms: number_after(infer, "encode ").context("encode ms")?,
@@ -306,11 +406,13 @@ pub fn parse_torch_output(out: &str) -> anyhow::Result<NetworkFigures> {
 }
 
 fn opt_ms(v: Option<f64>) -> String {
-    v.map(|v| format!("{v:9.1}")).unwrap_or_else(|| format!("{:>9}", "-"))
+    v.map(|v| format!("{v:9.1}"))
+        .unwrap_or_else(|| format!("{:>9}", "-"))
 }
 
 fn opt_ratio(v: Option<f64>) -> String {
-    v.map(|v| format!("{v:6.2}")).unwrap_or_else(|| format!("{:>6}", "-"))
+    v.map(|v| format!("{v:6.2}"))
+        .unwrap_or_else(|| format!("{:>6}", "-"))
 }
 
 /// The report as text tables (medians in ms).
@@ -318,20 +420,40 @@ pub fn render(r: &Report) -> String {
     let mut s = String::new();
     use std::fmt::Write as _;
     if !r.layers.is_empty() {
-        let _ = writeln!(s, "Per layer, batch {} (median ms; ratio = dce / PyTorch, lower is faster)", r.batch);
+        let _ = writeln!(
+            s,
+            "Per layer, batch {} (median ms; ratio = dce / PyTorch, lower is faster)",
+            r.batch
+        );
         let _ = writeln!(
             s,
             "{:13} {:>14} {:>6} | {:>9} {:>9} | {:>9} {:>9} | {:>9} {:>9} | {:>6} {:>6}",
-            "layer", "output", "GMAC", "dce fwd", "dce bwd", "candle f", "candle b", "torch fwd", "torch bwd", "fwd x", "bwd x"
+            "layer",
+            "output",
+            "GMAC",
+            "dce fwd",
+            "dce bwd",
+            "candle f",
+            "candle b",
+            "torch fwd",
+            "torch bwd",
+            "fwd x",
+            "bwd x"
         );
         let (mut sum_f, mut sum_b, mut sum_tf, mut sum_tb) = (0.0, 0.0, 0.0, 0.0);
         for row in &r.layers {
-            let (f, b) = (row.kernels.forward.median_ms, row.kernels.backward.median_ms);
+            let (f, b) = (
+                row.kernels.forward.median_ms,
+                row.kernels.backward.median_ms,
+            );
             sum_f += f;
             sum_b += b;
             sum_tf += row.torch_forward_ms.unwrap_or(0.0);
             sum_tb += row.torch_backward_ms.unwrap_or(0.0);
-            let out = format!("{}x{}x{}", row.layer.out_channels, row.output.0, row.output.1);
+            let out = format!(
+                "{}x{}x{}",
+                row.layer.out_channels, row.output.0, row.output.1
+            );
             let _ = writeln!(
                 s,
                 "{:13} {:>14} {:6.2} | {:9.1} {:9.1} | {} {} | {} {} | {} {}",
@@ -366,16 +488,55 @@ pub fn render(r: &Report) -> String {
         );
         let _ = writeln!(s);
     }
-    let _ = writeln!(s, "Paper network (270x480, latent {}), {} threads", r.latent, r.threads);
-    let _ = writeln!(s, "{:34} {:>10} {:>10} {:>8}", "", "dce", "PyTorch", "ratio");
+    let _ = writeln!(
+        s,
+        "Paper network (270x480, latent {}), {} threads",
+        r.latent, r.threads
+    );
+    let _ = writeln!(
+        s,
+        "{:34} {:>10} {:>10} {:>8}",
+        "", "dce", "PyTorch", "ratio"
+    );
     let t = r.torch.as_ref();
-    let line = |s: &mut String, what: &str, a: f64, b: Option<f64>, ratio: Option<f64>, unit: &str| {
-        let b = b.map(|v| format!("{v:10.2}")).unwrap_or_else(|| format!("{:>10}", "-"));
-        let _ = writeln!(s, "{:34} {:10.2} {} {}  {unit}", what, a, b, opt_ratio(ratio));
-    };
-    line(&mut s, &format!("training, batch {} (images/s)", r.batch), r.dce.train_images_per_s, t.map(|t| t.train_images_per_s), r.train_ratio, "(>= 1 is faster)");
-    line(&mut s, "encode, batch 1 (ms)", r.dce.encode_ms, t.map(|t| t.encode_ms), r.encode_ratio, "(<= 1 is faster)");
-    line(&mut s, "encode + decode, batch 1 (ms)", r.dce.encode_decode_ms, t.map(|t| t.encode_decode_ms), r.encode_decode_ratio, "(<= 1 is faster)");
+    let line =
+        |s: &mut String, what: &str, a: f64, b: Option<f64>, ratio: Option<f64>, unit: &str| {
+            let b = b
+                .map(|v| format!("{v:10.2}"))
+                .unwrap_or_else(|| format!("{:>10}", "-"));
+            let _ = writeln!(
+                s,
+                "{:34} {:10.2} {} {}  {unit}",
+                what,
+                a,
+                b,
+                opt_ratio(ratio)
+            );
+        };
+    line(
+        &mut s,
+        &format!("training, batch {} (images/s)", r.batch),
+        r.dce.train_images_per_s,
+        t.map(|t| t.train_images_per_s),
+        r.train_ratio,
+        "(>= 1 is faster)",
+    );
+    line(
+        &mut s,
+        "encode, batch 1 (ms)",
+        r.dce.encode_ms,
+        t.map(|t| t.encode_ms),
+        r.encode_ratio,
+        "(<= 1 is faster)",
+    );
+    line(
+        &mut s,
+        "encode + decode, batch 1 (ms)",
+        r.dce.encode_decode_ms,
+        t.map(|t| t.encode_decode_ms),
+        r.encode_decode_ratio,
+        "(<= 1 is faster)",
+    );
     if let Some(note) = &r.torch_note {
         let _ = writeln!(s, "PyTorch not run: {note}");
     }
@@ -403,7 +564,10 @@ mod tests {
     fn reads_dce_torch_output() {
         let out = "params 11.42 M, threads 2\ntrain: 10.3 images/s (batch 16)\ninference batch 1: encode 24.76 ms, encode+decode 12.57 ms\n";
         let f = parse_torch_output(out).unwrap();
-        assert_eq!((f.train_images_per_s, f.encode_ms, f.encode_decode_ms), (10.3, 24.76, 12.57));
+        assert_eq!(
+            (f.train_images_per_s, f.encode_ms, f.encode_decode_ms),
+            (10.3, 24.76, 12.57)
+        );
         assert!(parse_torch_output("train: fast\n").is_err());
     }
 }

@@ -15,7 +15,7 @@ use anyhow::Context as _;
 
 use super::{Context, Outcome};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
-use crate::log::{rewrite, Derived, DepthFrame, ReadArgs, RewriteSummary};
+use crate::log::{rewrite, DepthFrame, Derived, ReadArgs, RewriteSummary};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -77,7 +77,11 @@ pub struct SkippedFrame {
 }
 
 /// The `dce.collision` metadata record.
-pub fn metadata(robot: &RobotShape, method: CollisionMethod, limits: crate::RangeLimits) -> BTreeMap<String, String> {
+pub fn metadata(
+    robot: &RobotShape,
+    method: CollisionMethod,
+    limits: crate::RangeLimits,
+) -> BTreeMap<String, String> {
     let RobotShape::Cube { half_size_m } = robot;
     BTreeMap::from([
         ("robot_shape".to_string(), "cube".to_string()),
@@ -85,28 +89,50 @@ pub fn metadata(robot: &RobotShape, method: CollisionMethod, limits: crate::Rang
         ("method".to_string(), method.as_str().to_string()),
         ("min_range_m".to_string(), limits.min_m.to_string()),
         ("max_range_m".to_string(), limits.max_m.to_string()),
-        ("units".to_string(), "metres along the optical axis, 0 where the depth is invalid".to_string()),
+        (
+            "units".to_string(),
+            "metres along the optical axis, 0 where the depth is invalid".to_string(),
+        ),
         ("dce_version".to_string(), crate::VERSION.to_string()),
     ])
 }
 
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
-    let robot = RobotShape::cube(args.robot_radius_m).map_err(|e| anyhow::anyhow!("--robot-radius: {e}"))?;
+    let robot = RobotShape::cube(args.robot_radius_m)
+        .map_err(|e| anyhow::anyhow!("--robot-radius: {e}"))?;
     let method = CollisionMethod::from(args.method);
     let opts = args.read.to_options(ctx)?;
     let limits = opts.limits;
-    let meta = vec![("dce.collision".to_string(), metadata(&robot, method, limits))];
+    let meta = vec![(
+        "dce.collision".to_string(),
+        metadata(&robot, method, limits),
+    )];
     let transform = move |f: &DepthFrame| -> crate::Result<Vec<Derived>> {
         let image = collision_image(&f.image, &f.intrinsics, &robot, method, limits);
-        Ok(vec![Derived::Image { suffix: "collision".to_string(), metres: image.depth_m }])
+        Ok(vec![Derived::Image {
+            suffix: "collision".to_string(),
+            metres: image.depth_m,
+        }])
     };
 
     let started = Instant::now();
     let progress = ctx.progress(None, "collide");
-    let result = rewrite::rewrite(&args.input, &args.output, &opts, &meta, &transform, &progress);
+    let result = rewrite::rewrite(
+        &args.input,
+        &args.output,
+        &opts,
+        &meta,
+        &transform,
+        &progress,
+    );
     progress.finish_and_clear();
-    let summary: RewriteSummary =
-        result.with_context(|| format!("collision images of {} into {}", args.input.display(), args.output.display()))?;
+    let summary: RewriteSummary = result.with_context(|| {
+        format!(
+            "collision images of {} into {}",
+            args.input.display(),
+            args.output.display()
+        )
+    })?;
     let seconds = started.elapsed().as_secs_f64();
 
     let out = CollideSummary {
@@ -118,17 +144,29 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         skipped: summary
             .skipped
             .iter()
-            .map(|(topic, log_time_ns, reason)| SkippedFrame { topic: topic.clone(), log_time_ns: *log_time_ns, reason: reason.clone() })
+            .map(|(topic, log_time_ns, reason)| SkippedFrame {
+                topic: topic.clone(),
+                log_time_ns: *log_time_ns,
+                reason: reason.clone(),
+            })
             .collect(),
         lost: summary.lost.clone(),
         seconds,
-        frames_per_second: if seconds > 0.0 { summary.frames as f64 / seconds } else { 0.0 },
+        frames_per_second: if seconds > 0.0 {
+            summary.frames as f64 / seconds
+        } else {
+            0.0
+        },
     };
     report(ctx, &out);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
-    Ok(if out.skipped.is_empty() && out.lost.is_empty() { Outcome::Success } else { Outcome::LostData })
+    Ok(if out.skipped.is_empty() && out.lost.is_empty() {
+        Outcome::Success
+    } else {
+        Outcome::LostData
+    })
 }
 
 fn report(ctx: &Context, s: &CollideSummary) {
@@ -148,9 +186,15 @@ fn report(ctx: &Context, s: &CollideSummary) {
         for f in &s.skipped {
             by_reason.entry(f.reason.as_str()).or_insert((0, f)).0 += 1;
         }
-        ctx.say(format!("skipped {} frames (no collision image written for them):", s.skipped.len()));
+        ctx.say(format!(
+            "skipped {} frames (no collision image written for them):",
+            s.skipped.len()
+        ));
         for (reason, (n, first)) in by_reason {
-            ctx.say(format!("  {n} x {reason} (first: topic {} at log time {} ns)", first.topic, first.log_time_ns));
+            ctx.say(format!(
+                "  {n} x {reason} (first: topic {} at log time {} ns)",
+                first.topic, first.log_time_ns
+            ));
         }
     }
     for lost in &s.lost {

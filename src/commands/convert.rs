@@ -77,7 +77,14 @@ pub fn convert_source(
             Some(s) => (s.name.as_str(), s.encoding.as_str(), s.data.as_slice()),
             None => ("", "", &[][..]),
         };
-        let id = writer.add_channel_with_schema(&channel.topic, name, encoding, data, &channel.message_encoding, &channel.metadata)?;
+        let id = writer.add_channel_with_schema(
+            &channel.topic,
+            name,
+            encoding,
+            data,
+            &channel.message_encoding,
+            &channel.metadata,
+        )?;
         channel_map.insert(channel.id, (id, summary.channels.len()));
         summary.channels.push(ConvertedChannel {
             topic: channel.topic.clone(),
@@ -103,13 +110,32 @@ pub fn convert_source(
             Err(e) => return Err(e),
         };
         let &(out_id, index) = channel_map.get(&message.channel_id).ok_or_else(|| {
-            crate::Error::log(input, format!("a message on channel {}, which the bag does not declare", message.channel_id))
+            crate::Error::log(
+                input,
+                format!(
+                    "a message on channel {}, which the bag does not declare",
+                    message.channel_id
+                ),
+            )
         })?;
-        writer.write(out_id, message.log_time_ns, message.publish_time_ns, &message.data)?;
+        writer.write(
+            out_id,
+            message.log_time_ns,
+            message.publish_time_ns,
+            &message.data,
+        )?;
         summary.channels[index].messages += 1;
         summary.messages += 1;
-        summary.first_log_time_ns = Some(summary.first_log_time_ns.map_or(message.log_time_ns, |t| t.min(message.log_time_ns)));
-        summary.last_log_time_ns = Some(summary.last_log_time_ns.map_or(message.log_time_ns, |t| t.max(message.log_time_ns)));
+        summary.first_log_time_ns = Some(
+            summary
+                .first_log_time_ns
+                .map_or(message.log_time_ns, |t| t.min(message.log_time_ns)),
+        );
+        summary.last_log_time_ns = Some(
+            summary
+                .last_log_time_ns
+                .map_or(message.log_time_ns, |t| t.max(message.log_time_ns)),
+        );
         on_message(summary.messages);
     }
     writer.finish()?;
@@ -126,7 +152,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     }
     let same_file = |a: &Path, b: &Path| matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y);
     if same_file(&args.input, &args.output) {
-        anyhow::bail!("{}: the output would replace the bag being read; give another output path", args.output.display());
+        anyhow::bail!(
+            "{}: the output would replace the bag being read; give another output path",
+            args.output.display()
+        );
     }
     let started = Instant::now();
     let mut source = crate::bag::open(&args.input)?;
@@ -134,12 +163,24 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         ctx.say(format!("warning: {warning}"));
     }
     let progress = ctx.progress(None, "converting");
-    let summary = convert_source(source.as_mut(), &args.input, &args.output, ctx.recover, &|n| {
-        if n % 256 == 0 {
-            progress.set_position(n);
-        }
-    })
-    .with_context(|| format!("converting {} to {}", args.input.display(), args.output.display()))?;
+    let summary = convert_source(
+        source.as_mut(),
+        &args.input,
+        &args.output,
+        ctx.recover,
+        &|n| {
+            if n % 256 == 0 {
+                progress.set_position(n);
+            }
+        },
+    )
+    .with_context(|| {
+        format!(
+            "converting {} to {}",
+            args.input.display(),
+            args.output.display()
+        )
+    })?;
     progress.finish_and_clear();
 
     let seconds = started.elapsed().as_secs_f64();
@@ -154,8 +195,15 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         seconds
     ));
     for c in &summary.channels {
-        let schema = if c.schema.is_empty() { "(no schema)".to_string() } else { format!("{} ({})", c.schema, c.schema_encoding) };
-        ctx.say(format!("  {:<40} {:>8} msgs  {schema}", c.topic, c.messages));
+        let schema = if c.schema.is_empty() {
+            "(no schema)".to_string()
+        } else {
+            format!("{} ({})", c.schema, c.schema_encoding)
+        };
+        ctx.say(format!(
+            "  {:<40} {:>8} msgs  {schema}",
+            c.topic, c.messages
+        ));
     }
     for lost in &summary.lost {
         ctx.say(format!("lost: {lost}"));
@@ -163,5 +211,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     }
-    Ok(if summary.lost.is_empty() { Outcome::Success } else { Outcome::LostData })
+    Ok(if summary.lost.is_empty() {
+        Outcome::Success
+    } else {
+        Outcome::LostData
+    })
 }

@@ -134,7 +134,8 @@ struct Processed {
 }
 
 fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
-    let robot = RobotShape::cube(args.robot_radius_m).map_err(|e| anyhow::anyhow!("--robot-radius: {e}"))?;
+    let robot = RobotShape::cube(args.robot_radius_m)
+        .map_err(|e| anyhow::anyhow!("--robot-radius: {e}"))?;
     let method = CollisionMethod::from(args.method);
     if args.every == 0 {
         anyhow::bail!("--every 0: need N >= 1");
@@ -147,7 +148,9 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     }
     let resize = match &args.resize {
         Some(s) => {
-            let (w, h) = Preset::parse(s).map_err(|e| anyhow::anyhow!("--resize: {e}"))?.size();
+            let (w, h) = Preset::parse(s)
+                .map_err(|e| anyhow::anyhow!("--resize: {e}"))?
+                .size();
             if w == 0 || h == 0 {
                 anyhow::bail!("--resize {s}: width and height must be positive");
             }
@@ -159,8 +162,14 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     let limits = opts.limits;
     let sources = expand_paths(&args.inputs)?;
     for s in &sources {
-        if s.canonicalize().ok().is_some_and(|c| args.output.canonicalize().ok().is_some_and(|o| o == c)) {
-            anyhow::bail!("{}: the output would replace one of the inputs", args.output.display());
+        if s.canonicalize()
+            .ok()
+            .is_some_and(|c| args.output.canonicalize().ok().is_some_and(|o| o == c))
+        {
+            anyhow::bail!(
+                "{}: the output would replace one of the inputs",
+                args.output.display()
+            );
         }
     }
 
@@ -170,9 +179,14 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     let mut total_frames = 0u64;
     for path in &sources {
         let log = Log::open(path).with_context(|| format!("opening {}", path.display()))?;
-        let streams = log.depth_streams(&opts).with_context(|| format!("{}: finding depth streams", path.display()))?;
+        let streams = log
+            .depth_streams(&opts)
+            .with_context(|| format!("{}: finding depth streams", path.display()))?;
         if streams.is_empty() {
-            anyhow::bail!("{}: no depth stream (use --depth-topic to name one)", path.display());
+            anyhow::bail!(
+                "{}: no depth stream (use --depth-topic to name one)",
+                path.display()
+            );
         }
         total_frames += streams.iter().map(|s| s.frames).sum::<u64>();
         logs.push((log, streams));
@@ -181,9 +195,26 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     let mut w = LogWriter::create(&args.output, "ros2")?;
     let fam = ImageFamily::Ros2Cdr;
     let depth_ch = w.add_channel(ds::DEPTH_TOPIC, fam, SchemaKind::Image, &BTreeMap::new())?;
-    let coll_ch = w.add_channel(ds::COLLISION_TOPIC, fam, SchemaKind::Image, &BTreeMap::new())?;
-    let info_ch = w.add_channel(ds::CAMERA_INFO_TOPIC, fam, SchemaKind::CameraInfo, &BTreeMap::new())?;
-    let split_ch = w.add_channel_with_schema(ds::SPLIT_TOPIC, "dce.Split", "jsonschema", ds::SPLIT_SCHEMA.as_bytes(), "json", &BTreeMap::new())?;
+    let coll_ch = w.add_channel(
+        ds::COLLISION_TOPIC,
+        fam,
+        SchemaKind::Image,
+        &BTreeMap::new(),
+    )?;
+    let info_ch = w.add_channel(
+        ds::CAMERA_INFO_TOPIC,
+        fam,
+        SchemaKind::CameraInfo,
+        &BTreeMap::new(),
+    )?;
+    let split_ch = w.add_channel_with_schema(
+        ds::SPLIT_TOPIC,
+        "dce.Split",
+        "jsonschema",
+        ds::SPLIT_SCHEMA.as_bytes(),
+        "json",
+        &BTreeMap::new(),
+    )?;
 
     let progress = ctx.progress(Some(total_frames), "dataset");
     let mut totals = Totals::default();
@@ -192,7 +223,11 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         let path = log.path().to_path_buf();
         let id = content_id(&path)?;
         let size_bytes = size_of(&path).map_err(|e| crate::Error::io(&path, e))?;
-        let base_ns = streams.iter().filter_map(|s| s.first_log_time_ns).min().unwrap_or(0);
+        let base_ns = streams
+            .iter()
+            .filter_map(|s| s.first_log_time_ns)
+            .min()
+            .unwrap_or(0);
         let mut src = SourceSummary {
             path: path.clone(),
             size_bytes,
@@ -204,7 +239,9 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
             last_log_time_ns: None,
         };
         let mut kept_per_topic: BTreeMap<String, u64> = BTreeMap::new();
-        let mut frames = log.frames(&opts).with_context(|| format!("reading {}", path.display()))?;
+        let mut frames = log
+            .frames(&opts)
+            .with_context(|| format!("reading {}", path.display()))?;
         loop {
             let mut batch = Vec::with_capacity(BATCH_FRAMES);
             for item in frames.by_ref() {
@@ -248,8 +285,21 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
                     let mut collision_hist = Histogram::default();
                     collision_hist.add(&coll.depth_m, limits.max_m);
                     // Stored form: no return as NaN (REP 118), invalid 0.
-                    let depth_out = depth.depth_m.iter().map(|&d| if d == f32::INFINITY { f32::NAN } else { d }).collect();
-                    Some(Processed { frame, depth_out, collision: coll.depth_m, cam, width, height, depth_hist, collision_hist })
+                    let depth_out = depth
+                        .depth_m
+                        .iter()
+                        .map(|&d| if d == f32::INFINITY { f32::NAN } else { d })
+                        .collect();
+                    Some(Processed {
+                        frame,
+                        depth_out,
+                        collision: coll.depth_m,
+                        cam,
+                        width,
+                        height,
+                        depth_hist,
+                        collision_hist,
+                    })
                 })
                 .collect();
             for p in processed {
@@ -260,7 +310,11 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
                 let t = p.frame.log_time_ns;
                 let offset = t.saturating_sub(base_ns);
                 if offset >= ds::SOURCE_GAP_NS {
-                    anyhow::bail!("{}: spans more than {} s of log time; split it", path.display(), ds::SOURCE_GAP_NS / 1_000_000_000);
+                    anyhow::bail!(
+                        "{}: spans more than {} s of log time; split it",
+                        path.display(),
+                        ds::SOURCE_GAP_NS / 1_000_000_000
+                    );
                 }
                 let time_ns = k as u64 * ds::SOURCE_GAP_NS + offset;
                 let split = split_of(&id, t, args.test_fraction);
@@ -273,7 +327,9 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
                         totals.width = Some(p.width);
                         totals.height = Some(p.height);
                     }
-                    (Some(w0), Some(h0)) if (w0, h0) != (p.width, p.height) => totals.mixed_sizes = true,
+                    (Some(w0), Some(h0)) if (w0, h0) != (p.width, p.height) => {
+                        totals.mixed_sizes = true
+                    }
                     _ => {}
                 }
                 totals.depth_hist.merge(&p.depth_hist);
@@ -301,20 +357,42 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
                     d: vec![0.0; 5],
                     k: [c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0],
                     r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                    p: [c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+                    p: [
+                        c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+                    ],
                     binning_x: 0,
                     binning_y: 0,
                 };
                 let rec = SplitRecord {
-                    split: if split == Split::Test { "test" } else { "train" }.to_string(),
+                    split: if split == Split::Test {
+                        "test"
+                    } else {
+                        "train"
+                    }
+                    .to_string(),
                     source: k,
                     source_topic: p.frame.topic.clone(),
                     source_log_time_ns: t,
                 };
                 w.write(info_ch, time_ns, time_ns, &encode_camera_info(fam, &info))?;
-                w.write(depth_ch, time_ns, time_ns, &encode_image(fam, &image(&p.depth_out)))?;
-                w.write(coll_ch, time_ns, time_ns, &encode_image(fam, &image(&p.collision)))?;
-                w.write(split_ch, time_ns, time_ns, serde_json::to_string(&rec)?.as_bytes())?;
+                w.write(
+                    depth_ch,
+                    time_ns,
+                    time_ns,
+                    &encode_image(fam, &image(&p.depth_out)),
+                )?;
+                w.write(
+                    coll_ch,
+                    time_ns,
+                    time_ns,
+                    &encode_image(fam, &image(&p.collision)),
+                )?;
+                w.write(
+                    split_ch,
+                    time_ns,
+                    time_ns,
+                    serde_json::to_string(&rec)?.as_bytes(),
+                )?;
             }
         }
         summaries.push(src);
@@ -323,7 +401,11 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
 
     let written = totals.train + totals.test;
     if written == 0 {
-        anyhow::bail!("no frame left to write (all skipped: {} below --min-valid, {} unreadable)", totals.skipped_low_valid, totals.skipped_unreadable);
+        anyhow::bail!(
+            "no frame left to write (all skipped: {} below --min-valid, {} unreadable)",
+            totals.skipped_low_valid,
+            totals.skipped_unreadable
+        );
     }
 
     // Metadata: no wall-clock time anywhere, so that a rebuild is byte-identical.
@@ -335,15 +417,39 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
             ("depth_topics".to_string(), s.depth_topics.join(",")),
             ("frames_read".to_string(), s.frames_read.to_string()),
             ("frames_written".to_string(), s.frames_written.to_string()),
-            ("first_log_time_ns".to_string(), s.first_log_time_ns.map(|t| t.to_string()).unwrap_or_default()),
-            ("last_log_time_ns".to_string(), s.last_log_time_ns.map(|t| t.to_string()).unwrap_or_default()),
-            ("dataset_time_base_ns".to_string(), (k as u64 * ds::SOURCE_GAP_NS).to_string()),
+            (
+                "first_log_time_ns".to_string(),
+                s.first_log_time_ns
+                    .map(|t| t.to_string())
+                    .unwrap_or_default(),
+            ),
+            (
+                "last_log_time_ns".to_string(),
+                s.last_log_time_ns
+                    .map(|t| t.to_string())
+                    .unwrap_or_default(),
+            ),
+            (
+                "dataset_time_base_ns".to_string(),
+                (k as u64 * ds::SOURCE_GAP_NS).to_string(),
+            ),
         ]);
         w.write_metadata(&format!("{}{k}", ds::META_SOURCE_PREFIX), &m)?;
     }
-    w.write_metadata("dce.collision", &super::collide::metadata(&robot, method, limits))?;
+    w.write_metadata(
+        "dce.collision",
+        &super::collide::metadata(&robot, method, limits),
+    )?;
     let command_line: Vec<String> = std::env::args().collect();
-    let size_text = if totals.mixed_sizes { "mixed".to_string() } else { format!("{}x{}", totals.width.unwrap_or(0), totals.height.unwrap_or(0)) };
+    let size_text = if totals.mixed_sizes {
+        "mixed".to_string()
+    } else {
+        format!(
+            "{}x{}",
+            totals.width.unwrap_or(0),
+            totals.height.unwrap_or(0)
+        )
+    };
     w.write_metadata(
         ds::META_DATASET,
         &BTreeMap::from([
@@ -368,12 +474,24 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
             ("frames".to_string(), written.to_string()),
             ("frames_train".to_string(), totals.train.to_string()),
             ("frames_test".to_string(), totals.test.to_string()),
-            ("skipped_low_valid".to_string(), totals.skipped_low_valid.to_string()),
-            ("skipped_unreadable".to_string(), totals.skipped_unreadable.to_string()),
-            ("skipped_by_every".to_string(), totals.skipped_by_every.to_string()),
+            (
+                "skipped_low_valid".to_string(),
+                totals.skipped_low_valid.to_string(),
+            ),
+            (
+                "skipped_unreadable".to_string(),
+                totals.skipped_unreadable.to_string(),
+            ),
+            (
+                "skipped_by_every".to_string(),
+                totals.skipped_by_every.to_string(),
+            ),
             ("bands".to_string(), ds::BAND_NAMES.join(",")),
             ("depth_histogram".to_string(), totals.depth_hist.to_text()),
-            ("collision_histogram".to_string(), totals.collision_hist.to_text()),
+            (
+                "collision_histogram".to_string(),
+                totals.collision_hist.to_text(),
+            ),
         ]),
     )?;
     w.finish()?;
@@ -401,33 +519,75 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
-    Ok(if totals.skipped_unreadable > 0 { Outcome::LostData } else { Outcome::Success })
+    Ok(if totals.skipped_unreadable > 0 {
+        Outcome::LostData
+    } else {
+        Outcome::Success
+    })
 }
 
-fn get<'a>(m: &'a BTreeMap<String, String>, key: &str, record: &str, path: &Path) -> anyhow::Result<&'a str> {
-    m.get(key).map(|s| s.as_str()).ok_or_else(|| anyhow::anyhow!("{}: metadata {record} has no {key:?}", path.display()))
+fn get<'a>(
+    m: &'a BTreeMap<String, String>,
+    key: &str,
+    record: &str,
+    path: &Path,
+) -> anyhow::Result<&'a str> {
+    m.get(key)
+        .map(|s| s.as_str())
+        .ok_or_else(|| anyhow::anyhow!("{}: metadata {record} has no {key:?}", path.display()))
 }
 
 fn info(args: &InfoArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     let path = &args.dataset;
     let meta = ds::read_metadata(path)?;
-    let dataset = meta.get(ds::META_DATASET).ok_or_else(|| anyhow::anyhow!("{}: no {} metadata record: not a dce dataset", path.display(), ds::META_DATASET))?;
-    let stats = meta.get(ds::META_STATS).ok_or_else(|| anyhow::anyhow!("{}: no {} metadata record", path.display(), ds::META_STATS))?;
+    let dataset = meta.get(ds::META_DATASET).ok_or_else(|| {
+        anyhow::anyhow!(
+            "{}: no {} metadata record: not a dce dataset",
+            path.display(),
+            ds::META_DATASET
+        )
+    })?;
+    let stats = meta.get(ds::META_STATS).ok_or_else(|| {
+        anyhow::anyhow!("{}: no {} metadata record", path.display(), ds::META_STATS)
+    })?;
     let collision = meta.get("dce.collision").cloned().unwrap_or_default();
     let hist = |key: &str| -> anyhow::Result<Histogram> {
         let text = get(stats, key, ds::META_STATS, path)?;
-        Histogram::parse(text).ok_or_else(|| anyhow::anyhow!("{}: {} {key} {text:?}: expected 5 counts", path.display(), ds::META_STATS))
+        Histogram::parse(text).ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: {} {key} {text:?}: expected 5 counts",
+                path.display(),
+                ds::META_STATS
+            )
+        })
     };
     let depth_hist = hist("depth_histogram")?;
     let collision_hist = hist("collision_histogram")?;
-    let sources: Vec<&BTreeMap<String, String>> = meta.iter().filter(|(k, _)| k.starts_with(ds::META_SOURCE_PREFIX)).map(|(_, v)| v).collect();
+    let sources: Vec<&BTreeMap<String, String>> = meta
+        .iter()
+        .filter(|(k, _)| k.starts_with(ds::META_SOURCE_PREFIX))
+        .map(|(_, v)| v)
+        .collect();
     let num = |key: &str| -> anyhow::Result<u64> {
         let t = get(stats, key, ds::META_STATS, path)?;
-        t.parse().map_err(|_| anyhow::anyhow!("{}: {} {key} {t:?}: not a count", path.display(), ds::META_STATS))
+        t.parse().map_err(|_| {
+            anyhow::anyhow!(
+                "{}: {} {key} {t:?}: not a count",
+                path.display(),
+                ds::META_STATS
+            )
+        })
     };
     let bands = |h: &Histogram| -> serde_json::Value {
         let shares = h.shares();
-        serde_json::Value::Object(ds::BAND_NAMES.iter().zip(h.0.iter()).zip(shares.iter()).map(|((n, c), s)| (n.to_string(), serde_json::json!({"pixels": c, "share": s}))).collect())
+        serde_json::Value::Object(
+            ds::BAND_NAMES
+                .iter()
+                .zip(h.0.iter())
+                .zip(shares.iter())
+                .map(|((n, c), s)| (n.to_string(), serde_json::json!({"pixels": c, "share": s})))
+                .collect(),
+        )
     };
     let valid_share = {
         let t = depth_hist.total().max(1) as f64;
@@ -451,21 +611,46 @@ fn info(args: &InfoArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         return Ok(Outcome::Success);
     }
     let mut lines = vec![
-        format!("{}: dce dataset (dce {})", path.display(), dataset.get("dce_version").map(|s| s.as_str()).unwrap_or("?")),
-        format!("frames: {} ({} train, {} test), image size {}", num("frames")?, num("frames_train")?, num("frames_test")?, out["image_size"].as_str().unwrap_or("?")),
+        format!(
+            "{}: dce dataset (dce {})",
+            path.display(),
+            dataset
+                .get("dce_version")
+                .map(|s| s.as_str())
+                .unwrap_or("?")
+        ),
+        format!(
+            "frames: {} ({} train, {} test), image size {}",
+            num("frames")?,
+            num("frames_train")?,
+            num("frames_test")?,
+            out["image_size"].as_str().unwrap_or("?")
+        ),
         format!(
             "collision: robot radius {} m, method {}, range {}-{} m",
-            collision.get("robot_radius_m").map(|s| s.as_str()).unwrap_or("?"),
+            collision
+                .get("robot_radius_m")
+                .map(|s| s.as_str())
+                .unwrap_or("?"),
             collision.get("method").map(|s| s.as_str()).unwrap_or("?"),
-            collision.get("min_range_m").map(|s| s.as_str()).unwrap_or("?"),
-            collision.get("max_range_m").map(|s| s.as_str()).unwrap_or("?"),
+            collision
+                .get("min_range_m")
+                .map(|s| s.as_str())
+                .unwrap_or("?"),
+            collision
+                .get("max_range_m")
+                .map(|s| s.as_str())
+                .unwrap_or("?"),
         ),
         format!(
             "options: every {}, resize {}, min-valid {}, test fraction {}",
             dataset.get("every").map(|s| s.as_str()).unwrap_or("?"),
             dataset.get("resize").map(|s| s.as_str()).unwrap_or("?"),
             dataset.get("min_valid").map(|s| s.as_str()).unwrap_or("?"),
-            dataset.get("test_fraction").map(|s| s.as_str()).unwrap_or("?"),
+            dataset
+                .get("test_fraction")
+                .map(|s| s.as_str())
+                .unwrap_or("?"),
         ),
         format!("valid share: {:.1} %", valid_share * 100.0),
     ];
@@ -473,7 +658,12 @@ fn info(args: &InfoArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         let s = h.shares();
         lines.push(format!(
             "{name} bands: {}",
-            ds::BAND_NAMES.iter().zip(s.iter()).map(|(n, v)| format!("{n} {:.1} %", v * 100.0)).collect::<Vec<_>>().join(", ")
+            ds::BAND_NAMES
+                .iter()
+                .zip(s.iter())
+                .map(|(n, v)| format!("{n} {:.1} %", v * 100.0))
+                .collect::<Vec<_>>()
+                .join(", ")
         ));
     }
     lines.push(format!("sources ({}):", sources.len()));

@@ -48,13 +48,21 @@ const TEST_FRACTION: f64 = 0.2;
 
 /// Runs one dce command line (without the leading `dce`), as the user would type it.
 fn step(ctx: &Context, what: &str, words: &[String]) -> anyhow::Result<Outcome> {
-    ctx.say(format!("\n== {what}\n$ dce {}", words.iter().map(|w| shell_word(w)).collect::<Vec<_>>().join(" ")));
+    ctx.say(format!(
+        "\n== {what}\n$ dce {}",
+        words
+            .iter()
+            .map(|w| shell_word(w))
+            .collect::<Vec<_>>()
+            .join(" ")
+    ));
     let mut argv = vec!["dce".to_string()];
     if ctx.quiet {
         argv.push("--quiet".into());
     }
     argv.extend(words.iter().cloned());
-    let cli = Cli::try_parse_from(&argv).with_context(|| format!("the demo's own command line for {what}"))?;
+    let cli = Cli::try_parse_from(&argv)
+        .with_context(|| format!("the demo's own command line for {what}"))?;
     let started = Instant::now();
     let outcome = match &cli.command {
         Command::Synth(a) => super::synth::run(a, ctx),
@@ -71,7 +79,9 @@ fn step(ctx: &Context, what: &str, words: &[String]) -> anyhow::Result<Outcome> 
 }
 
 fn shell_word(w: &str) -> String {
-    if w.chars().all(|c| c.is_ascii_alphanumeric() || "-_./,=:".contains(c)) {
+    if w.chars()
+        .all(|c| c.is_ascii_alphanumeric() || "-_./,=:".contains(c))
+    {
         w.to_string()
     } else {
         format!("'{}'", w.replace('\'', "'\\''"))
@@ -86,7 +96,10 @@ fn words(parts: &[&dyn std::fmt::Display]) -> Vec<String> {
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     if args.frames < 8 {
-        anyhow::bail!("--frames {}: the demo needs at least 8 frames (one scene) to have a test split", args.frames);
+        anyhow::bail!(
+            "--frames {}: the demo needs at least 8 frames (one scene) to have a test split",
+            args.frames
+        );
     }
     if args.steps == 0 {
         anyhow::bail!("--steps 0: the models need at least one training step");
@@ -100,25 +113,57 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let dce_model = dir.join(format!("dce-{}-{}.safetensors", preset.name(), args.latent));
     let vae_model = dir.join(format!("vae-{}-{}.safetensors", preset.name(), args.latent));
     let plots = dir.join("plots");
-    let (json, markdown, csv) = (dir.join("score.json"), dir.join("score.md"), dir.join("score.csv"));
+    let (json, markdown, csv) = (
+        dir.join("score.json"),
+        dir.join("score.md"),
+        dir.join("score.csv"),
+    );
     let mut lost = false;
 
     let outcome = step(
         ctx,
         &format!("1/{TOTAL} synthetic depth log (cluttered procedural scenes)"),
-        &words(&[&"synth", &synth_log.display(), &"--frames", &args.frames, &"--width", &w, &"--height", &h, &"--seed", &args.seed, &"--noise"]),
+        &words(&[
+            &"synth",
+            &synth_log.display(),
+            &"--frames",
+            &args.frames,
+            &"--width",
+            &w,
+            &"--height",
+            &h,
+            &"--seed",
+            &args.seed,
+            &"--noise",
+        ]),
     )?;
     lost |= outcome == Outcome::LostData;
     let outcome = step(
         ctx,
         &format!("2/{TOTAL} collision images (exact, robot radius 0.2 m)"),
-        &words(&[&"collide", &synth_log.display(), &collided.display(), &"--robot-radius", &"0.2"]),
+        &words(&[
+            &"collide",
+            &synth_log.display(),
+            &collided.display(),
+            &"--robot-radius",
+            &"0.2",
+        ]),
     )?;
     lost |= outcome == Outcome::LostData;
     for (kind, model) in [("dce", &dce_model), ("vae", &vae_model)] {
         let outcome = step(
             ctx,
-            &format!("{} train a small {} (latent {}, {} steps)", if kind == "dce" { format!("3/{TOTAL}") } else { format!("4/{TOTAL}") }, kind.to_uppercase(), args.latent, args.steps),
+            &format!(
+                "{} train a small {} (latent {}, {} steps)",
+                if kind == "dce" {
+                    format!("3/{TOTAL}")
+                } else {
+                    format!("4/{TOTAL}")
+                },
+                kind.to_uppercase(),
+                args.latent,
+                args.steps
+            ),
             &words(&[
                 &"train",
                 &collided.display(),
@@ -206,10 +251,21 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         (plots.clone(), "MSE and over-claim charts, image grids (frame_*.png)"),
     ];
     #[cfg(feature = "rerun")]
-    written.push((recording, "rerun recording: depth, truth, reconstructions, error maps, latents, scores"));
+    written.push((
+        recording,
+        "rerun recording: depth, truth, reconstructions, error maps, latents, scores",
+    ));
     written.retain(|(p, _)| p.exists());
-    ctx.say(format!("\ndemo finished in {:.0} s; everything is in {}:", started.elapsed().as_secs_f64(), dir.display()));
-    let width = written.iter().map(|(p, _)| p.display().to_string().len()).max().unwrap_or(0);
+    ctx.say(format!(
+        "\ndemo finished in {:.0} s; everything is in {}:",
+        started.elapsed().as_secs_f64(),
+        dir.display()
+    ));
+    let width = written
+        .iter()
+        .map(|(p, _)| p.display().to_string().len())
+        .max()
+        .unwrap_or(0);
     for (path, what) in &written {
         println!("  {:<width$}  {}", path.display().to_string(), what);
     }
@@ -218,5 +274,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
          (docs/reproduction.md has a real run).",
         args.steps
     );
-    Ok(if lost { Outcome::LostData } else { Outcome::Success })
+    Ok(if lost {
+        Outcome::LostData
+    } else {
+        Outcome::Success
+    })
 }

@@ -83,15 +83,32 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         let mut out = Vec::with_capacity(2);
         if with_recon {
             let e = model.encode_one(&frame.image)?;
-            out.push(Derived::Latent { suffix: "latent".into(), model_id: model_id.clone(), mean: e.mean, log_variance: e.log_variance });
-            let metres = resize_nearest(&e.reconstruction_m, model.input_size(), (frame.image.width, frame.image.height));
-            out.push(Derived::Image { suffix: recon_suffix.clone(), metres });
+            out.push(Derived::Latent {
+                suffix: "latent".into(),
+                model_id: model_id.clone(),
+                mean: e.mean,
+                log_variance: e.log_variance,
+            });
+            let metres = resize_nearest(
+                &e.reconstruction_m,
+                model.input_size(),
+                (frame.image.width, frame.image.height),
+            );
+            out.push(Derived::Image {
+                suffix: recon_suffix.clone(),
+                metres,
+            });
         } else {
             let (mut m, mut lv) = model.encode(std::slice::from_ref(&frame.image))?;
             let (Some(mean), Some(log_variance)) = (m.pop(), lv.pop()) else {
                 return Err(crate::Error::Model("the encoder returned no latent".into()));
             };
-            out.push(Derived::Latent { suffix: "latent".into(), model_id: model_id.clone(), mean, log_variance });
+            out.push(Derived::Latent {
+                suffix: "latent".into(),
+                model_id: model_id.clone(),
+                mean,
+                log_variance,
+            });
         }
         Ok(out)
     };
@@ -102,11 +119,31 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     record.insert("preset".to_string(), meta.preset.name());
     record.insert("latent".to_string(), meta.latent.to_string());
     record.insert("training_data".to_string(), meta.training_data.clone());
-    record.insert("reconstruction".to_string(), if with_recon { recon_suffix.clone() } else { "none".into() });
+    record.insert(
+        "reconstruction".to_string(),
+        if with_recon {
+            recon_suffix.clone()
+        } else {
+            "none".into()
+        },
+    );
     record.insert("dce_version".to_string(), crate::VERSION.to_string());
     let progress = ctx.progress(None, "encoding");
-    let summary = rewrite::rewrite(&args.input, &args.output, &opts, &[("dce.encode".to_string(), record)], &transform, &progress)
-        .with_context(|| format!("encoding {} to {}", args.input.display(), args.output.display()))?;
+    let summary = rewrite::rewrite(
+        &args.input,
+        &args.output,
+        &opts,
+        &[("dce.encode".to_string(), record)],
+        &transform,
+        &progress,
+    )
+    .with_context(|| {
+        format!(
+            "encoding {} to {}",
+            args.input.display(),
+            args.output.display()
+        )
+    })?;
     progress.finish_and_clear();
     let seconds = started.elapsed().as_secs_f64();
     let out = EncodeSummary {
@@ -120,7 +157,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         messages_added: summary.messages_added,
         skipped: summary.skipped.len() as u64,
         seconds,
-        ms_per_frame: if summary.frames > 0 { seconds * 1e3 / summary.frames as f64 } else { 0.0 },
+        ms_per_frame: if summary.frames > 0 {
+            seconds * 1e3 / summary.frames as f64
+        } else {
+            0.0
+        },
         lost: summary.lost.clone(),
     };
     ctx.say(format!(
@@ -145,5 +186,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
-    Ok(if summary.skipped.is_empty() && summary.lost.is_empty() { Outcome::Success } else { Outcome::LostData })
+    Ok(if summary.skipped.is_empty() && summary.lost.is_empty() {
+        Outcome::Success
+    } else {
+        Outcome::LostData
+    })
 }

@@ -51,8 +51,14 @@ pub struct ImportSummary {
 }
 
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
-    let preset = args.preset.as_deref().map(Preset::parse).transpose().map_err(anyhow::Error::msg)?;
-    let imported = pth::import(&args.input, preset).with_context(|| format!("importing {}", args.input.display()))?;
+    let preset = args
+        .preset
+        .as_deref()
+        .map(Preset::parse)
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
+    let imported = pth::import(&args.input, preset)
+        .with_context(|| format!("importing {}", args.input.display()))?;
     let kind = ModelKind::from(args.kind);
     let (w, h) = imported.preset.size();
     let meta = ModelMeta {
@@ -71,7 +77,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     };
     let params = imported.network.params();
     io::write(&args.output, &meta, &params, &BTreeMap::new())?;
-    let model_id = io::model_id(&std::fs::read(&args.output).with_context(|| format!("reading back {}", args.output.display()))?);
+    let model_id = io::model_id(
+        &std::fs::read(&args.output)
+            .with_context(|| format!("reading back {}", args.output.display()))?,
+    );
     let summary = ImportSummary {
         input: args.input.clone(),
         output: args.output.clone(),
@@ -94,7 +103,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         summary.model_id
     ));
     if !summary.ignored.is_empty() {
-        ctx.say(format!("left out (not part of the network): {}", summary.ignored.join(", ")));
+        ctx.say(format!(
+            "left out (not part of the network): {}",
+            summary.ignored.join(", ")
+        ));
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);

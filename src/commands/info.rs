@@ -71,7 +71,13 @@ fn seconds(ns: Option<u64>) -> String {
 fn table(rows: &[Vec<String>]) -> String {
     let cols = rows.iter().map(Vec::len).max().unwrap_or(0);
     let widths: Vec<usize> = (0..cols)
-        .map(|c| rows.iter().filter_map(|r| r.get(c)).map(|s| s.chars().count()).max().unwrap_or(0))
+        .map(|c| {
+            rows.iter()
+                .filter_map(|r| r.get(c))
+                .map(|s| s.chars().count())
+                .max()
+                .unwrap_or(0)
+        })
         .collect();
     let mut out = String::new();
     for r in rows {
@@ -109,7 +115,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         println!(
             "{}: {} profile, {} channels, {} messages",
             args.log.display(),
-            log.profile().map(|p| if p.is_empty() { "no".to_string() } else { format!("{p:?}") })?,
+            log.profile().map(|p| if p.is_empty() {
+                "no".to_string()
+            } else {
+                format!("{p:?}")
+            })?,
             channels.len(),
             total
         );
@@ -143,9 +153,22 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             }
         }
         let depth: Vec<&str> = streams.iter().map(|s| s.topic.as_str()).collect();
-        let mut rows = vec![vec!["topic".to_string(), "schema".into(), "encoding".into(), "messages".into()]];
-        for c in channels.iter().filter(|c| !depth.contains(&c.topic.as_str())) {
-            rows.push(vec![c.topic.clone(), c.schema.clone(), c.message_encoding.clone(), c.messages.to_string()]);
+        let mut rows = vec![vec![
+            "topic".to_string(),
+            "schema".into(),
+            "encoding".into(),
+            "messages".into(),
+        ]];
+        for c in channels
+            .iter()
+            .filter(|c| !depth.contains(&c.topic.as_str()))
+        {
+            rows.push(vec![
+                c.topic.clone(),
+                c.schema.clone(),
+                c.message_encoding.clone(),
+                c.messages.to_string(),
+            ]);
         }
         println!("other channels:");
         if rows.len() > 1 {
@@ -155,7 +178,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         }
     }
     if !lost.is_empty() {
-        ctx.say(format!("--recover went past damage in {}:", args.log.display()));
+        ctx.say(format!(
+            "--recover went past damage in {}:",
+            args.log.display()
+        ));
         for l in &lost {
             ctx.say(format!("  lost: {l}"));
         }

@@ -39,7 +39,10 @@ impl Context {
             );
         }
         Ok(Context {
-            limits: RangeLimits { min_m: g.min_range, max_m: g.max_range },
+            limits: RangeLimits {
+                min_m: g.min_range,
+                max_m: g.max_range,
+            },
             strict: g.strict,
             recover: g.recover,
             quiet: g.quiet,
@@ -89,7 +92,9 @@ pub fn run(cli: Cli) -> ExitCode {
         Ok(Outcome::LostData) => ExitCode::from(3),
         Err(e) => {
             eprintln!("error: {e:#}");
-            if e.downcast_ref::<crate::Error>().is_some_and(|e| matches!(e, crate::Error::Interrupted)) {
+            if e.downcast_ref::<crate::Error>()
+                .is_some_and(|e| matches!(e, crate::Error::Interrupted))
+            {
                 return ExitCode::from(130);
             }
             ExitCode::FAILURE

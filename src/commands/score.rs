@@ -50,10 +50,20 @@ pub struct Args {
     #[arg(long, value_name = "MODEL", num_args = 1..)]
     pub models: Vec<PathBuf>,
     /// Baselines to score at every latent size: fft, wavelet, or none.
-    #[arg(long, value_delimiter = ',', default_value = "fft,wavelet", value_name = "LIST")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "fft,wavelet",
+        value_name = "LIST"
+    )]
     pub baselines: Vec<String>,
     /// Latent sizes for the baselines (each keeps as many numbers as a latent of that size).
-    #[arg(long, value_delimiter = ',', default_value = "32,64,128,256", value_name = "N,...")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "32,64,128,256",
+        value_name = "N,..."
+    )]
     pub latent_dims: Vec<usize>,
     /// Collision-image function P for Table 2's P(x): exact (default) or paper.
     #[arg(long, default_value = "exact", value_name = "METHOD")]
@@ -249,7 +259,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let report = score(args, ctx)?;
     print!("{}", text_tables(&report));
     let lost = report.skipped_frames > 0;
-    Ok(if lost { Outcome::LostData } else { Outcome::Success })
+    Ok(if lost {
+        Outcome::LostData
+    } else {
+        Outcome::Success
+    })
 }
 
 /// Scores as `run` does, writes the files asked for, and returns the report (the demo uses it).
@@ -272,7 +286,9 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
     latents.sort_unstable();
     latents.dedup();
     if let Some(n) = latents.iter().find(|n| **n < 2) {
-        anyhow::bail!("--latent-dims {n}: latent sizes must be at least 2 (the FFT keeps n/2 coefficients)");
+        anyhow::bail!(
+            "--latent-dims {n}: latent sizes must be at least 2 (the FFT keeps n/2 coefficients)"
+        );
     }
     if args.models.is_empty() && (baselines.is_empty() || latents.is_empty()) {
         anyhow::bail!("nothing to score: give --models, or baselines and --latent-dims");
@@ -281,7 +297,8 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
     // Models, and the range limits their preprocessing needs.
     let mut models = Vec::new();
     for path in &args.models {
-        let model = Model::load(path).with_context(|| format!("loading model {}", path.display()))?;
+        let model =
+            Model::load(path).with_context(|| format!("loading model {}", path.display()))?;
         models.push((path.clone(), model));
     }
     let mut limits = ctx.limits;
@@ -313,7 +330,14 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
     }
     let radius = match args.robot_radius {
         Some(r) => r,
-        None => models.iter().find_map(|(_, m)| (m.meta().kind == ModelKind::Dce).then_some(m.meta().robot_radius_m).flatten()).unwrap_or(0.2),
+        None => models
+            .iter()
+            .find_map(|(_, m)| {
+                (m.meta().kind == ModelKind::Dce)
+                    .then_some(m.meta().robot_radius_m)
+                    .flatten()
+            })
+            .unwrap_or(0.2),
     };
     let robot = RobotShape::cube(radius)?;
     let grid_latent = args
@@ -331,10 +355,23 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
     read.limits = limits;
     let set = TrainingSet::open(
         &args.data,
-        DataOptions { read, kind: ModelKind::Dce, test_fraction: args.test_fraction, resize_to },
+        DataOptions {
+            read,
+            kind: ModelKind::Dce,
+            test_fraction: args.test_fraction,
+            resize_to,
+        },
     )
     .context("opening the logs to score")?;
-    let setup = Setup { models, baselines, latents: latents.clone(), method, robot, limits, grid_latent };
+    let setup = Setup {
+        models,
+        baselines,
+        latents: latents.clone(),
+        method,
+        robot,
+        limits,
+        grid_latent,
+    };
 
     let split = if args.all { None } else { Some(Split::Test) };
     let max_frames = args.max_frames.unwrap_or(u64::MAX);
@@ -373,14 +410,23 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
             }
         }
         let (w, h) = size.unwrap_or((0, 0));
-        let compressors: Vec<Compressor> =
-            setup.baselines.iter().map(|b| Compressor::new(*b, w as usize, h as usize)).collect::<crate::Result<_>>()?;
+        let compressors: Vec<Compressor> = setup
+            .baselines
+            .iter()
+            .map(|b| Compressor::new(*b, w as usize, h as usize))
+            .collect::<crate::Result<_>>()?;
         // Models run batched (candle parallelises inside); the rest is parallel over frames.
         let depths: Vec<DepthImage> = batch.iter().map(|p| p.depth.clone()).collect();
         let mut model_outputs: Vec<Vec<Vec<f32>>> = Vec::with_capacity(setup.models.len());
         for (path, m) in &setup.models {
-            let out = m.reconstruct(&depths).with_context(|| format!("running {}", path.display()))?;
-            model_outputs.push(out.into_iter().map(|o| resize_nearest(&o, m.input_size(), (w, h))).collect());
+            let out = m
+                .reconstruct(&depths)
+                .with_context(|| format!("running {}", path.display()))?;
+            model_outputs.push(
+                out.into_iter()
+                    .map(|o| resize_nearest(&o, m.input_size(), (w, h)))
+                    .collect(),
+            );
         }
         let first_index = frames;
         let results: Vec<FrameScore> = batch
@@ -388,9 +434,11 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
             .enumerate()
             .map(|(i, pair)| {
                 let recons: Vec<&[f32]> = model_outputs.iter().map(|o| o[i].as_slice()).collect();
-                let want_grid = args.plots.is_some() && ((first_index + i as u64) as usize) < args.grid_frames;
-                score_frame(pair, &recons, &compressors, &setup, want_grid)
-                    .with_context(|| format!("scoring {} at log time {} ns", pair.topic, pair.log_time_ns))
+                let want_grid =
+                    args.plots.is_some() && ((first_index + i as u64) as usize) < args.grid_frames;
+                score_frame(pair, &recons, &compressors, &setup, want_grid).with_context(|| {
+                    format!("scoring {} at log time {} ns", pair.topic, pair.log_time_ns)
+                })
             })
             .collect::<anyhow::Result<_>>()?;
         for (contributions, grid) in results {
@@ -412,7 +460,11 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
     if frames == 0 {
         anyhow::bail!(
             "no frames to score in {}: {}",
-            args.data.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
+            args.data
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
             if args.all {
                 "the logs hold no depth frames paired with a collision image (run dce collide first)".to_string()
             } else {
@@ -424,7 +476,11 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
         );
     }
     if ctx.strict && stats.skipped_frames > 0 {
-        anyhow::bail!("--strict: {} frames could not be read: {}", stats.skipped_frames, stats.skipped_reasons.join("; "));
+        anyhow::bail!(
+            "--strict: {} frames could not be read: {}",
+            stats.skipped_frames,
+            stats.skipped_reasons.join("; ")
+        );
     }
 
     let row = |key: &Key, s: &ErrorSums| {
@@ -449,7 +505,11 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
     let report = ScoreReport {
         dce_version: crate::VERSION.to_string(),
         frames,
-        split: if args.all { "all".into() } else { "test".into() },
+        split: if args.all {
+            "all".into()
+        } else {
+            "test".into()
+        },
         test_fraction: args.test_fraction,
         collision_method: method.as_str().to_string(),
         robot_radius_m: radius,
@@ -469,8 +529,16 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
             })
             .collect(),
         latent_dims: latents,
-        table1: sums.iter().filter(|(k, _)| k.table == 1).map(|(k, s)| row(k, s)).collect(),
-        table2: sums.iter().filter(|(k, _)| k.table == 2).map(|(k, s)| row(k, s)).collect(),
+        table1: sums
+            .iter()
+            .filter(|(k, _)| k.table == 1)
+            .map(|(k, s)| row(k, s))
+            .collect(),
+        table2: sums
+            .iter()
+            .filter(|(k, _)| k.table == 2)
+            .map(|(k, s)| row(k, s))
+            .collect(),
         skipped_frames: stats.skipped_frames,
         unpaired_frames: stats.unpaired,
         seconds: started.elapsed().as_secs_f64(),
@@ -488,7 +556,11 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
     }
     if let Some(dir) = &args.plots {
         let written = write_plots(dir, &report, &grids)?;
-        ctx.say(format!("plots: {} files in {}", written.len(), dir.display()));
+        ctx.say(format!(
+            "plots: {} files in {}",
+            written.len(),
+            dir.display()
+        ));
     }
     ctx.say(format!(
         "scored {} {} frames of {} ({}x{}, P = {} collision image, r = {} m) in {:.1} s{}",
@@ -500,7 +572,11 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
         report.collision_method,
         radius,
         report.seconds,
-        if stats.skipped_frames > 0 { format!("; {} frames could not be read", stats.skipped_frames) } else { String::new() }
+        if stats.skipped_frames > 0 {
+            format!("; {} frames could not be read", stats.skipped_frames)
+        } else {
+            String::new()
+        }
     ));
     for reason in stats.skipped_reasons.iter().take(5) {
         ctx.say(format!("skipped: {reason}"));
@@ -525,7 +601,12 @@ fn score_frame(
     let collision_truth: Vec<f32> = baseline_input(collision, max);
     let mut out = Vec::new();
     let mut grid = want_grid.then(|| GridFrame {
-        title: format!("{} at {:.3} s (latent {})", pair.topic, pair.log_time_ns as f64 * 1e-9, setup.grid_latent),
+        title: format!(
+            "{} at {:.3} s (latent {})",
+            pair.topic,
+            pair.log_time_ns as f64 * 1e-9,
+            setup.grid_latent
+        ),
         width: w as usize,
         height: h as usize,
         depth: depth_truth.clone(),
@@ -539,8 +620,22 @@ fn score_frame(
         Ok(s)
     };
     let p_of = |recon: &[f32]| -> Vec<f32> {
-        let image = DepthImage { width: w, height: h, depth_m: recon.iter().map(|&d| DepthImage::canonical(d, setup.limits)).collect() };
-        collision_image(&image, &pair.intrinsics, &setup.robot, setup.method, setup.limits).depth_m
+        let image = DepthImage {
+            width: w,
+            height: h,
+            depth_m: recon
+                .iter()
+                .map(|&d| DepthImage::canonical(d, setup.limits))
+                .collect(),
+        };
+        collision_image(
+            &image,
+            &pair.intrinsics,
+            &setup.robot,
+            setup.method,
+            setup.limits,
+        )
+        .depth_m
     };
 
     for (i, ((_, model), recon)) in setup.models.iter().zip(model_recons).enumerate() {
@@ -548,16 +643,40 @@ fn score_frame(
         let show = latent == setup.grid_latent;
         match model.meta().kind {
             ModelKind::Vae => {
-                out.push((Key { table: 1, method: T1_VAE, latent, model: Some(i) }, sums_of(recon, &depth_truth)?));
+                out.push((
+                    Key {
+                        table: 1,
+                        method: T1_VAE,
+                        latent,
+                        model: Some(i),
+                    },
+                    sums_of(recon, &depth_truth)?,
+                ));
                 let p = p_of(recon);
-                out.push((Key { table: 2, method: T2_P_VAE, latent, model: Some(i) }, sums_of(&p, &collision_truth)?));
+                out.push((
+                    Key {
+                        table: 2,
+                        method: T2_P_VAE,
+                        latent,
+                        model: Some(i),
+                    },
+                    sums_of(&p, &collision_truth)?,
+                ));
                 if let (Some(g), true) = (grid.as_mut(), show) {
                     g.table1.push(("vae".into(), recon.to_vec()));
                     g.table2.push(("P(vae)".into(), p));
                 }
             }
             ModelKind::Dce => {
-                out.push((Key { table: 2, method: T2_DCE, latent, model: Some(i) }, sums_of(recon, &collision_truth)?));
+                out.push((
+                    Key {
+                        table: 2,
+                        method: T2_DCE,
+                        latent,
+                        model: Some(i),
+                    },
+                    sums_of(recon, &collision_truth)?,
+                ));
                 if let (Some(g), true) = (grid.as_mut(), show) {
                     g.table2.insert(0, ("dce".into(), recon.to_vec()));
                 }
@@ -568,9 +687,25 @@ fn score_frame(
         let b = compressor.baseline();
         let recons = compressor.compress_many(&depth_truth, &setup.latents)?;
         for (&latent, recon) in setup.latents.iter().zip(recons) {
-            out.push((Key { table: 1, method: t1_code(b), latent, model: None }, sums_of(&recon, &depth_truth)?));
+            out.push((
+                Key {
+                    table: 1,
+                    method: t1_code(b),
+                    latent,
+                    model: None,
+                },
+                sums_of(&recon, &depth_truth)?,
+            ));
             let p = p_of(&recon);
-            out.push((Key { table: 2, method: t2_code(b), latent, model: None }, sums_of(&p, &collision_truth)?));
+            out.push((
+                Key {
+                    table: 2,
+                    method: t2_code(b),
+                    latent,
+                    model: None,
+                },
+                sums_of(&p, &collision_truth)?,
+            ));
             if let (Some(g), true) = (grid.as_mut(), latent == setup.grid_latent) {
                 g.table1.push((b.name().to_string(), recon));
                 g.table2.push((format!("P({})", b.name()), p));
@@ -584,7 +719,8 @@ fn write_file(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    crate::plot::write_atomically(path, bytes).with_context(|| format!("writing {}", path.display()))
+    crate::plot::write_atomically(path, bytes)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 fn fmt_opt(v: Option<f64>, decimals: usize) -> String {
@@ -603,16 +739,37 @@ fn fmt_percent(v: Option<f64>) -> String {
 
 fn method_label(r: &Row, report: &ScoreReport) -> String {
     // Tell models of the same kind and latent apart by file name.
-    let duplicates = report.table1.iter().chain(&report.table2).filter(|o| o.method == r.method && o.latent == r.latent).count() > 1;
+    let duplicates = report
+        .table1
+        .iter()
+        .chain(&report.table2)
+        .filter(|o| o.method == r.method && o.latent == r.latent)
+        .count()
+        > 1;
     match (&r.model, duplicates) {
-        (Some(m), true) => format!("{} ({})", r.method, Path::new(m).file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default()),
+        (Some(m), true) => format!(
+            "{} ({})",
+            r.method,
+            Path::new(m)
+                .file_name()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        ),
         _ => r.method.clone(),
     }
 }
 
 fn table_lines(rows: &[Row], report: &ScoreReport, with_robot_columns: bool) -> Vec<Vec<String>> {
     let mut lines = vec![];
-    let mut header = vec!["method".to_string(), "latent".into(), "MSE (0..255)".into(), "paper".into(), "MSE (m^2)".into(), "MAE (m)".into(), "SSE/frame [0,1]".into()];
+    let mut header = vec![
+        "method".to_string(),
+        "latent".into(),
+        "MSE (0..255)".into(),
+        "paper".into(),
+        "MSE (m^2)".into(),
+        "MAE (m)".into(),
+        "SSE/frame [0,1]".into(),
+    ];
     if with_robot_columns {
         header.push("over-claim".into());
         for b in DISTANCE_BANDS {
@@ -644,7 +801,13 @@ fn table_lines(rows: &[Row], report: &ScoreReport, with_robot_columns: bool) -> 
 fn heading(report: &ScoreReport) -> String {
     format!(
         "{} {} frames at {}x{}; P = {} collision image, robot radius {} m; max range {} m",
-        report.frames, report.split, report.size[0], report.size[1], report.collision_method, report.robot_radius_m, report.max_range_m
+        report.frames,
+        report.split,
+        report.size[0],
+        report.size[1],
+        report.collision_method,
+        report.robot_radius_m,
+        report.max_range_m
     )
 }
 
@@ -653,19 +816,42 @@ pub fn text_tables(report: &ScoreReport) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "{}", heading(report));
     for (title, rows, robot) in [
-        ("Table 1: reconstruction of the depth image", &report.table1, true),
+        (
+            "Table 1: reconstruction of the depth image",
+            &report.table1,
+            true,
+        ),
         ("Table 2: against the collision image", &report.table2, true),
     ] {
         let _ = writeln!(out, "\n{title}");
         if rows.is_empty() {
-            let _ = writeln!(out, "  (no rows: {})", if report.table1.is_empty() { "no VAE model or baseline" } else { "no DCE model" });
+            let _ = writeln!(
+                out,
+                "  (no rows: {})",
+                if report.table1.is_empty() {
+                    "no VAE model or baseline"
+                } else {
+                    "no DCE model"
+                }
+            );
             continue;
         }
         let lines = table_lines(rows, report, robot);
-        let widths: Vec<usize> = (0..lines[0].len()).map(|c| lines.iter().map(|l| l[c].len()).max().unwrap_or(0)).collect();
+        let widths: Vec<usize> = (0..lines[0].len())
+            .map(|c| lines.iter().map(|l| l[c].len()).max().unwrap_or(0))
+            .collect();
         for l in &lines {
-            let cells: Vec<String> =
-                l.iter().enumerate().map(|(c, s)| if c == 0 { format!("{s:<w$}", w = widths[c]) } else { format!("{s:>w$}", w = widths[c]) }).collect();
+            let cells: Vec<String> = l
+                .iter()
+                .enumerate()
+                .map(|(c, s)| {
+                    if c == 0 {
+                        format!("{s:<w$}", w = widths[c])
+                    } else {
+                        format!("{s:>w$}", w = widths[c])
+                    }
+                })
+                .collect();
             let _ = writeln!(out, "  {}", cells.join("  "));
         }
     }
@@ -695,7 +881,16 @@ pub fn markdown(report: &ScoreReport) -> String {
         }
         let lines = table_lines(rows, report, true);
         let _ = writeln!(out, "| {} |", lines[0].join(" | "));
-        let _ = writeln!(out, "|{}|", lines[0].iter().enumerate().map(|(i, _)| if i == 0 { "---" } else { "---:" }).collect::<Vec<_>>().join("|"));
+        let _ = writeln!(
+            out,
+            "|{}|",
+            lines[0]
+                .iter()
+                .enumerate()
+                .map(|(i, _)| if i == 0 { "---" } else { "---:" })
+                .collect::<Vec<_>>()
+                .join("|")
+        );
         for l in &lines[1..] {
             let _ = writeln!(out, "| {} |", l.join(" | "));
         }
@@ -708,7 +903,17 @@ pub fn markdown(report: &ScoreReport) -> String {
         if report.models.is_empty() {
             "none".to_string()
         } else {
-            report.models.iter().map(|m| format!("{} ({} {} latent {}, id {})", m.path, m.kind, m.preset, m.latent, m.id)).collect::<Vec<_>>().join(", ")
+            report
+                .models
+                .iter()
+                .map(|m| {
+                    format!(
+                        "{} ({} {} latent {}, id {})",
+                        m.path, m.kind, m.preset, m.latent, m.id
+                    )
+                })
+                .collect::<Vec<_>>()
+                .join(", ")
         },
         report.dce_version,
         report.seconds
@@ -731,7 +936,10 @@ pub fn csv(report: &ScoreReport) -> String {
     let num = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();
     for (table, rows) in [(1, &report.table1), (2, &report.table2)] {
         for r in rows.iter() {
-            let bands: Vec<String> = DISTANCE_BANDS.iter().map(|b| num(r.mae_by_band_m.get(b.name).copied().flatten())).collect();
+            let bands: Vec<String> = DISTANCE_BANDS
+                .iter()
+                .map(|b| num(r.mae_by_band_m.get(b.name).copied().flatten()))
+                .collect();
             let _ = writeln!(
                 out,
                 "{table},{},{},{},{},{},{},{},{},{},{},{},{}",
@@ -754,7 +962,12 @@ pub fn csv(report: &ScoreReport) -> String {
 }
 
 /// Series for a chart: one per method label, over latent sizes; the paper's values dashed.
-fn series(report: &ScoreReport, rows: &[Row], value: impl Fn(&Row) -> Option<f64>, with_paper: bool) -> Vec<Series> {
+fn series(
+    report: &ScoreReport,
+    rows: &[Row],
+    value: impl Fn(&Row) -> Option<f64>,
+    with_paper: bool,
+) -> Vec<Series> {
     let mut by_label: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for r in rows {
         let label = method_label(r, report);
@@ -766,8 +979,16 @@ fn series(report: &ScoreReport, rows: &[Row], value: impl Fn(&Row) -> Option<f64
     }
     // The paper's values share their method's colour, dashed.
     let colour_of = |i: usize| crate::plot::chart::PALETTE[i % crate::plot::chart::PALETTE.len()];
-    let mut out: Vec<Series> =
-        by_label.iter().enumerate().map(|(i, (name, points))| Series { name: name.clone(), points: points.clone(), dashed: false, colour: Some(colour_of(i)) }).collect();
+    let mut out: Vec<Series> = by_label
+        .iter()
+        .enumerate()
+        .map(|(i, (name, points))| Series {
+            name: name.clone(),
+            points: points.clone(),
+            dashed: false,
+            colour: Some(colour_of(i)),
+        })
+        .collect();
     if with_paper {
         let mut paper: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
         for r in rows {
@@ -785,32 +1006,60 @@ fn series(report: &ScoreReport, rows: &[Row], value: impl Fn(&Row) -> Option<f64
         }
         for (name, points) in paper {
             let method = name.trim_end_matches(" (paper)");
-            let i = by_label.iter().position(|(l, _)| l == method).unwrap_or(by_label.len() + out.len());
-            out.push(Series { name, points, dashed: true, colour: Some(colour_of(i)) });
+            let i = by_label
+                .iter()
+                .position(|(l, _)| l == method)
+                .unwrap_or(by_label.len() + out.len());
+            out.push(Series {
+                name,
+                points,
+                dashed: true,
+                colour: Some(colour_of(i)),
+            });
         }
     }
     out
 }
 
 /// Writes the charts and grids; returns the files written.
-fn write_plots(dir: &Path, report: &ScoreReport, grids: &[GridFrame]) -> anyhow::Result<Vec<PathBuf>> {
+fn write_plots(
+    dir: &Path,
+    report: &ScoreReport,
+    grids: &[GridFrame],
+) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut written = Vec::new();
     let mut save = |name: &str, canvas: crate::plot::Canvas| -> anyhow::Result<()> {
         let path = dir.join(name);
-        canvas.write_png(&path).with_context(|| format!("writing {}", path.display()))?;
+        canvas
+            .write_png(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
         written.push(path);
         Ok(())
     };
-    let subtitle = format!("{} {} frames, P = {}", report.frames, report.split, report.collision_method);
-    for (table, rows, what) in [(1, &report.table1, "depth image"), (2, &report.table2, "collision image")] {
+    let subtitle = format!(
+        "{} {} frames, P = {}",
+        report.frames, report.split, report.collision_method
+    );
+    for (table, rows, what) in [
+        (1, &report.table1, "depth image"),
+        (2, &report.table2, "collision image"),
+    ] {
         if rows.is_empty() {
             continue;
         }
-        let mut chart = LineChart::new(format!("Table {table}: MSE against the {what} ({subtitle})"), "latent size", "MSE (0..255 scale)");
+        let mut chart = LineChart::new(
+            format!("Table {table}: MSE against the {what} ({subtitle})"),
+            "latent size",
+            "MSE (0..255 scale)",
+        );
         chart.series = series(report, rows, |r| r.mse_255, true);
         save(&format!("table{table}_mse.png"), chart.render())?;
-        let mut chart = LineChart::new(format!("Table {table}: over-claims, > 5 cm more free space ({subtitle})"), "latent size", "share of valid pixels");
+        let mut chart = LineChart::new(
+            format!("Table {table}: over-claims, > 5 cm more free space ({subtitle})"),
+            "latent size",
+            "share of valid pixels",
+        );
         chart.y_format = YFormat::Percent;
         chart.series = series(report, rows, |r| r.over_claim, false);
         save(&format!("table{table}_over_claim.png"), chart.render())?;
@@ -818,25 +1067,46 @@ fn write_plots(dir: &Path, report: &ScoreReport, grids: &[GridFrame]) -> anyhow:
     let max = report.max_range_m;
     let error_limit = max / 5.0;
     for (k, g) in grids.iter().enumerate() {
-        let panel = |title: &str, values: &[f32], scale: Scale| Some(Panel { title: title.to_string(), width: g.width, height: g.height, values: values.to_vec(), scale });
+        let panel = |title: &str, values: &[f32], scale: Scale| {
+            Some(Panel {
+                title: title.to_string(),
+                width: g.width,
+                height: g.height,
+                values: values.to_vec(),
+                scale,
+            })
+        };
         let depth_scale = Scale::Depth { max_m: max };
-        let error_scale = Scale::Error { limit_m: error_limit };
+        let error_scale = Scale::Error {
+            limit_m: error_limit,
+        };
         // Signed error, NaN where the truth is invalid (not scored).
         let error = |pred: &[f32], truth: &[f32]| -> Vec<f32> {
-            pred.iter().zip(truth).map(|(p, t)| if *t > 0.0 { p - t } else { f32::NAN }).collect()
+            pred.iter()
+                .zip(truth)
+                .map(|(p, t)| if *t > 0.0 { p - t } else { f32::NAN })
+                .collect()
         };
         let mut rows = Vec::new();
         let mut r1 = vec![panel("depth (input)", &g.depth, depth_scale)];
         let mut e1 = vec![None];
         for (name, img) in &g.table1 {
             r1.push(panel(name, img, depth_scale));
-            e1.push(panel(&format!("{name} - depth"), &error(img, &g.depth), error_scale));
+            e1.push(panel(
+                &format!("{name} - depth"),
+                &error(img, &g.depth),
+                error_scale,
+            ));
         }
         let mut r2 = vec![panel("collision (truth)", &g.collision, depth_scale)];
         let mut e2 = vec![None];
         for (name, img) in &g.table2 {
             r2.push(panel(name, img, depth_scale));
-            e2.push(panel(&format!("{name} - truth"), &error(img, &g.collision), error_scale));
+            e2.push(panel(
+                &format!("{name} - truth"),
+                &error(img, &g.collision),
+                error_scale,
+            ));
         }
         rows.push(r1);
         if !g.table1.is_empty() {
@@ -846,7 +1116,13 @@ fn write_plots(dir: &Path, report: &ScoreReport, grids: &[GridFrame]) -> anyhow:
         if !g.table2.is_empty() {
             rows.push(e2);
         }
-        let grid = ImageGrid { title: g.title.clone(), rows, panel_width: 240, depth_max_m: max, error_limit_m: Some(error_limit) };
+        let grid = ImageGrid {
+            title: g.title.clone(),
+            rows,
+            panel_width: 240,
+            depth_max_m: max,
+            error_limit_m: Some(error_limit),
+        };
         save(&format!("frame_{k}.png"), grid.render())?;
     }
     Ok(written)

@@ -102,7 +102,11 @@ pub fn encode_pixels(depth_m: &[f32], encoding: Encoding) -> Vec<u8> {
             let mut out = Vec::with_capacity(depth_m.len() * 2);
             for d in depth_m {
                 let mm = (*d as f64 * 1000.0).round();
-                let v = if d.is_finite() && mm >= 1.0 && mm <= u16::MAX as f64 { mm as u16 } else { 0 };
+                let v = if d.is_finite() && mm >= 1.0 && mm <= u16::MAX as f64 {
+                    mm as u16
+                } else {
+                    0
+                };
                 out.extend_from_slice(&v.to_le_bytes());
             }
             out
@@ -120,7 +124,9 @@ pub fn camera_info(k: &Intrinsics, header: Header) -> CameraInfo {
         d: vec![0.0; 5],
         k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
         r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: [k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+        p: [
+            k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
         binning_x: 0,
         binning_y: 0,
     }
@@ -132,10 +138,16 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     }
     // Keeps log times (10 Hz from 2024) far from u64 overflow; a billion frames is ~3 years of log.
     if args.frames > MAX_FRAMES {
-        anyhow::bail!("--frames {}: at most {MAX_FRAMES} frames per log", args.frames);
+        anyhow::bail!(
+            "--frames {}: at most {MAX_FRAMES} frames per log",
+            args.frames
+        );
     }
     if !args.topic.starts_with('/') || args.topic.ends_with('/') || args.topic.contains("//") {
-        anyhow::bail!("--topic {:?}: expected an absolute ROS topic name such as /camera/depth/image_raw", args.topic);
+        anyhow::bail!(
+            "--topic {:?}: expected an absolute ROS topic name such as /camera/depth/image_raw",
+            args.topic
+        );
     }
     let config = SynthConfig {
         width: args.width,
@@ -152,10 +164,17 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let info_topic = camera_info_topic(&args.topic);
     let out = &args.out;
 
-    let mut log = LogWriter::create(out, "ros2").with_context(|| format!("creating {}", out.display()))?;
+    let mut log =
+        LogWriter::create(out, "ros2").with_context(|| format!("creating {}", out.display()))?;
     let none = BTreeMap::new();
-    let image_channel = log.add_channel(&args.topic, ImageFamily::Ros2Cdr, SchemaKind::Image, &none)?;
-    let info_channel = log.add_channel(&info_topic, ImageFamily::Ros2Cdr, SchemaKind::CameraInfo, &none)?;
+    let image_channel =
+        log.add_channel(&args.topic, ImageFamily::Ros2Cdr, SchemaKind::Image, &none)?;
+    let info_channel = log.add_channel(
+        &info_topic,
+        ImageFamily::Ros2Cdr,
+        SchemaKind::CameraInfo,
+        &none,
+    )?;
     let about: BTreeMap<String, String> = [
         ("generator", format!("dce {} synth", crate::VERSION)),
         ("seed", args.seed.to_string()),
@@ -212,18 +231,33 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             }
         });
         for e in rx {
-            let at = |what: &str| format!("writing {what} of frame {} (log time {}) to {}", e.index, e.log_time_ns, out.display());
-            log.write(image_channel, e.log_time_ns, e.log_time_ns, &e.image).with_context(|| at(&args.topic))?;
-            log.write(info_channel, e.log_time_ns, e.log_time_ns, &e.info).with_context(|| at(&info_topic))?;
+            let at = |what: &str| {
+                format!(
+                    "writing {what} of frame {} (log time {}) to {}",
+                    e.index,
+                    e.log_time_ns,
+                    out.display()
+                )
+            };
+            log.write(image_channel, e.log_time_ns, e.log_time_ns, &e.image)
+                .with_context(|| at(&args.topic))?;
+            log.write(info_channel, e.log_time_ns, e.log_time_ns, &e.info)
+                .with_context(|| at(&info_topic))?;
             pb.inc(1);
         }
         Ok(())
     });
     written?;
     if log.messages() != 2 * args.frames {
-        anyhow::bail!("{}: wrote {} of {} messages", out.display(), log.messages(), 2 * args.frames);
+        anyhow::bail!(
+            "{}: wrote {} of {} messages",
+            out.display(),
+            log.messages(),
+            2 * args.frames
+        );
     }
-    log.finish().with_context(|| format!("finishing {}", out.display()))?;
+    log.finish()
+        .with_context(|| format!("finishing {}", out.display()))?;
     pb.finish_and_clear();
     let seconds = started.elapsed().as_secs_f64();
     let fps = args.frames as f64 / seconds.max(1e-9);
@@ -264,18 +298,27 @@ mod tests {
     fn pixels_follow_rep118() {
         let d = [1.5f32, f32::INFINITY, 0.0, 70.0, 0.0004];
         let f = encode_pixels(&d, Encoding::Float32);
-        let back: Vec<f32> = f.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let back: Vec<f32> = f
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
         assert_eq!(back[0], 1.5);
         assert!(back[1].is_nan());
         assert_eq!(&back[2..], &[0.0, 70.0, 0.0004]);
         let m = encode_pixels(&d, Encoding::Uint16);
-        let mm: Vec<u16> = m.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
+        let mm: Vec<u16> = m
+            .chunks_exact(2)
+            .map(|b| u16::from_le_bytes([b[0], b[1]]))
+            .collect();
         assert_eq!(mm, vec![1500, 0, 0, 0, 0]);
     }
 
     #[test]
     fn camera_info_sits_beside_the_image() {
-        assert_eq!(camera_info_topic("/camera/depth/image_raw"), "/camera/depth/camera_info");
+        assert_eq!(
+            camera_info_topic("/camera/depth/image_raw"),
+            "/camera/depth/camera_info"
+        );
         assert_eq!(camera_info_topic("/d"), "/camera_info");
     }
 }

@@ -17,7 +17,9 @@ use crate::log::interrupt;
 use crate::log::ReadArgs;
 use crate::model::augment::AugmentOptions;
 use crate::model::data::{DataOptions, TrainingSet};
-use crate::model::train::{default_checkpoint_path, Event, OutputPaths, StopReason, TrainConfig, Trainer};
+use crate::model::train::{
+    default_checkpoint_path, Event, OutputPaths, StopReason, TrainConfig, Trainer,
+};
 use crate::model::{ModelKind, Preset};
 
 /// The model to train.
@@ -138,11 +140,19 @@ pub fn pick_device(force_cpu: bool) -> Device {
 }
 
 fn device_name(d: &Device) -> String {
-    if d.is_cuda() { "cuda:0".into() } else { "cpu".into() }
+    if d.is_cuda() {
+        "cuda:0".into()
+    } else {
+        "cpu".into()
+    }
 }
 
 /// Settings given on the command line that a resumed run would change: an error.
-fn check_same<T: PartialEq + std::fmt::Debug>(what: &str, given: Option<T>, saved: T) -> anyhow::Result<()> {
+fn check_same<T: PartialEq + std::fmt::Debug>(
+    what: &str,
+    given: Option<T>,
+    saved: T,
+) -> anyhow::Result<()> {
     match given {
         Some(g) if g != saved => anyhow::bail!("{what} {g:?} differs from the checkpoint's {saved:?}: a resumed run keeps its settings"),
         _ => Ok(()),
@@ -154,18 +164,31 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let device = pick_device(args.cpu);
     let mut trainer = match &args.resume {
         Some(path) => {
-            let t = Trainer::resume(path, &device).with_context(|| format!("resuming from {}", path.display()))?;
+            let t = Trainer::resume(path, &device)
+                .with_context(|| format!("resuming from {}", path.display()))?;
             let c = t.config().clone();
             check_same("--model", args.kind.map(ModelKind::from), c.kind)?;
             check_same("--latent", args.latent, c.latent)?;
-            check_same("--preset", args.preset.as_deref().map(|p| Preset::parse(p).map(|p| p.name()).unwrap_or_else(|_| p.to_string())), c.preset.clone())?;
+            check_same(
+                "--preset",
+                args.preset.as_deref().map(|p| {
+                    Preset::parse(p)
+                        .map(|p| p.name())
+                        .unwrap_or_else(|_| p.to_string())
+                }),
+                c.preset.clone(),
+            )?;
             check_same("--batch", args.batch, c.batch)?;
             check_same("--lr", args.lr, c.lr)?;
             check_same("--beta", args.beta, c.beta)?;
             check_same("--seed", args.seed, c.seed)?;
             check_same("--shuffle-buffer", args.shuffle_buffer, c.shuffle_buffer)?;
             check_same("--test-fraction", args.test_fraction, c.test_fraction)?;
-            check_same("--robot-radius", args.robot_radius.map(Some), c.robot_radius_m)?;
+            check_same(
+                "--robot-radius",
+                args.robot_radius.map(Some),
+                c.robot_radius_m,
+            )?;
             if args.augment && c.augment.is_none() {
                 anyhow::bail!("--augment: the checkpoint's run trains without augmentation, and a resumed run keeps its settings");
             }
@@ -186,7 +209,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         Some(t) => t.config().clone(),
         None => {
             let kind = args.kind.map(ModelKind::from).unwrap_or(ModelKind::Dce);
-            let preset = Preset::parse(args.preset.as_deref().unwrap_or("small")).map_err(anyhow::Error::msg)?;
+            let preset = Preset::parse(args.preset.as_deref().unwrap_or("small"))
+                .map_err(anyhow::Error::msg)?;
             TrainConfig {
                 kind,
                 preset: preset.name(),
@@ -209,7 +233,15 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let preset = Preset::parse(&config.preset).map_err(anyhow::Error::msg)?;
     let data = TrainingSet::open(
         &args.data,
-        DataOptions { read: crate::log::ReadOptions { limits: config.limits, ..args.read.to_options(ctx)? }, kind: config.kind, test_fraction: config.test_fraction, resize_to: Some(preset.size()) },
+        DataOptions {
+            read: crate::log::ReadOptions {
+                limits: config.limits,
+                ..args.read.to_options(ctx)?
+            },
+            kind: config.kind,
+            test_fraction: config.test_fraction,
+            resize_to: Some(preset.size()),
+        },
     )
     .context("opening the training data")?;
     if config.kind == ModelKind::Dce {
@@ -245,11 +277,18 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     };
     let paths = OutputPaths {
         model: args.out.clone(),
-        checkpoint: args.checkpoint.clone().or_else(|| args.resume.clone()).unwrap_or_else(|| default_checkpoint_path(&args.out)),
+        checkpoint: args
+            .checkpoint
+            .clone()
+            .or_else(|| args.resume.clone())
+            .unwrap_or_else(|| default_checkpoint_path(&args.out)),
         metrics: args.metrics.clone(),
     };
     if paths.checkpoint == paths.model {
-        anyhow::bail!("--checkpoint and --out are the same file {}", paths.model.display());
+        anyhow::bail!(
+            "--checkpoint and --out are the same file {}",
+            paths.model.display()
+        );
     }
     let arch = trainer.architecture().clone();
     let (w, h) = preset.size();
@@ -259,43 +298,75 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         arch.parameter_count(),
         config.latent,
         data.sources().len(),
-        if trainer.state().step > 0 { format!("resuming at step {} (epoch {})", trainer.state().step, trainer.state().epoch + 1) } else { "from scratch".into() },
+        if trainer.state().step > 0 {
+            format!(
+                "resuming at step {} (epoch {})",
+                trainer.state().step,
+                trainer.state().epoch + 1
+            )
+        } else {
+            "from scratch".into()
+        },
         device_name(&device),
-        if config.augment.is_some() { ", augmented" } else { "" }
+        if config.augment.is_some() {
+            ", augmented"
+        } else {
+            ""
+        }
     ));
 
-    let steps_per_epoch = trainer.state().train_pairs_per_epoch.map(|n| n.div_ceil(config.batch as u64));
-    let total_steps = steps_per_epoch.map(|s| s * args.epochs).map(|t| args.max_steps.map_or(t, |m| m.min(t)));
+    let steps_per_epoch = trainer
+        .state()
+        .train_pairs_per_epoch
+        .map(|n| n.div_ceil(config.batch as u64));
+    let total_steps = steps_per_epoch
+        .map(|s| s * args.epochs)
+        .map(|t| args.max_steps.map_or(t, |m| m.min(t)));
     let pb = ctx.progress(total_steps, "train");
     pb.set_position(trainer.state().step);
     let mut last_loss = None;
     let (mut images, mut busy_s) = (0u64, 0.0f64);
     // Signals stop the loop (which writes a checkpoint) instead of the process.
     let _guard = interrupt::OutputGuard::new();
-    let result = trainer.run(&data, args.epochs, args.max_steps, &paths, &interrupt::requested, &mut |event| match event {
-        Event::Step(m) => {
-            last_loss = Some(m.loss);
-            images += m.batch_images as u64;
-            if m.images_per_s > 0.0 {
-                busy_s += m.batch_images as f64 / m.images_per_s;
+    let result = trainer.run(
+        &data,
+        args.epochs,
+        args.max_steps,
+        &paths,
+        &interrupt::requested,
+        &mut |event| match event {
+            Event::Step(m) => {
+                last_loss = Some(m.loss);
+                images += m.batch_images as u64;
+                if m.images_per_s > 0.0 {
+                    busy_s += m.batch_images as f64 / m.images_per_s;
+                }
+                pb.set_position(m.step);
+                pb.set_message(format!(
+                    "epoch {} loss {:.2} {:.1} img/s",
+                    m.epoch, m.loss, m.images_per_s
+                ));
             }
-            pb.set_position(m.step);
-            pb.set_message(format!("epoch {} loss {:.2} {:.1} img/s", m.epoch, m.loss, m.images_per_s));
-        }
-        Event::Epoch(e) => {
-            if pb.length().is_none() {
-                let per_epoch = e.train_pairs.div_ceil(config.batch as u64);
-                let t = per_epoch * args.epochs;
-                pb.set_length(args.max_steps.map_or(t, |m| m.min(t)));
+            Event::Epoch(e) => {
+                if pb.length().is_none() {
+                    let per_epoch = e.train_pairs.div_ceil(config.batch as u64);
+                    let t = per_epoch * args.epochs;
+                    pb.set_length(args.max_steps.map_or(t, |m| m.min(t)));
+                }
+                let test = match e.test_loss {
+                    Some(t) => format!("test loss {t:.3} ({} pairs)", e.test_pairs),
+                    None => "no test pairs".into(),
+                };
+                pb.suspend(|| {
+                    ctx.say(format!(
+                        "epoch {}/{}: train loss {:.3} ({} pairs), {test}",
+                        e.epoch, args.epochs, e.train_loss, e.train_pairs
+                    ))
+                });
             }
-            let test = match e.test_loss {
-                Some(t) => format!("test loss {t:.3} ({} pairs)", e.test_pairs),
-                None => "no test pairs".into(),
-            };
-            pb.suspend(|| ctx.say(format!("epoch {}/{}: train loss {:.3} ({} pairs), {test}", e.epoch, args.epochs, e.train_loss, e.train_pairs)));
-        }
-        Event::Checkpoint { .. } => {}
-    });
+            Event::Checkpoint { .. } => {}
+        },
+    );
     pb.finish_and_clear();
     let stopped = match result {
         Ok(s) => s,
@@ -325,7 +396,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         last_loss,
         last_test_loss: trainer.state().last_test_loss,
         train_pairs_per_epoch: trainer.state().train_pairs_per_epoch,
-        images_per_s: if busy_s > 0.0 { images as f64 / busy_s } else { 0.0 },
+        images_per_s: if busy_s > 0.0 {
+            images as f64 / busy_s
+        } else {
+            0.0
+        },
         seconds,
         training_data: data.fingerprint().to_string(),
         device: device_name(&device),
@@ -348,10 +423,17 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         ctx.say(format!("skipped: {r}"));
     }
     if stats.unpaired > 0 {
-        ctx.say(format!("{} depth frame(s) had no collision image at the same log time and were left out", stats.unpaired));
+        ctx.say(format!(
+            "{} depth frame(s) had no collision image at the same log time and were left out",
+            stats.unpaired
+        ));
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     }
-    Ok(if stats.skipped_frames > 0 || stats.unpaired > 0 { Outcome::LostData } else { Outcome::Success })
+    Ok(if stats.skipped_frames > 0 || stats.unpaired > 0 {
+        Outcome::LostData
+    } else {
+        Outcome::Success
+    })
 }

@@ -35,7 +35,12 @@ pub struct Args {
     #[arg(long, value_name = "VAE")]
     pub vae: Option<PathBuf>,
     /// Baselines to show: fft, wavelet, or none.
-    #[arg(long, value_delimiter = ',', default_value = "fft,wavelet", value_name = "LIST")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "fft,wavelet",
+        value_name = "LIST"
+    )]
     pub baselines: Vec<String>,
     /// Latent size of the baselines [default: the DCE's (else the VAE's) latent size, else 64].
     #[arg(long, value_name = "N")]
@@ -83,7 +88,10 @@ impl<I: Iterator<Item = crate::Result<FrameItem>>> TruthQueue<I> {
         // Read ahead until something later than this frame arrived.
         while !self.done && self.queue.back().is_none_or(|(_, t, _)| *t <= log_time_ns) {
             match self.frames.next() {
-                Some(Ok(FrameItem::Frame(f))) => self.queue.push_back((f.topic.clone(), f.log_time_ns, f.image)),
+                Some(Ok(FrameItem::Frame(f))) => {
+                    self.queue
+                        .push_back((f.topic.clone(), f.log_time_ns, f.image))
+                }
                 Some(Ok(FrameItem::Skipped { .. })) => {}
                 Some(Err(e)) => return Err(e).context("reading the log's collision images"),
                 None => self.done = true,
@@ -114,7 +122,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     };
     if let Some(p) = &args.save {
         if crate::view::same_file(p, &args.log) {
-            anyhow::bail!("--save {}: that is the input log; dce never overwrites its input", p.display());
+            anyhow::bail!(
+                "--save {}: that is the input log; dce never overwrites its input",
+                p.display()
+            );
         }
     }
     let method: CollisionMethod = args.method.parse()?;
@@ -128,8 +139,16 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             baselines.push(b);
         }
     }
-    let dce = args.model.as_ref().map(|p| load(p, ModelKind::Dce, "--model")).transpose()?;
-    let vae = args.vae.as_ref().map(|p| load(p, ModelKind::Vae, "--vae")).transpose()?;
+    let dce = args
+        .model
+        .as_ref()
+        .map(|p| load(p, ModelKind::Dce, "--model"))
+        .transpose()?;
+    let vae = args
+        .vae
+        .as_ref()
+        .map(|p| load(p, ModelKind::Vae, "--vae"))
+        .transpose()?;
     let latent = args
         .latent
         .or_else(|| dce.as_ref().map(|m| m.meta().latent))
@@ -169,7 +188,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let truth_topics: Vec<String> = if args.robot_radius_m.is_some() {
         Vec::new()
     } else {
-        topics.iter().map(|t| format!("{t}/collision")).filter(|t| channels.contains(t)).collect()
+        topics
+            .iter()
+            .map(|t| format!("{t}/collision"))
+            .filter(|t| channels.contains(t))
+            .collect()
     };
     let mut truths = if truth_topics.is_empty() {
         None
@@ -177,7 +200,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         // Collision values below min range are real (a near wall minus the robot): keep them.
         let mut truth_read = read.clone();
         truth_read.limits.min_m = 0.0;
-        Some(TruthQueue { frames: log.image_frames(&truth_topics, &truth_read)?, queue: VecDeque::new(), done: false })
+        Some(TruthQueue {
+            frames: log.image_frames(&truth_topics, &truth_read)?,
+            queue: VecDeque::new(),
+            done: false,
+        })
     };
 
     let mut layers: Vec<String> = Vec::new();
@@ -198,7 +225,16 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
 
     let mut compressors: Vec<((u32, u32), Vec<Compressor>)> = Vec::new();
     let max_frames = args.max_frames.unwrap_or(u64::MAX);
-    let progress = ctx.progress(Some(streams.iter().map(|s| s.frames).sum::<u64>().min(max_frames)), "view");
+    let progress = ctx.progress(
+        Some(
+            streams
+                .iter()
+                .map(|s| s.frames)
+                .sum::<u64>()
+                .min(max_frames),
+        ),
+        "view",
+    );
     let (mut shown, mut skipped, mut computed_truths) = (0u64, 0u64, 0u64);
     for item in log.frames(&read)? {
         if shown >= max_frames {
@@ -206,9 +242,15 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         }
         let f = match item? {
             FrameItem::Frame(f) => f,
-            FrameItem::Skipped { topic, log_time_ns, reason } => {
+            FrameItem::Skipped {
+                topic,
+                log_time_ns,
+                reason,
+            } => {
                 skipped += 1;
-                ctx.say(format!("skipped {topic} at log time {log_time_ns} ns: {reason}"));
+                ctx.say(format!(
+                    "skipped {topic} at log time {log_time_ns} ns: {reason}"
+                ));
                 continue;
             }
         };
@@ -220,26 +262,46 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         };
         let collision: Vec<f32> = match from_log {
             Some(c) if c.width == w && c.height == h => baseline_input(&c, limits.max_m),
-            Some(c) => anyhow::bail!("{}: its collision image is {}x{}, the depth {w}x{h}", at(), c.width, c.height),
+            Some(c) => anyhow::bail!(
+                "{}: its collision image is {}x{}, the depth {w}x{h}",
+                at(),
+                c.width,
+                c.height
+            ),
             None => {
                 computed_truths += 1;
                 collision_image(&f.image, &f.intrinsics, &robot, method, limits).depth_m
             }
         };
         let p_of = |recon: &[f32]| -> Vec<f32> {
-            let image = DepthImage { width: w, height: h, depth_m: recon.iter().map(|&d| DepthImage::canonical(d, limits)).collect() };
+            let image = DepthImage {
+                width: w,
+                height: h,
+                depth_m: recon
+                    .iter()
+                    .map(|&d| DepthImage::canonical(d, limits))
+                    .collect(),
+            };
             collision_image(&image, &f.intrinsics, &robot, method, limits).depth_m
         };
 
         let mut images: Vec<(String, Vec<f32>, Truth)> = Vec::new();
         let mut codes: Vec<(String, Vec<f32>)> = Vec::new();
         if let Some(m) = &dce {
-            let e = m.encode_one(&f.image).with_context(|| format!("running --model on {}", at()))?;
-            images.push(("dce".into(), resize_nearest(&e.reconstruction_m, m.input_size(), (w, h)), Truth::Collision));
+            let e = m
+                .encode_one(&f.image)
+                .with_context(|| format!("running --model on {}", at()))?;
+            images.push((
+                "dce".into(),
+                resize_nearest(&e.reconstruction_m, m.input_size(), (w, h)),
+                Truth::Collision,
+            ));
             codes.push(("dce".into(), e.mean));
         }
         if let Some(m) = &vae {
-            let e = m.encode_one(&f.image).with_context(|| format!("running --vae on {}", at()))?;
+            let e = m
+                .encode_one(&f.image)
+                .with_context(|| format!("running --vae on {}", at()))?;
             let recon = resize_nearest(&e.reconstruction_m, m.input_size(), (w, h));
             let p = p_of(&recon);
             images.push(("vae/recon".into(), recon, Truth::Depth));
@@ -248,15 +310,29 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         }
         if !baselines.is_empty() {
             if !compressors.iter().any(|(s, _)| *s == (w, h)) {
-                let c = baselines.iter().map(|b| Compressor::new(*b, w as usize, h as usize)).collect::<crate::Result<Vec<_>>>()?;
+                let c = baselines
+                    .iter()
+                    .map(|b| Compressor::new(*b, w as usize, h as usize))
+                    .collect::<crate::Result<Vec<_>>>()?;
                 compressors.push(((w, h), c));
             }
             let input = baseline_input(&f.image, limits.max_m);
-            for c in compressors.iter().find(|(s, _)| *s == (w, h)).map(|(_, c)| c.as_slice()).unwrap_or(&[]) {
-                let recon = c.compress(&input, latent).with_context(|| format!("{} on {}", c.baseline(), at()))?;
+            for c in compressors
+                .iter()
+                .find(|(s, _)| *s == (w, h))
+                .map(|(_, c)| c.as_slice())
+                .unwrap_or(&[])
+            {
+                let recon = c
+                    .compress(&input, latent)
+                    .with_context(|| format!("{} on {}", c.baseline(), at()))?;
                 let p = p_of(&recon);
                 images.push((c.baseline().name().to_string(), recon, Truth::Depth));
-                images.push((format!("{}/collision", c.baseline().name()), p, Truth::Collision));
+                images.push((
+                    format!("{}/collision", c.baseline().name()),
+                    p,
+                    Truth::Collision,
+                ));
             }
         }
         let view = FrameView {
@@ -266,10 +342,22 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             intrinsics: &f.intrinsics,
             depth: &f.image,
             collision: Some(&collision),
-            layers: images.iter().map(|(name, m, truth)| Layer { name: name.clone(), metres: m, truth: *truth }).collect(),
-            latents: codes.iter().map(|(n, m)| (n.clone(), m.as_slice())).collect(),
+            layers: images
+                .iter()
+                .map(|(name, m, truth)| Layer {
+                    name: name.clone(),
+                    metres: m,
+                    truth: *truth,
+                })
+                .collect(),
+            latents: codes
+                .iter()
+                .map(|(n, m)| (n.clone(), m.as_slice()))
+                .collect(),
         };
-        recorder.log_frame(&view).with_context(|| format!("streaming {}", at()))?;
+        recorder
+            .log_frame(&view)
+            .with_context(|| format!("streaming {}", at()))?;
         shown += 1;
         progress.set_position(shown);
     }
@@ -291,7 +379,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             (None, _) => "sent to the viewer".to_string(),
         },
         started.elapsed().as_secs_f64(),
-        if skipped > 0 { format!("; {skipped} frames could not be read") } else { String::new() }
+        if skipped > 0 {
+            format!("; {skipped} frames could not be read")
+        } else {
+            String::new()
+        }
     ));
     for l in &lost {
         ctx.say(format!("lost: {l}"));
@@ -299,5 +391,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     if shown == 0 {
         anyhow::bail!("{}: no depth frame could be shown", args.log.display());
     }
-    Ok(if skipped > 0 || !lost.is_empty() { Outcome::LostData } else { Outcome::Success })
+    Ok(if skipped > 0 || !lost.is_empty() {
+        Outcome::LostData
+    } else {
+        Outcome::Success
+    })
 }

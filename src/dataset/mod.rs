@@ -100,12 +100,19 @@ impl Histogram {
 
     /// `a,b,c,d,e` for a metadata value.
     pub fn to_text(&self) -> String {
-        self.0.iter().map(|n| n.to_string()).collect::<Vec<_>>().join(",")
+        self.0
+            .iter()
+            .map(|n| n.to_string())
+            .collect::<Vec<_>>()
+            .join(",")
     }
 
     /// Parses [`Histogram::to_text`].
     pub fn parse(text: &str) -> Option<Histogram> {
-        let parts: Vec<u64> = text.split(',').map(|p| p.trim().parse().ok()).collect::<Option<_>>()?;
+        let parts: Vec<u64> = text
+            .split(',')
+            .map(|p| p.trim().parse().ok())
+            .collect::<Option<_>>()?;
         let arr: [u64; 5] = parts.try_into().ok()?;
         Some(Histogram(arr))
     }
@@ -118,7 +125,8 @@ pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, BTreeMap<String, St
     use std::io::{Read, Seek, SeekFrom};
     let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
-    let mut reader = SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
+    let mut reader =
+        SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
     while let Some(event) = reader.next_event() {
         let event = event.map_err(|e| Error::log(path, format!("reading the summary: {e}")))?;
         match event {
@@ -132,26 +140,54 @@ pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, BTreeMap<String, St
             }
         }
     }
-    let summary = reader.finish().ok_or_else(|| Error::log(path, "no summary section (not a finished dce dataset)"))?;
+    let summary = reader
+        .finish()
+        .ok_or_else(|| Error::log(path, "no summary section (not a finished dce dataset)"))?;
     let mut out = BTreeMap::new();
     for index in &summary.metadata_indexes {
         // A metadata record is small; refuse absurd index lengths rather than allocate them.
-        if index.length < 9 || index.length > (16 << 20) || index.offset.saturating_add(index.length) > len {
-            return Err(Error::log(path, format!("metadata index {:?}: bad offset/length", index.name)));
+        if index.length < 9
+            || index.length > (16 << 20)
+            || index.offset.saturating_add(index.length) > len
+        {
+            return Err(Error::log(
+                path,
+                format!("metadata index {:?}: bad offset/length", index.name),
+            ));
         }
         let mut buf = vec![0u8; index.length as usize];
-        f.seek(SeekFrom::Start(index.offset)).and_then(|_| f.read_exact(&mut buf)).map_err(|e| Error::io(path, e))?;
-        let body_len = u64::from_le_bytes([buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8]]);
+        f.seek(SeekFrom::Start(index.offset))
+            .and_then(|_| f.read_exact(&mut buf))
+            .map_err(|e| Error::io(path, e))?;
+        let body_len = u64::from_le_bytes([
+            buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8],
+        ]);
         let body = buf
             .get(9..)
             .filter(|b| b.len() as u64 >= body_len)
             .map(|b| &b[..body_len as usize])
-            .ok_or_else(|| Error::log(path, format!("metadata {:?} at byte {}: truncated", index.name, index.offset)))?;
+            .ok_or_else(|| {
+                Error::log(
+                    path,
+                    format!(
+                        "metadata {:?} at byte {}: truncated",
+                        index.name, index.offset
+                    ),
+                )
+            })?;
         match mcap::parse_record(buf[0], body) {
             Ok(mcap::records::Record::Metadata(m)) => {
                 out.entry(m.name).or_insert(m.metadata);
             }
-            _ => return Err(Error::log(path, format!("metadata {:?} at byte {}: not a metadata record", index.name, index.offset))),
+            _ => {
+                return Err(Error::log(
+                    path,
+                    format!(
+                        "metadata {:?} at byte {}: not a metadata record",
+                        index.name, index.offset
+                    ),
+                ))
+            }
         }
     }
     Ok(out)
@@ -164,7 +200,21 @@ mod tests {
     #[test]
     fn histogram_bands_and_text() {
         let mut h = Histogram::default();
-        h.add(&[0.0, 1.0, 1.99, 2.0, 4.9, 5.0, 9.9, 10.0, f32::INFINITY, f32::NAN], 10.0);
+        h.add(
+            &[
+                0.0,
+                1.0,
+                1.99,
+                2.0,
+                4.9,
+                5.0,
+                9.9,
+                10.0,
+                f32::INFINITY,
+                f32::NAN,
+            ],
+            10.0,
+        );
         assert_eq!(h.0, [2, 2, 2, 2, 2]);
         assert_eq!(Histogram::parse(&h.to_text()), Some(h));
         assert_eq!(Histogram::parse("1,2"), None);

@@ -23,7 +23,13 @@ pub struct AdamConfig {
 
 impl Default for AdamConfig {
     fn default() -> Self {
-        AdamConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 }
+        AdamConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+        }
     }
 }
 
@@ -84,13 +90,23 @@ impl Adam {
             }
             let moments = if is_host_f32(var.as_tensor()) {
                 let n = var.elem_count();
-                Moments::Host { m: vec![0.0; n], v: vec![0.0; n] }
+                Moments::Host {
+                    m: vec![0.0; n],
+                    v: vec![0.0; n],
+                }
             } else {
-                Moments::Device { m: var.zeros_like()?, v: var.zeros_like()? }
+                Moments::Device {
+                    m: var.zeros_like()?,
+                    v: var.zeros_like()?,
+                }
             };
             params.push(Param { name, var, moments });
         }
-        Ok(Adam { params, config, step: 0 })
+        Ok(Adam {
+            params,
+            config,
+            step: 0,
+        })
     }
 
     pub fn config(&self) -> &AdamConfig {
@@ -126,19 +142,33 @@ impl Adam {
             bc2_sqrt: bc2.sqrt() as f32,
         };
         for p in self.params.iter_mut() {
-            let Some(grad) = grads.get(p.var.as_tensor()) else { continue };
+            let Some(grad) = grads.get(p.var.as_tensor()) else {
+                continue;
+            };
             if grad.dims() != p.var.dims() {
-                bail!("adam: gradient of {} has shape {:?}, the parameter {:?}", p.name, grad.dims(), p.var.dims())
+                bail!(
+                    "adam: gradient of {} has shape {:?}, the parameter {:?}",
+                    p.name,
+                    grad.dims(),
+                    p.var.dims()
+                )
             }
             match &mut p.moments {
                 Moments::Host { m, v } => {
                     let grad = grad.to_dtype(DType::F32)?.contiguous()?;
-                    let op = HostUpdate { coef, moments: Mutex::new((m.as_mut_slice(), v.as_mut_slice())) };
+                    let op = HostUpdate {
+                        coef,
+                        moments: Mutex::new((m.as_mut_slice(), v.as_mut_slice())),
+                    };
                     p.var.as_tensor().inplace_op2(&grad, &op)?;
                 }
                 Moments::Device { m, v } => {
                     let theta = p.var.as_tensor();
-                    let g = if c.weight_decay != 0.0 { (grad + (theta * c.weight_decay)?)? } else { grad.clone() };
+                    let g = if c.weight_decay != 0.0 {
+                        (grad + (theta * c.weight_decay)?)?
+                    } else {
+                        grad.clone()
+                    };
                     // Same order of operations as PyTorch: lerp, addcmul, then addcdiv.
                     let new_m = (&*m + ((&g - &*m)? * (1.0 - c.beta1))?)?;
                     let new_v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
@@ -158,12 +188,16 @@ impl Adam {
     pub fn state_tensors(&self) -> Result<Vec<(String, Tensor)>> {
         let cpu = candle_core::Device::Cpu;
         let mut out = Vec::with_capacity(1 + 2 * self.params.len());
-        out.push((STEP_KEY.to_string(), Tensor::from_vec(vec![self.step as i64], 1, &cpu)?));
+        out.push((
+            STEP_KEY.to_string(),
+            Tensor::from_vec(vec![self.step as i64], 1, &cpu)?,
+        ));
         for p in &self.params {
             let (m, v) = match &p.moments {
-                Moments::Host { m, v } => {
-                    (Tensor::from_slice(m, p.var.shape(), &cpu)?, Tensor::from_slice(v, p.var.shape(), &cpu)?)
-                }
+                Moments::Host { m, v } => (
+                    Tensor::from_slice(m, p.var.shape(), &cpu)?,
+                    Tensor::from_slice(v, p.var.shape(), &cpu)?,
+                ),
                 Moments::Device { m, v } => (m.to_device(&cpu)?, v.to_device(&cpu)?),
             };
             out.push((m_key(&p.name), m));
@@ -175,9 +209,14 @@ impl Adam {
     /// Restores what [`Adam::state_tensors`] saved. Everything is checked (every entry present,
     /// shapes equal) before anything changes, so a bad file leaves the optimizer as it was.
     pub fn load_state(&mut self, map: &HashMap<String, Tensor>) -> Result<()> {
-        let step = map.get(STEP_KEY).ok_or_else(|| candle_core::Error::Msg(format!("adam state: no {STEP_KEY} entry")))?;
+        let step = map
+            .get(STEP_KEY)
+            .ok_or_else(|| candle_core::Error::Msg(format!("adam state: no {STEP_KEY} entry")))?;
         if step.elem_count() != 1 {
-            bail!("adam state: {STEP_KEY} has shape {:?}, expected one value", step.dims())
+            bail!(
+                "adam state: {STEP_KEY} has shape {:?}, expected one value",
+                step.dims()
+            )
         }
         let step = step.flatten_all()?.to_dtype(DType::I64)?.to_vec1::<i64>()?[0];
         if step < 0 {
@@ -186,9 +225,15 @@ impl Adam {
         let mut loaded = Vec::with_capacity(self.params.len());
         for p in &self.params {
             let get = |key: String| -> Result<Tensor> {
-                let t = map.get(&key).ok_or_else(|| candle_core::Error::Msg(format!("adam state: no {key} entry")))?;
+                let t = map.get(&key).ok_or_else(|| {
+                    candle_core::Error::Msg(format!("adam state: no {key} entry"))
+                })?;
                 if t.dims() != p.var.dims() {
-                    bail!("adam state: {key} has shape {:?}, the parameter {:?}", t.dims(), p.var.dims())
+                    bail!(
+                        "adam state: {key} has shape {:?}, the parameter {:?}",
+                        t.dims(),
+                        p.var.dims()
+                    )
                 }
                 t.to_dtype(p.var.dtype())
             };
@@ -200,9 +245,10 @@ impl Adam {
                     m: m.flatten_all()?.to_vec1::<f32>()?,
                     v: v.flatten_all()?.to_vec1::<f32>()?,
                 },
-                Moments::Device { .. } => {
-                    Moments::Device { m: m.to_device(p.var.device())?, v: v.to_device(p.var.device())? }
-                }
+                Moments::Device { .. } => Moments::Device {
+                    m: m.to_device(p.var.device())?,
+                    v: v.to_device(p.var.device())?,
+                },
             };
         }
         self.step = step as u64;
@@ -231,16 +277,27 @@ impl candle_core::InplaceOp2 for HostUpdate<'_> {
         "adam-update"
     }
 
-    fn cpu_fwd(&self, dst: &mut CpuStorage, dst_l: &Layout, src: &CpuStorage, src_l: &Layout) -> Result<()> {
+    fn cpu_fwd(
+        &self,
+        dst: &mut CpuStorage,
+        dst_l: &Layout,
+        src: &CpuStorage,
+        src_l: &Layout,
+    ) -> Result<()> {
         let (CpuStorage::F32(theta), CpuStorage::F32(grad)) = (dst, src) else {
             bail!("adam-update: f32 storage expected")
         };
-        let (Some((t0, t1)), Some((g0, g1))) = (dst_l.contiguous_offsets(), src_l.contiguous_offsets()) else {
+        let (Some((t0, t1)), Some((g0, g1))) =
+            (dst_l.contiguous_offsets(), src_l.contiguous_offsets())
+        else {
             bail!("adam-update: contiguous parameter and gradient expected")
         };
         let theta = &mut theta[t0..t1];
         let grad = &grad[g0..g1];
-        let mut guard = self.moments.lock().map_err(|_| candle_core::Error::Msg("adam-update: poisoned".into()))?;
+        let mut guard = self
+            .moments
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("adam-update: poisoned".into()))?;
         let (m, v) = &mut *guard;
         if grad.len() != theta.len() || m.len() != theta.len() || v.len() != theta.len() {
             bail!("adam-update: buffer sizes differ")
@@ -260,8 +317,17 @@ impl candle_core::InplaceOp2 for HostUpdate<'_> {
 fn update_chunk(c: Coefficients, theta: &mut [f32], m: &mut [f32], v: &mut [f32], grad: &[f32]) {
     let one_minus_beta1 = 1.0 - c.beta1;
     let one_minus_beta2 = 1.0 - c.beta2;
-    for (((t, m), v), &g) in theta.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(grad) {
-        let g = if c.weight_decay != 0.0 { g + c.weight_decay * *t } else { g };
+    for (((t, m), v), &g) in theta
+        .iter_mut()
+        .zip(m.iter_mut())
+        .zip(v.iter_mut())
+        .zip(grad)
+    {
+        let g = if c.weight_decay != 0.0 {
+            g + c.weight_decay * *t
+        } else {
+            g
+        };
         // PyTorch: exp_avg.lerp_(grad, 1 - beta1); exp_avg_sq.mul_(beta2).addcmul_(grad, grad, 1 - beta2)
         *m += one_minus_beta1 * (g - *m);
         *v = *v * c.beta2 + one_minus_beta2 * g * g;

@@ -114,26 +114,54 @@ pub enum Implementation {
 }
 
 /// Times one layer at `batch` with random inputs; `budget` bounds each of the two measurements.
-pub fn time_layer(spec: &LayerSpec, batch: usize, imp: Implementation, runs: usize, budget: Duration) -> Result<LayerTiming> {
+pub fn time_layer(
+    spec: &LayerSpec,
+    batch: usize,
+    imp: Implementation,
+    runs: usize,
+    budget: Duration,
+) -> Result<LayerTiming> {
     let dev = Device::Cpu;
     let (h, w) = spec.input;
     let x = Tensor::randn(0f32, 1f32, (batch, spec.in_channels, h, w), &dev)?;
     let x_var = Var::from_tensor(&x)?;
     let wshape = if spec.transposed {
-        (spec.in_channels, spec.out_channels, spec.kernel.0, spec.kernel.1)
+        (
+            spec.in_channels,
+            spec.out_channels,
+            spec.kernel.0,
+            spec.kernel.1,
+        )
     } else {
-        (spec.out_channels, spec.in_channels, spec.kernel.0, spec.kernel.1)
+        (
+            spec.out_channels,
+            spec.in_channels,
+            spec.kernel.0,
+            spec.kernel.1,
+        )
     };
     let weight = Var::from_tensor(&(Tensor::randn(0f32, 1f32, wshape, &dev)? * 0.05)?)?;
     let bias = Var::zeros(spec.out_channels, candle_core::DType::F32, &dev)?;
-    let input = if spec.input_grad { x_var.as_tensor().clone() } else { x.clone() };
+    let input = if spec.input_grad {
+        x_var.as_tensor().clone()
+    } else {
+        x.clone()
+    };
     let geom = spec.geom();
     let forward = |x: &Tensor| -> Result<Tensor> {
         match (imp, spec.transposed) {
-            (Implementation::Kernels, false) => super::conv2d(x, weight.as_tensor(), Some(bias.as_tensor()), geom),
-            (Implementation::Kernels, true) => super::conv_transpose2d(x, weight.as_tensor(), Some(bias.as_tensor()), geom),
-            (Implementation::Candle, false) => reference::conv2d(x, weight.as_tensor(), Some(bias.as_tensor()), geom),
-            (Implementation::Candle, true) => reference::conv_transpose2d(x, weight.as_tensor(), Some(bias.as_tensor()), geom),
+            (Implementation::Kernels, false) => {
+                super::conv2d(x, weight.as_tensor(), Some(bias.as_tensor()), geom)
+            }
+            (Implementation::Kernels, true) => {
+                super::conv_transpose2d(x, weight.as_tensor(), Some(bias.as_tensor()), geom)
+            }
+            (Implementation::Candle, false) => {
+                reference::conv2d(x, weight.as_tensor(), Some(bias.as_tensor()), geom)
+            }
+            (Implementation::Candle, true) => {
+                reference::conv_transpose2d(x, weight.as_tensor(), Some(bias.as_tensor()), geom)
+            }
         }
     };
     let mut err = None;
@@ -155,7 +183,10 @@ pub fn time_layer(spec: &LayerSpec, batch: usize, imp: Implementation, runs: usi
     if let Some(e) = err {
         return Err(e);
     }
-    Ok(LayerTiming { forward: fwd, backward: bwd })
+    Ok(LayerTiming {
+        forward: fwd,
+        backward: bwd,
+    })
 }
 
 /// The kernels' parts for one layer, in ms (median): forward, input gradient, weight gradient,
@@ -170,13 +201,31 @@ pub fn time_parts(spec: &LayerSpec, batch: usize, runs: usize) -> Result<[f64; 4
     let (sh, sw) = spec.stride;
     let (ph, pw) = spec.padding;
     let (ci, co) = (spec.in_channels, spec.out_channels);
-    let x: Vec<f32> = (0..batch * ci * h * w).map(|i| ((i * 7919) % 1000) as f32 * 1e-3).collect();
-    let y: Vec<f32> = (0..batch * co * oh * ow).map(|i| ((i * 104729) % 1000) as f32 * 1e-3).collect();
-    let wt: Vec<f32> = (0..ci * co * kh * kw).map(|i| ((i * 31) % 100) as f32 * 1e-3).collect();
+    let x: Vec<f32> = (0..batch * ci * h * w)
+        .map(|i| ((i * 7919) % 1000) as f32 * 1e-3)
+        .collect();
+    let y: Vec<f32> = (0..batch * co * oh * ow)
+        .map(|i| ((i * 104729) % 1000) as f32 * 1e-3)
+        .collect();
+    let wt: Vec<f32> = (0..ci * co * kh * kw)
+        .map(|i| ((i * 31) % 100) as f32 * 1e-3)
+        .collect();
     let budget = Duration::from_secs(2);
     let t = |f: &mut dyn FnMut()| measure(runs, budget, f).median_ms;
     Ok(if spec.transposed {
-        let p = Patch { c: co, h: oh, w: ow, kh, kw, sh, sw, ph, pw, oh: h, ow: w };
+        let p = Patch {
+            c: co,
+            h: oh,
+            w: ow,
+            kh,
+            kw,
+            sh,
+            sw,
+            ph,
+            pw,
+            oh: h,
+            ow: w,
+        };
         [
             t(&mut || drop(matmul_col2im(&p, batch, &x, &wt, ci, None))),
             t(&mut || drop(patches_matmul(&p, batch, &y, &wt, ci, None))),
@@ -184,7 +233,19 @@ pub fn time_parts(spec: &LayerSpec, batch: usize, runs: usize) -> Result<[f64; 4
             t(&mut || drop(bias_grad(batch, co, oh * ow, &y))),
         ]
     } else {
-        let p = Patch { c: ci, h, w, kh, kw, sh, sw, ph, pw, oh, ow };
+        let p = Patch {
+            c: ci,
+            h,
+            w,
+            kh,
+            kw,
+            sh,
+            sw,
+            ph,
+            pw,
+            oh,
+            ow,
+        };
         [
             t(&mut || drop(patches_matmul(&p, batch, &x, &wt, co, None))),
             t(&mut || drop(matmul_col2im(&p, batch, &y, &wt, co, None))),

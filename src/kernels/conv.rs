@@ -55,7 +55,14 @@ fn tile_rows(p: &Patch, kdim: usize, n: usize) -> usize {
 }
 
 /// `grid[n] (O x G) = W (O x K) * im2col(image[n])`, plus `bias[o]` on row o when given.
-pub(crate) fn patches_matmul(p: &Patch, n: usize, image: &[f32], w: &[f32], o: usize, bias: Option<&[f32]>) -> Vec<f32> {
+pub(crate) fn patches_matmul(
+    p: &Patch,
+    n: usize,
+    image: &[f32],
+    w: &[f32],
+    o: usize,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     assert!(image.len() >= n * il && w.len() >= o * k && bias.is_none_or(|b| b.len() >= o));
     let mut out = vec![0f32; n * o * g];
@@ -82,10 +89,25 @@ pub(crate) fn patches_matmul(p: &Patch, n: usize, image: &[f32], w: &[f32], o: u
             // task's part of `out`; w holds o*k and cols k*t floats.
             unsafe {
                 gemm::gemm(
-                    o, t, k, dst, 1, g as isize, bias.is_some(),
-                    w.as_ptr(), 1, k as isize,
-                    cols.as_ptr(), 1, t as isize,
-                    1.0f32, 1.0f32, false, false, false, gemm::Parallelism::None,
+                    o,
+                    t,
+                    k,
+                    dst,
+                    1,
+                    g as isize,
+                    bias.is_some(),
+                    w.as_ptr(),
+                    1,
+                    k as isize,
+                    cols.as_ptr(),
+                    1,
+                    t as isize,
+                    1.0f32,
+                    1.0f32,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
                 )
             }
         });
@@ -95,49 +117,76 @@ pub(crate) fn patches_matmul(p: &Patch, n: usize, image: &[f32], w: &[f32], o: u
 
 /// `image[n] = col2im(W^T * grid[n])` for W (O x K), grid (N, O, G); the image starts from
 /// `bias[c]` on channel c (or zero).
-pub(crate) fn matmul_col2im(p: &Patch, n: usize, grid: &[f32], w: &[f32], o: usize, bias: Option<&[f32]>) -> Vec<f32> {
+pub(crate) fn matmul_col2im(
+    p: &Patch,
+    n: usize,
+    grid: &[f32],
+    w: &[f32],
+    o: usize,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     let plane = p.h * p.w;
     assert!(grid.len() >= n * o * g && w.len() >= o * k && bias.is_none_or(|b| b.len() >= p.c));
     let mut out = vec![0f32; n * il];
     if let Some(b) = bias {
-        out.par_chunks_mut(plane).enumerate().for_each(|(i, pl)| pl.fill(b[i % p.c]));
+        out.par_chunks_mut(plane)
+            .enumerate()
+            .for_each(|(i, pl)| pl.fill(b[i % p.c]));
     }
     if n == 0 || il == 0 {
         return out;
     }
     // Channels of one image are independent: split them into groups so a batch of one still
     // keeps every thread busy.
-    let groups = (2 * rayon::current_num_threads()).div_ceil(n).clamp(1, p.c.max(1));
+    let groups = (2 * rayon::current_num_threads())
+        .div_ceil(n)
+        .clamp(1, p.c.max(1));
     let group_ch = p.c.div_ceil(groups);
     let khw = p.kh * p.kw;
     out.par_chunks_mut(il).enumerate().for_each(|(ni, img)| {
         let grid_n = &grid[ni * o * g..(ni + 1) * o * g];
-        img.par_chunks_mut(group_ch * plane).enumerate().for_each(|(gi, part)| {
-            let c0 = gi * group_ch;
-            let chans = part.len() / plane;
-            let kg = chans * khw;
-            let rows = (TILE_BYTES / (kg * p.ow * 4).max(1)).clamp(1, p.oh.max(1));
-            let mut r0 = 0;
-            while r0 < p.oh {
-                let r1 = (r0 + rows).min(p.oh);
-                let t = (r1 - r0) * p.ow;
-                with_scratch(kg * t, |cols| {
-                    let wt = Mat { data: &w[c0 * khw..], rs: 1, cs: k };
-                    let gr = Mat { data: &grid_n[r0 * p.ow..], rs: g, cs: 1 };
-                    sgemm(kg, t, o, cols, t, false, wt, gr);
-                    col2im_add(p, cols, r0, r1, c0, chans, part);
-                });
-                r0 = r1;
-            }
-        });
+        img.par_chunks_mut(group_ch * plane)
+            .enumerate()
+            .for_each(|(gi, part)| {
+                let c0 = gi * group_ch;
+                let chans = part.len() / plane;
+                let kg = chans * khw;
+                let rows = (TILE_BYTES / (kg * p.ow * 4).max(1)).clamp(1, p.oh.max(1));
+                let mut r0 = 0;
+                while r0 < p.oh {
+                    let r1 = (r0 + rows).min(p.oh);
+                    let t = (r1 - r0) * p.ow;
+                    with_scratch(kg * t, |cols| {
+                        let wt = Mat {
+                            data: &w[c0 * khw..],
+                            rs: 1,
+                            cs: k,
+                        };
+                        let gr = Mat {
+                            data: &grid_n[r0 * p.ow..],
+                            rs: g,
+                            cs: 1,
+                        };
+                        sgemm(kg, t, o, cols, t, false, wt, gr);
+                        col2im_add(p, cols, r0, r1, c0, chans, part);
+                    });
+                    r0 = r1;
+                }
+            });
     });
     out
 }
 
 /// `dW (O x K) = sum_n grid[n] (O x G) * im2col(image[n])^T`. The work is split into fixed,
 /// ordered parts (one per thread) and the parts summed in order, so results are reproducible.
-pub(crate) fn patches_weight_grad(p: &Patch, n: usize, image: &[f32], grid: &[f32], o: usize) -> Vec<f32> {
+pub(crate) fn patches_weight_grad(
+    p: &Patch,
+    n: usize,
+    image: &[f32],
+    grid: &[f32],
+    o: usize,
+) -> Vec<f32> {
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     assert!(image.len() >= n * il && grid.len() >= n * o * g);
     let rows = (TILE_BYTES / (k * p.ow * 4).max(1)).clamp(1, p.oh.max(1));
@@ -155,8 +204,16 @@ pub(crate) fn patches_weight_grad(p: &Patch, n: usize, image: &[f32], grid: &[f3
                 let t = (r1 - r0) * p.ow;
                 with_scratch(k * t, |cols| {
                     im2col(p, &image[ni * il..(ni + 1) * il], r0, r1, cols);
-                    let gr = Mat { data: &grid[ni * o * g + r0 * p.ow..], rs: g, cs: 1 };
-                    let ct = Mat { data: cols, rs: 1, cs: t };
+                    let gr = Mat {
+                        data: &grid[ni * o * g + r0 * p.ow..],
+                        rs: g,
+                        cs: 1,
+                    };
+                    let ct = Mat {
+                        data: cols,
+                        rs: 1,
+                        cs: t,
+                    };
                     sgemm(o, k, t, &mut acc, k, !first, gr, ct);
                 });
                 first = false;
@@ -167,7 +224,10 @@ pub(crate) fn patches_weight_grad(p: &Patch, n: usize, image: &[f32], grid: &[f3
     let mut iter = partials.into_iter();
     let mut total = iter.next().unwrap_or_else(|| vec![0f32; o * k]);
     for part in iter {
-        total.par_iter_mut().zip(part.par_iter()).for_each(|(t, v)| *t += *v);
+        total
+            .par_iter_mut()
+            .zip(part.par_iter())
+            .for_each(|(t, v)| *t += *v);
     }
     total
 }
@@ -217,8 +277,12 @@ pub(crate) struct ConvOp {
 }
 
 fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else { bail!("{what}: f32 storage expected") };
-    let Some((a, b)) = l.contiguous_offsets() else { bail!("{what}: contiguous tensor expected") };
+    let CpuStorage::F32(v) = s else {
+        bail!("{what}: f32 storage expected")
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        bail!("{what}: contiguous tensor expected")
+    };
     Ok(&v[a..b])
 }
 
@@ -226,7 +290,9 @@ fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> 
 fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     let t = t.contiguous()?;
     let (s, l) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(cpu) = &*s else { bail!("kernels: CPU tensor expected") };
+    let candle_core::Storage::Cpu(cpu) = &*s else {
+        bail!("kernels: CPU tensor expected")
+    };
     f(slice_of(cpu, l, "kernels")?)
 }
 
@@ -239,7 +305,11 @@ impl ConvOp {
             Direction::Transposed => (self.grid_channels, p.oh, p.ow),
         };
         if (c, h, w) != want {
-            bail!("conv op: input {:?} does not match the geometry {:?}", x_l.dims(), want)
+            bail!(
+                "conv op: input {:?} does not match the geometry {:?}",
+                x_l.dims(),
+                want
+            )
         }
         Ok(n)
     }
@@ -259,11 +329,19 @@ impl ConvOp {
         }
     }
 
-    fn cpu(&self, x: (&CpuStorage, &Layout), w: (&CpuStorage, &Layout), b: Option<(&CpuStorage, &Layout)>) -> Result<(CpuStorage, Shape)> {
+    fn cpu(
+        &self,
+        x: (&CpuStorage, &Layout),
+        w: (&CpuStorage, &Layout),
+        b: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
         let n = self.batch(x.1)?;
         let o = self.grid_channels;
         if w.1.shape().elem_count() != o * self.patch.k() {
-            bail!("conv op: weight {:?} does not match the geometry", w.1.dims())
+            bail!(
+                "conv op: weight {:?} does not match the geometry",
+                w.1.dims()
+            )
         }
         let xs = slice_of(x.0, x.1, "conv input")?;
         let ws = slice_of(w.0, w.1, "conv weight")?;
@@ -275,7 +353,12 @@ impl ConvOp {
     }
 
     /// Gradients of x and w (each only when it takes part in backprop).
-    fn grads(&self, x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn grads(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let p = self.patch;
         let o = self.grid_channels;
         let n = x.dim(0)?;
@@ -328,11 +411,23 @@ impl CustomOp2 for ConvOp {
         self.name_of()
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         self.cpu((s1, l1), (s2, l2), None)
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         self.grads(x, w, grad)
     }
 }
@@ -342,11 +437,26 @@ impl CustomOp3 for ConvOp {
         self.name_of()
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         self.cpu((s1, l1), (s2, l2), Some((s3, l3)))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw) = self.grads(x, w, grad)?;
         Ok((dx, dw, self.bias_grad(b, grad)?))
     }

@@ -9,8 +9,12 @@ use rayon::prelude::*;
 const CHUNK: usize = 1 << 15;
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else { bail!("{what}: f32 expected") };
-    let Some((a, b)) = l.contiguous_offsets() else { bail!("{what}: contiguous tensor expected") };
+    let CpuStorage::F32(v) = s else {
+        bail!("{what}: f32 expected")
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        bail!("{what}: contiguous tensor expected")
+    };
     Ok(&v[a..b])
 }
 
@@ -18,27 +22,34 @@ fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
 fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     let t = t.contiguous()?;
     let (s, l) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(cpu) = &*s else { bail!("kernels: CPU tensor expected") };
+    let candle_core::Storage::Cpu(cpu) = &*s else {
+        bail!("kernels: CPU tensor expected")
+    };
     f(slice(cpu, l, "kernels")?)
 }
 
 fn map1(x: &[f32], f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
-    out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(o, x)| {
-        for (o, &x) in o.iter_mut().zip(x) {
-            *o = f(x);
-        }
-    });
+    out.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(o, x)| {
+            for (o, &x) in o.iter_mut().zip(x) {
+                *o = f(x);
+            }
+        });
     out
 }
 
 fn map2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     let mut out = vec![0f32; a.len()];
-    out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK)).zip(b.par_chunks(CHUNK)).for_each(|((o, a), b)| {
-        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-            *o = f(a, b);
-        }
-    });
+    out.par_chunks_mut(CHUNK)
+        .zip(a.par_chunks(CHUNK))
+        .zip(b.par_chunks(CHUNK))
+        .for_each(|((o, a), b)| {
+            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+                *o = f(a, b);
+            }
+        });
     out
 }
 
@@ -90,7 +101,9 @@ impl Act {
 
     /// `grad * f'(y)` as a tensor shaped like `like`.
     fn grad(self, res: &Tensor, grad: &Tensor) -> Result<Tensor> {
-        let v = with_f32(res, |y| with_f32(grad, |g| Ok(map2(y, g, |y, g| g * self.df(y)))))?;
+        let v = with_f32(res, |y| {
+            with_f32(grad, |g| Ok(map2(y, g, |y, g| g * self.df(y))))
+        })?;
         Tensor::from_vec(v, res.shape(), res.device())
     }
 }
@@ -107,7 +120,10 @@ impl CustomOp1 for Activation {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let a = self.0;
-        Ok((CpuStorage::F32(map1(slice(s, l, self.name())?, |x| a.f(x))), l.shape().clone()))
+        Ok((
+            CpuStorage::F32(map1(slice(s, l, self.name())?, |x| a.f(x))),
+            l.shape().clone(),
+        ))
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -120,7 +136,8 @@ pub fn elu(x: &Tensor, alpha: f64) -> Result<Tensor> {
     if !is_fast(x) {
         return x.elu(alpha);
     }
-    x.contiguous()?.apply_op1(Activation(Act::Elu(alpha as f32)))
+    x.contiguous()?
+        .apply_op1(Activation(Act::Elu(alpha as f32)))
 }
 
 /// ReLU, as candle's `Tensor::relu`, multi-threaded.
@@ -138,16 +155,32 @@ impl CustomOp2 for AddElu {
         "dce-add-elu"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         if l1.shape() != l2.shape() {
             bail!("add_elu: shapes {:?} and {:?} differ", l1.dims(), l2.dims())
         }
         let act = Act::Elu(self.0);
-        let out = map2(slice(s1, l1, "add_elu")?, slice(s2, l2, "add_elu")?, |a, b| act.f(a + b));
+        let out = map2(
+            slice(s1, l1, "add_elu")?,
+            slice(s2, l2, "add_elu")?,
+            |a, b| act.f(a + b),
+        );
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
-    fn bwd(&self, a: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         if !a.track_op() && !b.track_op() {
             return Ok((None, None));
         }
@@ -164,7 +197,8 @@ pub fn add_elu(a: &Tensor, b: &Tensor, alpha: f64) -> Result<Tensor> {
     if !is_fast(a) || !is_fast(b) {
         return (a + b)?.elu(alpha);
     }
-    a.contiguous()?.apply_op2(&b.contiguous()?, AddElu(alpha as f32))
+    a.contiguous()?
+        .apply_op2(&b.contiguous()?, AddElu(alpha as f32))
 }
 
 struct MaskedSse;
@@ -179,17 +213,33 @@ impl CustomOp2 for MaskedSse {
         "dce-sigmoid-masked-sse"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         if l1.shape() != l2.shape() || l1.dims().is_empty() {
-            bail!("sigmoid_masked_sse: shapes {:?} and {:?} differ", l1.dims(), l2.dims())
+            bail!(
+                "sigmoid_masked_sse: shapes {:?} and {:?} differ",
+                l1.dims(),
+                l2.dims()
+            )
         }
         let n = l1.dims()[0];
-        let (logits, target) = (slice(s1, l1, "sigmoid_masked_sse")?, slice(s2, l2, "sigmoid_masked_sse")?);
+        let (logits, target) = (
+            slice(s1, l1, "sigmoid_masked_sse")?,
+            slice(s2, l2, "sigmoid_masked_sse")?,
+        );
         let per = if n == 0 { 0 } else { logits.len() / n };
         let sums: Vec<f32> = (0..n)
             .into_par_iter()
             .map(|i| {
-                let (l, t) = (&logits[i * per..(i + 1) * per], &target[i * per..(i + 1) * per]);
+                let (l, t) = (
+                    &logits[i * per..(i + 1) * per],
+                    &target[i * per..(i + 1) * per],
+                );
                 // Chunk sums collected in order, then added in order: the same bits every run
                 // (a parallel reduction would depend on how the work was split).
                 let partials: Vec<f64> = l
@@ -213,7 +263,13 @@ impl CustomOp2 for MaskedSse {
     }
 
     /// The target is detached by [`sigmoid_masked_sse`]: only the logits get a gradient.
-    fn bwd(&self, logits: &Tensor, target: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        logits: &Tensor,
+        target: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         if !logits.track_op() {
             return Ok((None, None));
         }
@@ -239,7 +295,10 @@ impl CustomOp2 for MaskedSse {
                 Ok(out)
             })
         })?;
-        Ok((Some(Tensor::from_vec(v, logits.shape(), logits.device())?), None))
+        Ok((
+            Some(Tensor::from_vec(v, logits.shape(), logits.device())?),
+            None,
+        ))
     }
 }
 
@@ -247,7 +306,11 @@ impl CustomOp2 for MaskedSse {
 /// the reconstruction term of the loss in one pass, with the gradient for the logits only.
 pub fn sigmoid_masked_sse(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
     if logits.dims() != target.dims() || logits.rank() == 0 {
-        bail!("sigmoid_masked_sse: shapes {:?} and {:?} differ", logits.dims(), target.dims())
+        bail!(
+            "sigmoid_masked_sse: shapes {:?} and {:?} differ",
+            logits.dims(),
+            target.dims()
+        )
     }
     if !is_fast(logits) || !is_fast(target) {
         let mask = target.gt(0.0)?.to_dtype(logits.dtype())?;
@@ -255,5 +318,7 @@ pub fn sigmoid_masked_sse(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
         let dims: Vec<usize> = (1..logits.rank()).collect();
         return err.sqr()?.sum(dims);
     }
-    logits.contiguous()?.apply_op2(&target.contiguous()?.detach(), MaskedSse)
+    logits
+        .contiguous()?
+        .apply_op2(&target.contiguous()?.detach(), MaskedSse)
 }

@@ -43,8 +43,16 @@ impl Patch {
     }
 
     fn range(len: usize, stride: usize, pad: usize, k: usize, out: usize) -> (usize, usize) {
-        let lo = if pad > k { (pad - k).div_ceil(stride) } else { 0 };
-        let hi = if len + pad > k { (len + pad - k).div_ceil(stride) } else { 0 };
+        let lo = if pad > k {
+            (pad - k).div_ceil(stride)
+        } else {
+            0
+        };
+        let hi = if len + pad > k {
+            (len + pad - k).div_ceil(stride)
+        } else {
+            0
+        };
         let hi = hi.min(out);
         (lo.min(hi), hi)
     }
@@ -52,7 +60,9 @@ impl Patch {
     /// Image row of grid row `oy` at tap `ky`, if inside.
     #[inline]
     fn image_row(&self, oy: usize, ky: usize) -> Option<usize> {
-        (oy * self.sh + ky).checked_sub(self.ph).filter(|&iy| iy < self.h)
+        (oy * self.sh + ky)
+            .checked_sub(self.ph)
+            .filter(|&iy| iy < self.h)
     }
 }
 
@@ -95,10 +105,23 @@ pub(crate) fn im2col(p: &Patch, img: &[f32], r0: usize, r1: usize, cols: &mut [f
 
 /// Adds the columns of grid rows `[r0, r1)` (`cols`, rows `c0*kh*kw ..` of the full matrix,
 /// i.e. channels `[c0, c0 + channels)`) into `img`, which holds just those channels.
-pub(crate) fn col2im_add(p: &Patch, cols: &[f32], r0: usize, r1: usize, c0: usize, channels: usize, img: &mut [f32]) {
+pub(crate) fn col2im_add(
+    p: &Patch,
+    cols: &[f32],
+    r0: usize,
+    r1: usize,
+    c0: usize,
+    channels: usize,
+    img: &mut [f32],
+) {
     let t = (r1 - r0) * p.ow;
     let plane_len = p.h * p.w;
-    assert!(img.len() >= channels * plane_len && cols.len() >= channels * p.kh * p.kw * t && r1 <= p.oh && c0 + channels <= p.c);
+    assert!(
+        img.len() >= channels * plane_len
+            && cols.len() >= channels * p.kh * p.kw * t
+            && r1 <= p.oh
+            && c0 + channels <= p.c
+    );
     for c in 0..channels {
         let plane = &mut img[c * plane_len..(c + 1) * plane_len];
         for ky in 0..p.kh {
@@ -110,7 +133,9 @@ pub(crate) fn col2im_add(p: &Patch, cols: &[f32], r0: usize, r1: usize, c0: usiz
                     continue;
                 }
                 for oy in r0..r1 {
-                    let Some(iy) = p.image_row(oy, ky) else { continue };
+                    let Some(iy) = p.image_row(oy, ky) else {
+                        continue;
+                    };
                     let s = &src[(oy - r0) * p.ow + xlo..(oy - r0) * p.ow + xhi];
                     let d = &mut plane[iy * p.w..(iy + 1) * p.w];
                     let ix0 = xlo * p.sw + kx - p.pw;
@@ -145,11 +170,23 @@ impl Mat<'_> {
 
 /// `dst (m x n) = [dst +] a (m x k) * b (k x n)`, single-threaded (callers parallelise over
 /// images and tiles). `dst` is row-major with row stride `dst_rs`. Bounds are checked.
-pub(crate) fn sgemm(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, a: Mat, b: Mat) {
+pub(crate) fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    a: Mat,
+    b: Mat,
+) {
     if m == 0 || n == 0 {
         return;
     }
-    assert!((m - 1) * dst_rs + n <= dst.len() && n <= dst_rs, "sgemm: destination too small");
+    assert!(
+        (m - 1) * dst_rs + n <= dst.len() && n <= dst_rs,
+        "sgemm: destination too small"
+    );
     assert!(a.covers(m, k) && b.covers(k, n), "sgemm: operand too small");
     if k == 0 {
         if !accumulate {

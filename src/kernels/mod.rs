@@ -43,33 +43,55 @@ pub struct ConvGeom {
 
 impl Default for ConvGeom {
     fn default() -> Self {
-        ConvGeom { stride: (1, 1), padding: (0, 0), output_padding: (0, 0) }
+        ConvGeom {
+            stride: (1, 1),
+            padding: (0, 0),
+            output_padding: (0, 0),
+        }
     }
 }
 
 impl ConvGeom {
     /// The same stride and padding on both axes, no output padding (PyTorch's `Conv2d(.., s, p)`).
     pub fn square(stride: usize, padding: usize) -> Self {
-        ConvGeom { stride: (stride, stride), padding: (padding, padding), output_padding: (0, 0) }
+        ConvGeom {
+            stride: (stride, stride),
+            padding: (padding, padding),
+            output_padding: (0, 0),
+        }
     }
 
     /// Per-axis stride and padding, no output padding.
     pub fn new(stride: (usize, usize), padding: (usize, usize)) -> Self {
-        ConvGeom { stride, padding, output_padding: (0, 0) }
+        ConvGeom {
+            stride,
+            padding,
+            output_padding: (0, 0),
+        }
     }
 
     /// The same with output padding (transposed convolutions only).
     pub fn with_output_padding(self, output_padding: (usize, usize)) -> Self {
-        ConvGeom { output_padding, ..self }
+        ConvGeom {
+            output_padding,
+            ..self
+        }
     }
 
     /// Output (height, width) of conv2d on an `h x w` input with a `kh x kw` kernel.
-    pub fn conv2d_out(&self, (h, w): (usize, usize), (kh, kw): (usize, usize)) -> Result<(usize, usize)> {
+    pub fn conv2d_out(
+        &self,
+        (h, w): (usize, usize),
+        (kh, kw): (usize, usize),
+    ) -> Result<(usize, usize)> {
         if self.stride.0 == 0 || self.stride.1 == 0 {
             bail!("conv2d: stride {:?} must be at least 1", self.stride)
         }
         if self.output_padding != (0, 0) {
-            bail!("conv2d: output padding {:?} only applies to transposed convolutions", self.output_padding)
+            bail!(
+                "conv2d: output padding {:?} only applies to transposed convolutions",
+                self.output_padding
+            )
         }
         let (hp, wp) = (h + 2 * self.padding.0, w + 2 * self.padding.1);
         if hp < kh || wp < kw || kh == 0 || kw == 0 {
@@ -79,15 +101,26 @@ impl ConvGeom {
     }
 
     /// Output (height, width) of conv_transpose2d on an `h x w` input with a `kh x kw` kernel.
-    pub fn conv_transpose2d_out(&self, (h, w): (usize, usize), (kh, kw): (usize, usize)) -> Result<(usize, usize)> {
+    pub fn conv_transpose2d_out(
+        &self,
+        (h, w): (usize, usize),
+        (kh, kw): (usize, usize),
+    ) -> Result<(usize, usize)> {
         let (sh, sw) = self.stride;
         let (ph, pw) = self.padding;
         let (oh, ow) = self.output_padding;
         if sh == 0 || sw == 0 {
-            bail!("conv_transpose2d: stride {:?} must be at least 1", self.stride)
+            bail!(
+                "conv_transpose2d: stride {:?} must be at least 1",
+                self.stride
+            )
         }
         if oh >= sh || ow >= sw {
-            bail!("conv_transpose2d: output padding {:?} must be smaller than the stride {:?}", self.output_padding, self.stride)
+            bail!(
+                "conv_transpose2d: output padding {:?} must be smaller than the stride {:?}",
+                self.output_padding,
+                self.stride
+            )
         }
         if h == 0 || w == 0 || kh == 0 || kw == 0 {
             bail!("conv_transpose2d: empty input {h}x{w} or kernel {kh}x{kw}")
@@ -108,7 +141,9 @@ fn fast_path(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> bool {
 
 fn check_bias(b: Option<&Tensor>, channels: usize, what: &str) -> Result<()> {
     match b {
-        Some(b) if b.dims() != [channels] => bail!("{what}: bias shape {:?}, expected [{channels}]", b.dims()),
+        Some(b) if b.dims() != [channels] => {
+            bail!("{what}: bias shape {:?}, expected [{channels}]", b.dims())
+        }
         _ => Ok(()),
     }
 }
@@ -118,7 +153,10 @@ fn check_bias(b: Option<&Tensor>, channels: usize, what: &str) -> Result<()> {
 /// On the CPU in f32 this is the fast custom op; elsewhere the candle reference.
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Result<Tensor> {
     if g.output_padding != (0, 0) {
-        bail!("conv2d: output padding {:?} only applies to transposed convolutions", g.output_padding)
+        bail!(
+            "conv2d: output padding {:?} only applies to transposed convolutions",
+            g.output_padding
+        )
     }
     let (ph, pw) = g.padding;
     conv2d_padded(x, w, b, g.stride, [(ph, ph), (pw, pw)])
@@ -127,11 +165,20 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Result
 /// conv2d with separate padding before and after on each axis: `pad = [(top, bottom), (left,
 /// right)]` (PyTorch: `F.pad(x, (left, right, top, bottom))` then `F.conv2d`), without copying
 /// the input.
-pub fn conv2d_padded(x: &Tensor, w: &Tensor, b: Option<&Tensor>, stride: (usize, usize), pad: [(usize, usize); 2]) -> Result<Tensor> {
+pub fn conv2d_padded(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    stride: (usize, usize),
+    pad: [(usize, usize); 2],
+) -> Result<Tensor> {
     let (_, c, h, wd) = x.dims4()?;
     let (o, wc, kh, kw) = w.dims4()?;
     if wc != c {
-        bail!("conv2d: input has {c} channels, weight {:?} expects {wc}", w.dims())
+        bail!(
+            "conv2d: input has {c} channels, weight {:?} expects {wc}",
+            w.dims()
+        )
     }
     check_bias(b, o, "conv2d")?;
     let [(top, bottom), (left, right)] = pad;
@@ -147,13 +194,39 @@ pub fn conv2d_padded(x: &Tensor, w: &Tensor, b: Option<&Tensor>, stride: (usize,
         let xp = if top == bottom && left == right {
             x.clone()
         } else {
-            x.pad_with_zeros(2, top, bottom)?.pad_with_zeros(3, left, right)?
+            x.pad_with_zeros(2, top, bottom)?
+                .pad_with_zeros(3, left, right)?
         };
-        let (ph, pw) = if top == bottom && left == right { (top, left) } else { (0, 0) };
+        let (ph, pw) = if top == bottom && left == right {
+            (top, left)
+        } else {
+            (0, 0)
+        };
         return reference::conv2d(&xp, w, b, ConvGeom::new(stride, (ph, pw)));
     }
-    let patch = im2col::Patch { c, h, w: wd, kh, kw, sh: stride.0, sw: stride.1, ph: top, pw: left, oh, ow };
-    conv::apply(conv::ConvOp { dir: conv::Direction::Forward, patch, grid_channels: o }, x, w, b)
+    let patch = im2col::Patch {
+        c,
+        h,
+        w: wd,
+        kh,
+        kw,
+        sh: stride.0,
+        sw: stride.1,
+        ph: top,
+        pw: left,
+        oh,
+        ow,
+    };
+    conv::apply(
+        conv::ConvOp {
+            dir: conv::Direction::Forward,
+            patch,
+            grid_channels: o,
+        },
+        x,
+        w,
+        b,
+    )
 }
 
 /// 2D transposed convolution (PyTorch `F.conv_transpose2d`): x (N, C_in, H, W),
@@ -164,7 +237,10 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom)
     let (_, ci, h, wd) = x.dims4()?;
     let (wci, co, kh, kw) = w.dims4()?;
     if wci != ci {
-        bail!("conv_transpose2d: input has {ci} channels, weight {:?} expects {wci}", w.dims())
+        bail!(
+            "conv_transpose2d: input has {ci} channels, weight {:?} expects {wci}",
+            w.dims()
+        )
     }
     check_bias(b, co, "conv_transpose2d")?;
     let (oh, ow) = g.conv_transpose2d_out((h, wd), (kh, kw))?;
@@ -173,6 +249,27 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom)
     }
     let (sh, sw) = g.stride;
     let (ph, pw) = g.padding;
-    let patch = im2col::Patch { c: co, h: oh, w: ow, kh, kw, sh, sw, ph, pw, oh: h, ow: wd };
-    conv::apply(conv::ConvOp { dir: conv::Direction::Transposed, patch, grid_channels: ci }, x, w, b)
+    let patch = im2col::Patch {
+        c: co,
+        h: oh,
+        w: ow,
+        kh,
+        kw,
+        sh,
+        sw,
+        ph,
+        pw,
+        oh: h,
+        ow: wd,
+    };
+    conv::apply(
+        conv::ConvOp {
+            dir: conv::Direction::Transposed,
+            patch,
+            grid_channels: ci,
+        },
+        x,
+        w,
+        b,
+    )
 }

@@ -56,16 +56,27 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Result
     let (_, c, h, wd) = x.dims4()?;
     let (o, wc, kh, kw) = w.dims4()?;
     if wc != c {
-        bail!("conv2d: input has {c} channels, weight {:?} expects {wc}", w.dims())
+        bail!(
+            "conv2d: input has {c} channels, weight {:?} expects {wc}",
+            w.dims()
+        )
     }
     check_bias(b, o, "conv2d")?;
     if x.dtype() != DType::F32 || w.dtype() != DType::F32 {
-        bail!("conv2d: only f32 is supported (got {:?}, {:?})", x.dtype(), w.dtype())
+        bail!(
+            "conv2d: only f32 is supported (got {:?}, {:?})",
+            x.dtype(),
+            w.dtype()
+        )
     }
     let (ho, wo) = g.conv2d_out((h, wd), (kh, kw))?;
     let (sh, sw) = g.stride;
-    let xp = x.pad_with_zeros(2, g.padding.0, g.padding.0)?.pad_with_zeros(3, g.padding.1, g.padding.1)?;
-    let xp = xp.narrow(2, 0, (ho - 1) * sh + kh)?.narrow(3, 0, (wo - 1) * sw + kw)?;
+    let xp = x
+        .pad_with_zeros(2, g.padding.0, g.padding.0)?
+        .pad_with_zeros(3, g.padding.1, g.padding.1)?;
+    let xp = xp
+        .narrow(2, 0, (ho - 1) * sh + kh)?
+        .narrow(3, 0, (wo - 1) * sw + kw)?;
     let y = if sh == sw {
         xp.conv2d(w, 0, sh, 1, 1)?
     } else {
@@ -80,11 +91,18 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom)
     let (_, ci, h, wd) = x.dims4()?;
     let (wci, co, kh, kw) = w.dims4()?;
     if wci != ci {
-        bail!("conv_transpose2d: input has {ci} channels, weight {:?} expects {wci}", w.dims())
+        bail!(
+            "conv_transpose2d: input has {ci} channels, weight {:?} expects {wci}",
+            w.dims()
+        )
     }
     check_bias(b, co, "conv_transpose2d")?;
     if x.dtype() != DType::F32 || w.dtype() != DType::F32 {
-        bail!("conv_transpose2d: only f32 is supported (got {:?}, {:?})", x.dtype(), w.dtype())
+        bail!(
+            "conv_transpose2d: only f32 is supported (got {:?}, {:?})",
+            x.dtype(),
+            w.dtype()
+        )
     }
     let (ho, wo) = g.conv_transpose2d_out((h, wd), (kh, kw))?;
     let (sh, sw) = g.stride;

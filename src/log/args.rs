@@ -24,7 +24,12 @@ impl ReadArgs {
         let intrinsics = match (&self.intrinsics, self.hfov) {
             (Some(text), _) => {
                 let i = crate::camera::Intrinsics::parse_fx_fy_cx_cy(text, 1, 1)?;
-                IntrinsicsOverride::Pinhole { fx: i.fx, fy: i.fy, cx: i.cx, cy: i.cy }
+                IntrinsicsOverride::Pinhole {
+                    fx: i.fx,
+                    fy: i.fy,
+                    cx: i.cx,
+                    cy: i.cy,
+                }
             }
             (None, Some(deg)) => {
                 if !(deg > 0.0 && deg < 180.0) {

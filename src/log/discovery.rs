@@ -34,8 +34,13 @@ pub const DERIVED_IMAGE_SUFFIXES: [&str; 2] = ["/collision", "/collision_recon"]
 #[derive(Debug, Clone)]
 pub(crate) enum IntrinsicsPlan {
     Override(IntrinsicsOverride),
-    CameraInfo { topic: String, track: Arc<CameraTrack> },
-    Missing { reason: String },
+    CameraInfo {
+        topic: String,
+        track: Arc<CameraTrack>,
+    },
+    Missing {
+        reason: String,
+    },
 }
 
 impl IntrinsicsPlan {
@@ -43,10 +48,20 @@ impl IntrinsicsPlan {
     pub fn at(&self, t_ns: u64, width: u32, height: u32) -> Option<Intrinsics> {
         match self {
             IntrinsicsPlan::Override(IntrinsicsOverride::Pinhole { fx, fy, cx, cy }) => {
-                Some(Intrinsics { width, height, fx: *fx, fy: *fy, cx: *cx, cy: *cy })
+                Some(Intrinsics {
+                    width,
+                    height,
+                    fx: *fx,
+                    fy: *fy,
+                    cx: *cx,
+                    cy: *cy,
+                })
             }
-            IntrinsicsPlan::Override(IntrinsicsOverride::HfovDeg(deg)) => Some(Intrinsics::from_hfov(width, height, *deg)),
-            IntrinsicsPlan::Override(IntrinsicsOverride::FromLog) | IntrinsicsPlan::Missing { .. } => None,
+            IntrinsicsPlan::Override(IntrinsicsOverride::HfovDeg(deg)) => {
+                Some(Intrinsics::from_hfov(width, height, *deg))
+            }
+            IntrinsicsPlan::Override(IntrinsicsOverride::FromLog)
+            | IntrinsicsPlan::Missing { .. } => None,
             IntrinsicsPlan::CameraInfo { track, .. } => {
                 let i = *track.nearest(t_ns)?;
                 Some(if i.width == 0 || i.height == 0 {
@@ -113,7 +128,8 @@ impl StreamPlan {
             intrinsics: if width == 0 || height == 0 {
                 None
             } else {
-                self.intrinsics.at(self.first_ns.unwrap_or(0), width, height)
+                self.intrinsics
+                    .at(self.first_ns.unwrap_or(0), width, height)
             },
             intrinsics_source: self.intrinsics.source().to_string(),
             camera_info_topic: self.intrinsics.camera_info_topic(),
@@ -144,7 +160,10 @@ fn namespace(topic: &str) -> Vec<&str> {
 
 /// The camera info topic for `depth_topic` by the longest common prefix rule (module docs), among
 /// `candidates`; `None` when no candidate's namespace is a prefix of the depth topic's.
-pub fn pair_camera_info<'a>(depth_topic: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
+pub fn pair_camera_info<'a>(
+    depth_topic: &str,
+    candidates: impl IntoIterator<Item = &'a str>,
+) -> Option<&'a str> {
     let ns = namespace(depth_topic);
     let rank = |t: &str| {
         if t.ends_with("camera_info") {
@@ -174,21 +193,31 @@ fn plan_intrinsics(scan: &Scan, topic: &str, over: IntrinsicsOverride) -> Intrin
     if over != IntrinsicsOverride::FromLog {
         return IntrinsicsPlan::Override(over);
     }
-    let usable = scan.camera.iter().filter(|(_, t)| !t.runs.is_empty()).map(|(k, _)| k.as_str());
+    let usable = scan
+        .camera
+        .iter()
+        .filter(|(_, t)| !t.runs.is_empty())
+        .map(|(k, _)| k.as_str());
     if let Some(t) = pair_camera_info(topic, usable) {
-        return IntrinsicsPlan::CameraInfo { topic: t.to_string(), track: Arc::new(scan.camera[t].clone()) };
+        return IntrinsicsPlan::CameraInfo {
+            topic: t.to_string(),
+            track: Arc::new(scan.camera[t].clone()),
+        };
     }
     let any = scan.camera.keys().map(String::as_str);
     let reason = match pair_camera_info(topic, any) {
         Some(t) => {
             let track = &scan.camera[t];
             match &track.first_problem {
-                Some(p) if track.messages > 0 => format!("its camera info {t} has no usable message ({p})"),
+                Some(p) if track.messages > 0 => {
+                    format!("its camera info {t} has no usable message ({p})")
+                }
                 _ => format!("its camera info topic {t} has no messages"),
             }
         }
         None if scan.camera.is_empty() => {
-            "the log has no camera info (sensor_msgs CameraInfo or foxglove.CameraCalibration)".to_string()
+            "the log has no camera info (sensor_msgs CameraInfo or foxglove.CameraCalibration)"
+                .to_string()
         }
         None => format!(
             "no camera info on its namespace (camera info topics: {})",
@@ -203,7 +232,9 @@ fn image_topics(scan: &Scan) -> Vec<(String, Vec<u16>, ImageFamily)> {
     let mut out: Vec<(String, Vec<u16>, ImageFamily)> = Vec::new();
     for id in &scan.channel_order {
         let ch = &scan.channels[id];
-        let Some(family) = scan.image_family(ch) else { continue };
+        let Some(family) = scan.image_family(ch) else {
+            continue;
+        };
         match out.iter_mut().find(|(t, _, _)| *t == ch.topic) {
             Some((_, ids, _)) => ids.push(*id),
             None => out.push((ch.topic.clone(), vec![*id], family)),
@@ -212,7 +243,13 @@ fn image_topics(scan: &Scan) -> Vec<(String, Vec<u16>, ImageFamily)> {
     out
 }
 
-fn plan_for(scan: &Scan, topic: &str, ids: &[u16], family: ImageFamily, over: IntrinsicsOverride) -> StreamPlan {
+fn plan_for(
+    scan: &Scan,
+    topic: &str,
+    ids: &[u16],
+    family: ImageFamily,
+    over: IntrinsicsOverride,
+) -> StreamPlan {
     let first = &scan.channels[&ids[0]];
     let mut frames = 0;
     let (mut first_ns, mut last_ns) = (None::<u64>, None::<u64>);
@@ -259,14 +296,26 @@ fn describe_channels(scan: &Scan) -> String {
         .map(|id| {
             let c = &scan.channels[id];
             let schema = scan.schema_name(c);
-            format!("{} ({})", c.topic, if schema.is_empty() { "no schema" } else { schema })
+            format!(
+                "{} ({})",
+                c.topic,
+                if schema.is_empty() {
+                    "no schema"
+                } else {
+                    schema
+                }
+            )
         })
         .collect();
     format!("its channels: {}", list.join(", "))
 }
 
 /// The depth streams `opts` selects (module docs), or a clear error.
-pub(crate) fn depth_plans(path: &std::path::Path, scan: &Scan, opts: &ReadOptions) -> Result<Vec<StreamPlan>> {
+pub(crate) fn depth_plans(
+    path: &std::path::Path,
+    scan: &Scan,
+    opts: &ReadOptions,
+) -> Result<Vec<StreamPlan>> {
     if !opts.depth_topics.is_empty() {
         return image_plans(path, scan, &opts.depth_topics, opts);
     }
@@ -292,7 +341,11 @@ pub(crate) fn depth_plans(path: &std::path::Path, scan: &Scan, opts: &ReadOption
                 }
             })
             .collect();
-        let what = if images.is_empty() { describe_channels(scan) } else { format!("its image topics: {}", images.join(", ")) };
+        let what = if images.is_empty() {
+            describe_channels(scan)
+        } else {
+            format!("its image topics: {}", images.join(", "))
+        };
         return Err(Error::log(
             path,
             format!(
@@ -305,12 +358,19 @@ pub(crate) fn depth_plans(path: &std::path::Path, scan: &Scan, opts: &ReadOption
 }
 
 /// Plans for the named image topics (any pixel encoding: frames that are not depth are skipped).
-pub(crate) fn image_plans(path: &std::path::Path, scan: &Scan, topics: &[String], opts: &ReadOptions) -> Result<Vec<StreamPlan>> {
+pub(crate) fn image_plans(
+    path: &std::path::Path,
+    scan: &Scan,
+    topics: &[String],
+    opts: &ReadOptions,
+) -> Result<Vec<StreamPlan>> {
     let all = image_topics(scan);
     let mut out = Vec::new();
     for t in topics {
         match all.iter().find(|(topic, _, _)| topic == t) {
-            Some((topic, ids, family)) => out.push(plan_for(scan, topic, ids, *family, opts.intrinsics)),
+            Some((topic, ids, family)) => {
+                out.push(plan_for(scan, topic, ids, *family, opts.intrinsics))
+            }
             None => {
                 let why = match scan.channels.values().find(|c| &c.topic == t) {
                     Some(c) => format!(
@@ -325,7 +385,11 @@ pub(crate) fn image_plans(path: &std::path::Path, scan: &Scan, topics: &[String]
                     path,
                     format!(
                         "{why}; the image topics are: {}",
-                        if images.is_empty() { "none".to_string() } else { images.join(", ") }
+                        if images.is_empty() {
+                            "none".to_string()
+                        } else {
+                            images.join(", ")
+                        }
                     ),
                 ));
             }
@@ -340,15 +404,44 @@ mod tests {
 
     #[test]
     fn camera_info_pairs_by_longest_namespace_prefix() {
-        let c = ["/cam/camera_info", "/cam/depth/camera_info", "/cam/color/camera_info", "/other/camera_info"];
-        assert_eq!(pair_camera_info("/cam/depth/image_raw", c), Some("/cam/depth/camera_info"));
-        assert_eq!(pair_camera_info("/cam/depth/image_raw", ["/cam/camera_info", "/cam/color/camera_info"]), Some("/cam/camera_info"));
-        assert_eq!(pair_camera_info("/cam/image", ["/cam/calibration", "/cam/camera_info"]), Some("/cam/camera_info"));
-        assert_eq!(pair_camera_info("/cam/image", ["/cam/calibration"]), Some("/cam/calibration"));
-        assert_eq!(pair_camera_info("/cam/depth/image_raw", ["/cam/color/camera_info"]), None);
+        let c = [
+            "/cam/camera_info",
+            "/cam/depth/camera_info",
+            "/cam/color/camera_info",
+            "/other/camera_info",
+        ];
+        assert_eq!(
+            pair_camera_info("/cam/depth/image_raw", c),
+            Some("/cam/depth/camera_info")
+        );
+        assert_eq!(
+            pair_camera_info(
+                "/cam/depth/image_raw",
+                ["/cam/camera_info", "/cam/color/camera_info"]
+            ),
+            Some("/cam/camera_info")
+        );
+        assert_eq!(
+            pair_camera_info("/cam/image", ["/cam/calibration", "/cam/camera_info"]),
+            Some("/cam/camera_info")
+        );
+        assert_eq!(
+            pair_camera_info("/cam/image", ["/cam/calibration"]),
+            Some("/cam/calibration")
+        );
+        assert_eq!(
+            pair_camera_info("/cam/depth/image_raw", ["/cam/color/camera_info"]),
+            None
+        );
         // A topic at the root pairs with a root camera info; derived topics find their source's.
-        assert_eq!(pair_camera_info("depth", ["camera_info"]), Some("camera_info"));
-        assert_eq!(pair_camera_info("/cam/depth/image_raw/collision", c), Some("/cam/depth/camera_info"));
+        assert_eq!(
+            pair_camera_info("depth", ["camera_info"]),
+            Some("camera_info")
+        );
+        assert_eq!(
+            pair_camera_info("/cam/depth/image_raw/collision", c),
+            Some("/cam/depth/camera_info")
+        );
         // Whole names only: /cam2 is not inside /cam.
         assert_eq!(pair_camera_info("/cam2/depth", ["/cam/camera_info"]), None);
     }

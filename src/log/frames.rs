@@ -40,9 +40,22 @@ pub(crate) fn decode(p: &PendingFrame<'_>, limits: RangeLimits) -> FrameItem {
             raw.encoding
         ));
     };
-    let image = match DepthImage::from_pixels(&raw.data, raw.width, raw.height, raw.step, encoding, raw.is_bigendian, limits) {
+    let image = match DepthImage::from_pixels(
+        &raw.data,
+        raw.width,
+        raw.height,
+        raw.step,
+        encoding,
+        raw.is_bigendian,
+        limits,
+    ) {
         Ok(i) => i,
-        Err(e) => return skipped(format!("{}x{} {} image: {e}", raw.width, raw.height, raw.encoding)),
+        Err(e) => {
+            return skipped(format!(
+                "{}x{} {} image: {e}",
+                raw.width, raw.height, raw.encoding
+            ))
+        }
     };
     let Some(intrinsics) = p.plan.intrinsics.at(p.log_time_ns, raw.width, raw.height) else {
         return skipped("no camera intrinsics for this frame".to_string());
@@ -64,7 +77,11 @@ pub(crate) fn decode(p: &PendingFrame<'_>, limits: RangeLimits) -> FrameItem {
 /// With `--strict`, a skipped frame is an error naming file, topic and log time.
 pub(crate) fn strictly(item: FrameItem, strict: bool, path: &std::path::Path) -> Result<FrameItem> {
     match item {
-        FrameItem::Skipped { topic, log_time_ns, reason } if strict => Err(Error::Message {
+        FrameItem::Skipped {
+            topic,
+            log_time_ns,
+            reason,
+        } if strict => Err(Error::Message {
             path: path.to_path_buf(),
             topic,
             log_time_ns,
@@ -84,7 +101,14 @@ pub(crate) fn frames_of_group(
 ) -> Vec<FrameItem> {
     let mut pending = Vec::new();
     for rec in &group.records {
-        if let Rec::Message { channel_id, sequence, log_time, publish_time, data } = rec {
+        if let Rec::Message {
+            channel_id,
+            sequence,
+            log_time,
+            publish_time,
+            data,
+        } = rec
+        {
             if let Some(plan) = plans.get(channel_id) {
                 let c = counters.entry(plan.topic.clone()).or_insert(0);
                 pending.push(PendingFrame {
@@ -168,7 +192,8 @@ impl Iterator for FrameIter {
                     return Some(Err(e));
                 }
                 Some(Ok(group)) => {
-                    let items = frames_of_group(&group, &self.plans, &mut self.counters, self.limits);
+                    let items =
+                        frames_of_group(&group, &self.plans, &mut self.counters, self.limits);
                     self.queue.extend(items);
                     self.flush_lost();
                 }

@@ -75,7 +75,12 @@ use scan::{Scan, SegmentLoc};
 pub enum IntrinsicsOverride {
     #[default]
     FromLog,
-    Pinhole { fx: f64, fy: f64, cx: f64, cy: f64 },
+    Pinhole {
+        fx: f64,
+        fy: f64,
+        cx: f64,
+        cy: f64,
+    },
     HfovDeg(f64),
 }
 
@@ -140,7 +145,11 @@ pub struct ChannelSummary {
 #[derive(Debug, Clone)]
 pub enum FrameItem {
     Frame(Box<DepthFrame>),
-    Skipped { topic: String, log_time_ns: u64, reason: String },
+    Skipped {
+        topic: String,
+        log_time_ns: u64,
+        reason: String,
+    },
 }
 
 /// A message a command derives from a depth frame, encoded by the rewrite path in the
@@ -149,7 +158,12 @@ pub enum FrameItem {
 pub enum Derived {
     /// A 32FC1 image in metres, of the frame's width and height.
     Image { suffix: String, metres: Vec<f32> },
-    Latent { suffix: String, model_id: String, mean: Vec<f32>, log_variance: Vec<f32> },
+    Latent {
+        suffix: String,
+        model_id: String,
+        mean: Vec<f32>,
+        log_variance: Vec<f32>,
+    },
 }
 
 /// What a rewrite did.
@@ -222,7 +236,10 @@ pub struct Log {
 
 impl std::fmt::Debug for Log {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Log").field("path", &self.path).field("bag", &self.source.is_some()).finish()
+        f.debug_struct("Log")
+            .field("path", &self.path)
+            .field("bag", &self.source.is_some())
+            .finish()
     }
 }
 
@@ -230,7 +247,10 @@ impl Log {
     /// Opens an MCAP file, a ROS 1 `.bag` or a ROS 2 bag; checks the MCAP magic bytes at once.
     pub fn open(path: &Path) -> Result<Log> {
         if !path.exists() {
-            return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder")));
+            return Err(Error::io(
+                path,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder"),
+            ));
         }
         let mut warnings = Vec::new();
         let source = if crate::bag::is_bag(path) {
@@ -266,7 +286,10 @@ impl Log {
     }
 
     fn take_source(&self) -> Result<Box<dyn MessageSource>> {
-        let stored = self.source.as_ref().and_then(|m| m.lock().ok().and_then(|mut s| s.take()));
+        let stored = self
+            .source
+            .as_ref()
+            .and_then(|m| m.lock().ok().and_then(|mut s| s.take()));
         match stored {
             Some(s) => Ok(s),
             None => crate::bag::open(&self.path),
@@ -277,7 +300,9 @@ impl Log {
     pub(crate) fn stream(&self, recover: bool, want_attachments: bool) -> Result<RecordStream> {
         Ok(match &self.source {
             None => RecordStream::Mcap(McapReader::new(&self.path, recover, want_attachments)?),
-            Some(_) => RecordStream::Source(SourceReader::new(self.take_source()?, recover, 0, None)),
+            Some(_) => {
+                RecordStream::Source(SourceReader::new(self.take_source()?, recover, 0, None))
+            }
         })
     }
 
@@ -292,7 +317,12 @@ impl Log {
             }
         }
         let stream = self.stream(recover, false)?;
-        let s = Arc::new(scan::build(&self.path, stream, self.source.is_some(), recover)?);
+        let s = Arc::new(scan::build(
+            &self.path,
+            stream,
+            self.source.is_some(),
+            recover,
+        )?);
         if let Ok(mut guard) = self.scan.lock() {
             *guard = Some((recover, s.clone()));
         }
@@ -309,7 +339,10 @@ impl Log {
     /// reading their frames fails with a message that says how to pass them.
     pub fn depth_streams(&self, opts: &ReadOptions) -> Result<Vec<DepthStream>> {
         let scan = self.scan(opts.recover)?;
-        Ok(discovery::depth_plans(&self.path, &scan, opts)?.iter().map(|p| p.to_stream()).collect())
+        Ok(discovery::depth_plans(&self.path, &scan, opts)?
+            .iter()
+            .map(|p| p.to_stream())
+            .collect())
     }
 
     /// An error for the first selected depth stream without intrinsics, saying how to pass
@@ -324,7 +357,12 @@ impl Log {
 
     /// Every channel with its message count, in order of appearance.
     pub fn channels(&self) -> Result<Vec<ChannelSummary>> {
-        let recover = self.scan.lock().ok().and_then(|g| g.as_ref().map(|(r, _)| *r)).unwrap_or(false);
+        let recover = self
+            .scan
+            .lock()
+            .ok()
+            .and_then(|g| g.as_ref().map(|(r, _)| *r))
+            .unwrap_or(false);
         let scan = self.scan(recover)?;
         Ok(scan
             .channel_order
@@ -343,7 +381,12 @@ impl Log {
 
     /// What `--recover` went past so far (damaged chunks, truncation), in words.
     pub fn lost(&self) -> Vec<String> {
-        let mut out = self.scan.lock().ok().and_then(|g| g.as_ref().map(|(_, s)| s.lost.clone())).unwrap_or_default();
+        let mut out = self
+            .scan
+            .lock()
+            .ok()
+            .and_then(|g| g.as_ref().map(|(_, s)| s.lost.clone()))
+            .unwrap_or_default();
         if let Ok(sink) = self.lost.lock() {
             for l in sink.iter() {
                 if !out.contains(l) {
@@ -354,7 +397,11 @@ impl Log {
         out
     }
 
-    fn frame_iter(&self, plans: Vec<discovery::StreamPlan>, opts: &ReadOptions) -> Result<FrameIter> {
+    fn frame_iter(
+        &self,
+        plans: Vec<discovery::StreamPlan>,
+        opts: &ReadOptions,
+    ) -> Result<FrameIter> {
         for p in &plans {
             p.require_intrinsics(&self.path)?;
         }
@@ -396,20 +443,33 @@ impl Log {
 
     /// How many chunks (or pseudo-chunks) [`Log::frames_in_chunk`] can read.
     pub fn chunk_count(&self) -> Result<usize> {
-        let recover = self.scan.lock().ok().and_then(|g| g.as_ref().map(|(r, _)| *r)).unwrap_or(false);
+        let recover = self
+            .scan
+            .lock()
+            .ok()
+            .and_then(|g| g.as_ref().map(|(r, _)| *r))
+            .unwrap_or(false);
         Ok(self.scan(recover)?.segments.len())
     }
 
     fn prefix(&self, scan: &Scan, topic: &str) -> Arc<Vec<u64>> {
         if let Ok(mut cache) = self.prefixes.lock() {
-            return cache.entry(topic.to_string()).or_insert_with(|| Arc::new(scan.topic_prefix(topic))).clone();
+            return cache
+                .entry(topic.to_string())
+                .or_insert_with(|| Arc::new(scan.topic_prefix(topic)))
+                .clone();
         }
         Arc::new(scan.topic_prefix(topic))
     }
 
     /// The frames of chunk `chunk` on `topics` (empty: the depth streams `opts` selects), in
     /// log-time order, numbered as [`Log::frames`] numbers them.
-    pub fn frames_in_chunk(&self, chunk: usize, topics: &[String], opts: &ReadOptions) -> Result<Vec<FrameItem>> {
+    pub fn frames_in_chunk(
+        &self,
+        chunk: usize,
+        topics: &[String],
+        opts: &ReadOptions,
+    ) -> Result<Vec<FrameItem>> {
         let scan = self.scan(opts.recover)?;
         let plans = if topics.is_empty() {
             discovery::depth_plans(&self.path, &scan, opts)?
@@ -436,29 +496,49 @@ impl Log {
             }
         }
         let mut items = Vec::new();
-        let mut stream = match segment.loc {
-            SegmentLoc::Chunk { offset, index } => RecordStream::Mcap(McapReader::at(&self.path, offset, index, opts.recover)?),
-            SegmentLoc::McapMessages { offset, .. } => RecordStream::Mcap(McapReader::at(&self.path, offset, 0, opts.recover)?),
-            SegmentLoc::SourceMessages { skip, count } => {
-                RecordStream::Source(SourceReader::new(self.take_source()?, opts.recover, skip, Some(count as u64)))
-            }
-        };
+        let mut stream =
+            match segment.loc {
+                SegmentLoc::Chunk { offset, index } => {
+                    RecordStream::Mcap(McapReader::at(&self.path, offset, index, opts.recover)?)
+                }
+                SegmentLoc::McapMessages { offset, .. } => {
+                    RecordStream::Mcap(McapReader::at(&self.path, offset, 0, opts.recover)?)
+                }
+                SegmentLoc::SourceMessages { skip, count } => RecordStream::Source(
+                    SourceReader::new(self.take_source()?, opts.recover, skip, Some(count as u64)),
+                ),
+            };
         let mut messages_left = match segment.loc {
             SegmentLoc::Chunk { .. } => u64::MAX,
-            SegmentLoc::McapMessages { count, .. } | SegmentLoc::SourceMessages { count, .. } => count as u64,
+            SegmentLoc::McapMessages { count, .. } | SegmentLoc::SourceMessages { count, .. } => {
+                count as u64
+            }
         };
         while messages_left > 0 {
-            let Some(group) = stream.next_group() else { break };
+            let Some(group) = stream.next_group() else {
+                break;
+            };
             let group = group?;
             let is_chunk = matches!(group.kind, GroupKind::Chunk { .. });
-            if let (GroupKind::Chunk { offset, .. }, SegmentLoc::Chunk { offset: wanted, .. }) = (&group.kind, &segment.loc) {
+            if let (GroupKind::Chunk { offset, .. }, SegmentLoc::Chunk { offset: wanted, .. }) =
+                (&group.kind, &segment.loc)
+            {
                 // With --recover a damaged chunk is passed over: do not read the next one instead.
                 if offset != wanted {
                     break;
                 }
             }
-            let n = group.records.iter().filter(|r| matches!(r, records::Rec::Message { .. })).count() as u64;
-            items.extend(frames::frames_of_group(&group, &by_channel, &mut counters, opts.limits));
+            let n = group
+                .records
+                .iter()
+                .filter(|r| matches!(r, records::Rec::Message { .. }))
+                .count() as u64;
+            items.extend(frames::frames_of_group(
+                &group,
+                &by_channel,
+                &mut counters,
+                opts.limits,
+            ));
             if is_chunk {
                 break;
             }
@@ -476,6 +556,9 @@ impl Log {
             FrameItem::Skipped { log_time_ns, .. } => *log_time_ns,
         };
         items.sort_by_key(time);
-        items.into_iter().map(|i| frames::strictly(i, opts.strict, &self.path)).collect()
+        items
+            .into_iter()
+            .map(|i| frames::strictly(i, opts.strict, &self.path))
+            .collect()
     }
 }

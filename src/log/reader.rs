@@ -29,7 +29,12 @@ pub(crate) const MESSAGES_PER_PSEUDO_CHUNK: u32 = 64;
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) enum GroupKind {
     /// A chunk record: its number (from 0 in file order), byte offset and message time range.
-    Chunk { index: usize, offset: u64, start_ns: u64, end_ns: u64 },
+    Chunk {
+        index: usize,
+        offset: u64,
+        start_ns: u64,
+        end_ns: u64,
+    },
     /// A record outside chunks, at this byte offset (for bags: the message ordinal).
     TopLevel { offset: u64 },
 }
@@ -67,7 +72,9 @@ pub(crate) fn open_mcap(path: &Path) -> Result<(BufReader<File>, u64)> {
     if file_len < MAGIC.len() as u64 {
         return Err(Error::log(
             path,
-            format!("not an MCAP file: it is {file_len} bytes long, shorter than the 8 magic bytes"),
+            format!(
+                "not an MCAP file: it is {file_len} bytes long, shorter than the 8 magic bytes"
+            ),
         ));
     }
     let mut magic = [0u8; 8];
@@ -105,7 +112,8 @@ impl McapReader {
     /// Reads from a record boundary found before (chunk-level access): no data CRC check.
     pub fn at(path: &Path, offset: u64, chunk_index: usize, recover: bool) -> Result<Self> {
         let (mut file, file_len) = open_mcap(path)?;
-        file.seek(SeekFrom::Start(offset)).map_err(|e| io_err(path, e))?;
+        file.seek(SeekFrom::Start(offset))
+            .map_err(|e| io_err(path, e))?;
         Ok(McapReader {
             path: path.to_path_buf(),
             file,
@@ -135,12 +143,17 @@ impl McapReader {
             Ok(())
         } else {
             self.done = true;
-            Err(Error::log(&self.path, format!("{what}; pass --recover to keep what can be read")))
+            Err(Error::log(
+                &self.path,
+                format!("{what}; pass --recover to keep what can be read"),
+            ))
         }
     }
 
     fn read_exact_hashed(&mut self, buf: &mut [u8]) -> Result<()> {
-        self.file.read_exact(buf).map_err(|e| io_err(&self.path, e))?;
+        self.file
+            .read_exact(buf)
+            .map_err(|e| io_err(&self.path, e))?;
         if let Some(h) = self.data_crc.as_mut() {
             h.update(buf);
         }
@@ -151,7 +164,9 @@ impl McapReader {
     /// Passes over `len` bytes (hashing them when the data CRC is checked).
     fn skip_hashed(&mut self, len: u64) -> Result<()> {
         if self.data_crc.is_none() {
-            self.file.seek_relative(len as i64).map_err(|e| io_err(&self.path, e))?;
+            self.file
+                .seek_relative(len as i64)
+                .map_err(|e| io_err(&self.path, e))?;
             self.pos += len;
             return Ok(());
         }
@@ -203,7 +218,9 @@ impl McapReader {
             return Ok(None);
         }
         let mut head = [0u8; 9];
-        self.file.read_exact(&mut head).map_err(|e| io_err(&self.path, e))?;
+        self.file
+            .read_exact(&mut head)
+            .map_err(|e| io_err(&self.path, e))?;
         self.pos += 9;
         let opcode = head[0];
         // The data section CRC covers every byte before the data end record.
@@ -231,9 +248,10 @@ impl McapReader {
                 let computed = self.data_crc.take().map(|h| h.finalize());
                 let body = self.read_body(len.min(64))?;
                 self.done = true;
-                if let (Some(computed), Ok(stored)) =
-                    (computed, records::Cursor::new(&body, "data end").u32("data_section_crc"))
-                {
+                if let (Some(computed), Ok(stored)) = (
+                    computed,
+                    records::Cursor::new(&body, "data end").u32("data_section_crc"),
+                ) {
                     if stored != 0 && stored != computed && self.lost.is_empty() {
                         self.damage(
                             format!(
@@ -262,14 +280,27 @@ impl McapReader {
                 let body = self.read_body(len)?;
                 match read_chunk(&body) {
                     Ok((start_ns, end_ns, records)) => Ok(Some(Group {
-                        kind: GroupKind::Chunk { index, offset, start_ns, end_ns },
+                        kind: GroupKind::Chunk {
+                            index,
+                            offset,
+                            start_ns,
+                            end_ns,
+                        },
                         records,
                     })),
                     Err(reason) => {
                         let times = records::parse_chunk(&body)
-                            .map(|(h, _)| format!(" (log time {} to {} ns)", h.message_start_time, h.message_end_time))
+                            .map(|(h, _)| {
+                                format!(
+                                    " (log time {} to {} ns)",
+                                    h.message_start_time, h.message_end_time
+                                )
+                            })
                             .unwrap_or_default();
-                        self.damage(format!("chunk {index} at byte {offset}{times}: {reason}"), false)?;
+                        self.damage(
+                            format!("chunk {index} at byte {offset}{times}: {reason}"),
+                            false,
+                        )?;
                         Ok(None)
                     }
                 }
@@ -278,7 +309,13 @@ impl McapReader {
                 self.skip_hashed(len)?;
                 Ok(None)
             }
-            op::HEADER | op::SCHEMA | op::CHANNEL | op::MESSAGE | op::ATTACHMENT | op::METADATA | 0x80..=0xff => {
+            op::HEADER
+            | op::SCHEMA
+            | op::CHANNEL
+            | op::MESSAGE
+            | op::ATTACHMENT
+            | op::METADATA
+            | 0x80..=0xff => {
                 if big {
                     self.damage(
                         format!("{} record at byte {offset} claims {len} bytes, more than dce reads (1 GiB)", op_name(opcode)),
@@ -289,10 +326,16 @@ impl McapReader {
                 }
                 let body = self.read_body(len)?;
                 match records::parse(opcode, &body, false) {
-                    Ok(Some(rec)) => Ok(Some(Group { kind: GroupKind::TopLevel { offset }, records: vec![rec] })),
+                    Ok(Some(rec)) => Ok(Some(Group {
+                        kind: GroupKind::TopLevel { offset },
+                        records: vec![rec],
+                    })),
                     Ok(None) => Ok(None),
                     Err(reason) => {
-                        self.damage(format!("{} record at byte {offset}: {reason}", op_name(opcode)), false)?;
+                        self.damage(
+                            format!("{} record at byte {offset}: {reason}", op_name(opcode)),
+                            false,
+                        )?;
                         Ok(None)
                     }
                 }
@@ -322,11 +365,15 @@ fn read_chunk(body: &[u8]) -> std::result::Result<(u64, u64, Vec<Rec>), String> 
         "zstd" => {
             let dec = zstd::stream::read::Decoder::with_buffer(compressed)
                 .map_err(|e| format!("zstd: {e}"))?;
-            std::borrow::Cow::Owned(read_limited(dec, size).map_err(|e| format!("bad zstd data: {e}"))?)
+            std::borrow::Cow::Owned(
+                read_limited(dec, size).map_err(|e| format!("bad zstd data: {e}"))?,
+            )
         }
         "lz4" => {
             let dec = lz4::Decoder::new(compressed).map_err(|e| format!("lz4: {e}"))?;
-            std::borrow::Cow::Owned(read_limited(dec, size).map_err(|e| format!("bad lz4 data: {e}"))?)
+            std::borrow::Cow::Owned(
+                read_limited(dec, size).map_err(|e| format!("bad lz4 data: {e}"))?,
+            )
         }
         other => return Err(format!("unsupported chunk compression {other:?}")),
     };
@@ -348,11 +395,13 @@ fn read_chunk(body: &[u8]) -> std::result::Result<(u64, u64, Vec<Rec>), String> 
     let mut out = Vec::new();
     for (opcode, at, rec_body) in records::split_records(&decompressed)? {
         match opcode {
-            op::SCHEMA | op::CHANNEL | op::MESSAGE | 0x80..=0xff => match records::parse(opcode, rec_body, true) {
-                Ok(Some(r)) => out.push(r),
-                Ok(None) => {}
-                Err(e) => return Err(format!("at byte {at} of its records: {e}")),
-            },
+            op::SCHEMA | op::CHANNEL | op::MESSAGE | 0x80..=0xff => {
+                match records::parse(opcode, rec_body, true) {
+                    Ok(Some(r)) => out.push(r),
+                    Ok(None) => {}
+                    Err(e) => return Err(format!("at byte {at} of its records: {e}")),
+                }
+            }
             _ => {}
         }
     }
@@ -379,12 +428,20 @@ pub(crate) struct SourceReader {
 
 impl SourceReader {
     /// Starts reading `source` after skipping `skip` messages, stopping after `take` of them.
-    pub fn new(mut source: Box<dyn MessageSource>, recover: bool, skip: u64, take: Option<u64>) -> Self {
+    pub fn new(
+        mut source: Box<dyn MessageSource>,
+        recover: bool,
+        skip: u64,
+        take: Option<u64>,
+    ) -> Self {
         // A small bound keeps memory to a few messages ahead of the consumer.
         let (tx, rx) = sync_channel::<Result<Rec>>(16);
         std::thread::spawn(move || {
             let profile = source.profile().to_string();
-            let _ = tx.send(Ok(Rec::Header { profile, library: format!("dce {}", crate::VERSION) }));
+            let _ = tx.send(Ok(Rec::Header {
+                profile,
+                library: format!("dce {}", crate::VERSION),
+            }));
             // Schemas get ids in order of first use; channels keep the source's ids.
             let mut schema_ids: Vec<(String, String, Vec<u8>)> = Vec::new();
             let channels = source.channels().to_vec();
@@ -399,7 +456,12 @@ impl SourceReader {
                                 schema_ids.push(key);
                                 let id = schema_ids.len() as u16;
                                 if tx
-                                    .send(Ok(Rec::Schema { id, name: s.name.clone(), encoding: s.encoding.clone(), data: s.data.clone() }))
+                                    .send(Ok(Rec::Schema {
+                                        id,
+                                        name: s.name.clone(),
+                                        encoding: s.encoding.clone(),
+                                        data: s.data.clone(),
+                                    }))
                                     .is_err()
                                 {
                                     return;
@@ -443,7 +505,13 @@ impl SourceReader {
                 }
             }
         });
-        SourceReader { rx, recover, lost: Vec::new(), ordinal: skip, done: false }
+        SourceReader {
+            rx,
+            recover,
+            lost: Vec::new(),
+            ordinal: skip,
+            done: false,
+        }
     }
 
     pub fn take_lost(&mut self) -> Vec<String> {
@@ -465,7 +533,10 @@ impl SourceReader {
                     if matches!(rec, Rec::Message { .. }) {
                         self.ordinal += 1;
                     }
-                    return Some(Ok(Group { kind: GroupKind::TopLevel { offset }, records: vec![rec] }));
+                    return Some(Ok(Group {
+                        kind: GroupKind::TopLevel { offset },
+                        records: vec![rec],
+                    }));
                 }
                 Ok(Err(e)) => {
                     if self.recover {

@@ -46,14 +46,47 @@ pub(crate) fn op_name(opcode: u8) -> String {
 /// make their own.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) enum Rec {
-    Header { profile: String, library: String },
-    Schema { id: u16, name: String, encoding: String, data: Vec<u8> },
-    Channel { id: u16, schema_id: u16, topic: String, message_encoding: String, metadata: BTreeMap<String, String> },
-    Message { channel_id: u16, sequence: u32, log_time: u64, publish_time: u64, data: Vec<u8> },
-    Attachment { log_time: u64, create_time: u64, name: String, media_type: String, data: Vec<u8> },
-    Metadata { name: String, metadata: BTreeMap<String, String> },
+    Header {
+        profile: String,
+        library: String,
+    },
+    Schema {
+        id: u16,
+        name: String,
+        encoding: String,
+        data: Vec<u8>,
+    },
+    Channel {
+        id: u16,
+        schema_id: u16,
+        topic: String,
+        message_encoding: String,
+        metadata: BTreeMap<String, String>,
+    },
+    Message {
+        channel_id: u16,
+        sequence: u32,
+        log_time: u64,
+        publish_time: u64,
+        data: Vec<u8>,
+    },
+    Attachment {
+        log_time: u64,
+        create_time: u64,
+        name: String,
+        media_type: String,
+        data: Vec<u8>,
+    },
+    Metadata {
+        name: String,
+        metadata: BTreeMap<String, String>,
+    },
     /// An application record (opcode >= 0x80), copied as it is.
-    Private { opcode: u8, data: Vec<u8>, in_chunk: bool },
+    Private {
+        opcode: u8,
+        data: Vec<u8>,
+        in_chunk: bool,
+    },
 }
 
 /// The fixed part of a chunk record.
@@ -115,7 +148,8 @@ impl<'a> Cursor<'a> {
     pub fn string(&mut self, field: &str) -> Result<String, String> {
         let len = self.u32(field)? as usize;
         let b = self.take(len, field)?;
-        String::from_utf8(b.to_vec()).map_err(|_| format!("{} record: field {field} is not UTF-8", self.what))
+        String::from_utf8(b.to_vec())
+            .map_err(|_| format!("{} record: field {field} is not UTF-8", self.what))
     }
 
     /// Bytes with a u32 length prefix.
@@ -127,7 +161,8 @@ impl<'a> Cursor<'a> {
     /// Bytes with a u64 length prefix.
     pub fn bytes64(&mut self, field: &str) -> Result<&'a [u8], String> {
         let len = self.u64(field)?;
-        let len = usize::try_from(len).map_err(|_| format!("{} record: field {field} claims {len} bytes", self.what))?;
+        let len = usize::try_from(len)
+            .map_err(|_| format!("{} record: field {field} claims {len} bytes", self.what))?;
         self.take(len, field)
     }
 
@@ -141,7 +176,11 @@ impl<'a> Cursor<'a> {
     /// A map<string, string> with a u32 byte-length prefix.
     pub fn map(&mut self, field: &str) -> Result<BTreeMap<String, String>, String> {
         let bytes = self.bytes32(field)?;
-        let mut inner = Cursor { buf: bytes, pos: 0, what: self.what };
+        let mut inner = Cursor {
+            buf: bytes,
+            pos: 0,
+            what: self.what,
+        };
         let mut map = BTreeMap::new();
         while inner.pos < bytes.len() {
             let k = inner.string(field)?;
@@ -158,7 +197,10 @@ pub(crate) fn parse(opcode: u8, body: &[u8], in_chunk: bool) -> Result<Option<Re
     Ok(Some(match opcode {
         op::HEADER => {
             let mut c = Cursor::new(body, "header");
-            Rec::Header { profile: c.string("profile")?, library: c.string("library")? }
+            Rec::Header {
+                profile: c.string("profile")?,
+                library: c.string("library")?,
+            }
         }
         op::SCHEMA => {
             let mut c = Cursor::new(body, "schema");
@@ -166,7 +208,12 @@ pub(crate) fn parse(opcode: u8, body: &[u8], in_chunk: bool) -> Result<Option<Re
             let name = c.string("name")?;
             let encoding = c.string("encoding")?;
             let data = c.bytes32("data")?.to_vec();
-            Rec::Schema { id, name, encoding, data }
+            Rec::Schema {
+                id,
+                name,
+                encoding,
+                data,
+            }
         }
         op::CHANNEL => {
             let mut c = Cursor::new(body, "channel");
@@ -175,7 +222,13 @@ pub(crate) fn parse(opcode: u8, body: &[u8], in_chunk: bool) -> Result<Option<Re
             let topic = c.string("topic")?;
             let message_encoding = c.string("message_encoding")?;
             let metadata = c.map("metadata")?;
-            Rec::Channel { id, schema_id, topic, message_encoding, metadata }
+            Rec::Channel {
+                id,
+                schema_id,
+                topic,
+                message_encoding,
+                metadata,
+            }
         }
         op::MESSAGE => {
             let mut c = Cursor::new(body, "message");
@@ -183,7 +236,13 @@ pub(crate) fn parse(opcode: u8, body: &[u8], in_chunk: bool) -> Result<Option<Re
             let sequence = c.u32("sequence")?;
             let log_time = c.u64("log_time")?;
             let publish_time = c.u64("publish_time")?;
-            Rec::Message { channel_id, sequence, log_time, publish_time, data: c.rest().to_vec() }
+            Rec::Message {
+                channel_id,
+                sequence,
+                log_time,
+                publish_time,
+                data: c.rest().to_vec(),
+            }
         }
         op::ATTACHMENT => {
             let mut c = Cursor::new(body, "attachment");
@@ -202,7 +261,13 @@ pub(crate) fn parse(opcode: u8, body: &[u8], in_chunk: bool) -> Result<Option<Re
                     ));
                 }
             }
-            Rec::Attachment { log_time, create_time, name, media_type, data: data.to_vec() }
+            Rec::Attachment {
+                log_time,
+                create_time,
+                name,
+                media_type,
+                data: data.to_vec(),
+            }
         }
         op::METADATA => {
             let mut c = Cursor::new(body, "metadata");
@@ -210,7 +275,11 @@ pub(crate) fn parse(opcode: u8, body: &[u8], in_chunk: bool) -> Result<Option<Re
             let metadata = c.map("metadata")?;
             Rec::Metadata { name, metadata }
         }
-        o if o >= 0x80 => Rec::Private { opcode: o, data: body.to_vec(), in_chunk },
+        o if o >= 0x80 => Rec::Private {
+            opcode: o,
+            data: body.to_vec(),
+            in_chunk,
+        },
         _ => return Ok(None),
     }))
 }
@@ -224,7 +293,16 @@ pub(crate) fn parse_chunk(body: &[u8]) -> Result<(ChunkHeader, &[u8]), String> {
     let uncompressed_crc = c.u32("uncompressed_crc")?;
     let compression = c.string("compression")?;
     let records = c.bytes64("records")?;
-    Ok((ChunkHeader { message_start_time, message_end_time, uncompressed_size, uncompressed_crc, compression }, records))
+    Ok((
+        ChunkHeader {
+            message_start_time,
+            message_end_time,
+            uncompressed_size,
+            uncompressed_crc,
+            compression,
+        },
+        records,
+    ))
 }
 
 /// A record inside a buffer: opcode, byte offset, body.
@@ -237,7 +315,9 @@ pub(crate) fn split_records(buf: &[u8]) -> Result<Vec<RawRecord<'_>>, String> {
     while pos < buf.len() {
         let remaining = buf.len() - pos;
         if remaining < 9 {
-            return Err(format!("ends {remaining} bytes into a record header at byte {pos} of its records"));
+            return Err(format!(
+                "ends {remaining} bytes into a record header at byte {pos} of its records"
+            ));
         }
         let opcode = buf[pos];
         let mut l = [0u8; 8];
@@ -281,8 +361,17 @@ mod tests {
         body.extend_from_slice(&[0xAA; 5]); // padding a future version may add
         let rec = parse(op::CHANNEL, &body, false).unwrap().unwrap();
         match rec {
-            Rec::Channel { id, schema_id, topic, message_encoding, metadata } => {
-                assert_eq!((id, schema_id, topic.as_str(), message_encoding.as_str()), (3, 1, "/cam/depth", "cdr"));
+            Rec::Channel {
+                id,
+                schema_id,
+                topic,
+                message_encoding,
+                metadata,
+            } => {
+                assert_eq!(
+                    (id, schema_id, topic.as_str(), message_encoding.as_str()),
+                    (3, 1, "/cam/depth", "cdr")
+                );
                 assert_eq!(metadata.get("k").map(String::as_str), Some("v"));
             }
             other => panic!("{other:?}"),
@@ -308,12 +397,19 @@ mod tests {
         let crc = crc32fast::hash(&body);
         let mut good = body.clone();
         good.extend_from_slice(&crc.to_le_bytes());
-        assert!(matches!(parse(op::ATTACHMENT, &good, false), Ok(Some(Rec::Attachment { .. }))));
+        assert!(matches!(
+            parse(op::ATTACHMENT, &good, false),
+            Ok(Some(Rec::Attachment { .. }))
+        ));
         let mut flipped = good.clone();
         flipped[body.len() - 1] ^= 1;
-        assert!(parse(op::ATTACHMENT, &flipped, false).unwrap_err().contains("CRC mismatch"));
+        assert!(parse(op::ATTACHMENT, &flipped, false)
+            .unwrap_err()
+            .contains("CRC mismatch"));
         // No CRC field at all (the case that makes slicing readers panic).
-        assert!(parse(op::ATTACHMENT, &body, false).unwrap_err().contains("crc"));
+        assert!(parse(op::ATTACHMENT, &body, false)
+            .unwrap_err()
+            .contains("crc"));
     }
 
     #[test]
@@ -325,7 +421,11 @@ mod tests {
         assert_eq!(parts.len(), 1);
         assert_eq!(parts[0].2, &[1, 2]);
         buf[1] = 200;
-        assert!(split_records(&buf).unwrap_err().contains("claims 200 bytes"));
-        assert!(split_records(&buf[..5]).unwrap_err().contains("ends 5 bytes into"));
+        assert!(split_records(&buf)
+            .unwrap_err()
+            .contains("claims 200 bytes"));
+        assert!(split_records(&buf[..5])
+            .unwrap_err()
+            .contains("ends 5 bytes into"));
     }
 }

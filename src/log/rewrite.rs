@@ -22,7 +22,7 @@ use super::discovery::{self, StreamPlan};
 use super::frames::{decode, strictly, PendingFrame};
 use super::records::Rec;
 use super::writer::{mcap_err, write_options, OutputFile};
-use super::{Derived, DepthFrame, FrameItem, Log, ReadOptions, RewriteSummary};
+use super::{DepthFrame, Derived, FrameItem, Log, ReadOptions, RewriteSummary};
 use crate::msg::{self, RawImage, SchemaKind};
 use crate::{Error, Result};
 
@@ -90,13 +90,21 @@ pub fn check_not_input(input: &Path, output: &Path) -> Result<()> {
 /// A record waiting in the batch.
 enum Item {
     Copy(Rec),
-    Frame { plan: Arc<StreamPlan>, index: u64, rec: Rec },
+    Frame {
+        plan: Arc<StreamPlan>,
+        index: u64,
+        rec: Rec,
+    },
 }
 
 /// What became of a frame: messages to add after it, or a skip.
 enum Outcome {
     Added(Vec<(String, SchemaKind, Vec<u8>)>),
-    Skipped { topic: String, log_time_ns: u64, reason: String },
+    Skipped {
+        topic: String,
+        log_time_ns: u64,
+        reason: String,
+    },
 }
 
 struct State<'a> {
@@ -145,21 +153,31 @@ fn run(
     let total: u64 = match transform {
         Some(_) => {
             let mut seen = HashSet::new();
-            by_channel.values().filter(|p| seen.insert(p.topic.clone())).map(|p| p.frames).sum()
+            by_channel
+                .values()
+                .filter(|p| seen.insert(p.topic.clone()))
+                .map(|p| p.frames)
+                .sum()
         }
         None => scan.stats.values().map(|s| s.messages).sum(),
     };
     progress.set_length(total);
 
     let (out, file) = OutputFile::create(output)?;
-    let w = write_options(&scan.profile, &scan.library).create(file).map_err(|e| mcap_err(output, e))?;
+    let w = write_options(&scan.profile, &scan.library)
+        .create(file)
+        .map_err(|e| mcap_err(output, e))?;
     let mut st = State {
         input,
         output,
         opts,
         w,
         existing_topics: scan.channels.values().map(|c| c.topic.clone()).collect(),
-        source_schema: scan.channels.values().map(|c| (c.id, c.schema_id)).collect(),
+        source_schema: scan
+            .channels
+            .values()
+            .map(|c| (c.id, c.schema_id))
+            .collect(),
         channels_written: HashSet::new(),
         derived: HashMap::new(),
         dce_schemas: HashMap::new(),
@@ -198,7 +216,9 @@ fn run(
                 for rec in group.records {
                     batch_bytes += rec_bytes(&rec);
                     match (&rec, transform) {
-                        (Rec::Message { channel_id, .. }, Some(_)) if by_channel.contains_key(channel_id) => {
+                        (Rec::Message { channel_id, .. }, Some(_))
+                            if by_channel.contains_key(channel_id) =>
+                        {
                             let plan = by_channel[channel_id].clone();
                             let c = counters.entry(plan.topic.clone()).or_insert(0);
                             let index = *c;
@@ -221,14 +241,19 @@ fn run(
             Ok(())
         })();
         drop(tx);
-        let st = writer.join().unwrap_or_else(|_| Err(Error::log(output, "internal: the writer thread panicked")));
+        let st = writer
+            .join()
+            .unwrap_or_else(|_| Err(Error::log(output, "internal: the writer thread panicked")));
         (st, read_result)
     });
     // The writer's error is the cause when both failed (reading stops when the writer does).
     let mut st = written?;
     read_result?;
     for (name, map) in metadata {
-        let m = mcap::records::Metadata { name: name.clone(), metadata: map.clone() };
+        let m = mcap::records::Metadata {
+            name: name.clone(),
+            metadata: map.clone(),
+        };
         st.w.write_metadata(&m).map_err(|e| mcap_err(output, e))?;
     }
     let mut lost = scan.lost.clone();
@@ -246,7 +271,10 @@ fn run(
 
 fn rec_bytes(rec: &Rec) -> usize {
     match rec {
-        Rec::Message { data, .. } | Rec::Attachment { data, .. } | Rec::Schema { data, .. } | Rec::Private { data, .. } => data.len() + 64,
+        Rec::Message { data, .. }
+        | Rec::Attachment { data, .. }
+        | Rec::Schema { data, .. }
+        | Rec::Private { data, .. } => data.len() + 64,
         _ => 256,
     }
 }
@@ -255,12 +283,19 @@ fn rec_bytes(rec: &Rec) -> usize {
 type Batch = (Vec<Item>, Vec<Option<Result<Outcome>>>);
 
 /// Decodes and transforms the frames of a batch in parallel.
-fn compute(batch: &[Item], transform: Option<Transform<'_>>, opts: &ReadOptions, input: &Path) -> Vec<Option<Result<Outcome>>> {
+fn compute(
+    batch: &[Item],
+    transform: Option<Transform<'_>>,
+    opts: &ReadOptions,
+    input: &Path,
+) -> Vec<Option<Result<Outcome>>> {
     match transform {
         Some(t) => batch
             .par_iter()
             .map(|item| match item {
-                Item::Frame { plan, index, rec } => Some(process(plan, *index, rec, opts, input, t)),
+                Item::Frame { plan, index, rec } => {
+                    Some(process(plan, *index, rec, opts, input, t))
+                }
                 Item::Copy(_) => None,
             })
             .collect(),
@@ -269,9 +304,26 @@ fn compute(batch: &[Item], transform: Option<Transform<'_>>, opts: &ReadOptions,
 }
 
 /// Decodes and transforms one frame (runs on rayon's threads).
-fn process(plan: &StreamPlan, index: u64, rec: &Rec, opts: &ReadOptions, input: &Path, transform: Transform<'_>) -> Result<Outcome> {
-    let Rec::Message { sequence, log_time, publish_time, data, .. } = rec else {
-        return Err(Error::log(input, "internal: a frame item that is not a message"));
+fn process(
+    plan: &StreamPlan,
+    index: u64,
+    rec: &Rec,
+    opts: &ReadOptions,
+    input: &Path,
+    transform: Transform<'_>,
+) -> Result<Outcome> {
+    let Rec::Message {
+        sequence,
+        log_time,
+        publish_time,
+        data,
+        ..
+    } = rec
+    else {
+        return Err(Error::log(
+            input,
+            "internal: a frame item that is not a message",
+        ));
     };
     let pending = PendingFrame {
         plan,
@@ -283,9 +335,24 @@ fn process(plan: &StreamPlan, index: u64, rec: &Rec, opts: &ReadOptions, input: 
     };
     let frame = match decode(&pending, opts.limits) {
         FrameItem::Frame(f) => f,
-        FrameItem::Skipped { topic, log_time_ns, reason } => return Ok(Outcome::Skipped { topic, log_time_ns, reason }),
+        FrameItem::Skipped {
+            topic,
+            log_time_ns,
+            reason,
+        } => {
+            return Ok(Outcome::Skipped {
+                topic,
+                log_time_ns,
+                reason,
+            })
+        }
     };
-    let at = |reason: String| Error::Message { path: input.to_path_buf(), topic: plan.topic.clone(), log_time_ns: *log_time, reason };
+    let at = |reason: String| Error::Message {
+        path: input.to_path_buf(),
+        topic: plan.topic.clone(),
+        log_time_ns: *log_time,
+        reason,
+    };
     let derived = transform(&frame).map_err(|e| match e {
         Error::Interrupted => Error::Interrupted,
         Error::Message { .. } => e,
@@ -311,11 +378,29 @@ fn process(plan: &StreamPlan, index: u64, rec: &Rec, opts: &ReadOptions, input: 
                     step: w * 4,
                     data: crate::depth::encode_32fc1_le(&metres),
                 };
-                out.push((suffix, SchemaKind::Image, msg::encode_image(plan.family, &raw)));
+                out.push((
+                    suffix,
+                    SchemaKind::Image,
+                    msg::encode_image(plan.family, &raw),
+                ));
             }
-            Derived::Latent { suffix, model_id, mean, log_variance } => {
-                let latent = msg::Latent { header: frame.header.clone(), model_id, mean, log_variance };
-                out.push((suffix, SchemaKind::Latent, msg::encode_latent(plan.family, &latent)));
+            Derived::Latent {
+                suffix,
+                model_id,
+                mean,
+                log_variance,
+            } => {
+                let latent = msg::Latent {
+                    header: frame.header.clone(),
+                    model_id,
+                    mean,
+                    log_variance,
+                };
+                out.push((
+                    suffix,
+                    SchemaKind::Latent,
+                    msg::encode_latent(plan.family, &latent),
+                ));
             }
         }
     }
@@ -323,26 +408,57 @@ fn process(plan: &StreamPlan, index: u64, rec: &Rec, opts: &ReadOptions, input: 
 }
 
 impl State<'_> {
-    fn write_batch(&mut self, batch: Vec<Item>, outcomes: Vec<Option<Result<Outcome>>>) -> Result<()> {
+    fn write_batch(
+        &mut self,
+        batch: Vec<Item>,
+        outcomes: Vec<Option<Result<Outcome>>>,
+    ) -> Result<()> {
         let (opts, input) = (self.opts, self.input);
         for (item, outcome) in batch.into_iter().zip(outcomes) {
             match item {
                 Item::Copy(rec) => self.copy(rec)?,
                 Item::Frame { plan, rec, .. } => {
-                    let Rec::Message { sequence, log_time, publish_time, .. } = rec else { continue };
+                    let Rec::Message {
+                        sequence,
+                        log_time,
+                        publish_time,
+                        ..
+                    } = rec
+                    else {
+                        continue;
+                    };
                     self.copy(rec)?;
                     match outcome {
                         Some(Ok(Outcome::Added(msgs))) => {
                             self.summary.frames += 1;
                             for (suffix, kind, bytes) in msgs {
                                 let channel_id = self.derived_channel(&plan, &suffix, kind)?;
-                                let header = mcap::records::MessageHeader { channel_id, sequence, log_time, publish_time };
-                                self.w.write_to_known_channel(&header, &bytes).map_err(|e| mcap_err(self.output, e))?;
+                                let header = mcap::records::MessageHeader {
+                                    channel_id,
+                                    sequence,
+                                    log_time,
+                                    publish_time,
+                                };
+                                self.w
+                                    .write_to_known_channel(&header, &bytes)
+                                    .map_err(|e| mcap_err(self.output, e))?;
                                 self.summary.messages_added += 1;
                             }
                         }
-                        Some(Ok(Outcome::Skipped { topic, log_time_ns, reason })) => {
-                            strictly(FrameItem::Skipped { topic: topic.clone(), log_time_ns, reason: reason.clone() }, opts.strict, input)?;
+                        Some(Ok(Outcome::Skipped {
+                            topic,
+                            log_time_ns,
+                            reason,
+                        })) => {
+                            strictly(
+                                FrameItem::Skipped {
+                                    topic: topic.clone(),
+                                    log_time_ns,
+                                    reason: reason.clone(),
+                                },
+                                opts.strict,
+                                input,
+                            )?;
                             self.summary.skipped.push((topic, log_time_ns, reason));
                         }
                         Some(Err(e)) => return Err(e),
@@ -360,7 +476,12 @@ impl State<'_> {
         let recover = self.opts.recover;
         match rec {
             Rec::Header { .. } => return Ok(()),
-            Rec::Schema { id, name, encoding, data } => {
+            Rec::Schema {
+                id,
+                name,
+                encoding,
+                data,
+            } => {
                 if id == 0 {
                     return Ok(());
                 }
@@ -370,16 +491,37 @@ impl State<'_> {
                     Err(e) => return Err(mcap_err(path, e)),
                 }
             }
-            Rec::Channel { id, schema_id, topic, message_encoding, metadata } => {
-                match self.w.add_channel_with_id(id, schema_id, &topic, &message_encoding, &metadata) {
+            Rec::Channel {
+                id,
+                schema_id,
+                topic,
+                message_encoding,
+                metadata,
+            } => {
+                match self.w.add_channel_with_id(
+                    id,
+                    schema_id,
+                    &topic,
+                    &message_encoding,
+                    &metadata,
+                ) {
                     Ok(_) => {
                         self.channels_written.insert(id);
                     }
-                    Err(mcap::McapError::ConflictingChannels(_) | mcap::McapError::UnknownSchema(..)) if recover => return Ok(()),
+                    Err(
+                        mcap::McapError::ConflictingChannels(_)
+                        | mcap::McapError::UnknownSchema(..),
+                    ) if recover => return Ok(()),
                     Err(e) => return Err(mcap_err(path, e)),
                 }
             }
-            Rec::Message { channel_id, sequence, log_time, publish_time, data } => {
+            Rec::Message {
+                channel_id,
+                sequence,
+                log_time,
+                publish_time,
+                data,
+            } => {
                 if !self.channels_written.contains(&channel_id) {
                     if recover {
                         return Ok(());
@@ -389,22 +531,53 @@ impl State<'_> {
                         format!("a message at log time {log_time} ns is on channel id {channel_id}, which no channel record before it defines"),
                     ));
                 }
-                let header = mcap::records::MessageHeader { channel_id, sequence, log_time, publish_time };
-                self.w.write_to_known_channel(&header, &data).map_err(|e| mcap_err(path, e))?;
+                let header = mcap::records::MessageHeader {
+                    channel_id,
+                    sequence,
+                    log_time,
+                    publish_time,
+                };
+                self.w
+                    .write_to_known_channel(&header, &data)
+                    .map_err(|e| mcap_err(path, e))?;
                 if self.progress_messages {
                     self.progress.inc(1);
                 }
             }
-            Rec::Attachment { log_time, create_time, name, media_type, data } => {
-                let a = mcap::Attachment { log_time, create_time, name, media_type, data: std::borrow::Cow::Owned(data) };
+            Rec::Attachment {
+                log_time,
+                create_time,
+                name,
+                media_type,
+                data,
+            } => {
+                let a = mcap::Attachment {
+                    log_time,
+                    create_time,
+                    name,
+                    media_type,
+                    data: std::borrow::Cow::Owned(data),
+                };
                 self.w.attach(&a).map_err(|e| mcap_err(path, e))?;
             }
             Rec::Metadata { name, metadata } => {
-                self.w.write_metadata(&mcap::records::Metadata { name, metadata }).map_err(|e| mcap_err(path, e))?;
+                self.w
+                    .write_metadata(&mcap::records::Metadata { name, metadata })
+                    .map_err(|e| mcap_err(path, e))?;
             }
-            Rec::Private { opcode, data, in_chunk } => {
-                let options = if in_chunk { mcap::write::PrivateRecordOptions::IncludeInChunks.into() } else { Default::default() };
-                self.w.write_private_record(opcode, &data, options).map_err(|e| mcap_err(path, e))?;
+            Rec::Private {
+                opcode,
+                data,
+                in_chunk,
+            } => {
+                let options = if in_chunk {
+                    mcap::write::PrivateRecordOptions::IncludeInChunks.into()
+                } else {
+                    Default::default()
+                };
+                self.w
+                    .write_private_record(opcode, &data, options)
+                    .map_err(|e| mcap_err(path, e))?;
             }
         }
         self.summary.records_copied += 1;
@@ -412,7 +585,12 @@ impl State<'_> {
     }
 
     /// The channel for `<topic>/<suffix>`, made on first use.
-    fn derived_channel(&mut self, plan: &StreamPlan, suffix: &str, kind: SchemaKind) -> Result<u16> {
+    fn derived_channel(
+        &mut self,
+        plan: &StreamPlan,
+        suffix: &str,
+        kind: SchemaKind,
+    ) -> Result<u16> {
         let topic = format!("{}/{}", plan.topic, suffix);
         if let Some(id) = self.derived.get(&topic) {
             return Ok(*id);
@@ -424,7 +602,12 @@ impl State<'_> {
             )));
         }
         let path = self.output;
-        let source_schema = plan.channel_ids.first().and_then(|c| self.source_schema.get(c)).copied().unwrap_or(0);
+        let source_schema = plan
+            .channel_ids
+            .first()
+            .and_then(|c| self.source_schema.get(c))
+            .copied()
+            .unwrap_or(0);
         let (schema_id, message_encoding) = if kind == SchemaKind::Image && source_schema != 0 {
             (source_schema, plan.message_encoding.clone())
         } else {
@@ -432,10 +615,13 @@ impl State<'_> {
             let id = match self.dce_schemas.get(&(name, encoding)) {
                 Some(id) => *id,
                 None => {
-                    let id = u16::try_from(self.next_schema_id)
-                        .map_err(|_| Error::log(path, "no schema id left for a new channel (65535 in use)"))?;
+                    let id = u16::try_from(self.next_schema_id).map_err(|_| {
+                        Error::log(path, "no schema id left for a new channel (65535 in use)")
+                    })?;
                     self.next_schema_id += 1;
-                    self.w.add_schema_with_id(id, name, encoding, data).map_err(|e| mcap_err(path, e))?;
+                    self.w
+                        .add_schema_with_id(id, name, encoding, data)
+                        .map_err(|e| mcap_err(path, e))?;
                     self.dce_schemas.insert((name, encoding), id);
                     id
                 }

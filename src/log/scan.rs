@@ -135,18 +135,31 @@ impl Scan {
 
     /// The schema name of a channel ("" when it has none).
     pub fn schema_name(&self, channel: &ChannelInfo) -> &str {
-        self.schemas.get(&channel.schema_id).map(|s| s.name.as_str()).unwrap_or("")
+        self.schemas
+            .get(&channel.schema_id)
+            .map(|s| s.name.as_str())
+            .unwrap_or("")
     }
 
     /// Message ordinals by topic before each segment: `prefix[k]` messages of `topic` come
     /// before segment `k`.
     pub fn topic_prefix(&self, topic: &str) -> Vec<u64> {
-        let ids: Vec<u16> = self.channels.values().filter(|c| c.topic == topic).map(|c| c.id).collect();
+        let ids: Vec<u16> = self
+            .channels
+            .values()
+            .filter(|c| c.topic == topic)
+            .map(|c| c.id)
+            .collect();
         let mut out = Vec::with_capacity(self.segments.len() + 1);
         let mut total = 0u64;
         out.push(0);
         for s in &self.segments {
-            total += s.counts.iter().filter(|(c, _)| ids.contains(c)).map(|(_, n)| *n as u64).sum::<u64>();
+            total += s
+                .counts
+                .iter()
+                .filter(|(c, _)| ids.contains(c))
+                .map(|(_, n)| *n as u64)
+                .sum::<u64>();
             out.push(total);
         }
         out
@@ -167,7 +180,12 @@ struct Builder {
 }
 
 /// Reads the whole stream and indexes it.
-pub(crate) fn build(path: &std::path::Path, mut stream: RecordStream, is_source: bool, recover: bool) -> Result<Scan> {
+pub(crate) fn build(
+    path: &std::path::Path,
+    mut stream: RecordStream,
+    is_source: bool,
+    recover: bool,
+) -> Result<Scan> {
     let mut b = Builder {
         scan: Scan::default(),
         is_source,
@@ -187,7 +205,9 @@ pub(crate) fn build(path: &std::path::Path, mut stream: RecordStream, is_source:
     let mut scan = b.scan;
     scan.lost.extend(stream.take_lost());
     for (ch, n) in b.unknown_channel_messages {
-        scan.lost.push(format!("{n} messages on channel id {ch}, which no channel record defines"));
+        scan.lost.push(format!(
+            "{n} messages on channel id {ch}, which no channel record defines"
+        ));
     }
     for track in scan.camera.values_mut() {
         track.runs.sort_by_key(|r| r.first_ns);
@@ -199,29 +219,54 @@ impl Builder {
     fn group(&mut self, path: &std::path::Path, group: Group, recover: bool) -> Result<()> {
         match &group.kind {
             GroupKind::Chunk { offset, index, .. } => {
-                self.scan.segments.push(Segment { loc: SegmentLoc::Chunk { offset: *offset, index: *index }, counts: Vec::new() });
+                self.scan.segments.push(Segment {
+                    loc: SegmentLoc::Chunk {
+                        offset: *offset,
+                        index: *index,
+                    },
+                    counts: Vec::new(),
+                });
                 self.open_run = false;
             }
             GroupKind::TopLevel { offset } => {
-                if group.records.iter().any(|r| matches!(r, Rec::Message { .. })) {
+                if group
+                    .records
+                    .iter()
+                    .any(|r| matches!(r, Rec::Message { .. }))
+                {
                     let full = match self.scan.segments.last() {
-                        Some(Segment { loc: SegmentLoc::McapMessages { count, .. }, .. })
-                        | Some(Segment { loc: SegmentLoc::SourceMessages { count, .. }, .. }) => {
-                            *count >= MESSAGES_PER_PSEUDO_CHUNK
-                        }
+                        Some(Segment {
+                            loc: SegmentLoc::McapMessages { count, .. },
+                            ..
+                        })
+                        | Some(Segment {
+                            loc: SegmentLoc::SourceMessages { count, .. },
+                            ..
+                        }) => *count >= MESSAGES_PER_PSEUDO_CHUNK,
                         _ => true,
                     };
                     if !self.open_run || full {
                         let loc = if self.is_source {
-                            SegmentLoc::SourceMessages { skip: *offset, count: 0 }
+                            SegmentLoc::SourceMessages {
+                                skip: *offset,
+                                count: 0,
+                            }
                         } else {
-                            SegmentLoc::McapMessages { offset: *offset, count: 0 }
+                            SegmentLoc::McapMessages {
+                                offset: *offset,
+                                count: 0,
+                            }
                         };
-                        self.scan.segments.push(Segment { loc, counts: Vec::new() });
+                        self.scan.segments.push(Segment {
+                            loc,
+                            counts: Vec::new(),
+                        });
                         self.open_run = true;
                     }
                     if let Some(Segment {
-                        loc: SegmentLoc::McapMessages { count, .. } | SegmentLoc::SourceMessages { count, .. },
+                        loc:
+                            SegmentLoc::McapMessages { count, .. }
+                            | SegmentLoc::SourceMessages { count, .. },
                         ..
                     }) = self.scan.segments.last_mut()
                     {
@@ -243,8 +288,17 @@ impl Builder {
                 scan.profile = profile;
                 scan.library = library;
             }
-            Rec::Schema { id, name, encoding, data } => {
-                let s = SchemaRec { name, encoding, data };
+            Rec::Schema {
+                id,
+                name,
+                encoding,
+                data,
+            } => {
+                let s = SchemaRec {
+                    name,
+                    encoding,
+                    data,
+                };
                 match scan.schemas.get(&id) {
                     Some(old) if *old != s => {
                         let what = format!(
@@ -259,7 +313,9 @@ impl Builder {
                     Some(_) => {}
                     None => {
                         if id == 0 {
-                            let what = "a schema record has id 0, which MCAP reserves for no schema".to_string();
+                            let what =
+                                "a schema record has id 0, which MCAP reserves for no schema"
+                                    .to_string();
                             if !recover {
                                 return Err(Error::log(path, what));
                             }
@@ -271,8 +327,20 @@ impl Builder {
                     }
                 }
             }
-            Rec::Channel { id, schema_id, topic, message_encoding, metadata } => {
-                let c = ChannelInfo { id, schema_id, topic, message_encoding, metadata };
+            Rec::Channel {
+                id,
+                schema_id,
+                topic,
+                message_encoding,
+                metadata,
+            } => {
+                let c = ChannelInfo {
+                    id,
+                    schema_id,
+                    topic,
+                    message_encoding,
+                    metadata,
+                };
                 match scan.channels.get(&id) {
                     Some(old) if *old != c => {
                         let what = format!(
@@ -294,12 +362,19 @@ impl Builder {
                             if !recover {
                                 return Err(Error::log(path, what));
                             }
-                            scan.lost.push(format!("{what}: dropped the channel and its messages"));
+                            scan.lost
+                                .push(format!("{what}: dropped the channel and its messages"));
                             return Ok(());
                         }
                         scan.max_channel_id = scan.max_channel_id.max(id);
-                        let image = scan.schemas.get(&schema_id).and_then(|s| msg::image_family(&s.name, &c.message_encoding));
-                        let camera = scan.schemas.get(&schema_id).and_then(|s| msg::camera_info_family(&s.name, &c.message_encoding));
+                        let image = scan
+                            .schemas
+                            .get(&schema_id)
+                            .and_then(|s| msg::image_family(&s.name, &c.message_encoding));
+                        let camera = scan
+                            .schemas
+                            .get(&schema_id)
+                            .and_then(|s| msg::camera_info_family(&s.name, &c.message_encoding));
                         self.image_family.insert(id, image);
                         self.camera_family.insert(id, camera);
                         if camera.is_some() {
@@ -311,7 +386,12 @@ impl Builder {
                     }
                 }
             }
-            Rec::Message { channel_id, log_time, data, .. } => {
+            Rec::Message {
+                channel_id,
+                log_time,
+                data,
+                ..
+            } => {
                 let Some(channel) = scan.channels.get(&channel_id) else {
                     if !recover {
                         return Err(Error::log(
@@ -338,7 +418,11 @@ impl Builder {
                     if !have && *tries < IMAGE_PEEK_TRIES {
                         *tries += 1;
                         let meta = msg::decode_image(*family, &data)
-                            .map(|img| ImageMeta { width: img.width, height: img.height, encoding: img.encoding })
+                            .map(|img| ImageMeta {
+                                width: img.width,
+                                height: img.height,
+                                encoding: img.encoding,
+                            })
                             .map_err(|e| e.to_string());
                         scan.image_meta.insert(channel_id, meta);
                     }
@@ -347,15 +431,25 @@ impl Builder {
                     let topic = channel.topic.clone();
                     let track = scan.camera.entry(topic).or_default();
                     track.messages += 1;
-                    match msg::decode_camera_info(*family, &data).map_err(|e| e.to_string()).and_then(|info| intrinsics_of(&info)) {
+                    match msg::decode_camera_info(*family, &data)
+                        .map_err(|e| e.to_string())
+                        .and_then(|info| intrinsics_of(&info))
+                    {
                         Ok(intr) => match track.runs.last_mut() {
-                            Some(r) if r.intrinsics == intr && log_time >= r.last_ns => r.last_ns = log_time,
-                            _ => track.runs.push(Run { first_ns: log_time, last_ns: log_time, intrinsics: intr }),
+                            Some(r) if r.intrinsics == intr && log_time >= r.last_ns => {
+                                r.last_ns = log_time
+                            }
+                            _ => track.runs.push(Run {
+                                first_ns: log_time,
+                                last_ns: log_time,
+                                intrinsics: intr,
+                            }),
                         },
                         Err(reason) => {
                             track.unusable += 1;
                             if track.first_problem.is_none() {
-                                track.first_problem = Some(format!("at log time {log_time} ns: {reason}"));
+                                track.first_problem =
+                                    Some(format!("at log time {log_time} ns: {reason}"));
                             }
                         }
                     }
@@ -371,12 +465,25 @@ impl Builder {
 pub(crate) fn intrinsics_of(info: &msg::CameraInfo) -> std::result::Result<Intrinsics, String> {
     let k = &info.k;
     let (fx, fy, cx, cy) = (k[0], k[4], k[2], k[5]);
-    if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite() && cx.is_finite() && cy.is_finite()) {
+    if !(fx > 0.0
+        && fy > 0.0
+        && fx.is_finite()
+        && fy.is_finite()
+        && cx.is_finite()
+        && cy.is_finite())
+    {
         return Err(format!(
             "camera matrix K has fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy}: not a calibrated pinhole camera"
         ));
     }
-    Ok(Intrinsics { width: info.width, height: info.height, fx, fy, cx, cy })
+    Ok(Intrinsics {
+        width: info.width,
+        height: info.height,
+        fx,
+        fy,
+        cx,
+        cy,
+    })
 }
 
 #[cfg(test)]
@@ -384,16 +491,34 @@ mod tests {
     use super::*;
 
     fn run(a: u64, b: u64, fx: f64) -> Run {
-        Run { first_ns: a, last_ns: b, intrinsics: Intrinsics { width: 4, height: 4, fx, fy: fx, cx: 2.0, cy: 2.0 } }
+        Run {
+            first_ns: a,
+            last_ns: b,
+            intrinsics: Intrinsics {
+                width: 4,
+                height: 4,
+                fx,
+                fy: fx,
+                cx: 2.0,
+                cy: 2.0,
+            },
+        }
     }
 
     #[test]
     fn nearest_camera_info_by_log_time() {
-        let track = CameraTrack { runs: vec![run(10, 20, 1.0), run(30, 40, 2.0)], ..Default::default() };
+        let track = CameraTrack {
+            runs: vec![run(10, 20, 1.0), run(30, 40, 2.0)],
+            ..Default::default()
+        };
         assert_eq!(track.nearest(0).unwrap().fx, 1.0);
         assert_eq!(track.nearest(15).unwrap().fx, 1.0);
         assert_eq!(track.nearest(24).unwrap().fx, 1.0);
-        assert_eq!(track.nearest(25).unwrap().fx, 1.0, "a tie goes to the earlier");
+        assert_eq!(
+            track.nearest(25).unwrap().fx,
+            1.0,
+            "a tie goes to the earlier"
+        );
         assert_eq!(track.nearest(26).unwrap().fx, 2.0);
         assert_eq!(track.nearest(1000).unwrap().fx, 2.0);
         assert!(CameraTrack::default().nearest(5).is_none());
@@ -401,11 +526,20 @@ mod tests {
 
     #[test]
     fn intrinsics_come_from_k() {
-        let mut info = msg::CameraInfo { width: 640, height: 480, ..Default::default() };
+        let mut info = msg::CameraInfo {
+            width: 640,
+            height: 480,
+            ..Default::default()
+        };
         info.k = [500.0, 0.0, 320.5, 0.0, 501.0, 240.5, 0.0, 0.0, 1.0];
         let i = intrinsics_of(&info).unwrap();
-        assert_eq!((i.fx, i.fy, i.cx, i.cy, i.width, i.height), (500.0, 501.0, 320.5, 240.5, 640, 480));
+        assert_eq!(
+            (i.fx, i.fy, i.cx, i.cy, i.width, i.height),
+            (500.0, 501.0, 320.5, 240.5, 640, 480)
+        );
         info.k = [0.0; 9];
-        assert!(intrinsics_of(&info).unwrap_err().contains("not a calibrated"));
+        assert!(intrinsics_of(&info)
+            .unwrap_err()
+            .contains("not a calibrated"));
     }
 }

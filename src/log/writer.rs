@@ -53,7 +53,10 @@ impl OutputFile {
             _ => PathBuf::from("."),
         };
         if target.is_dir() {
-            return Err(Error::usage(format!("{}: is a folder; give a file name for the output", target.display())));
+            return Err(Error::usage(format!(
+                "{}: is a folder; give a file name for the output",
+                target.display()
+            )));
         }
         if !dir.is_dir() {
             return Err(Error::usage(format!(
@@ -62,15 +65,25 @@ impl OutputFile {
                 dir.display()
             )));
         }
-        let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = target
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let temp = tempfile::Builder::new()
             .prefix(&format!(".{name}."))
             .suffix(".tmp")
             .tempfile_in(&dir)
             .map_err(|e| Error::io(&dir, e))?;
-        let file = temp.as_file().try_clone().map_err(|e| Error::io(temp.path(), e))?;
+        let file = temp
+            .as_file()
+            .try_clone()
+            .map_err(|e| Error::io(temp.path(), e))?;
         Ok((
-            OutputFile { temp, target: target.to_path_buf(), _guard: super::interrupt::OutputGuard::new() },
+            OutputFile {
+                temp,
+                target: target.to_path_buf(),
+                _guard: super::interrupt::OutputGuard::new(),
+            },
             BufWriter::with_capacity(1 << 20, file),
         ))
     }
@@ -84,7 +97,9 @@ impl OutputFile {
         if super::interrupt::requested() {
             return Err(Error::Interrupted);
         }
-        let file = writer.into_inner().map_err(|e| Error::io(&self.target, e.into_error()))?;
+        let file = writer
+            .into_inner()
+            .map_err(|e| Error::io(&self.target, e.into_error()))?;
         file.sync_all().map_err(|e| Error::io(&self.target, e))?;
         drop(file);
         #[cfg(unix)]
@@ -94,7 +109,9 @@ impl OutputFile {
             std::fs::set_permissions(self.temp.path(), std::fs::Permissions::from_mode(0o644))
                 .map_err(|e| Error::io(self.temp.path(), e))?;
         }
-        self.temp.persist(&self.target).map_err(|e| Error::io(&self.target, e.error))?;
+        self.temp
+            .persist(&self.target)
+            .map_err(|e| Error::io(&self.target, e.error))?;
         Ok(())
     }
 }
@@ -112,17 +129,29 @@ impl LogWriter {
     /// Starts a log at `path` with MCAP profile `profile` (`"ros2"`, `"ros1"`, or `""`).
     pub fn create(path: &Path, profile: &str) -> Result<Self> {
         let (out, file) = OutputFile::create(path)?;
-        let writer = write_options(profile, &library()).create(file).map_err(|e| mcap_err(path, e))?;
-        Ok(LogWriter { writer: Some(writer), out: Some(out), sequences: HashMap::new(), messages: 0 })
+        let writer = write_options(profile, &library())
+            .create(file)
+            .map_err(|e| mcap_err(path, e))?;
+        Ok(LogWriter {
+            writer: Some(writer),
+            out: Some(out),
+            sequences: HashMap::new(),
+            messages: 0,
+        })
     }
 
     fn path(&self) -> PathBuf {
-        self.out.as_ref().map(|o| o.target().to_path_buf()).unwrap_or_default()
+        self.out
+            .as_ref()
+            .map(|o| o.target().to_path_buf())
+            .unwrap_or_default()
     }
 
     fn w(&mut self) -> Result<&mut mcap::Writer<BufWriter<File>>> {
         let path = self.path();
-        self.writer.as_mut().ok_or_else(|| Error::log(path, "the log writer is finished"))
+        self.writer
+            .as_mut()
+            .ok_or_else(|| Error::log(path, "the log writer is finished"))
     }
 
     /// Adds a channel of dce's own message `kind` in `family` (schema from `schemas/`), and returns
@@ -135,7 +164,14 @@ impl LogWriter {
         metadata: &BTreeMap<String, String>,
     ) -> Result<u16> {
         let (name, encoding, data) = msg::schema_for(family, kind);
-        self.add_channel_with_schema(topic, name, encoding, data, msg::message_encoding(family, kind), metadata)
+        self.add_channel_with_schema(
+            topic,
+            name,
+            encoding,
+            data,
+            msg::message_encoding(family, kind),
+            metadata,
+        )
     }
 
     /// Adds a channel with any schema (`schema_encoding` "" and empty data: no schema).
@@ -150,16 +186,25 @@ impl LogWriter {
     ) -> Result<u16> {
         let path = self.path();
         let w = self.w()?;
-        let schema_id = if schema_encoding.is_empty() && schema_data.is_empty() && schema_name.is_empty() {
-            0
-        } else {
-            w.add_schema(schema_name, schema_encoding, schema_data).map_err(|e| mcap_err(&path, e))?
-        };
-        w.add_channel(schema_id, topic, message_encoding, metadata).map_err(|e| mcap_err(&path, e))
+        let schema_id =
+            if schema_encoding.is_empty() && schema_data.is_empty() && schema_name.is_empty() {
+                0
+            } else {
+                w.add_schema(schema_name, schema_encoding, schema_data)
+                    .map_err(|e| mcap_err(&path, e))?
+            };
+        w.add_channel(schema_id, topic, message_encoding, metadata)
+            .map_err(|e| mcap_err(&path, e))
     }
 
     /// Writes one message; sequence numbers count up per channel from 0.
-    pub fn write(&mut self, channel: u16, log_time_ns: u64, publish_time_ns: u64, bytes: &[u8]) -> Result<()> {
+    pub fn write(
+        &mut self,
+        channel: u16,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        bytes: &[u8],
+    ) -> Result<()> {
         let seq = self.sequences.entry(channel).or_insert(0);
         let sequence = *seq;
         *seq = seq.wrapping_add(1);
@@ -179,8 +224,15 @@ impl LogWriter {
             return Err(Error::Interrupted);
         }
         let path = self.path();
-        let header = mcap::records::MessageHeader { channel_id: channel, sequence, log_time: log_time_ns, publish_time: publish_time_ns };
-        self.w()?.write_to_known_channel(&header, bytes).map_err(|e| mcap_err(&path, e))?;
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence,
+            log_time: log_time_ns,
+            publish_time: publish_time_ns,
+        };
+        self.w()?
+            .write_to_known_channel(&header, bytes)
+            .map_err(|e| mcap_err(&path, e))?;
         self.messages += 1;
         Ok(())
     }
@@ -188,12 +240,21 @@ impl LogWriter {
     /// Writes a metadata record.
     pub fn write_metadata(&mut self, name: &str, map: &BTreeMap<String, String>) -> Result<()> {
         let path = self.path();
-        let m = mcap::records::Metadata { name: name.to_string(), metadata: map.clone() };
+        let m = mcap::records::Metadata {
+            name: name.to_string(),
+            metadata: map.clone(),
+        };
         self.w()?.write_metadata(&m).map_err(|e| mcap_err(&path, e))
     }
 
     /// Writes an attachment (e.g. a dataset's manifest or a model file).
-    pub fn attach(&mut self, name: &str, media_type: &str, log_time_ns: u64, data: &[u8]) -> Result<()> {
+    pub fn attach(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        log_time_ns: u64,
+        data: &[u8],
+    ) -> Result<()> {
         let path = self.path();
         let a = mcap::Attachment {
             log_time: log_time_ns,
@@ -213,10 +274,16 @@ impl LogWriter {
     /// Writes the summary and renames the file into place.
     pub fn finish(mut self) -> Result<()> {
         let path = self.path();
-        let mut w = self.writer.take().ok_or_else(|| Error::log(&path, "the log writer is finished"))?;
+        let mut w = self
+            .writer
+            .take()
+            .ok_or_else(|| Error::log(&path, "the log writer is finished"))?;
         w.finish().map_err(|e| mcap_err(&path, e))?;
         let file = w.into_inner();
-        let out = self.out.take().ok_or_else(|| Error::log(&path, "the log writer is finished"))?;
+        let out = self
+            .out
+            .take()
+            .ok_or_else(|| Error::log(&path, "the log writer is finished"))?;
         out.persist(file)
     }
 }

@@ -28,7 +28,10 @@ pub struct AxisPad {
 
 impl AxisPad {
     pub const fn symmetric(p: usize) -> Self {
-        AxisPad { before: p, after: p }
+        AxisPad {
+            before: p,
+            after: p,
+        }
     }
     pub fn is_symmetric(&self) -> bool {
         self.before == self.after
@@ -130,8 +133,16 @@ fn conv_out(n: usize, kernel: usize, stride: usize, pad: AxisPad) -> Option<usiz
     (padded >= kernel).then(|| (padded - kernel) / stride + 1)
 }
 
-fn deconv_out(n: usize, kernel: usize, stride: usize, padding: usize, output_padding: usize) -> Option<usize> {
-    ((n - 1) * stride + kernel + output_padding).checked_sub(2 * padding).filter(|&o| o > 0)
+fn deconv_out(
+    n: usize,
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+    output_padding: usize,
+) -> Option<usize> {
+    ((n - 1) * stride + kernel + output_padding)
+        .checked_sub(2 * padding)
+        .filter(|&o| o > 0)
 }
 
 fn too_small(input: (usize, usize), layer: &str) -> Error {
@@ -157,16 +168,44 @@ fn conv(
     let pad = [AxisPad::symmetric(pad.0), AxisPad::symmetric(pad.1)];
     let oh = conv_out(input.0, kernel, stride, pad[0]).ok_or_else(|| too_small(net_input, name))?;
     let ow = conv_out(input.1, kernel, stride, pad[1]).ok_or_else(|| too_small(net_input, name))?;
-    Ok(ConvSpec { name, in_channels, out_channels, kernel, stride, pad, input, output: (oh, ow) })
+    Ok(ConvSpec {
+        name,
+        in_channels,
+        out_channels,
+        kernel,
+        stride,
+        pad,
+        input,
+        output: (oh, ow),
+    })
 }
 
 /// Per axis: the padding whose output is `target`, symmetric if possible, nearest the paper's.
-fn skip_pad(n: usize, kernel: usize, stride: usize, paper_pad: usize, target: usize) -> Option<AxisPad> {
+fn skip_pad(
+    n: usize,
+    kernel: usize,
+    stride: usize,
+    paper_pad: usize,
+    target: usize,
+) -> Option<AxisPad> {
     let paper_total = 2 * paper_pad;
     (0..=2 * kernel)
-        .filter(|&total| conv_out(n, kernel, stride, AxisPad { before: total / 2, after: total - total / 2 }) == Some(target))
+        .filter(|&total| {
+            conv_out(
+                n,
+                kernel,
+                stride,
+                AxisPad {
+                    before: total / 2,
+                    after: total - total / 2,
+                },
+            ) == Some(target)
+        })
         .min_by_key(|&total| (total % 2, total.abs_diff(paper_total), total))
-        .map(|total| AxisPad { before: total / 2, after: total - total / 2 })
+        .map(|total| AxisPad {
+            before: total / 2,
+            after: total - total / 2,
+        })
 }
 
 /// A skip-branch convolution whose output must equal `target`.
@@ -190,7 +229,16 @@ fn skip_conv(
             net_input.1, net_input.0, target.1, target.0
         )));
     };
-    Ok(ConvSpec { name, in_channels, out_channels, kernel, stride, pad: [ph, pw], input, output: target })
+    Ok(ConvSpec {
+        name,
+        in_channels,
+        out_channels,
+        kernel,
+        stride,
+        pad: [ph, pw],
+        input,
+        output: target,
+    })
 }
 
 /// Output paddings (op2, op4, op6, op7) of one axis and the decoder's output on it.
@@ -207,7 +255,9 @@ fn decoder_output_paddings(grid: usize, target: usize) -> Option<([usize; 4], us
                         .and_then(|n| deconv_out(n, 6, 4, 2, op4))
                         .and_then(|n| deconv_out(n, 6, 2, 0, op6))
                         .and_then(|n| deconv_out(n, 4, 2, 2, op7));
-                    let Some(out) = n.filter(|&o| o >= target) else { continue };
+                    let Some(out) = n.filter(|&o| o >= target) else {
+                        continue;
+                    };
                     let ops = [op2, op4, op6, op7];
                     let key = (out - target, op4, ops);
                     if best.as_ref().is_none_or(|(k, _)| key < *k) {
@@ -232,19 +282,35 @@ fn deconv(
     input: (usize, usize),
     net_input: (usize, usize),
 ) -> Result<DeconvSpec> {
-    let oh = deconv_out(input.0, kernel, stride, padding, output_padding.0).ok_or_else(|| too_small(net_input, name))?;
-    let ow = deconv_out(input.1, kernel, stride, padding, output_padding.1).ok_or_else(|| too_small(net_input, name))?;
-    Ok(DeconvSpec { name, in_channels, out_channels, kernel, stride, padding, output_padding, input, output: (oh, ow) })
+    let oh = deconv_out(input.0, kernel, stride, padding, output_padding.0)
+        .ok_or_else(|| too_small(net_input, name))?;
+    let ow = deconv_out(input.1, kernel, stride, padding, output_padding.1)
+        .ok_or_else(|| too_small(net_input, name))?;
+    Ok(DeconvSpec {
+        name,
+        in_channels,
+        out_channels,
+        kernel,
+        stride,
+        padding,
+        output_padding,
+        input,
+        output: (oh, ow),
+    })
 }
 
 impl Architecture {
     /// The network for an input of `height` x `width` pixels and a latent of `latent` numbers.
     pub fn derive(height: usize, width: usize, latent: usize) -> Result<Self> {
         if latent == 0 || latent > 65536 {
-            return Err(Error::usage(format!("latent size {latent}: need 1..=65536")));
+            return Err(Error::usage(format!(
+                "latent size {latent}: need 1..=65536"
+            )));
         }
         if height > 8192 || width > 8192 {
-            return Err(Error::usage(format!("input {width}x{height} (width x height): at most 8192 per side")));
+            return Err(Error::usage(format!(
+                "input {width}x{height} (width x height): at most 8192 per side"
+            )));
         }
         if height < MIN_SIDE || width < MIN_SIDE {
             return Err(too_small((height, width), "conv0"));
@@ -254,13 +320,42 @@ impl Architecture {
         let conv0_1 = conv("conv0_1", 32, 32, 3, 2, (2, 2), conv0.output, net)?;
         let conv1_0 = conv("conv1_0", 32, 32, 5, 2, (1, 1), conv0_1.output, net)?;
         let conv1_1 = conv("conv1_1", 32, 64, 3, 1, (1, 1), conv1_0.output, net)?;
-        let conv0_jump_2 = skip_conv("conv0_jump_2", 32, 64, 4, 2, (1, 1), conv0_1.output, conv1_1.output, net)?;
+        let conv0_jump_2 = skip_conv(
+            "conv0_jump_2",
+            32,
+            64,
+            4,
+            2,
+            (1, 1),
+            conv0_1.output,
+            conv1_1.output,
+            net,
+        )?;
         let conv2_0 = conv("conv2_0", 64, 64, 5, 2, (2, 2), conv1_1.output, net)?;
         let conv2_1 = conv("conv2_1", 64, 128, 3, 2, (1, 1), conv2_0.output, net)?;
-        let conv1_jump_3 = skip_conv("conv1_jump_3", 64, 128, 5, 4, (2, 1), conv1_1.output, conv2_1.output, net)?;
+        let conv1_jump_3 = skip_conv(
+            "conv1_jump_3",
+            64,
+            128,
+            5,
+            4,
+            (2, 1),
+            conv1_1.output,
+            conv2_1.output,
+            net,
+        )?;
         let grid = conv2_1.output;
         let pad3 = |n: usize| 5usize.saturating_sub(n).div_ceil(2);
-        let conv3_0 = conv("conv3_0", 128, 128, 5, 2, (pad3(grid.0), pad3(grid.1)), grid, net)?;
+        let conv3_0 = conv(
+            "conv3_0",
+            128,
+            128,
+            5,
+            2,
+            (pad3(grid.0), pad3(grid.1)),
+            grid,
+            net,
+        )?;
         let flat = 128 * conv3_0.output.0 * conv3_0.output.1;
         let encoder = EncoderSpec {
             conv0,
@@ -272,12 +367,22 @@ impl Architecture {
             conv2_1,
             conv1_jump_3,
             conv3_0,
-            dense0: LinearSpec { name: "dense0", in_features: flat, out_features: 512 },
-            dense1: LinearSpec { name: "dense1", in_features: 512, out_features: 2 * latent },
+            dense0: LinearSpec {
+                name: "dense0",
+                in_features: flat,
+                out_features: 512,
+            },
+            dense1: LinearSpec {
+                name: "dense1",
+                in_features: 512,
+                out_features: 2 * latent,
+            },
         };
 
-        let (ops_h, _) = decoder_output_paddings(grid.0, height).ok_or_else(|| too_small(net, "deconv7"))?;
-        let (ops_w, _) = decoder_output_paddings(grid.1, width).ok_or_else(|| too_small(net, "deconv7"))?;
+        let (ops_h, _) =
+            decoder_output_paddings(grid.0, height).ok_or_else(|| too_small(net, "deconv7"))?;
+        let (ops_w, _) =
+            decoder_output_paddings(grid.1, width).ok_or_else(|| too_small(net, "deconv7"))?;
         let op = |i: usize| (ops_h[i], ops_w[i]);
         let deconv1 = deconv("deconv1", 128, 128, 3, 1, 1, (0, 0), grid, net)?;
         let deconv2 = deconv("deconv2", 128, 64, 5, 2, 2, op(0), deconv1.output, net)?;
@@ -285,8 +390,16 @@ impl Architecture {
         let deconv6 = deconv("deconv6", 32, 16, 6, 2, 0, op(2), deconv4.output, net)?;
         let deconv7 = deconv("deconv7", 16, 1, 4, 2, 2, op(3), deconv6.output, net)?;
         let decoder = DecoderSpec {
-            dense: LinearSpec { name: "dense", in_features: latent, out_features: 512 },
-            dense1: LinearSpec { name: "dense1", in_features: 512, out_features: GRID_CHANNELS * grid.0 * grid.1 },
+            dense: LinearSpec {
+                name: "dense",
+                in_features: latent,
+                out_features: 512,
+            },
+            dense1: LinearSpec {
+                name: "dense1",
+                in_features: 512,
+                out_features: GRID_CHANNELS * grid.0 * grid.1,
+            },
             grid,
             deconv1,
             deconv2,
@@ -294,13 +407,28 @@ impl Architecture {
             deconv6,
             deconv7,
         };
-        Ok(Architecture { input: net, latent, encoder, decoder })
+        Ok(Architecture {
+            input: net,
+            latent,
+            encoder,
+            decoder,
+        })
     }
 
     /// The encoder's convolutions in state-dict order.
     pub fn encoder_convs(&self) -> [&ConvSpec; 9] {
         let e = &self.encoder;
-        [&e.conv0, &e.conv0_1, &e.conv1_0, &e.conv1_1, &e.conv0_jump_2, &e.conv2_0, &e.conv2_1, &e.conv1_jump_3, &e.conv3_0]
+        [
+            &e.conv0,
+            &e.conv0_1,
+            &e.conv1_0,
+            &e.conv1_1,
+            &e.conv0_jump_2,
+            &e.conv2_0,
+            &e.conv2_1,
+            &e.conv1_jump_3,
+            &e.conv3_0,
+        ]
     }
 
     /// The decoder's transposed convolutions in state-dict order.
@@ -313,32 +441,73 @@ impl Architecture {
     /// (`encoder.conv0.weight`, `encoder.conv0.bias`, ..., `img_decoder.deconv7.bias`).
     pub fn parameters(&self) -> Vec<ParameterSpec> {
         let mut out = Vec::new();
-        let mut push = |name: String, shape: Vec<usize>, fan_in: usize| out.push(ParameterSpec { name, shape, fan_in });
+        let mut push = |name: String, shape: Vec<usize>, fan_in: usize| {
+            out.push(ParameterSpec {
+                name,
+                shape,
+                fan_in,
+            })
+        };
         for c in self.encoder_convs() {
             let fan_in = c.in_channels * c.kernel * c.kernel;
-            push(format!("encoder.{}.weight", c.name), vec![c.out_channels, c.in_channels, c.kernel, c.kernel], fan_in);
-            push(format!("encoder.{}.bias", c.name), vec![c.out_channels], fan_in);
+            push(
+                format!("encoder.{}.weight", c.name),
+                vec![c.out_channels, c.in_channels, c.kernel, c.kernel],
+                fan_in,
+            );
+            push(
+                format!("encoder.{}.bias", c.name),
+                vec![c.out_channels],
+                fan_in,
+            );
         }
         for l in [&self.encoder.dense0, &self.encoder.dense1] {
-            push(format!("encoder.{}.weight", l.name), vec![l.out_features, l.in_features], l.in_features);
-            push(format!("encoder.{}.bias", l.name), vec![l.out_features], l.in_features);
+            push(
+                format!("encoder.{}.weight", l.name),
+                vec![l.out_features, l.in_features],
+                l.in_features,
+            );
+            push(
+                format!("encoder.{}.bias", l.name),
+                vec![l.out_features],
+                l.in_features,
+            );
         }
         for l in [&self.decoder.dense, &self.decoder.dense1] {
-            push(format!("img_decoder.{}.weight", l.name), vec![l.out_features, l.in_features], l.in_features);
-            push(format!("img_decoder.{}.bias", l.name), vec![l.out_features], l.in_features);
+            push(
+                format!("img_decoder.{}.weight", l.name),
+                vec![l.out_features, l.in_features],
+                l.in_features,
+            );
+            push(
+                format!("img_decoder.{}.bias", l.name),
+                vec![l.out_features],
+                l.in_features,
+            );
         }
         for d in self.decoder_deconvs() {
             // PyTorch computes a transposed convolution's fan-in from weight.size(1) = out channels.
             let fan_in = d.out_channels * d.kernel * d.kernel;
-            push(format!("img_decoder.{}.weight", d.name), vec![d.in_channels, d.out_channels, d.kernel, d.kernel], fan_in);
-            push(format!("img_decoder.{}.bias", d.name), vec![d.out_channels], fan_in);
+            push(
+                format!("img_decoder.{}.weight", d.name),
+                vec![d.in_channels, d.out_channels, d.kernel, d.kernel],
+                fan_in,
+            );
+            push(
+                format!("img_decoder.{}.bias", d.name),
+                vec![d.out_channels],
+                fan_in,
+            );
         }
         out
     }
 
     /// Number of trainable numbers.
     pub fn parameter_count(&self) -> usize {
-        self.parameters().iter().map(|p| p.shape.iter().product::<usize>()).sum()
+        self.parameters()
+            .iter()
+            .map(|p| p.shape.iter().product::<usize>())
+            .sum()
     }
 
     /// The decoder's output (height, width) before cropping to the input.
@@ -348,11 +517,23 @@ impl Architecture {
 
     /// Multiply-adds of one forward pass of one image (encoder, decoder), for speed reports.
     pub fn forward_macs(&self) -> (u64, u64) {
-        let conv = |c: &ConvSpec| (c.output.0 * c.output.1 * c.out_channels * c.in_channels * c.kernel * c.kernel) as u64;
-        let deconv = |d: &DeconvSpec| (d.input.0 * d.input.1 * d.in_channels * d.out_channels * d.kernel * d.kernel) as u64;
+        let conv = |c: &ConvSpec| {
+            (c.output.0 * c.output.1 * c.out_channels * c.in_channels * c.kernel * c.kernel) as u64
+        };
+        let deconv = |d: &DeconvSpec| {
+            (d.input.0 * d.input.1 * d.in_channels * d.out_channels * d.kernel * d.kernel) as u64
+        };
         let lin = |l: &LinearSpec| (l.in_features * l.out_features) as u64;
-        let enc = self.encoder_convs().iter().map(|c| conv(c)).sum::<u64>() + lin(&self.encoder.dense0) + lin(&self.encoder.dense1);
-        let dec = self.decoder_deconvs().iter().map(|d| deconv(d)).sum::<u64>() + lin(&self.decoder.dense) + lin(&self.decoder.dense1);
+        let enc = self.encoder_convs().iter().map(|c| conv(c)).sum::<u64>()
+            + lin(&self.encoder.dense0)
+            + lin(&self.encoder.dense1);
+        let dec = self
+            .decoder_deconvs()
+            .iter()
+            .map(|d| deconv(d))
+            .sum::<u64>()
+            + lin(&self.decoder.dense)
+            + lin(&self.decoder.dense1);
         (enc, dec)
     }
 }
@@ -382,7 +563,10 @@ mod tests {
         assert_eq!(e.conv0_jump_2.pad, [AxisPad::symmetric(1); 2]);
         assert_eq!(e.conv2_0.output, (17, 30));
         assert_eq!(e.conv2_1.output, (9, 15));
-        assert_eq!(e.conv1_jump_3.pad, [AxisPad::symmetric(2), AxisPad::symmetric(1)]);
+        assert_eq!(
+            e.conv1_jump_3.pad,
+            [AxisPad::symmetric(2), AxisPad::symmetric(1)]
+        );
         assert_eq!(e.conv3_0.pad, [AxisPad::symmetric(0); 2]);
         assert_eq!(e.conv3_0.output, (3, 6));
         assert_eq!(e.dense0.in_features, 2304);
@@ -422,7 +606,10 @@ mod tests {
                 let a = Architecture::derive(h, w, 8).unwrap_or_else(|e| panic!("{w}x{h}: {e}"));
                 let out = a.decoder_output();
                 assert!(out.0 >= h && out.1 >= w, "{w}x{h}: decoder gives {out:?}");
-                assert!(out.0 - h < 32 && out.1 - w < 32, "{w}x{h}: decoder gives {out:?}");
+                assert!(
+                    out.0 - h < 32 && out.1 - w < 32,
+                    "{w}x{h}: decoder gives {out:?}"
+                );
                 assert_eq!(a.encoder.conv0_jump_2.output, a.encoder.conv1_1.output);
                 assert_eq!(a.encoder.conv1_jump_3.output, a.encoder.conv2_1.output);
             }

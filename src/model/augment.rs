@@ -26,7 +26,12 @@ pub struct AugmentOptions {
 
 impl AugmentOptions {
     pub fn standard() -> Self {
-        AugmentOptions { flip: true, band_probability: 0.5, max_pixel_dropout: 0.02, noise_per_m2: 0.005 }
+        AugmentOptions {
+            flip: true,
+            band_probability: 0.5,
+            max_pixel_dropout: 0.02,
+            noise_per_m2: 0.005,
+        }
     }
 }
 
@@ -47,7 +52,14 @@ fn flip_rows(img: &mut DepthImage) {
 
 /// Augments one sample in place: `input` is the depth the network reads, `target` what it
 /// must reconstruct (collision image or clean depth), both at the size `intrinsics` describe.
-pub fn augment(input: &mut DepthImage, target: &mut DepthImage, intrinsics: &Intrinsics, limits: RangeLimits, opts: &AugmentOptions, rng: &mut Rng) {
+pub fn augment(
+    input: &mut DepthImage,
+    target: &mut DepthImage,
+    intrinsics: &Intrinsics,
+    limits: RangeLimits,
+    opts: &AugmentOptions,
+    rng: &mut Rng,
+) {
     let (w, h) = (input.width as usize, input.height as usize);
     if opts.flip && principal_point_centred(intrinsics) && rng.uniform() < 0.5 {
         flip_rows(input);
@@ -87,7 +99,11 @@ mod tests {
     use super::*;
 
     fn ramp(w: u32, h: u32) -> DepthImage {
-        DepthImage { width: w, height: h, depth_m: (0..w * h).map(|i| 1.0 + (i % w) as f32 * 0.5).collect() }
+        DepthImage {
+            width: w,
+            height: h,
+            depth_m: (0..w * h).map(|i| 1.0 + (i % w) as f32 * 0.5).collect(),
+        }
     }
 
     #[test]
@@ -96,7 +112,12 @@ mod tests {
         let centred = Intrinsics::from_hfov(16, 8, 90.0);
         let mut off = centred;
         off.cx = 3.0;
-        let opts = AugmentOptions { band_probability: 0.0, max_pixel_dropout: 0.0, noise_per_m2: 0.0, ..AugmentOptions::standard() };
+        let opts = AugmentOptions {
+            band_probability: 0.0,
+            max_pixel_dropout: 0.0,
+            noise_per_m2: 0.0,
+            ..AugmentOptions::standard()
+        };
         let (mut flipped, mut never) = (0, 0);
         for seed in 0..40 {
             let (mut x, mut t) = (ramp(16, 8), ramp(16, 8));
@@ -120,11 +141,28 @@ mod tests {
     fn noise_grows_with_depth_and_dropouts_make_invalid_pixels() {
         let limits = RangeLimits::default();
         let k = Intrinsics::from_hfov(200, 100, 90.0);
-        let opts = AugmentOptions { flip: false, band_probability: 1.0, ..AugmentOptions::standard() };
-        let near = DepthImage { width: 200, height: 100, depth_m: vec![1.0; 20000] };
-        let far = DepthImage { width: 200, height: 100, depth_m: vec![8.0; 20000] };
+        let opts = AugmentOptions {
+            flip: false,
+            band_probability: 1.0,
+            ..AugmentOptions::standard()
+        };
+        let near = DepthImage {
+            width: 200,
+            height: 100,
+            depth_m: vec![1.0; 20000],
+        };
+        let far = DepthImage {
+            width: 200,
+            height: 100,
+            depth_m: vec![8.0; 20000],
+        };
         let spread = |img: &DepthImage| {
-            let v: Vec<f64> = img.depth_m.iter().filter(|d| **d > 0.0 && d.is_finite()).map(|d| *d as f64).collect();
+            let v: Vec<f64> = img
+                .depth_m
+                .iter()
+                .filter(|d| **d > 0.0 && d.is_finite())
+                .map(|d| *d as f64)
+                .collect();
             let m = v.iter().sum::<f64>() / v.len() as f64;
             (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
         };
@@ -137,6 +175,9 @@ mod tests {
         let (sn, sf) = (spread(&xn), spread(&xf));
         assert!((sn - 0.005).abs() < 0.002, "{sn}");
         assert!((sf - 0.32).abs() < 0.05, "{sf}");
-        assert!(xn.depth_m.contains(&0.0), "dropout bands leave invalid pixels");
+        assert!(
+            xn.depth_m.contains(&0.0),
+            "dropout bands leave invalid pixels"
+        );
     }
 }

@@ -97,12 +97,16 @@ pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
                 .filter_map(|e| e.ok().map(|e| e.path()))
                 .filter(|e| {
                     let ext = e.extension().and_then(|x| x.to_str()).unwrap_or("");
-                    (e.is_file() && (ext == "mcap" || ext == "bag")) || (e.is_dir() && crate::bag::is_bag(e))
+                    (e.is_file() && (ext == "mcap" || ext == "bag"))
+                        || (e.is_dir() && crate::bag::is_bag(e))
                 })
                 .collect();
             entries.sort();
             if entries.is_empty() {
-                return Err(Error::usage(format!("{}: a folder with no .mcap or .bag logs in it", p.display())));
+                return Err(Error::usage(format!(
+                    "{}: a folder with no .mcap or .bag logs in it",
+                    p.display()
+                )));
             }
             out.extend(entries);
         } else {
@@ -115,7 +119,9 @@ pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
 /// The `dce.collision` metadata record of an MCAP log (how `dce collide` made its collision
 /// images: `robot_radius_m`, `method`, `min_range_m`, `max_range_m`, ...), found through the
 /// summary's metadata index; `None` for bags, logs without a summary or without the record.
-pub fn collision_metadata(path: &Path) -> Result<Option<std::collections::BTreeMap<String, String>>> {
+pub fn collision_metadata(
+    path: &Path,
+) -> Result<Option<std::collections::BTreeMap<String, String>>> {
     use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
     use std::io::{Read, Seek, SeekFrom};
     if path.is_dir() {
@@ -123,7 +129,8 @@ pub fn collision_metadata(path: &Path) -> Result<Option<std::collections::BTreeM
     }
     let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
-    let mut reader = SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
+    let mut reader =
+        SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
     while let Some(event) = reader.next_event() {
         let Ok(event) = event else { return Ok(None) };
         match event {
@@ -137,16 +144,35 @@ pub fn collision_metadata(path: &Path) -> Result<Option<std::collections::BTreeM
             }
         }
     }
-    let Some(summary) = reader.finish() else { return Ok(None) };
-    for index in summary.metadata_indexes.iter().filter(|i| i.name == "dce.collision") {
+    let Some(summary) = reader.finish() else {
+        return Ok(None);
+    };
+    for index in summary
+        .metadata_indexes
+        .iter()
+        .filter(|i| i.name == "dce.collision")
+    {
         // A metadata record is small; refuse absurd index lengths rather than allocate them.
-        if index.length < 9 || index.length > (16 << 20) || index.offset.saturating_add(index.length) > len {
+        if index.length < 9
+            || index.length > (16 << 20)
+            || index.offset.saturating_add(index.length) > len
+        {
             continue;
         }
         let mut buf = vec![0u8; index.length as usize];
-        f.seek(SeekFrom::Start(index.offset)).and_then(|_| f.read_exact(&mut buf)).map_err(|e| Error::io(path, e))?;
-        let body_len = u64::from_le_bytes([buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8]]);
-        let Some(body) = buf.get(9..).filter(|b| b.len() as u64 >= body_len).map(|b| &b[..body_len as usize]) else { continue };
+        f.seek(SeekFrom::Start(index.offset))
+            .and_then(|_| f.read_exact(&mut buf))
+            .map_err(|e| Error::io(path, e))?;
+        let body_len = u64::from_le_bytes([
+            buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8],
+        ]);
+        let Some(body) = buf
+            .get(9..)
+            .filter(|b| b.len() as u64 >= body_len)
+            .map(|b| &b[..body_len as usize])
+        else {
+            continue;
+        };
         if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(buf[0], body) {
             return Ok(Some(m.metadata));
         }
@@ -242,7 +268,10 @@ impl TrainingSet {
     /// topics for a DCE), and hashes each log for its content id.
     pub fn open(paths: &[PathBuf], opts: DataOptions) -> Result<Self> {
         if !(0.0..1.0).contains(&opts.test_fraction) {
-            return Err(Error::usage(format!("--test-fraction {}: need 0 <= f < 1", opts.test_fraction)));
+            return Err(Error::usage(format!(
+                "--test-fraction {}: need 0 <= f < 1",
+                opts.test_fraction
+            )));
         }
         let paths = expand_paths(paths)?;
         if paths.is_empty() {
@@ -274,7 +303,14 @@ impl TrainingSet {
             let chunks = log.chunk_count()?;
             let id = content_id(&path)?;
             let collision = collision_metadata(&path)?;
-            sources.push(Source { path, log, id, depth_topics, chunks, collision });
+            sources.push(Source {
+                path,
+                log,
+                id,
+                depth_topics,
+                chunks,
+                collision,
+            });
         }
         let mut h = Sha256::new();
         h.update(b"dce-training-data-1");
@@ -288,7 +324,12 @@ impl TrainingSet {
             }
         }
         let fingerprint = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
-        Ok(TrainingSet { sources, opts, fingerprint, stats: Mutex::new(ReadStats::default()) })
+        Ok(TrainingSet {
+            sources,
+            opts,
+            fingerprint,
+            stats: Mutex::new(ReadStats::default()),
+        })
     }
 
     pub fn sources(&self) -> &[Source] {
@@ -310,7 +351,14 @@ impl TrainingSet {
     pub fn robot_radius_m(&self) -> Result<Option<f32>> {
         let mut found: Option<(f32, &Path)> = None;
         for s in &self.sources {
-            let Some(r) = s.collision.as_ref().and_then(|m| m.get("robot_radius_m")).and_then(|r| r.parse::<f32>().ok()) else { continue };
+            let Some(r) = s
+                .collision
+                .as_ref()
+                .and_then(|m| m.get("robot_radius_m"))
+                .and_then(|r| r.parse::<f32>().ok())
+            else {
+                continue;
+            };
             match found {
                 Some((r0, p0)) if (r0 - r).abs() > 1e-6 => {
                     return Err(Error::usage(format!(
@@ -331,7 +379,12 @@ impl TrainingSet {
         self.sources
             .iter()
             .filter_map(|s| {
-                let m = s.collision.as_ref()?.get("max_range_m")?.parse::<f32>().ok()?;
+                let m = s
+                    .collision
+                    .as_ref()?
+                    .get("max_range_m")?
+                    .parse::<f32>()
+                    .ok()?;
                 Some((s.path.clone(), m))
             })
             .collect()
@@ -344,7 +397,11 @@ impl TrainingSet {
 
     /// Every reading unit, in file order.
     pub fn units(&self) -> Vec<Unit> {
-        self.sources.iter().enumerate().flat_map(|(source, s)| (0..s.chunks).map(move |chunk| Unit { source, chunk })).collect()
+        self.sources
+            .iter()
+            .enumerate()
+            .flat_map(|(source, s)| (0..s.chunks).map(move |chunk| Unit { source, chunk }))
+            .collect()
     }
 
     fn note_skipped(&self, reason: String) {
@@ -366,14 +423,21 @@ impl TrainingSet {
 
     fn frames_of(&self, unit: Unit, topics: &[String]) -> Result<Vec<crate::log::DepthFrame>> {
         let src = &self.sources[unit.source];
-        let items = src.log.frames_in_chunk(unit.chunk, topics, &self.raw_read_options())?;
+        let items = src
+            .log
+            .frames_in_chunk(unit.chunk, topics, &self.raw_read_options())?;
         let mut out = Vec::with_capacity(items.len());
         for item in items {
             match item {
                 FrameItem::Frame(f) => out.push(*f),
-                FrameItem::Skipped { topic, log_time_ns, reason } => {
-                    self.note_skipped(format!("{}: {topic} at {log_time_ns} ns: {reason}", src.path.display()))
-                }
+                FrameItem::Skipped {
+                    topic,
+                    log_time_ns,
+                    reason,
+                } => self.note_skipped(format!(
+                    "{}: {topic} at {log_time_ns} ns: {reason}",
+                    src.path.display()
+                )),
             }
         }
         Ok(out)
@@ -381,7 +445,10 @@ impl TrainingSet {
 
     /// The pairs of one unit (all splits), in log-time order per topic.
     pub fn read_unit(&self, unit: Unit) -> Result<Vec<Pair>> {
-        let src = self.sources.get(unit.source).ok_or_else(|| Error::usage(format!("no source {}", unit.source)))?;
+        let src = self
+            .sources
+            .get(unit.source)
+            .ok_or_else(|| Error::usage(format!("no source {}", unit.source)))?;
         let dce = self.opts.kind == ModelKind::Dce;
         let mut topics = Vec::new();
         for t in &src.depth_topics {
@@ -391,7 +458,11 @@ impl TrainingSet {
             }
         }
         let frames = self.frames_of(unit, &topics)?;
-        let depth_of: HashMap<&str, &str> = src.depth_topics.iter().map(|t| (t.as_str(), t.as_str())).collect();
+        let depth_of: HashMap<&str, &str> = src
+            .depth_topics
+            .iter()
+            .map(|t| (t.as_str(), t.as_str()))
+            .collect();
         let mut depths = Vec::new();
         // (depth topic, log time) -> collision image.
         let mut collisions: HashMap<(String, u64), DepthImage> = HashMap::new();
@@ -402,18 +473,40 @@ impl TrainingSet {
                 collisions.insert((t.to_string(), f.log_time_ns), f.image);
             }
         }
-        if dce && depths.iter().any(|d| !collisions.contains_key(&(d.topic.clone(), d.log_time_ns))) {
-            let collision_topics: Vec<String> = src.depth_topics.iter().map(|t| collision_topic(t)).collect();
-            for neighbour in [unit.chunk.checked_add(1), unit.chunk.checked_sub(1)].into_iter().flatten() {
+        if dce
+            && depths
+                .iter()
+                .any(|d| !collisions.contains_key(&(d.topic.clone(), d.log_time_ns)))
+        {
+            let collision_topics: Vec<String> = src
+                .depth_topics
+                .iter()
+                .map(|t| collision_topic(t))
+                .collect();
+            for neighbour in [unit.chunk.checked_add(1), unit.chunk.checked_sub(1)]
+                .into_iter()
+                .flatten()
+            {
                 if neighbour >= src.chunks {
                     continue;
                 }
-                for f in self.frames_of(Unit { source: unit.source, chunk: neighbour }, &collision_topics)? {
+                for f in self.frames_of(
+                    Unit {
+                        source: unit.source,
+                        chunk: neighbour,
+                    },
+                    &collision_topics,
+                )? {
                     if let Some(t) = f.topic.strip_suffix("/collision") {
-                        collisions.entry((t.to_string(), f.log_time_ns)).or_insert(f.image);
+                        collisions
+                            .entry((t.to_string(), f.log_time_ns))
+                            .or_insert(f.image);
                     }
                 }
-                if depths.iter().all(|d| collisions.contains_key(&(d.topic.clone(), d.log_time_ns))) {
+                if depths
+                    .iter()
+                    .all(|d| collisions.contains_key(&(d.topic.clone(), d.log_time_ns)))
+                {
                     break;
                 }
             }
@@ -456,7 +549,15 @@ impl TrainingSet {
                 }
             }
             let split = split_of(&src.id, f.log_time_ns, self.opts.test_fraction);
-            let mut pair = Pair { source: unit.source, topic: f.topic, log_time_ns: f.log_time_ns, split, depth, collision, intrinsics: f.intrinsics };
+            let mut pair = Pair {
+                source: unit.source,
+                topic: f.topic,
+                log_time_ns: f.log_time_ns,
+                split,
+                depth,
+                collision,
+                intrinsics: f.intrinsics,
+            };
             if let Some((w, h)) = self.opts.resize_to {
                 if (pair.depth.width, pair.depth.height) != (w, h) {
                     pair.depth = pair.depth.resized_nearest(w, h);
@@ -471,7 +572,14 @@ impl TrainingSet {
 
     /// The pairs of `split` (`None`: all), in file order.
     pub fn pairs(&self, split: Option<Split>) -> Pairs<'_> {
-        Pairs { set: self, units: self.units(), next: 0, queue: std::collections::VecDeque::new(), split, failed: false }
+        Pairs {
+            set: self,
+            units: self.units(),
+            next: 0,
+            queue: std::collections::VecDeque::new(),
+            split,
+            failed: false,
+        }
     }
 
     /// The pairs of `split` for one epoch, in an order drawn from `seed` and `epoch`: units in a
@@ -479,7 +587,16 @@ impl TrainingSet {
     pub fn shuffled(&self, split: Split, seed: u64, epoch: u64, buffer: usize) -> Shuffled<'_> {
         let mut units = self.units();
         Rng::derive(seed, "units", &[epoch]).shuffle(&mut units);
-        Shuffled { set: self, split, units, next: 0, buffer: Vec::new(), capacity: buffer.max(1), rng: Rng::derive(seed, "buffer", &[epoch]), failed: false }
+        Shuffled {
+            set: self,
+            split,
+            units,
+            next: 0,
+            buffer: Vec::new(),
+            capacity: buffer.max(1),
+            rng: Rng::derive(seed, "buffer", &[epoch]),
+            failed: false,
+        }
     }
 }
 
@@ -506,7 +623,11 @@ impl Iterator for Pairs<'_> {
             let unit = *self.units.get(self.next)?;
             self.next += 1;
             match self.set.read_unit(unit) {
-                Ok(pairs) => self.queue.extend(pairs.into_iter().filter(|p| self.split.is_none_or(|s| s == p.split))),
+                Ok(pairs) => self.queue.extend(
+                    pairs
+                        .into_iter()
+                        .filter(|p| self.split.is_none_or(|s| s == p.split)),
+                ),
                 Err(e) => {
                     self.failed = true;
                     return Some(Err(e));
@@ -538,7 +659,9 @@ impl Iterator for Shuffled<'_> {
             let unit = self.units[self.next];
             self.next += 1;
             match self.set.read_unit(unit) {
-                Ok(pairs) => self.buffer.extend(pairs.into_iter().filter(|p| p.split == self.split)),
+                Ok(pairs) => self
+                    .buffer
+                    .extend(pairs.into_iter().filter(|p| p.split == self.split)),
                 Err(e) => {
                     self.failed = true;
                     return Some(Err(e));
@@ -561,7 +684,9 @@ mod tests {
     fn split_is_stable_and_near_the_fraction() {
         let id = [7u8; 32];
         let n = 20000;
-        let test = (0..n).filter(|t| split_of(&id, *t * 33_333_333, 0.15) == Split::Test).count();
+        let test = (0..n)
+            .filter(|t| split_of(&id, *t * 33_333_333, 0.15) == Split::Test)
+            .count();
         assert!((test as f64 / n as f64 - 0.15).abs() < 0.01, "{test}");
         assert_eq!(split_of(&id, 5, 0.15), split_of(&id, 5, 0.15));
         assert!((0..100).all(|t| split_of(&id, t, 0.0) == Split::Train));

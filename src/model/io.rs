@@ -42,7 +42,12 @@ impl ModelMeta {
         m.insert("dce.latent".into(), self.latent.to_string());
         m.insert("dce.input_width".into(), self.input_width.to_string());
         m.insert("dce.input_height".into(), self.input_height.to_string());
-        m.insert("dce.robot_radius_m".into(), self.robot_radius_m.map(|r| r.to_string()).unwrap_or_else(|| "none".into()));
+        m.insert(
+            "dce.robot_radius_m".into(),
+            self.robot_radius_m
+                .map(|r| r.to_string())
+                .unwrap_or_else(|| "none".into()),
+        );
         m.insert("dce.min_range_m".into(), self.limits.min_m.to_string());
         m.insert("dce.max_range_m".into(), self.limits.max_m.to_string());
         m.insert("dce.training_data".into(), self.training_data.clone());
@@ -53,9 +58,12 @@ impl ModelMeta {
     /// Reads the metadata back; `path` is for messages.
     pub fn from_header(header: &HashMap<String, String>, path: &Path) -> Result<Self> {
         let get = |k: &str| {
-            header
-                .get(k)
-                .ok_or_else(|| model_err(path, format!("the header has no {k} entry (was the file written by dce?)")))
+            header.get(k).ok_or_else(|| {
+                model_err(
+                    path,
+                    format!("the header has no {k} entry (was the file written by dce?)"),
+                )
+            })
         };
         if header.get(FORMAT_KEY).map(String::as_str) != Some(FORMAT) {
             return Err(model_err(
@@ -68,13 +76,22 @@ impl ModelMeta {
         }
         let num = |k: &str| -> Result<f64> {
             let v = get(k)?;
-            v.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| model_err(path, format!("{k} = {v:?} is not a number")))
+            v.parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| model_err(path, format!("{k} = {v:?} is not a number")))
         };
         let int = |k: &str| -> Result<u32> {
             let v = get(k)?;
-            v.parse::<u32>().map_err(|_| model_err(path, format!("{k} = {v:?} is not a whole number")))
+            v.parse::<u32>()
+                .map_err(|_| model_err(path, format!("{k} = {v:?} is not a whole number")))
         };
-        let kind = ModelKind::parse(get("dce.kind")?).ok_or_else(|| model_err(path, format!("dce.kind = {:?}: expected dce or vae", header["dce.kind"])))?;
+        let kind = ModelKind::parse(get("dce.kind")?).ok_or_else(|| {
+            model_err(
+                path,
+                format!("dce.kind = {:?}: expected dce or vae", header["dce.kind"]),
+            )
+        })?;
         let preset = Preset::parse(get("dce.preset")?).map_err(|e| model_err(path, e))?;
         let radius = match get("dce.robot_radius_m")?.as_str() {
             "none" => None,
@@ -87,7 +104,10 @@ impl ModelMeta {
             input_width: int("dce.input_width")?,
             input_height: int("dce.input_height")?,
             robot_radius_m: radius,
-            limits: RangeLimits { min_m: num("dce.min_range_m")? as f32, max_m: num("dce.max_range_m")? as f32 },
+            limits: RangeLimits {
+                min_m: num("dce.min_range_m")? as f32,
+                max_m: num("dce.max_range_m")? as f32,
+            },
             training_data: get("dce.training_data")?.clone(),
             dce_version: get("dce.version")?.clone(),
         };
@@ -104,7 +124,10 @@ impl ModelMeta {
             ));
         }
         if !(meta.limits.max_m > meta.limits.min_m && meta.limits.min_m >= 0.0) {
-            return Err(model_err(path, format!("range limits {:?} make no sense", meta.limits)));
+            return Err(model_err(
+                path,
+                format!("range limits {:?} make no sense", meta.limits),
+            ));
         }
         Ok(meta)
     }
@@ -136,7 +159,10 @@ pub fn read(path: &Path) -> Result<ModelFile> {
     let len = file.metadata().map_err(|e| Error::io(path, e))?.len();
     let mut head = [0u8; 8];
     if len < 8 || file.read_exact(&mut head).is_err() {
-        return Err(model_err(path, format!("not a model file: {len} bytes, too short for a safetensors header")));
+        return Err(model_err(
+            path,
+            format!("not a model file: {len} bytes, too short for a safetensors header"),
+        ));
     }
     let header_len = u64::from_le_bytes(head);
     if header_len > MAX_HEADER_BYTES || header_len + 8 > len {
@@ -147,9 +173,12 @@ pub fn read(path: &Path) -> Result<ModelFile> {
     }
     let mut bytes = Vec::with_capacity(len as usize);
     bytes.extend_from_slice(&head);
-    file.read_to_end(&mut bytes).map_err(|e| Error::io(path, e))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| model_err(path, format!("not a valid safetensors file: {e}")))?;
-    let (_, metadata) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| model_err(path, format!("not a valid safetensors file: {e}")))?;
+    file.read_to_end(&mut bytes)
+        .map_err(|e| Error::io(path, e))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| model_err(path, format!("not a valid safetensors file: {e}")))?;
+    let (_, metadata) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| model_err(path, format!("not a valid safetensors file: {e}")))?;
     let header = metadata.metadata().clone().unwrap_or_default();
     let meta = ModelMeta::from_header(&header, path)?;
     let mut tensors = HashMap::new();
@@ -157,39 +186,76 @@ pub fn read(path: &Path) -> Result<ModelFile> {
         let dtype = match view.dtype() {
             Dtype::F32 => DType::F32,
             Dtype::I64 => DType::I64,
-            other => return Err(model_err(path, format!("tensor {name} is {other:?}; dce files hold f32 (and i64 counters)"))),
+            other => {
+                return Err(model_err(
+                    path,
+                    format!("tensor {name} is {other:?}; dce files hold f32 (and i64 counters)"),
+                ))
+            }
         };
-        let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu).map_err(|e| model_err(path, format!("tensor {name}: {e}")))?;
+        let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)
+            .map_err(|e| model_err(path, format!("tensor {name}: {e}")))?;
         tensors.insert(name, t);
     }
-    Ok(ModelFile { path: path.to_path_buf(), meta, tensors, header, id: model_id(&bytes) })
+    Ok(ModelFile {
+        path: path.to_path_buf(),
+        meta,
+        tensors,
+        header,
+        id: model_id(&bytes),
+    })
 }
 
 fn tensor_bytes(t: &Tensor) -> Result<(Dtype, Vec<usize>, Vec<u8>)> {
     let shape = t.dims().to_vec();
     let flat = t.to_device(&Device::Cpu)?.flatten_all()?;
     match t.dtype() {
-        DType::I64 => Ok((Dtype::I64, shape, flat.to_vec1::<i64>()?.iter().flat_map(|v| v.to_le_bytes()).collect())),
-        _ => Ok((Dtype::F32, shape, flat.to_dtype(DType::F32)?.to_vec1::<f32>()?.iter().flat_map(|v| v.to_le_bytes()).collect())),
+        DType::I64 => Ok((
+            Dtype::I64,
+            shape,
+            flat.to_vec1::<i64>()?
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
+        )),
+        _ => Ok((
+            Dtype::F32,
+            shape,
+            flat.to_dtype(DType::F32)?
+                .to_vec1::<f32>()?
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
+        )),
     }
 }
 
 /// Writes `tensors` with the metadata of `meta` plus `extra_header` entries, atomically.
-pub fn write(path: &Path, meta: &ModelMeta, tensors: &[(String, Tensor)], extra_header: &BTreeMap<String, String>) -> Result<()> {
+pub fn write(
+    path: &Path,
+    meta: &ModelMeta,
+    tensors: &[(String, Tensor)],
+    extra_header: &BTreeMap<String, String>,
+) -> Result<()> {
     let mut header = meta.to_header();
     for (k, v) in extra_header {
         header.insert(k.clone(), v.clone());
     }
     type Owned = (Dtype, Vec<usize>, Vec<u8>);
-    let owned: Vec<(String, Owned)> =
-        tensors.iter().map(|(n, t)| Ok((n.clone(), tensor_bytes(t)?))).collect::<Result<_>>()?;
+    let owned: Vec<(String, Owned)> = tensors
+        .iter()
+        .map(|(n, t)| Ok((n.clone(), tensor_bytes(t)?)))
+        .collect::<Result<_>>()?;
     let views: Vec<(String, TensorView<'_>)> = owned
         .iter()
         .map(|(n, (dt, shape, data))| {
-            TensorView::new(*dt, shape.clone(), data).map(|v| (n.clone(), v)).map_err(|e| model_err(path, format!("tensor {n}: {e}")))
+            TensorView::new(*dt, shape.clone(), data)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| model_err(path, format!("tensor {n}: {e}")))
         })
         .collect::<Result<_>>()?;
-    let bytes = safetensors::tensor::serialize(views, Some(header)).map_err(|e| model_err(path, format!("serialising: {e}")))?;
+    let bytes = safetensors::tensor::serialize(views, Some(header))
+        .map_err(|e| model_err(path, format!("serialising: {e}")))?;
     write_atomically(path, &bytes)
 }
 

@@ -106,7 +106,10 @@ impl Preset {
         }
         let bad = || format!("preset {s:?}: expected paper, small or WIDTHxHEIGHT (e.g. 120x68)");
         let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
-        let (width, height) = (w.trim().parse::<u32>().map_err(|_| bad())?, h.trim().parse::<u32>().map_err(|_| bad())?);
+        let (width, height) = (
+            w.trim().parse::<u32>().map_err(|_| bad())?,
+            h.trim().parse::<u32>().map_err(|_| bad())?,
+        );
         Ok(match (width, height) {
             (480, 270) => Preset::Paper,
             (240, 135) => Preset::Small,
@@ -138,7 +141,11 @@ pub struct ModelMeta {
 impl ModelMeta {
     /// The architecture this metadata describes.
     pub fn architecture(&self) -> Result<Architecture> {
-        Architecture::derive(self.input_height as usize, self.input_width as usize, self.latent)
+        Architecture::derive(
+            self.input_height as usize,
+            self.input_width as usize,
+            self.latent,
+        )
     }
 }
 
@@ -160,7 +167,11 @@ const INFERENCE_BATCH: usize = 16;
 /// Nearest-neighbour resize of a row-major image of `from` (width, height) to `to`, with the
 /// same sampling as [`DepthImage::resized_nearest`]: e.g. a reconstruction back to a frame's size.
 pub fn resize_nearest(values: &[f32], from: (u32, u32), to: (u32, u32)) -> Vec<f32> {
-    let img = DepthImage { width: from.0, height: from.1, depth_m: values.to_vec() };
+    let img = DepthImage {
+        width: from.0,
+        height: from.1,
+        depth_m: values.to_vec(),
+    };
     img.resized_nearest(to.0, to.1).depth_m
 }
 
@@ -174,7 +185,10 @@ impl Model {
     /// [`Model::load`] onto `device`.
     pub fn load_on(path: &Path, device: &Device) -> Result<Model> {
         let file = io::read(path)?;
-        let arch = file.meta.architecture().map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
+        let arch = file
+            .meta
+            .architecture()
+            .map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
         let params = arch
             .parameters()
             .into_iter()
@@ -192,13 +206,24 @@ impl Model {
                 Ok((s.name, t.to_device(device)?))
             })
             .collect::<Result<Vec<_>>>()?;
-        let net = Network::new(arch, params).map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
-        Ok(Model { meta: file.meta, net, device: device.clone(), id: file.id })
+        let net = Network::new(arch, params)
+            .map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
+        Ok(Model {
+            meta: file.meta,
+            net,
+            device: device.clone(),
+            id: file.id,
+        })
     }
 
     /// A model from weights in memory (the trainer, tests); `id` is what latents will carry.
     pub fn from_network(meta: ModelMeta, net: Network, device: Device, id: String) -> Model {
-        Model { meta, net, device, id }
+        Model {
+            meta,
+            net,
+            device,
+            id,
+        }
     }
 
     pub fn meta(&self) -> &ModelMeta {
@@ -226,7 +251,10 @@ impl Model {
     /// An error unless the model is of `kind` (`what` says who needs it, e.g. "dce score").
     pub fn require_kind(&self, kind: ModelKind, what: &str) -> Result<()> {
         if self.meta.kind != kind {
-            return Err(Error::usage(format!("{what} needs a {kind} model, this one is a {}", self.meta.kind)));
+            return Err(Error::usage(format!(
+                "{what} needs a {kind} model, this one is a {}",
+                self.meta.kind
+            )));
         }
         Ok(())
     }
@@ -236,7 +264,11 @@ impl Model {
         let values: Vec<Vec<f32>> = images
             .iter()
             .map(|img| {
-                let img = if (img.width, img.height) == (w, h) { std::borrow::Cow::Borrowed(img) } else { std::borrow::Cow::Owned(img.resized_nearest(w, h)) };
+                let img = if (img.width, img.height) == (w, h) {
+                    std::borrow::Cow::Borrowed(img)
+                } else {
+                    std::borrow::Cow::Owned(img.resized_nearest(w, h))
+                };
                 network::input_values(&img, self.meta.limits.max_m)
             })
             .collect();
@@ -265,7 +297,10 @@ impl Model {
             let mut flat = Vec::with_capacity(batch.len() * l);
             for z in batch {
                 if z.len() != l {
-                    return Err(Error::usage(format!("latent of {} numbers, the model's is {l}", z.len())));
+                    return Err(Error::usage(format!(
+                        "latent of {} numbers, the model's is {l}",
+                        z.len()
+                    )));
                 }
                 flat.extend_from_slice(z);
             }
@@ -276,25 +311,45 @@ impl Model {
     }
 
     fn metres(&self, logits: &Tensor) -> Result<Vec<Vec<f32>>> {
-        let probs = candle_nn::ops::sigmoid(logits)?.flatten_from(1)?.to_device(&Device::Cpu)?;
+        let probs = candle_nn::ops::sigmoid(logits)?
+            .flatten_from(1)?
+            .to_device(&Device::Cpu)?;
         let max = self.meta.limits.max_m;
-        Ok(probs.to_vec2::<f32>()?.into_iter().map(|v| v.into_iter().map(|p| p * max).collect()).collect())
+        Ok(probs
+            .to_vec2::<f32>()?
+            .into_iter()
+            .map(|v| v.into_iter().map(|p| p * max).collect())
+            .collect())
     }
 
     /// Reconstructions (z = mean) in metres at the input size, row-major: collision images for a
     /// DCE, depth for a VAE. [`resize_nearest`] brings them back to a frame's size.
     pub fn reconstruct(&self, images: &[DepthImage]) -> Result<Vec<Vec<f32>>> {
-        Ok(self.encode_reconstruct(images)?.into_iter().map(|e| e.reconstruction_m).collect())
+        Ok(self
+            .encode_reconstruct(images)?
+            .into_iter()
+            .map(|e| e.reconstruction_m)
+            .collect())
     }
 
     /// Latent and reconstruction of one image (what `dce encode` does per frame).
     pub fn encode_one(&self, image: &DepthImage) -> Result<Encoded> {
         let x = self.input_tensor(std::slice::from_ref(image))?;
         let (m, lv) = self.net.encode(&x)?;
-        let reconstruction_m = self.metres(&self.net.decode(&m)?)?.pop().unwrap_or_default();
+        let reconstruction_m = self
+            .metres(&self.net.decode(&m)?)?
+            .pop()
+            .unwrap_or_default();
         let mean = m.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?;
-        let log_variance = lv.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?;
-        Ok(Encoded { mean, log_variance, reconstruction_m })
+        let log_variance = lv
+            .to_device(&Device::Cpu)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        Ok(Encoded {
+            mean,
+            log_variance,
+            reconstruction_m,
+        })
     }
 
     /// Latents and reconstructions in one pass.
@@ -306,7 +361,11 @@ impl Model {
             let m = m.to_device(&Device::Cpu)?.to_vec2::<f32>()?;
             let lv = lv.to_device(&Device::Cpu)?.to_vec2::<f32>()?;
             for ((mean, log_variance), reconstruction_m) in m.into_iter().zip(lv).zip(recon) {
-                out.push(Encoded { mean, log_variance, reconstruction_m });
+                out.push(Encoded {
+                    mean,
+                    log_variance,
+                    reconstruction_m,
+                });
             }
         }
         Ok(out)

@@ -37,7 +37,9 @@ impl Network {
         let mut map: HashMap<String, Tensor> = params.into_iter().collect();
         let mut checked = HashMap::new();
         for spec in arch.parameters() {
-            let t = map.remove(&spec.name).ok_or_else(|| Error::Model(format!("tensor {} is missing", spec.name)))?;
+            let t = map
+                .remove(&spec.name)
+                .ok_or_else(|| Error::Model(format!("tensor {} is missing", spec.name)))?;
             if t.dims() != spec.shape.as_slice() {
                 return Err(Error::Model(format!(
                     "tensor {} has shape {:?}, the network (input {}x{}, latent {}) needs {:?}",
@@ -50,25 +52,40 @@ impl Network {
                 )));
             }
             if t.dtype() != DType::F32 {
-                return Err(Error::Model(format!("tensor {} is {:?}, need f32", spec.name, t.dtype())));
+                return Err(Error::Model(format!(
+                    "tensor {} is {:?}, need f32",
+                    spec.name,
+                    t.dtype()
+                )));
             }
             checked.insert(spec.name, t);
         }
         if let Some(extra) = map.keys().min() {
-            return Err(Error::Model(format!("tensor {extra} is not part of this network")));
+            return Err(Error::Model(format!(
+                "tensor {extra} is not part of this network"
+            )));
         }
-        Ok(Network { arch, params: checked })
+        Ok(Network {
+            arch,
+            params: checked,
+        })
     }
 
     /// PyTorch's default initialisation (uniform in +-1/sqrt(fan_in) for weights and biases),
     /// drawn from `seed`.
-    pub fn init_params(arch: &Architecture, seed: u64, device: &Device) -> Result<Vec<(String, Tensor)>> {
+    pub fn init_params(
+        arch: &Architecture,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Vec<(String, Tensor)>> {
         let mut out = Vec::new();
         for (i, spec) in arch.parameters().into_iter().enumerate() {
             let bound = 1.0 / (spec.fan_in as f64).sqrt();
             let mut rng = Rng::derive(seed, "init", &[i as u64]);
             let n: usize = spec.shape.iter().product();
-            let values: Vec<f32> = (0..n).map(|_| ((rng.uniform() * 2.0 - 1.0) * bound) as f32).collect();
+            let values: Vec<f32> = (0..n)
+                .map(|_| ((rng.uniform() * 2.0 - 1.0) * bound) as f32)
+                .collect();
             out.push((spec.name, Tensor::from_vec(values, spec.shape, device)?));
         }
         Ok(out)
@@ -88,7 +105,9 @@ impl Network {
     }
 
     fn param(&self, name: &str) -> Result<&Tensor> {
-        self.params.get(name).ok_or_else(|| Error::Model(format!("tensor {name} is missing")))
+        self.params
+            .get(name)
+            .ok_or_else(|| Error::Model(format!("tensor {name} is missing")))
     }
 
     fn conv(&self, x: &Tensor, c: &ConvSpec) -> Result<Tensor> {
@@ -98,16 +117,28 @@ impl Network {
         let (x, padding) = if ph.is_symmetric() && pw.is_symmetric() {
             (x.clone(), (ph.before, pw.before))
         } else {
-            (x.pad_with_zeros(2, ph.before, ph.after)?.pad_with_zeros(3, pw.before, pw.after)?, (0, 0))
+            (
+                x.pad_with_zeros(2, ph.before, ph.after)?
+                    .pad_with_zeros(3, pw.before, pw.after)?,
+                (0, 0),
+            )
         };
-        let geom = ConvGeom { stride: (c.stride, c.stride), padding, output_padding: (0, 0) };
+        let geom = ConvGeom {
+            stride: (c.stride, c.stride),
+            padding,
+            output_padding: (0, 0),
+        };
         Ok(kernels::conv2d(&x, w, Some(b), geom)?)
     }
 
     fn deconv(&self, x: &Tensor, d: &DeconvSpec) -> Result<Tensor> {
         let w = self.param(&format!("img_decoder.{}.weight", d.name))?;
         let b = self.param(&format!("img_decoder.{}.bias", d.name))?;
-        let geom = ConvGeom { stride: (d.stride, d.stride), padding: (d.padding, d.padding), output_padding: d.output_padding };
+        let geom = ConvGeom {
+            stride: (d.stride, d.stride),
+            padding: (d.padding, d.padding),
+            output_padding: d.output_padding,
+        };
         Ok(kernels::conv_transpose2d(x, w, Some(b), geom)?)
     }
 
@@ -121,8 +152,12 @@ impl Network {
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let e = &self.arch.encoder;
         let x0 = self.conv(&self.conv(x, &e.conv0)?, &e.conv0_1)?.elu(1.0)?;
-        let x1 = (self.conv(&self.conv(&x0, &e.conv1_0)?, &e.conv1_1)? + self.conv(&x0, &e.conv0_jump_2)?)?.elu(1.0)?;
-        let x2 = (self.conv(&self.conv(&x1, &e.conv2_0)?, &e.conv2_1)? + self.conv(&x1, &e.conv1_jump_3)?)?.elu(1.0)?;
+        let x1 = (self.conv(&self.conv(&x0, &e.conv1_0)?, &e.conv1_1)?
+            + self.conv(&x0, &e.conv0_jump_2)?)?
+        .elu(1.0)?;
+        let x2 = (self.conv(&self.conv(&x1, &e.conv2_0)?, &e.conv2_1)?
+            + self.conv(&x1, &e.conv1_jump_3)?)?
+        .elu(1.0)?;
         let x3 = self.conv(&x2, &e.conv3_0)?.flatten_from(1)?;
         let h = self.linear(&x3, "encoder", &e.dense0)?.elu(1.0)?;
         let out = self.linear(&h, "encoder", &e.dense1)?;
@@ -134,7 +169,12 @@ impl Network {
     pub fn decode(&self, z: &Tensor) -> Result<Tensor> {
         let d = &self.arch.decoder;
         let h = self.linear(z, "img_decoder", &d.dense)?.relu()?;
-        let mut x = self.linear(&h, "img_decoder", &d.dense1)?.reshape((z.dim(0)?, 128, d.grid.0, d.grid.1))?;
+        let mut x = self.linear(&h, "img_decoder", &d.dense1)?.reshape((
+            z.dim(0)?,
+            128,
+            d.grid.0,
+            d.grid.1,
+        ))?;
         for layer in [&d.deconv1, &d.deconv2, &d.deconv4, &d.deconv6] {
             x = self.deconv(&x, layer)?.relu()?;
         }
@@ -150,7 +190,13 @@ impl Network {
 
     /// The training loss of a batch. `eps` (N, L) is the reparameterisation noise
     /// (z = mean + eps * exp(log_variance / 2)); `None` decodes the mean, as at inference.
-    pub fn loss(&self, x: &Tensor, target: &Tensor, eps: Option<&Tensor>, beta: f64) -> Result<Loss> {
+    pub fn loss(
+        &self,
+        x: &Tensor,
+        target: &Tensor,
+        eps: Option<&Tensor>,
+        beta: f64,
+    ) -> Result<Loss> {
         let (mean, logvar) = self.encode(x)?;
         let z = match eps {
             Some(eps) => (&mean + (eps * (&logvar * 0.5)?.exp()?)?)?,
@@ -162,7 +208,14 @@ impl Network {
 }
 
 /// The loss from the decoder's logits and the encoder's outputs (see [`Network::loss`]).
-pub fn loss_from(logits: &Tensor, target: &Tensor, mean: &Tensor, logvar: &Tensor, beta: f64, arch: &Architecture) -> Result<Loss> {
+pub fn loss_from(
+    logits: &Tensor,
+    target: &Tensor,
+    mean: &Tensor,
+    logvar: &Tensor,
+    beta: f64,
+    arch: &Architecture,
+) -> Result<Loss> {
     let mask = target.gt(0.0)?.to_dtype(DType::F32)?;
     let err = ((candle_nn::ops::sigmoid(logits)? - target)? * mask)?;
     let reconstruction = err.sqr()?.sum((1, 2, 3))?.mean(0)?;
@@ -171,7 +224,11 @@ pub fn loss_from(logits: &Tensor, target: &Tensor, mean: &Tensor, logvar: &Tenso
     let (h, w) = arch.input;
     let weight = beta * arch.latent as f64 / (h * w) as f64;
     let total = (&reconstruction + (&kl * weight)?)?;
-    Ok(Loss { total, reconstruction, kl })
+    Ok(Loss {
+        total,
+        reconstruction,
+        kl,
+    })
 }
 
 /// Network input from a depth image already at the network's size: depth clipped to
@@ -199,17 +256,33 @@ pub fn target_values(image: &DepthImage, max_range_m: f32) -> Vec<f32> {
     image
         .depth_m
         .iter()
-        .map(|&d| if d == f32::INFINITY { 1.0 } else if d > 0.0 { d.min(max_range_m) / max_range_m } else { 0.0 })
+        .map(|&d| {
+            if d == f32::INFINITY {
+                1.0
+            } else if d > 0.0 {
+                d.min(max_range_m) / max_range_m
+            } else {
+                0.0
+            }
+        })
         .collect()
 }
 
 /// Stacks per-image values (each `height * width`) into an (N, 1, H, W) tensor.
-pub fn batch_tensor(images: &[Vec<f32>], height: usize, width: usize, device: &Device) -> Result<Tensor> {
+pub fn batch_tensor(
+    images: &[Vec<f32>],
+    height: usize,
+    width: usize,
+    device: &Device,
+) -> Result<Tensor> {
     let n = images.len();
     let mut flat = Vec::with_capacity(n * height * width);
     for (i, img) in images.iter().enumerate() {
         if img.len() != height * width {
-            return Err(Error::Model(format!("image {i} has {} values, the network needs {height}x{width}", img.len())));
+            return Err(Error::Model(format!(
+                "image {i} has {} values, the network needs {height}x{width}",
+                img.len()
+            )));
         }
         flat.extend_from_slice(img);
     }
@@ -217,7 +290,13 @@ pub fn batch_tensor(images: &[Vec<f32>], height: usize, width: usize, device: &D
 }
 
 /// Reparameterisation noise for one training step, from the run's seed and the step number.
-pub fn step_noise(seed: u64, step: u64, batch: usize, latent: usize, device: &Device) -> Result<Tensor> {
+pub fn step_noise(
+    seed: u64,
+    step: u64,
+    batch: usize,
+    latent: usize,
+    device: &Device,
+) -> Result<Tensor> {
     let mut rng = Rng::derive(seed, "eps", &[step]);
     let values: Vec<f32> = (0..batch * latent).map(|_| rng.normal() as f32).collect();
     Ok(Tensor::from_vec(values, (batch, latent), device)?)

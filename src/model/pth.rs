@@ -45,7 +45,10 @@ pub fn read_state_dict(path: &Path) -> Result<Vec<(String, Tensor)>> {
         })
     };
     let mut tensors = read(None)?;
-    let has_net = |t: &[(String, Tensor)]| t.iter().any(|(n, _)| strip_prefixes(n) == "encoder.conv0.weight");
+    let has_net = |t: &[(String, Tensor)]| {
+        t.iter()
+            .any(|(n, _)| strip_prefixes(n) == "encoder.conv0.weight")
+    };
     if !has_net(&tensors) {
         for key in ["state_dict", "model_state_dict", "model"] {
             if let Ok(t) = candle_core::pickle::read_all_with_key(path, Some(key)) {
@@ -65,7 +68,10 @@ pub fn read_state_dict(path: &Path) -> Result<Vec<(String, Tensor)>> {
             format!("no tensor encoder.conv0.weight (with or without module.): not a checkpoint of this network; it holds {names:?}"),
         ));
     }
-    Ok(tensors.into_iter().map(|(n, t)| (strip_prefixes(&n).to_string(), t)).collect())
+    Ok(tensors
+        .into_iter()
+        .map(|(n, t)| (strip_prefixes(&n).to_string(), t))
+        .collect())
 }
 
 fn shape_of<'a>(tensors: &'a [(String, Tensor)], name: &str, path: &Path) -> Result<&'a [usize]> {
@@ -83,21 +89,34 @@ pub fn import(path: &Path, preset: Option<Preset>) -> Result<Imported> {
         let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
         let mut h = Sha256::new();
         std::io::copy(&mut f, &mut h).map_err(|e| Error::io(path, e))?;
-        h.finalize().iter().map(|b| format!("{b:02x}")).collect::<String>()
+        h.finalize()
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect::<String>()
     };
     let tensors = read_state_dict(path)?;
     let d1 = shape_of(&tensors, "encoder.dense1.weight", path)?;
     let latent = match d1 {
         [two_l, 512] if two_l % 2 == 0 && *two_l > 0 => two_l / 2,
-        other => return Err(pth_err(path, format!("encoder.dense1.weight has shape {other:?}, expected [2 x latent, 512]"))),
+        other => {
+            return Err(pth_err(
+                path,
+                format!("encoder.dense1.weight has shape {other:?}, expected [2 x latent, 512]"),
+            ))
+        }
     };
     let preset = match preset {
         Some(p) => p,
         None => {
-            let grid = shape_of(&tensors, "img_decoder.dense1.weight", path)?.first().copied().unwrap_or(0);
+            let grid = shape_of(&tensors, "img_decoder.dense1.weight", path)?
+                .first()
+                .copied()
+                .unwrap_or(0);
             let fits = |p: Preset| {
                 let (w, h) = p.size();
-                Architecture::derive(h as usize, w as usize, latent).map(|a| a.decoder.dense1.out_features == grid).unwrap_or(false)
+                Architecture::derive(h as usize, w as usize, latent)
+                    .map(|a| a.decoder.dense1.out_features == grid)
+                    .unwrap_or(false)
             };
             [Preset::Paper, Preset::Small].into_iter().find(|p| fits(*p)).ok_or_else(|| {
                 pth_err(path, format!("img_decoder.dense1.weight has {grid} outputs: neither the paper nor the small preset; say --preset WIDTHxHEIGHT"))
@@ -106,18 +125,33 @@ pub fn import(path: &Path, preset: Option<Preset>) -> Result<Imported> {
     };
     let (w, h) = preset.size();
     let arch = Architecture::derive(h as usize, w as usize, latent)?;
-    let wanted: std::collections::HashSet<String> = arch.parameters().into_iter().map(|p| p.name).collect();
+    let wanted: std::collections::HashSet<String> =
+        arch.parameters().into_iter().map(|p| p.name).collect();
     let mut params = Vec::new();
     let mut ignored = Vec::new();
     for (name, t) in tensors {
         if wanted.contains(&name) {
-            let t = t.to_dtype(DType::F32)?.to_device(&Device::Cpu)?.contiguous()?;
+            let t = t
+                .to_dtype(DType::F32)?
+                .to_device(&Device::Cpu)?
+                .contiguous()?;
             params.push((name, t));
         } else {
             ignored.push(name);
         }
     }
     ignored.sort();
-    let network = Network::new(arch, params).map_err(|e| pth_err(path, format!("{e} (preset {}, latent {latent})", preset.name())))?;
-    Ok(Imported { preset, latent, network, ignored, sha256: bytes_sha })
+    let network = Network::new(arch, params).map_err(|e| {
+        pth_err(
+            path,
+            format!("{e} (preset {}, latent {latent})", preset.name()),
+        )
+    })?;
+    Ok(Imported {
+        preset,
+        latent,
+        network,
+        ignored,
+        sha256: bytes_sha,
+    })
 }

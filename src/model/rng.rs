@@ -21,7 +21,9 @@ fn mix(mut z: u64) -> u64 {
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Rng { state: mix(seed ^ GOLDEN) }
+        Rng {
+            state: mix(seed ^ GOLDEN),
+        }
     }
 
     /// A generator for one purpose (`tag`) at one place (`indices`, e.g. epoch and step).
@@ -77,11 +79,22 @@ mod tests {
 
     #[test]
     fn derived_streams_are_reproducible_and_distinct() {
-        let a: Vec<u64> = (0..4).map(|_| Rng::derive(7, "eps", &[3]).next_u64()).collect();
+        let a: Vec<u64> = (0..4)
+            .map(|_| Rng::derive(7, "eps", &[3]).next_u64())
+            .collect();
         assert!(a.windows(2).all(|w| w[0] == w[1]));
-        assert_ne!(Rng::derive(7, "eps", &[3]).next_u64(), Rng::derive(7, "eps", &[4]).next_u64());
-        assert_ne!(Rng::derive(7, "eps", &[3]).next_u64(), Rng::derive(8, "eps", &[3]).next_u64());
-        assert_ne!(Rng::derive(7, "eps", &[3]).next_u64(), Rng::derive(7, "aug", &[3]).next_u64());
+        assert_ne!(
+            Rng::derive(7, "eps", &[3]).next_u64(),
+            Rng::derive(7, "eps", &[4]).next_u64()
+        );
+        assert_ne!(
+            Rng::derive(7, "eps", &[3]).next_u64(),
+            Rng::derive(8, "eps", &[3]).next_u64()
+        );
+        assert_ne!(
+            Rng::derive(7, "eps", &[3]).next_u64(),
+            Rng::derive(7, "aug", &[3]).next_u64()
+        );
     }
 
     #[test]
@@ -91,6 +104,9 @@ mod tests {
         let xs: Vec<f64> = (0..n).map(|_| r.normal()).collect();
         let mean = xs.iter().sum::<f64>() / n as f64;
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
-        assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.05, "{mean} {var}");
+        assert!(
+            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
+            "{mean} {var}"
+        );
     }
 }

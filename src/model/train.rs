@@ -102,7 +102,11 @@ pub struct EpochMetrics {
 pub enum Event<'a> {
     Step(&'a StepMetrics),
     Epoch(&'a EpochMetrics),
-    Checkpoint { path: &'a Path, epoch: u64, step: u64 },
+    Checkpoint {
+        path: &'a Path,
+        epoch: u64,
+        step: u64,
+    },
 }
 
 /// Why a run stopped without an error.
@@ -127,7 +131,10 @@ pub struct OutputPaths {
 
 /// Default checkpoint path for a model path: `m.safetensors` -> `m.checkpoint.safetensors`.
 pub fn default_checkpoint_path(model: &Path) -> PathBuf {
-    let stem = model.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "model".into());
+    let stem = model
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_else(|| "model".into());
     model.with_file_name(format!("{stem}.checkpoint.safetensors"))
 }
 
@@ -152,10 +159,16 @@ fn check_config(c: &TrainConfig) -> Result<Preset> {
         return Err(Error::usage("--batch must be at least 1"));
     }
     if !(c.lr.is_finite() && c.lr > 0.0) {
-        return Err(Error::usage(format!("--lr {}: need a positive number", c.lr)));
+        return Err(Error::usage(format!(
+            "--lr {}: need a positive number",
+            c.lr
+        )));
     }
     if !(c.beta.is_finite() && c.beta >= 0.0) {
-        return Err(Error::usage(format!("--beta {}: need a number >= 0", c.beta)));
+        return Err(Error::usage(format!(
+            "--beta {}: need a number >= 0",
+            c.beta
+        )));
     }
     Preset::parse(&c.preset).map_err(Error::usage)
 }
@@ -167,7 +180,10 @@ impl Trainer {
         let (w, h) = preset.size();
         let arch = Architecture::derive(h as usize, w as usize, config.latent)?;
         let params = Network::init_params(&arch, config.seed, device)?;
-        let state = TrainState { training_data: training_data.to_string(), ..TrainState::default() };
+        let state = TrainState {
+            training_data: training_data.to_string(),
+            ..TrainState::default()
+        };
         Self::assemble(config, state, arch, preset, params, None, device)
     }
 
@@ -180,14 +196,35 @@ impl Trainer {
         adam_state: Option<&HashMap<String, Tensor>>,
         device: &Device,
     ) -> Result<Self> {
-        let vars: Vec<(String, Var)> =
-            params.iter().map(|(n, t)| Ok((n.clone(), Var::from_tensor(&t.to_device(device)?)?))).collect::<Result<_>>()?;
-        let net = Network::new(arch.clone(), vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect())?;
-        let mut adam = Adam::new(vars, AdamConfig { lr: config.lr, ..AdamConfig::default() })?;
+        let vars: Vec<(String, Var)> = params
+            .iter()
+            .map(|(n, t)| Ok((n.clone(), Var::from_tensor(&t.to_device(device)?)?)))
+            .collect::<Result<_>>()?;
+        let net = Network::new(
+            arch.clone(),
+            vars.iter()
+                .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+                .collect(),
+        )?;
+        let mut adam = Adam::new(
+            vars,
+            AdamConfig {
+                lr: config.lr,
+                ..AdamConfig::default()
+            },
+        )?;
         if let Some(s) = adam_state {
             adam.load_state(s)?;
         }
-        Ok(Trainer { config, state, arch, preset, net, adam, device: device.clone() })
+        Ok(Trainer {
+            config,
+            state,
+            arch,
+            preset,
+            net,
+            adam,
+            device: device.clone(),
+        })
     }
 
     /// Continues the run saved in `checkpoint`.
@@ -200,8 +237,13 @@ impl Trainer {
                 io::CHECKPOINT_KEY
             ))
         })?;
-        let CheckpointHeader { config, state } = serde_json::from_str(header)
-            .map_err(|e| Error::Model(format!("{}: bad {} entry: {e}", checkpoint.display(), io::CHECKPOINT_KEY)))?;
+        let CheckpointHeader { config, state } = serde_json::from_str(header).map_err(|e| {
+            Error::Model(format!(
+                "{}: bad {} entry: {e}",
+                checkpoint.display(),
+                io::CHECKPOINT_KEY
+            ))
+        })?;
         let preset = check_config(&config)?;
         let arch = file.meta.architecture()?;
         let params: Vec<(String, Tensor)> = arch
@@ -211,11 +253,25 @@ impl Trainer {
                 file.tensors
                     .get(&s.name)
                     .map(|t| (s.name.clone(), t.clone()))
-                    .ok_or_else(|| Error::Model(format!("{}: tensor {} is missing", checkpoint.display(), s.name)))
+                    .ok_or_else(|| {
+                        Error::Model(format!(
+                            "{}: tensor {} is missing",
+                            checkpoint.display(),
+                            s.name
+                        ))
+                    })
             })
             .collect::<Result<_>>()?;
-        Self::assemble(config, state, arch, preset, params, Some(&file.tensors), device)
-            .map_err(|e| Error::Model(format!("{}: {e}", checkpoint.display())))
+        Self::assemble(
+            config,
+            state,
+            arch,
+            preset,
+            params,
+            Some(&file.tensors),
+            device,
+        )
+        .map_err(|e| Error::Model(format!("{}: {e}", checkpoint.display())))
     }
 
     pub fn config(&self) -> &TrainConfig {
@@ -259,14 +315,26 @@ impl Trainer {
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
         let mut tensors = self.net.params();
         tensors.extend(self.adam.state_tensors()?);
-        let header = CheckpointHeader { config: self.config.clone(), state: self.state.clone() };
-        let json = serde_json::to_string(&header).map_err(|e| Error::Model(format!("checkpoint header: {e}")))?;
-        io::write(path, &self.meta(), &tensors, &BTreeMap::from([(io::CHECKPOINT_KEY.to_string(), json)]))
+        let header = CheckpointHeader {
+            config: self.config.clone(),
+            state: self.state.clone(),
+        };
+        let json = serde_json::to_string(&header)
+            .map_err(|e| Error::Model(format!("checkpoint header: {e}")))?;
+        io::write(
+            path,
+            &self.meta(),
+            &tensors,
+            &BTreeMap::from([(io::CHECKPOINT_KEY.to_string(), json)]),
+        )
     }
 
     fn tensors(&self, b: &Batch) -> Result<(Tensor, Tensor)> {
         let (h, w) = self.arch.input;
-        Ok((network::batch_tensor(&b.inputs, h, w, &self.device)?, network::batch_tensor(&b.targets, h, w, &self.device)?))
+        Ok((
+            network::batch_tensor(&b.inputs, h, w, &self.device)?,
+            network::batch_tensor(&b.targets, h, w, &self.device)?,
+        ))
     }
 
     /// Mean (loss, reconstruction, KL) over the test split (z = mean), `None` without test
@@ -280,8 +348,14 @@ impl Trainer {
             }
             let max = self.config.limits.max_m;
             let batch = Batch {
-                inputs: pending.iter().map(|p| network::input_values(&p.depth, max)).collect(),
-                targets: pending.iter().map(|p| network::target_values(p.target(self.config.kind), max)).collect(),
+                inputs: pending
+                    .iter()
+                    .map(|p| network::input_values(&p.depth, max))
+                    .collect(),
+                targets: pending
+                    .iter()
+                    .map(|p| network::target_values(p.target(self.config.kind), max))
+                    .collect(),
             };
             let (x, t) = self.tensors(&batch)?;
             let loss = self.net.loss(&x, &t, None, self.config.beta)?;
@@ -319,9 +393,13 @@ impl Trainer {
                 Err(_) => continue,
             };
             let keep = if v.get("loss").is_some() {
-                v.get("step").and_then(|s| s.as_u64()).is_some_and(|s| s <= self.state.step)
+                v.get("step")
+                    .and_then(|s| s.as_u64())
+                    .is_some_and(|s| s <= self.state.step)
             } else {
-                v.get("epoch").and_then(|e| e.as_u64()).is_some_and(|e| e <= self.state.epoch)
+                v.get("epoch")
+                    .and_then(|e| e.as_u64())
+                    .is_some_and(|e| e <= self.state.epoch)
             };
             if keep {
                 kept.push_str(line);
@@ -373,7 +451,9 @@ impl Trainer {
         };
         let mut write_metric = |line: String| -> Result<()> {
             if let Some((p, w)) = metrics.as_mut() {
-                writeln!(w, "{line}").and_then(|_| w.flush()).map_err(|e| Error::io(p.as_path(), e))?;
+                writeln!(w, "{line}")
+                    .and_then(|_| w.flush())
+                    .map_err(|e| Error::io(p.as_path(), e))?;
             }
             Ok(())
         };
@@ -392,8 +472,13 @@ impl Trainer {
                 let config = self.config.clone();
                 scope.spawn(move || {
                     let mut position = 0u64;
-                    let mut batch = Batch { inputs: Vec::new(), targets: Vec::new() };
-                    for item in data.shuffled(Split::Train, config.seed, epoch, config.shuffle_buffer) {
+                    let mut batch = Batch {
+                        inputs: Vec::new(),
+                        targets: Vec::new(),
+                    };
+                    for item in
+                        data.shuffled(Split::Train, config.seed, epoch, config.shuffle_buffer)
+                    {
                         let pair = match item {
                             Ok(p) => p,
                             Err(e) => {
@@ -409,7 +494,13 @@ impl Trainer {
                         batch.inputs.push(x);
                         batch.targets.push(t);
                         if batch.inputs.len() == config.batch {
-                            let full = std::mem::replace(&mut batch, Batch { inputs: Vec::new(), targets: Vec::new() });
+                            let full = std::mem::replace(
+                                &mut batch,
+                                Batch {
+                                    inputs: Vec::new(),
+                                    targets: Vec::new(),
+                                },
+                            );
                             if tx.send(Ok(full)).is_err() {
                                 return;
                             }
@@ -427,11 +518,19 @@ impl Trainer {
                     if reached(self.state.step) {
                         return Ok(Some(StopReason::MaxSteps));
                     }
-                    let Ok(batch) = rx.recv() else { return Ok(None) };
+                    let Ok(batch) = rx.recv() else {
+                        return Ok(None);
+                    };
                     let batch = batch?;
                     let n = batch.inputs.len();
                     let (x, t) = self.tensors(&batch)?;
-                    let eps = network::step_noise(self.config.seed, self.state.step, n, self.config.latent, &self.device)?;
+                    let eps = network::step_noise(
+                        self.config.seed,
+                        self.state.step,
+                        n,
+                        self.config.latent,
+                        &self.device,
+                    )?;
                     let loss = self.net.loss(&x, &t, Some(&eps), self.config.beta)?;
                     let total = loss.total.to_scalar::<f32>()? as f64;
                     let rec = loss.reconstruction.to_scalar::<f32>()? as f64;
@@ -475,13 +574,21 @@ impl Trainer {
                 Ok(None) => {}
                 Ok(Some(reason)) => {
                     self.save_checkpoint(&paths.checkpoint)?;
-                    on_event(Event::Checkpoint { path: &paths.checkpoint, epoch: self.state.epoch, step: self.state.step });
+                    on_event(Event::Checkpoint {
+                        path: &paths.checkpoint,
+                        epoch: self.state.epoch,
+                        step: self.state.step,
+                    });
                     self.save_model(&paths.model)?;
                     return Ok(reason);
                 }
                 Err(Error::Interrupted) => {
                     self.save_checkpoint(&paths.checkpoint)?;
-                    on_event(Event::Checkpoint { path: &paths.checkpoint, epoch: self.state.epoch, step: self.state.step });
+                    on_event(Event::Checkpoint {
+                        path: &paths.checkpoint,
+                        epoch: self.state.epoch,
+                        step: self.state.step,
+                    });
                     return Err(Error::Interrupted);
                 }
                 Err(e) => return Err(e),
@@ -501,7 +608,11 @@ impl Trainer {
             let em = EpochMetrics {
                 epoch: epoch + 1,
                 step: self.state.step,
-                train_loss: if loss_n > 0 { loss_sum / loss_n as f64 } else { f64::NAN },
+                train_loss: if loss_n > 0 {
+                    loss_sum / loss_n as f64
+                } else {
+                    f64::NAN
+                },
                 train_pairs: pairs_this_epoch,
                 test_loss: test.map(|t| t.0),
                 test_reconstruction: test.map(|t| t.1),
@@ -511,7 +622,11 @@ impl Trainer {
             write_metric(serde_json::to_string(&em).unwrap_or_default())?;
             on_event(Event::Epoch(&em));
             self.save_checkpoint(&paths.checkpoint)?;
-            on_event(Event::Checkpoint { path: &paths.checkpoint, epoch: self.state.epoch, step: self.state.step });
+            on_event(Event::Checkpoint {
+                path: &paths.checkpoint,
+                epoch: self.state.epoch,
+                step: self.state.step,
+            });
             self.save_model(&paths.model)?;
         }
         Ok(StopReason::Finished)
@@ -525,9 +640,19 @@ fn prepare(config: &TrainConfig, pair: Pair, epoch: u64, position: u64) -> (Vec<
     let mut input = pair.depth;
     if let Some(opts) = &config.augment {
         let mut rng = Rng::derive(config.seed, "augment", &[epoch, position]);
-        augment::augment(&mut input, &mut target, &pair.intrinsics, config.limits, opts, &mut rng);
+        augment::augment(
+            &mut input,
+            &mut target,
+            &pair.intrinsics,
+            config.limits,
+            opts,
+            &mut rng,
+        );
     }
-    (network::input_values(&input, max), network::target_values(&target, max))
+    (
+        network::input_values(&input, max),
+        network::target_values(&target, max),
+    )
 }
 
 fn short(fingerprint: &str) -> &str {

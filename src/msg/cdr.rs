@@ -41,7 +41,12 @@ impl<'a> CdrReader<'a> {
                 )))
             }
         };
-        Ok(CdrReader { body, pos: 0, big_endian, max_align })
+        Ok(CdrReader {
+            body,
+            pos: 0,
+            big_endian,
+            max_align,
+        })
     }
 
     fn offset(&self) -> usize {
@@ -99,22 +104,38 @@ impl<'a> CdrReader<'a> {
 
     pub(crate) fn u32(&mut self, field: &str) -> Result<u32> {
         let b = self.fixed::<4>(field)?;
-        Ok(if self.big_endian { u32::from_be_bytes(b) } else { u32::from_le_bytes(b) })
+        Ok(if self.big_endian {
+            u32::from_be_bytes(b)
+        } else {
+            u32::from_le_bytes(b)
+        })
     }
 
     pub(crate) fn i32(&mut self, field: &str) -> Result<i32> {
         let b = self.fixed::<4>(field)?;
-        Ok(if self.big_endian { i32::from_be_bytes(b) } else { i32::from_le_bytes(b) })
+        Ok(if self.big_endian {
+            i32::from_be_bytes(b)
+        } else {
+            i32::from_le_bytes(b)
+        })
     }
 
     pub(crate) fn f32(&mut self, field: &str) -> Result<f32> {
         let b = self.fixed::<4>(field)?;
-        Ok(if self.big_endian { f32::from_be_bytes(b) } else { f32::from_le_bytes(b) })
+        Ok(if self.big_endian {
+            f32::from_be_bytes(b)
+        } else {
+            f32::from_le_bytes(b)
+        })
     }
 
     pub(crate) fn f64(&mut self, field: &str) -> Result<f64> {
         let b = self.fixed::<8>(field)?;
-        Ok(if self.big_endian { f64::from_be_bytes(b) } else { f64::from_le_bytes(b) })
+        Ok(if self.big_endian {
+            f64::from_be_bytes(b)
+        } else {
+            f64::from_le_bytes(b)
+        })
     }
 
     /// A sequence length, checked against the bytes left for `item_size`-byte items.
@@ -124,9 +145,12 @@ impl<'a> CdrReader<'a> {
         let count = self.u32(field)? as usize;
         if item_size > 0 {
             // Items are aligned to their size, so the first may sit after padding.
-            let pad = self.pos.div_ceil(item_size.min(self.max_align)) * item_size.min(self.max_align)
+            let pad = self.pos.div_ceil(item_size.min(self.max_align))
+                * item_size.min(self.max_align)
                 - self.pos;
-            let room = self.remaining().saturating_sub(if count > 0 { pad } else { 0 });
+            let room = self
+                .remaining()
+                .saturating_sub(if count > 0 { pad } else { 0 });
             if count > room / item_size {
                 return Err(Error::decode(format!(
                     "CDR: field `{field}` at byte offset {at} has {count} items of {item_size} \
@@ -151,7 +175,9 @@ impl<'a> CdrReader<'a> {
             _ => bytes,
         };
         String::from_utf8(text.to_vec()).map_err(|e| {
-            Error::decode(format!("CDR: string `{field}` at byte offset {at} is not UTF-8: {e}"))
+            Error::decode(format!(
+                "CDR: string `{field}` at byte offset {at} is not UTF-8: {e}"
+            ))
         })
     }
 
@@ -184,7 +210,12 @@ impl<'a> CdrReader<'a> {
         let stamp_sec = self.i32("header.stamp.sec")? as i64;
         let stamp_nsec = self.u32("header.stamp.nanosec")?;
         let frame_id = self.string("header.frame_id")?;
-        Ok(Header { seq: 0, stamp_sec, stamp_nsec, frame_id })
+        Ok(Header {
+            seq: 0,
+            stamp_sec,
+            stamp_nsec,
+            frame_id,
+        })
     }
 }
 
@@ -197,7 +228,11 @@ pub(crate) struct CdrWriter {
 impl CdrWriter {
     pub(crate) fn new(big_endian: bool, capacity: usize) -> Self {
         let mut buf = Vec::with_capacity(capacity + HEADER_LEN);
-        buf.extend_from_slice(if big_endian { &[0, 0, 0, 0] } else { &[0, 1, 0, 0] });
+        buf.extend_from_slice(if big_endian {
+            &[0, 0, 0, 0]
+        } else {
+            &[0, 1, 0, 0]
+        });
         CdrWriter { buf, big_endian }
     }
 
@@ -213,7 +248,11 @@ impl CdrWriter {
 
     pub(crate) fn u32(&mut self, v: u32) {
         self.align(4);
-        let b = if self.big_endian { v.to_be_bytes() } else { v.to_le_bytes() };
+        let b = if self.big_endian {
+            v.to_be_bytes()
+        } else {
+            v.to_le_bytes()
+        };
         self.buf.extend_from_slice(&b);
     }
 
@@ -227,7 +266,11 @@ impl CdrWriter {
 
     pub(crate) fn f64(&mut self, v: f64) {
         self.align(8);
-        let b = if self.big_endian { v.to_be_bytes() } else { v.to_le_bytes() };
+        let b = if self.big_endian {
+            v.to_be_bytes()
+        } else {
+            v.to_le_bytes()
+        };
         self.buf.extend_from_slice(&b);
     }
 
@@ -279,11 +322,22 @@ pub(crate) fn decode_image(data: &[u8]) -> Result<RawImage> {
     let is_bigendian = r.bool("is_bigendian")?;
     let step = r.u32("step")?;
     let pixels = r.byte_seq("data")?;
-    Ok(RawImage { header, height, width, encoding, is_bigendian, step, data: pixels.to_vec() })
+    Ok(RawImage {
+        header,
+        height,
+        width,
+        encoding,
+        is_bigendian,
+        step,
+        data: pixels.to_vec(),
+    })
 }
 
 pub(crate) fn encode_image_with(image: &RawImage, big_endian: bool) -> Vec<u8> {
-    let mut w = CdrWriter::new(big_endian, 64 + image.header.frame_id.len() + image.data.len());
+    let mut w = CdrWriter::new(
+        big_endian,
+        64 + image.header.frame_id.len() + image.data.len(),
+    );
     w.header(&image.header);
     w.u32(image.height);
     w.u32(image.width);
@@ -326,13 +380,20 @@ pub(crate) fn decode_camera_info(data: &[u8]) -> Result<CameraInfo> {
 }
 
 pub(crate) fn encode_camera_info_with(info: &CameraInfo, big_endian: bool) -> Vec<u8> {
-    let mut w = CdrWriter::new(big_endian, 360 + info.header.frame_id.len() + 8 * info.d.len());
+    let mut w = CdrWriter::new(
+        big_endian,
+        360 + info.header.frame_id.len() + 8 * info.d.len(),
+    );
     w.header(&info.header);
     w.u32(info.height);
     w.u32(info.width);
     w.string(&info.distortion_model);
     w.f64_seq(&info.d);
-    info.k.iter().chain(&info.r).chain(&info.p).for_each(|&v| w.f64(v));
+    info.k
+        .iter()
+        .chain(&info.r)
+        .chain(&info.p)
+        .for_each(|&v| w.f64(v));
     w.u32(info.binning_x);
     w.u32(info.binning_y);
     // roi: the full image, no rectification.
@@ -348,7 +409,12 @@ pub(crate) fn decode_latent(data: &[u8]) -> Result<Latent> {
     let model_id = r.string("model_id")?;
     let mean = r.f32_seq("mean")?;
     let log_variance = r.f32_seq("log_variance")?;
-    Ok(Latent { header, model_id, mean, log_variance })
+    Ok(Latent {
+        header,
+        model_id,
+        mean,
+        log_variance,
+    })
 }
 
 pub(crate) fn encode_latent(latent: &Latent) -> Vec<u8> {

@@ -26,7 +26,9 @@ impl<'a> Fields<'a> {
     }
 
     fn required(&self, field: &str) -> Result<&'a Value> {
-        self.obj.get(field).ok_or_else(|| self.err(field, "is missing"))
+        self.obj
+            .get(field)
+            .ok_or_else(|| self.err(field, "is missing"))
     }
 
     fn u32(&self, field: &str) -> Result<u32> {
@@ -58,27 +60,36 @@ impl<'a> Fields<'a> {
             .enumerate()
             .map(|(i, v)| match v {
                 Value::Null => Ok(f64::NAN),
-                v => v
-                    .as_f64()
-                    .ok_or_else(|| self.err(field, format!("item {i} is {}, not a number", kind(v)))),
+                v => v.as_f64().ok_or_else(|| {
+                    self.err(field, format!("item {i} is {}, not a number", kind(v)))
+                }),
             })
             .collect()
     }
 
     /// `timestamp: {sec, nsec}` and `frame_id` into a header (both optional).
     fn header(&self) -> Result<Header> {
-        let mut header = Header { frame_id: self.string("frame_id", false)?, ..Header::default() };
+        let mut header = Header {
+            frame_id: self.string("frame_id", false)?,
+            ..Header::default()
+        };
         match self.obj.get("timestamp") {
             None | Some(Value::Null) => {}
             Some(Value::Object(ts)) => {
                 let sec = ts.get("sec").unwrap_or(&Value::Null);
                 let nsec = ts.get("nsec").unwrap_or(&Value::Null);
-                header.stamp_sec = sec
-                    .as_i64()
-                    .ok_or_else(|| self.err("timestamp.sec", format!("is {sec}, not an integer")))?;
-                header.stamp_nsec = nsec.as_u64().and_then(|n| u32::try_from(n).ok()).ok_or_else(
-                    || self.err("timestamp.nsec", format!("is {nsec}, not an integer in u32 range")),
-                )?;
+                header.stamp_sec = sec.as_i64().ok_or_else(|| {
+                    self.err("timestamp.sec", format!("is {sec}, not an integer"))
+                })?;
+                header.stamp_nsec = nsec
+                    .as_u64()
+                    .and_then(|n| u32::try_from(n).ok())
+                    .ok_or_else(|| {
+                        self.err(
+                            "timestamp.nsec",
+                            format!("is {nsec}, not an integer in u32 range"),
+                        )
+                    })?;
             }
             Some(v) => {
                 return Err(self.err("timestamp", format!("is {}, not {{sec, nsec}}", kind(v))))
@@ -106,7 +117,10 @@ fn timestamp(header: &Header) -> Value {
 /// `foxglove.RawImage` in JSON.
 pub(crate) fn decode_image(data: &[u8]) -> Result<RawImage> {
     let mut storage = Value::Null;
-    let f = Fields { obj: parse(data, "foxglove.RawImage", &mut storage)?, what: "foxglove.RawImage" };
+    let f = Fields {
+        obj: parse(data, "foxglove.RawImage", &mut storage)?,
+        what: "foxglove.RawImage",
+    };
     let header = f.header()?;
     let pixels = match f.required("data")? {
         Value::String(s) => base64_decode(s).map_err(|e| f.err("data", e))?,
@@ -140,7 +154,10 @@ pub(crate) fn encode_image(image: &RawImage) -> Vec<u8> {
 pub(crate) fn decode_camera_info(data: &[u8]) -> Result<CameraInfo> {
     const WHAT: &str = "foxglove.CameraCalibration";
     let mut storage = Value::Null;
-    let f = Fields { obj: parse(data, WHAT, &mut storage)?, what: WHAT };
+    let f = Fields {
+        obj: parse(data, WHAT, &mut storage)?,
+        what: WHAT,
+    };
     let k = f.numbers("K", true)?;
     let r = f.numbers("R", false)?;
     let p = f.numbers("P", false)?;
@@ -177,9 +194,15 @@ pub(crate) fn encode_camera_info(info: &CameraInfo) -> Vec<u8> {
 pub(crate) fn decode_latent(data: &[u8]) -> Result<Latent> {
     const WHAT: &str = "dce.Latent";
     let mut storage = Value::Null;
-    let f = Fields { obj: parse(data, WHAT, &mut storage)?, what: WHAT };
+    let f = Fields {
+        obj: parse(data, WHAT, &mut storage)?,
+        what: WHAT,
+    };
     let floats = |field: &str| -> Result<Vec<f32>> {
-        Ok(f.numbers(field, true)?.into_iter().map(|v| v as f32).collect())
+        Ok(f.numbers(field, true)?
+            .into_iter()
+            .map(|v| v as f32)
+            .collect())
     };
     Ok(Latent {
         header: f.header()?,
@@ -216,7 +239,11 @@ const BASE64: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz
 pub fn base64_encode(bytes: &[u8]) -> String {
     let mut out = String::with_capacity(bytes.len().div_ceil(3) * 4);
     for chunk in bytes.chunks(3) {
-        let b = [chunk[0], *chunk.get(1).unwrap_or(&0), *chunk.get(2).unwrap_or(&0)];
+        let b = [
+            chunk[0],
+            *chunk.get(1).unwrap_or(&0),
+            *chunk.get(2).unwrap_or(&0),
+        ];
         let n = ((b[0] as u32) << 16) | ((b[1] as u32) << 8) | b[2] as u32;
         for i in 0..4 {
             if i <= chunk.len() {
@@ -233,10 +260,16 @@ pub fn base64_encode(bytes: &[u8]) -> String {
 pub fn base64_decode(text: &str) -> std::result::Result<Vec<u8>, String> {
     let body = text.trim_end_matches('=');
     if text.len() - body.len() > 2 {
-        return Err(format!("is not base64: {} padding characters", text.len() - body.len()));
+        return Err(format!(
+            "is not base64: {} padding characters",
+            text.len() - body.len()
+        ));
     }
     if body.len() % 4 == 1 {
-        return Err(format!("is not base64: {} characters cannot end a group", body.len()));
+        return Err(format!(
+            "is not base64: {} characters cannot end a group",
+            body.len()
+        ));
     }
     let mut out = Vec::with_capacity(body.len() / 4 * 3 + 2);
     let (mut acc, mut bits) = (0u32, 0u32);

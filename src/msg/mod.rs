@@ -122,7 +122,9 @@ pub fn camera_info_family(schema_name: &str, message_encoding: &str) -> Option<I
         ("sensor_msgs/msg/CameraInfo" | "sensor_msgs/CameraInfo", "cdr") => {
             Some(ImageFamily::Ros2Cdr)
         }
-        ("sensor_msgs/CameraInfo" | "sensor_msgs/msg/CameraInfo", "ros1") => Some(ImageFamily::Ros1),
+        ("sensor_msgs/CameraInfo" | "sensor_msgs/msg/CameraInfo", "ros1") => {
+            Some(ImageFamily::Ros1)
+        }
         ("foxglove.CameraCalibration", "protobuf") => Some(ImageFamily::FoxgloveProtobuf),
         ("foxglove.CameraCalibration", "json") => Some(ImageFamily::FoxgloveJson),
         _ => None,
@@ -222,7 +224,9 @@ fn little_endian(image: &RawImage) -> std::borrow::Cow<'_, RawImage> {
     let step = (image.step as usize).max(row_bytes).max(1);
     for row in swapped.data.chunks_mut(step) {
         let pixels = row_bytes.min(row.len());
-        row[..pixels].chunks_exact_mut(sample_bytes).for_each(|s| s.reverse());
+        row[..pixels]
+            .chunks_exact_mut(sample_bytes)
+            .for_each(|s| s.reverse());
     }
     std::borrow::Cow::Owned(swapped)
 }

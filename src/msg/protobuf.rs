@@ -93,8 +93,9 @@ impl<'a> ProtoReader<'a> {
             2 => {
                 let len_at = self.pos;
                 let len = self.varint()?;
-                let len = usize::try_from(len)
-                    .map_err(|_| self.err(len_at, format!("field {field} length {len} too large")))?;
+                let len = usize::try_from(len).map_err(|_| {
+                    self.err(len_at, format!("field {field} length {len} too large"))
+                })?;
                 Value::Bytes(self.take(len, &format!("length-delimited field {field}"))?)
             }
             5 => {
@@ -103,7 +104,10 @@ impl<'a> ProtoReader<'a> {
                 Value::Fixed32(b)
             }
             wire => {
-                return Err(self.err(at, format!("field {field} has unsupported wire type {wire}")))
+                return Err(self.err(
+                    at,
+                    format!("field {field} has unsupported wire type {wire}"),
+                ))
             }
         };
         Ok(Some((field, value)))
@@ -128,7 +132,10 @@ impl<'a> ProtoReader<'a> {
     fn string_field(&self, value: Value, name: &str) -> Result<String> {
         match value {
             Value::Bytes(b) => String::from_utf8(b.to_vec()).map_err(|e| {
-                Error::decode(format!("protobuf {}: string `{name}` is not UTF-8: {e}", self.what))
+                Error::decode(format!(
+                    "protobuf {}: string `{name}` is not UTF-8: {e}",
+                    self.what
+                ))
             }),
             _ => Err(self.type_err(name, "length-delimited string")),
         }
@@ -179,7 +186,9 @@ fn decode_timestamp(bytes: &[u8]) -> Result<(i64, u32)> {
                     Error::decode(format!("protobuf timestamp: nanos {nanos} is negative"))
                 })?;
             }
-            (1 | 2, _) => return Err(r.type_err(if field == 1 { "seconds" } else { "nanos" }, "varint")),
+            (1 | 2, _) => {
+                return Err(r.type_err(if field == 1 { "seconds" } else { "nanos" }, "varint"))
+            }
             _ => {}
         }
     }
@@ -220,7 +229,10 @@ pub(crate) fn fixed_len<const N: usize>(
         return Ok([0.0; N]);
     }
     <[f64; N]>::try_from(values).map_err(|_| {
-        Error::decode(format!("{what}: field `{name}` has {} values, expected {N}", values.len()))
+        Error::decode(format!(
+            "{what}: field `{name}` has {} values, expected {N}",
+            values.len()
+        ))
     })
 }
 
@@ -291,13 +303,17 @@ impl ProtoWriter {
         if !values.is_empty() {
             self.key(field, 2);
             self.varint(8 * values.len() as u64);
-            values.iter().for_each(|v| self.buf.extend_from_slice(&v.to_le_bytes()));
+            values
+                .iter()
+                .for_each(|v| self.buf.extend_from_slice(&v.to_le_bytes()));
         }
     }
 
     /// The timestamp is always written (a message field is "set" even when zero).
     fn timestamp(&mut self, field: u32, header: &Header) {
-        let mut ts = ProtoWriter { buf: Vec::with_capacity(16) };
+        let mut ts = ProtoWriter {
+            buf: Vec::with_capacity(16),
+        };
         if header.stamp_sec != 0 {
             ts.key(1, 0);
             ts.varint(header.stamp_sec as u64);
@@ -314,7 +330,9 @@ impl ProtoWriter {
 }
 
 pub(crate) fn encode_image(image: &RawImage) -> Vec<u8> {
-    let mut w = ProtoWriter { buf: Vec::with_capacity(64 + image.data.len()) };
+    let mut w = ProtoWriter {
+        buf: Vec::with_capacity(64 + image.data.len()),
+    };
     w.timestamp(1, &image.header);
     w.fixed32(2, image.width);
     w.fixed32(3, image.height);
@@ -326,7 +344,9 @@ pub(crate) fn encode_image(image: &RawImage) -> Vec<u8> {
 }
 
 pub(crate) fn encode_camera_info(info: &CameraInfo) -> Vec<u8> {
-    let mut w = ProtoWriter { buf: Vec::with_capacity(320 + 8 * info.d.len()) };
+    let mut w = ProtoWriter {
+        buf: Vec::with_capacity(320 + 8 * info.d.len()),
+    };
     w.timestamp(1, &info.header);
     w.fixed32(2, info.width);
     w.fixed32(3, info.height);

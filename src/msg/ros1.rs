@@ -76,7 +76,9 @@ impl<'a> Ros1Reader<'a> {
         let len = self.count(1, field)?;
         let bytes = self.take(len, field)?;
         String::from_utf8(bytes.to_vec()).map_err(|e| {
-            Error::decode(format!("ROS 1: string `{field}` at byte offset {at} is not UTF-8: {e}"))
+            Error::decode(format!(
+                "ROS 1: string `{field}` at byte offset {at} is not UTF-8: {e}"
+            ))
         })
     }
 
@@ -109,7 +111,12 @@ impl<'a> Ros1Reader<'a> {
         let stamp_sec = self.u32("header.stamp.secs")? as i64;
         let stamp_nsec = self.u32("header.stamp.nsecs")?;
         let frame_id = self.string("header.frame_id")?;
-        Ok(Header { seq, stamp_sec, stamp_nsec, frame_id })
+        Ok(Header {
+            seq,
+            stamp_sec,
+            stamp_nsec,
+            frame_id,
+        })
     }
 }
 
@@ -120,7 +127,9 @@ pub(crate) struct Ros1Writer {
 
 impl Ros1Writer {
     pub(crate) fn new(capacity: usize) -> Self {
-        Ros1Writer { buf: Vec::with_capacity(capacity) }
+        Ros1Writer {
+            buf: Vec::with_capacity(capacity),
+        }
     }
 
     pub(crate) fn u8(&mut self, v: u8) {
@@ -186,7 +195,15 @@ pub(crate) fn decode_image(data: &[u8]) -> Result<RawImage> {
     let is_bigendian = r.u8("is_bigendian")? != 0;
     let step = r.u32("step")?;
     let pixels = r.byte_seq("data")?;
-    Ok(RawImage { header, height, width, encoding, is_bigendian, step, data: pixels.to_vec() })
+    Ok(RawImage {
+        header,
+        height,
+        width,
+        encoding,
+        is_bigendian,
+        step,
+        data: pixels.to_vec(),
+    })
 }
 
 pub(crate) fn encode_image(image: &RawImage) -> Vec<u8> {
@@ -240,7 +257,11 @@ pub(crate) fn encode_camera_info(info: &CameraInfo) -> Vec<u8> {
     w.u32(info.width);
     w.string(&info.distortion_model);
     w.f64_seq(&info.d);
-    info.k.iter().chain(&info.r).chain(&info.p).for_each(|&v| w.f64(v));
+    info.k
+        .iter()
+        .chain(&info.r)
+        .chain(&info.p)
+        .for_each(|&v| w.f64(v));
     w.u32(info.binning_x);
     w.u32(info.binning_y);
     (0..4).for_each(|_| w.u32(0));
@@ -255,7 +276,12 @@ pub(crate) fn decode_latent(data: &[u8]) -> Result<Latent> {
     let model_id = r.string("model_id")?;
     let mean = r.f32_seq("mean")?;
     let log_variance = r.f32_seq("log_variance")?;
-    Ok(Latent { header, model_id, mean, log_variance })
+    Ok(Latent {
+        header,
+        model_id,
+        mean,
+        log_variance,
+    })
 }
 
 pub(crate) fn encode_latent(latent: &Latent) -> Vec<u8> {

@@ -38,13 +38,17 @@ pub fn schema_for(
         (Ros1, CameraInfo) => ("sensor_msgs/CameraInfo", "ros1msg", ROS1_CAMERA_INFO),
         (Ros1, Latent) => ("dce_msgs/Latent", "ros1msg", ROS1_LATENT),
         (FoxgloveProtobuf, Image) => ("foxglove.RawImage", "protobuf", PROTOBUF_RAW_IMAGE),
-        (FoxgloveProtobuf, CameraInfo) => {
-            ("foxglove.CameraCalibration", "protobuf", PROTOBUF_CAMERA_CALIBRATION)
-        }
+        (FoxgloveProtobuf, CameraInfo) => (
+            "foxglove.CameraCalibration",
+            "protobuf",
+            PROTOBUF_CAMERA_CALIBRATION,
+        ),
         (FoxgloveJson, Image) => ("foxglove.RawImage", "jsonschema", JSON_RAW_IMAGE),
-        (FoxgloveJson, CameraInfo) => {
-            ("foxglove.CameraCalibration", "jsonschema", JSON_CAMERA_CALIBRATION)
-        }
+        (FoxgloveJson, CameraInfo) => (
+            "foxglove.CameraCalibration",
+            "jsonschema",
+            JSON_CAMERA_CALIBRATION,
+        ),
         (FoxgloveProtobuf | FoxgloveJson, Latent) => ("dce.Latent", "jsonschema", JSON_LATENT),
     }
 }

@@ -4,7 +4,12 @@ use super::*;
 use crate::Error;
 
 fn header(seq: u32, sec: i64, nsec: u32, frame_id: &str) -> Header {
-    Header { seq, stamp_sec: sec, stamp_nsec: nsec, frame_id: frame_id.into() }
+    Header {
+        seq,
+        stamp_sec: sec,
+        stamp_nsec: nsec,
+        frame_id: frame_id.into(),
+    }
 }
 
 fn sample_image() -> RawImage {
@@ -52,10 +57,14 @@ fn decode_err(result: Result<impl std::fmt::Debug>) -> String {
 
 /// Tiny deterministic generator for the garbage tests.
 fn lcg_bytes(seed: u64, len: usize) -> Vec<u8> {
-    let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut state = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     (0..len)
         .map(|_| {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (state >> 33) as u8
         })
         .collect()
@@ -148,7 +157,10 @@ fn cdr_camera_info_big_endian_round_trips() {
     assert_eq!(&bytes[..4], &[0, 0, 0, 0]);
     // d[0] = 0.1 sits at body offset 48, big-endian.
     assert_eq!(&bytes[52..60], &0.1f64.to_be_bytes());
-    assert_eq!(decode_camera_info(ImageFamily::Ros2Cdr, &bytes).unwrap(), info);
+    assert_eq!(
+        decode_camera_info(ImageFamily::Ros2Cdr, &bytes).unwrap(),
+        info
+    );
 }
 
 #[test]
@@ -158,7 +170,10 @@ fn cdr2_aligns_doubles_to_four() {
     let mut b = vec![0x00, 0x07, 0x00, 0x00];
     b.extend(&le[4..48]);
     b.extend(&le[52..]);
-    assert_eq!(decode_camera_info(ImageFamily::Ros2Cdr, &b).unwrap(), sample_info());
+    assert_eq!(
+        decode_camera_info(ImageFamily::Ros2Cdr, &b).unwrap(),
+        sample_info()
+    );
 }
 
 #[test]
@@ -182,11 +197,17 @@ fn cdr_empty_string_with_zero_length_is_accepted() {
 fn cdr_truncation_at_every_length_is_an_error() {
     let image = cdr_image_le_bytes();
     for len in 0..image.len() {
-        assert!(decode_image(ImageFamily::Ros2Cdr, &image[..len]).is_err(), "len {len}");
+        assert!(
+            decode_image(ImageFamily::Ros2Cdr, &image[..len]).is_err(),
+            "len {len}"
+        );
     }
     let info = cdr_info_le_bytes();
     for len in 0..info.len() {
-        assert!(decode_camera_info(ImageFamily::Ros2Cdr, &info[..len]).is_err(), "len {len}");
+        assert!(
+            decode_camera_info(ImageFamily::Ros2Cdr, &info[..len]).is_err(),
+            "len {len}"
+        );
     }
 }
 
@@ -196,8 +217,10 @@ fn cdr_errors_name_field_offset_and_lengths() {
         decode_err(decode_image(ImageFamily::Ros2Cdr, &[0, 1])),
         "CDR: message has 2 bytes, shorter than the 4-byte encapsulation header"
     );
-    assert!(decode_err(decode_image(ImageFamily::Ros2Cdr, &[0, 2, 0, 0]))
-        .contains("unsupported encapsulation 0x0002"));
+    assert!(
+        decode_err(decode_image(ImageFamily::Ros2Cdr, &[0, 2, 0, 0]))
+            .contains("unsupported encapsulation 0x0002")
+    );
 
     // A data length far past the message: refused before any allocation.
     let mut bytes = cdr_image_le_bytes();
@@ -234,7 +257,13 @@ fn cdr_latent_round_trips() {
     let bytes = encode_latent(ImageFamily::Ros2Cdr, &latent);
     let back = decode_latent(ImageFamily::Ros2Cdr, &bytes).unwrap();
     // ROS 2 headers have no seq.
-    assert_eq!(back, Latent { header: header(0, 7, 8, "cam"), ..latent });
+    assert_eq!(
+        back,
+        Latent {
+            header: header(0, 7, 8, "cam"),
+            ..latent
+        }
+    );
 }
 
 // ---------------------------------------------------------------- ROS 1
@@ -276,7 +305,10 @@ fn ros1_image_decodes_and_encodes_byte_exact() {
 
 #[test]
 fn ros1_camera_info_decodes_and_encodes_byte_exact() {
-    let info = CameraInfo { header: header(9, 5, 6, "c"), ..sample_info() };
+    let info = CameraInfo {
+        header: header(9, 5, 6, "c"),
+        ..sample_info()
+    };
     let mut b = Vec::new();
     b.extend(9u32.to_le_bytes());
     b.extend(5u32.to_le_bytes());
@@ -297,7 +329,10 @@ fn ros1_camera_info_decodes_and_encodes_byte_exact() {
     assert_eq!(decode_camera_info(ImageFamily::Ros1, &b).unwrap(), info);
     assert_eq!(encode_camera_info(ImageFamily::Ros1, &info), b);
     for len in 0..b.len() {
-        assert!(decode_camera_info(ImageFamily::Ros1, &b[..len]).is_err(), "len {len}");
+        assert!(
+            decode_camera_info(ImageFamily::Ros1, &b[..len]).is_err(),
+            "len {len}"
+        );
     }
 }
 
@@ -330,7 +365,10 @@ fn ros1_latent_round_trips_with_seq() {
 
 #[test]
 fn ros1_time_saturates_instead_of_wrapping() {
-    let image = RawImage { header: header(0, -5, 0, ""), ..sample_image() };
+    let image = RawImage {
+        header: header(0, -5, 0, ""),
+        ..sample_image()
+    };
     let back = decode_image(ImageFamily::Ros1, &encode_image(ImageFamily::Ros1, &image)).unwrap();
     assert_eq!(back.header.stamp_sec, 0);
 }
@@ -378,9 +416,16 @@ fn protobuf_reads_varints_unknown_fields_and_any_field_order() {
 #[test]
 fn protobuf_camera_calibration_decodes_packed_and_unpacked() {
     let info = sample_info();
-    let expected = CameraInfo { binning_x: 0, binning_y: 0, ..info.clone() };
+    let expected = CameraInfo {
+        binning_x: 0,
+        binning_y: 0,
+        ..info.clone()
+    };
     let bytes = encode_camera_info(ImageFamily::FoxgloveProtobuf, &info);
-    assert_eq!(decode_camera_info(ImageFamily::FoxgloveProtobuf, &bytes).unwrap(), expected);
+    assert_eq!(
+        decode_camera_info(ImageFamily::FoxgloveProtobuf, &bytes).unwrap(),
+        expected
+    );
 
     // Hand-built: K unpacked (nine fixed64 fields), no R or P, width/height fixed32.
     let mut b = vec![0x0a, 0x00, 0x15, 16, 0, 0, 0, 0x1d, 12, 0, 0, 0];
@@ -407,19 +452,30 @@ fn protobuf_errors_are_precise() {
     );
     // A length past the end.
     assert_eq!(
-        decode_err(decode_image(ImageFamily::FoxgloveProtobuf, &[0x32, 0x80, 0x80, 0x04, 1, 2])),
+        decode_err(decode_image(
+            ImageFamily::FoxgloveProtobuf,
+            &[0x32, 0x80, 0x80, 0x04, 1, 2]
+        )),
         "protobuf foxglove.RawImage: at byte offset 4 of 6: length-delimited field 6 needs 65536 \
          bytes but only 2 remain"
     );
     // A varint that never ends.
-    assert!(decode_err(decode_image(ImageFamily::FoxgloveProtobuf, &[0x10, 0xff, 0xff]))
-        .contains("varint runs past the end"));
+    assert!(decode_err(decode_image(
+        ImageFamily::FoxgloveProtobuf,
+        &[0x10, 0xff, 0xff]
+    ))
+    .contains("varint runs past the end"));
     // Group wire types are not used by proto3.
-    assert!(decode_err(decode_image(ImageFamily::FoxgloveProtobuf, &[0x13]))
-        .contains("field 2 has unsupported wire type 3"));
+    assert!(
+        decode_err(decode_image(ImageFamily::FoxgloveProtobuf, &[0x13]))
+            .contains("field 2 has unsupported wire type 3")
+    );
     // data given as a fixed32.
-    assert!(decode_err(decode_image(ImageFamily::FoxgloveProtobuf, &[0x35, 0, 0, 0, 0]))
-        .contains("field `data` has the wrong wire type"));
+    assert!(decode_err(decode_image(
+        ImageFamily::FoxgloveProtobuf,
+        &[0x35, 0, 0, 0, 0]
+    ))
+    .contains("field `data` has the wrong wire type"));
     // Negative nanos.
     let mut b = vec![0x0a, 11, 0x10];
     b.extend([0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x01]);
@@ -427,7 +483,10 @@ fn protobuf_errors_are_precise() {
     // Truncating a valid message inside a field is an error.
     let bytes = proto_image_bytes();
     for len in [1, 3, 7, 10, 20, 30, bytes.len() - 1] {
-        assert!(decode_image(ImageFamily::FoxgloveProtobuf, &bytes[..len]).is_err(), "len {len}");
+        assert!(
+            decode_image(ImageFamily::FoxgloveProtobuf, &bytes[..len]).is_err(),
+            "len {len}"
+        );
     }
 }
 
@@ -445,7 +504,10 @@ fn foxglove_big_endian_pixels_are_swapped_to_little_endian() {
     for family in [ImageFamily::FoxgloveProtobuf, ImageFamily::FoxgloveJson] {
         let back = decode_image(family, &encode_image(family, &image)).unwrap();
         assert!(!back.is_bigendian);
-        assert_eq!(back.data, vec![0x02, 0x01, 0x04, 0x03, 0xee, 0x06, 0x05, 0x08, 0x07, 0xee]);
+        assert_eq!(
+            back.data,
+            vec![0x02, 0x01, 0x04, 0x03, 0xee, 0x06, 0x05, 0x08, 0x07, 0xee]
+        );
     }
 }
 
@@ -455,27 +517,43 @@ fn foxglove_big_endian_pixels_are_swapped_to_little_endian() {
 fn json_image_decodes_foxglove_form() {
     let text = br#"{"timestamp":{"sec":1,"nsec":2},"frame_id":"cam","width":3,"height":2,
         "encoding":"16UC1","step":6,"data":"AQIDBAUGBwgJCgsM"}"#;
-    assert_eq!(decode_image(ImageFamily::FoxgloveJson, text).unwrap(), sample_image());
+    assert_eq!(
+        decode_image(ImageFamily::FoxgloveJson, text).unwrap(),
+        sample_image()
+    );
     let encoded = encode_image(ImageFamily::FoxgloveJson, &sample_image());
     let value: serde_json::Value = serde_json::from_slice(&encoded).unwrap();
     assert_eq!(value["data"], "AQIDBAUGBwgJCgsM");
     assert_eq!(value["timestamp"], serde_json::json!({"sec": 1, "nsec": 2}));
-    assert_eq!(decode_image(ImageFamily::FoxgloveJson, &encoded).unwrap(), sample_image());
+    assert_eq!(
+        decode_image(ImageFamily::FoxgloveJson, &encoded).unwrap(),
+        sample_image()
+    );
 }
 
 #[test]
 fn json_camera_calibration_round_trips() {
     let info = sample_info();
     let bytes = encode_camera_info(ImageFamily::FoxgloveJson, &info);
-    let expected = CameraInfo { binning_x: 0, binning_y: 0, ..info };
-    assert_eq!(decode_camera_info(ImageFamily::FoxgloveJson, &bytes).unwrap(), expected);
+    let expected = CameraInfo {
+        binning_x: 0,
+        binning_y: 0,
+        ..info
+    };
+    assert_eq!(
+        decode_camera_info(ImageFamily::FoxgloveJson, &bytes).unwrap(),
+        expected
+    );
 }
 
 #[test]
 fn json_errors_name_the_field() {
     let cases: [(&[u8], &str); 6] = [
         (b"[1]", "JSON foxglove.RawImage: top level is not an object"),
-        (br#"{"width":3}"#, "JSON foxglove.RawImage: field `data` is missing"),
+        (
+            br#"{"width":3}"#,
+            "JSON foxglove.RawImage: field `data` is missing",
+        ),
         (
             br#"{"width":-3,"height":1,"encoding":"","step":1,"data":""}"#,
             "JSON foxglove.RawImage: field `width` is -3, not an integer in 0..=4294967295",
@@ -494,12 +572,20 @@ fn json_errors_name_the_field() {
         ),
     ];
     for (text, expected) in cases {
-        assert_eq!(decode_err(decode_image(ImageFamily::FoxgloveJson, text)), expected);
+        assert_eq!(
+            decode_err(decode_image(ImageFamily::FoxgloveJson, text)),
+            expected
+        );
     }
-    assert!(decode_err(decode_image(ImageFamily::FoxgloveJson, b"{\"wid"))
-        .starts_with("JSON foxglove.RawImage: not valid JSON"));
+    assert!(
+        decode_err(decode_image(ImageFamily::FoxgloveJson, b"{\"wid"))
+            .starts_with("JSON foxglove.RawImage: not valid JSON")
+    );
     assert_eq!(
-        decode_err(decode_camera_info(ImageFamily::FoxgloveJson, br#"{"width":1,"height":1,"K":[1,2]}"#)),
+        decode_err(decode_camera_info(
+            ImageFamily::FoxgloveJson,
+            br#"{"width":1,"height":1,"K":[1,2]}"#
+        )),
         "JSON foxglove.CameraCalibration: field `K` has 2 values, expected 9"
     );
 }
@@ -510,23 +596,45 @@ fn json_latent_round_trips_and_keeps_nan_as_null() {
     for family in [ImageFamily::FoxgloveJson, ImageFamily::FoxgloveProtobuf] {
         let bytes = encode_latent(family, &latent);
         let back = decode_latent(family, &bytes).unwrap();
-        assert_eq!(back, Latent { header: header(0, 7, 8, "cam"), ..latent.clone() });
+        assert_eq!(
+            back,
+            Latent {
+                header: header(0, 7, 8, "cam"),
+                ..latent.clone()
+            }
+        );
     }
     let text = String::from_utf8(encode_latent(ImageFamily::FoxgloveJson, &latent)).unwrap();
     assert!(text.contains(r#""mean":[0.5,-1.25,0.003]"#), "{text}");
-    let nan = Latent { mean: vec![f32::NAN], ..latent };
-    let back = decode_latent(ImageFamily::FoxgloveJson, &encode_latent(ImageFamily::FoxgloveJson, &nan));
+    let nan = Latent {
+        mean: vec![f32::NAN],
+        ..latent
+    };
+    let back = decode_latent(
+        ImageFamily::FoxgloveJson,
+        &encode_latent(ImageFamily::FoxgloveJson, &nan),
+    );
     assert!(back.unwrap().mean[0].is_nan());
 }
 
 #[test]
 fn base64_matches_rfc4648_vectors() {
-    let vectors = [("", ""), ("f", "Zg=="), ("fo", "Zm8="), ("foo", "Zm9v"), ("foob", "Zm9vYg=="),
-        ("fooba", "Zm9vYmE="), ("foobar", "Zm9vYmFy")];
+    let vectors = [
+        ("", ""),
+        ("f", "Zg=="),
+        ("fo", "Zm8="),
+        ("foo", "Zm9v"),
+        ("foob", "Zm9vYg=="),
+        ("fooba", "Zm9vYmE="),
+        ("foobar", "Zm9vYmFy"),
+    ];
     for (plain, encoded) in vectors {
         assert_eq!(base64_encode(plain.as_bytes()), encoded);
         assert_eq!(base64_decode(encoded).unwrap(), plain.as_bytes());
-        assert_eq!(base64_decode(encoded.trim_end_matches('=')).unwrap(), plain.as_bytes());
+        assert_eq!(
+            base64_decode(encoded.trim_end_matches('=')).unwrap(),
+            plain.as_bytes()
+        );
     }
     let all: Vec<u8> = (0..=255).collect();
     assert_eq!(base64_decode(&base64_encode(&all)).unwrap(), all);
@@ -565,15 +673,33 @@ fn family_detection() {
     use ImageFamily::*;
     assert_eq!(image_family("sensor_msgs/msg/Image", "cdr"), Some(Ros2Cdr));
     assert_eq!(image_family("sensor_msgs/Image", "ros1"), Some(Ros1));
-    assert_eq!(image_family("foxglove.RawImage", "protobuf"), Some(FoxgloveProtobuf));
-    assert_eq!(image_family("foxglove.RawImage", "json"), Some(FoxgloveJson));
+    assert_eq!(
+        image_family("foxglove.RawImage", "protobuf"),
+        Some(FoxgloveProtobuf)
+    );
+    assert_eq!(
+        image_family("foxglove.RawImage", "json"),
+        Some(FoxgloveJson)
+    );
     assert_eq!(image_family("sensor_msgs/msg/CompressedImage", "cdr"), None);
     assert_eq!(image_family("sensor_msgs/msg/Image", "json"), None);
     assert_eq!(image_family("sensor_msgs/msg/CameraInfo", "cdr"), None);
-    assert_eq!(camera_info_family("sensor_msgs/msg/CameraInfo", "cdr"), Some(Ros2Cdr));
-    assert_eq!(camera_info_family("sensor_msgs/CameraInfo", "ros1"), Some(Ros1));
-    assert_eq!(camera_info_family("foxglove.CameraCalibration", "protobuf"), Some(FoxgloveProtobuf));
-    assert_eq!(camera_info_family("foxglove.CameraCalibration", "json"), Some(FoxgloveJson));
+    assert_eq!(
+        camera_info_family("sensor_msgs/msg/CameraInfo", "cdr"),
+        Some(Ros2Cdr)
+    );
+    assert_eq!(
+        camera_info_family("sensor_msgs/CameraInfo", "ros1"),
+        Some(Ros1)
+    );
+    assert_eq!(
+        camera_info_family("foxglove.CameraCalibration", "protobuf"),
+        Some(FoxgloveProtobuf)
+    );
+    assert_eq!(
+        camera_info_family("foxglove.CameraCalibration", "json"),
+        Some(FoxgloveJson)
+    );
     assert_eq!(camera_info_family("foxglove.RawImage", "json"), None);
 }
 
@@ -595,7 +721,10 @@ fn garbage_never_panics() {
     let valid = [
         (ImageFamily::Ros2Cdr, cdr_info_le_bytes()),
         (ImageFamily::Ros1, ros1_image_bytes()),
-        (ImageFamily::FoxgloveProtobuf, encode_camera_info(ImageFamily::FoxgloveProtobuf, &sample_info())),
+        (
+            ImageFamily::FoxgloveProtobuf,
+            encode_camera_info(ImageFamily::FoxgloveProtobuf, &sample_info()),
+        ),
     ];
     for (family, message) in valid {
         for seed in 0..200u64 {
@@ -623,15 +752,26 @@ fn schemas_are_the_embedded_files() {
 
     let (name, _, data) = schema_for(ImageFamily::Ros2Cdr, CameraInfo);
     assert_eq!(name, "sensor_msgs/msg/CameraInfo");
-    assert!(std::str::from_utf8(data).unwrap().contains("float64[9] k\n"));
-    assert!(std::str::from_utf8(data).unwrap().contains("MSG: sensor_msgs/RegionOfInterest\n"));
+    assert!(std::str::from_utf8(data)
+        .unwrap()
+        .contains("float64[9] k\n"));
+    assert!(std::str::from_utf8(data)
+        .unwrap()
+        .contains("MSG: sensor_msgs/RegionOfInterest\n"));
 
     let (name, encoding, data) = schema_for(ImageFamily::Ros1, CameraInfo);
     assert_eq!((name, encoding), ("sensor_msgs/CameraInfo", "ros1msg"));
-    assert!(std::str::from_utf8(data).unwrap().contains("float64[12] P\n"));
-    assert!(std::str::from_utf8(data).unwrap().contains("MSG: std_msgs/Header\nuint32 seq\n"));
+    assert!(std::str::from_utf8(data)
+        .unwrap()
+        .contains("float64[12] P\n"));
+    assert!(std::str::from_utf8(data)
+        .unwrap()
+        .contains("MSG: std_msgs/Header\nuint32 seq\n"));
 
-    assert_eq!(schema_for(ImageFamily::Ros2Cdr, Latent).0, "dce_msgs/msg/Latent");
+    assert_eq!(
+        schema_for(ImageFamily::Ros2Cdr, Latent).0,
+        "dce_msgs/msg/Latent"
+    );
     assert_eq!(schema_for(ImageFamily::Ros1, Latent).0, "dce_msgs/Latent");
 
     for family in [ImageFamily::FoxgloveJson, ImageFamily::FoxgloveProtobuf] {
@@ -649,7 +789,10 @@ fn schemas_are_the_embedded_files() {
     }
     assert_eq!(message_encoding(ImageFamily::Ros2Cdr, Image), "cdr");
     assert_eq!(message_encoding(ImageFamily::Ros1, Latent), "ros1");
-    assert_eq!(message_encoding(ImageFamily::FoxgloveProtobuf, CameraInfo), "protobuf");
+    assert_eq!(
+        message_encoding(ImageFamily::FoxgloveProtobuf, CameraInfo),
+        "protobuf"
+    );
 }
 
 /// Walks the embedded FileDescriptorSet with our own protobuf reader: the last file must define
@@ -671,20 +814,51 @@ fn protobuf_schemas_are_file_descriptor_sets() {
             .collect()
     }
     let cases = [
-        (SchemaKind::Image, "foxglove.RawImage", "foxglove/RawImage.proto", "RawImage",
-            vec![("timestamp", 1), ("frame_id", 7), ("width", 2), ("height", 3), ("encoding", 4),
-                ("step", 5), ("data", 6)]),
-        (SchemaKind::CameraInfo, "foxglove.CameraCalibration", "foxglove/CameraCalibration.proto",
+        (
+            SchemaKind::Image,
+            "foxglove.RawImage",
+            "foxglove/RawImage.proto",
+            "RawImage",
+            vec![
+                ("timestamp", 1),
+                ("frame_id", 7),
+                ("width", 2),
+                ("height", 3),
+                ("encoding", 4),
+                ("step", 5),
+                ("data", 6),
+            ],
+        ),
+        (
+            SchemaKind::CameraInfo,
+            "foxglove.CameraCalibration",
+            "foxglove/CameraCalibration.proto",
             "CameraCalibration",
-            vec![("timestamp", 1), ("frame_id", 9), ("width", 2), ("height", 3),
-                ("distortion_model", 4), ("D", 5), ("K", 6), ("R", 7), ("P", 8)]),
+            vec![
+                ("timestamp", 1),
+                ("frame_id", 9),
+                ("width", 2),
+                ("height", 3),
+                ("distortion_model", 4),
+                ("D", 5),
+                ("K", 6),
+                ("R", 7),
+                ("P", 8),
+            ],
+        ),
     ];
     for (kind, schema_name, file_name, message_name, expected_fields) in cases {
         let (name, encoding, data) = schema_for(ImageFamily::FoxgloveProtobuf, kind);
         assert_eq!((name, encoding), (schema_name, "protobuf"));
         let files = bytes_of(&fields(data), 1);
         let names: Vec<&[u8]> = files.iter().map(|f| bytes_of(&fields(f), 1)[0]).collect();
-        assert_eq!(names, [b"google/protobuf/timestamp.proto".as_slice(), file_name.as_bytes()]);
+        assert_eq!(
+            names,
+            [
+                b"google/protobuf/timestamp.proto".as_slice(),
+                file_name.as_bytes()
+            ]
+        );
         let file = fields(files[1]);
         assert_eq!(bytes_of(&file, 2), [b"foxglove".as_slice()]); // package
         let message = fields(bytes_of(&file, 4)[0]);
@@ -701,8 +875,10 @@ fn protobuf_schemas_are_file_descriptor_sets() {
                 (name, number.unwrap())
             })
             .collect();
-        let expected: Vec<(String, u64)> =
-            expected_fields.iter().map(|(n, x)| (n.to_string(), *x)).collect();
+        let expected: Vec<(String, u64)> = expected_fields
+            .iter()
+            .map(|(n, x)| (n.to_string(), *x))
+            .collect();
         assert_eq!(got, expected);
     }
 }

@@ -53,7 +53,11 @@ const GLYPH_H: i64 = 8 * TEXT as i64;
 
 impl LineChart {
     /// A chart of `width` x `height` pixels with a log2 x axis and no series yet.
-    pub fn new(title: impl Into<String>, x_label: impl Into<String>, y_label: impl Into<String>) -> Self {
+    pub fn new(
+        title: impl Into<String>,
+        x_label: impl Into<String>,
+        y_label: impl Into<String>,
+    ) -> Self {
         LineChart {
             title: title.into(),
             x_label: x_label.into(),
@@ -78,7 +82,11 @@ impl LineChart {
 
         // Axis ranges.
         let fx = |x: f64| if self.log2_x { x.log2() } else { x };
-        let (mut x_min, mut x_max) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(fx(p.0)), b.max(fx(p.0))));
+        let (mut x_min, mut x_max) = points
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+                (a.min(fx(p.0)), b.max(fx(p.0)))
+            });
         if !x_min.is_finite() {
             (x_min, x_max) = (0.0, 1.0);
         }
@@ -91,14 +99,34 @@ impl LineChart {
         let y_data_max = points.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
         let y_data_min = points.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
         let (y_lo, y_hi, y_step) = nice_range(
-            if y_data_min.is_finite() { y_data_min.min(0.0) } else { 0.0 },
-            if y_data_max.is_finite() { y_data_max } else { 1.0 },
+            if y_data_min.is_finite() {
+                y_data_min.min(0.0)
+            } else {
+                0.0
+            },
+            if y_data_max.is_finite() {
+                y_data_max
+            } else {
+                1.0
+            },
         );
 
         // Plot area: room for tick labels and the axis label on the left, the legend on the right.
-        let y_tick_labels: Vec<(f64, String)> = ticks(y_lo, y_hi, y_step).map(|v| (v, self.format_y(v, y_step))).collect();
-        let widest_y = y_tick_labels.iter().map(|(_, t)| text_extent(t, TEXT)).max().unwrap_or(0) as i64;
-        let legend_w = self.series.iter().map(|s| text_extent(&s.name, TEXT)).max().unwrap_or(0) as i64 + 50;
+        let y_tick_labels: Vec<(f64, String)> = ticks(y_lo, y_hi, y_step)
+            .map(|v| (v, self.format_y(v, y_step)))
+            .collect();
+        let widest_y = y_tick_labels
+            .iter()
+            .map(|(_, t)| text_extent(t, TEXT))
+            .max()
+            .unwrap_or(0) as i64;
+        let legend_w = self
+            .series
+            .iter()
+            .map(|s| text_extent(&s.name, TEXT))
+            .max()
+            .unwrap_or(0) as i64
+            + 50;
         let left = 16 + GLYPH_H + 12 + widest_y + 10;
         let right = self.width as i64 - legend_w - 24;
         let top = 16 + GLYPH_H + 18;
@@ -113,7 +141,14 @@ impl LineChart {
             c.fill_rect(left, y, right - left, 1, Rgb::LIGHT_GREY);
             c.fill_rect(left - 6, y, 6, 1, Rgb::BLACK);
             let w = text_extent(label, TEXT) as i64;
-            c.text(left - 10 - w, y - GLYPH_H / 2, label, TEXT, Orientation::Horizontal, Rgb::BLACK);
+            c.text(
+                left - 10 - w,
+                y - GLYPH_H / 2,
+                label,
+                TEXT,
+                Orientation::Horizontal,
+                Rgb::BLACK,
+            );
         }
         // X ticks: every data x on a log2 axis, else nice steps.
         let mut x_ticks: Vec<f64> = if self.log2_x {
@@ -123,7 +158,9 @@ impl LineChart {
             xs
         } else {
             let (lo, hi, step) = nice_range(x_lo, x_hi);
-            ticks(lo, hi, step).filter(|x| *x >= x_lo && *x <= x_hi).collect()
+            ticks(lo, hi, step)
+                .filter(|x| *x >= x_lo && *x <= x_hi)
+                .collect()
         };
         x_ticks.retain(|x| x.is_finite());
         for x in &x_ticks {
@@ -148,7 +185,13 @@ impl LineChart {
             pts.sort_by(|a, b| a.0.total_cmp(&b.0));
             let dash = s.dashed.then_some(7.0);
             for w in pts.windows(2) {
-                c.line((px(w[0].0), py(w[0].1)), (px(w[1].0), py(w[1].1)), 2.5, dash, colour);
+                c.line(
+                    (px(w[0].0), py(w[0].1)),
+                    (px(w[1].0), py(w[1].1)),
+                    2.5,
+                    dash,
+                    colour,
+                );
             }
             for (x, y) in &pts {
                 if s.dashed {
@@ -165,23 +208,59 @@ impl LineChart {
         for (i, s) in self.series.iter().enumerate() {
             let colour = s.colour.unwrap_or(PALETTE[i % PALETTE.len()]);
             let mid = (ly + GLYPH_H / 2) as f64;
-            c.line((lx as f64, mid), ((lx + 30) as f64, mid), 2.5, s.dashed.then_some(5.0), colour);
+            c.line(
+                (lx as f64, mid),
+                ((lx + 30) as f64, mid),
+                2.5,
+                s.dashed.then_some(5.0),
+                colour,
+            );
             if s.dashed {
                 c.square((lx + 15) as f64, mid, 4.0, colour);
             } else {
                 c.dot((lx + 15) as f64, mid, 4.5, colour);
             }
-            c.text(lx + 38, ly, &s.name, TEXT, Orientation::Horizontal, Rgb::BLACK);
+            c.text(
+                lx + 38,
+                ly,
+                &s.name,
+                TEXT,
+                Orientation::Horizontal,
+                Rgb::BLACK,
+            );
             ly += GLYPH_H + 12;
         }
 
         // Title and axis labels.
         // The title centred on the canvas, smaller if it would not fit.
-        let title_scale = if text_extent(&self.title, TEXT) + 20 <= self.width { TEXT } else { 1 };
-        c.text_centred(self.width as i64 / 2, 16, &self.title, title_scale, Rgb::BLACK);
-        c.text_centred((left + right) / 2, bottom + 10 + GLYPH_H + 14, &self.x_label, TEXT, Rgb::BLACK);
+        let title_scale = if text_extent(&self.title, TEXT) + 20 <= self.width {
+            TEXT
+        } else {
+            1
+        };
+        c.text_centred(
+            self.width as i64 / 2,
+            16,
+            &self.title,
+            title_scale,
+            Rgb::BLACK,
+        );
+        c.text_centred(
+            (left + right) / 2,
+            bottom + 10 + GLYPH_H + 14,
+            &self.x_label,
+            TEXT,
+            Rgb::BLACK,
+        );
         let label_w = text_extent(&self.y_label, TEXT) as i64;
-        c.text(16, (top + bottom) / 2 + label_w / 2, &self.y_label, TEXT, Orientation::Vertical, Rgb::BLACK);
+        c.text(
+            16,
+            (top + bottom) / 2 + label_w / 2,
+            &self.y_label,
+            TEXT,
+            Orientation::Vertical,
+            Rgb::BLACK,
+        );
         c
     }
 
@@ -195,10 +274,18 @@ impl LineChart {
 
 /// An axis range from below `lo` to above `hi` in about five steps of 1, 2 or 5 x 10^k.
 pub fn nice_range(lo: f64, hi: f64) -> (f64, f64, f64) {
-    let span = if hi - lo > 0.0 { hi - lo } else { hi.abs().max(1.0) };
+    let span = if hi - lo > 0.0 {
+        hi - lo
+    } else {
+        hi.abs().max(1.0)
+    };
     let raw = span / 5.0;
     let magnitude = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 2.5, 5.0, 10.0].iter().map(|m| m * magnitude).find(|s| *s >= raw).unwrap_or(10.0 * magnitude);
+    let step = [1.0, 2.0, 2.5, 5.0, 10.0]
+        .iter()
+        .map(|m| m * magnitude)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * magnitude);
     let lo = (lo / step).floor() * step;
     let mut hi_n = (hi / step).ceil() * step;
     if hi_n <= lo {
@@ -248,8 +335,18 @@ mod tests {
     #[test]
     fn renders_lines_of_the_series_colour() {
         let mut chart = LineChart::new("MSE", "latent size", "MSE");
-        chart.series.push(Series { name: "dce".into(), points: vec![(32.0, 800.0), (64.0, 500.0), (256.0, 400.0)], dashed: false, colour: None });
-        chart.series.push(Series { name: "fft".into(), points: vec![(32.0, f64::NAN), (64.0, 1600.0)], dashed: true, colour: None });
+        chart.series.push(Series {
+            name: "dce".into(),
+            points: vec![(32.0, 800.0), (64.0, 500.0), (256.0, 400.0)],
+            dashed: false,
+            colour: None,
+        });
+        chart.series.push(Series {
+            name: "fft".into(),
+            points: vec![(32.0, f64::NAN), (64.0, 1600.0)],
+            dashed: true,
+            colour: None,
+        });
         let c = chart.render();
         assert_eq!((c.width, c.height), (900, 540));
         let blue = c.rgb.chunks(3).filter(|p| p == &[0x1f, 0x77, 0xb4]).count();

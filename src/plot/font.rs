@@ -8,7 +8,10 @@ pub const GLYPH_HEIGHT: usize = 8;
 
 /// The rows of `c`, top first, bit 4 = leftmost column.
 pub fn glyph(c: char) -> [u8; GLYPH_HEIGHT] {
-    let bits = |row: &str| row.bytes().fold(0u8, |acc, b| (acc << 1) | u8::from(b == b'#'));
+    let bits = |row: &str| {
+        row.bytes()
+            .fold(0u8, |acc, b| (acc << 1) | u8::from(b == b'#'))
+    };
     let mut out = [0u8; GLYPH_HEIGHT];
     if let Some((_, rows)) = DESCENDERS.iter().find(|(g, _)| *g == c) {
         for (o, row) in out.iter_mut().zip(rows.iter()) {
@@ -16,7 +19,11 @@ pub fn glyph(c: char) -> [u8; GLYPH_HEIGHT] {
         }
         return out;
     }
-    let rows = GLYPHS.iter().find(|(g, _)| *g == c).map(|(_, r)| r).unwrap_or(&BOX);
+    let rows = GLYPHS
+        .iter()
+        .find(|(g, _)| *g == c)
+        .map(|(_, r)| r)
+        .unwrap_or(&BOX);
     for (o, row) in out.iter_mut().zip(rows.iter()) {
         *o = bits(row);
     }
@@ -26,10 +33,16 @@ pub fn glyph(c: char) -> [u8; GLYPH_HEIGHT] {
 /// Width in font pixels of `text` at scale 1 (no trailing gap).
 pub fn text_width(text: &str) -> usize {
     let n = text.chars().count();
-    if n == 0 { 0 } else { n * (GLYPH_WIDTH + 1) - 1 }
+    if n == 0 {
+        0
+    } else {
+        n * (GLYPH_WIDTH + 1) - 1
+    }
 }
 
-const BOX: [&str; 7] = ["#####", "#...#", "#...#", "#...#", "#...#", "#...#", "#####"];
+const BOX: [&str; 7] = [
+    "#####", "#...#", "#...#", "#...#", "#...#", "#...#", "#####",
+];
 
 /// Lower-case letters that reach below the baseline, in the full 8-row cell.
 #[rustfmt::skip]
@@ -150,13 +163,21 @@ mod tests {
     #[test]
     fn every_printable_ascii_character_has_a_well_formed_glyph() {
         for (c, rows) in GLYPHS {
-            assert!(rows.iter().all(|r| r.len() == GLYPH_WIDTH && r.bytes().all(|b| b == b'#' || b == b'.')), "{c:?}");
+            assert!(
+                rows.iter()
+                    .all(|r| r.len() == GLYPH_WIDTH && r.bytes().all(|b| b == b'#' || b == b'.')),
+                "{c:?}"
+            );
         }
         for c in ' '..='~' {
             assert!(GLYPHS.iter().any(|(g, _)| *g == c), "{c:?} missing");
         }
         for (c, rows) in DESCENDERS {
-            assert!(rows.iter().all(|r| r.len() == GLYPH_WIDTH && r.bytes().all(|b| b == b'#' || b == b'.')), "{c:?}");
+            assert!(
+                rows.iter()
+                    .all(|r| r.len() == GLYPH_WIDTH && r.bytes().all(|b| b == b'#' || b == b'.')),
+                "{c:?}"
+            );
         }
         assert_eq!(glyph('-'), [0, 0, 0, 0b11111, 0, 0, 0, 0]);
         assert_eq!(glyph('p')[7], 0b10000);

@@ -63,7 +63,14 @@ impl ImageGrid {
                 let Some(panel) = panel else { continue };
                 let x0 = GAP + k as i64 * (pw as i64 + GAP);
                 let title = fit(&panel.title, pw, label_scale);
-                c.text(x0, y0, &title, label_scale, Orientation::Horizontal, Rgb::BLACK);
+                c.text(
+                    x0,
+                    y0,
+                    &title,
+                    label_scale,
+                    Orientation::Horizontal,
+                    Rgb::BLACK,
+                );
                 let image = draw_panel(panel, pw, ph);
                 c.blit(x0, y0 + label_h + 6, &image);
             }
@@ -73,7 +80,15 @@ impl ImageGrid {
         let y = top + self.rows.len() as i64 * row_h + 8;
         let bar_w = 320;
         let max = self.depth_max_m;
-        colour_bar(&mut c, GAP, y, bar_w, "depth (m), grey = invalid", (0.0, max), colormap::viridis);
+        colour_bar(
+            &mut c,
+            GAP,
+            y,
+            bar_w,
+            "depth (m), grey = invalid",
+            (0.0, max),
+            colormap::viridis,
+        );
         if let Some(limit) = self.error_limit_m {
             colour_bar(
                 &mut c,
@@ -99,14 +114,26 @@ fn draw_panel(panel: &Panel, w: usize, h: usize) -> Canvas {
         let sy = (y * panel.height / h).min(panel.height - 1);
         for x in 0..w {
             let sx = (x * panel.width / w).min(panel.width - 1);
-            c.set(x as i64, y as i64, panel.scale.colour(panel.values[sy * panel.width + sx]));
+            c.set(
+                x as i64,
+                y as i64,
+                panel.scale.colour(panel.values[sy * panel.width + sx]),
+            );
         }
     }
     c.stroke_rect(0, 0, w as i64, h as i64, Rgb::GREY);
     c
 }
 
-fn colour_bar(c: &mut Canvas, x: i64, y: i64, w: i64, label: &str, (lo, hi): (f32, f32), colour: impl Fn(f32) -> Rgb) {
+fn colour_bar(
+    c: &mut Canvas,
+    x: i64,
+    y: i64,
+    w: i64,
+    label: &str,
+    (lo, hi): (f32, f32),
+    colour: impl Fn(f32) -> Rgb,
+) {
     let h = 16;
     for i in 0..w {
         let t = i as f32 / (w - 1).max(1) as f32;
@@ -152,7 +179,12 @@ mod tests {
             values: vec![0.0, 2.5, 5.0, 10.0, 1.0, 1.0, 1.0, 1.0],
             scale: Scale::Depth { max_m: 10.0 },
         };
-        let error = Panel { title: "error".into(), scale: Scale::Error { limit_m: 1.0 }, values: vec![1.0; 8], ..depth.clone() };
+        let error = Panel {
+            title: "error".into(),
+            scale: Scale::Error { limit_m: 1.0 },
+            values: vec![1.0; 8],
+            ..depth.clone()
+        };
         let grid = ImageGrid {
             title: "frame 0".into(),
             rows: vec![vec![Some(depth), None, Some(error)]],

@@ -88,7 +88,14 @@ impl Canvas {
 
     /// A line `thickness` pixels wide from (x0, y0) to (x1, y1), optionally dashed
     /// (`dash` pixels on, `dash` off).
-    pub fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), thickness: f64, dash: Option<f64>, c: Rgb) {
+    pub fn line(
+        &mut self,
+        (x0, y0): (f64, f64),
+        (x1, y1): (f64, f64),
+        thickness: f64,
+        dash: Option<f64>,
+        c: Rgb,
+    ) {
         let (dx, dy) = (x1 - x0, y1 - y0);
         let length = (dx * dx + dy * dy).sqrt();
         let steps = (length * 2.0).ceil().max(1.0) as usize;
@@ -121,12 +128,26 @@ impl Canvas {
     /// A filled square marker of half-size `r` centred at (x, y).
     pub fn square(&mut self, x: f64, y: f64, r: f64, c: Rgb) {
         let side = (2.0 * r).round() as i64;
-        self.fill_rect((x - r).round() as i64, (y - r).round() as i64, side, side, c);
+        self.fill_rect(
+            (x - r).round() as i64,
+            (y - r).round() as i64,
+            side,
+            side,
+            c,
+        );
     }
 
     /// Text in the built-in 5x7 font (8-row cells), each font pixel `scale` pixels square, with its top-left
     /// corner at (x, y) (for vertical text: the bottom-left corner of the rotated text box).
-    pub fn text(&mut self, x: i64, y: i64, text: &str, scale: usize, orientation: Orientation, c: Rgb) {
+    pub fn text(
+        &mut self,
+        x: i64,
+        y: i64,
+        text: &str,
+        scale: usize,
+        orientation: Orientation,
+        c: Rgb,
+    ) {
         let s = scale.max(1) as i64;
         let advance = (font::GLYPH_WIDTH as i64 + 1) * s;
         for (i, ch) in text.chars().enumerate() {
@@ -137,9 +158,14 @@ impl Canvas {
                         continue;
                     }
                     let (px, py) = match orientation {
-                        Orientation::Horizontal => (x + i as i64 * advance + gx as i64 * s, y + gy as i64 * s),
+                        Orientation::Horizontal => {
+                            (x + i as i64 * advance + gx as i64 * s, y + gy as i64 * s)
+                        }
                         // Rotated 90 degrees counter-clockwise about (x, y).
-                        Orientation::Vertical => (x + gy as i64 * s, y - i as i64 * advance - (gx as i64 + 1) * s),
+                        Orientation::Vertical => (
+                            x + gy as i64 * s,
+                            y - i as i64 * advance - (gx as i64 + 1) * s,
+                        ),
                     };
                     self.fill_rect(px, py, s, s, c);
                 }
@@ -174,7 +200,9 @@ impl Canvas {
             let mut writer = encoder
                 .write_header()
                 .map_err(|e| Error::usage(format!("png: {e}")))?;
-            writer.write_image_data(&self.rgb).map_err(|e| Error::usage(format!("png: {e}")))?;
+            writer
+                .write_image_data(&self.rgb)
+                .map_err(|e| Error::usage(format!("png: {e}")))?;
         }
         Ok(bytes)
     }
@@ -203,7 +231,9 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
-        file.as_file().set_permissions(std::fs::Permissions::from_mode(0o644)).map_err(|e| Error::io(path, e))?;
+        file.as_file()
+            .set_permissions(std::fs::Permissions::from_mode(0o644))
+            .map_err(|e| Error::io(path, e))?;
     }
     file.persist(path).map_err(|e| Error::io(path, e.error))?;
     Ok(())

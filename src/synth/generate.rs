@@ -34,13 +34,20 @@ pub fn episode(rng: &mut SplitMix64) -> Episode {
     let heading = yaw_of(&poses[0]);
 
     // Clutter from sparse (open space, mostly ground and sky) to dense.
-    let clutter = if rng.chance(0.15) { rng.range(0.1, 0.35) } else { rng.range(0.4, 1.0) };
+    let clutter = if rng.chance(0.15) {
+        rng.range(0.1, 0.35)
+    } else {
+        rng.range(0.4, 1.0)
+    };
     let count = |rng: &mut SplitMix64, max: f32| -> u32 {
         let mean = clutter * max;
         (mean * rng.range(0.6, 1.4)).round() as u32
     };
 
-    let mut placer = Placer { positions: &positions, primitives: Vec::new() };
+    let mut placer = Placer {
+        positions: &positions,
+        primitives: Vec::new(),
+    };
     let kinds: [(Kind, f32); 7] = [
         (Kind::Tree, 9.0),
         (Kind::Pole, 10.0),
@@ -58,12 +65,21 @@ pub fn episode(rng: &mut SplitMix64) -> Episode {
     // Most paths start with something close in view: the views the collision images matter for.
     if rng.chance(0.7) {
         for _ in 0..rng.int(1, 3) {
-            let kind = [Kind::Tree, Kind::Pole, Kind::Frame, Kind::Box, Kind::Boulder][rng.int(0, 4) as usize];
+            let kind = [
+                Kind::Tree,
+                Kind::Pole,
+                Kind::Frame,
+                Kind::Box,
+                Kind::Boulder,
+            ][rng.int(0, 4) as usize];
             let distance = rng.range(0.5, 2.2);
             placer.place(rng, kind, start, heading, Some(distance));
         }
     }
-    Episode { scene: Scene::new(placer.primitives, true), poses }
+    Episode {
+        scene: Scene::new(placer.primitives, true),
+        poses,
+    }
 }
 
 fn yaw_of(pose: &CameraPose) -> Real {
@@ -115,7 +131,14 @@ impl Placer<'_> {
     /// Places one object of `kind` near the path start, mostly within the view; at
     /// `distance` straight ahead when given. Tries a few spots, then gives up (the path must
     /// stay clear).
-    fn place(&mut self, rng: &mut SplitMix64, kind: Kind, start: Vector, heading: Real, distance: Option<Real>) {
+    fn place(
+        &mut self,
+        rng: &mut SplitMix64,
+        kind: Kind,
+        start: Vector,
+        heading: Real,
+        distance: Option<Real>,
+    ) {
         for _ in 0..4 {
             let (r, bearing) = match distance {
                 Some(d) => (d, heading + rng.range(-0.35, 0.35)),
@@ -126,10 +149,18 @@ impl Placer<'_> {
                     (r, heading + rng.range(-spread, spread))
                 }
             };
-            let at = Vector::new(start.x + r * bearing.cos(), start.y + r * bearing.sin(), 0.0);
+            let at = Vector::new(
+                start.x + r * bearing.cos(),
+                start.y + r * bearing.sin(),
+                0.0,
+            );
             let mut parts = Vec::new();
             build(rng, kind, at, heading, &mut parts);
-            let clear = parts.iter().all(|p| self.positions.iter().all(|c| p.distance_to(*c) >= CLEARANCE_M));
+            let clear = parts.iter().all(|p| {
+                self.positions
+                    .iter()
+                    .all(|c| p.distance_to(*c) >= CLEARANCE_M)
+            });
             if clear {
                 self.primitives.extend(parts);
                 return;
@@ -152,7 +183,11 @@ fn build(rng: &mut SplitMix64, kind: Kind, at: Vector, heading: Real, out: &mut 
 
 /// A unit vector at angle `tilt` from `axis`, turned by `spin` around it.
 fn tilted(axis: Vector, tilt: Real, spin: Real) -> Vector {
-    let helper = if axis.z.abs() < 0.9 { Vector::Z } else { Vector::X };
+    let helper = if axis.z.abs() < 0.9 {
+        Vector::Z
+    } else {
+        Vector::X
+    };
     let side = axis.cross(helper).normalize();
     let side2 = axis.cross(side);
     let off = side * spin.cos() + side2 * spin.sin();
@@ -170,7 +205,15 @@ fn tree(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     branch(rng, top, lean, height - trunk_len, trunk_r * 0.7, 1, out);
 }
 
-fn branch(rng: &mut SplitMix64, from: Vector, parent: Vector, length: Real, radius: Real, level: u32, out: &mut Vec<Primitive>) {
+fn branch(
+    rng: &mut SplitMix64,
+    from: Vector,
+    parent: Vector,
+    length: Real,
+    radius: Real,
+    level: u32,
+    out: &mut Vec<Primitive>,
+) {
     const LEVELS: u32 = 3;
     let children = rng.int(2, 4);
     let spin0 = rng.range(0.0, TAU);
@@ -180,13 +223,25 @@ fn branch(rng: &mut SplitMix64, from: Vector, parent: Vector, length: Real, radi
         let len = length * rng.range(0.45, 0.75);
         // Side branches start along the last part of the parent, not only at its tip.
         let back = rng.range(0.0, 0.25);
-        let start = if level > 1 { from - parent * (length * back) } else { from };
+        let start = if level > 1 {
+            from - parent * (length * back)
+        } else {
+            from
+        };
         let mut end = start + dir * len;
         end.z = end.z.max(0.05);
         let r = (radius * rng.range(0.5, 0.7)).max(0.008);
         out.push(Primitive::capsule(start, end, r));
         if level < LEVELS {
-            branch(rng, end, (end - start).normalize_or(dir), len, r, level + 1, out);
+            branch(
+                rng,
+                end,
+                (end - start).normalize_or(dir),
+                len,
+                r,
+                level + 1,
+                out,
+            );
         }
     }
 }
@@ -195,7 +250,15 @@ fn branch(rng: &mut SplitMix64, from: Vector, parent: Vector, length: Real, radi
 fn pole(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let height = rng.range(1.2, 5.0);
     let r = rng.range(0.012, 0.06);
-    let dir = tilted(Vector::Z, if rng.chance(0.25) { rng.range(0.1, 0.5) } else { 0.0 }, rng.range(0.0, TAU));
+    let dir = tilted(
+        Vector::Z,
+        if rng.chance(0.25) {
+            rng.range(0.1, 0.5)
+        } else {
+            0.0
+        },
+        rng.range(0.0, TAU),
+    );
     let top = at + dir * height;
     out.push(Primitive::capsule(at, top, r));
     if rng.chance(0.3) {
@@ -213,43 +276,93 @@ fn frame(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let h = rng.range(0.8, 2.8);
     let t = rng.range(0.03, 0.12);
     let depth = rng.range(0.03, 0.15);
-    let lift = if rng.chance(0.5) { rng.range(0.2, 1.5) } else { 0.0 };
-    let rot = Rotation::from_rotation_z(rng.range(0.0, PI)) * Rotation::from_rotation_x(rng.range(-0.15, 0.15));
+    let lift = if rng.chance(0.5) {
+        rng.range(0.2, 1.5)
+    } else {
+        0.0
+    };
+    let rot = Rotation::from_rotation_z(rng.range(0.0, PI))
+        * Rotation::from_rotation_x(rng.range(-0.15, 0.15));
     let c = at + Vector::new(0.0, 0.0, lift + h / 2.0);
     let bar = |local: Vector, half: Vector| Primitive::cuboid(c + rot * local, half, rot);
     // Local frame: x along the width, y through the frame, z up.
-    out.push(bar(Vector::new(0.0, 0.0, h / 2.0 - t / 2.0), Vector::new(w / 2.0, depth / 2.0, t / 2.0)));
-    out.push(bar(Vector::new(0.0, 0.0, -h / 2.0 + t / 2.0), Vector::new(w / 2.0, depth / 2.0, t / 2.0)));
-    out.push(bar(Vector::new(w / 2.0 - t / 2.0, 0.0, 0.0), Vector::new(t / 2.0, depth / 2.0, h / 2.0)));
-    out.push(bar(Vector::new(-w / 2.0 + t / 2.0, 0.0, 0.0), Vector::new(t / 2.0, depth / 2.0, h / 2.0)));
+    out.push(bar(
+        Vector::new(0.0, 0.0, h / 2.0 - t / 2.0),
+        Vector::new(w / 2.0, depth / 2.0, t / 2.0),
+    ));
+    out.push(bar(
+        Vector::new(0.0, 0.0, -h / 2.0 + t / 2.0),
+        Vector::new(w / 2.0, depth / 2.0, t / 2.0),
+    ));
+    out.push(bar(
+        Vector::new(w / 2.0 - t / 2.0, 0.0, 0.0),
+        Vector::new(t / 2.0, depth / 2.0, h / 2.0),
+    ));
+    out.push(bar(
+        Vector::new(-w / 2.0 + t / 2.0, 0.0, 0.0),
+        Vector::new(t / 2.0, depth / 2.0, h / 2.0),
+    ));
     if rng.chance(0.35) {
-        out.push(bar(Vector::ZERO, Vector::new(t / 3.0, depth / 2.0, h / 2.0)));
+        out.push(bar(
+            Vector::ZERO,
+            Vector::new(t / 3.0, depth / 2.0, h / 2.0),
+        ));
     }
     if lift > 0.0 {
         // Legs down to the ground.
         for s in [-1.0, 1.0] {
             let leg = c + rot * Vector::new(s * (w / 2.0 - t / 2.0), 0.0, -h / 2.0);
-            out.push(Primitive::capsule(Vector::new(leg.x, leg.y, 0.0), leg, t / 2.0));
+            out.push(Primitive::capsule(
+                Vector::new(leg.x, leg.y, 0.0),
+                leg,
+                t / 2.0,
+            ));
         }
     }
 }
 
 /// A box of five plates open on one side (a crate or a shelf with a board inside), on the ground or raised.
 fn open_box(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
-    let half = Vector::new(rng.range(0.25, 1.0), rng.range(0.25, 1.0), rng.range(0.25, 1.0));
+    let half = Vector::new(
+        rng.range(0.25, 1.0),
+        rng.range(0.25, 1.0),
+        rng.range(0.25, 1.0),
+    );
     let t = rng.range(0.015, 0.05);
-    let lift = if rng.chance(0.3) { rng.range(0.3, 1.2) } else { 0.0 };
+    let lift = if rng.chance(0.3) {
+        rng.range(0.3, 1.2)
+    } else {
+        0.0
+    };
     let rot = Rotation::from_rotation_z(rng.range(0.0, TAU));
     let c = at + Vector::new(0.0, 0.0, lift + half.z);
     let open = rng.int(0, 4); // 0..=3: a side, 4: the top.
     let plate = |local: Vector, h: Vector| Primitive::cuboid(c + rot * local, h, rot);
     let faces = [
-        (Vector::new(half.x - t, 0.0, 0.0), Vector::new(t, half.y, half.z)),
-        (Vector::new(-half.x + t, 0.0, 0.0), Vector::new(t, half.y, half.z)),
-        (Vector::new(0.0, half.y - t, 0.0), Vector::new(half.x, t, half.z)),
-        (Vector::new(0.0, -half.y + t, 0.0), Vector::new(half.x, t, half.z)),
-        (Vector::new(0.0, 0.0, half.z - t), Vector::new(half.x, half.y, t)),
-        (Vector::new(0.0, 0.0, -half.z + t), Vector::new(half.x, half.y, t)),
+        (
+            Vector::new(half.x - t, 0.0, 0.0),
+            Vector::new(t, half.y, half.z),
+        ),
+        (
+            Vector::new(-half.x + t, 0.0, 0.0),
+            Vector::new(t, half.y, half.z),
+        ),
+        (
+            Vector::new(0.0, half.y - t, 0.0),
+            Vector::new(half.x, t, half.z),
+        ),
+        (
+            Vector::new(0.0, -half.y + t, 0.0),
+            Vector::new(half.x, t, half.z),
+        ),
+        (
+            Vector::new(0.0, 0.0, half.z - t),
+            Vector::new(half.x, half.y, t),
+        ),
+        (
+            Vector::new(0.0, 0.0, -half.z + t),
+            Vector::new(half.x, half.y, t),
+        ),
     ];
     for (i, (local, h)) in faces.iter().enumerate() {
         if i as u32 != open {
@@ -258,12 +371,19 @@ fn open_box(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     }
     if open < 4 && rng.chance(0.5) {
         // A shelf board inside the cavity.
-        out.push(plate(Vector::new(0.0, 0.0, rng.range(-0.4, 0.4) * half.z), Vector::new(half.x - 2.0 * t, half.y - 2.0 * t, t)));
+        out.push(plate(
+            Vector::new(0.0, 0.0, rng.range(-0.4, 0.4) * half.z),
+            Vector::new(half.x - 2.0 * t, half.y - 2.0 * t, t),
+        ));
     }
     if lift > 0.0 {
         for (sx, sy) in [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)] {
             let corner = c + rot * Vector::new(sx * (half.x - t), sy * (half.y - t), -half.z);
-            out.push(Primitive::capsule(Vector::new(corner.x, corner.y, 0.0), corner, t));
+            out.push(Primitive::capsule(
+                Vector::new(corner.x, corner.y, 0.0),
+                corner,
+                t,
+            ));
         }
     }
 }
@@ -278,12 +398,20 @@ fn wall(rng: &mut SplitMix64, at: Vector, heading: Real, out: &mut Vec<Primitive
     let along = rot * Vector::X;
     let piece = |x0: Real, x1: Real, z0: Real, z1: Real| {
         let c = at + along * ((x0 + x1) / 2.0) + Vector::new(0.0, 0.0, (z0 + z1) / 2.0);
-        Primitive::cuboid(c, Vector::new((x1 - x0) / 2.0, t / 2.0, (z1 - z0) / 2.0), rot)
+        Primitive::cuboid(
+            c,
+            Vector::new((x1 - x0) / 2.0, t / 2.0, (z1 - z0) / 2.0),
+            rot,
+        )
     };
     if rng.chance(0.5) {
         let ow = rng.range(0.8, 1.8).min(len * 0.5);
         let ox = rng.range(-len / 2.0 + 0.5, len / 2.0 - 0.5 - ow);
-        let (oz0, oz1) = if rng.chance(0.5) { (0.0, (h - 0.3).min(2.2)) } else { (0.8, (h - 0.3).max(1.2)) };
+        let (oz0, oz1) = if rng.chance(0.5) {
+            (0.0, (h - 0.3).min(2.2))
+        } else {
+            (0.8, (h - 0.3).max(1.2))
+        };
         out.push(piece(-len / 2.0, ox, 0.0, h));
         out.push(piece(ox + ow, len / 2.0, 0.0, h));
         out.push(piece(ox, ox + ow, oz1, h));
@@ -299,11 +427,19 @@ fn wall(rng: &mut SplitMix64, at: Vector, heading: Real, out: &mut Vec<Primitive
 fn boulder(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let r = rng.range(0.15, 0.8);
     if rng.chance(0.5) {
-        out.push(Primitive::ball(at + Vector::new(0.0, 0.0, r * rng.range(0.5, 1.0)), r));
+        out.push(Primitive::ball(
+            at + Vector::new(0.0, 0.0, r * rng.range(0.5, 1.0)),
+            r,
+        ));
     } else {
-        let rot = Rotation::from_rotation_z(rng.range(0.0, TAU)) * Rotation::from_rotation_x(rng.range(0.0, 0.6));
+        let rot = Rotation::from_rotation_z(rng.range(0.0, TAU))
+            * Rotation::from_rotation_x(rng.range(0.0, 0.6));
         let half = Vector::new(r, r * rng.range(0.5, 1.0), r * rng.range(0.4, 1.0));
-        out.push(Primitive::cuboid(at + Vector::new(0.0, 0.0, half.z * 0.8), half, rot));
+        out.push(Primitive::cuboid(
+            at + Vector::new(0.0, 0.0, half.z * 0.8),
+            half,
+            rot,
+        ));
     }
 }
 
@@ -324,7 +460,11 @@ fn fence(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let end = at + along * (gap * (posts - 1) as Real);
     for k in 0..rails {
         let z = h * (k + 1) as Real / (rails + 1) as Real;
-        out.push(Primitive::capsule(at + Vector::new(0.0, 0.0, z), end + Vector::new(0.0, 0.0, z), rail_r));
+        out.push(Primitive::capsule(
+            at + Vector::new(0.0, 0.0, z),
+            end + Vector::new(0.0, 0.0, z),
+            rail_r,
+        ));
     }
 }
 
@@ -338,7 +478,11 @@ mod tests {
             let mut rng = SplitMix64::new(1000 + i);
             let ep = episode(&mut rng);
             assert_eq!(ep.poses.len(), FRAMES_PER_SCENE as usize);
-            assert!(ep.scene.primitives().len() > 5, "episode {i}: {}", ep.scene.primitives().len());
+            assert!(
+                ep.scene.primitives().len() > 5,
+                "episode {i}: {}",
+                ep.scene.primitives().len()
+            );
             for p in &ep.poses {
                 assert!(ep.scene.clearance(p.position) >= CLEARANCE_M - 1e-4);
                 assert!(p.position.z >= 0.3);

@@ -45,7 +45,13 @@ pub struct SynthConfig {
 impl Default for SynthConfig {
     /// The paper's camera: 480x270, 87 degrees, no noise.
     fn default() -> Self {
-        SynthConfig { width: 480, height: 270, hfov_deg: 87.0, seed: 0, noise: None }
+        SynthConfig {
+            width: 480,
+            height: 270,
+            hfov_deg: 87.0,
+            seed: 0,
+            noise: None,
+        }
     }
 }
 
@@ -62,8 +68,17 @@ pub struct SynthFrame {
 impl SynthFrame {
     /// The frame in the canonical form of [`DepthImage`] for `limits`.
     pub fn canonical(&self, limits: RangeLimits) -> DepthImage {
-        let depth_m = self.image.depth_m.iter().map(|d| DepthImage::canonical(*d, limits)).collect();
-        DepthImage { width: self.image.width, height: self.image.height, depth_m }
+        let depth_m = self
+            .image
+            .depth_m
+            .iter()
+            .map(|d| DepthImage::canonical(*d, limits))
+            .collect();
+        DepthImage {
+            width: self.image.width,
+            height: self.image.height,
+            depth_m,
+        }
     }
 }
 
@@ -76,14 +91,18 @@ pub struct Synth {
 
 impl Synth {
     pub fn new(config: SynthConfig) -> Result<Self> {
-        if config.width == 0 || config.height == 0 || config.width > 16384 || config.height > 16384 {
+        if config.width == 0 || config.height == 0 || config.width > 16384 || config.height > 16384
+        {
             return Err(Error::usage(format!(
                 "image size {}x{}: width and height must be 1 to 16384",
                 config.width, config.height
             )));
         }
         if !(config.hfov_deg > 1.0 && config.hfov_deg < 179.0) {
-            return Err(Error::usage(format!("--hfov {}: must be between 1 and 179 degrees", config.hfov_deg)));
+            return Err(Error::usage(format!(
+                "--hfov {}: must be between 1 and 179 degrees",
+                config.hfov_deg
+            )));
         }
         let intrinsics = Intrinsics::from_hfov(config.width, config.height, config.hfov_deg);
         Ok(Synth { config, intrinsics })
@@ -99,7 +118,11 @@ impl Synth {
 
     /// The scene and camera path of episode `episode` (frames `episode * FRAMES_PER_SCENE ..`).
     pub fn episode(&self, episode: u64) -> Episode {
-        generate::episode(&mut SplitMix64::derive(self.config.seed, Stream::Scene, episode))
+        generate::episode(&mut SplitMix64::derive(
+            self.config.seed,
+            Stream::Scene,
+            episode,
+        ))
     }
 
     /// Frame `index`, built from scratch (prefer [`Synth::frames`] for runs of frames: it
@@ -116,7 +139,12 @@ impl Synth {
             Some(model) => model.apply(&clean, self.config.seed, index),
             None => clean,
         };
-        SynthFrame { index, image, intrinsics: self.intrinsics, pose }
+        SynthFrame {
+            index,
+            image,
+            intrinsics: self.intrinsics,
+            pose,
+        }
     }
 
     /// Frames `start .. start + count` in order, each scene built once.

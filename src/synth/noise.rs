@@ -21,7 +21,12 @@ pub struct NoiseModel {
 
 impl Default for NoiseModel {
     fn default() -> Self {
-        NoiseModel { sigma_at_1m_m: 0.003, dropout: 0.01, edge_dropout: 0.35, edge_jump: 0.1 }
+        NoiseModel {
+            sigma_at_1m_m: 0.003,
+            dropout: 0.01,
+            edge_dropout: 0.35,
+            edge_jump: 0.1,
+        }
     }
 }
 
@@ -34,7 +39,11 @@ impl NoiseModel {
         let key = hash3(seed, Stream::Noise as u64, frame);
         let mut out = src.clone();
         if w == 0 {
-            return DepthImage { width: clean.width, height: clean.height, depth_m: out };
+            return DepthImage {
+                width: clean.width,
+                height: clean.height,
+                depth_m: out,
+            };
         }
         out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
             for (u, px) in row.iter_mut().enumerate() {
@@ -44,15 +53,21 @@ impl NoiseModel {
                 }
                 let i = (v * w + u) as u64;
                 let drop_draw = unit_from_bits(hash3(key, i, 0));
-                let edge = [(0isize, -1isize), (0, 1), (-1, 0), (1, 0)].iter().any(|(du, dv)| {
-                    let (nu, nv) = (u as isize + du, v as isize + dv);
-                    if nu < 0 || nv < 0 || nu as usize >= w || nv as usize >= h {
-                        return false;
-                    }
-                    let n = src[nv as usize * w + nu as usize];
-                    !n.is_finite() || (n - d).abs() > self.edge_jump * d.min(n)
-                });
-                let p = if edge { self.edge_dropout.max(self.dropout) } else { self.dropout };
+                let edge = [(0isize, -1isize), (0, 1), (-1, 0), (1, 0)]
+                    .iter()
+                    .any(|(du, dv)| {
+                        let (nu, nv) = (u as isize + du, v as isize + dv);
+                        if nu < 0 || nv < 0 || nu as usize >= w || nv as usize >= h {
+                            return false;
+                        }
+                        let n = src[nv as usize * w + nu as usize];
+                        !n.is_finite() || (n - d).abs() > self.edge_jump * d.min(n)
+                    });
+                let p = if edge {
+                    self.edge_dropout.max(self.dropout)
+                } else {
+                    self.dropout
+                };
                 if drop_draw < p {
                     *px = 0.0;
                     continue;
@@ -61,7 +76,11 @@ impl NoiseModel {
                 *px = if noisy > 0.0 { noisy } else { 0.0 };
             }
         });
-        DepthImage { width: clean.width, height: clean.height, depth_m: out }
+        DepthImage {
+            width: clean.width,
+            height: clean.height,
+            depth_m: out,
+        }
     }
 }
 
@@ -72,11 +91,24 @@ mod tests {
     #[test]
     fn error_grows_with_depth_squared() {
         let n = 200u32;
-        let model = NoiseModel { dropout: 0.0, edge_dropout: 0.0, ..NoiseModel::default() };
+        let model = NoiseModel {
+            dropout: 0.0,
+            edge_dropout: 0.0,
+            ..NoiseModel::default()
+        };
         let spread = |z: f32| {
-            let clean = DepthImage { width: n, height: n, depth_m: vec![z; (n * n) as usize] };
+            let clean = DepthImage {
+                width: n,
+                height: n,
+                depth_m: vec![z; (n * n) as usize],
+            };
             let noisy = model.apply(&clean, 3, 0);
-            let var = noisy.depth_m.iter().map(|d| ((d - z) as f64).powi(2)).sum::<f64>() / (n * n) as f64;
+            let var = noisy
+                .depth_m
+                .iter()
+                .map(|d| ((d - z) as f64).powi(2))
+                .sum::<f64>()
+                / (n * n) as f64;
             var.sqrt()
         };
         let (s2, s8) = (spread(2.0), spread(8.0));
@@ -88,11 +120,21 @@ mod tests {
     fn drops_more_at_edges_and_keeps_no_hits() {
         let (w, h) = (100u32, 100u32);
         // Left half at 2 m, right half no hit.
-        let depth: Vec<f32> = (0..w * h).map(|i| if i % w < w / 2 { 2.0 } else { f32::INFINITY }).collect();
-        let clean = DepthImage { width: w, height: h, depth_m: depth };
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < w / 2 { 2.0 } else { f32::INFINITY })
+            .collect();
+        let clean = DepthImage {
+            width: w,
+            height: h,
+            depth_m: depth,
+        };
         let noisy = NoiseModel::default().apply(&clean, 9, 1);
         let dropped = |u: u32| (0..h).filter(|v| noisy.get(u, *v) == 0.0).count();
-        assert!(dropped(w / 2 - 1) > 20, "edge column dropouts {}", dropped(w / 2 - 1));
+        assert!(
+            dropped(w / 2 - 1) > 20,
+            "edge column dropouts {}",
+            dropped(w / 2 - 1)
+        );
         assert!(dropped(10) < 8, "interior column dropouts {}", dropped(10));
         assert!((w / 2..w).all(|u| (0..h).all(|v| noisy.get(u, v) == f32::INFINITY)));
         assert_eq!(noisy, NoiseModel::default().apply(&clean, 9, 1));

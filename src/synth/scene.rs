@@ -32,11 +32,17 @@ impl Primitive {
 
     /// A box of the given half extents centred at `center`, turned by `rotation`.
     pub fn cuboid(center: Vector, half_extents_m: Vector, rotation: Rotation) -> Self {
-        Primitive::Cuboid { shape: Cuboid::new(half_extents_m), pose: Pose::from_parts(center, rotation) }
+        Primitive::Cuboid {
+            shape: Cuboid::new(half_extents_m),
+            pose: Pose::from_parts(center, rotation),
+        }
     }
 
     pub fn ball(center: Vector, radius_m: Real) -> Self {
-        Primitive::Ball { shape: Ball::new(radius_m), center }
+        Primitive::Ball {
+            shape: Ball::new(radius_m),
+            center,
+        }
     }
 
     pub fn aabb(&self) -> Aabb {
@@ -64,7 +70,9 @@ impl Primitive {
         match self {
             Primitive::Capsule(c) => c.distance_to_local_point(point, true),
             Primitive::Cuboid { shape, pose } => shape.distance_to_point(pose, point, true),
-            Primitive::Ball { shape, center } => shape.distance_to_local_point(point - *center, true),
+            Primitive::Ball { shape, center } => {
+                shape.distance_to_local_point(point - *center, true)
+            }
         }
     }
 }
@@ -81,7 +89,11 @@ impl Scene {
     pub fn new(primitives: Vec<Primitive>, ground: bool) -> Self {
         let aabbs: Vec<Aabb> = primitives.iter().map(Primitive::aabb).collect();
         let bvh = Bvh::from_leaves(BvhBuildStrategy::Binned, &aabbs);
-        Scene { primitives, bvh, ground: ground.then(|| HalfSpace::new(Vector::Z)) }
+        Scene {
+            primitives,
+            bvh,
+            ground: ground.then(|| HalfSpace::new(Vector::Z)),
+        }
     }
 
     pub fn primitives(&self) -> &[Primitive] {
@@ -97,13 +109,20 @@ impl Scene {
     pub fn cast(&self, ray: &Ray, max_toi: Real) -> Option<Real> {
         // The ground first: its hit bounds the search through the hierarchy, which prunes
         // everything behind it (most of the lower half of a view).
-        let ground = self.ground.as_ref().and_then(|g| g.cast_local_ray(ray, max_toi, false));
+        let ground = self
+            .ground
+            .as_ref()
+            .and_then(|g| g.cast_local_ray(ray, max_toi, false));
         let bound = ground.unwrap_or(max_toi);
         let hit = if self.primitives.is_empty() {
             None
         } else {
             self.bvh
-                .cast_ray(ray, bound, |leaf, best| self.primitives.get(leaf as usize).and_then(|p| p.cast(ray, best)))
+                .cast_ray(ray, bound, |leaf, best| {
+                    self.primitives
+                        .get(leaf as usize)
+                        .and_then(|p| p.cast(ray, best))
+                })
                 .map(|(_, toi)| toi)
         };
         match (hit, ground) {
@@ -114,7 +133,10 @@ impl Scene {
 
     /// The distance from `point` to the nearest primitive (the ground not counted).
     pub fn clearance(&self, point: Vector) -> Real {
-        self.primitives.iter().map(|p| p.distance_to(point)).fold(Real::INFINITY, Real::min)
+        self.primitives
+            .iter()
+            .map(|p| p.distance_to(point))
+            .fold(Real::INFINITY, Real::min)
     }
 }
 
@@ -132,13 +154,20 @@ impl CameraPose {
     pub fn looking(position: Vector, yaw: Real, pitch: Real, roll: Real) -> Self {
         // The optical frame of a level camera looking along world +x: x right = -y,
         // y down = -z, z forward = +x.
-        let level = Rotation::from_mat3(&parry3d::math::Matrix::from_cols(-Vector::Y, -Vector::Z, Vector::X));
+        let level = Rotation::from_mat3(&parry3d::math::Matrix::from_cols(
+            -Vector::Y,
+            -Vector::Z,
+            Vector::X,
+        ));
         // Roll about the optical axis, then pitch up (about world -y for a camera along +x), then yaw.
         let rotation = Rotation::from_rotation_z(yaw)
             * Rotation::from_rotation_y(-pitch)
             * level
             * Rotation::from_rotation_z(roll);
-        CameraPose { position, rotation: rotation.normalize() }
+        CameraPose {
+            position,
+            rotation: rotation.normalize(),
+        }
     }
 
     /// The world direction of pixel (u, v)'s ray, scaled so that its optical-axis component is 1.
@@ -153,11 +182,20 @@ impl CameraPose {
 /// Renders the depth (metres along the optical axis) of every pixel; `f32::INFINITY` where the
 /// ray meets nothing nearer than `far_m`. Rows are rendered in parallel; each pixel depends only
 /// on the scene, the pose and its coordinates, so the result does not depend on the thread count.
-pub fn render(scene: &Scene, pose: &CameraPose, intrinsics: &Intrinsics, far_m: Real) -> DepthImage {
+pub fn render(
+    scene: &Scene,
+    pose: &CameraPose,
+    intrinsics: &Intrinsics,
+    far_m: Real,
+) -> DepthImage {
     let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
     let mut depth_m = vec![f32::INFINITY; w * h];
     if w == 0 {
-        return DepthImage { width: intrinsics.width, height: intrinsics.height, depth_m };
+        return DepthImage {
+            width: intrinsics.width,
+            height: intrinsics.height,
+            depth_m,
+        };
     }
     depth_m.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         for (u, out) in row.iter_mut().enumerate() {
@@ -168,7 +206,11 @@ pub fn render(scene: &Scene, pose: &CameraPose, intrinsics: &Intrinsics, far_m: 
             }
         }
     });
-    DepthImage { width: intrinsics.width, height: intrinsics.height, depth_m }
+    DepthImage {
+        width: intrinsics.width,
+        height: intrinsics.height,
+        depth_m,
+    }
 }
 
 #[cfg(test)]
@@ -193,7 +235,11 @@ mod tests {
     fn box_in_front_gives_its_distance() {
         // A 2 m box whose near face is 3 m ahead of a level camera at height 1.
         let scene = Scene::new(
-            vec![Primitive::cuboid(Vector::new(4.0, 0.0, 1.0), Vector::splat(1.0), Rotation::IDENTITY)],
+            vec![Primitive::cuboid(
+                Vector::new(4.0, 0.0, 1.0),
+                Vector::splat(1.0),
+                Rotation::IDENTITY,
+            )],
             true,
         );
         // Even sizes: pixel (5, 4) is the principal point (cx = w / 2).
@@ -205,7 +251,11 @@ mod tests {
         // A capsule hides the box where it passes in front.
         let scene2 = Scene::new(
             vec![
-                Primitive::cuboid(Vector::new(4.0, 0.0, 1.0), Vector::splat(1.0), Rotation::IDENTITY),
+                Primitive::cuboid(
+                    Vector::new(4.0, 0.0, 1.0),
+                    Vector::splat(1.0),
+                    Rotation::IDENTITY,
+                ),
                 Primitive::capsule(Vector::new(1.5, 0.0, 0.0), Vector::new(1.5, 0.0, 3.0), 0.1),
             ],
             false,

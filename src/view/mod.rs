@@ -97,13 +97,23 @@ pub struct FrameView<'a> {
 
 /// The entity path of a depth topic: its `/`-separated parts (empty ones dropped).
 pub fn topic_path(topic: &str) -> EntityPath {
-    EntityPath::new(topic.split('/').filter(|p| !p.is_empty()).map(rerun::EntityPathPart::from).collect())
+    EntityPath::new(
+        topic
+            .split('/')
+            .filter(|p| !p.is_empty())
+            .map(rerun::EntityPathPart::from)
+            .collect(),
+    )
 }
 
 /// `T/<rel>` for a relative path of `/`-separated parts.
 pub fn child_path(topic: &str, rel: &str) -> EntityPath {
     let mut parts: Vec<rerun::EntityPathPart> = topic_path(topic).iter().cloned().collect();
-    parts.extend(rel.split('/').filter(|p| !p.is_empty()).map(rerun::EntityPathPart::from));
+    parts.extend(
+        rel.split('/')
+            .filter(|p| !p.is_empty())
+            .map(rerun::EntityPathPart::from),
+    );
     EntityPath::new(parts)
 }
 
@@ -115,7 +125,10 @@ pub fn blueprint(topics: &[String], layers: &[String], latents: &[String]) -> Bl
     for topic in topics {
         let image = |rel: &str, title: &str| -> ContainerLike {
             let path = child_path(topic, &format!("camera/{rel}"));
-            Spatial2DView::new(title).with_origin(child_path(topic, "camera")).with_contents([path.to_string()]).into()
+            Spatial2DView::new(title)
+                .with_origin(child_path(topic, "camera"))
+                .with_contents([path.to_string()])
+                .into()
         };
         let mut images = vec![image("depth", "depth"), image("collision", "collision")];
         for l in layers {
@@ -125,18 +138,34 @@ pub fn blueprint(topics: &[String], layers: &[String], latents: &[String]) -> Bl
             images.push(image(&format!("error/{l}"), &format!("error {l}")));
         }
         let columns = (2 + layers.len()).clamp(2, 5) as u32;
-        let grid: ContainerLike = Grid::new(images).with_grid_columns(columns).with_name("images").into();
+        let grid: ContainerLike = Grid::new(images)
+            .with_grid_columns(columns)
+            .with_name("images")
+            .into();
         let space: ContainerLike = Spatial3DView::new("3D")
             .with_origin(topic_path(topic))
             .with_contents([format!("{}/**", topic_path(topic))])
             .into();
         let mut side: Vec<ContainerLike> = vec![space];
         for name in latents {
-            side.push(BarChartView::new(format!("latent {name}")).with_origin(child_path(topic, &format!("latent/{name}"))).into());
+            side.push(
+                BarChartView::new(format!("latent {name}"))
+                    .with_origin(child_path(topic, &format!("latent/{name}")))
+                    .into(),
+            );
         }
-        side.push(TimeSeriesView::new("scores").with_origin(child_path(topic, "metrics")).into());
+        side.push(
+            TimeSeriesView::new("scores")
+                .with_origin(child_path(topic, "metrics"))
+                .into(),
+        );
         let right: ContainerLike = Vertical::new(side).into();
-        tabs.push(Horizontal::new([grid, right]).with_column_shares([3.0, 1.0]).with_name(topic.clone()).into());
+        tabs.push(
+            Horizontal::new([grid, right])
+                .with_column_shares([3.0, 1.0])
+                .with_name(topic.clone())
+                .into(),
+        );
     }
     Blueprint::new(Tabs::new(tabs)).with_auto_views(false)
 }
@@ -148,7 +177,11 @@ pub fn error_rgb(prediction_m: &[f32], truth_m: &[f32], limit_m: f32) -> Vec<u8>
     let mut rgb = Vec::with_capacity(truth_m.len() * 3);
     for (i, &t) in truth_m.iter().enumerate() {
         let p = prediction_m.get(i).copied().unwrap_or(f32::NAN);
-        let e = if t.is_finite() && t > 0.0 && p.is_finite() { p - t } else { f32::NAN };
+        let e = if t.is_finite() && t > 0.0 && p.is_finite() {
+            p - t
+        } else {
+            f32::NAN
+        };
         let c = scale.colour(e);
         rgb.extend_from_slice(&[c.0, c.1, c.2]);
     }
@@ -162,8 +195,17 @@ pub fn depth_for_display(depth: &DepthImage, limits: RangeLimits) -> Vec<f32> {
 
 /// The valid pixels of `depth` back-projected to the camera frame (x right, y down, z forward),
 /// every `stride`-th pixel in u and v, with a viridis colour by depth.
-pub fn point_cloud(depth: &DepthImage, cam: &Intrinsics, stride: u32, max_m: f32) -> (Vec<[f32; 3]>, Vec<[u8; 3]>) {
-    let cam = if cam.width == depth.width && cam.height == depth.height { *cam } else { cam.scaled_to(depth.width, depth.height) };
+pub fn point_cloud(
+    depth: &DepthImage,
+    cam: &Intrinsics,
+    stride: u32,
+    max_m: f32,
+) -> (Vec<[f32; 3]>, Vec<[u8; 3]>) {
+    let cam = if cam.width == depth.width && cam.height == depth.height {
+        *cam
+    } else {
+        cam.scaled_to(depth.width, depth.height)
+    };
     let stride = stride.max(1);
     let mut points = Vec::new();
     let mut colours = Vec::new();
@@ -222,12 +264,18 @@ impl Recorder {
                     .tempfile_in(&dir)
                     .map_err(|e| Error::io(&dir, e))?
                     .into_temp_path();
-                let rec = builder.save(temp.to_path_buf()).map_err(|e| viewer_error(&format!("saving to {}", path.display()), e))?;
+                let rec = builder
+                    .save(temp.to_path_buf())
+                    .map_err(|e| viewer_error(&format!("saving to {}", path.display()), e))?;
                 (rec, Some((temp, path.clone())))
             }
             Sink::Connect(url) => {
-                let url = url.clone().unwrap_or_else(|| DEFAULT_CONNECT_URL.to_string());
-                let rec = builder.connect_grpc_opts(url.clone()).map_err(|e| viewer_error(&format!("connecting to {url}"), e))?;
+                let url = url
+                    .clone()
+                    .unwrap_or_else(|| DEFAULT_CONNECT_URL.to_string());
+                let rec = builder
+                    .connect_grpc_opts(url.clone())
+                    .map_err(|e| viewer_error(&format!("connecting to {url}"), e))?;
                 (rec, None)
             }
             Sink::Spawn => {
@@ -241,7 +289,14 @@ impl Recorder {
                 (rec, None)
             }
         };
-        Ok(Recorder { rec, pending, cameras: HashMap::new(), roots: Default::default(), limits, point_stride: 4 })
+        Ok(Recorder {
+            rec,
+            pending,
+            cameras: HashMap::new(),
+            roots: Default::default(),
+            limits,
+            point_stride: 4,
+        })
     }
 
     /// The underlying rerun stream, for logging anything else.
@@ -254,12 +309,15 @@ impl Recorder {
         self.rec.set_time_sequence(TIMELINE_FRAME, index as i64);
         // Log times past i64::MAX ns (year 2262) cannot be timestamps: clamp rather than fail.
         let ns = i64::try_from(log_time_ns).unwrap_or(i64::MAX);
-        self.rec.set_timestamp_nanos_since_epoch(TIMELINE_LOG_TIME, ns);
+        self.rec
+            .set_timestamp_nanos_since_epoch(TIMELINE_LOG_TIME, ns);
     }
 
     fn log(&self, path: EntityPath, what: &impl rerun::AsComponents) -> Result<()> {
         let shown = path.to_string();
-        self.rec.log(path, what).map_err(|e| viewer_error(&format!("logging {shown}"), e))
+        self.rec
+            .log(path, what)
+            .map_err(|e| viewer_error(&format!("logging {shown}"), e))
     }
 
     /// The camera of `topic`: view coordinates once, the Pinhole whenever the intrinsics change.
@@ -272,49 +330,92 @@ impl Recorder {
         if self.cameras.get(topic) == Some(cam) {
             return Ok(());
         }
-        let pinhole = rerun::Pinhole::from_focal_length_and_resolution([cam.fx as f32, cam.fy as f32], [cam.width as f32, cam.height as f32])
-            .with_principal_point([cam.cx as f32, cam.cy as f32]);
+        let pinhole = rerun::Pinhole::from_focal_length_and_resolution(
+            [cam.fx as f32, cam.fy as f32],
+            [cam.width as f32, cam.height as f32],
+        )
+        .with_principal_point([cam.cx as f32, cam.cy as f32]);
         self.log(child_path(topic, "camera"), &pinhole)?;
         self.cameras.insert(topic.to_string(), *cam);
         Ok(())
     }
 
     /// A `DepthImage` in metres (meter = 1) at `T/camera/<name>`.
-    pub fn log_depth_image(&self, topic: &str, name: &str, width: u32, height: u32, metres: &[f32]) -> Result<()> {
+    pub fn log_depth_image(
+        &self,
+        topic: &str,
+        name: &str,
+        width: u32,
+        height: u32,
+        metres: &[f32],
+    ) -> Result<()> {
         check_size(topic, name, width, height, metres.len())?;
         let bytes: Vec<u8> = metres.iter().flat_map(|v| v.to_le_bytes()).collect();
-        let image = rerun::DepthImage::from_data_type_and_bytes(bytes, [width, height], rerun::ChannelDatatype::F32)
-            .with_meter(1.0)
-            .with_colormap(rerun::components::Colormap::Viridis)
-            .with_depth_range([0.0, self.limits.max_m as f64]);
+        let image = rerun::DepthImage::from_data_type_and_bytes(
+            bytes,
+            [width, height],
+            rerun::ChannelDatatype::F32,
+        )
+        .with_meter(1.0)
+        .with_colormap(rerun::components::Colormap::Viridis)
+        .with_depth_range([0.0, self.limits.max_m as f64]);
         self.log(child_path(topic, &format!("camera/{name}")), &image)
     }
 
     /// The signed error map of `prediction` against `truth` at `T/camera/error/<name>`.
-    pub fn log_error_map(&self, topic: &str, name: &str, width: u32, height: u32, prediction: &[f32], truth: &[f32]) -> Result<()> {
+    pub fn log_error_map(
+        &self,
+        topic: &str,
+        name: &str,
+        width: u32,
+        height: u32,
+        prediction: &[f32],
+        truth: &[f32],
+    ) -> Result<()> {
         check_size(topic, name, width, height, truth.len())?;
         let rgb = error_rgb(prediction, truth, ERROR_LIMIT_M);
-        self.log(child_path(topic, &format!("camera/error/{name}")), &rerun::Image::from_rgb24(rgb, [width, height]))
+        self.log(
+            child_path(topic, &format!("camera/error/{name}")),
+            &rerun::Image::from_rgb24(rgb, [width, height]),
+        )
     }
 
     /// The point cloud of `depth` at `T/points`.
     pub fn log_points(&self, topic: &str, depth: &DepthImage, cam: &Intrinsics) -> Result<()> {
         let (points, colours) = point_cloud(depth, cam, self.point_stride, self.limits.max_m);
-        let colours: Vec<rerun::Color> = colours.into_iter().map(|[r, g, b]| rerun::Color::from_rgb(r, g, b)).collect();
-        self.log(child_path(topic, "points"), &rerun::Points3D::new(points).with_colors(colours).with_radii([0.02f32]))
+        let colours: Vec<rerun::Color> = colours
+            .into_iter()
+            .map(|[r, g, b]| rerun::Color::from_rgb(r, g, b))
+            .collect();
+        self.log(
+            child_path(topic, "points"),
+            &rerun::Points3D::new(points)
+                .with_colors(colours)
+                .with_radii([0.02f32]),
+        )
     }
 
     /// A latent mean as a bar chart at `T/latent/<name>`.
     pub fn log_latent(&self, topic: &str, name: &str, mean: &[f32]) -> Result<()> {
-        self.log(child_path(topic, &format!("latent/{name}")), &rerun::BarChart::new(mean.to_vec()))
+        self.log(
+            child_path(topic, &format!("latent/{name}")),
+            &rerun::BarChart::new(mean.to_vec()),
+        )
     }
 
     /// One frame's scores at `T/metrics/<name>/{mse_255,mae_m,over_claim}` (nothing where no
     /// pixel was scored).
     pub fn log_scores(&self, topic: &str, name: &str, summary: &ErrorSummary) -> Result<()> {
-        for (metric, value) in [("mse_255", summary.mse_255), ("mae_m", summary.mae_m), ("over_claim", summary.over_claim)] {
+        for (metric, value) in [
+            ("mse_255", summary.mse_255),
+            ("mae_m", summary.mae_m),
+            ("over_claim", summary.over_claim),
+        ] {
             if let Some(v) = value {
-                self.log(child_path(topic, &format!("metrics/{name}/{metric}")), &rerun::Scalars::single(v))?;
+                self.log(
+                    child_path(topic, &format!("metrics/{name}/{metric}")),
+                    &rerun::Scalars::single(v),
+                )?;
             }
         }
         Ok(())
@@ -357,7 +458,8 @@ impl Recorder {
     /// Dropping a recorder unfinished leaves no file.
     pub fn finish(self) -> Result<Option<PathBuf>> {
         let Recorder { rec, pending, .. } = self;
-        rec.flush_blocking().map_err(|e| viewer_error("flushing the recording", e))?;
+        rec.flush_blocking()
+            .map_err(|e| viewer_error("flushing the recording", e))?;
         // Dropping the last handle closes the sink: the file sink writes its footer and joins.
         drop(rec);
         match pending {
@@ -366,7 +468,8 @@ impl Recorder {
                 {
                     use std::os::unix::fs::PermissionsExt;
                     // tempfile creates 0600; a saved recording is an ordinary file.
-                    std::fs::set_permissions(&temp, std::fs::Permissions::from_mode(0o644)).map_err(|e| Error::io(&path, e))?;
+                    std::fs::set_permissions(&temp, std::fs::Permissions::from_mode(0o644))
+                        .map_err(|e| Error::io(&path, e))?;
                 }
                 temp.persist(&path).map_err(|e| Error::io(&path, e.error))?;
                 Ok(Some(path))
@@ -378,7 +481,9 @@ impl Recorder {
 
 fn check_size(topic: &str, name: &str, width: u32, height: u32, len: usize) -> Result<()> {
     if width as usize * height as usize != len {
-        return Err(Error::usage(format!("{topic}/{name}: {len} pixels for a {width}x{height} image")));
+        return Err(Error::usage(format!(
+            "{topic}/{name}: {len} pixels for a {width}x{height} image"
+        )));
     }
     Ok(())
 }
@@ -397,8 +502,14 @@ mod tests {
 
     #[test]
     fn topic_parts_become_entity_parts() {
-        assert_eq!(topic_path("/camera/depth/image_raw").to_string(), "/camera/depth/image_raw");
-        assert_eq!(child_path("/cam/depth", "camera/vae/recon").to_string(), "/cam/depth/camera/vae/recon");
+        assert_eq!(
+            topic_path("/camera/depth/image_raw").to_string(),
+            "/camera/depth/image_raw"
+        );
+        assert_eq!(
+            child_path("/cam/depth", "camera/vae/recon").to_string(),
+            "/cam/depth/camera/vae/recon"
+        );
     }
 
     #[test]
@@ -412,8 +523,19 @@ mod tests {
 
     #[test]
     fn point_cloud_back_projects_valid_pixels() {
-        let cam = Intrinsics { width: 2, height: 2, fx: 1.0, fy: 2.0, cx: 0.0, cy: 0.0 };
-        let depth = DepthImage { width: 2, height: 2, depth_m: vec![1.0, 2.0, f32::INFINITY, 0.0] };
+        let cam = Intrinsics {
+            width: 2,
+            height: 2,
+            fx: 1.0,
+            fy: 2.0,
+            cx: 0.0,
+            cy: 0.0,
+        };
+        let depth = DepthImage {
+            width: 2,
+            height: 2,
+            depth_m: vec![1.0, 2.0, f32::INFINITY, 0.0],
+        };
         let (p, c) = point_cloud(&depth, &cam, 1, 10.0);
         assert_eq!(p, vec![[0.0, 0.0, 1.0], [2.0, 0.0, 2.0]]);
         assert_eq!(c.len(), 2);

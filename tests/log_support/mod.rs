@@ -17,7 +17,12 @@ pub fn depth_at(i: u32, u: u32, v: u32) -> f32 {
 }
 
 pub fn header(i: u32) -> Header {
-    Header { seq: i, stamp_sec: 100 + i as i64, stamp_nsec: 5_000 + i, frame_id: "cam_depth".into() }
+    Header {
+        seq: i,
+        stamp_sec: 100 + i as i64,
+        stamp_nsec: 5_000 + i,
+        frame_id: "cam_depth".into(),
+    }
 }
 
 /// A `w` x `h` depth image of frame `i`: 32FC1 metres or 16UC1 millimetres, rows padded by
@@ -37,7 +42,15 @@ pub fn image(i: u32, w: u32, h: u32, encoding: &str, pad: u32) -> RawImage {
         }
         data.extend(std::iter::repeat_n(0xEEu8, pad as usize));
     }
-    RawImage { header: header(i), height: h, width: w, encoding: encoding.into(), is_bigendian: false, step, data }
+    RawImage {
+        header: header(i),
+        height: h,
+        width: w,
+        encoding: encoding.into(),
+        is_bigendian: false,
+        step,
+        data,
+    }
 }
 
 pub fn camera_info(w: u32, h: u32, fx: f64) -> CameraInfo {
@@ -47,9 +60,32 @@ pub fn camera_info(w: u32, h: u32, fx: f64) -> CameraInfo {
         height: h,
         distortion_model: "plumb_bob".into(),
         d: vec![0.0; 5],
-        k: [fx, 0.0, w as f64 / 2.0, 0.0, fx + 1.0, h as f64 / 2.0, 0.0, 0.0, 1.0],
+        k: [
+            fx,
+            0.0,
+            w as f64 / 2.0,
+            0.0,
+            fx + 1.0,
+            h as f64 / 2.0,
+            0.0,
+            0.0,
+            1.0,
+        ],
         r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: [fx, 0.0, w as f64 / 2.0, 0.0, 0.0, fx + 1.0, h as f64 / 2.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+        p: [
+            fx,
+            0.0,
+            w as f64 / 2.0,
+            0.0,
+            0.0,
+            fx + 1.0,
+            h as f64 / 2.0,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+        ],
         binning_x: 0,
         binning_y: 0,
     }
@@ -72,7 +108,16 @@ pub struct Spec {
 
 impl Default for Spec {
     fn default() -> Self {
-        Spec { family: ImageFamily::Ros2Cdr, frames: 5, width: 8, height: 6, encoding: "32FC1", pad: 0, info: Some((8, 6)), extras: true }
+        Spec {
+            family: ImageFamily::Ros2Cdr,
+            frames: 5,
+            width: 8,
+            height: 6,
+            encoding: "32FC1",
+            pad: 0,
+            info: Some((8, 6)),
+            extras: true,
+        }
     }
 }
 
@@ -90,11 +135,25 @@ pub fn write_log(path: &Path, spec: &Spec) -> PathBuf {
     };
     let mut w = LogWriter::create(path, profile).unwrap();
     let none = BTreeMap::new();
-    let depth = w.add_channel(DEPTH, spec.family, SchemaKind::Image, &none).unwrap();
-    let info = spec.info.map(|_| w.add_channel(INFO, spec.family, SchemaKind::CameraInfo, &none).unwrap());
+    let depth = w
+        .add_channel(DEPTH, spec.family, SchemaKind::Image, &none)
+        .unwrap();
+    let info = spec.info.map(|_| {
+        w.add_channel(INFO, spec.family, SchemaKind::CameraInfo, &none)
+            .unwrap()
+    });
     let (color, chatter) = if spec.extras {
-        let c = w.add_channel("/cam/color/image_raw", spec.family, SchemaKind::Image, &none).unwrap();
-        let t = w.add_channel_with_schema("/chatter", "", "", &[], "text", &none).unwrap();
+        let c = w
+            .add_channel(
+                "/cam/color/image_raw",
+                spec.family,
+                SchemaKind::Image,
+                &none,
+            )
+            .unwrap();
+        let t = w
+            .add_channel_with_schema("/chatter", "", "", &[], "text", &none)
+            .unwrap();
         (Some(c), Some(t))
     } else {
         (None, None)
@@ -102,20 +161,38 @@ pub fn write_log(path: &Path, spec: &Spec) -> PathBuf {
     for i in 0..spec.frames {
         let t = frame_time(i);
         if let (Some(ch), Some((iw, ih))) = (info, spec.info) {
-            w.write(ch, t - 1_000_000, t - 1_000_000, &msg::encode_camera_info(spec.family, &camera_info(iw, ih, 100.0))).unwrap();
+            w.write(
+                ch,
+                t - 1_000_000,
+                t - 1_000_000,
+                &msg::encode_camera_info(spec.family, &camera_info(iw, ih, 100.0)),
+            )
+            .unwrap();
         }
         let img = image(i, spec.width, spec.height, spec.encoding, spec.pad);
-        w.write(depth, t, t + 7, &msg::encode_image(spec.family, &img)).unwrap();
+        w.write(depth, t, t + 7, &msg::encode_image(spec.family, &img))
+            .unwrap();
         if let (Some(c), Some(t2)) = (color, chatter) {
-            let rgb = RawImage { header: header(i), height: 2, width: 2, encoding: "rgb8".into(), is_bigendian: false, step: 6, data: vec![7; 12] };
-            w.write(c, t + 1, t + 1, &msg::encode_image(spec.family, &rgb)).unwrap();
-            w.write(t2, t + 2, t + 2, format!("hello {i}").as_bytes()).unwrap();
+            let rgb = RawImage {
+                header: header(i),
+                height: 2,
+                width: 2,
+                encoding: "rgb8".into(),
+                is_bigendian: false,
+                step: 6,
+                data: vec![7; 12],
+            };
+            w.write(c, t + 1, t + 1, &msg::encode_image(spec.family, &rgb))
+                .unwrap();
+            w.write(t2, t + 2, t + 2, format!("hello {i}").as_bytes())
+                .unwrap();
         }
     }
     let mut meta = BTreeMap::new();
     meta.insert("made_by".to_string(), "dce tests".to_string());
     w.write_metadata("test", &meta).unwrap();
-    w.attach("notes.txt", "text/plain", 5, b"some notes").unwrap();
+    w.attach("notes.txt", "text/plain", 5, b"some notes")
+        .unwrap();
     w.finish().unwrap();
     path.to_path_buf()
 }
@@ -130,7 +207,12 @@ pub struct Raw {
 
 /// A ROS 2 depth log written by the mcap crate (so tests control chunking and compression):
 /// `frames` 32FC1 frames of 8x6 on DEPTH with camera info on INFO.
-pub fn write_raw(path: &Path, frames: u32, raw: Raw, mutate: impl Fn(u32, &mut RawImage)) -> PathBuf {
+pub fn write_raw(
+    path: &Path,
+    frames: u32,
+    raw: Raw,
+    mutate: impl Fn(u32, &mut RawImage),
+) -> PathBuf {
     let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
     let mut w = mcap::WriteOptions::new()
         .compression(raw.compression)
@@ -143,16 +225,38 @@ pub fn write_raw(path: &Path, frames: u32, raw: Raw, mutate: impl Fn(u32, &mut R
     let img_schema = w.add_schema(n, e, d).unwrap();
     let (n, e, d) = msg::schema_for(ImageFamily::Ros2Cdr, SchemaKind::CameraInfo);
     let info_schema = w.add_schema(n, e, d).unwrap();
-    let depth = w.add_channel(img_schema, DEPTH, "cdr", &BTreeMap::new()).unwrap();
-    let info = w.add_channel(info_schema, INFO, "cdr", &BTreeMap::new()).unwrap();
+    let depth = w
+        .add_channel(img_schema, DEPTH, "cdr", &BTreeMap::new())
+        .unwrap();
+    let info = w
+        .add_channel(info_schema, INFO, "cdr", &BTreeMap::new())
+        .unwrap();
     for i in 0..frames {
         let t = frame_time(i);
         let ci = msg::encode_camera_info(ImageFamily::Ros2Cdr, &camera_info(8, 6, 100.0));
-        w.write_to_known_channel(&mcap::records::MessageHeader { channel_id: info, sequence: i, log_time: t - 1_000_000, publish_time: t }, &ci).unwrap();
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: info,
+                sequence: i,
+                log_time: t - 1_000_000,
+                publish_time: t,
+            },
+            &ci,
+        )
+        .unwrap();
         let mut img = image(i, 8, 6, "32FC1", 0);
         mutate(i, &mut img);
         let bytes = msg::encode_image(ImageFamily::Ros2Cdr, &img);
-        w.write_to_known_channel(&mcap::records::MessageHeader { channel_id: depth, sequence: 1000 + i, log_time: t, publish_time: t + 3 }, &bytes).unwrap();
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: depth,
+                sequence: 1000 + i,
+                log_time: t,
+                publish_time: t + 3,
+            },
+            &bytes,
+        )
+        .unwrap();
     }
     w.finish().unwrap();
     drop(w);
@@ -161,16 +265,25 @@ pub fn write_raw(path: &Path, frames: u32, raw: Raw, mutate: impl Fn(u32, &mut R
 
 /// Files in `dir` (to check that no temporary file is left behind).
 pub fn files_in(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     v.sort();
     v
 }
 
 /// Runs the dce binary.
 pub fn dce(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_dce")).args(args).output().unwrap()
+    std::process::Command::new(env!("CARGO_BIN_EXE_dce"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 pub fn text(o: &std::process::Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+    (
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
 }
