@@ -276,7 +276,7 @@ pub(crate) struct ConvOp {
     pub grid_channels: usize,
 }
 
-fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+pub(super) fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         bail!("{what}: f32 storage expected")
     };

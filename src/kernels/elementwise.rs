@@ -8,15 +8,7 @@ use rayon::prelude::*;
 
 const CHUNK: usize = 1 << 15;
 
-fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        bail!("{what}: f32 expected")
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        bail!("{what}: contiguous tensor expected")
-    };
-    Ok(&v[a..b])
-}
+use super::conv::slice_of as slice;
 
 /// Runs `f` on the f32 contents of `t` (made contiguous first when needed).
 fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
