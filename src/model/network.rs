@@ -114,21 +114,14 @@ impl Network {
         let w = self.param(&format!("encoder.{}.weight", c.name))?;
         let b = self.param(&format!("encoder.{}.bias", c.name))?;
         let [ph, pw] = c.pad;
-        let (x, padding) = if ph.is_symmetric() && pw.is_symmetric() {
-            (x.clone(), (ph.before, pw.before))
-        } else {
-            (
-                x.pad_with_zeros(2, ph.before, ph.after)?
-                    .pad_with_zeros(3, pw.before, pw.after)?,
-                (0, 0),
-            )
-        };
-        let geom = ConvGeom {
-            stride: (c.stride, c.stride),
-            padding,
-            output_padding: (0, 0),
-        };
-        Ok(kernels::conv2d(&x, w, Some(b), geom)?)
+        // Padding before/after per side inside the kernel: no padded copy of the activation.
+        Ok(kernels::conv2d_padded(
+            x,
+            w,
+            Some(b),
+            (c.stride, c.stride),
+            [(ph.before, ph.after), (pw.before, pw.after)],
+        )?)
     }
 
     fn deconv(&self, x: &Tensor, d: &DeconvSpec) -> Result<Tensor> {
@@ -151,15 +144,19 @@ impl Network {
     /// Encoder: (N, 1, H, W) preprocessed depth -> (mean, log-variance), each (N, L).
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let e = &self.arch.encoder;
-        let x0 = self.conv(&self.conv(x, &e.conv0)?, &e.conv0_1)?.elu(1.0)?;
-        let x1 = (self.conv(&self.conv(&x0, &e.conv1_0)?, &e.conv1_1)?
-            + self.conv(&x0, &e.conv0_jump_2)?)?
-        .elu(1.0)?;
-        let x2 = (self.conv(&self.conv(&x1, &e.conv2_0)?, &e.conv2_1)?
-            + self.conv(&x1, &e.conv1_jump_3)?)?
-        .elu(1.0)?;
+        let x0 = kernels::elu(&self.conv(&self.conv(x, &e.conv0)?, &e.conv0_1)?, 1.0)?;
+        let x1 = kernels::add_elu(
+            &self.conv(&self.conv(&x0, &e.conv1_0)?, &e.conv1_1)?,
+            &self.conv(&x0, &e.conv0_jump_2)?,
+            1.0,
+        )?;
+        let x2 = kernels::add_elu(
+            &self.conv(&self.conv(&x1, &e.conv2_0)?, &e.conv2_1)?,
+            &self.conv(&x1, &e.conv1_jump_3)?,
+            1.0,
+        )?;
         let x3 = self.conv(&x2, &e.conv3_0)?.flatten_from(1)?;
-        let h = self.linear(&x3, "encoder", &e.dense0)?.elu(1.0)?;
+        let h = kernels::elu(&self.linear(&x3, "encoder", &e.dense0)?, 1.0)?;
         let out = self.linear(&h, "encoder", &e.dense1)?;
         let l = self.arch.latent;
         Ok((out.narrow(1, 0, l)?, out.narrow(1, l, l)?))
@@ -168,7 +165,7 @@ impl Network {
     /// Decoder: (N, L) latent -> (N, 1, H, W) logits, cropped to the input size.
     pub fn decode(&self, z: &Tensor) -> Result<Tensor> {
         let d = &self.arch.decoder;
-        let h = self.linear(z, "img_decoder", &d.dense)?.relu()?;
+        let h = kernels::relu(&self.linear(z, "img_decoder", &d.dense)?)?;
         let mut x = self.linear(&h, "img_decoder", &d.dense1)?.reshape((
             z.dim(0)?,
             128,
@@ -176,7 +173,7 @@ impl Network {
             d.grid.1,
         ))?;
         for layer in [&d.deconv1, &d.deconv2, &d.deconv4, &d.deconv6] {
-            x = self.deconv(&x, layer)?.relu()?;
+            x = kernels::relu(&self.deconv(&x, layer)?)?;
         }
         let x = self.deconv(&x, &d.deconv7)?;
         let (h, w) = self.arch.input;
@@ -216,9 +213,7 @@ pub fn loss_from(
     beta: f64,
     arch: &Architecture,
 ) -> Result<Loss> {
-    let mask = target.gt(0.0)?.to_dtype(DType::F32)?;
-    let err = ((candle_nn::ops::sigmoid(logits)? - target)? * mask)?;
-    let reconstruction = err.sqr()?.sum((1, 2, 3))?.mean(0)?;
+    let reconstruction = kernels::sigmoid_masked_sse(logits, target)?.mean(0)?;
     let kl_terms = ((logvar - mean.sqr()?)? - logvar.exp()?)? + 1.0;
     let kl = (kl_terms?.sum(1)?.mean(0)? * -0.5)?;
     let (h, w) = arch.input;
