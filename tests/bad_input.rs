@@ -1,12 +1,10 @@
 //! Bad input: each case gives a clear error (file, where, why), a non-zero exit code and no
 //! panic, and leaves no output file behind; `--recover` keeps what can be read.
 
-mod log_support;
-
 use std::path::{Path, PathBuf};
 
+use crate::log_support::*;
 use dce::log::{rewrite, Derived, FrameItem, Log, ReadOptions};
-use log_support::*;
 
 fn many_chunks(dir: &Path, name: &str, compression: Option<mcap::Compression>) -> PathBuf {
     write_raw(

@@ -1,15 +1,13 @@
 //! `dce collide` end to end: the binary on small logs of every family, checked against the
 //! library (the collision math itself is tested in tests/collision.rs).
 
-mod log_support;
-
 use std::collections::BTreeMap;
 use std::path::Path;
 
+use crate::log_support::*;
 use dce::collision::{collision_image, CollisionMethod, RobotShape};
 use dce::log::{FrameItem, Log, ReadOptions};
 use dce::msg::{self, ImageFamily};
-use log_support::*;
 
 /// Messages of an MCAP: (topic, log time, publish time, bytes), and its metadata records.
 fn read_mcap(

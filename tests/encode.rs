@@ -1,17 +1,14 @@
 //! `dce encode`: latents and reconstructions added to a copy of the log.
 
-#[path = "fixtures/model/support.rs"]
-mod support;
-
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
+use crate::support::*;
 use candle_core::Device;
 use dce::log::{FrameItem, Log, ReadOptions};
 use dce::model::{io, Architecture, Model, ModelKind, ModelMeta, Network, Preset};
 use dce::msg::{self, ImageFamily};
 use dce::RangeLimits;
-use support::*;
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()

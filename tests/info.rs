@@ -2,14 +2,12 @@
 //! (mcap-ros2-support, mcap-ros1-support, mcap-protobuf-support, foxglove JSON; see
 //! tests/fixtures/interop/), checked against the values the fixture script recorded.
 
-mod log_support;
-
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
+use crate::log_support::*;
 use dce::depth::{DepthImage, RangeLimits};
 use dce::log::{FrameItem, Log, ReadOptions};
-use log_support::*;
 use serde_json::Value;
 
 fn interop() -> PathBuf {

@@ -1,11 +1,9 @@
 //! Reading depth frames: discovery, camera info pairing, intrinsics, pixel values, order and
 //! chunk-level access, on logs the tests write themselves.
 
-mod log_support;
-
+use crate::log_support::*;
 use dce::log::{FrameItem, IntrinsicsOverride, Log, ReadOptions};
 use dce::msg::ImageFamily;
-use log_support::*;
 
 fn frames(log: &Log, opts: &ReadOptions) -> Vec<FrameItem> {
     log.frames(opts)

@@ -1,15 +1,12 @@
 //! The network: shapes per preset, parity with the authors' PyTorch network, model files.
 
-#[path = "fixtures/model/support.rs"]
-mod support;
-
 use std::collections::{BTreeMap, HashMap};
 use std::io::Read;
 
+use crate::support::*;
 use candle_core::{DType, Device, Tensor};
 use dce::model::{io, network, Architecture, Model, ModelKind, ModelMeta, Network, Preset};
 use dce::{DepthImage, RangeLimits};
-use support::*;
 
 fn npz(name: &str) -> HashMap<String, Tensor> {
     Tensor::read_npz(fixture(name))

@@ -1,14 +1,12 @@
 //! The rewrite path: every record of the input survives (compared with the mcap crate's own
 //! record-level reader), derived channels are added as documented, and outputs are atomic.
 
-mod log_support;
-
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use crate::log_support::*;
 use dce::log::{rewrite, Derived, FrameItem, Log, ReadOptions};
 use dce::msg::{self, ImageFamily};
-use log_support::*;
 
 /// The data-section records of an MCAP as the mcap crate reads them, in a form to compare.
 #[derive(Debug, PartialEq, Default)]

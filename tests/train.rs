@@ -1,15 +1,12 @@
 //! `dce train` and the training data it streams: pairing, splits, overfitting, exact resume,
 //! NaN stop, Ctrl-C, mismatches.
 
-#[path = "fixtures/model/support.rs"]
-mod support;
-
 use std::path::{Path, PathBuf};
 
+use crate::support::*;
 use dce::log::ReadOptions;
 use dce::model::data::{DataOptions, Split, TrainingSet};
 use dce::model::{Model, ModelKind};
-use support::*;
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
