@@ -10,14 +10,17 @@
 //! hundred boxes instead of every cube: the result is still the exact first hit.
 //!
 //! The camera looks down +z and ray (a, b, 1) reaches depth t at (t a, t b, t), so a box's slab
-//! entries are its x and y bounds times 1/a and 1/b, and its z bounds themselves: a dozen vector
-//! instructions per box for a whole packet.
+//! entries are its x and y bounds times 1/a and 1/b, and its z bounds themselves. The rays of a
+//! packet column share a, those of a row share b: a box's x slabs are one 8-lane vector for the
+//! packet's 8 columns, its y and z slabs one 4-lane vector for its 4 rows, and each row's entry
+//! and exit a max and a min of the two (AVX where the build has it, else the same in plain code,
+//! bit for bit). Per box that is about a third of the instructions of one slab test per ray.
 
 use rayon::prelude::*;
 
 /// Leaf blocks are `LEAF` x `LEAF` pixels.
 pub(crate) const LEAF: usize = 4;
-/// Ray packets are `TILE_W` x `TILE_H` pixels (two 16-lane vectors). Measured on synthetic
+/// Ray packets are `TILE_W` x `TILE_H` pixels (a row is one 8-lane vector). Measured on synthetic
 /// frames: 8x4 and 4x4 need about 0.6x the time of 16x8 (narrower packets order their boxes
 /// better for every ray), and 4-pixel leaves beat 2-pixel ones (fewer nodes).
 pub(crate) const TILE_W: usize = 8;
@@ -209,48 +212,43 @@ impl CubeTree {
     /// where that is nearer. A pixel whose best is 0 is never touched (use it for pixels
     /// that need no ray). `best_m` is row-major `width` x `height`, as the rays.
     pub fn cast(&self, rays: &Rays, best_m: &mut [f32]) {
-        self.cast_packets::<TILE_W, { TILE_W * TILE_H }>(rays, best_m)
-    }
-
-    /// [`Self::cast`] in packets of `TW` x `L / TW` rays.
-    fn cast_packets<const TW: usize, const L: usize>(&self, rays: &Rays, best_m: &mut [f32]) {
-        let th = L / TW;
         let width = rays.a_f64.len();
         if width == 0 {
             return;
         }
-        best_m.par_chunks_mut(width * th).enumerate().for_each_init(
-            || Vec::with_capacity(256),
-            |stack, (tile_row, rows)| {
-                let v0 = tile_row * th;
-                let n_rows = rows.len() / width;
-                for u0 in (0..width).step_by(TW) {
-                    let n_cols = (width - u0).min(TW);
-                    // Lanes outside the image start at 0 so that nothing ever improves them.
-                    let mut p = Packet::<L> {
-                        inv_a: [1.0; L],
-                        inv_b: [1.0; L],
-                        best: [0.0; L],
-                    };
-                    for r in 0..n_rows {
-                        for c in 0..n_cols {
-                            p.inv_a[r * TW + c] = rays.inv_a[u0 + c];
-                            p.inv_b[r * TW + c] = rays.inv_b[v0 + r];
-                            p.best[r * TW + c] = rows[r * width + u0 + c];
+        best_m
+            .par_chunks_mut(width * TILE_H)
+            .enumerate()
+            .for_each_init(
+                || Vec::with_capacity(256),
+                |stack, (tile_row, rows)| {
+                    let v0 = tile_row * TILE_H;
+                    let n_rows = rows.len() / width;
+                    for u0 in (0..width).step_by(TILE_W) {
+                        let n_cols = (width - u0).min(TILE_W);
+                        // Lanes outside the image start at 0 so that nothing ever improves them.
+                        let mut p = Packet {
+                            inv_a: [1.0; TILE_W],
+                            inv_b: [1.0; TILE_H],
+                            best: [[0.0; TILE_W]; TILE_H],
+                        };
+                        p.inv_a[..n_cols].copy_from_slice(&rays.inv_a[u0..u0 + n_cols]);
+                        p.inv_b[..n_rows].copy_from_slice(&rays.inv_b[v0..v0 + n_rows]);
+                        for r in 0..n_rows {
+                            p.best[r][..n_cols]
+                                .copy_from_slice(&rows[r * width + u0..r * width + u0 + n_cols]);
+                        }
+                        self.cast_packet(&mut p, stack);
+                        for r in 0..n_rows {
+                            rows[r * width + u0..r * width + u0 + n_cols]
+                                .copy_from_slice(&p.best[r][..n_cols]);
                         }
                     }
-                    self.cast_packet(&mut p, stack);
-                    for r in 0..n_rows {
-                        for c in 0..n_cols {
-                            rows[r * width + u0 + c] = p.best[r * TW + c];
-                        }
-                    }
-                }
-            },
-        );
+                },
+            );
     }
 
-    fn cast_packet<const L: usize>(&self, p: &mut Packet<L>, stack: &mut Vec<(u32, u32, f32)>) {
+    fn cast_packet(&self, p: &mut Packet, stack: &mut Vec<(u32, u32, f32)>) {
         let top = self.levels.len() - 1;
         let mut worst = p.worst();
         if worst <= 0.0 {
@@ -309,54 +307,189 @@ impl CubeTree {
     }
 }
 
-/// A packet of rays: per lane 1/a, 1/b and the nearest hit so far.
-struct Packet<const L: usize> {
-    inv_a: [f32; L],
-    inv_b: [f32; L],
-    best: [f32; L],
+/// A packet of `TILE_W` x `TILE_H` rays: 1/a per column, 1/b per row, and per ray the nearest
+/// hit so far. The rays of a column share their x slab of a box and those of a row their y
+/// slab, so a box costs `TILE_W + TILE_H` slab computations, not one per ray.
+struct Packet {
+    inv_a: [f32; TILE_W],
+    inv_b: [f32; TILE_H],
+    best: [[f32; TILE_W]; TILE_H],
 }
 
-impl<const L: usize> Packet<L> {
+impl Packet {
+    #[cfg(not(target_feature = "avx"))]
     #[inline(always)]
     fn worst(&self) -> f32 {
-        self.best.iter().fold(0.0f32, |a, b| mx(a, *b))
+        self.best.iter().flatten().fold(0.0f32, |a, b| mx(a, *b))
     }
 
-    /// Entry and exit depth of each lane's ray into the box (entry > exit: a miss).
+    /// Per column the entry and exit depth of the x slab.
+    #[cfg(not(target_feature = "avx"))]
     #[inline(always)]
-    fn slabs(&self, b: &Bounds, i: usize) -> (f32, f32) {
-        let (x1, x2) = (b[0] * self.inv_a[i], b[1] * self.inv_a[i]);
-        let (y1, y2) = (b[2] * self.inv_b[i], b[3] * self.inv_b[i]);
-        let t_in = mx(mx(mn(x1, x2), mn(y1, y2)), mx(b[4], 0.0));
-        let t_out = mn(mn(mx(x1, x2), mx(y1, y2)), b[5]);
-        (t_in, t_out)
+    fn x_slabs(&self, b: &Bounds, x_in: &mut [f32; TILE_W], x_out: &mut [f32; TILE_W]) {
+        for c in 0..TILE_W {
+            let x1 = b[0] * self.inv_a[c];
+            let x2 = b[1] * self.inv_a[c];
+            x_in[c] = mn(x1, x2);
+            x_out[c] = mx(x1, x2);
+        }
+    }
+
+    /// Per row the entry and exit depth of the y slab combined with the z slab (t >= 0).
+    #[cfg(not(target_feature = "avx"))]
+    #[inline(always)]
+    fn yz_slab(&self, b: &Bounds, r: usize) -> (f32, f32) {
+        let y1 = b[2] * self.inv_b[r];
+        let y2 = b[3] * self.inv_b[r];
+        (mx(mn(y1, y2), mx(b[4], 0.0)), mn(mx(y1, y2), b[5]))
     }
 
     /// The smallest entry depth into the box over the rays whose best it would lower; None if none.
+    #[cfg(not(target_feature = "avx"))]
     #[inline(always)]
     fn first_entry(&self, b: &Bounds) -> Option<f32> {
-        let mut first = [f32::INFINITY; L];
-        for i in 0..L {
-            let (t_in, t_out) = self.slabs(b, i);
-            first[i] = if t_in <= t_out && t_in < self.best[i] {
-                t_in
-            } else {
-                f32::INFINITY
-            };
+        let mut x_in = [0.0f32; TILE_W];
+        let mut x_out = [0.0f32; TILE_W];
+        self.x_slabs(b, &mut x_in, &mut x_out);
+        let mut first = [f32::INFINITY; TILE_W];
+        for r in 0..TILE_H {
+            let (yz_in, yz_out) = self.yz_slab(b, r);
+            let best = &self.best[r];
+            for c in 0..TILE_W {
+                let t_in = mx(x_in[c], yz_in);
+                let t_out = mn(x_out[c], yz_out);
+                let t = if t_in <= t_out && t_in < best[c] {
+                    t_in
+                } else {
+                    f32::INFINITY
+                };
+                first[c] = mn(first[c], t);
+            }
         }
         let t = first.iter().fold(f32::INFINITY, |a, b| mn(a, *b));
         (t < f32::INFINITY).then_some(t)
     }
 
     /// Lowers each ray's best to its entry depth into the box where it enters nearer.
+    #[cfg(not(target_feature = "avx"))]
     #[inline(always)]
     fn lower_to_entry(&mut self, b: &Bounds) {
-        for i in 0..L {
-            let (t_in, t_out) = self.slabs(b, i);
-            self.best[i] = mn(
-                self.best[i],
-                if t_in <= t_out { t_in } else { f32::INFINITY },
+        let mut x_in = [0.0f32; TILE_W];
+        let mut x_out = [0.0f32; TILE_W];
+        self.x_slabs(b, &mut x_in, &mut x_out);
+        for r in 0..TILE_H {
+            let (yz_in, yz_out) = self.yz_slab(b, r);
+            let best = &mut self.best[r];
+            for c in 0..TILE_W {
+                let t_in = mx(x_in[c], yz_in);
+                let t_out = mn(x_out[c], yz_out);
+                best[c] = mn(best[c], if t_in <= t_out { t_in } else { f32::INFINITY });
+            }
+        }
+    }
+}
+
+/// The same two tests in AVX, a row of the packet per 8-lane vector: `_mm256_min_ps(a, b)` is
+/// `a < b ? a : b` and `_mm256_max_ps(a, b)` is `a > b ? a : b`, as `mn` and `mx`, so the
+/// results are bit for bit those of the portable code.
+#[cfg(target_feature = "avx")]
+impl Packet {
+    /// The x slabs of the packet's 8 columns (entry, exit), and per row the y slab combined
+    /// with the z slab, clipped to t >= 0 (entries, exits).
+    #[inline(always)]
+    fn slabs_avx(
+        &self,
+        b: &Bounds,
+    ) -> (
+        std::arch::x86_64::__m256,
+        std::arch::x86_64::__m256,
+        [f32; TILE_H],
+        [f32; TILE_H],
+    ) {
+        use std::arch::x86_64::*;
+        const _: () = assert!(TILE_W == 8 && TILE_H == 4);
+        // SAFETY: AVX is enabled at compile time (cfg above); loads and stores are of whole
+        // [f32; 8] and [f32; 4] arrays.
+        unsafe {
+            let inv_a = _mm256_loadu_ps(self.inv_a.as_ptr());
+            let x1 = _mm256_mul_ps(_mm256_set1_ps(b[0]), inv_a);
+            let x2 = _mm256_mul_ps(_mm256_set1_ps(b[1]), inv_a);
+            let inv_b = _mm_loadu_ps(self.inv_b.as_ptr());
+            let y1 = _mm_mul_ps(_mm_set1_ps(b[2]), inv_b);
+            let y2 = _mm_mul_ps(_mm_set1_ps(b[3]), inv_b);
+            let z_in = _mm_max_ps(_mm_set1_ps(b[4]), _mm_setzero_ps());
+            let mut yz_in = [0.0f32; TILE_H];
+            let mut yz_out = [0.0f32; TILE_H];
+            _mm_storeu_ps(yz_in.as_mut_ptr(), _mm_max_ps(_mm_min_ps(y1, y2), z_in));
+            _mm_storeu_ps(
+                yz_out.as_mut_ptr(),
+                _mm_min_ps(_mm_max_ps(y1, y2), _mm_set1_ps(b[5])),
             );
+            (_mm256_min_ps(x1, x2), _mm256_max_ps(x1, x2), yz_in, yz_out)
+        }
+    }
+
+    #[inline(always)]
+    fn worst(&self) -> f32 {
+        use std::arch::x86_64::*;
+        // SAFETY: as in slabs_avx.
+        unsafe {
+            let mut m = _mm256_loadu_ps(self.best[0].as_ptr());
+            for r in 1..TILE_H {
+                m = _mm256_max_ps(m, _mm256_loadu_ps(self.best[r].as_ptr()));
+            }
+            let m = _mm_max_ps(_mm256_castps256_ps128(m), _mm256_extractf128_ps::<1>(m));
+            let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+            let m = _mm_max_ss(m, _mm_shuffle_ps::<1>(m, m));
+            // Lanes are >= 0, as the portable fold from 0.
+            _mm_cvtss_f32(m).max(0.0)
+        }
+    }
+
+    #[inline(always)]
+    fn first_entry(&self, b: &Bounds) -> Option<f32> {
+        use std::arch::x86_64::*;
+        let (x_in, x_out, yz_in, yz_out) = self.slabs_avx(b);
+        // SAFETY: as in slabs_avx.
+        unsafe {
+            let inf = _mm256_set1_ps(f32::INFINITY);
+            let mut first = inf;
+            for r in 0..TILE_H {
+                let t_in = _mm256_max_ps(x_in, _mm256_set1_ps(yz_in[r]));
+                let t_out = _mm256_min_ps(x_out, _mm256_set1_ps(yz_out[r]));
+                let best = _mm256_loadu_ps(self.best[r].as_ptr());
+                let hit = _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_LE_OQ>(t_in, t_out),
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(t_in, best),
+                );
+                first = _mm256_min_ps(first, _mm256_blendv_ps(inf, t_in, hit));
+            }
+            let m = _mm_min_ps(
+                _mm256_castps256_ps128(first),
+                _mm256_extractf128_ps::<1>(first),
+            );
+            let m = _mm_min_ps(m, _mm_movehl_ps(m, m));
+            let m = _mm_min_ss(m, _mm_shuffle_ps::<1>(m, m));
+            let t = _mm_cvtss_f32(m);
+            (t < f32::INFINITY).then_some(t)
+        }
+    }
+
+    #[inline(always)]
+    fn lower_to_entry(&mut self, b: &Bounds) {
+        use std::arch::x86_64::*;
+        let (x_in, x_out, yz_in, yz_out) = self.slabs_avx(b);
+        // SAFETY: as in slabs_avx.
+        unsafe {
+            let inf = _mm256_set1_ps(f32::INFINITY);
+            for r in 0..TILE_H {
+                let t_in = _mm256_max_ps(x_in, _mm256_set1_ps(yz_in[r]));
+                let t_out = _mm256_min_ps(x_out, _mm256_set1_ps(yz_out[r]));
+                let hit = _mm256_cmp_ps::<_CMP_LE_OQ>(t_in, t_out);
+                let best = _mm256_loadu_ps(self.best[r].as_ptr());
+                let lowered = _mm256_min_ps(best, _mm256_blendv_ps(inf, t_in, hit));
+                _mm256_storeu_ps(self.best[r].as_mut_ptr(), lowered);
+            }
         }
     }
 }
