@@ -65,3 +65,45 @@ pub enum Command {
     /// Measure the speed of the kernels against the reference figures.
     Bench(crate::commands::bench::Args),
 }
+
+/// `--rerun-save FILE.rrd` / `--rerun-connect [URL]`: stream what a command computes to the
+/// rerun viewer as it goes, with the entities and timelines of `dce view` (`dce::view`).
+#[derive(Debug, Clone, Default, Args)]
+pub struct RerunArgs {
+    /// Also stream to this .rrd file as the command goes (written atomically when it ends;
+    /// needs dce built with the `rerun` feature, the default).
+    #[arg(
+        long = "rerun-save",
+        value_name = "FILE.rrd",
+        conflicts_with = "rerun_connect"
+    )]
+    pub rerun_save: Option<std::path::PathBuf>,
+    /// Also stream to a running rerun viewer over gRPC
+    /// [default URL: rerun+http://127.0.0.1:9876/proxy].
+    #[arg(
+        long = "rerun-connect",
+        value_name = "URL",
+        num_args = 0..=1,
+        default_missing_value = ""
+    )]
+    pub rerun_connect: Option<String>,
+}
+
+impl RerunArgs {
+    /// Whether a sink was asked for.
+    pub fn wanted(&self) -> bool {
+        self.rerun_save.is_some() || self.rerun_connect.is_some()
+    }
+
+    /// An error when a sink was asked for but this build has no rerun support.
+    pub fn check_available(&self) -> Result<(), String> {
+        if self.wanted() && !cfg!(feature = "rerun") {
+            return Err(
+                "--rerun-save/--rerun-connect: this dce was built without rerun support \
+                 (cargo feature `rerun`, on by default); rebuild without --no-default-features"
+                    .to_string(),
+            );
+        }
+        Ok(())
+    }
+}

@@ -43,7 +43,7 @@ struct Entity {
     sizes: BTreeSet<(u32, u32)>,
     /// The first image buffer logged at the smallest frame (bytes).
     buffers: BTreeMap<i64, Vec<u8>>,
-    /// Scalars by frame.
+    /// Scalars by frame (by step for `dce train`'s).
     scalars: BTreeMap<i64, f64>,
 }
 
@@ -67,11 +67,16 @@ fn read_rrd(path: &Path) -> Recording {
         recordings += 1;
         for chunk in store.iter_physical_chunks() {
             let e = entities.entry(chunk.entity_path().to_string()).or_default();
-            let frames: Vec<i64> = chunk
-                .timelines()
-                .iter()
-                .find(|(n, _)| n.as_str() == "frame")
-                .map(|(_, t)| t.times_raw().to_vec())
+            // Buffers and scalars are keyed by frame, or by step for `dce train`'s entities.
+            let timeline = |name: &str| {
+                chunk
+                    .timelines()
+                    .iter()
+                    .find(|(n, _)| n.as_str() == name)
+                    .map(|(_, t)| t.times_raw().to_vec())
+            };
+            let frames: Vec<i64> = timeline("frame")
+                .or_else(|| timeline("step"))
                 .unwrap_or_default();
             for (name, column) in chunk.timelines() {
                 e.times
@@ -465,4 +470,316 @@ fn records_models_and_their_latents() {
             .any(|k| k.contains("fft") || k.contains("wavelet")),
         "--baselines none"
     );
+}
+
+/// `dce collide --rerun-save`: the depth and the collision image it writes, per frame, on the
+/// entities and timelines of `dce view`.
+#[test]
+fn collide_streams_depth_and_collision_as_it_goes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("c.mcap");
+    let rrd = dir.path().join("c.rrd");
+    ok(&[
+        "collide",
+        FIXTURE,
+        out.to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+        "--rerun-save",
+        rrd.to_str().unwrap(),
+    ]);
+    let rec = read_rrd(&rrd);
+    assert_eq!(rec.blueprints, 1);
+    for topic in [TOPIC, TOPIC_BE] {
+        let e = |rel: &str| {
+            rec.entities
+                .get(&format!("{topic}/{rel}"))
+                .unwrap_or_else(|| panic!("no {topic}/{rel}: {:?}", rec.entities.keys()))
+        };
+        assert!(has(e("camera"), "Pinhole", "Pinhole:image_from_camera"));
+        for image in ["depth", "collision"] {
+            let x = e(&format!("camera/{image}"));
+            assert!(has(x, "DepthImage", "DepthImage:buffer"), "{image}");
+            assert_eq!(x.sizes, BTreeSet::from([(8, 6)]));
+            assert_eq!(x.times["frame"], BTreeSet::from([0, 1, 2]));
+            assert_eq!(
+                x.times["message_log_time"],
+                BTreeSet::from([1_000_000_000, 1_100_000_000, 1_200_000_000])
+            );
+        }
+        assert!(has(e("points"), "Points3D", "Points3D:positions"));
+    }
+    assert!(
+        rec.entities
+            .keys()
+            .all(|k| !k.contains("latent") && !k.contains("error")),
+        "collide has no reconstruction: {:?}",
+        rec.entities.keys()
+    );
+    // The streamed collision image is the one written to the output log.
+    let log = Log::open(&out).unwrap();
+    let truth = log
+        .image_frames(&[format!("{TOPIC}/collision")], &ReadOptions::default())
+        .unwrap()
+        .find_map(|i| match i.unwrap() {
+            FrameItem::Frame(f) => Some(f),
+            _ => None,
+        })
+        .unwrap();
+    let logged = f32s(&rec.entities[&format!("{TOPIC}/camera/collision")].buffers[&0]);
+    assert_eq!(logged, dce::baselines::baseline_input(&truth.image, 10.0));
+}
+
+/// `dce encode --rerun-save`: the reconstruction (as `dce view` names it) and the latent.
+#[test]
+fn encode_streams_reconstruction_and_latent() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dce_path, vae_path) = tiny_models(dir.path());
+    let out = dir.path().join("e.mcap");
+    let rrd = dir.path().join("e.rrd");
+    ok(&[
+        "encode",
+        FIXTURE,
+        out.to_str().unwrap(),
+        "--model",
+        dce_path.to_str().unwrap(),
+        "--depth-topic",
+        TOPIC,
+        "--rerun-save",
+        rrd.to_str().unwrap(),
+    ]);
+    let rec = read_rrd(&rrd);
+    let e = |rel: &str| {
+        rec.entities
+            .get(&format!("{TOPIC}/{rel}"))
+            .unwrap_or_else(|| panic!("no {rel}: {:?}", rec.entities.keys()))
+    };
+    let recon = e("camera/dce");
+    assert!(has(recon, "DepthImage", "DepthImage:buffer"));
+    assert_eq!(recon.sizes, BTreeSet::from([(8, 6)]));
+    assert_eq!(recon.times["frame"], BTreeSet::from([0, 1, 2]));
+    assert_eq!(
+        recon.times["message_log_time"],
+        BTreeSet::from([1_000_000_000, 1_100_000_000, 1_200_000_000])
+    );
+    let latent = e("latent/dce");
+    assert!(has(latent, "BarChart", "BarChart:values"));
+    assert_eq!(latent.times["frame"], BTreeSet::from([0, 1, 2]));
+    assert!(has(e("camera/depth"), "DepthImage", "DepthImage:buffer"));
+    assert!(
+        !rec.entities.keys().any(|k| k.starts_with(TOPIC_BE)),
+        "only --depth-topic"
+    );
+    // What is streamed is what is written: the first collision_recon of the output log.
+    let log = Log::open(&out).unwrap();
+    let written = log
+        .image_frames(
+            &[format!("{TOPIC}/collision_recon")],
+            &ReadOptions::default(),
+        )
+        .unwrap()
+        .find_map(|i| match i.unwrap() {
+            FrameItem::Frame(f) => Some(f),
+            _ => None,
+        })
+        .unwrap();
+    let got = f32s(&recon.buffers[&0]);
+    let want = dce::baselines::baseline_input(&written.image, 10.0);
+    assert_eq!(got.len(), want.len());
+    assert!(
+        got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
+        "{got:?} vs {want:?}"
+    );
+
+    // A VAE's reconstruction is `vae/recon`, scored against the depth; --no-recon: latent only.
+    let rrd2 = dir.path().join("v.rrd");
+    ok(&[
+        "encode",
+        FIXTURE,
+        dir.path().join("v.mcap").to_str().unwrap(),
+        "--model",
+        vae_path.to_str().unwrap(),
+        "--rerun-save",
+        rrd2.to_str().unwrap(),
+    ]);
+    let rec = read_rrd(&rrd2);
+    for topic in [TOPIC, TOPIC_BE] {
+        assert!(rec
+            .entities
+            .contains_key(&format!("{topic}/camera/vae/recon")));
+        assert!(rec.entities.contains_key(&format!("{topic}/latent/vae")));
+        assert_eq!(
+            rec.entities[&format!("{topic}/metrics/vae/recon/mae_m")]
+                .scalars
+                .len(),
+            3
+        );
+    }
+    let rrd3 = dir.path().join("n.rrd");
+    ok(&[
+        "encode",
+        FIXTURE,
+        dir.path().join("n.mcap").to_str().unwrap(),
+        "--model",
+        dce_path.to_str().unwrap(),
+        "--no-recon",
+        "--rerun-save",
+        rrd3.to_str().unwrap(),
+    ]);
+    let rec = read_rrd(&rrd3);
+    assert!(rec.entities.contains_key(&format!("{TOPIC}/latent/dce")));
+    assert!(!rec.entities.contains_key(&format!("{TOPIC}/camera/dce")));
+
+    // The input is never the recording.
+    let o = dce(&[
+        "encode",
+        FIXTURE,
+        dir.path().join("x.mcap").to_str().unwrap(),
+        "--model",
+        dce_path.to_str().unwrap(),
+        "--rerun-save",
+        FIXTURE,
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("input"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// `dce train --rerun-save`: loss curves per step (total, reconstruction, KL, learning rate) and
+/// the test loss per epoch on the `step` timeline, the values of `--metrics`; a sample
+/// reconstruction after the first step and every `--rerun-every` steps.
+#[test]
+fn train_streams_loss_curves_and_samples() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("t.mcap");
+    crate::support::write_log(&log, 0, 6, 64, 48, true);
+    let rrd = dir.path().join("t.rrd");
+    let metrics = dir.path().join("m.jsonl");
+    ok(&[
+        "train",
+        log.to_str().unwrap(),
+        "--out",
+        dir.path().join("m.safetensors").to_str().unwrap(),
+        "--preset",
+        "64x48",
+        "--latent",
+        "4",
+        "--batch",
+        "2",
+        "--epochs",
+        "2",
+        "--test-fraction",
+        "0.3",
+        "--metrics",
+        metrics.to_str().unwrap(),
+        "--rerun-save",
+        rrd.to_str().unwrap(),
+        "--rerun-every",
+        "2",
+    ]);
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&metrics)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let steps: Vec<&serde_json::Value> = lines.iter().filter(|l| l.get("loss").is_some()).collect();
+    let epochs: Vec<&serde_json::Value> = lines
+        .iter()
+        .filter(|l| l.get("test_loss").is_some())
+        .collect();
+    assert!(steps.len() >= 2, "{lines:?}");
+    let rec = read_rrd(&rrd);
+    assert_eq!(rec.blueprints, 1);
+    let e = |path: &str| {
+        rec.entities
+            .get(path)
+            .unwrap_or_else(|| panic!("no {path}: {:?}", rec.entities.keys()))
+    };
+    for (entity, key) in [
+        ("/train/loss/total", "loss"),
+        ("/train/loss/reconstruction", "reconstruction"),
+        ("/train/loss/kl", "kl"),
+    ] {
+        let x = e(entity);
+        assert!(has(x, "Scalars", "Scalars:scalars"), "{entity}");
+        let want: BTreeMap<i64, f64> = steps
+            .iter()
+            .map(|l| (l["step"].as_i64().unwrap(), l[key].as_f64().unwrap()))
+            .collect();
+        assert_eq!(
+            x.scalars.keys().collect::<Vec<_>>(),
+            want.keys().collect::<Vec<_>>()
+        );
+        for (step, v) in &want {
+            assert!(
+                (x.scalars[step] - v).abs() <= 1e-9 * v.abs().max(1.0),
+                "{entity} {step}"
+            );
+        }
+        assert!(
+            !x.times.contains_key("frame"),
+            "train logs on the step timeline"
+        );
+    }
+    let lr = e("/train/learning_rate");
+    assert_eq!(lr.scalars.len(), steps.len());
+    assert!(lr.scalars.values().all(|v| (*v - 1e-4).abs() < 1e-12));
+    let test = e("/train/test_loss/total");
+    let want: Vec<(i64, f64)> = epochs
+        .iter()
+        .filter_map(|l| Some((l["step"].as_i64()?, l["test_loss"].as_f64()?)))
+        .collect();
+    assert_eq!(want.len(), 2, "two epochs with test pairs: {epochs:?}");
+    assert_eq!(
+        test.scalars
+            .iter()
+            .map(|(k, v)| (*k, *v))
+            .collect::<Vec<_>>(),
+        want
+    );
+    // Samples: after step 1 and every 2nd step, at the preset's size, with the truth beside.
+    let last = steps.last().unwrap()["step"].as_i64().unwrap();
+    let sample_steps: BTreeSet<i64> = (1..=last).filter(|s| *s == 1 || s % 2 == 0).collect();
+    let recon = e("/train/sample/camera/dce");
+    assert!(has(recon, "DepthImage", "DepthImage:buffer"));
+    assert_eq!(recon.sizes, BTreeSet::from([(64, 48)]));
+    assert_eq!(recon.times["step"], sample_steps);
+    assert_eq!(
+        e("/train/sample/camera/collision").times["step"],
+        sample_steps
+    );
+    assert!(has(
+        e("/train/sample/latent/dce"),
+        "BarChart",
+        "BarChart:values"
+    ));
+    assert!(has(
+        e("/train/sample/camera/error/dce"),
+        "Image",
+        "Image:buffer"
+    ));
+    // The reconstruction changes as the network learns.
+    let first = recon.buffers.values().next().unwrap();
+    let later = recon.buffers.values().last().unwrap();
+    assert_ne!(first, later);
+
+    let o = dce(&[
+        "train",
+        log.to_str().unwrap(),
+        "--out",
+        dir.path().join("z.safetensors").to_str().unwrap(),
+        "--preset",
+        "64x48",
+        "--latent",
+        "4",
+        "--rerun-save",
+        rrd.to_str().unwrap(),
+        "--rerun-every",
+        "0",
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--rerun-every 0"));
 }

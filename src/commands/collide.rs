@@ -35,6 +35,8 @@ pub struct Args {
     pub json: bool,
     #[command(flatten)]
     pub read: ReadArgs,
+    #[command(flatten)]
+    pub rerun: crate::cli::RerunArgs,
 }
 
 /// `--method`, as clap sees [`CollisionMethod`].
@@ -107,8 +109,39 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         "dce.collision".to_string(),
         metadata(&robot, method, limits),
     )];
-    let transform = move |f: &DepthFrame| -> crate::Result<Vec<Derived>> {
+    args.rerun.check_available().map_err(anyhow::Error::msg)?;
+    #[cfg(feature = "rerun")]
+    let recorder = match args.rerun.wanted() {
+        true => {
+            let topics: Vec<String> = crate::log::Log::open(&args.input)?
+                .depth_streams(&opts)?
+                .into_iter()
+                .map(|s| s.topic)
+                .collect();
+            crate::view::SharedRecorder::from_args(
+                &args.rerun,
+                &args.input,
+                crate::view::blueprint(&topics, &[], &[]),
+                limits,
+            )?
+        }
+        false => None,
+    };
+    let transform = |f: &DepthFrame| -> crate::Result<Vec<Derived>> {
         let image = collision_image(&f.image, &f.intrinsics, &robot, method, limits);
+        #[cfg(feature = "rerun")]
+        if let Some(rec) = &recorder {
+            rec.log_frame(&crate::view::FrameView {
+                topic: &f.topic,
+                index: f.index,
+                log_time_ns: f.log_time_ns,
+                intrinsics: &f.intrinsics,
+                depth: &f.image,
+                collision: Some(&image.depth_m),
+                layers: Vec::new(),
+                latents: Vec::new(),
+            })?;
+        }
         Ok(vec![Derived::Image {
             suffix: "collision".to_string(),
             metres: image.depth_m,
@@ -133,6 +166,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             args.output.display()
         )
     })?;
+    #[cfg(feature = "rerun")]
+    if let Some(rec) = recorder {
+        if let Some(p) = rec.finish().context("finishing the rerun recording")? {
+            ctx.say(format!("rerun recording saved to {}", p.display()));
+        }
+    }
     let seconds = started.elapsed().as_secs_f64();
 
     let out = CollideSummary {

@@ -37,6 +37,8 @@ pub struct Args {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub rerun: crate::cli::RerunArgs,
 }
 
 /// What an encode run did.
@@ -79,6 +81,35 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let recon_suffix = meta.kind.reconstruction_suffix().to_string();
     let model_id = model.id().to_string();
     let with_recon = !args.no_recon;
+    args.rerun.check_available().map_err(anyhow::Error::msg)?;
+    // The reconstruction's entity under `T/camera` and what it is scored against, as in `dce view`.
+    #[cfg(feature = "rerun")]
+    let (view_layer, view_truth) = match meta.kind {
+        crate::model::ModelKind::Dce => ("dce", crate::view::Truth::Collision),
+        crate::model::ModelKind::Vae => ("vae/recon", crate::view::Truth::Depth),
+    };
+    #[cfg(feature = "rerun")]
+    let recorder = match args.rerun.wanted() {
+        true => {
+            let topics: Vec<String> = crate::log::Log::open(&args.input)?
+                .depth_streams(&opts)?
+                .into_iter()
+                .map(|s| s.topic)
+                .collect();
+            let layers: Vec<String> = if with_recon {
+                vec![view_layer.to_string()]
+            } else {
+                Vec::new()
+            };
+            crate::view::SharedRecorder::from_args(
+                &args.rerun,
+                &args.input,
+                crate::view::blueprint(&topics, &layers, &[meta.kind.name().to_string()]),
+                meta.limits,
+            )?
+        }
+        false => None,
+    };
     let transform = |frame: &crate::log::DepthFrame| -> crate::Result<Vec<Derived>> {
         let mut out = Vec::with_capacity(2);
         if with_recon {
@@ -109,6 +140,32 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 mean,
                 log_variance,
             });
+        }
+        #[cfg(feature = "rerun")]
+        if let Some(rec) = &recorder {
+            let mut view = crate::view::FrameView {
+                topic: &frame.topic,
+                index: frame.index,
+                log_time_ns: frame.log_time_ns,
+                intrinsics: &frame.intrinsics,
+                depth: &frame.image,
+                collision: None,
+                layers: Vec::new(),
+                latents: Vec::new(),
+            };
+            for d in &out {
+                match d {
+                    Derived::Image { metres, .. } => view.layers.push(crate::view::Layer {
+                        name: view_layer.to_string(),
+                        metres,
+                        truth: view_truth,
+                    }),
+                    Derived::Latent { mean, .. } => {
+                        view.latents.push((meta.kind.name().to_string(), mean))
+                    }
+                }
+            }
+            rec.log_frame(&view)?;
         }
         Ok(out)
     };
@@ -145,6 +202,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         )
     })?;
     progress.finish_and_clear();
+    #[cfg(feature = "rerun")]
+    if let Some(rec) = recorder {
+        if let Some(p) = rec.finish().context("finishing the rerun recording")? {
+            ctx.say(format!("rerun recording saved to {}", p.display()));
+        }
+    }
     let seconds = started.elapsed().as_secs_f64();
     let out = EncodeSummary {
         input: args.input.clone(),

@@ -71,9 +71,10 @@ pub struct Args {
     /// Score every frame, not only the test split.
     #[arg(long)]
     pub all: bool,
-    /// Share of frames in the test split (as `dce train --test-fraction`).
-    #[arg(long, default_value_t = 0.15, value_name = "F")]
-    pub test_fraction: f64,
+    /// Share of frames in the test split (as `dce train --test-fraction`) [default: 0.15].
+    /// A dataset (`dce dataset build`) keeps the split it stores.
+    #[arg(long, value_name = "F")]
+    pub test_fraction: Option<f64>,
     /// Robot radius in metres for P(x) [default: the DCE model's, else 0.2].
     #[arg(long, value_name = "M")]
     pub robot_radius: Option<f32>,
@@ -351,6 +352,7 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
         None => None,
     };
 
+    let test_fraction = args.test_fraction.unwrap_or(0.15);
     let mut read = args.read.to_options(ctx)?;
     read.limits = limits;
     let set = TrainingSet::open(
@@ -358,11 +360,39 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
         DataOptions {
             read,
             kind: ModelKind::Dce,
-            test_fraction: args.test_fraction,
+            test_fraction,
             resize_to,
         },
     )
     .context("opening the logs to score")?;
+    for (path, built) in set.dataset_test_fractions() {
+        if let (Some(given), Some(built)) = (args.test_fraction, built) {
+            if (given - built).abs() > 1e-12 {
+                anyhow::bail!(
+                    "--test-fraction {given}: {} is a dataset built with --test-fraction {built}, and its stored split is used as it is; \
+                     leave --test-fraction out",
+                    path.display()
+                );
+            }
+        }
+    }
+    // A model scored on collision images made for another robot or range would be compared
+    // with the wrong truth.
+    for (path, m) in &models {
+        let radius = (m.meta().kind == ModelKind::Dce)
+            .then_some(m.meta().robot_radius_m)
+            .flatten();
+        if let Some(problem) = set
+            .collision_mismatches(radius, m.meta().limits)
+            .into_iter()
+            .next()
+        {
+            anyhow::bail!(
+                "{problem} (model {}): score it on data made with the same parameters",
+                path.display()
+            );
+        }
+    }
     let setup = Setup {
         models,
         baselines,
@@ -470,7 +500,7 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
             } else {
                 format!(
                     "none of the paired frames fell in the test split ({:.0} %); give --all to score every frame",
-                    args.test_fraction * 100.0
+                    test_fraction * 100.0
                 )
             }
         );
@@ -510,7 +540,7 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
         } else {
             "test".into()
         },
-        test_fraction: args.test_fraction,
+        test_fraction,
         collision_method: method.as_str().to_string(),
         robot_radius_m: radius,
         min_range_m: limits.min_m,

@@ -106,6 +106,165 @@ pub struct Args {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Stream the loss curves (every step) and the test loss (every epoch); see --rerun-every.
+    #[command(flatten)]
+    pub rerun: crate::cli::RerunArgs,
+    /// With --rerun-save/--rerun-connect: a sample reconstruction (the data's first frame) every
+    /// this many steps, and after the first.
+    #[arg(long, default_value_t = 100, value_name = "N")]
+    pub rerun_every: u64,
+}
+
+/// `--rerun-save`/`--rerun-connect` of `dce train`: loss curves on the `step` timeline under
+/// `train/...` and a sample reconstruction under `train/sample/...` (the entities of `dce view`).
+#[cfg(feature = "rerun")]
+struct TrainStream {
+    rec: crate::view::Recorder,
+    every: u64,
+    lr: f64,
+    sample: crate::model::data::Pair,
+    /// The sample's target as `dce view` shows a truth (metres, 0 invalid, free at max range).
+    sample_target: Vec<f32>,
+    meta: crate::model::ModelMeta,
+    device: Device,
+    /// The first error, after which nothing more is streamed (training goes on).
+    failed: Option<String>,
+}
+
+#[cfg(feature = "rerun")]
+impl TrainStream {
+    fn open(
+        args: &Args,
+        config: &TrainConfig,
+        data: &TrainingSet,
+        meta: crate::model::ModelMeta,
+        device: &Device,
+    ) -> anyhow::Result<Option<TrainStream>> {
+        if !args.rerun.wanted() {
+            return Ok(None);
+        }
+        if args.rerun_every == 0 {
+            anyhow::bail!("--rerun-every 0: give a number of steps of at least 1");
+        }
+        let sample = data
+            .pairs(None)
+            .next()
+            .transpose()
+            .context("reading a sample frame for --rerun-save/--rerun-connect")?
+            .ok_or_else(|| anyhow::anyhow!("no frame in the training data to show"))?;
+        let target = sample.target(config.kind);
+        let sample_target = crate::baselines::baseline_input(target, config.limits.max_m);
+        let layer = view_layer(config.kind);
+        let blueprint = crate::view::train_blueprint(layer, config.kind.name());
+        let sink = match (&args.rerun.rerun_save, &args.rerun.rerun_connect) {
+            (Some(p), _) => {
+                if let Some(d) = args.data.iter().find(|d| crate::view::same_file(p, d)) {
+                    anyhow::bail!(
+                        "--rerun-save {}: that is training data ({}); dce never overwrites its input",
+                        p.display(),
+                        d.display()
+                    );
+                }
+                crate::view::Sink::Save(p.clone())
+            }
+            (None, Some(url)) => crate::view::Sink::Connect((!url.is_empty()).then(|| url.clone())),
+            (None, None) => return Ok(None),
+        };
+        let rec = crate::view::Recorder::new(&sink, Some(blueprint), config.limits)?;
+        Ok(Some(TrainStream {
+            rec,
+            every: args.rerun_every,
+            lr: config.lr,
+            sample,
+            sample_target,
+            meta,
+            device: device.clone(),
+            failed: None,
+        }))
+    }
+
+    fn on_event(&mut self, event: &Event<'_>) {
+        if self.failed.is_some() {
+            return;
+        }
+        if let Err(e) = self.log_event(event) {
+            self.failed = Some(format!("{e:#}"));
+        }
+    }
+
+    fn log_event(&mut self, event: &Event<'_>) -> anyhow::Result<()> {
+        use crate::view::TRAIN_ROOT;
+        match event {
+            Event::Step(m) => {
+                self.rec.set_step(m.step);
+                for (name, v) in [
+                    ("loss/total", m.loss),
+                    ("loss/reconstruction", m.reconstruction),
+                    ("loss/kl", m.kl),
+                    ("learning_rate", self.lr),
+                ] {
+                    self.rec.log_scalar(&format!("{TRAIN_ROOT}/{name}"), v)?;
+                }
+            }
+            Event::Epoch(e) => {
+                self.rec.set_step(e.step);
+                for (name, v) in [
+                    ("test_loss/total", e.test_loss),
+                    ("test_loss/reconstruction", e.test_reconstruction),
+                    ("test_loss/kl", e.test_kl),
+                ] {
+                    if let Some(v) = v {
+                        self.rec.log_scalar(&format!("{TRAIN_ROOT}/{name}"), v)?;
+                    }
+                }
+            }
+            Event::Weights { step, network } => {
+                if *step != 1 && step % self.every != 0 {
+                    return Ok(());
+                }
+                let model = crate::model::Model::from_network(
+                    self.meta.clone(),
+                    (*network).clone(),
+                    self.device.clone(),
+                    "training".into(),
+                );
+                let e = model.encode_one(&self.sample.depth)?;
+                let (layer, truth) = match self.meta.kind {
+                    ModelKind::Dce => (view_layer(ModelKind::Dce), crate::view::Truth::Collision),
+                    ModelKind::Vae => (view_layer(ModelKind::Vae), crate::view::Truth::Depth),
+                };
+                let s = &self.sample;
+                let view = crate::view::FrameView {
+                    topic: crate::view::TRAIN_SAMPLE_TOPIC,
+                    index: *step,
+                    log_time_ns: s.log_time_ns,
+                    intrinsics: &s.intrinsics,
+                    depth: &s.depth,
+                    collision: (self.meta.kind == ModelKind::Dce)
+                        .then_some(self.sample_target.as_slice()),
+                    layers: vec![crate::view::Layer {
+                        name: layer.to_string(),
+                        metres: &e.reconstruction_m,
+                        truth,
+                    }],
+                    latents: vec![(self.meta.kind.name().to_string(), &e.mean)],
+                };
+                self.rec.set_step(*step);
+                self.rec.log_frame_at_set_time(&view)?;
+            }
+            Event::Checkpoint { .. } => {}
+        }
+        Ok(())
+    }
+}
+
+/// The entity of a model's reconstruction under `T/camera`, as `dce view` names it.
+#[cfg(feature = "rerun")]
+fn view_layer(kind: ModelKind) -> &'static str {
+    match kind {
+        ModelKind::Dce => "dce",
+        ModelKind::Vae => "vae/recon",
+    }
 }
 
 /// What a training run did.
@@ -244,6 +403,18 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         },
     )
     .context("opening the training data")?;
+    // A dataset keeps the split it was built with; a different --test-fraction cannot apply.
+    for (path, built) in data.dataset_test_fractions() {
+        if let (Some(given), Some(built)) = (args.test_fraction, built) {
+            if (given - built).abs() > 1e-12 {
+                anyhow::bail!(
+                    "--test-fraction {given}: {} is a dataset built with --test-fraction {built}, and its stored split is used as it is; \
+                     leave --test-fraction out (or rebuild the dataset)",
+                    path.display()
+                );
+            }
+        }
+    }
     if config.kind == ModelKind::Dce {
         for (path, max_m) in data.collision_max_ranges() {
             if (max_m - config.limits.max_m).abs() > 1e-6 {
@@ -254,6 +425,13 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                     config.limits.max_m
                 );
             }
+        }
+        if let Some(m) = data
+            .collision_mismatches(None, config.limits)
+            .into_iter()
+            .next()
+        {
+            anyhow::bail!("{m}: pass the same --min-range/--max-range as the data was made with");
         }
         match data.robot_radius_m()? {
             Some(r) if trainer.is_some() && config.robot_radius_m != Some(r) => anyhow::bail!(
@@ -275,6 +453,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         Some(t) => t,
         None => Trainer::new(config.clone(), data.fingerprint(), &device)?,
     };
+    args.rerun.check_available().map_err(anyhow::Error::msg)?;
+    #[cfg(feature = "rerun")]
+    let mut stream = TrainStream::open(args, &config, &data, trainer.meta(), &device)?;
     let paths = OutputPaths {
         model: args.out.clone(),
         checkpoint: args
@@ -334,40 +515,57 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         args.max_steps,
         &paths,
         &interrupt::requested,
-        &mut |event| match event {
-            Event::Step(m) => {
-                last_loss = Some(m.loss);
-                images += m.batch_images as u64;
-                if m.images_per_s > 0.0 {
-                    busy_s += m.batch_images as f64 / m.images_per_s;
-                }
-                pb.set_position(m.step);
-                pb.set_message(format!(
-                    "epoch {} loss {:.2} {:.1} img/s",
-                    m.epoch, m.loss, m.images_per_s
-                ));
+        &mut |event| {
+            #[cfg(feature = "rerun")]
+            if let Some(s) = stream.as_mut() {
+                s.on_event(&event);
             }
-            Event::Epoch(e) => {
-                if pb.length().is_none() {
-                    let per_epoch = e.train_pairs.div_ceil(config.batch as u64);
-                    let t = per_epoch * args.epochs;
-                    pb.set_length(args.max_steps.map_or(t, |m| m.min(t)));
+            match event {
+                Event::Step(m) => {
+                    last_loss = Some(m.loss);
+                    images += m.batch_images as u64;
+                    if m.images_per_s > 0.0 {
+                        busy_s += m.batch_images as f64 / m.images_per_s;
+                    }
+                    pb.set_position(m.step);
+                    pb.set_message(format!(
+                        "epoch {} loss {:.2} {:.1} img/s",
+                        m.epoch, m.loss, m.images_per_s
+                    ));
                 }
-                let test = match e.test_loss {
-                    Some(t) => format!("test loss {t:.3} ({} pairs)", e.test_pairs),
-                    None => "no test pairs".into(),
-                };
-                pb.suspend(|| {
-                    ctx.say(format!(
-                        "epoch {}/{}: train loss {:.3} ({} pairs), {test}",
-                        e.epoch, args.epochs, e.train_loss, e.train_pairs
-                    ))
-                });
+                Event::Epoch(e) => {
+                    if pb.length().is_none() {
+                        let per_epoch = e.train_pairs.div_ceil(config.batch as u64);
+                        let t = per_epoch * args.epochs;
+                        pb.set_length(args.max_steps.map_or(t, |m| m.min(t)));
+                    }
+                    let test = match e.test_loss {
+                        Some(t) => format!("test loss {t:.3} ({} pairs)", e.test_pairs),
+                        None => "no test pairs".into(),
+                    };
+                    pb.suspend(|| {
+                        ctx.say(format!(
+                            "epoch {}/{}: train loss {:.3} ({} pairs), {test}",
+                            e.epoch, args.epochs, e.train_loss, e.train_pairs
+                        ))
+                    });
+                }
+                Event::Checkpoint { .. } | Event::Weights { .. } => {}
             }
-            Event::Checkpoint { .. } => {}
         },
     );
     pb.finish_and_clear();
+    #[cfg(feature = "rerun")]
+    if let Some(s) = stream.take() {
+        if let Some(e) = &s.failed {
+            ctx.say(format!("rerun: streaming stopped early: {e}"));
+        }
+        match s.rec.finish() {
+            Ok(Some(p)) => ctx.say(format!("rerun recording saved to {}", p.display())),
+            Ok(None) => {}
+            Err(e) => ctx.say(format!("rerun: {e}")),
+        }
+    }
     let stopped = match result {
         Ok(s) => s,
         Err(crate::Error::Interrupted) => {

@@ -193,6 +193,85 @@ pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, BTreeMap<String, St
     Ok(out)
 }
 
+/// Whether `metadata` (from [`read_metadata`]) is that of a dataset built by `dce dataset build`.
+pub fn is_dataset(metadata: &BTreeMap<String, BTreeMap<String, String>>) -> bool {
+    metadata.contains_key(META_DATASET)
+}
+
+/// The stored split of every frame of a dataset: dataset log time -> `true` for test, read from
+/// the [`SPLIT_TOPIC`] messages in one pass with bounded memory (a chunk at a time; the map
+/// itself holds about 32 bytes per frame). A split message that is not a [`SplitRecord`] is an
+/// error naming the file and the log time.
+pub fn read_splits(path: &Path) -> Result<std::collections::HashMap<u64, bool>> {
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut file = std::io::BufReader::new(file);
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default().with_validate_chunk_crcs(true),
+    );
+    let mut split_channels = std::collections::HashSet::new();
+    let mut out = std::collections::HashMap::new();
+    loop {
+        let need = match reader.next_event() {
+            None => break,
+            Some(Err(e)) => {
+                return Err(Error::log(path, format!("reading the split messages: {e}")))
+            }
+            Some(Ok(LinearReadEvent::ReadRequest(need))) => need,
+            Some(Ok(LinearReadEvent::Record { data, opcode })) => {
+                let record = mcap::parse_record(opcode, data)
+                    .map_err(|e| Error::log(path, format!("reading the split messages: {e}")))?;
+                match record {
+                    mcap::records::Record::Channel(c) if c.topic == SPLIT_TOPIC => {
+                        split_channels.insert(c.id);
+                    }
+                    mcap::records::Record::Message { header, data }
+                        if split_channels.contains(&header.channel_id) =>
+                    {
+                        let rec: SplitRecord = serde_json::from_slice(&data).map_err(|e| {
+                            Error::log(
+                                path,
+                                format!(
+                                    "{SPLIT_TOPIC} at log time {} ns: not a split record: {e}",
+                                    header.log_time
+                                ),
+                            )
+                        })?;
+                        let test = match rec.split.as_str() {
+                            "test" => true,
+                            "train" => false,
+                            other => {
+                                return Err(Error::log(
+                                    path,
+                                    format!(
+                                        "{SPLIT_TOPIC} at log time {} ns: split {other:?}, expected train or test",
+                                        header.log_time
+                                    ),
+                                ))
+                            }
+                        };
+                        out.insert(header.log_time, test);
+                    }
+                    _ => {}
+                }
+                continue;
+            }
+        };
+        let n = file
+            .read(reader.insert(need))
+            .map_err(|e| Error::io(path, e))?;
+        reader.notify_read(n);
+    }
+    if split_channels.is_empty() {
+        return Err(Error::log(
+            path,
+            format!("a dce dataset without a {SPLIT_TOPIC} channel"),
+        ));
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

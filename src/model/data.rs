@@ -6,7 +6,8 @@
 //!
 //! - **Split**: each frame's split is decided by a hash of its log's content id (SHA-256 of the
 //!   file) and its log time ([`split_of`]): stable whatever the order or names of the logs, and
-//!   the same for every command that reads the set.
+//!   the same for every command that reads the set. A dataset from `dce dataset build` carries
+//!   its split per frame (`/dce/split`): that stored split is used as it is ([`StoredSplit`]).
 //! - **Streaming, bounded memory**: the unit of reading is one chunk of one log
 //!   ([`crate::log::Log::frames_in_chunk`]). A training epoch reads the chunks in a shuffled
 //!   order into a shuffle buffer of a fixed number of pairs and draws pairs from it at random
@@ -180,6 +181,27 @@ pub fn collision_metadata(
     Ok(None)
 }
 
+/// The stored split of a dataset built by `dce dataset build` (its `dce.dataset` metadata
+/// record says so); `None` for any other log.
+fn stored_split_of(path: &Path) -> Result<Option<StoredSplit>> {
+    if path.is_dir() {
+        return Ok(None);
+    }
+    // Not a finished MCAP (a bag, no summary): not a dataset; the log layer reads it as a log.
+    let Ok(meta) = crate::dataset::read_metadata(path) else {
+        return Ok(None);
+    };
+    let Some(record) = meta.get(crate::dataset::META_DATASET) else {
+        return Ok(None);
+    };
+    Ok(Some(StoredSplit {
+        test_at: crate::dataset::read_splits(path)?,
+        test_fraction: record
+            .get("test_fraction")
+            .and_then(|f| f.parse::<f64>().ok()),
+    }))
+}
+
 /// How to read a training set.
 #[derive(Debug, Clone)]
 pub struct DataOptions {
@@ -204,6 +226,18 @@ pub struct Source {
     pub chunks: usize,
     /// The log's `dce.collision` record, if it has one ([`collision_metadata`]).
     pub collision: Option<std::collections::BTreeMap<String, String>>,
+    /// For a dataset (`dce dataset build`): its stored split, see [`StoredSplit`].
+    pub stored_split: Option<StoredSplit>,
+}
+
+/// The split a dataset stores per frame (`/dce/split`), used instead of [`split_of`] so that
+/// every command reads the split the dataset was built with.
+#[derive(Debug)]
+pub struct StoredSplit {
+    /// Dataset log time -> `true` for the test split ([`crate::dataset::read_splits`]).
+    pub test_at: HashMap<u64, bool>,
+    /// The `--test-fraction` the dataset was built with (its `dce.dataset` record).
+    pub test_fraction: Option<f64>,
 }
 
 /// A depth frame and what the network should reconstruct from it.
@@ -303,6 +337,7 @@ impl TrainingSet {
             let chunks = log.chunk_count()?;
             let id = content_id(&path)?;
             let collision = collision_metadata(&path)?;
+            let stored_split = stored_split_of(&path)?;
             sources.push(Source {
                 path,
                 log,
@@ -310,6 +345,7 @@ impl TrainingSet {
                 depth_topics,
                 chunks,
                 collision,
+                stored_split,
             });
         }
         let mut h = Sha256::new();
@@ -388,6 +424,47 @@ impl TrainingSet {
                 Some((s.path.clone(), m))
             })
             .collect()
+    }
+
+    /// The datasets among the sources, with the test fraction each was built with.
+    pub fn dataset_test_fractions(&self) -> Vec<(PathBuf, Option<f64>)> {
+        self.sources
+            .iter()
+            .filter_map(|s| Some((s.path.clone(), s.stored_split.as_ref()?.test_fraction)))
+            .collect()
+    }
+
+    /// Where every source's collision images disagree with `robot_radius_m` or `limits` (what a
+    /// model was trained with), in words naming both values; empty when all agree or a source
+    /// does not say (no `dce.collision` record). Compared: robot radius (when given), min range,
+    /// max range.
+    pub fn collision_mismatches(
+        &self,
+        robot_radius_m: Option<f32>,
+        limits: crate::RangeLimits,
+    ) -> Vec<String> {
+        let mut out = Vec::new();
+        for s in &self.sources {
+            let Some(c) = &s.collision else { continue };
+            let value = |k: &str| c.get(k).and_then(|v| v.parse::<f32>().ok());
+            let mut checks = vec![
+                ("min range", "min_range_m", Some(limits.min_m)),
+                ("max range", "max_range_m", Some(limits.max_m)),
+            ];
+            checks.insert(0, ("robot radius", "robot_radius_m", robot_radius_m));
+            for (what, key, model) in checks {
+                let (Some(model), Some(data)) = (model, value(key)) else {
+                    continue;
+                };
+                if (model - data).abs() > 1e-6 {
+                    out.push(format!(
+                        "{}: its collision images were made with {what} {data} m ({key} in its dce.collision record), the model with {model} m",
+                        s.path.display()
+                    ));
+                }
+            }
+        }
+        out
     }
 
     /// What reading has gone past so far.
@@ -548,7 +625,23 @@ impl TrainingSet {
                     continue;
                 }
             }
-            let split = split_of(&src.id, f.log_time_ns, self.opts.test_fraction);
+            let split = match &src.stored_split {
+                None => split_of(&src.id, f.log_time_ns, self.opts.test_fraction),
+                Some(stored) => match stored.test_at.get(&f.log_time_ns) {
+                    Some(true) => Split::Test,
+                    Some(false) => Split::Train,
+                    None => {
+                        self.note_skipped(format!(
+                            "{}: {} at {} ns: no {} message at this log time (a damaged dataset?)",
+                            src.path.display(),
+                            f.topic,
+                            f.log_time_ns,
+                            crate::dataset::SPLIT_TOPIC
+                        ));
+                        continue;
+                    }
+                },
+            };
             let mut pair = Pair {
                 source: unit.source,
                 topic: f.topic,

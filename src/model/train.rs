@@ -107,6 +107,12 @@ pub enum Event<'a> {
         epoch: u64,
         step: u64,
     },
+    /// The weights right after optimizer step `step` (after its [`Event::Step`]): for a sample
+    /// reconstruction now and then (`dce train --rerun-every`).
+    Weights {
+        step: u64,
+        network: &'a Network,
+    },
 }
 
 /// Why a run stopped without an error.
@@ -568,6 +574,10 @@ impl Trainer {
                     };
                     write_metric(serde_json::to_string(&m).unwrap_or_default())?;
                     on_event(Event::Step(&m));
+                    on_event(Event::Weights {
+                        step: self.state.step,
+                        network: &self.net,
+                    });
                 }
             });
             match outcome {

@@ -121,8 +121,49 @@ pub fn child_path(topic: &str, rel: &str) -> EntityPath {
 /// per topic a grid of 2D views (depth, collision, each layer, then each error map), a 3D
 /// view of the point cloud with the camera, the latents and the score time series.
 pub fn blueprint(topics: &[String], layers: &[String], latents: &[String]) -> Blueprint {
-    let mut tabs: Vec<ContainerLike> = Vec::new();
-    for topic in topics {
+    let tabs: Vec<ContainerLike> = topics
+        .iter()
+        .map(|t| topic_tab(t, layers, latents))
+        .collect();
+    Blueprint::new(Tabs::new(tabs)).with_auto_views(false)
+}
+
+/// The entity under which `dce train` logs its loss curves (`train/loss/{total,reconstruction,kl}`,
+/// `train/learning_rate`, `train/test_loss/{total,reconstruction,kl}`).
+pub const TRAIN_ROOT: &str = "train";
+/// The "topic" of `dce train`'s sample reconstructions: `train/sample/camera/...` like a depth
+/// topic of `dce view`.
+pub const TRAIN_SAMPLE_TOPIC: &str = "train/sample";
+/// The timeline of optimizer steps (`dce train`).
+pub const TIMELINE_STEP: &str = "step";
+
+/// The blueprint of `dce train`: the loss curves, and a tab with the sample's images (`layer`:
+/// `dce` or `vae/recon`).
+pub fn train_blueprint(layer: &str, latent: &str) -> Blueprint {
+    let curves: ContainerLike = Vertical::new([
+        ContainerLike::from(
+            TimeSeriesView::new("training loss").with_origin(child_path(TRAIN_ROOT, "loss")),
+        ),
+        TimeSeriesView::new("test loss (per epoch)")
+            .with_origin(child_path(TRAIN_ROOT, "test_loss"))
+            .into(),
+        TimeSeriesView::new("learning rate")
+            .with_origin(child_path(TRAIN_ROOT, "learning_rate"))
+            .into(),
+    ])
+    .with_name("loss")
+    .into();
+    let sample = topic_tab(
+        TRAIN_SAMPLE_TOPIC,
+        &[layer.to_string()],
+        &[latent.to_string()],
+    );
+    Blueprint::new(Tabs::new([curves, sample])).with_auto_views(false)
+}
+
+/// One topic's tab of [`blueprint`].
+fn topic_tab(topic: &str, layers: &[String], latents: &[String]) -> ContainerLike {
+    {
         let image = |rel: &str, title: &str| -> ContainerLike {
             let path = child_path(topic, &format!("camera/{rel}"));
             Spatial2DView::new(title)
@@ -160,14 +201,11 @@ pub fn blueprint(topics: &[String], layers: &[String], latents: &[String]) -> Bl
                 .into(),
         );
         let right: ContainerLike = Vertical::new(side).into();
-        tabs.push(
-            Horizontal::new([grid, right])
-                .with_column_shares([3.0, 1.0])
-                .with_name(topic.clone())
-                .into(),
-        );
+        Horizontal::new([grid, right])
+            .with_column_shares([3.0, 1.0])
+            .with_name(topic.to_string())
+            .into()
     }
-    Blueprint::new(Tabs::new(tabs)).with_auto_views(false)
 }
 
 /// Signed error `prediction - truth` as RGB on the diverging map; pixels whose truth is not a
@@ -421,11 +459,28 @@ impl Recorder {
         Ok(())
     }
 
+    /// Sets the `step` timeline (`dce train`) for what is logged next.
+    pub fn set_step(&self, step: u64) {
+        self.rec
+            .set_time_sequence(TIMELINE_STEP, i64::try_from(step).unwrap_or(i64::MAX));
+    }
+
+    /// One scalar at `path` (e.g. `train/loss/total`), at the times set.
+    pub fn log_scalar(&self, path: &str, value: f64) -> Result<()> {
+        self.log(topic_path(path), &rerun::Scalars::single(value))
+    }
+
     /// Everything of one frame (see the module docs); returns each layer's scores against its
     /// truth (layers against the collision image are not scored when there is none).
     pub fn log_frame(&mut self, f: &FrameView) -> Result<Vec<(String, ErrorSummary)>> {
-        let (w, h) = (f.depth.width, f.depth.height);
         self.set_time(f.index, f.log_time_ns);
+        self.log_frame_at_set_time(f)
+    }
+
+    /// [`Recorder::log_frame`] at the times already set (its `index` and `log_time_ns` are not
+    /// used): `dce train` logs its sample at the `step` it was made.
+    pub fn log_frame_at_set_time(&mut self, f: &FrameView) -> Result<Vec<(String, ErrorSummary)>> {
+        let (w, h) = (f.depth.width, f.depth.height);
         self.log_camera(f.topic, f.intrinsics)?;
         let depth_truth = depth_for_display(f.depth, self.limits);
         self.log_depth_image(f.topic, "depth", w, h, &depth_truth)?;
@@ -476,6 +531,55 @@ impl Recorder {
             }
             None => Ok(None),
         }
+    }
+}
+
+/// A [`Recorder`] that the parallel workers of a rewrite (`dce collide`, `dce encode`) share.
+/// The timelines are per thread in rerun, so each frame sets its times and logs under the lock.
+pub struct SharedRecorder(std::sync::Mutex<Recorder>);
+
+impl SharedRecorder {
+    /// The recorder `--rerun-save`/`--rerun-connect` ask for (`None`: neither), with
+    /// `blueprint`. A `--rerun-save` naming `input` is refused.
+    pub fn from_args(
+        args: &crate::cli::RerunArgs,
+        input: &Path,
+        blueprint: Blueprint,
+        limits: RangeLimits,
+    ) -> Result<Option<SharedRecorder>> {
+        let sink = match (&args.rerun_save, &args.rerun_connect) {
+            (Some(p), _) => {
+                if same_file(p, input) {
+                    return Err(Error::usage(format!(
+                        "--rerun-save {}: that is the input log; dce never overwrites its input",
+                        p.display()
+                    )));
+                }
+                Sink::Save(p.clone())
+            }
+            (None, Some(url)) => Sink::Connect((!url.is_empty()).then(|| url.clone())),
+            (None, None) => return Ok(None),
+        };
+        let rec = Recorder::new(&sink, Some(blueprint), limits)?;
+        Ok(Some(SharedRecorder(std::sync::Mutex::new(rec))))
+    }
+
+    /// [`Recorder::log_frame`] under the lock.
+    pub fn log_frame(&self, f: &FrameView) -> Result<()> {
+        let mut rec = self
+            .0
+            .lock()
+            .map_err(|_| Error::usage("rerun: a thread failed while logging"))?;
+        rec.log_frame(f)?;
+        Ok(())
+    }
+
+    /// [`Recorder::finish`].
+    pub fn finish(self) -> Result<Option<PathBuf>> {
+        self.0
+            .into_inner()
+            .map_err(|_| Error::usage("rerun: a thread failed while logging"))?
+            .finish()
     }
 }
 
