@@ -46,6 +46,7 @@ fn map2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
 }
 
 fn is_fast(t: &Tensor) -> bool {
+    super::keep_freed_memory();
     t.device().is_cpu() && t.dtype() == candle_core::DType::F32
 }
 

@@ -90,16 +90,50 @@ pub(crate) fn im2col(p: &Patch, img: &[f32], r0: usize, r1: usize, cols: &mut [f
                         continue;
                     }
                     let ix0 = xlo * p.sw + kx - p.pw;
-                    if p.sw == 1 {
-                        d[xlo..xhi].copy_from_slice(&src[ix0..ix0 + (xhi - xlo)]);
-                    } else {
-                        for (o, s) in d[xlo..xhi].iter_mut().zip(src[ix0..].iter().step_by(p.sw)) {
-                            *o = *s;
+                    let (d, src) = (&mut d[xlo..xhi], &src[ix0..]);
+                    match p.sw {
+                        1 => d.copy_from_slice(&src[..d.len()]),
+                        2 => gather::<2>(d, src),
+                        4 => gather::<4>(d, src),
+                        _ => {
+                            for (o, s) in d.iter_mut().zip(src.iter().step_by(p.sw)) {
+                                *o = *s;
+                            }
                         }
                     }
                 }
             }
         }
+    }
+}
+
+/// `dst[j] = src[j * S]`: with the stride known at compile time the loop vectorises (wide loads
+/// and shuffles), where `step_by` copies one element at a time.
+#[inline(always)]
+fn gather<const S: usize>(dst: &mut [f32], src: &[f32]) {
+    let full = (src.len() / S).min(dst.len());
+    let (head, tail) = dst.split_at_mut(full);
+    for (o, c) in head.iter_mut().zip(src.chunks_exact(S)) {
+        *o = c[0];
+    }
+    for (j, o) in tail.iter_mut().enumerate() {
+        *o = src[(full + j) * S];
+    }
+}
+
+/// `dst[j * S] += src[j]`. The lanes in between get `+ 0.0` so that every chunk is loaded and
+/// stored whole and the loop vectorises; that only turns a -0.0 there into +0.0.
+#[inline(always)]
+fn scatter_add<const S: usize>(dst: &mut [f32], src: &[f32]) {
+    let full = (dst.len() / S).min(src.len());
+    for (c, v) in dst.chunks_exact_mut(S).zip(&src[..full]) {
+        c[0] += *v;
+        for o in &mut c[1..] {
+            *o += 0.0;
+        }
+    }
+    for (j, v) in src[full..].iter().enumerate() {
+        dst[(full + j) * S] += *v;
     }
 }
 
@@ -139,13 +173,19 @@ pub(crate) fn col2im_add(
                     let s = &src[(oy - r0) * p.ow + xlo..(oy - r0) * p.ow + xhi];
                     let d = &mut plane[iy * p.w..(iy + 1) * p.w];
                     let ix0 = xlo * p.sw + kx - p.pw;
-                    if p.sw == 1 {
-                        for (o, v) in d[ix0..ix0 + s.len()].iter_mut().zip(s) {
-                            *o += *v;
+                    let d = &mut d[ix0..];
+                    match p.sw {
+                        1 => {
+                            for (o, v) in d[..s.len()].iter_mut().zip(s) {
+                                *o += *v;
+                            }
                         }
-                    } else {
-                        for (o, v) in d[ix0..].iter_mut().step_by(p.sw).zip(s) {
-                            *o += *v;
+                        2 => scatter_add::<2>(d, s),
+                        4 => scatter_add::<4>(d, s),
+                        _ => {
+                            for (o, v) in d.iter_mut().step_by(p.sw).zip(s) {
+                                *o += *v;
+                            }
                         }
                     }
                 }

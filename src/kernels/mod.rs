@@ -134,7 +134,37 @@ impl ConvGeom {
     }
 }
 
+/// Keeps freed memory in the process for the next tensor (glibc only; once per process).
+///
+/// glibc hands every block over 32 MiB straight back to the OS when freed (and trims the heap
+/// top beyond twice the mmap threshold), so each large activation and gradient of a training
+/// step is page-faulted in and zeroed by the kernel again: about a sixth of a step at the paper
+/// preset. Serving large blocks from the heap and never trimming it makes the freed buffers of
+/// one step the buffers of the next; the process keeps its peak size instead of shrinking.
+pub(crate) fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            use std::ffi::c_int;
+            extern "C" {
+                fn mallopt(param: c_int, value: c_int) -> c_int;
+            }
+            const M_TRIM_THRESHOLD: c_int = -1;
+            const M_MMAP_MAX: c_int = -4;
+            // SAFETY: mallopt only changes glibc's allocation policy; it is thread-safe and the
+            // blocks already handed out stay valid. A refused setting (return 0) leaves the
+            // default policy, which is merely slower.
+            unsafe {
+                mallopt(M_MMAP_MAX, 0);
+                mallopt(M_TRIM_THRESHOLD, c_int::MAX);
+            }
+        });
+    }
+}
+
 fn fast_path(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> bool {
+    keep_freed_memory();
     let ok = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
     ok(x) && ok(w) && b.is_none_or(ok)
 }
