@@ -8,7 +8,8 @@
 //! its frame and the log and publish time of its source message, written right after it.
 //!
 //! Frames are decoded and transformed in parallel (rayon) in batches of [`BATCH_FRAMES`],
-//! written in input order; memory is bounded by a batch. The output is written to a temporary
+//! written in input order; reading, transforming and writing run at the same time, on three
+//! batches, and memory is bounded by those three. The output is written to a temporary
 //! file in its folder and renamed at the end: an error or an interrupt leaves no file, and the
 //! input is never overwritten.
 
@@ -27,10 +28,11 @@ use crate::msg::{self, RawImage, SchemaKind};
 use crate::{Error, Result};
 
 /// Frames decoded and transformed together.
-pub const BATCH_FRAMES: usize = 32;
+pub const BATCH_FRAMES: usize = 16;
 
-/// Bytes of input held at most before a batch is written, whatever its frame count.
-const BATCH_BYTES: usize = 256 << 20;
+/// Bytes of input held at most before a batch is handed on, whatever its frame count (three
+/// batches and what they derive are in memory at most).
+const BATCH_BYTES: usize = 32 << 20;
 
 /// The transform a command applies to each depth frame.
 pub type Transform<'a> = &'a (dyn Fn(&DepthFrame) -> Result<Vec<Derived>> + Sync);
@@ -189,15 +191,28 @@ fn run(
     };
 
     let mut stream = log.stream(opts.recover, true)?;
-    // Two stages: this thread reads and transforms a batch (on rayon's threads) while a writer
-    // thread compresses and writes the one before. At most two batches are in memory.
+    // Three stages on their own threads, each batch handed on when the next stage takes it: this
+    // thread reads and decompresses, a compute thread decodes and transforms the frames of the
+    // batch before (on rayon's threads), a writer thread compresses and writes the one before
+    // that. Reading, computing and writing overlap; at most three batches are in memory (one
+    // per stage), whatever the log's length.
     let (written, read_result) = std::thread::scope(|scope| {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Batch>(1);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<Item>>(0);
+        let (tx_out, rx_out) = std::sync::mpsc::sync_channel::<Batch>(0);
         let writer = scope.spawn(move || -> Result<State> {
-            for (items, outcomes) in rx {
+            for (items, outcomes) in rx_out {
                 st.write_batch(items, outcomes)?;
             }
             Ok(st)
+        });
+        scope.spawn(move || {
+            for batch in rx {
+                let outcomes = compute(&batch, transform, opts, input);
+                // A closed queue means the writer stopped on an error: it reports it.
+                if tx_out.send((batch, outcomes)).is_err() {
+                    return;
+                }
+            }
         });
         let read_result = (|| -> Result<()> {
             let mut counters: HashMap<String, u64> = HashMap::new();
@@ -207,9 +222,9 @@ fn run(
                 if super::interrupt::requested() {
                     return Err(Error::Interrupted);
                 }
-                let outcomes = compute(&batch, transform, opts, input);
-                // A closed channel means the writer stopped on an error: it reports it.
-                Ok(tx.send((batch, outcomes)).is_ok())
+                // A closed queue means a later stage stopped (the writer on an error: it
+                // reports it).
+                Ok(tx.send(batch).is_ok())
             };
             while let Some(group) = stream.next_group() {
                 let group = group?;

@@ -20,9 +20,14 @@ pub fn library() -> String {
     format!("dce {}", crate::VERSION)
 }
 
+/// zstd level of written chunks: depth frames are float noise to zstd, which gets about the
+/// same ratio from level 1 as from its default (3), at less of the time.
+pub const ZSTD_LEVEL: u32 = 1;
+
 pub(crate) fn write_options(profile: &str, library: &str) -> mcap::WriteOptions {
     mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
+        .compression_level(ZSTD_LEVEL)
         .chunk_size(Some(CHUNK_SIZE_BYTES))
         .profile(profile)
         .library(library)
