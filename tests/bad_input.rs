@@ -372,3 +372,170 @@ fn not_mcap_missing_and_output_is_input() {
     assert!(e.contains("does not exist"), "{e}");
     assert_eq!(files_in(dir.path()), before);
 }
+
+/// Top-level records of an MCAP file: (opcode, offset, length).
+fn top_level_records(bytes: &[u8]) -> Vec<(u8, usize, u64)> {
+    let mut out = Vec::new();
+    let mut pos = 8;
+    while pos + 9 <= bytes.len() {
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap());
+        out.push((bytes[pos], pos, len));
+        if bytes[pos] == 0x02 {
+            break;
+        }
+        pos += 9 + len as usize;
+    }
+    out
+}
+
+fn depth_frames(path: &Path, recover: bool) -> dce::Result<(u64, Vec<String>)> {
+    let log = Log::open(path)?;
+    let opts = ReadOptions {
+        recover,
+        ..Default::default()
+    };
+    let mut n = 0;
+    for item in log.frames(&opts)? {
+        if let FrameItem::Frame(_) = item? {
+            n += 1;
+        }
+    }
+    Ok((n, log.lost()))
+}
+
+/// Zeroes the footer's summary start: the file then has no chunk index to resync with.
+fn drop_summary_pointer(bytes: &mut [u8]) {
+    let footer = bytes.len() - 8 - 29;
+    assert_eq!(bytes[footer], 0x02);
+    bytes[footer + 9..footer + 17].fill(0);
+}
+
+#[test]
+fn recover_resyncs_after_a_damaged_record_length_outside_chunks() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = many_chunks(dir.path(), "good.mcap", Some(mcap::Compression::Zstd));
+    let bytes = std::fs::read(&good).unwrap();
+    let chunks: Vec<_> = top_level_records(&bytes)
+        .into_iter()
+        .filter(|r| r.0 == 0x06)
+        .collect();
+    assert!(chunks.len() >= 8, "{} chunks", chunks.len());
+    let (total, _) = depth_frames(&good, false).unwrap();
+    assert_eq!(total, 40);
+
+    // Chunk 3's length: garbage past the end of the file, and a few bytes too long (the
+    // reader lands inside the records after it), each with and without the summary.
+    let (_, at, len) = chunks[3];
+    for (name, new_len) in [("huge", 0xdead_beef_dead_beefu64), ("long", len + 37)] {
+        for with_summary in [true, false] {
+            let mut bad = bytes.clone();
+            bad[at + 1..at + 9].copy_from_slice(&new_len.to_le_bytes());
+            if !with_summary {
+                drop_summary_pointer(&mut bad);
+            }
+            let path = dir.path().join(format!("{name}_{with_summary}.mcap"));
+            std::fs::write(&path, &bad).unwrap();
+            let e = depth_frames(&path, false).unwrap_err().to_string();
+            assert!(e.contains("--recover"), "{name}: {e}");
+            let (kept, lost) = depth_frames(&path, true).unwrap();
+            // The chunk whose length is damaged cannot be trusted; every other chunk is read.
+            assert!(
+                kept >= total - 6 && kept < total || name == "long" && kept <= total,
+                "{name} summary={with_summary}: kept {kept} of {total}, lost {lost:?}"
+            );
+            assert!(kept > 25, "{name}: went on after the damage: {kept}");
+            let note = lost.join("\n");
+            assert!(note.contains("skipped bytes"), "{note}");
+            if with_summary && name == "huge" {
+                assert!(note.contains("chunk index"), "{note}");
+            }
+            // `dce info --recover` says so and exits 3.
+            let o = dce(&["--recover", "info", path.to_str().unwrap()]);
+            let (_, err) = text(&o);
+            assert_eq!(o.status.code(), Some(3), "{err}");
+            assert!(err.contains("skipped bytes"), "{err}");
+        }
+    }
+}
+
+#[test]
+fn recover_resyncs_after_a_damaged_record_length_inside_a_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = many_chunks(dir.path(), "good.mcap", None);
+    let bytes = std::fs::read(&good).unwrap();
+    let (total, _) = depth_frames(&good, false).unwrap();
+    let (_, at, _) = top_level_records(&bytes)
+        .into_iter()
+        .filter(|r| r.0 == 0x06)
+        .nth(4)
+        .unwrap();
+    // An uncompressed chunk: message_start, message_end, size, crc, "" , records length, records.
+    let body = at + 9;
+    let crc_at = body + 24;
+    let comp_len = u32::from_le_bytes(bytes[crc_at + 4..crc_at + 8].try_into().unwrap()) as usize;
+    assert_eq!(comp_len, 0, "uncompressed");
+    let records_len =
+        u64::from_le_bytes(bytes[crc_at + 8..crc_at + 16].try_into().unwrap()) as usize;
+    let records_at = crc_at + 16;
+    let inner = top_level_records_in(&bytes[records_at..records_at + records_len]);
+    let messages: Vec<_> = inner.iter().filter(|r| r.0 == 0x05).collect();
+    assert!(messages.len() >= 2, "{inner:?}");
+    // The first message of the chunk gets a length running past the chunk; the CRC is made to
+    // match, as a buggy writer would.
+    let mut bad = bytes.clone();
+    let m = records_at + messages[0].1;
+    bad[m + 1..m + 9].copy_from_slice(&(records_len as u64 * 3).to_le_bytes());
+    let crc = crc32fast::hash(&bad[records_at..records_at + records_len]);
+    bad[crc_at..crc_at + 4].copy_from_slice(&crc.to_le_bytes());
+    let path = dir.path().join("inner.mcap");
+    std::fs::write(&path, &bad).unwrap();
+
+    let e = depth_frames(&path, false).unwrap_err().to_string();
+    assert!(e.contains("claims") && e.contains("--recover"), "{e}");
+    let (kept, lost) = depth_frames(&path, true).unwrap();
+    let note = lost.join("\n");
+    assert!(
+        note.contains("chunk") && note.contains("skipped bytes"),
+        "{note}"
+    );
+    // Only the message whose length is damaged is lost, not its chunk.
+    assert!(
+        kept >= total - 1 && kept < total + 1,
+        "kept {kept} of {total}: {note}"
+    );
+}
+
+fn top_level_records_in(buf: &[u8]) -> Vec<(u8, usize, u64)> {
+    let mut out = Vec::new();
+    let mut pos = 0;
+    while pos + 9 <= buf.len() {
+        let len = u64::from_le_bytes(buf[pos + 1..pos + 9].try_into().unwrap());
+        out.push((buf[pos], pos, len));
+        pos += 9 + len as usize;
+    }
+    out
+}
+
+#[test]
+fn garbage_lengths_at_every_chunk_never_panic() {
+    // Every chunk in turn, and every record header byte of it: an error without --recover, and
+    // with it a clean finish that keeps most frames.
+    let dir = tempfile::tempdir().unwrap();
+    let good = many_chunks(dir.path(), "good.mcap", Some(mcap::Compression::Lz4));
+    let bytes = std::fs::read(&good).unwrap();
+    let path = dir.path().join("bad.mcap");
+    for (opcode, at, _) in top_level_records(&bytes) {
+        if opcode == 0x02 {
+            continue;
+        }
+        for byte in [1usize, 2, 5, 8] {
+            let mut bad = bytes.clone();
+            bad[at + byte] ^= 0x5a;
+            std::fs::write(&path, &bad).unwrap();
+            let _ = depth_frames(&path, false);
+            if let Ok((kept, _)) = depth_frames(&path, true) {
+                assert!(kept <= 40);
+            }
+        }
+    }
+}

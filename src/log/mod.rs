@@ -331,7 +331,14 @@ impl Log {
 
     /// The MCAP profile of the log (`ros2`, `ros1`, ...; a bag's own).
     pub fn profile(&self) -> Result<String> {
-        Ok(self.scan(false)?.profile.clone())
+        // The pass made already (with `--recover` where it was given) serves.
+        let recover = self
+            .scan
+            .lock()
+            .ok()
+            .and_then(|g| g.as_ref().map(|(r, _)| *r))
+            .unwrap_or(false);
+        Ok(self.scan(recover)?.profile.clone())
     }
 
     /// The depth streams `opts` selects (see [`discovery`]); an error when there is none.

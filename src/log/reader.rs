@@ -58,6 +58,21 @@ pub(crate) struct McapReader {
     data_crc: Option<crc32fast::Hasher>,
     lost: Vec<String>,
     done: bool,
+    /// The summary's chunk index (start offset, length, log time range), read when `recover`
+    /// first needs to resync: `None` until then, `Some(empty)` when the file has none.
+    chunk_index: Option<Vec<ChunkIndexEntry>>,
+    /// Where a resync may start looking after the record read before the current one: past a
+    /// chunk's records (so that a record inside an uncompressed chunk is never read twice),
+    /// else just past its header.
+    scan_floor: Option<u64>,
+}
+
+/// A chunk as the summary's chunk index lists it.
+#[derive(Debug, Clone, Copy)]
+struct ChunkIndexEntry {
+    start_ns: u64,
+    end_ns: u64,
+    offset: u64,
 }
 
 fn io_err(path: &Path, e: std::io::Error) -> Error {
@@ -106,6 +121,8 @@ impl McapReader {
             data_crc: Some(data_crc),
             lost: Vec::new(),
             done: false,
+            chunk_index: None,
+            scan_floor: None,
         })
     }
 
@@ -125,6 +142,8 @@ impl McapReader {
             data_crc: None,
             lost: Vec::new(),
             done: false,
+            chunk_index: None,
+            scan_floor: None,
         })
     }
 
@@ -148,6 +167,114 @@ impl McapReader {
                 format!("{what}; pass --recover to keep what can be read"),
             ))
         }
+    }
+
+    /// With `recover`, after damage at `damaged_at` that leaves reading out of step (a record
+    /// length that is wrong): goes on at the next chunk the summary's chunk index lists, else at
+    /// the next offset that holds a whole, valid record (a chunk whose CRC verifies, the data end
+    /// record, or a run of records that parse), and notes what was skipped. `Ok(None)` always:
+    /// the caller reads on from the new position (or stops when nothing was found).
+    fn resync(&mut self, damaged_at: u64, from: u64, what: String) -> Result<Option<Group>> {
+        let from_index = self.next_indexed_chunk(from)?;
+        let found = match from_index {
+            Some(at) => Some(at),
+            None => self.scan_for_record(from)?,
+        };
+        let Some(next) = found else {
+            self.lost.push(format!(
+                "{what}; no whole record after it, so everything after byte {damaged_at} was lost"
+            ));
+            self.done = true;
+            return Ok(None);
+        };
+        let mut note = format!(
+            "{what}; skipped bytes {damaged_at}..{next} ({} bytes) and went on at byte {next}",
+            next - damaged_at
+        );
+        if from_index.is_some() {
+            note.push_str(" (the next chunk in the summary's chunk index)");
+        }
+        let skipped: Vec<ChunkIndexEntry> = self
+            .chunk_index
+            .iter()
+            .flatten()
+            .filter(|c| c.offset >= damaged_at && c.offset < next)
+            .copied()
+            .collect();
+        if !skipped.is_empty() {
+            let start = skipped.iter().map(|c| c.start_ns).min().unwrap_or(0);
+            let end = skipped.iter().map(|c| c.end_ns).max().unwrap_or(0);
+            note.push_str(&format!(
+                "; lost {} chunk(s) of log time {start} to {end} ns",
+                skipped.len()
+            ));
+        }
+        self.lost.push(note);
+        self.file
+            .seek(SeekFrom::Start(next))
+            .map_err(|e| io_err(&self.path, e))?;
+        self.pos = next;
+        // The data section CRC cannot be checked past damage.
+        self.data_crc = None;
+        Ok(None)
+    }
+
+    /// The offset of the first chunk at or after `from` that the summary's chunk index lists
+    /// and that starts with a chunk record header there.
+    fn next_indexed_chunk(&mut self, from: u64) -> Result<Option<u64>> {
+        if self.chunk_index.is_none() {
+            self.chunk_index =
+                Some(read_chunk_index(&self.path, self.file_len).unwrap_or_default());
+        }
+        let mut offsets: Vec<u64> = self
+            .chunk_index
+            .iter()
+            .flatten()
+            .map(|c| c.offset)
+            .filter(|&o| o >= from)
+            .collect();
+        offsets.sort_unstable();
+        let mut f = File::open(&self.path).map_err(|e| io_err(&self.path, e))?;
+        for at in offsets {
+            if let Some((op::CHUNK, len)) = read_header_at(&mut f, at) {
+                if len <= self.file_len - at - 9 {
+                    return Ok(Some(at));
+                }
+            }
+        }
+        Ok(None)
+    }
+
+    /// The first offset at or after `from` holding a whole, valid record: see [`Self::resync`].
+    fn scan_for_record(&self, from: u64) -> Result<Option<u64>> {
+        const WINDOW: u64 = 1 << 20;
+        let mut f = File::open(&self.path).map_err(|e| io_err(&self.path, e))?;
+        let mut start = from;
+        let mut buf = Vec::new();
+        while start + 9 <= self.file_len {
+            let n = WINDOW.min(self.file_len - start);
+            buf.resize(n as usize, 0);
+            f.seek(SeekFrom::Start(start))
+                .and_then(|_| f.read_exact(&mut buf))
+                .map_err(|e| io_err(&self.path, e))?;
+            for (i, &opcode) in buf.iter().enumerate() {
+                let at = start + i as u64;
+                let candidate = matches!(
+                    opcode,
+                    op::CHUNK
+                        | op::DATA_END
+                        | op::SCHEMA
+                        | op::CHANNEL
+                        | op::MESSAGE
+                        | op::METADATA
+                );
+                if candidate && valid_record_at(&mut f, at, self.file_len, 4) {
+                    return Ok(Some(at));
+                }
+            }
+            start += n;
+        }
+        Ok(None)
     }
 
     fn read_exact_hashed(&mut self, buf: &mut [u8]) -> Result<()> {
@@ -222,6 +349,7 @@ impl McapReader {
             .read_exact(&mut head)
             .map_err(|e| io_err(&self.path, e))?;
         self.pos += 9;
+        let floor = self.scan_floor.replace(offset + 9);
         let opcode = head[0];
         // The data section CRC covers every byte before the data end record.
         if opcode != op::DATA_END {
@@ -239,8 +367,22 @@ impl McapReader {
                  the file is truncated or the record length is damaged",
                 op_name(opcode)
             );
+            if self.recover {
+                return self.resync(offset, offset + 1, what);
+            }
             self.damage(what, true)?;
             return Ok(None);
+        }
+        if self.recover && !matches!(opcode, 0x01..=0x0F | 0x80..=0xFF) {
+            // Reserved opcodes do not occur in files written to the specification: reading
+            // is out of step, after a record whose length field is wrong.
+            let what = format!(
+                "byte {offset} holds no record (opcode 0x{opcode:02x}): the length of the record \
+                 before it is damaged"
+            );
+            // The record before may have swallowed whole records: look again from its start.
+            let from = floor.unwrap_or(offset + 1).min(offset + 1);
+            return self.resync(offset, from, what);
         }
         let big = len > MAX_RECORD_BYTES;
         match opcode {
@@ -278,16 +420,28 @@ impl McapReader {
                     return Ok(None);
                 }
                 let body = self.read_body(len)?;
-                match read_chunk(&body) {
-                    Ok((start_ns, end_ns, records)) => Ok(Some(Group {
-                        kind: GroupKind::Chunk {
-                            index,
-                            offset,
-                            start_ns,
-                            end_ns,
-                        },
-                        records,
-                    })),
+                if let Ok((h, recs)) = records::parse_chunk(&body) {
+                    let used =
+                        8 + 8 + 8 + 4 + 4 + h.compression.len() as u64 + 8 + recs.len() as u64;
+                    self.scan_floor = Some(offset + 9 + used);
+                }
+                match read_chunk(&body, self.recover) {
+                    Ok((start_ns, end_ns, records, notes)) => {
+                        for note in notes {
+                            self.lost.push(format!(
+                                "chunk {index} at byte {offset} (log time {start_ns} to {end_ns} ns): {note}"
+                            ));
+                        }
+                        Ok(Some(Group {
+                            kind: GroupKind::Chunk {
+                                index,
+                                offset,
+                                start_ns,
+                                end_ns,
+                            },
+                            records,
+                        }))
+                    }
                     Err(reason) => {
                         let times = records::parse_chunk(&body)
                             .map(|(h, _)| {
@@ -350,8 +504,14 @@ impl McapReader {
     }
 }
 
-/// Decompresses a chunk body, checks its CRC and parses its records.
-fn read_chunk(body: &[u8]) -> std::result::Result<(u64, u64, Vec<Rec>), String> {
+/// What one chunk holds: its log time range, records, and (with `recover`) what was lost
+/// inside it.
+type ChunkContents = (u64, u64, Vec<Rec>, Vec<String>);
+
+/// Decompresses a chunk body, checks its CRC and parses its records. With `recover`, a record
+/// whose length or fields are damaged is passed over (reading goes on at the next record that
+/// parses through to the end of the chunk) and noted instead of failing the whole chunk.
+fn read_chunk(body: &[u8], recover: bool) -> std::result::Result<ChunkContents, String> {
     let (header, compressed) = records::parse_chunk(body)?;
     if header.uncompressed_size > MAX_RECORD_BYTES {
         return Err(format!(
@@ -393,19 +553,202 @@ fn read_chunk(body: &[u8]) -> std::result::Result<(u64, u64, Vec<Rec>), String> 
         }
     }
     let mut out = Vec::new();
-    for (opcode, at, rec_body) in records::split_records(&decompressed)? {
-        match opcode {
-            op::SCHEMA | op::CHANNEL | op::MESSAGE | 0x80..=0xff => {
-                match records::parse(opcode, rec_body, true) {
-                    Ok(Some(r)) => out.push(r),
-                    Ok(None) => {}
-                    Err(e) => return Err(format!("at byte {at} of its records: {e}")),
-                }
+    let mut notes = Vec::new();
+    let mut pos = 0usize;
+    while pos < decompressed.len() {
+        let (raw, stopped) = match records::split_records(&decompressed[pos..]) {
+            Ok(raw) => (raw, None),
+            Err(reason) if recover => {
+                let (raw, bad_at) = records::split_records_prefix(&decompressed[pos..]);
+                (raw, Some((pos + bad_at, reason)))
             }
-            _ => {}
+            Err(reason) => return Err(reason),
+        };
+        for (opcode, at, rec_body) in raw {
+            match opcode {
+                op::SCHEMA | op::CHANNEL | op::MESSAGE | 0x80..=0xff => {
+                    match records::parse(opcode, rec_body, true) {
+                        Ok(Some(r)) => out.push(r),
+                        Ok(None) => {}
+                        Err(e) if recover => {
+                            // A record that is whole but whose fields are not: only it is lost.
+                            notes.push(format!(
+                                "{} record at byte {} of its records: {e}; dropped it",
+                                op_name(opcode),
+                                pos + at
+                            ));
+                        }
+                        Err(e) => return Err(format!("at byte {} of its records: {e}", pos + at)),
+                    }
+                }
+                _ => {}
+            }
+        }
+        let Some((bad_at, reason)) = stopped else {
+            break;
+        };
+        // Reading is out of step from `bad_at`: go on at the first later offset from which
+        // the records run whole to the end of the chunk.
+        let next = (bad_at + 1..decompressed.len()).find(|&p| resumes_at(&decompressed[p..]));
+        match next {
+            Some(next) => {
+                notes.push(format!(
+                    "{reason}: skipped bytes {bad_at}..{next} of its records ({} bytes), went on \
+                     at the next whole record",
+                    next - bad_at
+                ));
+                pos = next;
+            }
+            None => {
+                notes.push(format!(
+                    "{reason}: lost the last {} bytes of its records",
+                    decompressed.len() - bad_at
+                ));
+                break;
+            }
         }
     }
-    Ok((header.message_start_time, header.message_end_time, out))
+    Ok((
+        header.message_start_time,
+        header.message_end_time,
+        out,
+        notes,
+    ))
+}
+
+/// Whether `buf` starts a run of records that ends exactly at its end, the first a schema,
+/// channel or message record whose fields parse: a place to resume inside a damaged chunk.
+fn resumes_at(buf: &[u8]) -> bool {
+    let Some(&opcode) = buf.first() else {
+        return false;
+    };
+    if !matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) {
+        return false;
+    }
+    match records::split_records(buf) {
+        Ok(raw) => raw
+            .first()
+            .is_some_and(|(o, _, body)| matches!(records::parse(*o, body, true), Ok(Some(_)))),
+        Err(_) => false,
+    }
+}
+
+/// The opcode and length of the record header at `at`, if 9 bytes are there.
+fn read_header_at(f: &mut File, at: u64) -> Option<(u8, u64)> {
+    let mut head = [0u8; 9];
+    f.seek(SeekFrom::Start(at)).ok()?;
+    f.read_exact(&mut head).ok()?;
+    let mut l = [0u8; 8];
+    l.copy_from_slice(&head[1..]);
+    Some((head[0], u64::from_le_bytes(l)))
+}
+
+fn read_at(f: &mut File, at: u64, len: u64) -> Option<Vec<u8>> {
+    let mut buf = vec![0u8; usize::try_from(len).ok()?];
+    f.seek(SeekFrom::Start(at)).ok()?;
+    f.read_exact(&mut buf).ok()?;
+    Some(buf)
+}
+
+/// Records outside chunks dce checks whole when resyncing (a bound on a false candidate's cost).
+const MAX_RESYNC_RECORD_BYTES: u64 = 64 << 20;
+
+/// Whether a whole, valid record starts at `at`: a chunk whose header is sane and whose CRC
+/// verifies (or whose records parse, without a CRC), the data end record followed by the
+/// footer, or a schema, channel, metadata or message record that parses and is followed by
+/// `chain - 1` more such records (or a chunk, or the data end).
+fn valid_record_at(f: &mut File, at: u64, file_len: u64, chain: u32) -> bool {
+    let Some((opcode, len)) = read_header_at(f, at) else {
+        return false;
+    };
+    let Some(left) = file_len.checked_sub(at + 9) else {
+        return false;
+    };
+    if len > left || len > MAX_RECORD_BYTES {
+        return false;
+    }
+    match opcode {
+        op::CHUNK => {
+            // The fixed fields first, so that a false candidate costs no big read.
+            let Some(head) = read_at(f, at + 9, len.min(64)) else {
+                return false;
+            };
+            let mut c = records::Cursor::new(&head, "chunk");
+            let fixed = (|| {
+                c.u64("message_start_time")?;
+                c.u64("message_end_time")?;
+                let size = c.u64("uncompressed_size")?;
+                c.u32("uncompressed_crc")?;
+                let compression = c.string("compression")?;
+                let records_len = c.u64("records")?;
+                Ok::<_, String>((size, compression, records_len, c.position() as u64))
+            })();
+            let Ok((size, compression, records_len, fixed_len)) = fixed else {
+                return false;
+            };
+            if size > MAX_RECORD_BYTES
+                || !matches!(compression.as_str(), "" | "zstd" | "lz4")
+                || fixed_len.checked_add(records_len) != Some(len)
+            {
+                return false;
+            }
+            read_at(f, at + 9, len).is_some_and(|body| read_chunk(&body, false).is_ok())
+        }
+        op::DATA_END => len == 4 && matches!(read_header_at(f, at + 13), Some((op::FOOTER, 20))),
+        op::SCHEMA | op::CHANNEL | op::MESSAGE | op::METADATA => {
+            if len > MAX_RESYNC_RECORD_BYTES {
+                return false;
+            }
+            let parses = read_at(f, at + 9, len)
+                .is_some_and(|body| matches!(records::parse(opcode, &body, false), Ok(Some(_))));
+            if !parses {
+                return false;
+            }
+            let next = at + 9 + len;
+            chain <= 1 || next == file_len || valid_record_at(f, next, file_len, chain - 1)
+        }
+        _ => false,
+    }
+}
+
+/// The summary's chunk index (empty when the file has no footer or summary that reads).
+fn read_chunk_index(path: &Path, file_len: u64) -> Option<Vec<ChunkIndexEntry>> {
+    const FOOTER_LEN: u64 = 9 + 20;
+    let mut f = File::open(path).ok()?;
+    let tail_at = file_len.checked_sub(FOOTER_LEN + MAGIC.len() as u64)?;
+    let tail = read_at(&mut f, tail_at, FOOTER_LEN + MAGIC.len() as u64)?;
+    if &tail[FOOTER_LEN as usize..] != MAGIC || tail[0] != op::FOOTER {
+        return None;
+    }
+    let mut c = records::Cursor::new(&tail[9..], "footer");
+    let summary_start = c.u64("summary_start").ok()?;
+    if summary_start == 0 || summary_start >= tail_at {
+        return None;
+    }
+    let summary_len = tail_at - summary_start;
+    if summary_len > MAX_RESYNC_RECORD_BYTES {
+        return None;
+    }
+    let summary = read_at(&mut f, summary_start, summary_len)?;
+    let (raw, _) = records::split_records_prefix(&summary);
+    let mut out = Vec::new();
+    for (opcode, _, body) in raw {
+        if opcode != 0x08 {
+            continue;
+        }
+        let mut c = records::Cursor::new(body, "chunk index");
+        let entry = (|| {
+            Ok::<_, String>(ChunkIndexEntry {
+                start_ns: c.u64("message_start_time")?,
+                end_ns: c.u64("message_end_time")?,
+                offset: c.u64("chunk_start_offset")?,
+            })
+        })();
+        if let Ok(e) = entry {
+            out.push(e);
+        }
+    }
+    Some(out)
 }
 
 /// Reads at most `size` bytes (and one more, to notice a longer stream) from a decoder.

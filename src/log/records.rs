@@ -308,6 +308,26 @@ pub(crate) fn parse_chunk(body: &[u8]) -> Result<(ChunkHeader, &[u8]), String> {
 /// A record inside a buffer: opcode, byte offset, body.
 pub(crate) type RawRecord<'a> = (u8, usize, &'a [u8]);
 
+/// The whole records at the start of `buf`, up to the first whose header or length does not
+/// fit, and the byte offset where they stop (`buf.len()` when all fit).
+pub(crate) fn split_records_prefix(buf: &[u8]) -> (Vec<RawRecord<'_>>, usize) {
+    let mut out = Vec::new();
+    let mut pos = 0usize;
+    while buf.len() - pos >= 9 {
+        let opcode = buf[pos];
+        let mut l = [0u8; 8];
+        l.copy_from_slice(&buf[pos + 1..pos + 9]);
+        let len = u64::from_le_bytes(l);
+        if len > (buf.len() - pos - 9) as u64 {
+            break;
+        }
+        let len = len as usize;
+        out.push((opcode, pos, &buf[pos + 9..pos + 9 + len]));
+        pos += 9 + len;
+    }
+    (out, pos)
+}
+
 /// Splits a buffer of records (a chunk's contents) into its records.
 pub(crate) fn split_records(buf: &[u8]) -> Result<Vec<RawRecord<'_>>, String> {
     let mut out = Vec::new();
