@@ -222,3 +222,139 @@ fn bad_inputs_are_clear_errors() {
     assert_eq!(code, 1);
     assert!(err.contains("junk.mcap"), "{err}");
 }
+
+/// Split messages of a dataset: (dataset log time, source index, source topic, source log time, split).
+fn split_records(path: &Path) -> Vec<(u64, u64, String, u64, String)> {
+    let (splits, _) = contents(path);
+    splits
+        .iter()
+        .map(|(t, r)| {
+            (
+                *t,
+                r["source"].as_u64().unwrap(),
+                r["source_topic"].as_str().unwrap().to_string(),
+                r["source_log_time_ns"].as_u64().unwrap(),
+                r["split"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
+}
+
+fn info_json(path: &Path) -> serde_json::Value {
+    let (code, json, err) = dce(&["dataset", "info", s(path), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    serde_json::from_str(&json).unwrap()
+}
+
+/// A ROS 1 bag as input (two depth streams, 32FC1 and 16UC1); `--every N` keeps every Nth frame
+/// of each stream; `--min-valid F` drops exactly the frames with a smaller valid share; both are
+/// recorded in the metadata and the counts.
+#[test]
+fn bag_input_every_and_min_valid() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = Path::new("tests/fixtures/bags/depth_none.bag");
+    let out = dir.path().join("set.mcap");
+    let build = |extra: &[&str]| {
+        let mut args = vec![
+            "dataset",
+            "build",
+            s(bag),
+            "-o",
+            s(&out),
+            "--robot-radius",
+            "0.2",
+            "-q",
+            "--json",
+        ];
+        args.extend(extra);
+        let (code, json, err) = dce(&args);
+        assert_eq!(code, 0, "{err}");
+        serde_json::from_str::<serde_json::Value>(&json).unwrap()
+    };
+
+    // The bag's frames as dce reads them: (topic, log time, valid share).
+    let log = dce::log::Log::open(bag).unwrap();
+    let frames: Vec<(String, u64, f64)> = log
+        .frames(&dce::log::ReadOptions::default())
+        .unwrap()
+        .filter_map(|i| match i.unwrap() {
+            dce::log::FrameItem::Frame(f) => {
+                Some((f.topic.clone(), f.log_time_ns, f.image.valid_fraction()))
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(frames.len(), 10, "two streams of five frames");
+    let sha = sha256_hex(bag);
+
+    build(&["--min-valid", "0"]);
+    let recs = split_records(&out);
+    let mut got: Vec<(String, u64)> = recs.iter().map(|r| (r.2.clone(), r.3)).collect();
+    let mut want: Vec<(String, u64)> = frames.iter().map(|f| (f.0.clone(), f.1)).collect();
+    got.sort();
+    want.sort();
+    assert_eq!(
+        got, want,
+        "every frame of both streams, with its source time"
+    );
+    let info = info_json(&out);
+    assert_eq!(info["frames"], 10);
+    assert_eq!(info["sources"][0]["sha256"], sha.as_str());
+    assert_eq!(info["sources"][0]["path"], s(bag));
+    assert_eq!(info["image_size"], "16x12");
+
+    // --every 2: frames 0, 2, 4 of each stream.
+    let summary = build(&["--min-valid", "0", "--every", "2"]);
+    assert_eq!(summary["skipped_by_every"], 4);
+    let recs = split_records(&out);
+    let mut got: Vec<(String, u64)> = recs.iter().map(|r| (r.2.clone(), r.3)).collect();
+    got.sort();
+    let mut want = Vec::new();
+    for topic in ["/camera/depth/image_raw", "/camera/depth/image_rect_raw"] {
+        let times: Vec<u64> = frames
+            .iter()
+            .filter(|f| f.0 == topic)
+            .map(|f| f.1)
+            .collect();
+        want.extend(times.iter().step_by(2).map(|t| (topic.to_string(), *t)));
+    }
+    want.sort();
+    assert_eq!(got, want);
+    let info = info_json(&out);
+    assert_eq!(info["frames"], 6);
+    let text = serde_json::to_string(&info).unwrap();
+    assert!(text.contains("\"every\":\"2\""), "--every recorded: {text}");
+
+    // --min-valid between the smallest and the largest valid share: exactly the frames at or
+    // above it are kept.
+    let mut shares: Vec<f64> = frames.iter().map(|f| f.2).collect();
+    shares.sort_by(f64::total_cmp);
+    shares.dedup();
+    assert!(
+        shares.len() >= 2,
+        "the fixture has frames of different valid shares: {shares:?}"
+    );
+    let threshold = (shares[0] + shares[1]) / 2.0;
+    let summary = build(&["--min-valid", &threshold.to_string()]);
+    let recs = split_records(&out);
+    let mut got: Vec<(String, u64)> = recs.iter().map(|r| (r.2.clone(), r.3)).collect();
+    got.sort();
+    let mut want: Vec<(String, u64)> = frames
+        .iter()
+        .filter(|f| f.2 >= threshold)
+        .map(|f| (f.0.clone(), f.1))
+        .collect();
+    want.sort();
+    assert!(!want.is_empty() && want.len() < frames.len());
+    assert_eq!(got, want);
+    let info = info_json(&out);
+    let text = serde_json::to_string(&info).unwrap();
+    assert!(
+        text.contains(&format!("\"min_valid\":\"{threshold}\"")),
+        "--min-valid recorded: {text}"
+    );
+    assert_eq!(
+        summary["skipped_low_valid"],
+        (frames.len() - want.len()) as u64
+    );
+}

@@ -432,3 +432,91 @@ fn demo_runs_end_to_end_at_a_tiny_size() {
         "{stderr}"
     );
 }
+
+/// A dataset (`dce dataset build`) is scored on the test split it stores; a model is refused on
+/// collision images made for another robot or range, naming both values.
+#[test]
+fn datasets_score_their_stored_split_and_refuse_other_collision_parameters() {
+    let f = fixture();
+    let depth_only = f.root.join("depth.mcap");
+    crate::support::write_log(&depth_only, 0, 8, 64, 36, false);
+    let build = |name: &str, extra: &[&str]| -> PathBuf {
+        let out = f.root.join(name);
+        let mut args = vec![
+            "dataset",
+            "build",
+            depth_only.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--min-valid",
+            "0",
+            "--test-fraction",
+            "0.5",
+            "-q",
+        ];
+        args.extend(extra);
+        let o = dce(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let model = f.root.join("dce32.safetensors");
+    let set = build("set.mcap", &["--robot-radius", "0.2"]);
+    let bytes = std::fs::read(&set).unwrap();
+    let mut n_test = 0u64;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "/dce/split" {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            n_test += (v["split"] == "test") as u64;
+        }
+    }
+    assert!(n_test > 0 && n_test < 8, "{n_test}");
+    let report = f.root.join("score.json");
+    let o = dce(&[
+        "score",
+        set.to_str().unwrap(),
+        "--models",
+        model.to_str().unwrap(),
+        "--baselines",
+        "none",
+        "--json",
+        report.to_str().unwrap(),
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["frames"], n_test, "the stored test split");
+
+    let refused = |data: &Path, extra: &[&str]| -> String {
+        let mut args = vec![
+            "score",
+            data.to_str().unwrap(),
+            "--models",
+            model.to_str().unwrap(),
+            "--baselines",
+            "none",
+        ];
+        args.extend(extra);
+        let o = dce(&args);
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let other_robot = build("r03.mcap", &["--robot-radius", "0.3"]);
+    let err = refused(&other_robot, &[]);
+    assert!(
+        err.contains("r03.mcap") && err.contains("robot radius 0.3 m") && err.contains("0.2 m"),
+        "{err}"
+    );
+    let other_range = build("m8.mcap", &["--robot-radius", "0.2", "--max-range", "8"]);
+    let err = refused(&other_range, &[]);
+    assert!(
+        err.contains("m8.mcap") && err.contains("max range 8 m") && err.contains("10 m"),
+        "{err}"
+    );
+    let err = refused(&set, &["--test-fraction", "0.3"]);
+    assert!(
+        err.contains("--test-fraction 0.3") && err.contains("0.5"),
+        "{err}"
+    );
+}

@@ -276,9 +276,11 @@ fn resume_reproduces_the_losses_of_an_uninterrupted_run() {
     assert_eq!(code, 0, "{err}");
     let (resumed, resumed_epochs) = metrics(&p("b.jsonl"));
     assert_eq!(resumed, full, "the same steps with the same losses");
+    // Whether the hash split leaves test frames among ten depends on the log's bytes: compare
+    // the values as they are (null where an epoch had no test pairs).
     let tl = |e: &[serde_json::Value]| {
         e.iter()
-            .map(|v| v["test_loss"].as_f64().unwrap())
+            .map(|v| (v["test_loss"].clone(), v["test_pairs"].clone()))
             .collect::<Vec<_>>()
     };
     assert_eq!(tl(&resumed_epochs), tl(&full_epochs));
@@ -451,5 +453,121 @@ fn ctrl_c_writes_a_checkpoint_and_exits_130() {
         Model::load(&ckpt).unwrap().meta().latent,
         4,
         "a checkpoint loads as a model too"
+    );
+}
+
+/// Stored splits of a dataset: dataset log time -> test?
+fn stored_splits(path: &Path) -> std::collections::BTreeMap<u64, bool> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut out = std::collections::BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "/dce/split" {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            out.insert(m.log_time, v["split"] == "test");
+        }
+    }
+    out
+}
+
+/// A dataset from `dce dataset build` is read with the split it stores, not one re-derived from
+/// the dataset file's own hash; a different --test-fraction is refused.
+#[test]
+fn a_dataset_trains_with_its_stored_split() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a.mcap");
+    let b = dir.path().join("b.mcap");
+    write_log(&a, 0, 6, 64, 48, false);
+    write_log(&b, 10, 6, 64, 48, false);
+    let set = dir.path().join("set.mcap");
+    let (code, _, err) = dce(&[
+        "dataset",
+        "build",
+        s(&a),
+        s(&b),
+        "-o",
+        s(&set),
+        "--robot-radius",
+        "0.2",
+        "--min-valid",
+        "0",
+        "--test-fraction",
+        "0.5",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let stored = stored_splits(&set);
+    assert_eq!(stored.len(), 12);
+    let n_test = stored.values().filter(|t| **t).count() as u64;
+
+    let data = TrainingSet::open(
+        &[set.clone()],
+        DataOptions {
+            read: ReadOptions::default(),
+            kind: ModelKind::Dce,
+            test_fraction: 0.5,
+            resize_to: None,
+        },
+    )
+    .unwrap();
+    let pairs: Vec<_> = data.pairs(None).map(|p| p.unwrap()).collect();
+    assert_eq!(pairs.len(), 12);
+    let id = dce::model::data::content_id(&set).unwrap();
+    let mut differs_from_rederived = 0;
+    for p in &pairs {
+        let want = if stored[&p.log_time_ns] {
+            Split::Test
+        } else {
+            Split::Train
+        };
+        assert_eq!(p.split, want, "frame at {}", p.log_time_ns);
+        differs_from_rederived +=
+            (dce::model::data::split_of(&id, p.log_time_ns, 0.5) != want) as u32;
+    }
+    assert!(
+        differs_from_rederived > 0,
+        "the test must tell the stored split from a re-derived one"
+    );
+
+    // dce train tests on exactly the stored test frames.
+    let model = dir.path().join("m.safetensors");
+    let jsonl = dir.path().join("m.jsonl");
+    let (code, _, err) = dce(&[
+        "train",
+        s(&set),
+        "--out",
+        s(&model),
+        "--preset",
+        "64x48",
+        "--latent",
+        "4",
+        "--batch",
+        "4",
+        "--epochs",
+        "1",
+        "--metrics",
+        s(&jsonl),
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (_, epochs) = metrics(&jsonl);
+    assert_eq!(epochs.len(), 1);
+    assert_eq!(epochs[0]["test_pairs"], n_test);
+    assert_eq!(epochs[0]["train_pairs"], 12 - n_test);
+
+    let (code, _, err) = dce(&[
+        "train",
+        s(&set),
+        "--out",
+        s(&model),
+        "--preset",
+        "64x48",
+        "--test-fraction",
+        "0.3",
+    ]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("--test-fraction 0.3") && err.contains("0.5") && err.contains("set.mcap"),
+        "{err}"
     );
 }
