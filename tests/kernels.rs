@@ -581,3 +581,46 @@ fn elementwise_ops_match_candle() {
     assert!(kernels::add_elu(&a, &randn(&[3, 5, 17, 22]), 1.0).is_err());
     assert!(kernels::sigmoid_masked_sse(&a, &randn(&[3, 5, 17, 22])).is_err());
 }
+
+#[test]
+fn fused_activations_match_the_convolution_then_the_activation() {
+    use kernels::Activation;
+    // A conv2d with unequal padding and stride 2, then ELU (the encoder's conv0_1).
+    let (x, w, b) = (randn(&[2, 3, 13, 18]), randn(&[4, 3, 3, 3]), randn(&[4]));
+    let pad = [(2, 1), (0, 2)];
+    for (act, name) in [
+        (Activation::Elu(1.0), "elu"),
+        (Activation::Relu, "relu"),
+        (Activation::None, "none"),
+    ] {
+        let (got, gy) = run(&x, &w, &b, None, |x, w, b| {
+            kernels::conv2d_padded_act(x, w, Some(b), (2, 2), pad, act)
+        });
+        let (want, _) = run(&x, &w, &b, Some(&gy), |x, w, b| {
+            let y = kernels::conv2d_padded(x, w, Some(b), (2, 2), pad)?;
+            match act {
+                Activation::Elu(a) => y.elu(a),
+                Activation::Relu => y.relu(),
+                Activation::None => Ok(y),
+            }
+        });
+        compare(&got, &want, &format!("conv2d + {name}"));
+    }
+    // A transposed convolution with output padding, then ReLU (the decoder's deconv layers).
+    let (x, w, b) = (randn(&[2, 4, 7, 9]), randn(&[4, 3, 5, 5]), randn(&[3]));
+    let g = ConvGeom::square(2, 2).with_output_padding((0, 1));
+    for (act, name) in [(Activation::Relu, "relu"), (Activation::Elu(0.5), "elu")] {
+        let (got, gy) = run(&x, &w, &b, None, |x, w, b| {
+            kernels::conv_transpose2d_act(x, w, Some(b), g, act)
+        });
+        let (want, _) = run(&x, &w, &b, Some(&gy), |x, w, b| {
+            let y = reference::conv_transpose2d(x, w, Some(b), g)?;
+            match act {
+                Activation::Elu(a) => y.elu(a),
+                Activation::Relu => y.relu(),
+                Activation::None => Ok(y),
+            }
+        });
+        compare(&got, &want, &format!("conv_transpose2d + {name}"));
+    }
+}

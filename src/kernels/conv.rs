@@ -17,6 +17,7 @@ use std::cell::RefCell;
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::elementwise::{map_in_place, Act};
 use super::im2col::{col2im_add, im2col, sgemm, Mat, Patch};
 
 /// Bytes of column matrix per tile: about a quarter of this machine's 4 MiB L2 per core.
@@ -274,6 +275,9 @@ pub(crate) struct ConvOp {
     pub patch: Patch,
     /// Channels on the grid side (conv2d: output channels; transposed: input channels).
     pub grid_channels: usize,
+    /// An activation applied to the output inside the op: one pass over the output less, and
+    /// one tensor (and its gradient) less in the graph.
+    pub act: Option<Act>,
 }
 
 pub(super) fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -349,7 +353,19 @@ impl ConvOp {
             Some((s, l)) => Some(slice_of(s, l, "conv bias")?),
             None => None,
         };
-        Ok((CpuStorage::F32(self.fwd(xs, n, ws, bs)), self.out_shape(n)))
+        let mut out = self.fwd(xs, n, ws, bs);
+        if let Some(a) = self.act {
+            map_in_place(&mut out, |v| a.f(v));
+        }
+        Ok((CpuStorage::F32(out), self.out_shape(n)))
+    }
+
+    /// The gradient at the convolution's own output: `grad` through the fused activation.
+    fn pre_act_grad(&self, res: &Tensor, grad: &Tensor) -> Result<Tensor> {
+        match self.act {
+            Some(a) => a.grad(res, grad),
+            None => Ok(grad.clone()),
+        }
     }
 
     /// Gradients of x and w (each only when it takes part in backprop).
@@ -425,10 +441,10 @@ impl CustomOp2 for ConvOp {
         &self,
         x: &Tensor,
         w: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        self.grads(x, w, grad)
+        self.grads(x, w, &self.pre_act_grad(res, grad)?)
     }
 }
 
@@ -454,11 +470,12 @@ impl CustomOp3 for ConvOp {
         x: &Tensor,
         w: &Tensor,
         b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw) = self.grads(x, w, grad)?;
-        Ok((dx, dw, self.bias_grad(b, grad)?))
+        let grad = self.pre_act_grad(res, grad)?;
+        let (dx, dw) = self.grads(x, w, &grad)?;
+        Ok((dx, dw, self.bias_grad(b, &grad)?))
     }
 }
 

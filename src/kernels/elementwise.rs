@@ -20,6 +20,15 @@ fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     f(slice(cpu, l, "kernels")?)
 }
 
+/// Applies `f` to every element of `x` in place, in parallel.
+pub(crate) fn map_in_place(x: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
+    x.par_chunks_mut(CHUNK).for_each(|c| {
+        for v in c {
+            *v = f(*v);
+        }
+    });
+}
+
 fn map1(x: &[f32], f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
     out.par_chunks_mut(CHUNK)
@@ -50,15 +59,16 @@ fn is_fast(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == candle_core::DType::F32
 }
 
-#[derive(Clone, Copy)]
-enum Act {
+/// An activation, applied element-wise (also fused into the convolutions, see `conv.rs`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Act {
     Elu(f32),
     Relu,
 }
 
 impl Act {
     #[inline]
-    fn f(self, x: f32) -> f32 {
+    pub(crate) fn f(self, x: f32) -> f32 {
         match self {
             Act::Elu(alpha) => {
                 if x > 0.0 {
@@ -92,8 +102,8 @@ impl Act {
         }
     }
 
-    /// `grad * f'(y)` as a tensor shaped like `like`.
-    fn grad(self, res: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    /// `grad * f'(y)` for the output `res`, as a tensor shaped like it.
+    pub(crate) fn grad(self, res: &Tensor, grad: &Tensor) -> Result<Tensor> {
         let v = with_f32(res, |y| {
             with_f32(grad, |g| Ok(map2(y, g, |y, g| g * self.df(y))))
         })?;

@@ -27,6 +27,36 @@ pub mod reference;
 pub use adam::{Adam, AdamConfig};
 pub use elementwise::{add_elu, elu, relu, sigmoid_masked_sse};
 
+/// An activation a convolution can apply to its own output ([`conv2d_padded_act`],
+/// [`conv_transpose2d_act`]): the same result as the convolution followed by [`relu`] / [`elu`],
+/// with one pass over the output and one tensor in the graph less.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Activation {
+    None,
+    Relu,
+    /// ELU with this alpha.
+    Elu(f64),
+}
+
+impl Activation {
+    fn fused(self) -> Option<elementwise::Act> {
+        match self {
+            Activation::None => None,
+            Activation::Relu => Some(elementwise::Act::Relu),
+            Activation::Elu(alpha) => Some(elementwise::Act::Elu(alpha as f32)),
+        }
+    }
+
+    /// The activation with candle's ops (the fallback off the CPU).
+    fn apply_reference(self, y: Tensor) -> Result<Tensor> {
+        match self {
+            Activation::None => Ok(y),
+            Activation::Relu => y.relu(),
+            Activation::Elu(alpha) => y.elu(alpha),
+        }
+    }
+}
+
 use candle_core::{bail, DType, Result, Tensor};
 
 /// Stride, padding and output padding of a convolution, per axis, heights first: `(h, w)`.
@@ -202,6 +232,18 @@ pub fn conv2d_padded(
     stride: (usize, usize),
     pad: [(usize, usize); 2],
 ) -> Result<Tensor> {
+    conv2d_padded_act(x, w, b, stride, pad, Activation::None)
+}
+
+/// [`conv2d_padded`] followed by `act`, in one op.
+pub fn conv2d_padded_act(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    stride: (usize, usize),
+    pad: [(usize, usize); 2],
+    act: Activation,
+) -> Result<Tensor> {
     let (_, c, h, wd) = x.dims4()?;
     let (o, wc, kh, kw) = w.dims4()?;
     if wc != c {
@@ -232,7 +274,12 @@ pub fn conv2d_padded(
         } else {
             (0, 0)
         };
-        return reference::conv2d(&xp, w, b, ConvGeom::new(stride, (ph, pw)));
+        return act.apply_reference(reference::conv2d(
+            &xp,
+            w,
+            b,
+            ConvGeom::new(stride, (ph, pw)),
+        )?);
     }
     let patch = im2col::Patch {
         c,
@@ -252,6 +299,7 @@ pub fn conv2d_padded(
             dir: conv::Direction::Forward,
             patch,
             grid_channels: o,
+            act: act.fused(),
         },
         x,
         w,
@@ -264,6 +312,17 @@ pub fn conv2d_padded(
 ///
 /// On the CPU in f32 this is the fast custom op; elsewhere the candle reference.
 pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Result<Tensor> {
+    conv_transpose2d_act(x, w, b, g, Activation::None)
+}
+
+/// [`conv_transpose2d`] followed by `act`, in one op.
+pub fn conv_transpose2d_act(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    g: ConvGeom,
+    act: Activation,
+) -> Result<Tensor> {
     let (_, ci, h, wd) = x.dims4()?;
     let (wci, co, kh, kw) = w.dims4()?;
     if wci != ci {
@@ -275,7 +334,7 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom)
     check_bias(b, co, "conv_transpose2d")?;
     let (oh, ow) = g.conv_transpose2d_out((h, wd), (kh, kw))?;
     if !fast_path(x, w, b) {
-        return reference::conv_transpose2d(x, w, b, g);
+        return act.apply_reference(reference::conv_transpose2d(x, w, b, g)?);
     }
     let (sh, sw) = g.stride;
     let (ph, pw) = g.padding;
@@ -297,6 +356,7 @@ pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: ConvGeom)
             dir: conv::Direction::Transposed,
             patch,
             grid_channels: ci,
+            act: act.fused(),
         },
         x,
         w,

@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Tensor};
 
 use super::arch::{Architecture, ConvSpec, DeconvSpec, LinearSpec};
 use super::rng::Rng;
-use crate::kernels::{self, ConvGeom};
+use crate::kernels::{self, Activation, ConvGeom};
 use crate::{DepthImage, Error, Result};
 
 /// Weights of one network, by the authors' state-dict names.
@@ -111,20 +111,26 @@ impl Network {
     }
 
     fn conv(&self, x: &Tensor, c: &ConvSpec) -> Result<Tensor> {
+        self.conv_act(x, c, Activation::None)
+    }
+
+    /// A convolution with its activation fused in (one pass and one tensor less).
+    fn conv_act(&self, x: &Tensor, c: &ConvSpec, act: Activation) -> Result<Tensor> {
         let w = self.param(&format!("encoder.{}.weight", c.name))?;
         let b = self.param(&format!("encoder.{}.bias", c.name))?;
         let [ph, pw] = c.pad;
         // Padding before/after per side inside the kernel: no padded copy of the activation.
-        Ok(kernels::conv2d_padded(
+        Ok(kernels::conv2d_padded_act(
             x,
             w,
             Some(b),
             (c.stride, c.stride),
             [(ph.before, ph.after), (pw.before, pw.after)],
+            act,
         )?)
     }
 
-    fn deconv(&self, x: &Tensor, d: &DeconvSpec) -> Result<Tensor> {
+    fn deconv(&self, x: &Tensor, d: &DeconvSpec, act: Activation) -> Result<Tensor> {
         let w = self.param(&format!("img_decoder.{}.weight", d.name))?;
         let b = self.param(&format!("img_decoder.{}.bias", d.name))?;
         let geom = ConvGeom {
@@ -132,7 +138,7 @@ impl Network {
             padding: (d.padding, d.padding),
             output_padding: d.output_padding,
         };
-        Ok(kernels::conv_transpose2d(x, w, Some(b), geom)?)
+        Ok(kernels::conv_transpose2d_act(x, w, Some(b), geom, act)?)
     }
 
     fn linear(&self, x: &Tensor, prefix: &str, l: &LinearSpec) -> Result<Tensor> {
@@ -144,7 +150,7 @@ impl Network {
     /// Encoder: (N, 1, H, W) preprocessed depth -> (mean, log-variance), each (N, L).
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let e = &self.arch.encoder;
-        let x0 = kernels::elu(&self.conv(&self.conv(x, &e.conv0)?, &e.conv0_1)?, 1.0)?;
+        let x0 = self.conv_act(&self.conv(x, &e.conv0)?, &e.conv0_1, Activation::Elu(1.0))?;
         let x1 = kernels::add_elu(
             &self.conv(&self.conv(&x0, &e.conv1_0)?, &e.conv1_1)?,
             &self.conv(&x0, &e.conv0_jump_2)?,
@@ -173,9 +179,9 @@ impl Network {
             d.grid.1,
         ))?;
         for layer in [&d.deconv1, &d.deconv2, &d.deconv4, &d.deconv6] {
-            x = kernels::relu(&self.deconv(&x, layer)?)?;
+            x = self.deconv(&x, layer, Activation::Relu)?;
         }
-        let x = self.deconv(&x, &d.deconv7)?;
+        let x = self.deconv(&x, &d.deconv7, Activation::None)?;
         let (h, w) = self.arch.input;
         let (oh, ow) = self.arch.decoder_output();
         if (oh, ow) == (h, w) {
