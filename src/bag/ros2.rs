@@ -639,7 +639,8 @@ fn walk_mcap(
     let mut file = BufReader::new(File::open(path).map_err(|e| Error::io(shown, e))?);
     let options = LinearReaderOptions::default()
         .with_validate_chunk_crcs(true)
-        .with_skip_end_magic(false);
+        .with_skip_end_magic(false)
+        .with_record_length_limit(record_length_limit(path));
     let mut reader = LinearReader::new_with_options(options);
     loop {
         let request = match reader.next_event() {
@@ -832,6 +833,14 @@ impl Iterator for Ros2Messages<'_> {
     }
 }
 
+/// The longest record the mcap crate's reader may buffer for `path`: no record is longer than
+/// the file (nor than 1 GiB), so a damaged length is an error, not an allocation (found by the
+/// bag_ros2 fuzz target: a 40 kB file asked for 25 GB).
+fn record_length_limit(path: &Path) -> usize {
+    let file_len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    file_len.min(1 << 30) as usize
+}
+
 /// The messages of an MCAP storage file, read in chunks of bounded size, in file order.
 struct McapMessages {
     shown: PathBuf,
@@ -844,7 +853,9 @@ struct McapMessages {
 
 impl McapMessages {
     fn new(shown: PathBuf, path: PathBuf, channel_map: HashMap<u16, u16>) -> Self {
-        let options = LinearReaderOptions::default().with_validate_chunk_crcs(true);
+        let options = LinearReaderOptions::default()
+            .with_validate_chunk_crcs(true)
+            .with_record_length_limit(record_length_limit(&path));
         McapMessages {
             shown,
             path,

@@ -187,10 +187,18 @@ impl McapReader {
             self.done = true;
             return Ok(None);
         };
-        let mut note = format!(
-            "{what}; skipped bytes {damaged_at}..{next} ({} bytes) and went on at byte {next}",
-            next - damaged_at
-        );
+        let mut note = if next >= damaged_at {
+            format!(
+                "{what}; skipped bytes {damaged_at}..{next} ({} bytes) and went on at byte {next}",
+                next - damaged_at
+            )
+        } else {
+            // The record before the damage was too long and swallowed this one.
+            format!(
+                "{what}; went back to the whole record at byte {next}, which the record before \
+                 the damage had taken in"
+            )
+        };
         if from_index.is_some() {
             note.push_str(" (the next chunk in the summary's chunk index)");
         }

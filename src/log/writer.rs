@@ -74,6 +74,9 @@ impl OutputFile {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
+        // The guard first: a signal that comes once the temporary file exists must find the
+        // handler installed and the file counted, or the process would die and leave it.
+        let guard = super::interrupt::OutputGuard::new();
         let temp = tempfile::Builder::new()
             .prefix(&format!(".{name}."))
             .suffix(".tmp")
@@ -87,7 +90,7 @@ impl OutputFile {
             OutputFile {
                 temp,
                 target: target.to_path_buf(),
-                _guard: super::interrupt::OutputGuard::new(),
+                _guard: guard,
             },
             BufWriter::with_capacity(1 << 20, file),
         ))

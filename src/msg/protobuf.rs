@@ -182,6 +182,9 @@ fn decode_timestamp(bytes: &[u8]) -> Result<(i64, u32)> {
             (2, Value::Varint(v)) => {
                 // int32 on the wire is sign-extended to 64 bits.
                 let nanos = v as i64;
+                let nanos = i32::try_from(nanos).map_err(|_| {
+                    Error::decode(format!("protobuf timestamp: nanos {nanos} is not an int32"))
+                })?;
                 nsec = u32::try_from(nanos).map_err(|_| {
                     Error::decode(format!("protobuf timestamp: nanos {nanos} is negative"))
                 })?;

@@ -882,3 +882,29 @@ fn protobuf_schemas_are_file_descriptor_sets() {
         assert_eq!(got, expected);
     }
 }
+
+/// Found by the msg_protobuf fuzz target: nanos past i32::MAX decoded, then did not re-encode
+/// to the same value (int32 on the wire).
+#[test]
+fn protobuf_nanos_past_int32_are_an_error() {
+    // RawImage { timestamp: { nanos: 2^31 + 5 } }
+    let mut nanos = Vec::new();
+    let mut v: u64 = (1 << 31) + 5;
+    while v >= 0x80 {
+        nanos.push((v as u8) | 0x80);
+        v >>= 7;
+    }
+    nanos.push(v as u8);
+    let mut ts = vec![0x10];
+    ts.extend(nanos);
+    let mut data = vec![0x0a, ts.len() as u8];
+    data.extend(ts);
+    let e = decode_image(ImageFamily::FoxgloveProtobuf, &data)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not an int32"), "{e}");
+    let e = decode_camera_info(ImageFamily::FoxgloveProtobuf, &data)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not an int32"), "{e}");
+}
