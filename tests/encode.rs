@@ -202,3 +202,51 @@ fn bad_models_and_mismatched_limits_are_clear_errors() {
     assert!(!out.exists());
     assert!(temp_leftovers(dir.path()).is_empty());
 }
+
+/// A DCE encoding a log whose collision images were made for another robot says so.
+#[test]
+fn a_log_made_for_another_robot_gets_a_note() {
+    let dir = tempfile::tempdir().unwrap();
+    let collided = dir.path().join("c.mcap");
+    let (code, _, err) = dce(&[
+        "collide",
+        "tests/fixtures/interop/ros2_32fc1.mcap",
+        s(&collided),
+        "--robot-radius",
+        "0.3",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let model = dir.path().join("m.safetensors");
+    write_model(&model, ModelKind::Dce, 32, 32, 4);
+    let (code, _, err) = dce(&[
+        "encode",
+        s(&collided),
+        s(&dir.path().join("e.mcap")),
+        "--model",
+        s(&model),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        err.contains("note:") && err.contains("robot radius 0.3 m") && err.contains("0.2 m"),
+        "{err}"
+    );
+    // The same robot: no note.
+    let same = dir.path().join("c2.mcap");
+    let (code, _, err) = dce(&[
+        "collide",
+        "tests/fixtures/interop/ros2_32fc1.mcap",
+        s(&same),
+        "--robot-radius",
+        "0.2",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = dce(&[
+        "encode",
+        s(&same),
+        s(&dir.path().join("e2.mcap")),
+        "--model",
+        s(&model),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(!err.contains("note:"), "{err}");
+}

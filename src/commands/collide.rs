@@ -240,3 +240,35 @@ fn report(ctx: &Context, s: &CollideSummary) {
         ctx.say(format!("lost: {lost}"));
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use crate::cli::RerunArgs;
+
+    #[test]
+    fn rerun_flags_are_an_error_only_without_the_feature() {
+        let none = RerunArgs::default();
+        assert!(none.check_available().is_ok());
+        let save = RerunArgs {
+            rerun_save: Some("x.rrd".into()),
+            rerun_connect: None,
+        };
+        let connect = RerunArgs {
+            rerun_save: None,
+            rerun_connect: Some(String::new()),
+        };
+        for args in [save, connect] {
+            assert!(args.wanted());
+            match args.check_available() {
+                Ok(()) => assert!(cfg!(feature = "rerun")),
+                Err(e) => {
+                    assert!(!cfg!(feature = "rerun"));
+                    assert!(
+                        e.contains("without rerun support") && e.contains("`rerun`"),
+                        "{e}"
+                    );
+                }
+            }
+        }
+    }
+}

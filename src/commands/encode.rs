@@ -78,6 +78,30 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     }
     let mut opts = args.read.to_options(ctx)?;
     opts.limits = meta.limits;
+    // A DCE's reconstruction beside collision images made for another robot or range would
+    // invite a wrong comparison: say so (the latents themselves do not depend on them).
+    if meta.kind == crate::model::ModelKind::Dce {
+        if let Some(record) = crate::model::data::collision_metadata(&args.input)? {
+            let value = |k: &str| record.get(k).and_then(|v| v.parse::<f32>().ok());
+            for (what, key, model_value) in [
+                ("robot radius", "robot_radius_m", meta.robot_radius_m),
+                ("min range", "min_range_m", Some(meta.limits.min_m)),
+                ("max range", "max_range_m", Some(meta.limits.max_m)),
+            ] {
+                if let (Some(m), Some(d)) = (model_value, value(key)) {
+                    if (m - d).abs() > 1e-6 {
+                        ctx.say(format!(
+                            "note: {}'s collision images were made with {what} {d} m, the model {} was trained with {m} m: \
+                             its {} is for the model's robot, not the log's",
+                            args.input.display(),
+                            args.model.display(),
+                            meta.kind.reconstruction_suffix()
+                        ));
+                    }
+                }
+            }
+        }
+    }
     let recon_suffix = meta.kind.reconstruction_suffix().to_string();
     let model_id = model.id().to_string();
     let with_recon = !args.no_recon;
