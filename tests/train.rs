@@ -501,7 +501,7 @@ fn a_dataset_trains_with_its_stored_split() {
     let n_test = stored.values().filter(|t| **t).count() as u64;
 
     let data = TrainingSet::open(
-        &[set.clone()],
+        std::slice::from_ref(&set),
         DataOptions {
             read: ReadOptions::default(),
             kind: ModelKind::Dce,

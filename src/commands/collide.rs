@@ -259,15 +259,16 @@ mod tests {
         };
         for args in [save, connect] {
             assert!(args.wanted());
-            match args.check_available() {
-                Ok(()) => assert!(cfg!(feature = "rerun")),
-                Err(e) => {
-                    assert!(!cfg!(feature = "rerun"));
-                    assert!(
-                        e.contains("without rerun support") && e.contains("`rerun`"),
-                        "{e}"
-                    );
-                }
+            let result = args.check_available();
+            #[cfg(feature = "rerun")]
+            assert_eq!(result, Ok(()));
+            #[cfg(not(feature = "rerun"))]
+            {
+                let e = result.unwrap_err();
+                assert!(
+                    e.contains("without rerun support") && e.contains("`rerun`"),
+                    "{e}"
+                );
             }
         }
     }

@@ -250,7 +250,7 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
                         src.frames_read += 1;
                         progress.inc(1);
                         let n = kept_per_topic.entry(f.topic.clone()).or_insert(0);
-                        let keep = *n % args.every == 0;
+                        let keep = (*n).is_multiple_of(args.every);
                         *n += 1;
                         if keep {
                             batch.push(f);
