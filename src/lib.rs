@@ -17,6 +17,8 @@ pub mod commands;
 pub mod dataset;
 pub mod depth;
 pub mod error;
+/// Entry points of the fuzz targets (`fuzz/`) and of the corpus replay test.
+pub mod fuzzing;
 pub mod kernels;
 pub mod log;
 pub mod metrics;
