@@ -11,8 +11,11 @@ use crate::depth::{DepthImage, PixelEncoding, RangeLimits};
 use crate::log::{rewrite, Derived, Log, ReadOptions};
 use crate::msg::{self, ImageFamily};
 
+/// A fuzz target's entry point.
+pub type Entry = fn(&[u8]);
+
 /// The fuzz targets, by name: (name, entry point).
-pub const TARGETS: &[(&str, fn(&[u8]))] = &[
+pub const TARGETS: &[(&str, Entry)] = &[
     ("msg_cdr", msg_cdr),
     ("msg_ros1", msg_ros1),
     ("msg_protobuf", msg_protobuf),
