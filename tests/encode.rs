@@ -24,6 +24,7 @@ fn write_model(path: &Path, kind: ModelKind, width: u32, height: u32, latent: us
         input_width: width,
         input_height: height,
         robot_radius_m: Some(0.2),
+        collision_method: None,
         limits: RangeLimits::default(),
         training_data: "test".into(),
         dce_version: dce::VERSION.into(),

@@ -187,6 +187,7 @@ fn write_model(path: &Path) {
         input_width: width,
         input_height: height,
         robot_radius_m: Some(0.2),
+        collision_method: None,
         limits: dce::RangeLimits::default(),
         training_data: "test".into(),
         dce_version: dce::VERSION.into(),

@@ -24,6 +24,7 @@ fn meta(kind: ModelKind, preset: Preset, latent: usize) -> ModelMeta {
         input_width: w,
         input_height: h,
         robot_radius_m: Some(0.2),
+        collision_method: None,
         limits: RangeLimits::default(),
         training_data: "test".into(),
         dce_version: dce::VERSION.into(),

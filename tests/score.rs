@@ -134,6 +134,7 @@ fn model_file(path: &Path, kind: ModelKind, latent: usize) {
         input_width: w,
         input_height: h,
         robot_radius_m: (kind == ModelKind::Dce).then_some(0.2),
+        collision_method: (kind == ModelKind::Dce).then(|| "exact".into()),
         limits: RangeLimits::default(),
         training_data: "test".into(),
         dce_version: dce::VERSION.into(),
@@ -512,6 +513,15 @@ fn datasets_score_their_stored_split_and_refuse_other_collision_parameters() {
     let err = refused(&other_range, &[]);
     assert!(
         err.contains("m8.mcap") && err.contains("max range 8 m") && err.contains("10 m"),
+        "{err}"
+    );
+    let other_method = build(
+        "paper.mcap",
+        &["--robot-radius", "0.2", "--method", "paper"],
+    );
+    let err = refused(&other_method, &[]);
+    assert!(
+        err.contains("paper.mcap") && err.contains("method paper") && err.contains("with exact"),
         "{err}"
     );
     let err = refused(&set, &["--test-fraction", "0.3"]);

@@ -554,6 +554,10 @@ fn a_dataset_trains_with_its_stored_split() {
     assert_eq!(epochs.len(), 1);
     assert_eq!(epochs[0]["test_pairs"], n_test);
     assert_eq!(epochs[0]["train_pairs"], 12 - n_test);
+    // The model records how its training data's collision images were made.
+    let meta = dce::model::Model::load(&model).unwrap().meta().clone();
+    assert_eq!(meta.robot_radius_m, Some(0.2));
+    assert_eq!(meta.collision_method.as_deref(), Some("exact"));
 
     let (code, _, err) = dce(&[
         "train",

@@ -381,6 +381,7 @@ fn tiny_models(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
             input_width: 80,
             input_height: 60,
             robot_radius_m: Some(0.2),
+            collision_method: None,
             limits: dce::RangeLimits::default(),
             training_data: "test".into(),
             dce_version: dce::VERSION.into(),

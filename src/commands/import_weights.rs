@@ -71,6 +71,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             ModelKind::Dce => Some(args.robot_radius.unwrap_or(0.2)),
             ModelKind::Vae => args.robot_radius,
         },
+        collision_method: None,
         limits: ctx.limits,
         training_data: format!("imported:{}", imported.sha256),
         dce_version: crate::VERSION.to_string(),

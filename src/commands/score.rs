@@ -382,8 +382,11 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
         let radius = (m.meta().kind == ModelKind::Dce)
             .then_some(m.meta().robot_radius_m)
             .flatten();
+        let method = (m.meta().kind == ModelKind::Dce)
+            .then_some(m.meta().collision_method.as_deref())
+            .flatten();
         if let Some(problem) = set
-            .collision_mismatches(radius, m.meta().limits)
+            .collision_mismatches(radius, method, m.meta().limits)
             .into_iter()
             .next()
         {

@@ -384,6 +384,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                     ModelKind::Dce => Some(args.robot_radius.unwrap_or(0.2)),
                     ModelKind::Vae => args.robot_radius,
                 },
+                collision_method: None,
                 limits: ctx.limits,
                 test_fraction: args.test_fraction.unwrap_or(0.15),
             }
@@ -426,8 +427,21 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 );
             }
         }
+        let data_method = data.collision_method()?;
+        if trainer.is_some() {
+            if let (Some(saved), Some(now)) = (&config.collision_method, &data_method) {
+                if saved != now {
+                    anyhow::bail!(
+                        "the logs' collision images were made with --method {now}, the checkpoint's model was trained on --method {saved}"
+                    );
+                }
+            }
+        }
+        if data_method.is_some() {
+            config.collision_method = data_method;
+        }
         if let Some(m) = data
-            .collision_mismatches(None, config.limits)
+            .collision_mismatches(None, None, config.limits)
             .into_iter()
             .next()
         {

@@ -410,6 +410,29 @@ impl TrainingSet {
         Ok(found.map(|f| f.0))
     }
 
+    /// The method (`exact` / `paper`) the logs' collision images were made with, from their
+    /// `dce.collision` records: `Ok(None)` when no log says, an error when two logs disagree.
+    pub fn collision_method(&self) -> Result<Option<String>> {
+        let mut found: Option<(&str, &Path)> = None;
+        for s in &self.sources {
+            let Some(m) = s.collision.as_ref().and_then(|c| c.get("method")) else {
+                continue;
+            };
+            match found {
+                Some((m0, p0)) if m0 != m.as_str() => {
+                    return Err(Error::usage(format!(
+                        "the logs' collision images were made with different methods: {m0} in {}, {m} in {}",
+                        p0.display(),
+                        s.path.display()
+                    )))
+                }
+                Some(_) => {}
+                None => found = Some((m, &s.path)),
+            }
+        }
+        Ok(found.map(|f| f.0.to_string()))
+    }
+
     /// The max range the logs' collision images were capped at, where their records say.
     pub fn collision_max_ranges(&self) -> Vec<(PathBuf, f32)> {
         self.sources
@@ -434,18 +457,27 @@ impl TrainingSet {
             .collect()
     }
 
-    /// Where every source's collision images disagree with `robot_radius_m` or `limits` (what a
-    /// model was trained with), in words naming both values; empty when all agree or a source
-    /// does not say (no `dce.collision` record). Compared: robot radius (when given), min range,
-    /// max range.
+    /// Where every source's collision images disagree with `robot_radius_m`, `method` or
+    /// `limits` (what a model was trained with), in words naming both values; empty when all
+    /// agree or a source does not say (no `dce.collision` record). Compared: robot radius and
+    /// method (when given), min range, max range.
     pub fn collision_mismatches(
         &self,
         robot_radius_m: Option<f32>,
+        method: Option<&str>,
         limits: crate::RangeLimits,
     ) -> Vec<String> {
         let mut out = Vec::new();
         for s in &self.sources {
             let Some(c) = &s.collision else { continue };
+            if let (Some(model), Some(data)) = (method, c.get("method")) {
+                if model != data.as_str() {
+                    out.push(format!(
+                        "{}: its collision images were made with method {data} (method in its dce.collision record), the model with {model}",
+                        s.path.display()
+                    ));
+                }
+            }
             let value = |k: &str| c.get(k).and_then(|v| v.parse::<f32>().ok());
             let mut checks = vec![
                 ("min range", "min_range_m", Some(limits.min_m)),

@@ -1,6 +1,6 @@
 //! Model files: safetensors holding the weights under the authors' state-dict names, with dce's
 //! metadata in the header (`dce.kind`, `dce.preset`, `dce.latent`, `dce.input_width`,
-//! `dce.input_height`, `dce.robot_radius_m`, `dce.min_range_m`, `dce.max_range_m`,
+//! `dce.input_height`, `dce.robot_radius_m`, `dce.collision_method` (optional), `dce.min_range_m`, `dce.max_range_m`,
 //! `dce.training_data`, `dce.version`). Training checkpoints are the same format with the
 //! optimizer's tensors (`adam.*`) and `dce.checkpoint` (the training state as JSON) added, so a
 //! checkpoint also loads as a model.
@@ -48,6 +48,9 @@ impl ModelMeta {
                 .map(|r| r.to_string())
                 .unwrap_or_else(|| "none".into()),
         );
+        if let Some(method) = &self.collision_method {
+            m.insert("dce.collision_method".into(), method.clone());
+        }
         m.insert("dce.min_range_m".into(), self.limits.min_m.to_string());
         m.insert("dce.max_range_m".into(), self.limits.max_m.to_string());
         m.insert("dce.training_data".into(), self.training_data.clone());
@@ -104,6 +107,8 @@ impl ModelMeta {
             input_width: int("dce.input_width")?,
             input_height: int("dce.input_height")?,
             robot_radius_m: radius,
+            // Optional: files written before dce recorded it, and imported weights, lack it.
+            collision_method: header.get("dce.collision_method").cloned(),
             limits: RangeLimits {
                 min_m: num("dce.min_range_m")? as f32,
                 max_m: num("dce.max_range_m")? as f32,

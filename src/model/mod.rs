@@ -129,6 +129,9 @@ pub struct ModelMeta {
     /// Robot radius the collision images of the training data were made with (DCE); `None` for a
     /// VAE or where unknown.
     pub robot_radius_m: Option<f32>,
+    /// How those collision images were made (`exact` or `paper`, from the data's
+    /// `dce.collision` records); `None` for a VAE or where the data did not say.
+    pub collision_method: Option<String>,
     /// Depth limits of the preprocessing: depth is divided by `max_m`.
     pub limits: RangeLimits,
     /// Fingerprint of the training data (SHA-256 over the logs' ids and split), or where the

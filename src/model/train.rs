@@ -41,6 +41,9 @@ pub struct TrainConfig {
     pub shuffle_buffer: usize,
     pub augment: Option<AugmentOptions>,
     pub robot_radius_m: Option<f32>,
+    /// The data's collision method (`exact` / `paper`), where its `dce.collision` records say.
+    #[serde(default)]
+    pub collision_method: Option<String>,
     pub limits: RangeLimits,
     pub test_fraction: f64,
 }
@@ -306,6 +309,7 @@ impl Trainer {
             input_width: w,
             input_height: h,
             robot_radius_m: self.config.robot_radius_m,
+            collision_method: self.config.collision_method.clone(),
             limits: self.config.limits,
             training_data: self.state.training_data.clone(),
             dce_version: crate::VERSION.to_string(),
