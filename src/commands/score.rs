@@ -365,17 +365,7 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
         },
     )
     .context("opening the logs to score")?;
-    for (path, built) in set.dataset_test_fractions() {
-        if let (Some(given), Some(built)) = (args.test_fraction, built) {
-            if (given - built).abs() > 1e-12 {
-                anyhow::bail!(
-                    "--test-fraction {given}: {} is a dataset built with --test-fraction {built}, and its stored split is used as it is; \
-                     leave --test-fraction out",
-                    path.display()
-                );
-            }
-        }
-    }
+    set.check_test_fraction(args.test_fraction)?;
     // A model scored on collision images made for another robot or range would be compared
     // with the wrong truth.
     for (path, m) in &models {

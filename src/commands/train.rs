@@ -404,18 +404,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         },
     )
     .context("opening the training data")?;
-    // A dataset keeps the split it was built with; a different --test-fraction cannot apply.
-    for (path, built) in data.dataset_test_fractions() {
-        if let (Some(given), Some(built)) = (args.test_fraction, built) {
-            if (given - built).abs() > 1e-12 {
-                anyhow::bail!(
-                    "--test-fraction {given}: {} is a dataset built with --test-fraction {built}, and its stored split is used as it is; \
-                     leave --test-fraction out (or rebuild the dataset)",
-                    path.display()
-                );
-            }
-        }
-    }
+    data.check_test_fraction(args.test_fraction)?;
     if config.kind == ModelKind::Dce {
         for (path, max_m) in data.collision_max_ranges() {
             if (max_m - config.limits.max_m).abs() > 1e-6 {

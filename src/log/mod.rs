@@ -329,15 +329,20 @@ impl Log {
         Ok(s)
     }
 
-    /// The MCAP profile of the log (`ros2`, `ros1`, ...; a bag's own).
-    pub fn profile(&self) -> Result<String> {
-        // The pass made already (with `--recover` where it was given) serves.
-        let recover = self
-            .scan
+    /// Whether the pass made already (if any) went past damage (`--recover`): later questions
+    /// reuse it instead of scanning again without.
+    fn scanned_with_recover(&self) -> bool {
+        self.scan
             .lock()
             .ok()
             .and_then(|g| g.as_ref().map(|(r, _)| *r))
-            .unwrap_or(false);
+            .unwrap_or(false)
+    }
+
+    /// The MCAP profile of the log (`ros2`, `ros1`, ...; a bag's own).
+    pub fn profile(&self) -> Result<String> {
+        // The pass made already (with `--recover` where it was given) serves.
+        let recover = self.scanned_with_recover();
         Ok(self.scan(recover)?.profile.clone())
     }
 
@@ -364,12 +369,7 @@ impl Log {
 
     /// Every channel with its message count, in order of appearance.
     pub fn channels(&self) -> Result<Vec<ChannelSummary>> {
-        let recover = self
-            .scan
-            .lock()
-            .ok()
-            .and_then(|g| g.as_ref().map(|(r, _)| *r))
-            .unwrap_or(false);
+        let recover = self.scanned_with_recover();
         let scan = self.scan(recover)?;
         Ok(scan
             .channel_order
@@ -450,12 +450,7 @@ impl Log {
 
     /// How many chunks (or pseudo-chunks) [`Log::frames_in_chunk`] can read.
     pub fn chunk_count(&self) -> Result<usize> {
-        let recover = self
-            .scan
-            .lock()
-            .ok()
-            .and_then(|g| g.as_ref().map(|(r, _)| *r))
-            .unwrap_or(false);
+        let recover = self.scanned_with_recover();
         Ok(self.scan(recover)?.segments.len())
     }
 

@@ -457,6 +457,23 @@ impl TrainingSet {
             .collect()
     }
 
+    /// Refuses a `--test-fraction` that was `given` on the command line when a source is a
+    /// dataset built with another: a dataset keeps the split it was built with.
+    pub fn check_test_fraction(&self, given: Option<f64>) -> Result<()> {
+        for (path, built) in self.dataset_test_fractions() {
+            if let (Some(given), Some(built)) = (given, built) {
+                if (given - built).abs() > 1e-12 {
+                    return Err(Error::usage(format!(
+                        "--test-fraction {given}: {} is a dataset built with --test-fraction {built}, and its stored split is used as it is; \
+                         leave --test-fraction out (or rebuild the dataset)",
+                        path.display()
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Where every source's collision images disagree with `robot_radius_m`, `method` or
     /// `limits` (what a model was trained with), in words naming both values; empty when all
     /// agree or a source does not say (no `dce.collision` record). Compared: robot radius and
