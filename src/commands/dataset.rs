@@ -219,9 +219,20 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     let progress = ctx.progress(Some(total_frames), "dataset");
     let mut totals = Totals::default();
     let mut summaries = Vec::new();
+    // Hashing reads every byte of every source: all logs at once, so a set of many logs is not
+    // hashed one file after another. Frames are then parallel within each log, and the logs
+    // are written in order so that a rebuild is byte-identical.
+    let paths: Vec<PathBuf> = logs
+        .iter()
+        .map(|(log, _)| log.path().to_path_buf())
+        .collect();
+    let ids: Vec<[u8; 32]> = paths
+        .par_iter()
+        .map(|p| content_id(p))
+        .collect::<crate::Result<_>>()?;
     for (k, (log, streams)) in logs.iter().enumerate() {
         let path = log.path().to_path_buf();
-        let id = content_id(&path)?;
+        let id = ids[k];
         let size_bytes = size_of(&path).map_err(|e| crate::Error::io(&path, e))?;
         let base_ns = streams
             .iter()
