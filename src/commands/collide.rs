@@ -113,11 +113,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     #[cfg(feature = "rerun")]
     let recorder = match args.rerun.wanted() {
         true => {
-            let topics: Vec<String> = crate::log::Log::open(&args.input)?
-                .depth_streams(&opts)?
-                .into_iter()
-                .map(|s| s.topic)
-                .collect();
+            let topics = crate::view::depth_topics(&args.input, &opts)?;
             crate::view::SharedRecorder::from_args(
                 &args.rerun,
                 &args.input,

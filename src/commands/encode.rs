@@ -115,11 +115,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     #[cfg(feature = "rerun")]
     let recorder = match args.rerun.wanted() {
         true => {
-            let topics: Vec<String> = crate::log::Log::open(&args.input)?
-                .depth_streams(&opts)?
-                .into_iter()
-                .map(|s| s.topic)
-                .collect();
+            let topics = crate::view::depth_topics(&args.input, &opts)?;
             let layers: Vec<String> = if with_recon {
                 vec![view_layer.to_string()]
             } else {

@@ -120,6 +120,19 @@ pub fn child_path(topic: &str, rel: &str) -> EntityPath {
 /// A blueprint for `topics`, each showing `layers` (names under `T/camera`, as in [`Layer`]):
 /// per topic a grid of 2D views (depth, collision, each layer, then each error map), a 3D
 /// view of the point cloud with the camera, the latents and the score time series.
+/// The depth topics of the log at `path` that `opts` selects: the blueprint's columns of a
+/// command that streams as it rewrites the log.
+pub fn depth_topics(
+    path: &std::path::Path,
+    opts: &crate::log::ReadOptions,
+) -> crate::Result<Vec<String>> {
+    Ok(crate::log::Log::open(path)?
+        .depth_streams(opts)?
+        .into_iter()
+        .map(|s| s.topic)
+        .collect())
+}
+
 pub fn blueprint(topics: &[String], layers: &[String], latents: &[String]) -> Blueprint {
     let tabs: Vec<ContainerLike> = topics
         .iter()
