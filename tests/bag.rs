@@ -500,3 +500,41 @@ fn ros2_zstd_compressed_bags_read_as_their_plain_bytes() {
         file_bag.warnings()
     );
 }
+
+/// The `bag_ros2` fuzz input that made the mcap crate's reader overflow a subtraction (an
+/// uncompressed chunk whose inner record runs past the chunk; fuzz/README.md). ROS 2 `.mcap`
+/// storage is read by dce's own MCAP reader now: a clear error naming the storage file, the
+/// chunk and the record. (Its summary does not read, and the chunk that holds its channels is
+/// the damaged one, so opening the bag already fails.)
+#[test]
+fn ros2_mcap_record_past_its_chunk_is_an_error_naming_the_storage_file() {
+    let input = std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("fuzz/corpus/bag_ros2/crash-791c16056d1dfe75a68b0d70af80f46744093340"),
+    )
+    .unwrap();
+    let (yaml, storage) = dce::fuzzing::split_ros2_input(&input).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("metadata.yaml"), yaml).unwrap();
+    std::fs::write(dir.path().join("bag_0.mcap"), storage).unwrap();
+    let err = match bag::open(dir.path()) {
+        Err(e) => e,
+        Ok(mut source) => source
+            .messages()
+            .find_map(|m| m.err())
+            .expect("the damaged chunk is an error"),
+    };
+    let text = err.to_string();
+    assert!(matches!(err, dce::Error::Log { .. }), "{text}");
+    assert!(
+        text.contains("bag_0.mcap: MCAP storage file: chunk 0 at byte 43")
+            && text.contains("record at byte 9735 of its records claims 10501 bytes"),
+        "{text}"
+    );
+    // `Log::open` (every command) says the same.
+    let text = dce::log::Log::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        text.contains("bag_0.mcap") && text.contains("chunk 0"),
+        "{text}"
+    );
+}

@@ -9,18 +9,20 @@
 //!
 //! Files are read one after the other in the order `metadata.yaml` lists them (rosbag2 splits a
 //! recording into files by time), each in timestamp order. A `.db3` is read by a thread that
-//! hands rows over a small bounded queue, so memory holds a few messages, not the file.
+//! hands rows over a small bounded queue, so memory holds a few messages, not the file. An
+//! `.mcap` is read by dce's own MCAP reader (`crate::log::reader`, the one plain `.mcap` logs go
+//! through: one chunk in memory, CRCs checked, every length bounded by the file), its channels
+//! taken from its summary section, or from a pass over the file where it has none.
 
 use std::borrow::Cow;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::fs::File;
-use std::io::{BufReader, Read, Seek};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 
-use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
-use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
-
+use crate::log::reader::{McapReader, MAGIC, MAX_RECORD_BYTES};
+use crate::log::records::{op, parse, split_records, Cursor, Rec};
 use crate::log::{MessageSource, SourceChannel, SourceMessage, SourceSchema};
 use crate::{Error, Result};
 
@@ -46,7 +48,7 @@ fn has_mcap_magic(path: &Path) -> bool {
     File::open(path)
         .and_then(|mut f| f.read_exact(&mut head))
         .is_ok()
-        && head == mcap::MAGIC
+        && &head == MAGIC
 }
 
 /// How the bag compressed its data.
@@ -470,30 +472,7 @@ impl Ros2Bag {
 
     fn mcap_channels(&mut self, shown: &Path, path: &Path) -> Result<HashMap<u16, u16>> {
         let file_channels = match read_mcap_summary(shown, path)? {
-            Some(summary) => {
-                let mut channels: Vec<_> = summary.channels.values().cloned().collect();
-                channels.sort_by_key(|c| c.id);
-                channels
-                    .into_iter()
-                    .map(|c| {
-                        let schema = c.schema.as_ref().map(|s| SourceSchema {
-                            name: s.name.clone(),
-                            encoding: s.encoding.clone(),
-                            data: s.data.to_vec(),
-                        });
-                        (
-                            c.id,
-                            SourceChannel {
-                                id: 0,
-                                topic: c.topic.clone(),
-                                message_encoding: c.message_encoding.clone(),
-                                schema,
-                                metadata: c.metadata.clone(),
-                            },
-                        )
-                    })
-                    .collect::<Vec<_>>()
-            }
+            Some(channels) => channels,
             None => {
                 self.warnings.push(format!(
                     "{}: MCAP without a summary (unfinished?): scanned for its channels",
@@ -604,101 +583,171 @@ fn column_exists(db: &rusqlite::Connection, table: &str, column: &str) -> rusqli
     Ok(n > 0)
 }
 
+/// An error of dce's MCAP reader on `path` (a temporary copy for `compression_mode: file`),
+/// told about the storage file as the user knows it.
+fn named(e: Error, path: &Path, shown: &Path) -> Error {
+    match e {
+        Error::Log { path: p, reason } if p == path => {
+            Error::log(shown, format!("MCAP storage file: {reason}"))
+        }
+        Error::Io { path: p, source } if p == path => Error::io(shown, source),
+        other => other,
+    }
+}
+
 fn mcap_err(shown: &Path, e: impl std::fmt::Display) -> Error {
     Error::log(shown, format!("MCAP storage file: {e}"))
 }
 
-fn read_mcap_summary(shown: &Path, path: &Path) -> Result<Option<mcap::Summary>> {
+/// The file's channels (id, channel with its schema) from its summary section: `None` where
+/// the file has no footer or summary that reads whole (an unfinished file: the caller scans).
+fn read_mcap_summary(shown: &Path, path: &Path) -> Result<Option<Vec<(u16, SourceChannel)>>> {
+    const FOOTER_LEN: u64 = 9 + 20;
     let mut file = File::open(path).map_err(|e| Error::io(shown, e))?;
-    let mut reader = SummaryReader::new();
-    while let Some(event) = reader.next_event() {
-        match event {
-            Ok(SummaryReadEvent::ReadRequest(need)) => {
-                let n = file
-                    .read(reader.insert(need))
-                    .map_err(|e| Error::io(shown, e))?;
-                reader.notify_read(n);
-            }
-            Ok(SummaryReadEvent::SeekRequest(to)) => {
-                let pos = file.seek(to).map_err(|e| Error::io(shown, e))?;
-                reader.notify_seeked(pos);
-            }
-            // No footer / summary: the caller scans instead.
-            Err(_) => return Ok(None),
+    let file_len = file.metadata().map_err(|e| Error::io(shown, e))?.len();
+    let tail_len = FOOTER_LEN + MAGIC.len() as u64;
+    let Some(tail_at) = file_len.checked_sub(tail_len) else {
+        return Ok(None);
+    };
+    let mut tail = vec![0u8; tail_len as usize];
+    file.seek(SeekFrom::Start(tail_at))
+        .and_then(|_| file.read_exact(&mut tail))
+        .map_err(|e| Error::io(shown, e))?;
+    if &tail[FOOTER_LEN as usize..] != MAGIC || tail[0] != op::FOOTER {
+        return Ok(None);
+    }
+    let Ok(summary_start) = Cursor::new(&tail[9..], "footer").u64("summary_start") else {
+        return Ok(None);
+    };
+    // Past the magic and header, before the footer, and no bigger than dce reads.
+    if summary_start < MAGIC.len() as u64
+        || summary_start >= tail_at
+        || tail_at - summary_start > MAX_RECORD_BYTES
+    {
+        return Ok(None);
+    }
+    let mut summary = vec![0u8; (tail_at - summary_start) as usize];
+    file.seek(SeekFrom::Start(summary_start))
+        .and_then(|_| file.read_exact(&mut summary))
+        .map_err(|e| Error::io(shown, e))?;
+    // The summary CRC covers the summary section and the footer up to the CRC field.
+    let stored_crc = u32::from_le_bytes([tail[25], tail[26], tail[27], tail[28]]);
+    if stored_crc != 0 {
+        let mut h = crc32fast::Hasher::new();
+        h.update(&summary);
+        h.update(&tail[..25]);
+        if h.finalize() != stored_crc {
+            return Ok(None);
         }
     }
-    Ok(reader.finish())
-}
-
-/// Walks an MCAP from start to end with bounded memory, handing each record to `on_record`.
-fn walk_mcap(
-    shown: &Path,
-    path: &Path,
-    mut on_record: impl FnMut(mcap::records::Record<'_>) -> Result<bool>,
-) -> Result<()> {
-    let mut file = BufReader::new(File::open(path).map_err(|e| Error::io(shown, e))?);
-    let options = LinearReaderOptions::default()
-        .with_validate_chunk_crcs(true)
-        .with_skip_end_magic(false)
-        .with_record_length_limit(record_length_limit(path));
-    let mut reader = LinearReader::new_with_options(options);
-    loop {
-        let request = match reader.next_event() {
-            None => return Ok(()),
-            Some(Err(e)) => return Err(mcap_err(shown, e)),
-            Some(Ok(LinearReadEvent::ReadRequest(need))) => need,
-            Some(Ok(LinearReadEvent::Record { data, opcode })) => {
-                let record = mcap::parse_record(opcode, data).map_err(|e| mcap_err(shown, e))?;
-                if !on_record(record)? {
-                    return Ok(());
-                }
-                continue;
-            }
-        };
-        let n = file
-            .read(reader.insert(request))
-            .map_err(|e| Error::io(shown, e))?;
-        reader.notify_read(n);
-    }
-}
-
-fn scan_mcap_channels(shown: &Path, path: &Path) -> Result<Vec<(u16, SourceChannel)>> {
+    let Ok(raw) = split_records(&summary) else {
+        return Ok(None);
+    };
     let mut schemas: HashMap<u16, SourceSchema> = HashMap::new();
-    let mut channels = Vec::new();
-    let mut seen = std::collections::HashSet::new();
-    // An unfinished file ends in the middle of a record: keep what came before.
-    let walked = walk_mcap(shown, path, |record| {
-        match record {
-            mcap::records::Record::Schema { header, data } => {
+    let mut channels: BTreeMap<u16, (u16, SourceChannel)> = BTreeMap::new();
+    for (opcode, _, body) in raw {
+        if !matches!(opcode, op::SCHEMA | op::CHANNEL) {
+            continue;
+        }
+        match parse(opcode, body, false) {
+            Ok(Some(Rec::Schema {
+                id,
+                name,
+                encoding,
+                data,
+            })) => {
                 schemas.insert(
-                    header.id,
+                    id,
                     SourceSchema {
-                        name: header.name,
-                        encoding: header.encoding,
-                        data: data.into_owned(),
+                        name,
+                        encoding,
+                        data,
                     },
                 );
             }
-            mcap::records::Record::Channel(c) if seen.insert(c.id) => {
-                let schema = schemas.get(&c.schema_id).cloned();
-                channels.push((
-                    c.id,
+            Ok(Some(Rec::Channel {
+                id,
+                schema_id,
+                topic,
+                message_encoding,
+                metadata,
+            })) => {
+                channels.entry(id).or_insert((
+                    schema_id,
                     SourceChannel {
                         id: 0,
-                        topic: c.topic,
-                        message_encoding: c.message_encoding,
-                        schema,
-                        metadata: c.metadata,
+                        topic,
+                        message_encoding,
+                        schema: None,
+                        metadata,
                     },
                 ));
             }
-            _ => {}
+            Ok(_) => {}
+            Err(_) => return Ok(None),
         }
-        Ok(true)
-    });
-    if let Err(e) = walked {
-        if channels.is_empty() {
-            return Err(e);
+    }
+    Ok(Some(
+        channels
+            .into_iter()
+            .map(|(id, (schema_id, mut channel))| {
+                channel.schema = schemas.get(&schema_id).cloned();
+                (id, channel)
+            })
+            .collect(),
+    ))
+}
+
+/// The channels of an MCAP without a summary, found by reading it through (one chunk in memory
+/// at a time). An unfinished file ends in the middle of a record: what came before is kept.
+fn scan_mcap_channels(shown: &Path, path: &Path) -> Result<Vec<(u16, SourceChannel)>> {
+    let mut reader = McapReader::new(path, false, false).map_err(|e| named(e, path, shown))?;
+    let mut schemas: HashMap<u16, SourceSchema> = HashMap::new();
+    let mut channels = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    while let Some(group) = reader.next_group() {
+        let group = match group {
+            Ok(g) => g,
+            Err(e) if channels.is_empty() => return Err(named(e, path, shown)),
+            Err(_) => break,
+        };
+        for rec in group.records {
+            match rec {
+                Rec::Schema {
+                    id,
+                    name,
+                    encoding,
+                    data,
+                } => {
+                    schemas.insert(
+                        id,
+                        SourceSchema {
+                            name,
+                            encoding,
+                            data,
+                        },
+                    );
+                }
+                Rec::Channel {
+                    id,
+                    schema_id,
+                    topic,
+                    message_encoding,
+                    metadata,
+                } if seen.insert(id) => {
+                    channels.push((
+                        id,
+                        SourceChannel {
+                            id: 0,
+                            topic,
+                            message_encoding,
+                            schema: schemas.get(&schema_id).cloned(),
+                            metadata,
+                        },
+                    ));
+                }
+                _ => {}
+            }
         }
     }
     Ok(channels)
@@ -833,86 +882,72 @@ impl Iterator for Ros2Messages<'_> {
     }
 }
 
-/// The longest record the mcap crate's reader may buffer for `path`: no record is longer than
-/// the file (nor than 1 GiB), so a damaged length is an error, not an allocation (found by the
-/// bag_ros2 fuzz target: a 40 kB file asked for 25 GB).
-fn record_length_limit(path: &Path) -> usize {
-    let file_len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-    file_len.min(1 << 30) as usize
-}
-
-/// The messages of an MCAP storage file, read in chunks of bounded size, in file order.
+/// The messages of an MCAP storage file in file order, read by dce's MCAP reader (the one plain
+/// `.mcap` logs go through): one chunk in memory at a time, chunk CRCs checked, every length
+/// bounded by the file, damage an error naming the storage file.
 struct McapMessages {
     shown: PathBuf,
     path: PathBuf,
     channel_map: HashMap<u16, u16>,
-    file: Option<BufReader<File>>,
-    reader: LinearReader,
+    reader: Option<McapReader>,
+    /// The messages of the chunk read last, not yet handed out.
+    pending: VecDeque<Row>,
     done: bool,
 }
 
 impl McapMessages {
     fn new(shown: PathBuf, path: PathBuf, channel_map: HashMap<u16, u16>) -> Self {
-        let options = LinearReaderOptions::default()
-            .with_validate_chunk_crcs(true)
-            .with_record_length_limit(record_length_limit(&path));
         McapMessages {
             shown,
             path,
             channel_map,
-            file: None,
-            reader: LinearReader::new_with_options(options),
+            reader: None,
+            pending: VecDeque::new(),
             done: false,
         }
     }
 
     fn step(&mut self) -> Result<Option<Row>> {
-        if self.file.is_none() {
-            self.file = Some(BufReader::new(
-                File::open(&self.path).map_err(|e| Error::io(&self.shown, e))?,
-            ));
-        }
         loop {
-            let request = match self.reader.next_event() {
-                None => return Ok(None),
-                Some(Err(e)) => return Err(mcap_err(&self.shown, e)),
-                Some(Ok(LinearReadEvent::ReadRequest(need))) => need,
-                Some(Ok(LinearReadEvent::Record { data, opcode })) => {
-                    if opcode != mcap::records::op::MESSAGE {
-                        continue;
-                    }
-                    let record =
-                        mcap::parse_record(opcode, data).map_err(|e| mcap_err(&self.shown, e))?;
-                    if let mcap::records::Record::Message { header, data } = record {
-                        let channel =
-                            *self.channel_map.get(&header.channel_id).ok_or_else(|| {
-                                mcap_err(
-                                    &self.shown,
-                                    format!(
-                                        "a message on channel {}, which the file does not declare",
-                                        header.channel_id
-                                    ),
-                                )
-                            })?;
-                        return Ok(Some((
-                            channel,
-                            header.log_time,
-                            header.publish_time,
-                            header.sequence,
-                            data.into_owned(),
-                        )));
-                    }
-                    continue;
-                }
+            if let Some(row) = self.pending.pop_front() {
+                return Ok(Some(row));
+            }
+            if self.reader.is_none() {
+                self.reader = Some(
+                    McapReader::new(&self.path, false, false)
+                        .map_err(|e| named(e, &self.path, &self.shown))?,
+                );
+            }
+            let Some(reader) = self.reader.as_mut() else {
+                return Ok(None);
             };
-            let file = self
-                .file
-                .as_mut()
-                .ok_or_else(|| mcap_err(&self.shown, "file closed"))?;
-            let n = file
-                .read(self.reader.insert(request))
-                .map_err(|e| Error::io(&self.shown, e))?;
-            self.reader.notify_read(n);
+            let group = match reader.next_group() {
+                None => return Ok(None),
+                Some(g) => g.map_err(|e| named(e, &self.path, &self.shown))?,
+            };
+            for rec in group.records {
+                let Rec::Message {
+                    channel_id,
+                    sequence,
+                    log_time,
+                    publish_time,
+                    data,
+                } = rec
+                else {
+                    continue;
+                };
+                let channel = *self.channel_map.get(&channel_id).ok_or_else(|| {
+                    mcap_err(
+                        &self.shown,
+                        format!(
+                            "a message on channel {channel_id} at log time {log_time} ns, \
+                             which the file does not declare"
+                        ),
+                    )
+                })?;
+                self.pending
+                    .push_back((channel, log_time, publish_time, sequence, data));
+            }
         }
     }
 }
@@ -927,6 +962,7 @@ impl Iterator for McapMessages {
         let item = self.step().transpose();
         if !matches!(item, Some(Ok(_))) {
             self.done = true;
+            self.pending.clear();
         }
         item
     }
