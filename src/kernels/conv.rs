@@ -13,6 +13,7 @@
 //! reverse, with its PyTorch weight (C_in, C_out, KH, KW) read as `W (C_in x C_out*KH*KW)`.
 
 use std::cell::RefCell;
+use std::mem::MaybeUninit;
 
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -66,10 +67,21 @@ pub(crate) fn patches_matmul(
 ) -> Vec<f32> {
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     assert!(image.len() >= n * il && w.len() >= o * k && bias.is_none_or(|b| b.len() >= o));
-    let mut out = vec![0f32; n * o * g];
+    if k == 0 {
+        // No taps: the sums are empty (and gemm is not asked to write an m x n block from
+        // nothing).
+        let mut out = vec![0f32; n * o * g];
+        if let Some(b) = bias {
+            for (i, row) in out.chunks_mut(g.max(1)).enumerate() {
+                row.fill(b[i % o]);
+            }
+        }
+        return out;
+    }
     let rows = tile_rows(p, k, n);
     let tiles = p.oh.div_ceil(rows);
-    let out_ptr = SendPtr(out.as_mut_ptr());
+    let mut out = unwritten_vec(n * o * g);
+    let out_ptr = SendPtr(out.as_mut_ptr() as *mut f32);
     (0..n * tiles).into_par_iter().for_each(|item| {
         let (ni, ti) = (item / tiles, item % tiles);
         let (r0, r1) = (ti * rows, ((ti + 1) * rows).min(p.oh));
@@ -77,17 +89,20 @@ pub(crate) fn patches_matmul(
         let out_ptr = out_ptr;
         with_scratch(k * t, |cols| {
             im2col(p, &image[ni * il..(ni + 1) * il], r0, r1, cols);
-            // SAFETY: this task alone writes columns [r0*ow, r1*ow) of image ni's O x G block,
-            // which lies inside `out` (n*o*g floats); row stride g.
+            // SAFETY: this task alone writes columns [r0*ow, r1*ow) of image ni's
+            // O x G block, which lies inside the n*o*g floats; row stride g.
             let dst = unsafe { out_ptr.0.add(ni * o * g + r0 * p.ow) };
             if let Some(b) = bias {
                 for (oi, &bv) in b.iter().enumerate().take(o) {
-                    // SAFETY: as above, row oi of this tile.
-                    unsafe { std::slice::from_raw_parts_mut(dst.add(oi * g), t) }.fill(bv);
+                    // SAFETY: as above, row oi of this tile (uninitialised until now).
+                    unsafe {
+                        std::slice::from_raw_parts_mut(dst.add(oi * g) as *mut MaybeUninit<f32>, t)
+                    }
+                    .fill(MaybeUninit::new(bv));
                 }
             }
-            // SAFETY: m = o rows of t columns at row stride g from `dst`, all inside this
-            // task's part of `out`; w holds o*k and cols k*t floats.
+            // SAFETY: m = o rows of t columns at row stride g from `dst`, all inside
+            // this task's part of the output; w holds o*k and cols k*t floats.
             unsafe {
                 gemm::gemm(
                     o,
@@ -113,7 +128,29 @@ pub(crate) fn patches_matmul(
             }
         });
     });
-    out
+    // SAFETY: the tiles partition images x grid rows, and each wrote all o rows of its t
+    // columns (bias first, or gemm without reading the destination).
+    unsafe { assume_written(out) }
+}
+
+/// `len` floats to be written before they are read: no zeroing pass over memory about to be
+/// overwritten (zeroing was ~5 % of a batch-1 encode). See [`assume_written`].
+fn unwritten_vec(len: usize) -> Vec<MaybeUninit<f32>> {
+    let mut v = Vec::with_capacity(len);
+    // SAFETY: MaybeUninit needs no initialisation; the capacity is len.
+    unsafe { v.set_len(len) };
+    v
+}
+
+/// The floats of an [`unwritten_vec`] once all are written.
+///
+/// # Safety
+/// Every element of `v` must have been written.
+unsafe fn assume_written(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
+    let mut v = std::mem::ManuallyDrop::new(v);
+    // SAFETY: the same allocation, length and capacity; f32 and MaybeUninit<f32> share a
+    // layout; every element is initialised (the caller's contract).
+    unsafe { Vec::from_raw_parts(v.as_mut_ptr() as *mut f32, v.len(), v.capacity()) }
 }
 
 /// `image[n] = col2im(W^T * grid[n])` for W (O x K), grid (N, O, G); the image starts from
@@ -129,12 +166,17 @@ pub(crate) fn matmul_col2im(
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     let plane = p.h * p.w;
     assert!(grid.len() >= n * o * g && w.len() >= o * k && bias.is_none_or(|b| b.len() >= p.c));
-    let mut out = vec![0f32; n * il];
-    if let Some(b) = bias {
-        out.par_chunks_mut(plane)
-            .enumerate()
-            .for_each(|(i, pl)| pl.fill(b[i % p.c]));
-    }
+    let mut out = match bias {
+        Some(b) if plane > 0 => {
+            let mut v = unwritten_vec(n * il);
+            v.par_chunks_mut(plane)
+                .enumerate()
+                .for_each(|(i, pl)| pl.fill(MaybeUninit::new(b[i % p.c])));
+            // SAFETY: n*il is a whole number of planes, and every plane was just filled.
+            unsafe { assume_written(v) }
+        }
+        _ => vec![0f32; n * il],
+    };
     if n == 0 || il == 0 {
         return out;
     }

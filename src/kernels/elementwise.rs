@@ -59,6 +59,43 @@ fn is_fast(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == candle_core::DType::F32
 }
 
+/// `exp(x) - 1` for `x <= 0`, within a few ulp of libm's `expm1f`, in straight-line arithmetic
+/// that the compiler vectorises (libm's scalar call was ~6 % of a batch-1 encode).
+///
+/// `x = n ln2 + r` with `|r| <= ln2 / 2`; `expm1(x) = 2^n expm1(r) + (2^n - 1)`: for n = 0 that is
+/// the polynomial alone (no cancellation near 0), for n < 0 the second term is at most -1/2, so
+/// nothing cancels either. Below -87, exp is under f32's normal range and the result is -1;
+/// positive `x` is taken as 0 (callers select `x` there); NaN stays NaN (a training run must see
+/// it, so no `max`/`min`, which would drop it).
+#[inline(always)]
+pub(crate) fn exp_m1_nonpositive(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer (SSE2 has no round).
+    const ROUND: f32 = 12_582_912.0;
+    #[allow(clippy::manual_clamp)] // clamp would turn NaN into a bound
+    let x = if x > 0.0 {
+        0.0
+    } else if x < -87.0 {
+        -87.0
+    } else {
+        x
+    };
+    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    // expm1(r) by its Taylor series to r^8 (|r| <= 0.347: truncation below 2e-9).
+    let p = 1.0 / 40320.0;
+    let p = p * r + 1.0 / 5040.0;
+    let p = p * r + 1.0 / 720.0;
+    let p = p * r + 1.0 / 120.0;
+    let p = p * r + 1.0 / 24.0;
+    let p = p * r + 1.0 / 6.0;
+    let p = p * r + 0.5;
+    let em1_r = (p * r) * r + r;
+    let two_n = f32::from_bits((((n as i32) + 127) as u32) << 23);
+    two_n * em1_r + (two_n - 1.0)
+}
+
 /// An activation, applied element-wise (also fused into the convolutions, see `conv.rs`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum Act {
@@ -71,10 +108,11 @@ impl Act {
     pub(crate) fn f(self, x: f32) -> f32 {
         match self {
             Act::Elu(alpha) => {
+                let neg = alpha * exp_m1_nonpositive(x);
                 if x > 0.0 {
                     x
                 } else {
-                    alpha * x.exp_m1()
+                    neg
                 }
             }
             Act::Relu => x.max(0.0),
@@ -324,4 +362,34 @@ pub fn sigmoid_masked_sse(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
     logits
         .contiguous()?
         .apply_op2(&target.contiguous()?.detach(), MaskedSse)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_m1_matches_libm_on_the_negative_axis() {
+        let mut worst = 0f64;
+        for i in 0..=2_000_000u32 {
+            // Dense near 0 (where expm1 needs relative accuracy), then out to -100.
+            let x = -(i as f32 / 2e6).powi(3) * 100.0;
+            let want = (x as f64).exp_m1();
+            let got = exp_m1_nonpositive(x) as f64;
+            let rel = if want == 0.0 {
+                got.abs()
+            } else {
+                ((got - want) / want).abs()
+            };
+            worst = worst.max(rel);
+        }
+        assert!(worst < 1e-6, "worst relative error {worst}");
+        assert_eq!(exp_m1_nonpositive(0.0), 0.0);
+        assert_eq!(exp_m1_nonpositive(-1000.0), -1.0);
+        assert_eq!(exp_m1_nonpositive(f32::NEG_INFINITY), -1.0);
+        assert!(exp_m1_nonpositive(f32::NAN).is_nan());
+        assert!(Act::Elu(1.0).f(f32::NAN).is_nan());
+        assert_eq!(Act::Elu(1.0).f(3.5), 3.5);
+        assert_eq!(Act::Elu(1.0).f(f32::MAX), f32::MAX);
+    }
 }
