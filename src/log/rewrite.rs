@@ -7,20 +7,17 @@
 //! family (an image channel reuses the input's image schema), each message with the header of
 //! its frame and the log and publish time of its source message, written right after it.
 //!
-//! Reading, transforming and writing run at the same time and stream: a reader thread reads
-//! and decompresses records and hands each frame to rayon as soon as it is read (frames are
-//! decoded and transformed in parallel, each on its own task); this thread writes every record
-//! in input order, a frame's derived messages right after it once its task is done. At most
-//! [`IN_FLIGHT_FRAMES`] frames and [`IN_FLIGHT_BYTES`] of input are between reading and
-//! writing, whatever the log's length, so memory is bounded; the output is the same, byte for
-//! byte, however the tasks are scheduled. The output is written to a temporary file in its
-//! folder and renamed at the end: an error or an interrupt leaves no file, and the input is
-//! never overwritten.
+//! Frames are decoded and transformed in parallel (rayon) in batches of [`BATCH_FRAMES`],
+//! written in input order; reading, transforming and writing run at the same time, on three
+//! batches, and memory is bounded by those three. The output is written to a temporary
+//! file in its folder and renamed at the end: an error or an interrupt leaves no file, and the
+//! input is never overwritten.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
-use std::sync::mpsc::Receiver;
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::Arc;
+
+use rayon::prelude::*;
 
 use super::discovery::{self, StreamPlan};
 use super::frames::{decode, strictly, PendingFrame};
@@ -30,13 +27,12 @@ use super::{DepthFrame, Derived, FrameItem, Log, ReadOptions, RewriteSummary};
 use crate::msg::{self, RawImage, SchemaKind};
 use crate::{Error, Result};
 
-/// Frames read but not yet written, at most: enough to keep every core busy while the writer
-/// waits for the oldest frame (and the reader runs ahead), few enough to bound memory.
-pub const IN_FLIGHT_FRAMES: usize = 16;
+/// Frames decoded and transformed together.
+pub const BATCH_FRAMES: usize = 16;
 
-/// Bytes of input records read but not yet written, at most (a single larger record still
-/// passes, alone).
-pub const IN_FLIGHT_BYTES: usize = 64 << 20;
+/// Bytes of input held at most before a batch is handed on, whatever its frame count (three
+/// batches and what they derive are in memory at most).
+const BATCH_BYTES: usize = 32 << 20;
 
 /// The transform a command applies to each depth frame.
 pub type Transform<'a> = &'a (dyn Fn(&DepthFrame) -> Result<Vec<Derived>> + Sync);
@@ -93,70 +89,14 @@ pub fn check_not_input(input: &Path, output: &Path) -> Result<()> {
     Ok(())
 }
 
-/// A record on its way from the reader to the writer, in input order.
-enum Entry {
+/// A record waiting in the batch.
+enum Item {
     Copy(Rec),
-    /// A frame being decoded and transformed: its task sends the record back with the outcome.
     Frame {
         plan: Arc<StreamPlan>,
-        done: Receiver<(Rec, Result<Outcome>)>,
+        index: u64,
+        rec: Rec,
     },
-}
-
-/// What the reader may hold ahead of the writer: frames and bytes, taken before a record is
-/// handed on and given back once it is written. Closed when the writer stops, so that a reader
-/// waiting for room stops too.
-struct Budget {
-    held: Mutex<(usize, usize, bool)>,
-    freed: Condvar,
-}
-
-impl Budget {
-    fn new() -> Self {
-        Budget {
-            held: Mutex::new((0, 0, false)),
-            freed: Condvar::new(),
-        }
-    }
-
-    /// Waits until `frames` and `bytes` fit (or nothing is held); false once closed.
-    fn take(&self, frames: usize, bytes: usize) -> bool {
-        let mut held = self.held.lock().unwrap_or_else(|e| e.into_inner());
-        loop {
-            let (f, b, closed) = *held;
-            if closed {
-                return false;
-            }
-            if (f + frames <= IN_FLIGHT_FRAMES && b + bytes <= IN_FLIGHT_BYTES)
-                || (f == 0 && b == 0)
-            {
-                *held = (f + frames, b + bytes, false);
-                return true;
-            }
-            held = self.freed.wait(held).unwrap_or_else(|e| e.into_inner());
-        }
-    }
-
-    fn give(&self, frames: usize, bytes: usize) {
-        let mut held = self.held.lock().unwrap_or_else(|e| e.into_inner());
-        held.0 -= frames;
-        held.1 -= bytes;
-        self.freed.notify_all();
-    }
-
-    fn close(&self) {
-        self.held.lock().unwrap_or_else(|e| e.into_inner()).2 = true;
-        self.freed.notify_all();
-    }
-}
-
-/// Closes the budget when the writer stops, however it stops.
-struct CloseOnDrop<'a>(&'a Budget);
-
-impl Drop for CloseOnDrop<'_> {
-    fn drop(&mut self) {
-        self.0.close();
-    }
 }
 
 /// What became of a frame: messages to add after it, or a skip.
@@ -251,85 +191,75 @@ fn run(
     };
 
     let mut stream = log.stream(opts.recover, true)?;
-    // A reader thread reads and decompresses records and spawns a rayon task per frame (decode
-    // and transform); this thread writes the records in input order, waiting for each frame's
-    // task. The budget bounds what is between the two. No batches: the cores stay busy from the
-    // first frame to the last, and the writer overlaps the reading and computing.
-    let budget = Budget::new();
-    let (tx, rx) = std::sync::mpsc::channel::<Entry>();
+    // Three stages on their own threads, each batch handed on when the next stage takes it: this
+    // thread reads and decompresses, a compute thread decodes and transforms the frames of the
+    // batch before (on rayon's threads), a writer thread compresses and writes the one before
+    // that. Reading, computing and writing overlap; at most three batches are in memory (one
+    // per stage), whatever the log's length.
     let (written, read_result) = std::thread::scope(|scope| {
-        let budget = &budget;
-        let stream = &mut stream;
-        let by_channel = &by_channel;
-        let reader = scope.spawn(move || -> Result<()> {
-            rayon::in_place_scope(|tasks| {
-                let mut counters: HashMap<String, u64> = HashMap::new();
-                while let Some(group) = stream.next_group() {
-                    let group = group?;
-                    for rec in group.records {
-                        if super::interrupt::requested() {
-                            return Err(Error::Interrupted);
-                        }
-                        let plan = match (&rec, transform) {
-                            (Rec::Message { channel_id, .. }, Some(t)) => {
-                                by_channel.get(channel_id).map(|p| (p.clone(), t))
-                            }
-                            _ => None,
-                        };
-                        // A closed budget or queue means the writer stopped (on an error: it
-                        // reports it).
-                        if !budget.take(plan.is_some() as usize, rec_bytes(&rec)) {
-                            return Ok(());
-                        }
-                        let entry = match plan {
-                            Some((plan, t)) => {
-                                let c = counters.entry(plan.topic.clone()).or_insert(0);
-                                let index = *c;
-                                *c += 1;
-                                let (done_tx, done) = std::sync::mpsc::sync_channel(1);
-                                let task_plan = plan.clone();
-                                tasks.spawn(move |_| {
-                                    let outcome = process(&task_plan, index, &rec, opts, input, t);
-                                    // Nobody waits for it when the writer stopped.
-                                    let _ = done_tx.send((rec, outcome));
-                                });
-                                Entry::Frame { plan, done }
-                            }
-                            None => Entry::Copy(rec),
-                        };
-                        if tx.send(entry).is_err() {
-                            return Ok(());
-                        }
-                    }
-                }
-                Ok(())
-            })
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<Item>>(0);
+        let (tx_out, rx_out) = std::sync::mpsc::sync_channel::<Batch>(0);
+        let writer = scope.spawn(move || -> Result<State> {
+            for (items, outcomes) in rx_out {
+                st.write_batch(items, outcomes)?;
+            }
+            Ok(st)
         });
-        let written = (|| -> Result<State> {
-            let _close = CloseOnDrop(budget);
-            for entry in rx {
-                match entry {
-                    Entry::Copy(rec) => {
-                        let bytes = rec_bytes(&rec);
-                        st.copy(rec)?;
-                        budget.give(0, bytes);
+        scope.spawn(move || {
+            for batch in rx {
+                let outcomes = compute(&batch, transform, opts, input);
+                // A closed queue means the writer stopped on an error: it reports it.
+                if tx_out.send((batch, outcomes)).is_err() {
+                    return;
+                }
+            }
+        });
+        let read_result = (|| -> Result<()> {
+            let mut counters: HashMap<String, u64> = HashMap::new();
+            let mut batch: Vec<Item> = Vec::new();
+            let (mut batch_frames, mut batch_bytes) = (0usize, 0usize);
+            let send = |batch: Vec<Item>| -> Result<bool> {
+                if super::interrupt::requested() {
+                    return Err(Error::Interrupted);
+                }
+                // A closed queue means a later stage stopped (the writer on an error: it
+                // reports it).
+                Ok(tx.send(batch).is_ok())
+            };
+            while let Some(group) = stream.next_group() {
+                let group = group?;
+                for rec in group.records {
+                    batch_bytes += rec_bytes(&rec);
+                    match (&rec, transform) {
+                        (Rec::Message { channel_id, .. }, Some(_))
+                            if by_channel.contains_key(channel_id) =>
+                        {
+                            let plan = by_channel[channel_id].clone();
+                            let c = counters.entry(plan.topic.clone()).or_insert(0);
+                            let index = *c;
+                            *c += 1;
+                            batch.push(Item::Frame { plan, index, rec });
+                            batch_frames += 1;
+                        }
+                        _ => batch.push(Item::Copy(rec)),
                     }
-                    Entry::Frame { plan, done } => {
-                        let (rec, outcome) = done.recv().map_err(|_| {
-                            Error::log(input, "internal: a frame's task ended without a result")
-                        })?;
-                        let bytes = rec_bytes(&rec);
-                        st.write_frame(&plan, rec, outcome)?;
-                        budget.give(1, bytes);
+                    if batch_frames >= BATCH_FRAMES || batch_bytes >= BATCH_BYTES {
+                        if !send(std::mem::take(&mut batch))? {
+                            return Ok(());
+                        }
+                        batch_frames = 0;
+                        batch_bytes = 0;
                     }
                 }
             }
-            Ok(st)
+            send(batch)?;
+            Ok(())
         })();
-        let read_result = reader
+        drop(tx);
+        let st = writer
             .join()
-            .unwrap_or_else(|_| Err(Error::log(input, "internal: the reader thread panicked")));
-        (written, read_result)
+            .unwrap_or_else(|_| Err(Error::log(output, "internal: the writer thread panicked")));
+        (st, read_result)
     });
     // The writer's error is the cause when both failed (reading stops when the writer does).
     let mut st = written?;
@@ -361,6 +291,30 @@ fn rec_bytes(rec: &Rec) -> usize {
         | Rec::Schema { data, .. }
         | Rec::Private { data, .. } => data.len() + 64,
         _ => 256,
+    }
+}
+
+/// A batch of records with what became of its frames.
+type Batch = (Vec<Item>, Vec<Option<Result<Outcome>>>);
+
+/// Decodes and transforms the frames of a batch in parallel.
+fn compute(
+    batch: &[Item],
+    transform: Option<Transform<'_>>,
+    opts: &ReadOptions,
+    input: &Path,
+) -> Vec<Option<Result<Outcome>>> {
+    match transform {
+        Some(t) => batch
+            .par_iter()
+            .map(|item| match item {
+                Item::Frame { plan, index, rec } => {
+                    Some(process(plan, *index, rec, opts, input, t))
+                }
+                Item::Copy(_) => None,
+            })
+            .collect(),
+        None => batch.iter().map(|_| None).collect(),
     }
 }
 
@@ -469,54 +423,66 @@ fn process(
 }
 
 impl State<'_> {
-    /// Writes a frame's record and what its task derived (or records the skip).
-    fn write_frame(&mut self, plan: &StreamPlan, rec: Rec, outcome: Result<Outcome>) -> Result<()> {
+    fn write_batch(
+        &mut self,
+        batch: Vec<Item>,
+        outcomes: Vec<Option<Result<Outcome>>>,
+    ) -> Result<()> {
         let (opts, input) = (self.opts, self.input);
-        let Rec::Message {
-            sequence,
-            log_time,
-            publish_time,
-            ..
-        } = rec
-        else {
-            return Ok(());
-        };
-        self.copy(rec)?;
-        match outcome? {
-            Outcome::Added(msgs) => {
-                self.summary.frames += 1;
-                for (suffix, kind, bytes) in msgs {
-                    let channel_id = self.derived_channel(plan, &suffix, kind)?;
-                    let header = mcap::records::MessageHeader {
-                        channel_id,
+        for (item, outcome) in batch.into_iter().zip(outcomes) {
+            match item {
+                Item::Copy(rec) => self.copy(rec)?,
+                Item::Frame { plan, rec, .. } => {
+                    let Rec::Message {
                         sequence,
                         log_time,
                         publish_time,
+                        ..
+                    } = rec
+                    else {
+                        continue;
                     };
-                    self.w
-                        .write_to_known_channel(&header, &bytes)
-                        .map_err(|e| mcap_err(self.output, e))?;
-                    self.summary.messages_added += 1;
+                    self.copy(rec)?;
+                    match outcome {
+                        Some(Ok(Outcome::Added(msgs))) => {
+                            self.summary.frames += 1;
+                            for (suffix, kind, bytes) in msgs {
+                                let channel_id = self.derived_channel(&plan, &suffix, kind)?;
+                                let header = mcap::records::MessageHeader {
+                                    channel_id,
+                                    sequence,
+                                    log_time,
+                                    publish_time,
+                                };
+                                self.w
+                                    .write_to_known_channel(&header, &bytes)
+                                    .map_err(|e| mcap_err(self.output, e))?;
+                                self.summary.messages_added += 1;
+                            }
+                        }
+                        Some(Ok(Outcome::Skipped {
+                            topic,
+                            log_time_ns,
+                            reason,
+                        })) => {
+                            strictly(
+                                FrameItem::Skipped {
+                                    topic: topic.clone(),
+                                    log_time_ns,
+                                    reason: reason.clone(),
+                                },
+                                opts.strict,
+                                input,
+                            )?;
+                            self.summary.skipped.push((topic, log_time_ns, reason));
+                        }
+                        Some(Err(e)) => return Err(e),
+                        None => {}
+                    }
+                    self.progress.inc(1);
                 }
             }
-            Outcome::Skipped {
-                topic,
-                log_time_ns,
-                reason,
-            } => {
-                strictly(
-                    FrameItem::Skipped {
-                        topic: topic.clone(),
-                        log_time_ns,
-                        reason: reason.clone(),
-                    },
-                    opts.strict,
-                    input,
-                )?;
-                self.summary.skipped.push((topic, log_time_ns, reason));
-            }
         }
-        self.progress.inc(1);
         Ok(())
     }
 
