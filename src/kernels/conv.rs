@@ -47,13 +47,32 @@ struct SendPtr(*mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
-/// Grid rows per tile: within the cache budget, and small enough that `n` images give every
-/// thread at least two tiles.
+/// Grid positions below which a tile starves the GEMM: 6 columns ran at a quarter of the speed
+/// of 48 here (gemm packs the whole weight matrix for every call).
+const MIN_TILE_COLS: usize = 48;
+
+/// Output-channel rows per GEMM call that still run at full speed when a grid is split by
+/// channels instead of positions (32 rows ran at half the speed of 64 on narrow tiles).
+const MIN_CHANNEL_ROWS: usize = 64;
+
+/// Grid rows per tile: within the cache budget, small enough that `n` images give every
+/// thread at least two tiles, but not narrower than [`MIN_TILE_COLS`] positions.
 fn tile_rows(p: &Patch, kdim: usize, n: usize) -> usize {
     let by_cache = (TILE_BYTES / (kdim * p.ow * 4).max(1)).max(1);
     let want_tiles = (2 * rayon::current_num_threads()).div_ceil(n.max(1));
     let by_threads = p.oh.div_ceil(want_tiles).max(1);
-    by_cache.min(by_threads).clamp(1, p.oh.max(1))
+    let at_least = MIN_TILE_COLS.div_ceil(p.ow.max(1)).min(by_cache);
+    by_cache.min(by_threads).max(at_least).clamp(1, p.oh.max(1))
+}
+
+/// How many parts a tile's output channels are split into: more than one only when the grid
+/// gives the threads too few tiles (the small grids at the end of the encoder).
+fn channel_parts(o: usize, items: usize) -> usize {
+    let want = 2 * rayon::current_num_threads();
+    if items >= want {
+        return 1;
+    }
+    (want / items.max(1)).clamp(1, (o / MIN_CHANNEL_ROWS).max(1))
 }
 
 /// `grid[n] (O x G) = W (O x K) * im2col(image[n])`, plus `bias[o]` on row o when given.
@@ -80,20 +99,25 @@ pub(crate) fn patches_matmul(
     }
     let rows = tile_rows(p, k, n);
     let tiles = p.oh.div_ceil(rows);
+    let parts = channel_parts(o, n * tiles);
+    // Channel blocks in whole SIMD rows (16 floats), as gemm's kernels like them.
+    let block = o.div_ceil(parts).div_ceil(16) * 16;
+    let parts = o.div_ceil(block.max(1)).max(1);
     let mut out = unwritten_vec(n * o * g);
     let out_ptr = SendPtr(out.as_mut_ptr() as *mut f32);
-    (0..n * tiles).into_par_iter().for_each(|item| {
-        let (ni, ti) = (item / tiles, item % tiles);
+    (0..n * tiles * parts).into_par_iter().for_each(|item| {
+        let (ni, ti, pi) = (item / (tiles * parts), item / parts % tiles, item % parts);
         let (r0, r1) = (ti * rows, ((ti + 1) * rows).min(p.oh));
+        let (o0, o1) = ((pi * block).min(o), ((pi + 1) * block).min(o));
         let t = (r1 - r0) * p.ow;
         let out_ptr = out_ptr;
         with_scratch(k * t, |cols| {
             im2col(p, &image[ni * il..(ni + 1) * il], r0, r1, cols);
-            // SAFETY: this task alone writes columns [r0*ow, r1*ow) of image ni's
-            // O x G block, which lies inside the n*o*g floats; row stride g.
-            let dst = unsafe { out_ptr.0.add(ni * o * g + r0 * p.ow) };
+            // SAFETY: this task alone writes columns [r0*ow, r1*ow) of rows [o0, o1) of image
+            // ni's O x G block, which lies inside the n*o*g floats; row stride g.
+            let dst = unsafe { out_ptr.0.add((ni * o + o0) * g + r0 * p.ow) };
             if let Some(b) = bias {
-                for (oi, &bv) in b.iter().enumerate().take(o) {
+                for (oi, &bv) in b[o0..o1].iter().enumerate() {
                     // SAFETY: as above, row oi of this tile (uninitialised until now).
                     unsafe {
                         std::slice::from_raw_parts_mut(dst.add(oi * g) as *mut MaybeUninit<f32>, t)
@@ -101,18 +125,18 @@ pub(crate) fn patches_matmul(
                     .fill(MaybeUninit::new(bv));
                 }
             }
-            // SAFETY: m = o rows of t columns at row stride g from `dst`, all inside
-            // this task's part of the output; w holds o*k and cols k*t floats.
+            // SAFETY: m = o1 - o0 rows of t columns at row stride g from `dst`, all inside
+            // this task's part of the output; w from row o0 holds (o - o0)*k floats, cols k*t.
             unsafe {
                 gemm::gemm(
-                    o,
+                    o1 - o0,
                     t,
                     k,
                     dst,
                     1,
                     g as isize,
                     bias.is_some(),
-                    w.as_ptr(),
+                    w[o0 * k..].as_ptr(),
                     1,
                     k as isize,
                     cols.as_ptr(),
@@ -128,8 +152,8 @@ pub(crate) fn patches_matmul(
             }
         });
     });
-    // SAFETY: the tiles partition images x grid rows, and each wrote all o rows of its t
-    // columns (bias first, or gemm without reading the destination).
+    // SAFETY: the items partition images x grid rows x channel blocks, and each wrote all its
+    // rows of its t columns (bias first, or gemm without reading the destination).
     unsafe { assume_written(out) }
 }
 
