@@ -17,12 +17,12 @@
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::fs::File;
-use std::io::{BufReader, Read, Seek, SeekFrom};
+use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 
-use crate::log::reader::{McapReader, MAGIC, MAX_RECORD_BYTES};
-use crate::log::records::{op, parse, split_records, Cursor, Rec};
+use crate::log::reader::{read_summary_section, McapReader, MAGIC, MAX_RECORD_BYTES};
+use crate::log::records::{op, parse, split_records, Rec};
 use crate::log::{MessageSource, SourceChannel, SourceMessage, SourceSchema};
 use crate::{Error, Result};
 
@@ -602,44 +602,13 @@ fn mcap_err(shown: &Path, e: impl std::fmt::Display) -> Error {
 /// The file's channels (id, channel with its schema) from its summary section: `None` where
 /// the file has no footer or summary that reads whole (an unfinished file: the caller scans).
 fn read_mcap_summary(shown: &Path, path: &Path) -> Result<Option<Vec<(u16, SourceChannel)>>> {
-    const FOOTER_LEN: u64 = 9 + 20;
     let mut file = File::open(path).map_err(|e| Error::io(shown, e))?;
     let file_len = file.metadata().map_err(|e| Error::io(shown, e))?.len();
-    let tail_len = FOOTER_LEN + MAGIC.len() as u64;
-    let Some(tail_at) = file_len.checked_sub(tail_len) else {
-        return Ok(None);
+    // Past the magic and header, and no bigger than dce reads.
+    let summary = match read_summary_section(&mut file, file_len, MAX_RECORD_BYTES) {
+        Some(s) if s.start >= MAGIC.len() as u64 && s.crc_holds() => s.bytes,
+        _ => return Ok(None),
     };
-    let mut tail = vec![0u8; tail_len as usize];
-    file.seek(SeekFrom::Start(tail_at))
-        .and_then(|_| file.read_exact(&mut tail))
-        .map_err(|e| Error::io(shown, e))?;
-    if &tail[FOOTER_LEN as usize..] != MAGIC || tail[0] != op::FOOTER {
-        return Ok(None);
-    }
-    let Ok(summary_start) = Cursor::new(&tail[9..], "footer").u64("summary_start") else {
-        return Ok(None);
-    };
-    // Past the magic and header, before the footer, and no bigger than dce reads.
-    if summary_start < MAGIC.len() as u64
-        || summary_start >= tail_at
-        || tail_at - summary_start > MAX_RECORD_BYTES
-    {
-        return Ok(None);
-    }
-    let mut summary = vec![0u8; (tail_at - summary_start) as usize];
-    file.seek(SeekFrom::Start(summary_start))
-        .and_then(|_| file.read_exact(&mut summary))
-        .map_err(|e| Error::io(shown, e))?;
-    // The summary CRC covers the summary section and the footer up to the CRC field.
-    let stored_crc = u32::from_le_bytes([tail[25], tail[26], tail[27], tail[28]]);
-    if stored_crc != 0 {
-        let mut h = crc32fast::Hasher::new();
-        h.update(&summary);
-        h.update(&tail[..25]);
-        if h.finalize() != stored_crc {
-            return Ok(None);
-        }
-    }
     let Ok(raw) = split_records(&summary) else {
         return Ok(None);
     };

@@ -719,25 +719,68 @@ fn valid_record_at(f: &mut File, at: u64, file_len: u64, chain: u32) -> bool {
     }
 }
 
-/// The summary's chunk index (empty when the file has no footer or summary that reads).
-fn read_chunk_index(path: &Path, file_len: u64) -> Option<Vec<ChunkIndexEntry>> {
+/// The summary section of an MCAP file, located through the footer at its end.
+pub(crate) struct SummarySection {
+    /// Where the section starts in the file (the footer's `summary_start`).
+    pub start: u64,
+    /// The section's records.
+    pub bytes: Vec<u8>,
+    /// The footer record, opcode to CRC.
+    footer: Vec<u8>,
+}
+
+impl SummarySection {
+    /// Whether the footer's CRC (over the section and the footer up to the CRC) holds, or is 0
+    /// (not computed by the writer).
+    pub fn crc_holds(&self) -> bool {
+        let stored = u32::from_le_bytes([
+            self.footer[25],
+            self.footer[26],
+            self.footer[27],
+            self.footer[28],
+        ]);
+        if stored == 0 {
+            return true;
+        }
+        let mut h = crc32fast::Hasher::new();
+        h.update(&self.bytes);
+        h.update(&self.footer[..25]);
+        h.finalize() == stored
+    }
+}
+
+/// The summary section of the `file_len`-byte MCAP `f`: `None` where the file does not end in a
+/// footer and the magic, the footer points outside the file, the section is longer than
+/// `max_len`, or a read fails.
+pub(crate) fn read_summary_section(
+    f: &mut File,
+    file_len: u64,
+    max_len: u64,
+) -> Option<SummarySection> {
     const FOOTER_LEN: u64 = 9 + 20;
-    let mut f = File::open(path).ok()?;
     let tail_at = file_len.checked_sub(FOOTER_LEN + MAGIC.len() as u64)?;
-    let tail = read_at(&mut f, tail_at, FOOTER_LEN + MAGIC.len() as u64)?;
+    let mut tail = read_at(f, tail_at, FOOTER_LEN + MAGIC.len() as u64)?;
     if &tail[FOOTER_LEN as usize..] != MAGIC || tail[0] != op::FOOTER {
         return None;
     }
     let mut c = records::Cursor::new(&tail[9..], "footer");
-    let summary_start = c.u64("summary_start").ok()?;
-    if summary_start == 0 || summary_start >= tail_at {
+    let start = c.u64("summary_start").ok()?;
+    if start == 0 || start >= tail_at || tail_at - start > max_len {
         return None;
     }
-    let summary_len = tail_at - summary_start;
-    if summary_len > MAX_RESYNC_RECORD_BYTES {
-        return None;
-    }
-    let summary = read_at(&mut f, summary_start, summary_len)?;
+    let bytes = read_at(f, start, tail_at - start)?;
+    tail.truncate(FOOTER_LEN as usize);
+    Some(SummarySection {
+        start,
+        bytes,
+        footer: tail,
+    })
+}
+
+/// The summary's chunk index (empty when the file has no footer or summary that reads).
+fn read_chunk_index(path: &Path, file_len: u64) -> Option<Vec<ChunkIndexEntry>> {
+    let mut f = File::open(path).ok()?;
+    let summary = read_summary_section(&mut f, file_len, MAX_RESYNC_RECORD_BYTES)?.bytes;
     let (raw, _) = records::split_records_prefix(&summary);
     let mut out = Vec::new();
     for (opcode, _, body) in raw {
