@@ -504,8 +504,9 @@ fn ros2_zstd_compressed_bags_read_as_their_plain_bytes() {
 /// The `bag_ros2` fuzz input that made the mcap crate's reader overflow a subtraction (an
 /// uncompressed chunk whose inner record runs past the chunk; fuzz/README.md). ROS 2 `.mcap`
 /// storage is read by dce's own MCAP reader now: a clear error naming the storage file, the
-/// chunk and the record. (Its summary does not read, and the chunk that holds its channels is
-/// the damaged one, so opening the bag already fails.)
+/// chunk and the record. (Its summary does not read; opening the bag passes over the damage to
+/// find the channels before it, as `--recover` would, and the messages pass fails there unless
+/// `--recover` is given.)
 #[test]
 fn ros2_mcap_record_past_its_chunk_is_an_error_naming_the_storage_file() {
     let input = std::fs::read(
@@ -528,13 +529,31 @@ fn ros2_mcap_record_past_its_chunk_is_an_error_naming_the_storage_file() {
     assert!(matches!(err, dce::Error::Log { .. }), "{text}");
     assert!(
         text.contains("bag_0.mcap: MCAP storage file: chunk 0 at byte 43")
-            && text.contains("record at byte 9735 of its records claims 10501 bytes"),
+            && text.contains("record at byte 9735 of its records claims 10501 bytes")
+            && text.contains("pass --recover"),
         "{text}"
     );
-    // `Log::open` (every command) says the same.
-    let text = dce::log::Log::open(dir.path()).unwrap_err().to_string();
+    // Every command (through `Log`) says the same on its first pass.
+    let log = dce::log::Log::open(dir.path()).unwrap();
+    let text = log.channels().unwrap_err().to_string();
     assert!(
         text.contains("bag_0.mcap") && text.contains("chunk 0"),
         "{text}"
+    );
+    // With --recover the damage is reported as lost, not an error.
+    let mut source = bag::open(dir.path()).unwrap();
+    source.set_recover(true);
+    let lost: Vec<String> = source
+        .messages()
+        .filter_map(|m| m.err().map(|e| e.to_string()))
+        .collect();
+    assert!(
+        lost.iter()
+            .any(|l| l.contains("bag_0.mcap") && l.contains("chunk 0 at byte 43")),
+        "{lost:?}"
+    );
+    assert!(
+        lost.iter().all(|l| !l.contains("pass --recover")),
+        "{lost:?}"
     );
 }

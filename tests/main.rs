@@ -9,6 +9,7 @@ mod log_support;
 
 mod bad_input;
 mod bag;
+mod bag_recover;
 mod baselines;
 mod collide;
 mod collision;

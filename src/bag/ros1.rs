@@ -148,6 +148,8 @@ pub struct Ros1Bag {
     channel_of_conn: HashMap<u32, usize>,
     plan: Plan,
     warnings: Vec<String>,
+    /// `--recover` for the next messages pass ([`MessageSource::set_recover`]).
+    recover: bool,
 }
 
 impl std::fmt::Debug for Ros1Bag {
@@ -186,6 +188,7 @@ impl Ros1Bag {
                 damage: None,
             },
             warnings: Vec::new(),
+            recover: false,
         };
         let mut magic = [0u8; MAGIC.len()];
         bag.file
@@ -441,8 +444,11 @@ impl Ros1Bag {
     }
 
     /// Without an index: walk every top-level record for the connections (inside chunks too).
-    /// Damage stops the walk: what came before stays readable and the damage is reported as the
-    /// last item of the message stream (and as a warning now).
+    /// A chunk whose contents are damaged (its record whole) is passed over: the messages pass
+    /// meets it again, and fails there or, with `--recover`, reports it lost. Damage to the
+    /// records themselves (a length that runs past the file: a truncated tail) stops the walk:
+    /// what came before stays readable and the damage is reported as the last item of the
+    /// message stream (and as a warning now).
     fn scan(&mut self) -> Result<()> {
         let mut offset = self.first_record;
         let mut damage = None;
@@ -452,13 +458,14 @@ impl Ros1Bag {
                 match op {
                     OP_CONNECTION => self.add_connection(&record)?,
                     OP_CHUNK => {
-                        let data = self.decompress_chunk(&record)?;
-                        for inner in ChunkRecords::new(&data) {
-                            let (inner_offset, fields, payload) =
-                                inner.map_err(|(at, r)| self.chunk_err(record.offset, at, r))?;
-                            if fields.op().ok() == Some(OP_CONNECTION) {
-                                let (conn, channel) = connection_channel(&fields, payload)
-                                    .map_err(|r| self.chunk_err(record.offset, inner_offset, r))?;
+                        let Ok(data) = self.decompress_chunk(&record) else {
+                            return Ok(end);
+                        };
+                        for (_, fields, payload) in ChunkRecords::new(&data).map_while(|r| r.ok()) {
+                            if fields.op().ok() != Some(OP_CONNECTION) {
+                                continue;
+                            }
+                            if let Ok((conn, channel)) = connection_channel(&fields, payload) {
                                 self.insert_channel(conn, channel, record.offset)?;
                             }
                         }
@@ -476,7 +483,11 @@ impl Ros1Bag {
                     self.warnings.push(format!(
                         "{e}: the messages before it are read, the rest is lost"
                     ));
-                    damage = Some(e.to_string());
+                    damage = Some(format!(
+                        "{}; everything from byte {offset} on ({} bytes) could not be read",
+                        reason_of(&e),
+                        self.file_len - offset
+                    ));
                     break;
                 }
             }
@@ -563,6 +574,99 @@ impl Ros1Bag {
             .get(&conn)
             .ok_or_else(|| format!("message of connection {conn}, which the bag never declares"))?;
         Ok((time_ns, self.channels[index].id))
+    }
+}
+
+/// The reason of an error without the file name (for a note that adds to it).
+fn reason_of(e: &Error) -> String {
+    match e {
+        Error::Log { reason, .. } => reason.clone(),
+        other => other.to_string(),
+    }
+}
+
+/// What a chunk held, as the index says: message counts per connection and log-time range.
+#[derive(Debug, Default)]
+struct ChunkSummary {
+    counts: BTreeMap<u32, u64>,
+    times: Option<(u64, u64)>,
+}
+
+impl ChunkSummary {
+    /// "12 messages (/a: 6, /b: 6) of log time S to E ns", or "" when nothing is known.
+    fn describe(&self, bag: &Ros1Bag) -> String {
+        let total: u64 = self.counts.values().sum();
+        if total == 0 {
+            return String::new();
+        }
+        let topics: Vec<String> = self
+            .counts
+            .iter()
+            .filter(|(_, &n)| n > 0)
+            .map(|(conn, n)| {
+                let topic = bag
+                    .channel_of_conn
+                    .get(conn)
+                    .map(|&i| bag.channels[i].topic.clone())
+                    .unwrap_or_else(|| format!("connection {conn}"));
+                format!("{topic}: {n}")
+            })
+            .collect();
+        let times = self
+            .times
+            .map(|(a, b)| format!(" of log time {a} to {b} ns"))
+            .unwrap_or_default();
+        format!("{total} messages ({}){times}", topics.join(", "))
+    }
+}
+
+impl Ros1Bag {
+    /// With `recover`: the note for a chunk passed over, `e` the damage found in it.
+    fn lost_chunk(&self, offset: u64, e: &Error, summary: &ChunkSummary) -> Error {
+        let what = summary.describe(self);
+        let lost = if what.is_empty() {
+            "skipped the chunk (the index data after it does not say what it held)".to_string()
+        } else {
+            format!("skipped the chunk, which held {what}")
+        };
+        let reason = reason_of(e);
+        let reason = if reason.contains(&format!("at byte {offset}")) {
+            reason
+        } else {
+            format!("chunk at byte {offset}: {reason}")
+        };
+        Error::log(&self.path, format!("{reason}; {lost}"))
+    }
+
+    /// The index data records right after a chunk (scanned bags): what the chunk held, and
+    /// where the record after them starts.
+    fn index_data_after(&mut self, mut offset: u64, end: u64) -> (ChunkSummary, u64) {
+        let mut summary = ChunkSummary::default();
+        while offset < end {
+            let Ok((record, next)) = self.read_record_with_end(offset) else {
+                break;
+            };
+            if record.fields.op().ok() != Some(OP_INDEX_DATA) {
+                break;
+            }
+            let (Ok(conn), Ok(count)) = (record.fields.u32("conn"), record.fields.u32("count"))
+            else {
+                break;
+            };
+            *summary.counts.entry(conn).or_default() += u64::from(count);
+            // ver 1: count entries of (u32 sec, u32 nsec, u32 offset).
+            for entry in record.data.chunks_exact(12) {
+                let sec = u32::from_le_bytes([entry[0], entry[1], entry[2], entry[3]]) as u64;
+                let nsec = u32::from_le_bytes([entry[4], entry[5], entry[6], entry[7]]) as u64;
+                let t = sec * 1_000_000_000 + nsec;
+                summary.times = Some(match summary.times {
+                    None => (t, t),
+                    Some((a, b)) => (a.min(t), b.max(t)),
+                });
+            }
+            offset = next;
+        }
+        (summary, offset)
     }
 }
 
@@ -700,9 +804,11 @@ struct IndexedMessages<'a> {
 }
 
 impl IndexedMessages<'_> {
+    /// Reads chunk `index` into the merge; damage leaves the merge as it was.
     fn load_chunk(&mut self, index: usize) -> Result<()> {
         let chunk = &self.chunks[index];
         let messages = self.bag.read_chunk_messages(chunk.offset)?;
+        let mut loaded = Vec::with_capacity(messages.len());
         // The index is checked against what the chunk holds, so damage that still decompresses
         // (or an index of another file) is found instead of silently losing messages.
         let mut counts: BTreeMap<u32, u32> = BTreeMap::new();
@@ -725,7 +831,7 @@ impl IndexedMessages<'_> {
             *counts
                 .entry(conn_of.get(&channel).copied().unwrap_or_default())
                 .or_default() += 1;
-            self.pending.push(Reverse(Pending {
+            loaded.push(Reverse(Pending {
                 time_ns,
                 order: (index, i),
                 channel,
@@ -746,6 +852,7 @@ impl IndexedMessages<'_> {
                 ),
             ));
         }
+        self.pending.extend(loaded);
         Ok(())
     }
 }
@@ -767,8 +874,21 @@ impl Iterator for IndexedMessages<'_> {
             let index = self.next_chunk;
             self.next_chunk += 1;
             if let Err(e) = self.load_chunk(index) {
-                self.done = true;
-                return Some(Err(e));
+                if !self.bag.recover {
+                    self.done = true;
+                    return Some(Err(e));
+                }
+                // Go on with the next chunk; what this one held is known from the index.
+                let chunk = &self.chunks[index];
+                let summary = ChunkSummary {
+                    counts: chunk
+                        .counts
+                        .iter()
+                        .map(|(&c, &n)| (c, u64::from(n)))
+                        .collect(),
+                    times: Some((chunk.start_ns, chunk.end_ns)),
+                };
+                return Some(Err(self.bag.lost_chunk(chunk.offset, &e, &summary)));
             }
         }
         let Reverse(p) = self.pending.pop()?;
@@ -801,11 +921,27 @@ impl ScannedMessages<'_> {
     fn next_batch(&mut self) -> Result<bool> {
         while self.offset < self.end {
             let offset = self.offset;
-            let (record, end) = self.bag.read_record_with_end(offset)?;
+            let (record, end) = match self.bag.read_record_with_end(offset) {
+                Ok(read) => read,
+                Err(e) => {
+                    // Out of step (the file changed since the scan): nothing more reads.
+                    self.offset = self.end;
+                    return Err(e);
+                }
+            };
             self.offset = end;
             let op = record.fields.op().map_err(|r| self.bag.err(offset, r))?;
             let batch = match op {
-                OP_CHUNK => self.bag.chunk_messages(&record)?,
+                OP_CHUNK => match self.bag.chunk_messages(&record) {
+                    Ok(batch) => batch,
+                    Err(e) if self.bag.recover => {
+                        // Go on after the chunk and its index data, which say what it held.
+                        let (summary, next) = self.bag.index_data_after(end, self.end);
+                        self.offset = next;
+                        return Err(self.bag.lost_chunk(offset, &e, &summary));
+                    }
+                    Err(e) => return Err(e),
+                },
                 OP_MESSAGE_DATA => {
                     let (time_ns, channel) = self
                         .bag
@@ -854,7 +990,8 @@ impl Iterator for ScannedMessages<'_> {
                         .map(|reason| Err(Error::log(&self.bag.path, reason)));
                 }
                 Err(e) => {
-                    self.done = true;
+                    // With --recover a damaged chunk is passed over (`next_batch` went past it).
+                    self.done = !self.bag.recover;
                     return Some(Err(e));
                 }
             }
@@ -902,6 +1039,10 @@ impl MessageSource for Ros1Bag {
 
     fn warnings(&self) -> Vec<String> {
         self.warnings.clone()
+    }
+
+    fn set_recover(&mut self, recover: bool) {
+        self.recover = recover;
     }
 }
 

@@ -97,6 +97,8 @@ pub struct Ros2Bag {
     channels: Vec<SourceChannel>,
     compression: Compression,
     warnings: Vec<String>,
+    /// `--recover` for the next messages pass ([`MessageSource::set_recover`]).
+    recover: bool,
 }
 
 impl std::fmt::Debug for Ros2Bag {
@@ -261,6 +263,7 @@ impl Ros2Bag {
             channels: Vec::new(),
             compression,
             warnings: Vec::new(),
+            recover: false,
         };
         for relative in &meta.files {
             let file = resolve_storage_file(folder, relative).ok_or_else(|| {
@@ -285,6 +288,7 @@ impl Ros2Bag {
             channels: Vec::new(),
             compression: Compression::None,
             warnings: Vec::new(),
+            recover: false,
         };
         bag.add_storage(path, &HashMap::new())?;
         Ok(bag)
@@ -559,11 +563,18 @@ fn open_db(shown: &Path, path: &Path) -> Result<rusqlite::Connection> {
     if !has_sqlite_magic(path) {
         return Err(Error::log(shown, "at byte 0: not a sqlite3 file"));
     }
-    rusqlite::Connection::open_with_flags(
+    let db = rusqlite::Connection::open_with_flags(
         path,
         OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
     )
-    .map_err(|e| Error::log(shown, format!("sqlite: {e}")))
+    .map_err(|e| Error::log(shown, format!("sqlite: {e}")))?;
+    // A file cut short (a recording that lost power) holds fewer pages than its header says:
+    // sqlite refuses such a file whole unless the schema is "writable" (on a read-only
+    // connection that writes nothing). Then it reads the pages there and a page that is not is
+    // an error where it is needed, so the rows before it read (and `--recover` keeps the rest).
+    db.execute_batch("PRAGMA writable_schema = ON")
+        .map_err(|e| Error::log(shown, format!("sqlite: {e}")))?;
+    Ok(db)
 }
 
 fn table_exists(db: &rusqlite::Connection, table: &str) -> rusqlite::Result<bool> {
@@ -668,9 +679,12 @@ fn read_mcap_summary(shown: &Path, path: &Path) -> Result<Option<Vec<(u16, Sourc
 }
 
 /// The channels of an MCAP without a summary, found by reading it through (one chunk in memory
-/// at a time). An unfinished file ends in the middle of a record: what came before is kept.
+/// at a time). Damage does not stop the pass (the reader goes past it as `--recover` does:
+/// whether the messages pass may is decided then): an unfinished file that ends in the middle
+/// of a record keeps what came before. A file in which no channel reads is an error naming the
+/// damage.
 fn scan_mcap_channels(shown: &Path, path: &Path) -> Result<Vec<(u16, SourceChannel)>> {
-    let mut reader = McapReader::new(path, false, false).map_err(|e| named(e, path, shown))?;
+    let mut reader = McapReader::new(path, true, false).map_err(|e| named(e, path, shown))?;
     let mut schemas: HashMap<u16, SourceSchema> = HashMap::new();
     let mut channels = Vec::new();
     let mut seen = std::collections::HashSet::new();
@@ -719,6 +733,13 @@ fn scan_mcap_channels(shown: &Path, path: &Path) -> Result<Vec<(u16, SourceChann
             }
         }
     }
+    let lost = reader.take_lost();
+    if channels.is_empty() && !lost.is_empty() {
+        return Err(mcap_err(
+            shown,
+            format!("no channel could be read: {}", lost.join("; ")),
+        ));
+    }
     Ok(channels)
 }
 
@@ -726,48 +747,281 @@ fn scan_mcap_channels(shown: &Path, path: &Path) -> Result<Vec<(u16, SourceChann
 type Row = (u16, u64, u64, u32, Vec<u8>);
 
 /// Reads every message of one `.db3` in timestamp order, on its own thread.
+///
+/// With `recover`, a read that fails (a damaged page, or pages missing from a truncated file)
+/// does not end it: the rows not handed out yet are read on in id order (the order rosbag2
+/// inserted them, as they arrived), past the rows that cannot be read, and each run of those
+/// comes out as an error item saying which ids were lost and between which log times. sqlite
+/// itself finds the rows (a seek by id per probe): dce does not parse the file's pages.
 fn spawn_db3(
     shown: PathBuf,
     path: PathBuf,
     topic_channel: HashMap<i64, u16>,
+    recover: bool,
 ) -> mpsc::Receiver<Result<Row>> {
     let (tx, rx) = mpsc::sync_channel(DB3_QUEUE);
     std::thread::spawn(move || {
-        let run = || -> Result<()> {
-            let sql = |e: rusqlite::Error| Error::log(&shown, format!("sqlite: {e}"));
-            let db = open_db(&shown, &path)?;
-            let mut stmt = db
-                .prepare("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
-                .map_err(sql)?;
-            let mut rows = stmt.query([]).map_err(sql)?;
-            let mut sequences: HashMap<u16, u32> = HashMap::new();
-            while let Some(row) = rows.next().map_err(sql)? {
-                let topic_id: i64 = row.get(0).map_err(sql)?;
-                let timestamp: i64 = row.get(1).map_err(sql)?;
-                let data: Vec<u8> = row.get(2).map_err(sql)?;
-                let channel = *topic_channel
-                    .get(&topic_id)
-                    .ok_or_else(|| Error::log(&shown, format!("a message of topic id {topic_id}, which the topics table does not have")))?;
-                let time_ns = u64::try_from(timestamp).map_err(|_| {
-                    Error::log(
-                        &shown,
-                        format!("a message with negative timestamp {timestamp}"),
-                    )
-                })?;
-                let sequence = sequences.entry(channel).or_default();
-                let row = (channel, time_ns, time_ns, *sequence, data);
-                *sequence = sequence.wrapping_add(1);
-                if tx.send(Ok(row)).is_err() {
-                    return Ok(()); // the consumer stopped reading
-                }
-            }
-            Ok(())
+        let mut rows = Db3Rows {
+            shown,
+            topic_channel,
+            recover,
+            sequences: HashMap::new(),
+            handed_out: std::collections::HashSet::new(),
+            tx,
         };
-        if let Err(e) = run() {
-            let _ = tx.send(Err(e));
+        if let Err(e) = rows.run(&path) {
+            let _ = rows.tx.send(Err(e));
         }
     });
     rx
+}
+
+/// Why a `.db3` pass stopped early.
+enum Db3Stop {
+    /// The consumer stopped reading.
+    Consumer,
+    /// sqlite could not read on: the error, and the id of the last row read whole before it.
+    Damage(rusqlite::Error, Option<i64>),
+}
+
+/// The state of one `.db3` reader thread.
+struct Db3Rows {
+    shown: PathBuf,
+    topic_channel: HashMap<i64, u16>,
+    recover: bool,
+    sequences: HashMap<u16, u32>,
+    /// With `recover`: the ids handed out by the timestamp-ordered pass, so that the id-ordered
+    /// pass after damage hands out each row once.
+    handed_out: std::collections::HashSet<i64>,
+    tx: mpsc::SyncSender<Result<Row>>,
+}
+
+impl Db3Rows {
+    /// Hands a row (or, with `recover`, a note of what was lost) to the consumer: false when
+    /// it stopped reading.
+    fn send(&self, item: Result<Row>) -> bool {
+        self.tx.send(item).is_ok()
+    }
+
+    /// The row as a message; a row whose fields do not make one is an error (with `recover`,
+    /// only that row is lost).
+    fn row(&mut self, topic_id: i64, timestamp: i64, data: Vec<u8>) -> Result<Row> {
+        let channel = *self.topic_channel.get(&topic_id).ok_or_else(|| {
+            Error::log(
+                &self.shown,
+                format!("a message of topic id {topic_id}, which the topics table does not have"),
+            )
+        })?;
+        let time_ns = u64::try_from(timestamp).map_err(|_| {
+            Error::log(
+                &self.shown,
+                format!("a message with negative timestamp {timestamp}"),
+            )
+        })?;
+        let sequence = self.sequences.entry(channel).or_default();
+        let row = (channel, time_ns, time_ns, *sequence, data);
+        *sequence = sequence.wrapping_add(1);
+        Ok(row)
+    }
+
+    /// Hands out one row read from the file: false when the consumer stopped, or (without
+    /// `recover`) the row was an error.
+    fn hand_out(&mut self, id: i64, topic_id: i64, timestamp: i64, data: Vec<u8>) -> bool {
+        let row = self.row(topic_id, timestamp, data);
+        let ok = row.is_ok();
+        if self.recover {
+            self.handed_out.insert(id);
+        }
+        self.send(row) && (ok || self.recover)
+    }
+
+    fn run(&mut self, path: &Path) -> Result<()> {
+        let db = open_db(&self.shown, path)?;
+        match self.by_time(&db) {
+            Ok(()) | Err(Db3Stop::Consumer) => Ok(()),
+            Err(Db3Stop::Damage(e, _)) if !self.recover => Err(Error::log(
+                &self.shown,
+                format!(
+                    "sqlite: {e}, reading the messages table (the file is damaged or cut \
+                     short); pass --recover to keep the rows that read"
+                ),
+            )),
+            Err(Db3Stop::Damage(e, _)) => self.by_id(&db, e.to_string()),
+        }
+    }
+
+    /// Every row in timestamp order, as rosbag2 reads them.
+    fn by_time(&mut self, db: &rusqlite::Connection) -> std::result::Result<(), Db3Stop> {
+        let damage = |e| Db3Stop::Damage(e, None);
+        let mut stmt = db
+            .prepare("SELECT id, topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
+            .map_err(damage)?;
+        let mut rows = stmt.query([]).map_err(damage)?;
+        while let Some(row) = rows.next().map_err(damage)? {
+            let (id, topic_id, timestamp, data) = (|| {
+                Ok::<_, rusqlite::Error>((
+                    row.get::<_, i64>(0)?,
+                    row.get::<_, i64>(1)?,
+                    row.get::<_, i64>(2)?,
+                    row.get::<_, Vec<u8>>(3)?,
+                ))
+            })()
+            .map_err(damage)?;
+            if !self.hand_out(id, topic_id, timestamp, data) {
+                return Err(Db3Stop::Consumer);
+            }
+        }
+        Ok(())
+    }
+
+    /// The first row with id `from` or more, read whole: `Ok(None)` when there is none.
+    fn probe(
+        db: &rusqlite::Connection,
+        from: i64,
+    ) -> rusqlite::Result<Option<(i64, i64, i64, Vec<u8>)>> {
+        use rusqlite::OptionalExtension;
+        db.query_row(
+            "SELECT id, topic_id, timestamp, data FROM messages WHERE id >= ?1 ORDER BY id LIMIT 1",
+            [from],
+            |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)),
+        )
+        .optional()
+    }
+
+    /// With `recover`, after the timestamp-ordered pass failed (sqlite's error `what`): the
+    /// rows it did not hand out, in id order, going past runs of rows that cannot be read.
+    fn by_id(&mut self, db: &rusqlite::Connection, what: String) -> Result<()> {
+        let mut lost_first = Some(what);
+        // The next id to read, and the log time of the last row read whole before it.
+        let mut from = i64::MIN;
+        let mut time_before: Option<i64> = None;
+        loop {
+            match self.by_id_from(db, from, &mut time_before) {
+                Ok(()) => break,
+                Err(Db3Stop::Consumer) => return Ok(()),
+                Err(Db3Stop::Damage(e, last)) => {
+                    let bad_from = last.map_or(from, |l| l.saturating_add(1));
+                    let reason = match lost_first.take() {
+                        Some(first) if first != e.to_string() => {
+                            format!("sqlite: {first} (in timestamp order), then {e} (by id)")
+                        }
+                        _ => format!("sqlite: {e}"),
+                    };
+                    let ids = if bad_from == i64::MIN {
+                        "the first rows".to_string()
+                    } else {
+                        format!("the rows from id {bad_from}")
+                    };
+                    match Self::skip_damage(db, bad_from) {
+                        Some((next, next_time)) => {
+                            let times = match time_before {
+                                Some(t) => format!(" (between log time {t} and {next_time} ns)"),
+                                None => format!(" (before log time {next_time} ns)"),
+                            };
+                            let note = format!(
+                                "{reason}: {ids} to id {} of the messages table could not be \
+                                 read{times} and were lost; went on at id {next}",
+                                next - 1
+                            );
+                            if !self.send(Err(Error::log(&self.shown, note))) {
+                                return Ok(());
+                            }
+                            from = next;
+                        }
+                        None => {
+                            let after = time_before
+                                .map(|t| format!(" (log time after {t} ns)"))
+                                .unwrap_or_default();
+                            let note = format!(
+                                "{reason}: {ids} on of the messages table could not be \
+                                 read{after} and were lost (is the file truncated?)"
+                            );
+                            let _ = self.send(Err(Error::log(&self.shown, note)));
+                            return Ok(());
+                        }
+                    }
+                }
+            }
+        }
+        if let Some(what) = lost_first {
+            // Every row read in id order: the damage was in the timestamp order only (an index).
+            let note = format!(
+                "sqlite: {what}, reading the messages in timestamp order (the timestamp index \
+                 is damaged?): every row read in id order instead, none lost"
+            );
+            let _ = self.send(Err(Error::log(&self.shown, note)));
+        }
+        Ok(())
+    }
+
+    fn by_id_from(
+        &mut self,
+        db: &rusqlite::Connection,
+        from: i64,
+        time_before: &mut Option<i64>,
+    ) -> std::result::Result<(), Db3Stop> {
+        let mut last = None;
+        let mut stmt = db
+            .prepare(
+                "SELECT id, topic_id, timestamp, data FROM messages WHERE id >= ?1 ORDER BY id",
+            )
+            .map_err(|e| Db3Stop::Damage(e, None))?;
+        let mut rows = stmt.query([from]).map_err(|e| Db3Stop::Damage(e, None))?;
+        loop {
+            let row = match rows.next() {
+                Ok(Some(row)) => row,
+                Ok(None) => return Ok(()),
+                Err(e) => return Err(Db3Stop::Damage(e, last)),
+            };
+            let read = (|| {
+                Ok::<_, rusqlite::Error>((
+                    row.get::<_, i64>(0)?,
+                    row.get::<_, i64>(1)?,
+                    row.get::<_, i64>(2)?,
+                    row.get::<_, Vec<u8>>(3)?,
+                ))
+            })();
+            let (id, topic_id, timestamp, data) = read.map_err(|e| Db3Stop::Damage(e, last))?;
+            last = Some(id);
+            *time_before = Some(timestamp);
+            if self.handed_out.contains(&id) {
+                continue;
+            }
+            if !self.hand_out(id, topic_id, timestamp, data) {
+                return Err(Db3Stop::Consumer);
+            }
+        }
+    }
+
+    /// The smallest id after `bad_from` from which a row reads whole, with its log time,
+    /// assuming the rows that cannot be read are a run: a doubling search for an id from which
+    /// sqlite reads (a row, or the end of the table), then a binary search back to the first.
+    /// `None` when no later row reads.
+    fn skip_damage(db: &rusqlite::Connection, bad_from: i64) -> Option<(i64, i64)> {
+        let mut lo = bad_from; // from here nothing reads
+        let mut step: i64 = 1;
+        let mut hi = loop {
+            let at = bad_from.checked_add(step)?;
+            match Self::probe(db, at) {
+                Ok(_) => break at,
+                Err(_) => {
+                    lo = at;
+                    step = step.saturating_mul(2);
+                }
+            }
+        };
+        while hi - lo > 1 {
+            let mid = lo + (hi - lo) / 2;
+            match Self::probe(db, mid) {
+                Ok(_) => hi = mid,
+                Err(_) => lo = mid,
+            }
+        }
+        match Self::probe(db, hi) {
+            Ok(Some((id, _, t, _))) => Some((id, t)),
+            _ => None,
+        }
+    }
 }
 
 /// Messages of the bag: storage files one after the other.
@@ -786,9 +1040,15 @@ impl<'a> Ros2Messages<'a> {
                 shown,
                 topic_channel,
                 ..
-            } => {
-                Box::new(spawn_db3(shown.clone(), path.clone(), topic_channel.clone()).into_iter())
-            }
+            } => Box::new(
+                spawn_db3(
+                    shown.clone(),
+                    path.clone(),
+                    topic_channel.clone(),
+                    self.bag.recover,
+                )
+                .into_iter(),
+            ),
             Storage::Mcap {
                 path,
                 shown,
@@ -798,6 +1058,7 @@ impl<'a> Ros2Messages<'a> {
                 shown.clone(),
                 path.clone(),
                 channel_map.clone(),
+                self.bag.recover,
             )),
         }
     }
@@ -827,14 +1088,17 @@ impl Iterator for Ros2Messages<'_> {
                                     data: Cow::Owned(data),
                                 }),
                                 Err(e) => {
-                                    self.done = true;
+                                    // With --recover only this message is lost.
+                                    self.done = !self.bag.recover;
                                     Err(e)
                                 }
                             },
                         );
                     }
                     Some(Err(e)) => {
-                        self.done = true;
+                        // With --recover the storage reader noted what it went past and goes
+                        // on (it ends its own stream where nothing more can be read).
+                        self.done = !self.bag.recover;
                         return Some(Err(e));
                     }
                     None => self.current = None,
@@ -853,71 +1117,93 @@ impl Iterator for Ros2Messages<'_> {
 
 /// The messages of an MCAP storage file in file order, read by dce's MCAP reader (the one plain
 /// `.mcap` logs go through): one chunk in memory at a time, chunk CRCs checked, every length
-/// bounded by the file, damage an error naming the storage file.
+/// bounded by the file, damage an error naming the storage file. With `recover` the reader goes
+/// past damage as it does for plain MCAP logs, and each thing it went past comes out as an
+/// error item (naming the storage file) without ending the stream.
 struct McapMessages {
     shown: PathBuf,
     path: PathBuf,
     channel_map: HashMap<u16, u16>,
     reader: Option<McapReader>,
-    /// The messages of the chunk read last, not yet handed out.
-    pending: VecDeque<Row>,
+    /// The reader reached the end of the data section (or gave up).
+    finished: bool,
+    /// The messages of the chunk read last, not yet handed out, and (with `recover`) what the
+    /// reader went past before them.
+    pending: VecDeque<Result<Row>>,
+    recover: bool,
     done: bool,
 }
 
 impl McapMessages {
-    fn new(shown: PathBuf, path: PathBuf, channel_map: HashMap<u16, u16>) -> Self {
+    fn new(shown: PathBuf, path: PathBuf, channel_map: HashMap<u16, u16>, recover: bool) -> Self {
         McapMessages {
             shown,
             path,
             channel_map,
             reader: None,
+            finished: false,
             pending: VecDeque::new(),
+            recover,
             done: false,
         }
     }
 
-    fn step(&mut self) -> Result<Option<Row>> {
-        loop {
-            if let Some(row) = self.pending.pop_front() {
-                return Ok(Some(row));
-            }
-            if self.reader.is_none() {
-                self.reader = Some(
-                    McapReader::new(&self.path, false, false)
-                        .map_err(|e| named(e, &self.path, &self.shown))?,
-                );
-            }
-            let Some(reader) = self.reader.as_mut() else {
-                return Ok(None);
-            };
-            let group = match reader.next_group() {
-                None => return Ok(None),
-                Some(g) => g.map_err(|e| named(e, &self.path, &self.shown))?,
-            };
-            for rec in group.records {
-                let Rec::Message {
-                    channel_id,
-                    sequence,
-                    log_time,
-                    publish_time,
-                    data,
-                } = rec
-                else {
-                    continue;
-                };
-                let channel = *self.channel_map.get(&channel_id).ok_or_else(|| {
-                    mcap_err(
-                        &self.shown,
-                        format!(
-                            "a message on channel {channel_id} at log time {log_time} ns, \
-                             which the file does not declare"
-                        ),
-                    )
-                })?;
-                self.pending
-                    .push_back((channel, log_time, publish_time, sequence, data));
+    /// What the reader went past (with `recover`), queued as errors naming the storage file.
+    fn queue_lost(&mut self) {
+        if let Some(reader) = self.reader.as_mut() {
+            for note in reader.take_lost() {
+                self.pending.push_back(Err(mcap_err(&self.shown, note)));
             }
         }
+    }
+
+    /// Fills `pending` from the next group: `Ok(false)` at the end of the file.
+    fn fill(&mut self) -> Result<bool> {
+        if self.finished {
+            return Ok(false);
+        }
+        if self.reader.is_none() {
+            self.reader = Some(
+                McapReader::new(&self.path, self.recover, false)
+                    .map_err(|e| named(e, &self.path, &self.shown))?,
+            );
+        }
+        let Some(reader) = self.reader.as_mut() else {
+            return Ok(false);
+        };
+        let group = match reader.next_group() {
+            None => {
+                self.finished = true;
+                self.queue_lost();
+                return Ok(!self.pending.is_empty());
+            }
+            Some(g) => g.map_err(|e| named(e, &self.path, &self.shown))?,
+        };
+        self.queue_lost();
+        for rec in group.records {
+            let Rec::Message {
+                channel_id,
+                sequence,
+                log_time,
+                publish_time,
+                data,
+            } = rec
+            else {
+                continue;
+            };
+            let row = match self.channel_map.get(&channel_id) {
+                Some(&channel) => Ok((channel, log_time, publish_time, sequence, data)),
+                None => Err(mcap_err(
+                    &self.shown,
+                    format!(
+                        "a message on channel {channel_id} at log time {log_time} ns, \
+                         which the file does not declare"
+                    ),
+                )),
+            };
+            self.pending.push_back(row);
+        }
+        Ok(true)
     }
 }
 
@@ -925,15 +1211,24 @@ impl Iterator for McapMessages {
     type Item = Result<Row>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        if self.done {
-            return None;
+        while !self.done {
+            if let Some(item) = self.pending.pop_front() {
+                if item.is_err() && !self.recover {
+                    self.done = true;
+                    self.pending.clear();
+                }
+                return Some(item);
+            }
+            match self.fill() {
+                Ok(true) => {}
+                Ok(false) => self.done = true,
+                Err(e) => {
+                    self.done = true;
+                    return Some(Err(e));
+                }
+            }
         }
-        let item = self.step().transpose();
-        if !matches!(item, Some(Ok(_))) {
-            self.done = true;
-            self.pending.clear();
-        }
-        item
+        None
     }
 }
 
@@ -957,6 +1252,10 @@ impl MessageSource for Ros2Bag {
 
     fn warnings(&self) -> Vec<String> {
         self.warnings.clone()
+    }
+
+    fn set_recover(&mut self, recover: bool) {
+        self.recover = recover;
     }
 }
 

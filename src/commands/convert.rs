@@ -37,7 +37,8 @@ pub struct ConvertSummary {
     pub channels: Vec<ConvertedChannel>,
     /// What the reader warned about (no index, schemaless channels, ...).
     pub warnings: Vec<String>,
-    /// With `--recover`: the damage that ended reading early, in words.
+    /// With `--recover`: what reading went past (damaged chunks or rows, a truncated tail), in
+    /// words.
     pub lost: Vec<String>,
     pub output_bytes: u64,
 }
@@ -52,8 +53,9 @@ pub struct ConvertedChannel {
     pub messages: u64,
 }
 
-/// Copies every channel and message of `source` into a new MCAP at `output`. `recover`: on
-/// damage, keep what was read before it and say what was lost instead of failing.
+/// Copies every channel and message of `source` into a new MCAP at `output`. `recover`: go
+/// past damage (the source skips what it cannot read: see [`MessageSource::set_recover`]), keep
+/// every message that reads and say what was lost instead of failing.
 /// `on_message` is called with the running message count (for a progress bar).
 pub fn convert_source(
     source: &mut dyn MessageSource,
@@ -100,12 +102,14 @@ pub fn convert_source(
     meta.insert("dce_version".to_string(), crate::VERSION.to_string());
     writer.write_metadata("dce.convert", &meta)?;
 
+    source.set_recover(recover);
     for item in source.messages() {
         let message = match item {
             Ok(m) => m,
             Err(e) if recover && !matches!(e, crate::Error::Interrupted) => {
-                summary.lost.push(format!("{e} (reading stopped there)"));
-                break;
+                // The source went past it, and goes on where it can.
+                summary.lost.push(e.to_string());
+                continue;
             }
             Err(e) => return Err(e),
         };

@@ -219,6 +219,13 @@ pub trait MessageSource: Send {
     fn warnings(&self) -> Vec<String> {
         Vec::new()
     }
+    /// `--recover` for the next [`Self::messages`] pass. Without it the first damage is an
+    /// `Err` that ends the stream. With it the stream yields an `Err` for each damaged part it
+    /// went past (a chunk, a run of bytes, a truncated tail: what was lost, where, and the
+    /// message count and time range where the source knows them) and goes on after it; the
+    /// reader records those as lost (`Log::lost`). Sources that cannot go past damage keep the
+    /// default, which ignores the flag.
+    fn set_recover(&mut self, _recover: bool) {}
 }
 
 /// A log opened for reading: an MCAP file or a bag. Reading passes are independent; the index

@@ -149,6 +149,10 @@ impl McapReader {
 
     /// What `recover` went past, in words.
     pub fn take_lost(&mut self) -> Vec<String> {
+        if !self.lost.is_empty() {
+            // The data section CRC cannot be checked past damage (it would only repeat it).
+            self.data_crc = None;
+        }
         std::mem::take(&mut self.lost)
     }
 
@@ -830,6 +834,7 @@ impl SourceReader {
     ) -> Self {
         // A small bound keeps memory to a few messages ahead of the consumer.
         let (tx, rx) = sync_channel::<Result<Rec>>(16);
+        source.set_recover(recover);
         std::thread::spawn(move || {
             let profile = source.profile().to_string();
             let _ = tx.send(Ok(Rec::Header {
