@@ -567,3 +567,96 @@ fn ros2_db3_recover_keeps_the_rows_that_read() {
     let lost = assert_recovers(&input, &out, &kept, &["page.db3", &ids]);
     assert_eq!(lost.len(), 1, "{lost:#?}");
 }
+
+/// Every cut of every bag kind, and flipped bytes all over the ROS 1 bags: with `--recover` the
+/// message stream always ends, never panics, and what it yields from a cut bag is the bag's own
+/// messages (a cut cannot change bytes), never more of them than the bag has.
+#[test]
+fn recover_on_any_cut_or_flip_ends_and_yields_only_real_messages() {
+    let dir = tempfile::tempdir().unwrap();
+    let read = |path: &Path| -> (Vec<Msg>, usize) {
+        let mut source = match dce::bag::open(path) {
+            Ok(s) => s,
+            Err(e) => {
+                assert!(!e.to_string().is_empty());
+                return (Vec::new(), 0);
+            }
+        };
+        source.set_recover(true);
+        let topics: BTreeMap<u16, String> = source
+            .channels()
+            .iter()
+            .map(|c| (c.id, c.topic.clone()))
+            .collect();
+        let mut ok = Vec::new();
+        let mut lost = 0;
+        for m in source.messages() {
+            match m {
+                Ok(m) => ok.push((topics[&m.channel_id].clone(), m.log_time_ns, sha(&m.data))),
+                Err(e) => {
+                    assert!(
+                        e.to_string().contains(&*dir.path().to_string_lossy()),
+                        "{e}"
+                    );
+                    lost += 1;
+                }
+            }
+        }
+        (ok, lost)
+    };
+    let subset = |got: &[Msg], all: &[Msg], what: &str| {
+        let mut left = all.to_vec();
+        for m in got {
+            let i = left
+                .iter()
+                .position(|x| x == m)
+                .unwrap_or_else(|| panic!("{what}: {m:?} is not a message of the bag"));
+            left.swap_remove(i);
+        }
+    };
+    for name in ["depth_none.bag", "depth_bz2.bag", "depth_lz4.bag"] {
+        let bytes = std::fs::read(fixture(name)).unwrap();
+        let all = expected_messages(name);
+        let path = dir.path().join(name);
+        for cut in (0..bytes.len()).step_by(211) {
+            std::fs::write(&path, &bytes[..cut]).unwrap();
+            let (got, _) = read(&path);
+            subset(&got, &all, &format!("{name} cut at {cut}"));
+        }
+        for at in (13..bytes.len()).step_by(173) {
+            let mut flipped = bytes.clone();
+            flipped[at] ^= 0xa5;
+            std::fs::write(&path, &flipped).unwrap();
+            let (got, _) = read(&path);
+            assert!(got.len() <= all.len(), "{name} flipped at {at}");
+        }
+    }
+
+    let good = write_raw(
+        &dir.path().join("good.mcap"),
+        20,
+        Raw {
+            compression: Some(mcap::Compression::Zstd),
+            chunked: true,
+            chunk_size: Some(1500),
+        },
+        |_, _| {},
+    );
+    let bytes = std::fs::read(&good).unwrap();
+    let all: Vec<Msg> = mcap_chunks(&bytes).into_iter().flat_map(|c| c.1).collect();
+    for cut in (0..bytes.len()).step_by(149) {
+        let folder = mcap_bag(dir.path(), "cuts", &bytes[..cut]);
+        let (got, _) = read(&folder);
+        subset(&got, &all, &format!("bag_0.mcap cut at {cut}"));
+    }
+
+    let db3 = dir.path().join("good.db3");
+    let rows = write_db3(&db3);
+    let bytes = std::fs::read(&db3).unwrap();
+    let path = dir.path().join("cuts.db3");
+    for cut in (0..bytes.len()).step_by(4096 * 3 + 1000) {
+        std::fs::write(&path, &bytes[..cut]).unwrap();
+        let (got, _) = read(&path);
+        subset(&got, &rows, &format!("db3 cut at {cut}"));
+    }
+}

@@ -17,7 +17,7 @@
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::fs::File;
-use std::io::{BufReader, Read};
+use std::io::{BufReader, Read, Seek};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 
@@ -312,7 +312,18 @@ impl Ros2Bag {
             temp = Some(decompressed);
         }
         if has_sqlite_magic(&read_path) {
-            let topic_channel = self.db3_channels(file, &read_path, yaml_topics)?;
+            let warned = self.warnings.len();
+            let topic_channel = match self.db3_channels(file, &read_path, yaml_topics, false) {
+                Ok(map) => map,
+                Err(e) => {
+                    // A file cut short is refused whole unless sqlite is told to read the pages
+                    // that are there: then the topics (near the start) usually read, and the
+                    // messages pass fails at the damage (or, with --recover, goes past it).
+                    self.warnings.truncate(warned);
+                    self.db3_channels(file, &read_path, yaml_topics, true)
+                        .map_err(|_| e)?
+                }
+            };
             self.storages.push(Storage::Db3 {
                 path: read_path,
                 shown: file.to_path_buf(),
@@ -360,8 +371,9 @@ impl Ros2Bag {
         shown: &Path,
         path: &Path,
         yaml_topics: &HashMap<String, YamlTopic>,
+        salvage: bool,
     ) -> Result<HashMap<i64, u16>> {
-        let db = open_db(shown, path)?;
+        let db = open_db(shown, path, salvage)?;
         let sql = |e: rusqlite::Error| Error::log(shown, format!("sqlite: {e}"));
         if !table_exists(&db, "topics").map_err(sql)?
             || !table_exists(&db, "messages").map_err(sql)?
@@ -558,7 +570,8 @@ fn decompress_to_temp(file: &Path) -> Result<tempfile::TempPath> {
     Ok(temp.into_temp_path())
 }
 
-fn open_db(shown: &Path, path: &Path) -> Result<rusqlite::Connection> {
+/// A read-only connection. `salvage`: read a file cut short, see below.
+fn open_db(shown: &Path, path: &Path, salvage: bool) -> Result<rusqlite::Connection> {
     use rusqlite::OpenFlags;
     if !has_sqlite_magic(path) {
         return Err(Error::log(shown, "at byte 0: not a sqlite3 file"));
@@ -570,10 +583,14 @@ fn open_db(shown: &Path, path: &Path) -> Result<rusqlite::Connection> {
     .map_err(|e| Error::log(shown, format!("sqlite: {e}")))?;
     // A file cut short (a recording that lost power) holds fewer pages than its header says:
     // sqlite refuses such a file whole unless the schema is "writable" (on a read-only
-    // connection that writes nothing). Then it reads the pages there and a page that is not is
-    // an error where it is needed, so the rows before it read (and `--recover` keeps the rest).
-    db.execute_batch("PRAGMA writable_schema = ON")
-        .map_err(|e| Error::log(shown, format!("sqlite: {e}")))?;
+    // connection that writes nothing). Then it reads the pages there, and a page that is not
+    // there reads as zeros, which is damage sqlite reports where the page is needed. (A page
+    // cut in the middle would read as partly zeros, which sqlite may not notice: the messages
+    // pass salvages from a copy cut to whole pages.)
+    if salvage {
+        db.execute_batch("PRAGMA writable_schema = ON")
+            .map_err(|e| Error::log(shown, format!("sqlite: {e}")))?;
+    }
     Ok(db)
 }
 
@@ -836,8 +853,10 @@ impl Db3Rows {
     }
 
     fn run(&mut self, path: &Path) -> Result<()> {
-        let db = open_db(&self.shown, path)?;
-        match self.by_time(&db) {
+        let db = open_db(&self.shown, path, false)?;
+        let stop = self.by_time(&db);
+        drop(db);
+        match stop {
             Ok(()) | Err(Db3Stop::Consumer) => Ok(()),
             Err(Db3Stop::Damage(e, _)) if !self.recover => Err(Error::log(
                 &self.shown,
@@ -846,8 +865,43 @@ impl Db3Rows {
                      short); pass --recover to keep the rows that read"
                 ),
             )),
-            Err(Db3Stop::Damage(e, _)) => self.by_id(&db, e.to_string()),
+            Err(Db3Stop::Damage(e, _)) => {
+                let (whole, _temp) = self.whole_pages(path)?;
+                let db = open_db(&self.shown, whole.as_deref().unwrap_or(path), true)?;
+                self.by_id(&db, e.to_string())
+            }
         }
+    }
+
+    /// With `recover`: where the file ends inside a page (whose missing part sqlite would read
+    /// as zeros, maybe without noticing), a temporary copy without that page, and a note of it.
+    fn whole_pages(&self, path: &Path) -> Result<(Option<PathBuf>, Option<tempfile::TempPath>)> {
+        let io = |e| Error::io(&self.shown, e);
+        let mut file = File::open(path).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len();
+        let mut head = [0u8; 18];
+        file.read_exact(&mut head).map_err(io)?;
+        let page = match u16::from_be_bytes([head[16], head[17]]) {
+            1 => 65536,
+            n => u64::from(n),
+        };
+        if page < 512 || len % page == 0 {
+            return Ok((None, None));
+        }
+        let whole = len - len % page;
+        let mut temp =
+            tempfile::NamedTempFile::new().map_err(|e| Error::io(std::env::temp_dir(), e))?;
+        file.seek(std::io::SeekFrom::Start(0)).map_err(io)?;
+        std::io::copy(&mut (&mut file).take(whole), temp.as_file_mut())
+            .map_err(|e| Error::io(temp.path(), e))?;
+        let note = format!(
+            "the file ends {} bytes into page {} (of {page} bytes): read without that page",
+            len % page,
+            whole / page + 1
+        );
+        let _ = self.send(Err(Error::log(&self.shown, note)));
+        let temp = temp.into_temp_path();
+        Ok((Some(temp.to_path_buf()), Some(temp)))
     }
 
     /// Every row in timestamp order, as rosbag2 reads them.
@@ -907,21 +961,20 @@ impl Db3Rows {
                         }
                         _ => format!("sqlite: {e}"),
                     };
-                    let ids = if bad_from == i64::MIN {
-                        "the first rows".to_string()
-                    } else {
-                        format!("the rows from id {bad_from}")
-                    };
                     match Self::skip_damage(db, bad_from) {
                         Some((next, next_time)) => {
+                            let ids = if bad_from == i64::MIN {
+                                format!("the rows up to id {}", next - 1)
+                            } else {
+                                format!("the rows from id {bad_from} to id {}", next - 1)
+                            };
                             let times = match time_before {
                                 Some(t) => format!(" (between log time {t} and {next_time} ns)"),
                                 None => format!(" (before log time {next_time} ns)"),
                             };
                             let note = format!(
-                                "{reason}: {ids} to id {} of the messages table could not be \
-                                 read{times} and were lost; went on at id {next}",
-                                next - 1
+                                "{reason}: {ids} of the messages table could not be read{times} \
+                                 and were lost; went on at id {next}"
                             );
                             if !self.send(Err(Error::log(&self.shown, note))) {
                                 return Ok(());
@@ -929,13 +982,22 @@ impl Db3Rows {
                             from = next;
                         }
                         None => {
-                            let after = time_before
-                                .map(|t| format!(" (log time after {t} ns)"))
-                                .unwrap_or_default();
-                            let note = format!(
-                                "{reason}: {ids} on of the messages table could not be \
-                                 read{after} and were lost (is the file truncated?)"
-                            );
+                            let note = match time_before {
+                                _ if bad_from == i64::MIN => format!(
+                                    "{reason}: no row of the messages table could be read (is \
+                                     the file truncated?)"
+                                ),
+                                Some(t) => format!(
+                                    "{reason}: the rows from id {bad_from} on of the messages \
+                                     table (log time after {t} ns) could not be read and were \
+                                     lost (is the file truncated?)"
+                                ),
+                                None => format!(
+                                    "{reason}: the rows from id {bad_from} on of the messages \
+                                     table could not be read and were lost (is the file \
+                                     truncated?)"
+                                ),
+                            };
                             let _ = self.send(Err(Error::log(&self.shown, note)));
                             return Ok(());
                         }
@@ -1006,7 +1068,7 @@ impl Db3Rows {
                 Ok(_) => break at,
                 Err(_) => {
                     lo = at;
-                    step = step.saturating_mul(2);
+                    step = step.checked_mul(2)?;
                 }
             }
         };
