@@ -138,6 +138,46 @@ fn assert_recovers(input: &Path, out: &Path, kept: &[Msg], needles: &[&str]) -> 
     lost
 }
 
+/// The commands that read through `dce::log::Log` (collide, encode, ...): a rewrite of the
+/// damaged bag with `--recover` writes every message kept (the copy) plus one derived image per
+/// depth frame kept, and says what was lost; without it, it fails naming the damage.
+fn assert_rewrite_recovers(input: &Path, kept: &[Msg], err_needle: &str, lost_needle: &str) {
+    use dce::log::{rewrite, Derived, ReadOptions};
+    let derive = |f: &dce::log::DepthFrame| -> dce::Result<Vec<Derived>> {
+        Ok(vec![Derived::Image {
+            suffix: "collision".into(),
+            metres: f.image.depth_m.clone(),
+        }])
+    };
+    let out = input.with_extension("rewritten.mcap");
+    let bar = indicatif::ProgressBar::hidden();
+    let plain = ReadOptions::default();
+    let err = rewrite::rewrite(input, &out, &plain, &[], &derive, &bar).unwrap_err();
+    assert!(err.to_string().contains(err_needle), "{err}");
+    let opts = ReadOptions {
+        recover: true,
+        ..Default::default()
+    };
+    let summary = rewrite::rewrite(input, &out, &opts, &[], &derive, &bar).unwrap();
+    assert!(
+        summary.lost.iter().any(|l| l.contains(lost_needle)),
+        "{:?}",
+        summary.lost
+    );
+    let written = mcap_messages(&out);
+    let copied: Vec<Msg> = written
+        .iter()
+        .filter(|m| !m.0.ends_with("/collision"))
+        .cloned()
+        .collect();
+    assert_eq!(copied, sorted(kept.to_vec()));
+    let derived = written.len() - copied.len();
+    assert_eq!(derived as u64, summary.frames);
+    let depth_kept = kept.iter().filter(|m| m.0.contains("/image_r")).count() as u64;
+    assert_eq!(summary.frames + summary.skipped.len() as u64, depth_kept);
+    assert!(summary.frames > 0);
+}
+
 // ---------------------------------------------------------------------------------------------
 // ROS 1
 
@@ -284,6 +324,7 @@ fn ros1_recover_skips_a_damaged_chunk_and_keeps_the_rest() {
             assert_fails(&input, &out, &[&at]);
             let lost = assert_recovers(&input, &out, &kept, &[&at, &held]);
             assert_eq!(lost.len(), 1, "{label} {name}: {lost:#?}");
+            assert_rewrite_recovers(&input, &kept, &at, &at);
             if label == "indexed" {
                 // The index gives the chunk's log-time range too.
                 let (lo, hi) = (
@@ -408,6 +449,7 @@ fn ros2_mcap_storage_recovers_as_plain_mcap_does() {
     assert_eq!(kept.len() + in_c4.len(), all.len());
     let lost = assert_recovers(&folder, &out, &kept, &["bag_0.mcap", &at]);
     assert_eq!(lost.len(), 1, "{lost:#?}");
+    assert_rewrite_recovers(&folder, &kept, &at, &at);
 
     // The file cut in the middle of chunk 6 (no summary left: its channels are found by a
     // pass over it).
@@ -566,6 +608,7 @@ fn ros2_db3_recover_keeps_the_rows_that_read() {
     let ids = format!("from id {first} to id {last}");
     let lost = assert_recovers(&input, &out, &kept, &["page.db3", &ids]);
     assert_eq!(lost.len(), 1, "{lost:#?}");
+    assert_rewrite_recovers(&input, &kept, "pass --recover", &ids);
 }
 
 /// Every cut of every bag kind, and flipped bytes all over the ROS 1 bags: with `--recover` the
