@@ -783,7 +783,7 @@ fn spawn_db3(
             topic_channel,
             recover,
             sequences: HashMap::new(),
-            handed_out: std::collections::HashSet::new(),
+            handed_out: IdRanges::default(),
             tx,
         };
         if let Err(e) = rows.run(&path) {
@@ -791,6 +791,45 @@ fn spawn_db3(
         }
     });
     rx
+}
+
+/// A set of row ids kept as runs (start -> end, inclusive): rows come out of a `.db3` in
+/// timestamp order, which is id order in bags recorded live, so a pass over millions of rows
+/// costs a few runs, not a set entry per row.
+#[derive(Debug, Default)]
+struct IdRanges(BTreeMap<i64, i64>);
+
+impl IdRanges {
+    fn contains(&self, id: i64) -> bool {
+        self.0
+            .range(..=id)
+            .next_back()
+            .is_some_and(|(_, &end)| end >= id)
+    }
+
+    fn insert(&mut self, id: i64) {
+        if self.contains(id) {
+            return;
+        }
+        let before = self
+            .0
+            .range(..id)
+            .next_back()
+            .filter(|(_, &end)| end.checked_add(1) == Some(id))
+            .map(|(&start, _)| start);
+        let after = id
+            .checked_add(1)
+            .and_then(|next| self.0.remove(&next).map(|end| (next, end)));
+        let end = after.map_or(id, |(_, end)| end);
+        match before {
+            Some(start) => {
+                self.0.insert(start, end);
+            }
+            None => {
+                self.0.insert(id, end);
+            }
+        }
+    }
 }
 
 /// Why a `.db3` pass stopped early.
@@ -809,7 +848,7 @@ struct Db3Rows {
     sequences: HashMap<u16, u32>,
     /// With `recover`: the ids handed out by the timestamp-ordered pass, so that the id-ordered
     /// pass after damage hands out each row once.
-    handed_out: std::collections::HashSet<i64>,
+    handed_out: IdRanges,
     tx: mpsc::SyncSender<Result<Row>>,
 }
 
@@ -1046,7 +1085,7 @@ impl Db3Rows {
             let (id, topic_id, timestamp, data) = read.map_err(|e| Db3Stop::Damage(e, last))?;
             last = Some(id);
             *time_before = Some(timestamp);
-            if self.handed_out.contains(&id) {
+            if self.handed_out.contains(id) {
                 continue;
             }
             if !self.hand_out(id, topic_id, timestamp, data) {
@@ -1360,6 +1399,21 @@ rosbag2_bagfile_information:
             .unwrap()
             .contains("depth: 5"));
         assert_eq!(x.type_description_hash.as_deref(), Some("RIHS01_ab"));
+    }
+
+    #[test]
+    fn id_ranges_merge_runs() {
+        let mut ids = IdRanges::default();
+        for id in [5, 6, 7, 9, 1, 8, i64::MAX, i64::MIN, 3, 2] {
+            ids.insert(id);
+            assert!(ids.contains(id));
+        }
+        ids.insert(6);
+        assert_eq!(
+            ids.0.iter().map(|(&a, &b)| (a, b)).collect::<Vec<_>>(),
+            [(i64::MIN, i64::MIN), (1, 3), (5, 9), (i64::MAX, i64::MAX)]
+        );
+        assert!(!ids.contains(4) && !ids.contains(0) && !ids.contains(10));
     }
 
     #[test]
