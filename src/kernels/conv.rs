@@ -19,7 +19,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape,
 use rayon::prelude::*;
 
 use super::elementwise::{map_in_place, Act};
-use super::im2col::{col2im_add, im2col, sgemm, Mat, Patch};
+use super::im2col::{col2im_add, gemm_raw, im2col, sgemm, Mat, Patch};
 
 /// Bytes of column matrix per tile: about a quarter of this machine's 4 MiB L2 per core.
 const TILE_BYTES: usize = 1 << 20;
@@ -97,6 +97,23 @@ pub(crate) fn patches_matmul(
         }
         return out;
     }
+    #[cfg(target_arch = "x86_64")]
+    if direct_suits(p) {
+        return patches_matmul_direct(p, n, image, w, o, bias);
+    }
+    patches_matmul_im2col(p, n, image, w, o, bias)
+}
+
+/// [`patches_matmul`] through column-matrix tiles (im2col) and a GEMM per tile.
+fn patches_matmul_im2col(
+    p: &Patch,
+    n: usize,
+    image: &[f32],
+    w: &[f32],
+    o: usize,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
+    let (k, g, il) = (p.k(), p.grid(), p.image_len());
     let rows = tile_rows(p, k, n);
     let tiles = p.oh.div_ceil(rows);
     let parts = channel_parts(o, n * tiles);
@@ -128,32 +145,204 @@ pub(crate) fn patches_matmul(
             // SAFETY: m = o1 - o0 rows of t columns at row stride g from `dst`, all inside
             // this task's part of the output; w from row o0 holds (o - o0)*k floats, cols k*t.
             unsafe {
-                gemm::gemm(
+                gemm_raw(
                     o1 - o0,
                     t,
                     k,
                     dst,
-                    1,
-                    g as isize,
+                    g,
                     bias.is_some(),
-                    w[o0 * k..].as_ptr(),
-                    1,
-                    k as isize,
-                    cols.as_ptr(),
-                    1,
-                    t as isize,
-                    1.0f32,
-                    1.0f32,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
+                    (w[o0 * k..].as_ptr(), k, 1),
+                    (cols.as_ptr(), t, 1),
                 )
             }
         });
     });
     // SAFETY: the items partition images x grid rows x channel blocks, and each wrote all its
     // rows of its t columns (bias first, or gemm without reading the destination).
+    unsafe { assume_written(out) }
+}
+
+/// Whether [`patches_matmul_direct`] runs `p`.
+#[cfg(target_arch = "x86_64")]
+fn direct_suits(p: &Patch) -> bool {
+    // The phases of one image must stay in L2 while the taps read them: past that (conv0_1,
+    // 4.4 MB) the scattered reads of 288 taps ran 10-25 % slower than im2col's tiles.
+    Phases::of(p).len(p) * 4 <= 2 * TILE_BYTES && super::avx512::available()
+}
+
+/// A convolution's input split into its stride phases and zero-padded, so that every tap reads
+/// a contiguous run of the grid (see [`patches_matmul_direct`]).
+#[cfg(target_arch = "x86_64")]
+struct Phases {
+    /// Width of a phase plane: the grid's width plus the taps' reach to the right.
+    wq: usize,
+    /// Rows of a phase plane: the grid's rows, the taps' reach down, and one row that catches
+    /// the reads of the positions past the grid's right edge on its last row.
+    hq: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Phases {
+    fn of(p: &Patch) -> Phases {
+        Phases {
+            wq: p.ow + (p.kw - 1) / p.sw,
+            hq: p.oh + (p.kh - 1) / p.sh + 1,
+        }
+    }
+
+    fn plane(&self) -> usize {
+        self.hq * self.wq
+    }
+
+    /// Floats of an image's phases: `c * sh * sw` planes.
+    fn len(&self, p: &Patch) -> usize {
+        p.c * p.sh * p.sw * self.plane()
+    }
+
+    /// Where tap (c, ky, kx) of grid position 0 lies; position (oy, ox) reads `oy * wq + ox`
+    /// further on. Padded with copies of the last entry for the kernel's
+    /// prefetching.
+    fn taps(&self, p: &Patch) -> Vec<usize> {
+        let mut t = Vec::with_capacity(p.k() + super::avx512::PREFETCH_ROWS);
+        for c in 0..p.c {
+            for ky in 0..p.kh {
+                for kx in 0..p.kw {
+                    let plane = (c * p.sh + ky % p.sh) * p.sw + kx % p.sw;
+                    t.push(plane * self.plane() + (ky / p.sh) * self.wq + kx / p.sw);
+                }
+            }
+        }
+        let last = t.last().copied().unwrap_or(0);
+        t.resize(p.k() + super::avx512::PREFETCH_ROWS, last);
+        t
+    }
+
+    /// Fills `out` (`len` floats): plane (c, py, px) at (qy, qx) holds the image at
+    /// (qy * sh + py - ph, qx * sw + px - pw), zero outside the image.
+    fn split(&self, p: &Patch, img: &[f32], out: &mut [MaybeUninit<f32>]) {
+        let (plane_in, plane) = (p.h * p.w, self.plane());
+        // Channels in parallel: at batch 1 this pass would otherwise run on one thread.
+        let per_channel = p.sh * p.sw * plane;
+        out[..p.c * per_channel]
+            .par_chunks_mut(per_channel.max(1))
+            .enumerate()
+            .for_each(|(c, planes)| {
+                let src = &img[c * plane_in..(c + 1) * plane_in];
+                for py in 0..p.sh {
+                    for px in 0..p.sw {
+                        let base = (py * p.sw + px) * plane;
+                        let dst = &mut planes[base..base + plane];
+                        // Columns qx whose image column qx * sw + px - pw is inside [0, w).
+                        let (xlo, xhi) = Patch::range(p.w, p.sw, p.pw, px, self.wq);
+                        for (qy, d) in dst.chunks_exact_mut(self.wq).enumerate() {
+                            let iy = (qy * p.sh + py)
+                                .checked_sub(p.ph)
+                                .filter(|&iy| iy < p.h && xlo < xhi);
+                            let Some(iy) = iy else {
+                                d.fill(MaybeUninit::new(0.0));
+                                continue;
+                            };
+                            d[..xlo].fill(MaybeUninit::new(0.0));
+                            d[xhi..].fill(MaybeUninit::new(0.0));
+                            let row = &src[iy * p.w + xlo * p.sw + px - p.pw..(iy + 1) * p.w];
+                            let d = &mut d[xlo..xhi];
+                            match p.sw {
+                                1 => {
+                                    for (o, s) in d.iter_mut().zip(row) {
+                                        *o = MaybeUninit::new(*s);
+                                    }
+                                }
+                                _ => {
+                                    for (o, s) in d.iter_mut().zip(row.iter().step_by(p.sw)) {
+                                        *o = MaybeUninit::new(*s);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            });
+    }
+}
+
+/// [`patches_matmul`] without a column matrix. Each image is split into its stride phases
+/// (`sh * sw` zero-padded planes per channel, about the image's size), in which every tap
+/// (c, ky, kx) reads a contiguous run of a "wide" grid of `oh x wq` positions. The GEMM reads
+/// those runs in place through a table of where each tap starts; the wide grid's extra
+/// columns (the taps' reach, 2-6 % here) are computed and dropped. im2col wrote `k / (sh * sw)`
+/// times the image instead: ~25 % of a layer.
+#[cfg(target_arch = "x86_64")]
+fn patches_matmul_direct(
+    p: &Patch,
+    n: usize,
+    image: &[f32],
+    w: &[f32],
+    o: usize,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
+    let (k, g, il) = (p.k(), p.grid(), p.image_len());
+    if n * o * g == 0 {
+        return Vec::new();
+    }
+    let ph = Phases::of(p);
+    let taps = ph.taps(p);
+    let wide = p.oh * ph.wq;
+    // Tiles of whole 48-column blocks, two per thread where the batch allows.
+    let want = (2 * rayon::current_num_threads()).div_ceil(n.max(1));
+    let tile = wide.div_ceil(want).div_ceil(48).max(1) * 48;
+    let tiles = wide.div_ceil(tile);
+    let parts = channel_parts(o, n * tiles);
+    let block = o.div_ceil(parts).div_ceil(8) * 8;
+    let parts = o.div_ceil(block.max(1)).max(1);
+    let mut out = unwritten_vec(n * o * g);
+    out.par_chunks_mut(o * g).enumerate().for_each(|(ni, dst)| {
+        let mut phases = unwritten_vec(ph.len(p));
+        ph.split(p, &image[ni * il..(ni + 1) * il], &mut phases);
+        // SAFETY: split writes every float (each plane row is filled or copied).
+        let phases = unsafe { assume_written(phases) };
+        let mut wide_out = unwritten_vec(o * wide);
+        let wide_ptr = SendPtr(wide_out.as_mut_ptr() as *mut f32);
+        (0..tiles * parts).into_par_iter().for_each(|item| {
+            let wide_ptr = wide_ptr;
+            let (ti, pi) = (item / parts, item % parts);
+            let (j0, j1) = (ti * tile, ((ti + 1) * tile).min(wide));
+            let (o0, o1) = ((pi * block).min(o), ((pi + 1) * block).min(o));
+            // SAFETY: AVX-512 was checked (direct_suits). Rows [o0, o1) x columns [j0, j1) of
+            // this image's wide grid are this item's alone. Tap l of column j reads
+            // phases[taps[l] + j] < len: the planes' rows and columns cover the taps' reach
+            // from every position; taps has PREFETCH_ROWS entries past k.
+            unsafe {
+                super::avx512::sgemm_b_rows(
+                    o1 - o0,
+                    j1 - j0,
+                    k,
+                    wide_ptr.0.add(o0 * wide + j0),
+                    wide,
+                    false,
+                    w[o0 * k..].as_ptr(),
+                    k,
+                    1,
+                    phases.as_ptr().add(j0),
+                    super::avx512::Table(taps.as_ptr()),
+                )
+            }
+        });
+        // SAFETY: the items partition the o x wide grid, and each wrote all of its part.
+        let wide_out = unsafe { assume_written(wide_out) };
+        dst.par_chunks_mut(g.max(1))
+            .zip(wide_out.par_chunks(wide.max(1)))
+            .enumerate()
+            .for_each(|(oi, (d, src))| {
+                let b = bias.map_or(0.0, |b| b[oi]);
+                for (drow, srow) in d.chunks_exact_mut(p.ow).zip(src.chunks(ph.wq)) {
+                    for (x, v) in drow.iter_mut().zip(srow) {
+                        *x = MaybeUninit::new(*v + b);
+                    }
+                }
+            });
+    });
+    // SAFETY: every image's block was written in full by its compaction above.
     unsafe { assume_written(out) }
 }
 
@@ -552,5 +741,107 @@ pub(crate) fn apply(op: ConvOp, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> R
     match b {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
         None => x.apply_op2(&w, op),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The convolution by its definition, in f64.
+    fn naive(p: &Patch, n: usize, image: &[f32], w: &[f32], o: usize, bias: &[f32]) -> Vec<f64> {
+        let mut out = vec![0f64; n * o * p.grid()];
+        for ni in 0..n {
+            for oi in 0..o {
+                for oy in 0..p.oh {
+                    for ox in 0..p.ow {
+                        let mut sum = bias[oi] as f64;
+                        for c in 0..p.c {
+                            for ky in 0..p.kh {
+                                for kx in 0..p.kw {
+                                    let (iy, ix) = (oy * p.sh + ky, ox * p.sw + kx);
+                                    if iy < p.ph
+                                        || ix < p.pw
+                                        || iy - p.ph >= p.h
+                                        || ix - p.pw >= p.w
+                                    {
+                                        continue;
+                                    }
+                                    let v = image[ni * p.image_len()
+                                        + (c * p.h + iy - p.ph) * p.w
+                                        + ix
+                                        - p.pw];
+                                    let wv = w[((oi * p.c + c) * p.kh + ky) * p.kw + kx];
+                                    sum += v as f64 * wv as f64;
+                                }
+                            }
+                        }
+                        out[(ni * o + oi) * p.grid() + oy * p.ow + ox] = sum;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn both_paths_match_the_definition_on_ragged_geometries() {
+        let mut seed = 11u64;
+        let mut next = move |m: usize| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as usize % m
+        };
+        for case in 0..60 {
+            let (kh, kw) = (1 + next(5), 1 + next(5));
+            let (sh, sw) = (1 + next(4), 1 + next(4));
+            let (ph, pw) = (next(kh), next(kw));
+            let (h, w) = (kh + next(17), kw + next(23));
+            let (c, o, n) = (1 + next(6), 1 + next(20), 1 + next(3));
+            // Padding after the image from 0 to the same as before (asymmetric grids).
+            let (ah, aw) = (next(ph + 1), next(pw + 1));
+            let p = Patch {
+                c,
+                h,
+                w,
+                kh,
+                kw,
+                sh,
+                sw,
+                ph,
+                pw,
+                oh: (h + ph + ah - kh) / sh + 1,
+                ow: (w + pw + aw - kw) / sw + 1,
+            };
+            let image: Vec<f32> = (0..n * p.image_len())
+                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
+                .collect();
+            let wt: Vec<f32> = (0..o * p.k())
+                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
+                .collect();
+            let bias: Vec<f32> = (0..o).map(|_| next(2001) as f32 / 1000.0 - 1.0).collect();
+            let want = naive(&p, n, &image, &wt, o, &bias);
+            let check = |got: &[f32], path: &str| {
+                assert_eq!(got.len(), want.len());
+                for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (*g as f64 - w).abs() < 1e-4 * (1.0 + w.abs()),
+                        "case {case} {path} {p:?} n {n} o {o} at {i}: {g} vs {w}"
+                    );
+                }
+            };
+            check(
+                &patches_matmul(&p, n, &image, &wt, o, Some(&bias)),
+                "patches_matmul",
+            );
+            #[cfg(target_arch = "x86_64")]
+            if super::super::avx512::available() {
+                check(
+                    &patches_matmul_direct(&p, n, &image, &wt, o, Some(&bias)),
+                    "direct",
+                );
+            }
+        }
     }
 }

@@ -42,7 +42,13 @@ impl Patch {
         Self::range(self.w, self.sw, self.pw, kx, self.ow)
     }
 
-    fn range(len: usize, stride: usize, pad: usize, k: usize, out: usize) -> (usize, usize) {
+    pub(crate) fn range(
+        len: usize,
+        stride: usize,
+        pad: usize,
+        k: usize,
+        out: usize,
+    ) -> (usize, usize) {
         let lo = if pad > k {
             (pad - k).div_ceil(stride)
         } else {
@@ -239,20 +245,74 @@ pub(crate) fn sgemm(
     // SAFETY: the asserts above keep every element the kernel touches inside the slices, and
     // `dst` is borrowed mutably so it does not alias `a` or `b`.
     unsafe {
-        gemm::gemm(
+        gemm_raw(
             m,
             n,
             k,
             dst.as_mut_ptr(),
+            dst_rs,
+            accumulate,
+            (a.data.as_ptr(), a.rs, a.cs),
+            (b.data.as_ptr(), b.rs, b.cs),
+        )
+    }
+}
+
+/// `dst (m x n, row stride dst_rs, columns contiguous) = [dst +] A * B`, where each operand is
+/// `(pointer, row stride, column stride)`; single-threaded, m, n, k > 0.
+///
+/// B with contiguous columns (an im2col tile, a grid) goes to the AVX-512 kernel where the CPU
+/// has one, everything else to the `gemm` crate.
+///
+/// # Safety
+/// Every element the strides name lies inside its allocation; dst does not overlap a or b.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_raw(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    a: (*const f32, usize, usize),
+    b: (*const f32, usize, usize),
+) {
+    #[cfg(target_arch = "x86_64")]
+    if b.2 == 1 && super::avx512::suits(n, k) && super::avx512::available() {
+        // SAFETY: AVX-512F is there; the operands are the caller's.
+        unsafe {
+            super::avx512::sgemm_b_rows(
+                m,
+                n,
+                k,
+                dst,
+                dst_rs,
+                accumulate,
+                a.0,
+                a.1,
+                a.2,
+                b.0,
+                super::avx512::Strided(b.1),
+            )
+        };
+        return;
+    }
+    // SAFETY: the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
             1,
             dst_rs as isize,
             accumulate,
-            a.data.as_ptr(),
-            a.cs as isize,
-            a.rs as isize,
-            b.data.as_ptr(),
-            b.cs as isize,
-            b.rs as isize,
+            a.0,
+            a.2 as isize,
+            a.1 as isize,
+            b.0,
+            b.2 as isize,
+            b.1 as isize,
             1.0f32,
             1.0f32,
             false,

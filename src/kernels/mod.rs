@@ -18,6 +18,8 @@
 //! convolution `(H - 1) s - 2 p + K + output_padding`. Only f32 is supported.
 
 mod adam;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 pub mod bench;
 mod conv;
 mod elementwise;
