@@ -379,6 +379,24 @@ pub(crate) fn matmul_col2im(
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     let plane = p.h * p.w;
     assert!(grid.len() >= n * o * g && w.len() >= o * k && bias.is_none_or(|b| b.len() >= p.c));
+    #[cfg(target_arch = "x86_64")]
+    if scatter_direct_suits(p, o) {
+        return matmul_col2im_direct(p, n, grid, w, o, bias);
+    }
+    matmul_col2im_tiles(p, n, grid, w, o, bias)
+}
+
+/// [`matmul_col2im`] through column-matrix tiles: a GEMM per tile, then col2im adds it in.
+fn matmul_col2im_tiles(
+    p: &Patch,
+    n: usize,
+    grid: &[f32],
+    w: &[f32],
+    o: usize,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
+    let (k, g, il) = (p.k(), p.grid(), p.image_len());
+    let plane = p.h * p.w;
     let mut out = match bias {
         Some(b) if plane > 0 => {
             let mut v = unwritten_vec(n * il);
@@ -432,6 +450,197 @@ pub(crate) fn matmul_col2im(
             });
     });
     out
+}
+
+/// Whether [`matmul_col2im_direct`] runs `p` with `o` grid channels.
+#[cfg(target_arch = "x86_64")]
+fn scatter_direct_suits(p: &Patch, o: usize) -> bool {
+    // Eight image channels fill the kernel's row panel (deconv7's one channel does not); the
+    // padded grid must stay in L2 as for conv2d. Past ~512 sums per phase (deconv1 and 2:
+    // 1152) the kernel's blocks of the grid and of the weights no longer stay close to the
+    // core together, and the tiles with the gemm crate ran 40-75 % faster.
+    p.c >= 8
+        && p.k() > 0
+        && o * p.kh.div_ceil(p.sh) * p.kw.div_ceil(p.sw) <= 512
+        && o * (p.oh + p.kh + 1) * (p.ow + p.kw) * 4 <= 2 * TILE_BYTES
+        && super::avx512::available()
+}
+
+/// One output phase of a transposed convolution seen as a stride-1 convolution of the grid.
+#[cfg(target_arch = "x86_64")]
+struct ScatterPhase {
+    /// Phase rows and columns (`q`) whose image row `q * s + r - pad` is inside the image.
+    qy: (usize, usize),
+    qx: (usize, usize),
+    /// The taps of this phase on each axis: `r + t * s` for t below these.
+    ty: usize,
+    tx: usize,
+    ry: usize,
+    rx: usize,
+}
+
+/// [`matmul_col2im`] without a column matrix, for the transposed convolution's forward pass
+/// (and conv2d's input gradient). Image rows `y` with `(y + ph) % sh == r` (a phase) receive
+/// only the taps `ky = r, r + sh, ...`, from grid rows `q - t` with `q = (y + ph) / sh`: each
+/// phase is a stride-1 convolution of the zero-padded grid with a sub-kernel, so it runs like
+/// [`patches_matmul_direct`] (taps read contiguous runs in place) and its sums land on
+/// disjoint image positions: no scatter-add passes, no column matrix.
+#[cfg(target_arch = "x86_64")]
+fn matmul_col2im_direct(
+    p: &Patch,
+    n: usize,
+    grid: &[f32],
+    w: &[f32],
+    o: usize,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
+    let (k, g, il) = (p.k(), p.grid(), p.image_len());
+    if n * il == 0 {
+        return Vec::new();
+    }
+    let (khw, c_img) = (p.kh * p.kw, p.c);
+    // Zero rows / columns before the grid: the most taps a phase has, less one.
+    let (pad_y, pad_x) = ((p.kh - 1) / p.sh, (p.kw - 1) / p.sw);
+    let phases: Vec<ScatterPhase> = (0..p.sh)
+        .flat_map(|ry| (0..p.sw).map(move |rx| (ry, rx)))
+        .map(|(ry, rx)| ScatterPhase {
+            qy: Patch::range(p.h, p.sh, p.ph, ry, usize::MAX),
+            qx: Patch::range(p.w, p.sw, p.pw, rx, usize::MAX),
+            ty: if ry < p.kh {
+                (p.kh - ry).div_ceil(p.sh)
+            } else {
+                0
+            },
+            tx: if rx < p.kw {
+                (p.kw - rx).div_ceil(p.sw)
+            } else {
+                0
+            },
+            ry,
+            rx,
+        })
+        .filter(|ph| ph.qy.0 < ph.qy.1 && ph.qx.0 < ph.qx.1)
+        .collect();
+    // The padded grid: wide enough that every valid position of every phase reads its
+    // columns, with one more row for the positions past a phase's right edge.
+    let wp = phases.iter().map(|ph| ph.qx.1).max().unwrap_or(0).max(p.ow) + pad_x;
+    let hp = phases.iter().map(|ph| ph.qy.1).max().unwrap_or(0).max(p.oh) + pad_y + 1;
+    let plane = hp * wp;
+    // Sub-kernels, packed per phase as (image channel) x (grid channel, ty, tx).
+    let packed: Vec<Vec<f32>> = phases
+        .iter()
+        .map(|ph| {
+            let kp = o * ph.ty * ph.tx;
+            let mut a = vec![0f32; c_img * kp];
+            for c in 0..c_img {
+                for ci in 0..o {
+                    for ty in 0..ph.ty {
+                        for tx in 0..ph.tx {
+                            let (ky, kx) = (ph.ry + ty * p.sh, ph.rx + tx * p.sw);
+                            a[c * kp + (ci * ph.ty + ty) * ph.tx + tx] =
+                                w[ci * k + c * khw + ky * p.kw + kx];
+                        }
+                    }
+                }
+            }
+            a
+        })
+        .collect();
+    let taps: Vec<Vec<usize>> = phases
+        .iter()
+        .map(|ph| {
+            let mut t = Vec::with_capacity(o * ph.ty * ph.tx + super::avx512::PREFETCH_ROWS);
+            for ci in 0..o {
+                for ty in 0..ph.ty {
+                    for tx in 0..ph.tx {
+                        t.push(ci * plane + (ph.qy.0 + pad_y - ty) * wp + ph.qx.0 + pad_x - tx);
+                    }
+                }
+            }
+            let last = t.last().copied().unwrap_or(0);
+            t.resize(t.len() + super::avx512::PREFETCH_ROWS, last);
+            t
+        })
+        .collect();
+    // Tiles of whole phase rows, about two per thread per image.
+    let wide_total: usize = phases.iter().map(|ph| (ph.qy.1 - ph.qy.0) * wp).sum();
+    let want = (2 * rayon::current_num_threads()).div_ceil(n);
+    let tile_rows = (wide_total.div_ceil(want) / wp).max(1);
+    let items: Vec<(usize, usize, usize)> = (0..n)
+        .flat_map(|ni| {
+            phases.iter().enumerate().flat_map(move |(pi, ph)| {
+                (ph.qy.0..ph.qy.1)
+                    .step_by(tile_rows)
+                    .map(move |q0| (ni, pi, q0))
+            })
+        })
+        .collect();
+    let mut padded = vec![0f32; n * o * plane];
+    padded
+        .par_chunks_mut(plane)
+        .enumerate()
+        .for_each(|(i, dst)| {
+            let src = &grid[i * g..(i + 1) * g];
+            for (y, row) in src.chunks_exact(p.ow).enumerate() {
+                let at = (y + pad_y) * wp + pad_x;
+                dst[at..at + p.ow].copy_from_slice(row);
+            }
+        });
+    let mut out = unwritten_vec(n * il);
+    let out_ptr = SendPtr(out.as_mut_ptr() as *mut f32);
+    items.par_iter().for_each(|&(ni, pi, q0)| {
+        let out_ptr = out_ptr;
+        let ph = &phases[pi];
+        let q1 = (q0 + tile_rows).min(ph.qy.1);
+        let wide = (q1 - q0) * wp;
+        let kp = o * ph.ty * ph.tx;
+        with_scratch(c_img * wide, |dst| {
+            if kp == 0 {
+                dst.fill(0.0);
+            } else {
+                // SAFETY: AVX-512 was checked (scatter_direct_suits). Tap l of position j
+                // (phase row q0 + j / wp) reads padded[taps[l] + (q0 - qy.0) * wp + j]: rows
+                // up to q1 - 1 + pad_y < hp and, for valid positions, columns below wp (the
+                // rest lands in the next row or the spare row: garbage, dropped below); taps
+                // has PREFETCH_ROWS entries past kp.
+                unsafe {
+                    super::avx512::sgemm_b_rows(
+                        c_img,
+                        wide,
+                        kp,
+                        dst.as_mut_ptr(),
+                        wide,
+                        false,
+                        packed[pi].as_ptr(),
+                        kp,
+                        1,
+                        padded.as_ptr().add(ni * o * plane + (q0 - ph.qy.0) * wp),
+                        super::avx512::Table(taps[pi].as_ptr()),
+                    )
+                };
+            }
+            let cols = ph.qx.1 - ph.qx.0;
+            for (c, src) in dst.chunks_exact(wide).enumerate() {
+                let b = bias.map_or(0.0, |b| b[c]);
+                for (qi, srow) in src.chunks_exact(wp).enumerate() {
+                    let y = (q0 + qi) * p.sh + ph.ry - p.ph;
+                    let x0 = ph.qx.0 * p.sw + ph.rx - p.pw;
+                    // SAFETY: image ni, channel c, row y < h, columns x0 + i * sw < w: this
+                    // phase's positions of these rows, written by this item alone.
+                    unsafe {
+                        let row = out_ptr.0.add(ni * il + (c * p.h + y) * p.w + x0);
+                        for (i, v) in srow[..cols].iter().enumerate() {
+                            *row.add(i * p.sw) = *v + b;
+                        }
+                    }
+                }
+            }
+        });
+    });
+    // SAFETY: the phases partition the image positions (each position has one (y + ph) % sh
+    // and one (x + pw) % sw), the items partition each phase's rows, and each item wrote all
+    // the columns of its rows on every channel.
+    unsafe { assume_written(out) }
 }
 
 /// `dW (O x K) = sum_n grid[n] (O x G) * im2col(image[n])^T`. The work is split into fixed,
