@@ -199,9 +199,13 @@ impl BagRecord {
 }
 
 fn bag_records(bytes: &[u8]) -> Vec<BagRecord> {
+    bag_records_from(bytes, 13)
+}
+
+/// The whole records of `bytes` from `start` on, one after the other.
+fn bag_records_from(bytes: &[u8], mut start: usize) -> Vec<BagRecord> {
     let u32_at = |at: usize| u32::from_le_bytes(bytes[at..at + 4].try_into().unwrap()) as usize;
     let mut out = Vec::new();
-    let mut start = 13;
     while start + 4 <= bytes.len() {
         let header_len = u32_at(start);
         let data_at = start + 8 + header_len;
@@ -222,6 +226,9 @@ fn bag_records(bytes: &[u8]) -> Vec<BagRecord> {
             p += 4 + len;
         }
         let data_len = u32_at(data_at - 4);
+        if data_at + data_len > bytes.len() {
+            break;
+        }
         out.push(BagRecord {
             start,
             data_at,
@@ -235,6 +242,20 @@ fn bag_records(bytes: &[u8]) -> Vec<BagRecord> {
 
 /// The chunks of a closed ROS 1 bag in file order: (record start, data offset, data length,
 /// the (topic, log time) of its messages from the index data records after it).
+/// Connection id -> topic, from the bag's connection records.
+fn conn_topics(bytes: &[u8]) -> BTreeMap<u32, String> {
+    bag_records(bytes)
+        .iter()
+        .filter(|r| r.op() == 7)
+        .map(|r| {
+            (
+                r.u32("conn"),
+                String::from_utf8_lossy(&r.fields["topic"]).into_owned(),
+            )
+        })
+        .collect()
+}
+
 fn bag_chunks(bytes: &[u8]) -> Vec<(usize, usize, usize, Vec<(String, u64)>)> {
     let records = bag_records(bytes);
     let topics: BTreeMap<u32, String> = records
@@ -313,7 +334,7 @@ fn ros1_recover_skips_a_damaged_chunk_and_keeps_the_rest() {
         }
         let kept = without(&all, in_chunk);
         let at = format!("at byte {start}");
-        let held = format!("which held {} messages", in_chunk.len());
+        let held = format!("held {} messages", in_chunk.len());
         for (label, data) in [
             ("indexed", damaged.clone()),
             ("unindexed", unindexed(&damaged)),
@@ -341,6 +362,40 @@ fn ros1_recover_skips_a_damaged_chunk_and_keeps_the_rest() {
     }
 }
 
+/// A bag without index whose chunk record length is damaged (so the scan is out of step
+/// there): without `--recover` an error naming the offset and where whole records start again;
+/// with it reading goes on there. A compressed chunk is lost (what it held read from the index
+/// records after it); an uncompressed one's records are records of the format as they are, so
+/// none of its messages is lost.
+#[test]
+fn ros1_recover_resyncs_after_a_damaged_record_length() {
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["depth_none.bag", "depth_bz2.bag", "depth_lz4.bag"] {
+        let bytes = std::fs::read(fixture(name)).unwrap();
+        let all = expected_messages(name);
+        let chunks = bag_chunks(&bytes);
+        let (start, _, _, ref in_chunk) = chunks[3];
+        let mut data = unindexed(&bytes);
+        data[start..start + 4].copy_from_slice(&0x7f_ffffu32.to_le_bytes());
+        let input = dir.path().join(format!("length_{name}"));
+        std::fs::write(&input, &data).unwrap();
+        let out = dir.path().join(format!("length_{name}.mcap"));
+        let at = format!("at byte {start}");
+        assert_fails(&input, &out, &[&at, "pass --recover to read on"]);
+        let (kept, needles) = if name == "depth_none.bag" {
+            (all.clone(), vec![at.clone(), "skipped bytes".to_string()])
+        } else {
+            (
+                without(&all, in_chunk),
+                vec![at.clone(), format!("held {} messages", in_chunk.len())],
+            )
+        };
+        let needles: Vec<&str> = needles.iter().map(String::as_str).collect();
+        let lost = assert_recovers(&input, &out, &kept, &needles);
+        assert_eq!(lost.len(), 1, "{name}: {lost:#?}");
+    }
+}
+
 #[test]
 fn ros1_recover_keeps_everything_before_a_cut_in_a_later_chunk() {
     let dir = tempfile::tempdir().unwrap();
@@ -351,7 +406,26 @@ fn ros1_recover_keeps_everything_before_a_cut_in_a_later_chunk() {
         // A dead battery: the file ends in the middle of chunk 5, the index never written.
         let (start, data_at, data_len, _) = chunks[5];
         let cut = &bytes[..data_at + data_len / 2];
-        let gone: Vec<(String, u64)> = chunks[5..].iter().flat_map(|c| c.3.clone()).collect();
+        let mut gone: Vec<(String, u64)> = chunks[5..].iter().flat_map(|c| c.3.clone()).collect();
+        let mut whole_before_cut = 0;
+        if name == "depth_none.bag" {
+            // Uncompressed, the cut chunk's records are records of the format as they are: the
+            // scan reads on into them, and keeps every message that is whole before the cut.
+            let topics = conn_topics(&bytes);
+            for r in bag_records_from(cut, data_at)
+                .iter()
+                .filter(|r| r.op() == 2)
+            {
+                let time = &r.fields["time"];
+                let sec = u32::from_le_bytes(time[..4].try_into().unwrap()) as u64;
+                let nsec = u32::from_le_bytes(time[4..].try_into().unwrap()) as u64;
+                let m = (topics[&r.u32("conn")].clone(), sec * 1_000_000_000 + nsec);
+                let i = gone.iter().position(|g| *g == m).unwrap();
+                gone.swap_remove(i);
+                whole_before_cut += 1;
+            }
+            assert!(whole_before_cut > 0);
+        }
         let kept = without(&all, &gone);
         assert!(!kept.is_empty());
         let input = dir.path().join(format!("cut_{name}"));
@@ -365,7 +439,9 @@ fn ros1_recover_keeps_everything_before_a_cut_in_a_later_chunk() {
             &kept,
             &[&at, "truncated", "could not be read"],
         );
-        assert_eq!(lost.len(), 1, "{lost:#?}");
+        // The cut chunk's header, then (uncompressed) the record the file ends in.
+        let notes = if whole_before_cut > 0 { 2 } else { 1 };
+        assert_eq!(lost.len(), notes, "{lost:#?}");
     }
 }
 

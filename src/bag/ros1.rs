@@ -129,9 +129,46 @@ struct ChunkInfo {
 enum Plan {
     /// Chunks from the index, sorted by start time.
     Indexed(Vec<ChunkInfo>),
-    /// No usable index: top-level records in file order, up to `end` (where damage begins, if
-    /// the scan found any, reported as `damage` after the last good message).
-    Scan { end: u64, damage: Option<String> },
+    /// No usable index: top-level records in file order, in runs the scan found whole.
+    Scan(Vec<ScanRun>),
+}
+
+/// A run of whole top-level records found by the scan of a bag without index: `start..end`,
+/// then (unless the run ends the file) the damage that ends it, in words, reported after the
+/// run's last message. With `--recover` reading goes on at the next run.
+#[derive(Debug, Clone)]
+struct ScanRun {
+    start: u64,
+    end: u64,
+    damage: Option<ScanDamage>,
+}
+
+/// The damage that ends a [`ScanRun`] (at its `end`): why, and where whole records start again.
+#[derive(Debug, Clone)]
+struct ScanDamage {
+    reason: String,
+    resume: Option<u64>,
+}
+
+impl ScanDamage {
+    /// In words, for a damage at byte `at` of a `file_len`-byte file.
+    fn describe(&self, at: u64, file_len: u64, recover: bool) -> String {
+        let reason = &self.reason;
+        match (self.resume, recover) {
+            (Some(next), true) => format!(
+                "{reason}; skipped bytes {at}..{next} ({} bytes) to the next whole record, at \
+                 byte {next}",
+                next - at
+            ),
+            (Some(next), false) => format!(
+                "{reason}; pass --recover to read on from the next whole record, at byte {next}"
+            ),
+            (None, _) => format!(
+                "{reason}; everything from byte {at} on ({} bytes) could not be read",
+                file_len - at
+            ),
+        }
+    }
 }
 
 /// A ROS 1 bag opened for reading.
@@ -183,10 +220,7 @@ impl Ros1Bag {
             first_record: 0,
             channels: Vec::new(),
             channel_of_conn: HashMap::new(),
-            plan: Plan::Scan {
-                end: file_len,
-                damage: None,
-            },
+            plan: Plan::Scan(Vec::new()),
             warnings: Vec::new(),
             recover: false,
         };
@@ -446,12 +480,14 @@ impl Ros1Bag {
     /// Without an index: walk every top-level record for the connections (inside chunks too).
     /// A chunk whose contents are damaged (its record whole) is passed over: the messages pass
     /// meets it again, and fails there or, with `--recover`, reports it lost. Damage to the
-    /// records themselves (a length that runs past the file: a truncated tail) stops the walk:
-    /// what came before stays readable and the damage is reported as the last item of the
-    /// message stream (and as a warning now).
+    /// records themselves (a length that runs past the file: a truncated tail, or a damaged
+    /// length) ends a run of records: the walk goes on at the next offset that holds whole
+    /// records ([`Self::resync`]), if any. The messages pass reports the damage after the run's
+    /// last message (it is a warning now) and, with `--recover`, reads on at the next run.
     fn scan(&mut self) -> Result<()> {
         let mut offset = self.first_record;
-        let mut damage = None;
+        let mut run_start = offset;
+        let mut runs = Vec::new();
         while offset < self.file_len {
             let step = self.read_record_with_end(offset).and_then(|(record, end)| {
                 let op = record.fields.op().map_err(|r| self.err(offset, r))?;
@@ -480,23 +516,105 @@ impl Ros1Bag {
             match step {
                 Ok(end) => offset = end,
                 Err(e) => {
-                    self.warnings.push(format!(
-                        "{e}: the messages before it are read, the rest is lost"
-                    ));
-                    damage = Some(format!(
-                        "{}; everything from byte {offset} on ({} bytes) could not be read",
-                        reason_of(&e),
-                        self.file_len - offset
-                    ));
-                    break;
+                    let next = self.resync(offset + 1);
+                    self.warnings.push(match next {
+                        Some(next) => format!(
+                            "{e}: the records from byte {next} on read whole again (reading goes \
+                             past the damage with --recover)"
+                        ),
+                        None => format!("{e}: the messages before it are read, the rest is lost"),
+                    });
+                    runs.push(ScanRun {
+                        start: run_start,
+                        end: offset,
+                        damage: Some(ScanDamage {
+                            reason: reason_of(&e),
+                            resume: next,
+                        }),
+                    });
+                    match next {
+                        Some(next) => {
+                            offset = next;
+                            run_start = next;
+                        }
+                        None => {
+                            run_start = self.file_len;
+                            break;
+                        }
+                    }
                 }
             }
         }
-        self.plan = Plan::Scan {
-            end: offset,
-            damage,
-        };
+        if run_start < self.file_len || runs.is_empty() {
+            runs.push(ScanRun {
+                start: run_start,
+                end: offset.max(run_start),
+                damage: None,
+            });
+        }
+        self.plan = Plan::Scan(runs);
         Ok(())
+    }
+
+    /// The first offset at or after `from` where a plausible record starts (its header parses,
+    /// with an op and the fields that op needs, and its data fits the file) and is followed by
+    /// another plausible record or the end of the file: where a scan goes on after damage.
+    fn resync(&mut self, from: u64) -> Option<u64> {
+        const WINDOW: u64 = 1 << 20;
+        const MAX_RESYNC_HEADER: usize = 64 << 10;
+        let mut start = from;
+        let mut buf = Vec::new();
+        while start + 8 <= self.file_len {
+            let n = (WINDOW + MAX_RESYNC_HEADER as u64 + 8).min(self.file_len - start);
+            buf.resize(n as usize, 0);
+            self.at = u64::MAX;
+            self.file.seek(SeekFrom::Start(start)).ok()?;
+            self.file.read_exact(&mut buf).ok()?;
+            let scan_len = (WINDOW as usize).min(buf.len());
+            for i in 0..scan_len {
+                // A quick look in memory first: a header that parses, with an op.
+                let Some(len) = buf.get(i..i + 4) else { break };
+                let header_len = u32::from_le_bytes([len[0], len[1], len[2], len[3]]) as usize;
+                if !(5..=MAX_RESYNC_HEADER).contains(&header_len) {
+                    continue;
+                }
+                let Some(header) = buf.get(i + 4..i + 4 + header_len) else {
+                    continue;
+                };
+                if !plausible_fields(header) {
+                    continue;
+                }
+                let at = start + i as u64;
+                if let Some(end) = self.plausible_record(at) {
+                    if end == self.file_len || self.plausible_record(end).is_some() {
+                        return Some(at);
+                    }
+                }
+            }
+            start += scan_len as u64;
+        }
+        None
+    }
+
+    /// Where the record at `at` ends, if its header parses with an op and the fields that op
+    /// needs and its data fits the file (the data itself is not read).
+    fn plausible_record(&mut self, at: u64) -> Option<u64> {
+        let mut word = [0u8; 4];
+        self.at = u64::MAX;
+        self.file.seek(SeekFrom::Start(at)).ok()?;
+        self.file.read_exact(&mut word).ok()?;
+        let header_len = u64::from(u32::from_le_bytes(word));
+        if header_len > u64::from(MAX_HEADER_LEN) || at + 8 + header_len > self.file_len {
+            return None;
+        }
+        let mut header = vec![0u8; header_len as usize];
+        self.file.read_exact(&mut header).ok()?;
+        if !plausible_fields(&header) {
+            return None;
+        }
+        self.file.read_exact(&mut word).ok()?;
+        let end = at + 8 + header_len + u64::from(u32::from_le_bytes(word));
+        (end <= self.file_len).then_some(end)
     }
 
     fn chunk_err(
@@ -575,6 +693,23 @@ impl Ros1Bag {
             .ok_or_else(|| format!("message of connection {conn}, which the bag never declares"))?;
         Ok((time_ns, self.channels[index].id))
     }
+}
+
+/// Whether a record header parses with an op other than the bag header's and the fields that
+/// op needs: a candidate record when resyncing.
+fn plausible_fields(header: &[u8]) -> bool {
+    let Ok(fields) = Fields::parse(header) else {
+        return false;
+    };
+    let needs: &[&str] = match fields.op() {
+        Ok(OP_MESSAGE_DATA) => &["conn", "time"],
+        Ok(OP_CHUNK) => &["compression", "size"],
+        Ok(OP_CONNECTION) => &["conn", "topic"],
+        Ok(OP_INDEX_DATA) => &["ver", "conn", "count"],
+        Ok(OP_CHUNK_INFO) => &["ver", "chunk_pos", "start_time", "end_time", "count"],
+        _ => return false,
+    };
+    needs.iter().all(|n| fields.0.contains_key(*n))
 }
 
 /// The reason of an error without the file name (for a note that adds to it).
@@ -908,9 +1043,11 @@ impl Iterator for IndexedMessages<'_> {
 /// Messages of a bag without index, in file order.
 struct ScannedMessages<'a> {
     bag: &'a mut Ros1Bag,
+    /// The runs after the current one.
+    runs: std::vec::IntoIter<ScanRun>,
     offset: u64,
     end: u64,
-    damage: Option<String>,
+    damage: Option<ScanDamage>,
     batch: std::vec::IntoIter<(u64, u16, Vec<u8>)>,
     sequences: HashMap<u16, u32>,
     done: bool,
@@ -983,11 +1120,36 @@ impl Iterator for ScannedMessages<'_> {
             match self.next_batch() {
                 Ok(true) => continue,
                 Ok(false) => {
-                    self.done = true;
-                    return self
-                        .damage
-                        .take()
-                        .map(|reason| Err(Error::log(&self.bag.path, reason)));
+                    let (damage, end) = (self.damage.take(), self.end);
+                    match self.runs.next() {
+                        // With --recover, the next run after the damage.
+                        Some(run) if self.bag.recover || damage.is_none() => {
+                            self.offset = run.start;
+                            self.end = run.end;
+                            self.damage = run.damage;
+                        }
+                        _ => self.done = true,
+                    }
+                    match damage {
+                        Some(damage) => {
+                            let mut text =
+                                damage.describe(end, self.bag.file_len, self.bag.recover);
+                            if let (Some(next), true) = (damage.resume, self.bag.recover) {
+                                // A chunk whose record was damaged: its index data may follow.
+                                let (summary, _) = self.bag.index_data_after(next, self.end);
+                                let what = summary.describe(self.bag);
+                                if !what.is_empty() {
+                                    text.push_str(&format!(
+                                        "; the index records there say the chunk skipped held \
+                                         {what}"
+                                    ));
+                                }
+                            }
+                            return Some(Err(Error::log(&self.bag.path, text)));
+                        }
+                        None if self.done => return None,
+                        None => continue,
+                    }
                 }
                 Err(e) => {
                     // With --recover a damaged chunk is passed over (`next_batch` went past it).
@@ -1021,14 +1183,14 @@ impl MessageSource for Ros1Bag {
                     done: false,
                 })
             }
-            Plan::Scan { end, damage } => {
-                let (end, damage) = (*end, damage.clone());
-                let offset = self.first_record;
+            Plan::Scan(runs) => {
+                let runs = runs.clone();
                 Box::new(ScannedMessages {
                     bag: self,
-                    offset,
-                    end,
-                    damage,
+                    runs: runs.into_iter(),
+                    offset: 0,
+                    end: 0,
+                    damage: None,
                     batch: Vec::new().into_iter(),
                     sequences: HashMap::new(),
                     done: false,
