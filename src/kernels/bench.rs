@@ -227,8 +227,8 @@ pub fn time_parts(spec: &LayerSpec, batch: usize, runs: usize) -> Result<[f64; 4
             ow: w,
         };
         [
-            t(&mut || drop(matmul_col2im(&p, batch, &x, &wt, ci, None))),
-            t(&mut || drop(patches_matmul(&p, batch, &y, &wt, ci, None))),
+            t(&mut || drop(matmul_col2im(&p, batch, &x, &wt, ci, None, None))),
+            t(&mut || drop(patches_matmul(&p, batch, &y, &wt, ci, None, None))),
             t(&mut || drop(patches_weight_grad(&p, batch, &y, &x, ci))),
             t(&mut || drop(bias_grad(batch, co, oh * ow, &y))),
         ]
@@ -247,8 +247,8 @@ pub fn time_parts(spec: &LayerSpec, batch: usize, runs: usize) -> Result<[f64; 4
             ow,
         };
         [
-            t(&mut || drop(patches_matmul(&p, batch, &x, &wt, co, None))),
-            t(&mut || drop(matmul_col2im(&p, batch, &y, &wt, co, None))),
+            t(&mut || drop(patches_matmul(&p, batch, &x, &wt, co, None, None))),
+            t(&mut || drop(matmul_col2im(&p, batch, &y, &wt, co, None, None))),
             t(&mut || drop(patches_weight_grad(&p, batch, &x, &y, co))),
             t(&mut || drop(bias_grad(batch, co, oh * ow, &y))),
         ]

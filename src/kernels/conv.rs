@@ -83,6 +83,7 @@ pub(crate) fn patches_matmul(
     w: &[f32],
     o: usize,
     bias: Option<&[f32]>,
+    act: Option<Act>,
 ) -> Vec<f32> {
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     assert!(image.len() >= n * il && w.len() >= o * k && bias.is_none_or(|b| b.len() >= o));
@@ -99,9 +100,13 @@ pub(crate) fn patches_matmul(
     }
     #[cfg(target_arch = "x86_64")]
     if direct_suits(p) {
-        return patches_matmul_direct(p, n, image, w, o, bias);
+        return patches_matmul_direct(p, n, image, w, o, bias, act);
     }
-    patches_matmul_im2col(p, n, image, w, o, bias)
+    let mut out = patches_matmul_im2col(p, n, image, w, o, bias);
+    if let Some(a) = act {
+        map_in_place(&mut out, |v| a.f(v));
+    }
+    out
 }
 
 /// [`patches_matmul`] through column-matrix tiles (im2col) and a GEMM per tile.
@@ -280,6 +285,7 @@ fn patches_matmul_direct(
     w: &[f32],
     o: usize,
     bias: Option<&[f32]>,
+    act: Option<Act>,
 ) -> Vec<f32> {
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     if n * o * g == 0 {
@@ -336,8 +342,17 @@ fn patches_matmul_direct(
             .for_each(|(oi, (d, src))| {
                 let b = bias.map_or(0.0, |b| b[oi]);
                 for (drow, srow) in d.chunks_exact_mut(p.ow).zip(src.chunks(ph.wq)) {
-                    for (x, v) in drow.iter_mut().zip(srow) {
-                        *x = MaybeUninit::new(*v + b);
+                    match act {
+                        Some(a) => {
+                            for (x, v) in drow.iter_mut().zip(srow) {
+                                *x = MaybeUninit::new(a.f(*v + b));
+                            }
+                        }
+                        None => {
+                            for (x, v) in drow.iter_mut().zip(srow) {
+                                *x = MaybeUninit::new(*v + b);
+                            }
+                        }
                     }
                 }
             });
@@ -375,15 +390,19 @@ pub(crate) fn matmul_col2im(
     w: &[f32],
     o: usize,
     bias: Option<&[f32]>,
+    act: Option<Act>,
 ) -> Vec<f32> {
-    let (k, g, il) = (p.k(), p.grid(), p.image_len());
-    let plane = p.h * p.w;
+    let (k, g) = (p.k(), p.grid());
     assert!(grid.len() >= n * o * g && w.len() >= o * k && bias.is_none_or(|b| b.len() >= p.c));
     #[cfg(target_arch = "x86_64")]
     if scatter_direct_suits(p, o) {
-        return matmul_col2im_direct(p, n, grid, w, o, bias);
+        return matmul_col2im_direct(p, n, grid, w, o, bias, act);
     }
-    matmul_col2im_tiles(p, n, grid, w, o, bias)
+    let mut out = matmul_col2im_tiles(p, n, grid, w, o, bias);
+    if let Some(a) = act {
+        map_in_place(&mut out, |v| a.f(v));
+    }
+    out
 }
 
 /// [`matmul_col2im`] through column-matrix tiles: a GEMM per tile, then col2im adds it in.
@@ -493,6 +512,7 @@ fn matmul_col2im_direct(
     w: &[f32],
     o: usize,
     bias: Option<&[f32]>,
+    act: Option<Act>,
 ) -> Vec<f32> {
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     if n * il == 0 {
@@ -630,7 +650,8 @@ fn matmul_col2im_direct(
                     unsafe {
                         let row = out_ptr.0.add(ni * il + (c * p.h + y) * p.w + x0);
                         for (i, v) in srow[..cols].iter().enumerate() {
-                            *row.add(i * p.sw) = *v + b;
+                            let v = *v + b;
+                            *row.add(i * p.sw) = act.map_or(v, |a| a.f(v));
                         }
                     }
                 }
@@ -792,8 +813,12 @@ impl ConvOp {
 
     fn fwd(&self, x: &[f32], n: usize, w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
         match self.dir {
-            Direction::Forward => patches_matmul(&self.patch, n, x, w, self.grid_channels, b),
-            Direction::Transposed => matmul_col2im(&self.patch, n, x, w, self.grid_channels, b),
+            Direction::Forward => {
+                patches_matmul(&self.patch, n, x, w, self.grid_channels, b, self.act)
+            }
+            Direction::Transposed => {
+                matmul_col2im(&self.patch, n, x, w, self.grid_channels, b, self.act)
+            }
         }
     }
 
@@ -817,10 +842,7 @@ impl ConvOp {
             Some((s, l)) => Some(slice_of(s, l, "conv bias")?),
             None => None,
         };
-        let mut out = self.fwd(xs, n, ws, bs);
-        if let Some(a) = self.act {
-            map_in_place(&mut out, |v| a.f(v));
-        }
+        let out = self.fwd(xs, n, ws, bs);
         Ok((CpuStorage::F32(out), self.out_shape(n)))
     }
 
@@ -846,8 +868,8 @@ impl ConvOp {
             let dx = if x.track_op() {
                 let v = with_f32(w, |ws| {
                     Ok(match self.dir {
-                        Direction::Forward => matmul_col2im(&p, n, dy, ws, o, None),
-                        Direction::Transposed => patches_matmul(&p, n, dy, ws, o, None),
+                        Direction::Forward => matmul_col2im(&p, n, dy, ws, o, None, None),
+                        Direction::Transposed => patches_matmul(&p, n, dy, ws, o, None, None),
                     })
                 })?;
                 Some(Tensor::from_vec(v, x.shape(), x.device())?)
@@ -1041,13 +1063,13 @@ mod tests {
                 }
             };
             check(
-                &patches_matmul(&p, n, &image, &wt, o, Some(&bias)),
-                "patches_matmul",
+                &patches_matmul_im2col(&p, n, &image, &wt, o, Some(&bias)),
+                "im2col",
             );
             #[cfg(target_arch = "x86_64")]
             if super::super::avx512::available() {
                 check(
-                    &patches_matmul_direct(&p, n, &image, &wt, o, Some(&bias)),
+                    &patches_matmul_direct(&p, n, &image, &wt, o, Some(&bias), None),
                     "direct",
                 );
             }
