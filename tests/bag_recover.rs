@@ -256,7 +256,11 @@ fn conn_topics(bytes: &[u8]) -> BTreeMap<u32, String> {
         .collect()
 }
 
-fn bag_chunks(bytes: &[u8]) -> Vec<(usize, usize, usize, Vec<(String, u64)>)> {
+/// A chunk of a ROS 1 bag: record start, data offset, data length, (topic, log time) of each
+/// message in it.
+type BagChunk = (usize, usize, usize, Vec<(String, u64)>);
+
+fn bag_chunks(bytes: &[u8]) -> Vec<BagChunk> {
     let records = bag_records(bytes);
     let topics: BTreeMap<u32, String> = records
         .iter()
@@ -566,25 +570,26 @@ fn write_db3(path: &Path) -> Vec<Msg> {
     )
     .unwrap();
     let mut messages = Vec::new();
-    let mut insert = |topic_id: i64, topic: &str, t: u64, data: Vec<u8>| {
-        db.execute(
-            "INSERT INTO messages (topic_id, timestamp, data) VALUES (?1, ?2, ?3)",
-            rusqlite::params![topic_id, t as i64, data],
-        )
-        .unwrap();
-        messages.push((topic.to_string(), t, sha(&data)));
-    };
-    for i in 0..DB3_FRAMES {
-        let t = frame_time(i);
-        let info = msg::encode_camera_info(
-            ImageFamily::Ros2Cdr,
-            &camera_info(8, 6, 100.0 + f64::from(i)),
-        );
-        insert(2, INFO, t - 1_000_000, info);
-        let img = msg::encode_image(ImageFamily::Ros2Cdr, &image(i, 8, 6, "32FC1", 0));
-        insert(1, DEPTH, t, img);
+    {
+        let mut insert = |topic_id: i64, topic: &str, t: u64, data: Vec<u8>| {
+            db.execute(
+                "INSERT INTO messages (topic_id, timestamp, data) VALUES (?1, ?2, ?3)",
+                rusqlite::params![topic_id, t as i64, data],
+            )
+            .unwrap();
+            messages.push((topic.to_string(), t, sha(&data)));
+        };
+        for i in 0..DB3_FRAMES {
+            let t = frame_time(i);
+            let info = msg::encode_camera_info(
+                ImageFamily::Ros2Cdr,
+                &camera_info(8, 6, 100.0 + f64::from(i)),
+            );
+            insert(2, INFO, t - 1_000_000, info);
+            let img = msg::encode_image(ImageFamily::Ros2Cdr, &image(i, 8, 6, "32FC1", 0));
+            insert(1, DEPTH, t, img);
+        }
     }
-    drop(insert);
     db.close().unwrap();
     messages
 }

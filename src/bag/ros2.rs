@@ -832,6 +832,9 @@ impl IdRanges {
     }
 }
 
+/// A row of the messages table: id, topic id, timestamp, data.
+type DbRow = (i64, i64, i64, Vec<u8>);
+
 /// Why a `.db3` pass stopped early.
 enum Db3Stop {
     /// The consumer stopped reading.
@@ -968,10 +971,7 @@ impl Db3Rows {
     }
 
     /// The first row with id `from` or more, read whole: `Ok(None)` when there is none.
-    fn probe(
-        db: &rusqlite::Connection,
-        from: i64,
-    ) -> rusqlite::Result<Option<(i64, i64, i64, Vec<u8>)>> {
+    fn probe(db: &rusqlite::Connection, from: i64) -> rusqlite::Result<Option<DbRow>> {
         use rusqlite::OptionalExtension;
         db.query_row(
             "SELECT id, topic_id, timestamp, data FROM messages WHERE id >= ?1 ORDER BY id LIMIT 1",
