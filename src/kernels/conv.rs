@@ -18,7 +18,7 @@ use std::mem::MaybeUninit;
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::elementwise::{map_in_place, Act};
+use super::elementwise::Act;
 use super::im2col::{col2im_add, gemm_raw, im2col, sgemm, Mat, Patch};
 
 /// Bytes of column matrix per tile: about a quarter of this machine's 4 MiB L2 per core.
@@ -104,7 +104,7 @@ pub(crate) fn patches_matmul(
     }
     let mut out = patches_matmul_im2col(p, n, image, w, o, bias);
     if let Some(a) = act {
-        map_in_place(&mut out, |v| a.f(v));
+        a.apply_par(&mut out);
     }
     out
 }
@@ -342,17 +342,12 @@ fn patches_matmul_direct(
             .for_each(|(oi, (d, src))| {
                 let b = bias.map_or(0.0, |b| b[oi]);
                 for (drow, srow) in d.chunks_exact_mut(p.ow).zip(src.chunks(ph.wq)) {
-                    match act {
-                        Some(a) => {
-                            for (x, v) in drow.iter_mut().zip(srow) {
-                                *x = MaybeUninit::new(a.f(*v + b));
-                            }
-                        }
-                        None => {
-                            for (x, v) in drow.iter_mut().zip(srow) {
-                                *x = MaybeUninit::new(*v + b);
-                            }
-                        }
+                    for (x, v) in drow.iter_mut().zip(srow) {
+                        *x = MaybeUninit::new(*v + b);
+                    }
+                    if let Some(a) = act {
+                        // SAFETY: every float of the row was written just above.
+                        a.apply(unsafe { &mut *(drow as *mut [MaybeUninit<f32>] as *mut [f32]) });
                     }
                 }
             });
@@ -400,7 +395,7 @@ pub(crate) fn matmul_col2im(
     }
     let mut out = matmul_col2im_tiles(p, n, grid, w, o, bias);
     if let Some(a) = act {
-        map_in_place(&mut out, |v| a.f(v));
+        a.apply_par(&mut out);
     }
     out
 }
@@ -640,18 +635,22 @@ fn matmul_col2im_direct(
                 };
             }
             let cols = ph.qx.1 - ph.qx.0;
-            for (c, src) in dst.chunks_exact(wide).enumerate() {
+            for (c, src) in dst.chunks_exact_mut(wide).enumerate() {
                 let b = bias.map_or(0.0, |b| b[c]);
-                for (qi, srow) in src.chunks_exact(wp).enumerate() {
+                for (qi, srow) in src.chunks_exact_mut(wp).enumerate() {
+                    let srow = &mut srow[..cols];
+                    srow.iter_mut().for_each(|v| *v += b);
+                    if let Some(a) = act {
+                        a.apply(srow);
+                    }
                     let y = (q0 + qi) * p.sh + ph.ry - p.ph;
                     let x0 = ph.qx.0 * p.sw + ph.rx - p.pw;
                     // SAFETY: image ni, channel c, row y < h, columns x0 + i * sw < w: this
                     // phase's positions of these rows, written by this item alone.
                     unsafe {
                         let row = out_ptr.0.add(ni * il + (c * p.h + y) * p.w + x0);
-                        for (i, v) in srow[..cols].iter().enumerate() {
-                            let v = *v + b;
-                            *row.add(i * p.sw) = act.map_or(v, |a| a.f(v));
+                        for (i, v) in srow.iter().enumerate() {
+                            *row.add(i * p.sw) = *v;
                         }
                     }
                 }

@@ -20,15 +20,6 @@ fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     f(slice(cpu, l, "kernels")?)
 }
 
-/// Applies `f` to every element of `x` in place, in parallel.
-pub(crate) fn map_in_place(x: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
-    x.par_chunks_mut(CHUNK).for_each(|c| {
-        for v in c {
-            *v = f(*v);
-        }
-    });
-}
-
 fn map1(x: &[f32], f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
     out.par_chunks_mut(CHUNK)
@@ -81,7 +72,8 @@ pub(crate) fn exp_m1_nonpositive(x: f32) -> f32 {
     } else {
         x
     };
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     // expm1(r) by its Taylor series to r^8 (|r| <= 0.347: truncation below 2e-9).
     let p = 1.0 / 40320.0;
@@ -92,8 +84,18 @@ pub(crate) fn exp_m1_nonpositive(x: f32) -> f32 {
     let p = p * r + 1.0 / 6.0;
     let p = p * r + 0.5;
     let em1_r = (p * r) * r + r;
-    let two_n = f32::from_bits((((n as i32) + 127) as u32) << 23);
+    // 2^n from the integer n that `shifted` holds in its low mantissa bits (n in [-126, 0]):
+    // an `as i32` conversion saturates, and that kept this function from vectorising (3x
+    // slower). For NaN the exponent is garbage, but em1_r is NaN, and so is the result.
+    let n_bits = shifted.to_bits().wrapping_sub(ROUND.to_bits());
+    let two_n = f32::from_bits(n_bits.wrapping_add(127) << 23);
     two_n * em1_r + (two_n - 1.0)
+}
+
+/// ELU of `x`: `x` above zero, `alpha * (e^x - 1)` below; NaN stays NaN.
+#[inline(always)]
+pub(crate) fn elu_f(alpha: f32, x: f32) -> f32 {
+    std::hint::select_unpredictable(x > 0.0, x, alpha * exp_m1_nonpositive(x))
 }
 
 /// An activation, applied element-wise (also fused into the convolutions, see `conv.rs`).
@@ -104,17 +106,12 @@ pub(crate) enum Act {
 }
 
 impl Act {
-    #[inline]
+    /// One element. Loops should use [`Act::apply`] / the `match` it shows instead: a loop
+    /// that matches on the variant per element does not vectorise (ELU ran 5x slower).
+    #[inline(always)]
     pub(crate) fn f(self, x: f32) -> f32 {
         match self {
-            Act::Elu(alpha) => {
-                let neg = alpha * exp_m1_nonpositive(x);
-                if x > 0.0 {
-                    x
-                } else {
-                    neg
-                }
-            }
+            Act::Elu(alpha) => elu_f(alpha, x),
             Act::Relu => x.max(0.0),
         }
     }
@@ -143,9 +140,28 @@ impl Act {
     /// `grad * f'(y)` for the output `res`, as a tensor shaped like it.
     pub(crate) fn grad(self, res: &Tensor, grad: &Tensor) -> Result<Tensor> {
         let v = with_f32(res, |y| {
-            with_f32(grad, |g| Ok(map2(y, g, |y, g| g * self.df(y))))
+            with_f32(grad, |g| {
+                Ok(match self {
+                    Act::Elu(a) => map2(y, g, |y, g| g * Act::Elu(a).df(y)),
+                    Act::Relu => map2(y, g, |y, g| g * Act::Relu.df(y)),
+                })
+            })
         })?;
         Tensor::from_vec(v, res.shape(), res.device())
+    }
+
+    /// The activation of every element of `x`, in place, on this thread (the variant is
+    /// matched once, so the loop vectorises).
+    pub(crate) fn apply(self, x: &mut [f32]) {
+        match self {
+            Act::Elu(alpha) => x.iter_mut().for_each(|v| *v = elu_f(alpha, *v)),
+            Act::Relu => x.iter_mut().for_each(|v| *v = Act::Relu.f(*v)),
+        }
+    }
+
+    /// [`Act::apply`] in parallel.
+    pub(crate) fn apply_par(self, x: &mut [f32]) {
+        x.par_chunks_mut(CHUNK).for_each(|c| self.apply(c));
     }
 }
 
@@ -162,7 +178,10 @@ impl CustomOp1 for Activation {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let a = self.0;
         Ok((
-            CpuStorage::F32(map1(slice(s, l, self.name())?, |x| a.f(x))),
+            CpuStorage::F32(match a {
+                Act::Elu(alpha) => map1(slice(s, l, self.name())?, |x| elu_f(alpha, x)),
+                Act::Relu => map1(slice(s, l, self.name())?, |x| Act::Relu.f(x)),
+            }),
             l.shape().clone(),
         ))
     }
@@ -206,11 +225,11 @@ impl CustomOp2 for AddElu {
         if l1.shape() != l2.shape() {
             bail!("add_elu: shapes {:?} and {:?} differ", l1.dims(), l2.dims())
         }
-        let act = Act::Elu(self.0);
+        let alpha = self.0;
         let out = map2(
             slice(s1, l1, "add_elu")?,
             slice(s2, l2, "add_elu")?,
-            |a, b| act.f(a + b),
+            |a, b| elu_f(alpha, a + b),
         );
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
