@@ -639,7 +639,7 @@ fn matmul_col2im_direct(
                 let b = bias.map_or(0.0, |b| b[c]);
                 for (qi, srow) in src.chunks_exact_mut(wp).enumerate() {
                     let srow = &mut srow[..cols];
-                    srow.iter_mut().for_each(|v| *v += b);
+                    srow.iter_mut().for_each(move |v| *v += b);
                     if let Some(a) = act {
                         a.apply(srow);
                     }

@@ -55,7 +55,9 @@ fn is_fast(t: &Tensor) -> bool {
 ///
 /// `x = n ln2 + r` with `|r| <= ln2 / 2`; `expm1(x) = 2^n expm1(r) + (2^n - 1)`: for n = 0 that is
 /// the polynomial alone (no cancellation near 0), for n < 0 the second term is at most -1/2, so
-/// nothing cancels either. Below -87, exp is under f32's normal range and the result is -1;
+/// nothing cancels either. Below -80 the result is -1 in f32 (e^-80 is far below half an ulp of
+/// 1); clamping there rather than at f32's normal limit (-87) keeps 2^n expm1(r) out of the
+/// subnormals, which some CPUs compute slowly;
 /// positive `x` is taken as 0 (callers select `x` there); NaN stays NaN (a training run must see
 /// it, so no `max`/`min`, which would drop it).
 #[inline(always)]
@@ -67,8 +69,8 @@ pub(crate) fn exp_m1_nonpositive(x: f32) -> f32 {
     #[allow(clippy::manual_clamp)] // clamp would turn NaN into a bound
     let x = if x > 0.0 {
         0.0
-    } else if x < -87.0 {
-        -87.0
+    } else if x < -80.0 {
+        -80.0
     } else {
         x
     };
@@ -142,7 +144,7 @@ impl Act {
         let v = with_f32(res, |y| {
             with_f32(grad, |g| {
                 Ok(match self {
-                    Act::Elu(a) => map2(y, g, |y, g| g * Act::Elu(a).df(y)),
+                    Act::Elu(a) => map2(y, g, move |y, g| g * Act::Elu(a).df(y)),
                     Act::Relu => map2(y, g, |y, g| g * Act::Relu.df(y)),
                 })
             })
@@ -154,7 +156,7 @@ impl Act {
     /// matched once, so the loop vectorises).
     pub(crate) fn apply(self, x: &mut [f32]) {
         match self {
-            Act::Elu(alpha) => x.iter_mut().for_each(|v| *v = elu_f(alpha, *v)),
+            Act::Elu(alpha) => x.iter_mut().for_each(move |v| *v = elu_f(alpha, *v)),
             Act::Relu => x.iter_mut().for_each(|v| *v = Act::Relu.f(*v)),
         }
     }
@@ -179,7 +181,7 @@ impl CustomOp1 for Activation {
         let a = self.0;
         Ok((
             CpuStorage::F32(match a {
-                Act::Elu(alpha) => map1(slice(s, l, self.name())?, |x| elu_f(alpha, x)),
+                Act::Elu(alpha) => map1(slice(s, l, self.name())?, move |x| elu_f(alpha, x)),
                 Act::Relu => map1(slice(s, l, self.name())?, |x| Act::Relu.f(x)),
             }),
             l.shape().clone(),
@@ -229,7 +231,8 @@ impl CustomOp2 for AddElu {
         let out = map2(
             slice(s1, l1, "add_elu")?,
             slice(s2, l2, "add_elu")?,
-            |a, b| elu_f(alpha, a + b),
+            // `move`: a closure holding `alpha` by reference did not vectorise (5.8x slower).
+            move |a, b| elu_f(alpha, a + b),
         );
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
