@@ -491,19 +491,24 @@ fn mcap_chunks(bytes: &[u8]) -> Vec<(mcap::records::ChunkIndex, Vec<Msg>)> {
         .collect()
 }
 
-#[test]
-fn ros2_mcap_storage_recovers_as_plain_mcap_does() {
-    let dir = tempfile::tempdir().unwrap();
-    let good = write_raw(
-        &dir.path().join("good.mcap"),
-        40,
+/// A plain MCAP log of `frames` frames in zstd chunks of ~1.5 kB (many chunks to damage).
+fn zstd_log_of_small_chunks(path: &Path, frames: u32) -> PathBuf {
+    write_raw(
+        path,
+        frames,
         Raw {
             compression: Some(mcap::Compression::Zstd),
             chunked: true,
             chunk_size: Some(1500),
         },
         |_, _| {},
-    );
+    )
+}
+
+#[test]
+fn ros2_mcap_storage_recovers_as_plain_mcap_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = zstd_log_of_small_chunks(&dir.path().join("good.mcap"), 40);
     let bytes = std::fs::read(&good).unwrap();
     let chunks = mcap_chunks(&bytes);
     assert!(chunks.len() >= 8, "{} chunks", chunks.len());
@@ -756,16 +761,7 @@ fn recover_on_any_cut_or_flip_ends_and_yields_only_real_messages() {
         }
     }
 
-    let good = write_raw(
-        &dir.path().join("good.mcap"),
-        20,
-        Raw {
-            compression: Some(mcap::Compression::Zstd),
-            chunked: true,
-            chunk_size: Some(1500),
-        },
-        |_, _| {},
-    );
+    let good = zstd_log_of_small_chunks(&dir.path().join("good.mcap"), 20);
     let bytes = std::fs::read(&good).unwrap();
     let all: Vec<Msg> = mcap_chunks(&bytes).into_iter().flat_map(|c| c.1).collect();
     for cut in (0..bytes.len()).step_by(149) {

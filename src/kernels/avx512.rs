@@ -17,7 +17,7 @@ use std::sync::OnceLock;
 const BLOCK_COLS: usize = 48;
 
 /// How many rows of B ahead of the sum to prefetch.
-pub(crate) const PREFETCH_ROWS: usize = 8;
+const PREFETCH_ROWS: usize = 8;
 
 /// Whether [`sgemm_b_rows`] beats the `gemm` crate on `n` columns and `k` sums. Measured
 /// single-threaded on the paper network's layers (AVX-512, 2.6 GHz): 10-40 % faster at
@@ -51,9 +51,19 @@ impl Rows for Strided {
 }
 
 /// Rows anywhere, from a table (a convolution's taps in its stride phases: see
-/// `conv::patches_matmul_direct`). The table holds [`PREFETCH_ROWS`] entries past the last row.
+/// `conv::patches_matmul_direct`), made by [`Table::padded`].
 #[derive(Clone, Copy)]
 pub(crate) struct Table(pub *const usize);
+
+impl Table {
+    /// `offsets` as a table needs them: followed by [`PREFETCH_ROWS`] copies of the last, which
+    /// the kernel reads to prefetch past the final row.
+    pub(crate) fn padded(mut offsets: Vec<usize>) -> Vec<usize> {
+        let last = offsets.last().copied().unwrap_or(0);
+        offsets.resize(offsets.len() + PREFETCH_ROWS, last);
+        offsets
+    }
+}
 
 impl Rows for Table {
     #[inline(always)]
@@ -68,7 +78,7 @@ impl Rows for Table {
 ///
 /// # Safety
 /// The CPU supports AVX-512F ([`available`]); every element named above lies inside its
-/// allocation (a [`Table`] has `k + PREFETCH_ROWS` entries), and `dst` does not overlap `a`
+/// allocation (a [`Table`] from [`Table::padded`] over k offsets), and `dst` does not overlap `a`
 /// or `b`.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]

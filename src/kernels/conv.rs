@@ -206,10 +206,9 @@ impl Phases {
     }
 
     /// Where tap (c, ky, kx) of grid position 0 lies; position (oy, ox) reads `oy * wq + ox`
-    /// further on. Padded with copies of the last entry for the kernel's
-    /// prefetching.
+    /// further on. A [`super::avx512::Table`]'s offsets.
     fn taps(&self, p: &Patch) -> Vec<usize> {
-        let mut t = Vec::with_capacity(p.k() + super::avx512::PREFETCH_ROWS);
+        let mut t = Vec::with_capacity(p.k());
         for c in 0..p.c {
             for ky in 0..p.kh {
                 for kx in 0..p.kw {
@@ -218,9 +217,7 @@ impl Phases {
                 }
             }
         }
-        let last = t.last().copied().unwrap_or(0);
-        t.resize(p.k() + super::avx512::PREFETCH_ROWS, last);
-        t
+        super::avx512::Table::padded(t)
     }
 
     /// Fills `out` (`len` floats): plane (c, py, px) at (qy, qx) holds the image at
@@ -317,7 +314,7 @@ fn patches_matmul_direct(
             // SAFETY: AVX-512 was checked (direct_suits). Rows [o0, o1) x columns [j0, j1) of
             // this image's wide grid are this item's alone. Tap l of column j reads
             // phases[taps[l] + j] < len: the planes' rows and columns cover the taps' reach
-            // from every position; taps has PREFETCH_ROWS entries past k.
+            // from every position; taps is a Table::padded.
             unsafe {
                 super::avx512::sgemm_b_rows(
                     o1 - o0,
@@ -521,16 +518,8 @@ fn matmul_col2im_direct(
         .map(|(ry, rx)| ScatterPhase {
             qy: Patch::range(p.h, p.sh, p.ph, ry, usize::MAX),
             qx: Patch::range(p.w, p.sw, p.pw, rx, usize::MAX),
-            ty: if ry < p.kh {
-                (p.kh - ry).div_ceil(p.sh)
-            } else {
-                0
-            },
-            tx: if rx < p.kw {
-                (p.kw - rx).div_ceil(p.sw)
-            } else {
-                0
-            },
+            ty: p.kh.saturating_sub(ry).div_ceil(p.sh),
+            tx: p.kw.saturating_sub(rx).div_ceil(p.sw),
             ry,
             rx,
         })
@@ -564,7 +553,7 @@ fn matmul_col2im_direct(
     let taps: Vec<Vec<usize>> = phases
         .iter()
         .map(|ph| {
-            let mut t = Vec::with_capacity(o * ph.ty * ph.tx + super::avx512::PREFETCH_ROWS);
+            let mut t = Vec::with_capacity(o * ph.ty * ph.tx);
             for ci in 0..o {
                 for ty in 0..ph.ty {
                     for tx in 0..ph.tx {
@@ -572,9 +561,7 @@ fn matmul_col2im_direct(
                     }
                 }
             }
-            let last = t.last().copied().unwrap_or(0);
-            t.resize(t.len() + super::avx512::PREFETCH_ROWS, last);
-            t
+            super::avx512::Table::padded(t)
         })
         .collect();
     // Tiles of whole phase rows, about two per thread per image.
@@ -617,7 +604,7 @@ fn matmul_col2im_direct(
                 // (phase row q0 + j / wp) reads padded[taps[l] + (q0 - qy.0) * wp + j]: rows
                 // up to q1 - 1 + pad_y < hp and, for valid positions, columns below wp (the
                 // rest lands in the next row or the spare row: garbage, dropped below); taps
-                // has PREFETCH_ROWS entries past kp.
+                // is a Table::padded.
                 unsafe {
                     super::avx512::sgemm_b_rows(
                         c_img,
