@@ -14,7 +14,7 @@ use std::arch::x86_64::*;
 use std::sync::OnceLock;
 
 /// Positions per register block: three 16-lane vectors.
-const BLOCK_COLS: usize = 48;
+pub(crate) const BLOCK_COLS: usize = 48;
 
 /// How many rows of B ahead of the sum to prefetch.
 const PREFETCH_ROWS: usize = 8;

@@ -296,14 +296,68 @@ fn patches_matmul_direct(
     let tile = wide.div_ceil(want).div_ceil(48).max(1) * 48;
     let tiles = wide.div_ceil(tile);
     let parts = channel_parts(o, n * tiles);
+    let mut out = unwritten_vec(n * o * g);
+    // Where each grid row's own columns are whole register blocks (conv0: 240 = 5 x 48), the
+    // kernel writes every output row in place, row by row: no wide grid to compact afterwards
+    // (for conv0 that pass wrote and read 4 MB more than the output itself).
+    let in_place = p.ow % super::avx512::BLOCK_COLS == 0;
+    let bands = if in_place { want.min(p.oh) } else { tiles };
+    let parts = if in_place {
+        channel_parts(o, n * bands)
+    } else {
+        parts
+    };
     let block = o.div_ceil(parts).div_ceil(8) * 8;
     let parts = o.div_ceil(block.max(1)).max(1);
-    let mut out = unwritten_vec(n * o * g);
     out.par_chunks_mut(o * g).enumerate().for_each(|(ni, dst)| {
         let mut phases = unwritten_vec(ph.len(p));
         ph.split(p, &image[ni * il..(ni + 1) * il], &mut phases);
         // SAFETY: split writes every float (each plane row is filled or copied).
         let phases = unsafe { assume_written(phases) };
+        if in_place {
+            let dst_ptr = SendPtr(dst.as_mut_ptr() as *mut f32);
+            let rows = p.oh.div_ceil(bands);
+            (0..bands * parts).into_par_iter().for_each(|item| {
+                let dst_ptr = dst_ptr;
+                let (bi, pi) = (item / parts, item % parts);
+                let (o0, o1) = ((pi * block).min(o), ((pi + 1) * block).min(o));
+                for oy in (bi * rows).min(p.oh)..((bi + 1) * rows).min(p.oh) {
+                    // SAFETY: AVX-512 was checked (direct_suits). Rows [o0, o1) of grid row oy
+                    // (columns [oy * ow, (oy + 1) * ow) of each channel's plane) are this
+                    // item's alone; the taps read the phases as in the wide case below, at
+                    // wide positions [oy * wq, oy * wq + ow).
+                    let d = unsafe {
+                        let d = dst_ptr.0.add(o0 * g + oy * p.ow);
+                        super::avx512::sgemm_b_rows(
+                            o1 - o0,
+                            p.ow,
+                            k,
+                            d,
+                            g,
+                            false,
+                            w[o0 * k..].as_ptr(),
+                            k,
+                            1,
+                            phases.as_ptr().add(oy * ph.wq),
+                            super::avx512::Table(taps.as_ptr()),
+                        );
+                        d
+                    };
+                    for oi in 0..o1 - o0 {
+                        // SAFETY: the row the kernel has just written, in cache.
+                        let row = unsafe { std::slice::from_raw_parts_mut(d.add(oi * g), p.ow) };
+                        if let Some(b) = bias {
+                            let bv = b[o0 + oi];
+                            row.iter_mut().for_each(move |x| *x += bv);
+                        }
+                        if let Some(a) = act {
+                            a.apply(row);
+                        }
+                    }
+                }
+            });
+            return;
+        }
         let mut wide_out = unwritten_vec(o * wide);
         let wide_ptr = SendPtr(wide_out.as_mut_ptr() as *mut f32);
         (0..tiles * parts).into_par_iter().for_each(|item| {
@@ -1010,14 +1064,22 @@ mod tests {
                 .wrapping_add(1442695040888963407);
             (seed >> 33) as usize % m
         };
-        for case in 0..60 {
+        for case in 0..80 {
             let (kh, kw) = (1 + next(5), 1 + next(5));
             let (sh, sw) = (1 + next(4), 1 + next(4));
             let (ph, pw) = (next(kh), next(kw));
-            let (h, w) = (kh + next(17), kw + next(23));
             let (c, o, n) = (1 + next(6), 1 + next(20), 1 + next(3));
             // Padding after the image from 0 to the same as before (asymmetric grids).
             let (ah, aw) = (next(ph + 1), next(pw + 1));
+            let h = kh + next(17);
+            // The last 20 cases have grids 48 or 96 wide: the direct path's in-place rows.
+            let w = if case < 60 {
+                kw + next(23)
+            } else {
+                ((48 * (1 + next(2)) - 1) * sw + kw + next(sw))
+                    .saturating_sub(pw + aw)
+                    .max(1)
+            };
             let p = Patch {
                 c,
                 h,
@@ -1058,6 +1120,15 @@ mod tests {
                     &patches_matmul_direct(&p, n, &image, &wt, o, Some(&bias), None),
                     "direct",
                 );
+                // The fused activation, applied where each path writes its output.
+                let relu =
+                    patches_matmul_direct(&p, n, &image, &wt, o, Some(&bias), Some(Act::Relu));
+                for (i, (g, w)) in relu.iter().zip(&want).enumerate() {
+                    assert!(
+                        (*g as f64 - w.max(0.0)).abs() < 1e-4 * (1.0 + w.abs()),
+                        "case {case} direct+relu {p:?} at {i}: {g} vs {w}"
+                    );
+                }
             }
         }
     }
