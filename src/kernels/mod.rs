@@ -24,6 +24,7 @@ pub mod bench;
 mod conv;
 mod elementwise;
 mod im2col;
+mod linear;
 pub mod reference;
 
 pub use adam::{Adam, AdamConfig};
@@ -193,6 +194,24 @@ pub(crate) fn keep_freed_memory() {
             }
         });
     }
+}
+
+/// Runs `f` on one of rayon's worker threads (directly when already on one).
+///
+/// A parallel loop started from outside the pool hands its work to the workers and puts the
+/// calling thread to sleep until they finish: at batch 1 each of a network's ~25 kernels then
+/// pays a wake-up of the caller, about 0.5 ms of a 6 ms encode here. Started on a worker, the
+/// kernels split their work with the other workers directly and nobody sleeps in between.
+pub fn on_workers<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    rayon::scope(|_| f())
+}
+
+/// A fully connected layer (PyTorch `F.linear`): x (N, I), w (O, I), b (O), then `act`.
+///
+/// Small batches on the CPU take a streaming kernel (batch 1 is bound by reading the weights);
+/// larger ones candle's matmul.
+pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Activation) -> Result<Tensor> {
+    linear::linear(x, w, b, act.fused())
 }
 
 fn fast_path(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> bool {

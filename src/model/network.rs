@@ -141,14 +141,18 @@ impl Network {
         Ok(kernels::conv_transpose2d_act(x, w, Some(b), geom, act)?)
     }
 
-    fn linear(&self, x: &Tensor, prefix: &str, l: &LinearSpec) -> Result<Tensor> {
+    fn linear(&self, x: &Tensor, prefix: &str, l: &LinearSpec, act: Activation) -> Result<Tensor> {
         let w = self.param(&format!("{prefix}.{}.weight", l.name))?;
         let b = self.param(&format!("{prefix}.{}.bias", l.name))?;
-        Ok(x.matmul(&w.t()?)?.broadcast_add(b)?)
+        Ok(kernels::linear(x, w, b, act)?)
     }
 
     /// Encoder: (N, 1, H, W) preprocessed depth -> (mean, log-variance), each (N, L).
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        kernels::on_workers(|| self.encode_on_workers(x))
+    }
+
+    fn encode_on_workers(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let e = &self.arch.encoder;
         let x0 = self.conv_act(&self.conv(x, &e.conv0)?, &e.conv0_1, Activation::Elu(1.0))?;
         let x1 = kernels::add_elu(
@@ -162,22 +166,23 @@ impl Network {
             1.0,
         )?;
         let x3 = self.conv(&x2, &e.conv3_0)?.flatten_from(1)?;
-        let h = kernels::elu(&self.linear(&x3, "encoder", &e.dense0)?, 1.0)?;
-        let out = self.linear(&h, "encoder", &e.dense1)?;
+        let h = self.linear(&x3, "encoder", &e.dense0, Activation::Elu(1.0))?;
+        let out = self.linear(&h, "encoder", &e.dense1, Activation::None)?;
         let l = self.arch.latent;
         Ok((out.narrow(1, 0, l)?, out.narrow(1, l, l)?))
     }
 
     /// Decoder: (N, L) latent -> (N, 1, H, W) logits, cropped to the input size.
     pub fn decode(&self, z: &Tensor) -> Result<Tensor> {
+        kernels::on_workers(|| self.decode_on_workers(z))
+    }
+
+    fn decode_on_workers(&self, z: &Tensor) -> Result<Tensor> {
         let d = &self.arch.decoder;
-        let h = kernels::relu(&self.linear(z, "img_decoder", &d.dense)?)?;
-        let mut x = self.linear(&h, "img_decoder", &d.dense1)?.reshape((
-            z.dim(0)?,
-            128,
-            d.grid.0,
-            d.grid.1,
-        ))?;
+        let h = self.linear(z, "img_decoder", &d.dense, Activation::Relu)?;
+        let mut x = self
+            .linear(&h, "img_decoder", &d.dense1, Activation::None)?
+            .reshape((z.dim(0)?, 128, d.grid.0, d.grid.1))?;
         for layer in [&d.deconv1, &d.deconv2, &d.deconv4, &d.deconv6] {
             x = self.deconv(&x, layer, Activation::Relu)?;
         }

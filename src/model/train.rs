@@ -24,7 +24,7 @@ use super::data::{Pair, Split, TrainingSet};
 use super::network::{self, Network};
 use super::rng::Rng;
 use super::{io, Architecture, ModelKind, ModelMeta, Preset};
-use crate::kernels::{Adam, AdamConfig};
+use crate::kernels::{self, Adam, AdamConfig};
 use crate::{Error, RangeLimits, Result};
 
 /// Everything that decides a training run's numbers (stored in its checkpoints).
@@ -558,8 +558,9 @@ impl Trainer {
                             }
                         )));
                     }
-                    let grads = loss.total.backward()?;
-                    self.adam.step(&grads)?;
+                    // On rayon's workers, as encode and decode are (see kernels::on_workers).
+                    let grads = kernels::on_workers(|| loss.total.backward())?;
+                    kernels::on_workers(|| self.adam.step(&grads))?;
                     self.state.step += 1;
                     self.state.samples_in_epoch += n as u64;
                     loss_sum += total * n as f64;

@@ -1,0 +1,261 @@
+//! Fully connected layers at small batches (inference): `y = x W^T + b` as a multi-threaded,
+//! streaming matrix-vector product.
+//!
+//! At batch 1 a linear layer is one pass over its weight matrix, so its speed is the memory
+//! bandwidth: the decoder's `dense1` holds 35 MB. candle's matmul reads it at ~13 GB/s here
+//! (2.7 ms), a plain dot product per weight row on both threads at about twice that. Larger
+//! batches reuse each weight row many times and stay with candle's GEMM.
+
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::conv::slice_of;
+use super::elementwise::Act;
+
+/// Batches up to this size take the streaming kernel: each block of weight rows is read from
+/// memory once and from cache by the other rows of `x`.
+pub(crate) const MAX_STREAMING_BATCH: usize = 4;
+
+/// Weight rows per parallel task: a block (at most 256 KiB of weights, at least 16 rows) small
+/// enough to stay in L2 while the batch's rows read it, large enough that task overhead vanishes.
+fn rows_per_task(o: usize, i: usize) -> usize {
+    let by_cache = (256 * 1024 / (4 * i)).max(16);
+    let by_threads = o.div_ceil(4 * rayon::current_num_threads()).max(16);
+    by_cache.min(by_threads)
+}
+
+/// `a . b` in 32 independent lanes (so it vectorises without reassociating a single sum).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 32];
+    let (ac, bc) = (a.chunks_exact(32), b.chunks_exact(32));
+    let tail: f32 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (ca, cb) in ac.zip(bc) {
+        for l in 0..32 {
+            acc[l] = ca[l].mul_add(cb[l], acc[l]);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `y (n x o) = x (n x i) * w (o x i)^T + b`, then `act`.
+pub(crate) fn linear_rows(
+    x: &[f32],
+    n: usize,
+    w: &[f32],
+    o: usize,
+    b: &[f32],
+    act: Option<Act>,
+) -> Vec<f32> {
+    let i = if n == 0 { 0 } else { x.len() / n };
+    assert!(x.len() == n * i && w.len() == o * i && b.len() == o);
+    if i == 0 {
+        // No inputs: every output is its bias (and there are no weight rows to split).
+        let mut y: Vec<f32> = (0..n).flat_map(|_| b.iter().copied()).collect();
+        if let Some(a) = act {
+            a.apply(&mut y);
+        }
+        return y;
+    }
+    let rows = rows_per_task(o, i);
+    // Output column blocks of every batch row, computed per task as (block x n), then laid out.
+    let blocks: Vec<Vec<f32>> = w
+        .par_chunks(rows * i)
+        .zip(b.par_chunks(rows))
+        .map(|(wb, bb)| {
+            let mut part = Vec::with_capacity(n * bb.len());
+            for xr in x.chunks_exact(i).take(n) {
+                part.extend(
+                    wb.chunks_exact(i)
+                        .zip(bb)
+                        .map(|(wr, &bias)| bias + dot(xr, wr)),
+                );
+            }
+            if let Some(a) = act {
+                a.apply(&mut part);
+            }
+            part
+        })
+        .collect();
+    let mut y = vec![0f32; n * o];
+    let mut j0 = 0;
+    for part in &blocks {
+        let width = part.len() / n.max(1);
+        for (r, row) in part.chunks_exact(width.max(1)).enumerate().take(n) {
+            y[r * o + j0..r * o + j0 + width].copy_from_slice(row);
+        }
+        j0 += width;
+    }
+    y
+}
+
+/// A linear layer (PyTorch `Linear`: x (N, I), w (O, I), b (O)) with its activation, as a candle
+/// custom op; the backward pass uses candle's matmuls.
+struct LinearOp {
+    act: Option<Act>,
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "dce-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, i) = xl.shape().dims2()?;
+        let (o, wi) = wl.shape().dims2()?;
+        if wi != i || bl.shape().dims() != [o] {
+            bail!(
+                "linear: input {:?}, weight {:?} and bias {:?} do not fit",
+                xl.dims(),
+                wl.dims(),
+                bl.dims()
+            )
+        }
+        let y = linear_rows(
+            slice_of(xs, xl, "linear input")?,
+            n,
+            slice_of(ws, wl, "linear weight")?,
+            o,
+            slice_of(bs, bl, "linear bias")?,
+            self.act,
+        );
+        Ok((CpuStorage::F32(y), Shape::from((n, o))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = match self.act {
+            Some(a) => a.grad(res, grad)?,
+            None => grad.clone(),
+        };
+        Ok((Some(g.matmul(w)?), Some(g.t()?.matmul(x)?), Some(g.sum(0)?)))
+    }
+}
+
+/// `x W^T + b` then `act`: the streaming kernel for small batches on the CPU, candle's matmul
+/// otherwise.
+pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Option<Act>) -> Result<Tensor> {
+    let (n, _) = x.dims2()?;
+    let fast = [x, w, b]
+        .iter()
+        .all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32);
+    if fast && n <= MAX_STREAMING_BATCH {
+        return x
+            .contiguous()?
+            .apply_op3(&w.contiguous()?, &b.contiguous()?, LinearOp { act });
+    }
+    let y = x.matmul(&w.t()?)?.broadcast_add(b)?;
+    match act {
+        None => Ok(y),
+        Some(Act::Relu) => super::relu(&y),
+        Some(Act::Elu(alpha)) => super::elu(&y, alpha as f64),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn reference(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
+        x.matmul(&w.t().unwrap()).unwrap().broadcast_add(b).unwrap()
+    }
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
+        let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+        a.iter()
+            .zip(&b)
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs() / scale))
+    }
+
+    #[test]
+    fn matches_candle_matmul_forward_and_backward() {
+        let dev = Device::Cpu;
+        // Ragged sizes: inputs not a multiple of the 32 lanes, outputs not of the task block.
+        for &(n, i, o) in &[
+            (1, 2304, 512),
+            (1, 37, 1000),
+            (3, 512, 130),
+            (4, 1, 7),
+            (2, 100, 1),
+        ] {
+            let x = Var::randn(0f32, 1., (n, i), &dev).unwrap();
+            let w = Var::randn(0f32, 1., (o, i), &dev).unwrap();
+            let b = Var::randn(0f32, 1., o, &dev).unwrap();
+            for act in [None, Some(Act::Relu), Some(Act::Elu(1.0))] {
+                let ours = linear(&x, &w, &b, act).unwrap();
+                let want = reference(&x, &w, &b);
+                let want = match act {
+                    None => want,
+                    Some(Act::Relu) => want.relu().unwrap(),
+                    Some(Act::Elu(a)) => want.elu(a as f64).unwrap(),
+                };
+                assert!(
+                    max_rel(&ours, &want) < 1e-5,
+                    "forward {n}x{i} -> {o}, {act:?}"
+                );
+                // Gradients of a weighted sum, so every output element counts differently.
+                let mix = Tensor::randn(0f32, 1., (n, o), &dev).unwrap();
+                let g_ours = (ours * &mix)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                let g_want = (want * &mix)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                for v in [&x, &w, &b] {
+                    let (a, e) = (g_ours.get(v).unwrap(), g_want.get(v).unwrap());
+                    assert!(max_rel(a, e) < 1e-5, "gradient {n}x{i} -> {o}, {act:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn larger_batches_take_candle_matmul_with_the_same_result() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1., (MAX_STREAMING_BATCH + 3, 300), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1., (70, 300), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1., 70, &dev).unwrap();
+        let small = linear(&x.narrow(0, 0, 2).unwrap(), &w, &b, None).unwrap();
+        let large = linear(&x, &w, &b, None).unwrap();
+        assert!(max_rel(&large.narrow(0, 0, 2).unwrap(), &small) < 1e-5);
+        assert!(max_rel(&large, &reference(&x, &w, &b)) < 1e-6);
+    }
+
+    #[test]
+    fn mismatched_shapes_are_an_error() {
+        let dev = Device::Cpu;
+        let x = Tensor::zeros((1, 10), candle_core::DType::F32, &dev).unwrap();
+        let w = Tensor::zeros((5, 11), candle_core::DType::F32, &dev).unwrap();
+        let b = Tensor::zeros(5, candle_core::DType::F32, &dev).unwrap();
+        let e = linear(&x, &w, &b, None).unwrap_err().to_string();
+        assert!(e.contains("do not fit"), "{e}");
+    }
+}
