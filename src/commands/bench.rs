@@ -38,6 +38,10 @@ pub struct Args {
     /// Also time candle's own convolution ops per layer (slow: seconds per layer).
     #[arg(long)]
     pub stock: bool,
+    /// Times the whole network this many times, alternating with PyTorch, and reports the
+    /// medians: the machine's speed drifts over minutes, so one pair of runs can mislead.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
     /// Skip the per-layer table.
     #[arg(long)]
     pub no_layers: bool,
@@ -59,6 +63,7 @@ impl Default for Args {
             steps: 5,
             latent: 32,
             runs: 5,
+            rounds: 1,
             stock: false,
             no_layers: false,
             no_torch: false,
@@ -97,10 +102,14 @@ pub struct Report {
     pub latent: usize,
     pub threads: usize,
     pub layers: Vec<LayerRow>,
+    /// Medians over the rounds.
     pub dce: NetworkFigures,
     pub torch: Option<NetworkFigures>,
+    /// Each round's figures (dce, then PyTorch), in the order they ran.
+    pub rounds: Vec<(NetworkFigures, Option<NetworkFigures>)>,
     /// Why PyTorch was not run, when it was not.
     pub torch_note: Option<String>,
+    /// Medians over the rounds of each round's ratios:
     /// dce / PyTorch training images/s (>= 1 is as fast or faster).
     pub train_ratio: Option<f64>,
     /// dce / PyTorch encode latency (<= 1 is as fast or faster).
@@ -124,8 +133,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
 
 /// Runs the benchmark described by `args`.
 pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
-    if args.batch == 0 || args.steps == 0 || args.latent == 0 || args.runs == 0 {
-        bail!("--batch, --steps, --latent and --runs must be at least 1");
+    if args.batch == 0 || args.steps == 0 || args.latent == 0 || args.runs == 0 || args.rounds == 0
+    {
+        bail!("--batch, --steps, --latent, --runs and --rounds must be at least 1");
     }
     let torch_dir = tempfile::tempdir().context("temporary folder for the PyTorch scripts")?;
     let torch_note = if args.no_torch {
@@ -197,34 +207,80 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         pb.finish_and_clear();
     }
 
-    ctx.say("timing the network ...");
-    let dce = network_figures(args)?;
-    let torch = if use_torch {
-        ctx.say("timing the network in PyTorch ...");
-        Some(torch_network(&args.python, torch_dir.path(), args)?)
-    } else {
-        None
+    let mut rounds = Vec::new();
+    for round in 1..=args.rounds {
+        let of = if args.rounds > 1 {
+            format!(" (round {round} of {})", args.rounds)
+        } else {
+            String::new()
+        };
+        ctx.say(format!("timing the network{of} ..."));
+        let dce = network_figures(args)?;
+        let torch = if use_torch {
+            ctx.say(format!("timing the network in PyTorch{of} ..."));
+            Some(torch_network(&args.python, torch_dir.path(), args)?)
+        } else {
+            None
+        };
+        rounds.push((dce, torch));
+    }
+    let figures = |pick: &dyn Fn(&NetworkFigures) -> f64, torch: bool| -> Option<f64> {
+        let v: Option<Vec<f64>> = rounds
+            .iter()
+            .map(|(d, t)| {
+                if torch {
+                    t.as_ref().map(pick)
+                } else {
+                    Some(pick(d))
+                }
+            })
+            .collect();
+        v.map(median)
     };
-    let ratio = |a: f64, b: f64| if b > 0.0 { Some(a / b) } else { None };
+    let train = |f: &NetworkFigures| f.train_images_per_s;
+    let encode = |f: &NetworkFigures| f.encode_ms;
+    let full = |f: &NetworkFigures| f.encode_decode_ms;
+    let ratio = |pick: &dyn Fn(&NetworkFigures) -> f64| -> Option<f64> {
+        let v: Option<Vec<f64>> = rounds
+            .iter()
+            .map(|(d, t)| {
+                t.as_ref()
+                    .and_then(|t| (pick(t) > 0.0).then(|| pick(d) / pick(t)))
+            })
+            .collect();
+        v.map(median)
+    };
+    let of = |torch: bool| -> Option<NetworkFigures> {
+        Some(NetworkFigures {
+            train_images_per_s: figures(&train, torch)?,
+            encode_ms: figures(&encode, torch)?,
+            encode_decode_ms: figures(&full, torch)?,
+        })
+    };
     Ok(Report {
         batch: args.batch,
         steps: args.steps,
         latent: args.latent,
         threads: rayon::current_num_threads(),
         layers,
-        train_ratio: torch
-            .as_ref()
-            .and_then(|t| ratio(dce.train_images_per_s, t.train_images_per_s)),
-        encode_ratio: torch
-            .as_ref()
-            .and_then(|t| ratio(dce.encode_ms, t.encode_ms)),
-        encode_decode_ratio: torch
-            .as_ref()
-            .and_then(|t| ratio(dce.encode_decode_ms, t.encode_decode_ms)),
-        dce,
-        torch,
+        dce: of(false).unwrap_or_default(),
+        torch: of(true),
+        train_ratio: ratio(&train),
+        encode_ratio: ratio(&encode),
+        encode_decode_ratio: ratio(&full),
+        rounds,
         torch_note,
     })
+}
+
+/// The median of `v` (the mean of the middle two for an even count; 0 for none).
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    match v.len() {
+        0 => 0.0,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
 }
 
 /// Training images/s at `args.batch` and the batch-1 encode latencies of the paper network.
@@ -252,10 +308,12 @@ fn network_figures(args: &Args) -> anyhow::Result<NetworkFigures> {
     let target = Tensor::rand(0f32, 1f32, (args.batch, 1, 270, 480), &dev)?;
     let eps = Tensor::randn(0f32, 1f32, (args.batch, args.latent), &dev)?;
     let mut step = || -> anyhow::Result<()> {
-        let loss = net.loss(&x, &target, Some(&eps), 3.0)?;
-        let grads = loss.total.backward()?;
-        opt.step(&grads)?;
-        Ok(())
+        crate::kernels::on_workers(|| -> anyhow::Result<()> {
+            let loss = net.loss(&x, &target, Some(&eps), 3.0)?;
+            let grads = loss.total.backward()?;
+            opt.step(&grads)?;
+            Ok(())
+        })
     };
     step()?;
     let t0 = Instant::now();
@@ -537,6 +595,32 @@ pub fn render(r: &Report) -> String {
         r.encode_decode_ratio,
         "(<= 1 is faster)",
     );
+    if r.rounds.len() > 1 {
+        let _ = writeln!(
+            s,
+            "(medians of {} rounds; each round dce then PyTorch: training images/s, encode ms, encode+decode ms)",
+            r.rounds.len()
+        );
+        for (i, (d, t)) in r.rounds.iter().enumerate() {
+            let torch = t
+                .as_ref()
+                .map(|t| {
+                    format!(
+                        "  |  PyTorch {:6.2} {:6.2} {:6.2}",
+                        t.train_images_per_s, t.encode_ms, t.encode_decode_ms
+                    )
+                })
+                .unwrap_or_default();
+            let _ = writeln!(
+                s,
+                "  round {:2}: dce {:6.2} {:6.2} {:6.2}{torch}",
+                i + 1,
+                d.train_images_per_s,
+                d.encode_ms,
+                d.encode_decode_ms
+            );
+        }
+    }
     if let Some(note) = &r.torch_note {
         let _ = writeln!(s, "PyTorch not run: {note}");
     }
@@ -562,12 +646,19 @@ mod tests {
 
     #[test]
     fn reads_dce_torch_output() {
-        let out = "params 11.42 M, threads 2\ntrain: 10.3 images/s (batch 16)\ninference batch 1: encode 24.76 ms, encode+decode 12.57 ms\n";
+        let out = "params 11.42 M, threads 2\ntrain: 10.3 images/s (batch 16)\ninference batch 1: encode 24.76 ms, encode+decode 12.57 ms (medians of 50)\n";
         let f = parse_torch_output(out).unwrap();
         assert_eq!(
             (f.train_images_per_s, f.encode_ms, f.encode_decode_ms),
             (10.3, 24.76, 12.57)
         );
         assert!(parse_torch_output("train: fast\n").is_err());
+    }
+
+    #[test]
+    fn medians_of_odd_and_even_counts() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert_eq!(median(vec![]), 0.0);
     }
 }
