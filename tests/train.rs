@@ -575,3 +575,39 @@ fn a_dataset_trains_with_its_stored_split() {
         "{err}"
     );
 }
+
+#[test]
+fn the_preview_pair_does_not_count_skipped_frames_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    // Depth only (a VAE's data): frames 1 and 3 of the first chunk do not decode.
+    let path = crate::log_support::write_raw(
+        &dir.path().join("v.mcap"),
+        6,
+        crate::log_support::Raw {
+            compression: None,
+            chunked: true,
+            chunk_size: None,
+        },
+        |i, img| {
+            if i == 1 || i == 3 {
+                img.data.truncate(10);
+            }
+        },
+    );
+    let set = TrainingSet::open(
+        &[path],
+        DataOptions {
+            read: ReadOptions::default(),
+            kind: ModelKind::Vae,
+            test_fraction: 0.0,
+            resize_to: None,
+        },
+    )
+    .unwrap();
+    let first = set.first_pair().unwrap().expect("a first pair");
+    assert_eq!(set.stats().skipped_frames, 0, "{:?}", set.stats());
+    let all: Vec<_> = set.pairs(None).map(|p| p.unwrap()).collect();
+    assert_eq!(all.len(), 4);
+    assert_eq!(all[0].log_time_ns, first.log_time_ns);
+    assert_eq!(set.stats().skipped_frames, 2, "{:?}", set.stats());
+}

@@ -147,9 +147,7 @@ impl TrainStream {
             anyhow::bail!("--rerun-every 0: give a number of steps of at least 1");
         }
         let sample = data
-            .pairs(None)
-            .next()
-            .transpose()
+            .first_pair()
             .context("reading a sample frame for --rerun-save/--rerun-connect")?
             .ok_or_else(|| anyhow::anyhow!("no frame in the training data to show"))?;
         let target = sample.target(config.kind);

@@ -516,6 +516,18 @@ impl TrainingSet {
         out
     }
 
+    /// The data's first pair (a preview for `dce train --rerun-*`). Reading it leaves
+    /// [`TrainingSet::stats`] as they were: training reads that chunk again and counts its
+    /// skipped frames itself.
+    pub fn first_pair(&self) -> Result<Option<Pair>> {
+        let before = self.stats();
+        let first = self.pairs(None).next().transpose();
+        if let Ok(mut s) = self.stats.lock() {
+            *s = before;
+        }
+        first
+    }
+
     /// What reading has gone past so far.
     pub fn stats(&self) -> ReadStats {
         self.stats.lock().map(|s| s.clone()).unwrap_or_default()
