@@ -114,7 +114,18 @@ pub enum Implementation {
 }
 
 /// Times one layer at `batch` with random inputs; `budget` bounds each of the two measurements.
+/// The runs start on rayon's workers, as the network's layers do ([`super::on_workers`]).
 pub fn time_layer(
+    spec: &LayerSpec,
+    batch: usize,
+    imp: Implementation,
+    runs: usize,
+    budget: Duration,
+) -> Result<LayerTiming> {
+    super::on_workers(|| time_layer_on_workers(spec, batch, imp, runs, budget))
+}
+
+fn time_layer_on_workers(
     spec: &LayerSpec,
     batch: usize,
     imp: Implementation,
