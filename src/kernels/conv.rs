@@ -300,7 +300,7 @@ fn patches_matmul_direct(
     // Where each grid row's own columns are whole register blocks (conv0: 240 = 5 x 48), the
     // kernel writes every output row in place, row by row: no wide grid to compact afterwards
     // (for conv0 that pass wrote and read 4 MB more than the output itself).
-    let in_place = p.ow % super::avx512::BLOCK_COLS == 0;
+    let in_place = p.ow.is_multiple_of(super::avx512::BLOCK_COLS);
     let bands = if in_place { want.min(p.oh) } else { tiles };
     let parts = if in_place {
         channel_parts(o, n * bands)

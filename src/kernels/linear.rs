@@ -51,7 +51,7 @@ pub(crate) fn linear_rows(
     b: &[f32],
     act: Option<Act>,
 ) -> Vec<f32> {
-    let i = if n == 0 { 0 } else { x.len() / n };
+    let i = x.len().checked_div(n).unwrap_or(0);
     assert!(x.len() == n * i && w.len() == o * i && b.len() == o);
     if i == 0 {
         // No inputs: every output is its bias (and there are no weight rows to split).
