@@ -6,25 +6,8 @@ use std::path::{Path, PathBuf};
 use dce::bag;
 use dce::log::{MessageSource, SourceChannel};
 use serde_json::Value;
-use sha2::{Digest, Sha256};
 
-fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/bags")
-        .join(name)
-}
-
-fn expected(name: &str) -> Value {
-    let text = std::fs::read_to_string(fixture(&format!("{name}.expected.json"))).unwrap();
-    serde_json::from_str(&text).unwrap()
-}
-
-fn sha(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
+use crate::bag_fixtures::{self, expected, fixture, sha};
 
 /// (topic, log time, sha256, len) of every message, in the order the source yields them.
 fn read_all(source: &mut dyn MessageSource) -> Vec<(String, u64, String, usize)> {
@@ -48,18 +31,9 @@ fn read_all(source: &mut dyn MessageSource) -> Vec<(String, u64, String, usize)>
 }
 
 fn expected_messages(exp: &Value) -> Vec<(String, u64, String, usize)> {
-    exp["messages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| {
-            (
-                m["topic"].as_str().unwrap().to_string(),
-                m["log_time_ns"].as_u64().unwrap(),
-                m["sha256"].as_str().unwrap().to_string(),
-                m["len"].as_u64().unwrap() as usize,
-            )
-        })
+    bag_fixtures::expected_messages(exp)
+        .into_iter()
+        .map(|m| (m.topic, m.log_time_ns, m.sha256, m.len))
         .collect()
 }
 

@@ -6,26 +6,13 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use crate::bag_fixtures::{self, expected, fixture, sha};
 use crate::log_support::*;
 use dce::msg::{self, ImageFamily};
 use serde_json::Value;
-use sha2::{Digest, Sha256};
 
 /// (topic, log time, sha256 of the bytes) of a message.
 type Msg = (String, u64, String);
-
-fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/bags")
-        .join(name)
-}
-
-fn sha(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
 
 fn sorted(mut v: Vec<Msg>) -> Vec<Msg> {
     v.sort();
@@ -34,19 +21,9 @@ fn sorted(mut v: Vec<Msg>) -> Vec<Msg> {
 
 /// The messages of a fixture bag, from its `.expected.json` (written by `rosbags`).
 fn expected_messages(name: &str) -> Vec<Msg> {
-    let text = std::fs::read_to_string(fixture(&format!("{name}.expected.json"))).unwrap();
-    let v: Value = serde_json::from_str(&text).unwrap();
-    v["messages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| {
-            (
-                m["topic"].as_str().unwrap().to_string(),
-                m["log_time_ns"].as_u64().unwrap(),
-                m["sha256"].as_str().unwrap().to_string(),
-            )
-        })
+    bag_fixtures::expected_messages(&expected(name))
+        .into_iter()
+        .map(|m| (m.topic, m.log_time_ns, m.sha256))
         .collect()
 }
 

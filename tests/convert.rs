@@ -4,31 +4,12 @@
 //! clearly without leaving output.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use serde_json::Value;
-use sha2::{Digest, Sha256};
 
-fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/bags")
-        .join(name)
-}
-
-fn expected(name: &str) -> Value {
-    serde_json::from_str(
-        &std::fs::read_to_string(fixture(&format!("{name}.expected.json"))).unwrap(),
-    )
-    .unwrap()
-}
-
-fn sha(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
+use crate::bag_fixtures::{self, expected, fixture, sha};
 
 fn dce(args: &[&std::ffi::OsStr]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_dce"))
@@ -106,21 +87,11 @@ fn read_mcap(
     (profile, channels, messages)
 }
 
+/// (topic, log time, publish time = log time, sha256, len) of a fixture's messages.
 fn expected_messages(exp: &Value) -> Vec<(String, u64, u64, String, usize)> {
-    exp["messages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| {
-            let t = m["log_time_ns"].as_u64().unwrap();
-            (
-                m["topic"].as_str().unwrap().to_string(),
-                t,
-                t,
-                m["sha256"].as_str().unwrap().to_string(),
-                m["len"].as_u64().unwrap() as usize,
-            )
-        })
+    bag_fixtures::expected_messages(exp)
+        .into_iter()
+        .map(|m| (m.topic, m.log_time_ns, m.log_time_ns, m.sha256, m.len))
         .collect()
 }
 

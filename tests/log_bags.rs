@@ -8,7 +8,6 @@ use std::path::{Path, PathBuf};
 use dce::log::{rewrite, Derived, FrameItem, Log, ReadOptions};
 
 fn bags() -> Vec<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags");
     [
         "depth_none.bag",
         "depth_bz2.bag",
@@ -17,27 +16,16 @@ fn bags() -> Vec<PathBuf> {
         "ros2_mcap",
     ]
     .iter()
-    .map(|n| dir.join(n))
+    .map(|n| crate::bag_fixtures::fixture(n))
     .collect()
 }
 
+/// (topic, log time) of the messages a fixture bag's `.expected.json` lists.
 fn expected_messages(bag: &Path) -> Vec<(String, u64)> {
-    let name = format!(
-        "{}.expected.json",
-        bag.file_name().unwrap().to_string_lossy()
-    );
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(bag.with_file_name(name)).unwrap()).unwrap();
-    v["messages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| {
-            (
-                m["topic"].as_str().unwrap().to_string(),
-                m["log_time_ns"].as_u64().unwrap(),
-            )
-        })
+    let name = bag.file_name().unwrap().to_string_lossy();
+    crate::bag_fixtures::expected_messages(&crate::bag_fixtures::expected(&name))
+        .into_iter()
+        .map(|m| (m.topic, m.log_time_ns))
         .collect()
 }
 

@@ -7,6 +7,8 @@ mod support;
 
 mod log_support;
 
+mod bag_fixtures;
+
 mod bad_input;
 mod bag;
 mod bag_recover;
