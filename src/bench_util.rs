@@ -34,15 +34,24 @@ pub fn measure<T>(runs: usize, budget: Duration, mut f: impl FnMut() -> T) -> Ti
     }
     ms.sort_by(|a, b| a.total_cmp(b));
     let n = ms.len();
-    let median = if n % 2 == 1 {
-        ms[n / 2]
-    } else {
-        0.5 * (ms[n / 2 - 1] + ms[n / 2])
-    };
     Timing {
         runs: n,
         min_ms: ms[0],
-        median_ms: median,
+        median_ms: median_of_sorted(&ms),
         max_ms: ms[n - 1],
+    }
+}
+
+/// The median of `v` (the mean of the middle two for an even count; 0 for none).
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    median_of_sorted(&v)
+}
+
+fn median_of_sorted(v: &[f64]) -> f64 {
+    match v.len() {
+        0 => 0.0,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
     }
 }

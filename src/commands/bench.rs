@@ -11,7 +11,7 @@ use anyhow::{bail, Context as _};
 use candle_core::{Device, Tensor, Var};
 
 use super::{Context, Outcome};
-use crate::bench_util::measure;
+use crate::bench_util::{measure, median};
 use crate::kernels::bench::{paper_layers, time_layer, Implementation, LayerSpec, LayerTiming};
 use crate::kernels::{Adam, AdamConfig};
 use crate::model::{Architecture, Network};
@@ -271,16 +271,6 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         rounds,
         torch_note,
     })
-}
-
-/// The median of `v` (the mean of the middle two for an even count; 0 for none).
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    match v.len() {
-        0 => 0.0,
-        n if n % 2 == 1 => v[n / 2],
-        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
-    }
 }
 
 /// Training images/s at `args.batch` and the batch-1 encode latencies of the paper network.

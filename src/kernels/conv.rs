@@ -295,18 +295,13 @@ fn patches_matmul_direct(
     let want = (2 * rayon::current_num_threads()).div_ceil(n.max(1));
     let tile = wide.div_ceil(want).div_ceil(48).max(1) * 48;
     let tiles = wide.div_ceil(tile);
-    let parts = channel_parts(o, n * tiles);
     let mut out = unwritten_vec(n * o * g);
     // Where each grid row's own columns are whole register blocks (conv0: 240 = 5 x 48), the
     // kernel writes every output row in place, row by row: no wide grid to compact afterwards
     // (for conv0 that pass wrote and read 4 MB more than the output itself).
     let in_place = p.ow.is_multiple_of(super::avx512::BLOCK_COLS);
-    let bands = if in_place { want.min(p.oh) } else { tiles };
-    let parts = if in_place {
-        channel_parts(o, n * bands)
-    } else {
-        parts
-    };
+    let bands = want.min(p.oh);
+    let parts = channel_parts(o, n * if in_place { bands } else { tiles });
     let block = o.div_ceil(parts).div_ceil(8) * 8;
     let parts = o.div_ceil(block.max(1)).max(1);
     out.par_chunks_mut(o * g).enumerate().for_each(|(ni, dst)| {
@@ -346,13 +341,7 @@ fn patches_matmul_direct(
                     for oi in 0..o1 - o0 {
                         // SAFETY: the row the kernel has just written, in cache.
                         let row = unsafe { std::slice::from_raw_parts_mut(d.add(oi * g), p.ow) };
-                        if let Some(b) = bias {
-                            let bv = b[o0 + oi];
-                            row.iter_mut().for_each(move |x| *x += bv);
-                        }
-                        if let Some(a) = act {
-                            a.apply(row);
-                        }
+                        add_bias_act(row, bias.map_or(0.0, |b| b[o0 + oi]), act);
                     }
                 }
             });
@@ -405,6 +394,15 @@ fn patches_matmul_direct(
     });
     // SAFETY: every image's block was written in full by its compaction above.
     unsafe { assume_written(out) }
+}
+
+/// `row + bias`, then the activation, in place (the direct paths' rows as the kernel leaves them).
+#[cfg(target_arch = "x86_64")]
+fn add_bias_act(row: &mut [f32], bias: f32, act: Option<Act>) {
+    row.iter_mut().for_each(move |v| *v += bias);
+    if let Some(a) = act {
+        a.apply(row);
+    }
 }
 
 /// `len` floats to be written before they are read: no zeroing pass over memory about to be
@@ -680,10 +678,7 @@ fn matmul_col2im_direct(
                 let b = bias.map_or(0.0, |b| b[c]);
                 for (qi, srow) in src.chunks_exact_mut(wp).enumerate() {
                     let srow = &mut srow[..cols];
-                    srow.iter_mut().for_each(move |v| *v += b);
-                    if let Some(a) = act {
-                        a.apply(srow);
-                    }
+                    add_bias_act(srow, b, act);
                     let y = (q0 + qi) * p.sh + ph.ry - p.ph;
                     let x0 = ph.qx.0 * p.sw + ph.rx - p.pw;
                     // SAFETY: image ni, channel c, row y < h, columns x0 + i * sw < w: this

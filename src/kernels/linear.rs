@@ -154,10 +154,7 @@ impl CustomOp3 for LinearOp {
 /// otherwise.
 pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Option<Act>) -> Result<Tensor> {
     let (n, _) = x.dims2()?;
-    let fast = [x, w, b]
-        .iter()
-        .all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32);
-    if fast && n <= MAX_STREAMING_BATCH {
+    if super::fast_path(x, w, Some(b)) && n <= MAX_STREAMING_BATCH {
         return x
             .contiguous()?
             .apply_op3(&w.contiguous()?, &b.contiguous()?, LinearOp { act });
