@@ -20,12 +20,15 @@ fn fixture(name: &str) -> HashMap<String, Tensor> {
         .collect()
 }
 
-/// Largest difference relative to the largest magnitude of `want`.
+/// Largest difference relative to the largest magnitude of `want`, or absolute where every
+/// value is below 1: the inputs are of order 1 and a sum's rounding error scales with its terms,
+/// not with a result that cancels to near 0 (a one-channel bias gradient, the sum of a few
+/// hundred random numbers, failed a relative 1e-4 in ~1 % of runs).
 fn rel_err(got: &Tensor, want: &Tensor) -> f32 {
     assert_eq!(got.dims(), want.dims(), "shapes differ");
     let g = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let w = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+    let scale = w.iter().fold(1f32, |m, v| m.max(v.abs()));
     g.iter()
         .zip(&w)
         .fold(0f32, |m, (a, b)| m.max((a - b).abs()))

@@ -176,11 +176,14 @@ mod tests {
         x.matmul(&w.t().unwrap()).unwrap().broadcast_add(b).unwrap()
     }
 
+    /// The largest difference relative to the largest value, or absolute where every value is
+    /// below 1: a sum's rounding error scales with its terms (of order 1 here), not with a
+    /// result that happens to be near 0.
     fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
         let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(a.len(), b.len());
-        let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+        let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
         a.iter()
             .zip(&b)
             .fold(0f32, |m, (x, y)| m.max((x - y).abs() / scale))
@@ -197,9 +200,28 @@ mod tests {
             (4, 1, 7),
             (2, 100, 1),
         ] {
-            let x = Var::randn(0f32, 1., (n, i), &dev).unwrap();
-            let w = Var::randn(0f32, 1., (o, i), &dev).unwrap();
-            let b = Var::randn(0f32, 1., o, &dev).unwrap();
+            // Weights scaled like a trained layer's (pre-activations of order 1). With unit
+            // weights a 2304-term pre-activation has a spread of ~50, the two summation orders
+            // differ by ~1e-4 in it, and where it is that close to 0 ELU's derivative (slope 1
+            // below 0) differs by as much; where it is far below 0, the derivative taken from
+            // the output (`y + alpha`, as PyTorch's in-place ELU does) keeps only the absolute
+            // precision of a number near 1. Either failed 1e-5 in ~3 % of runs.
+            // ReLU's derivative jumps at 0, so a pre-activation within rounding of 0 may take
+            // either side in the two sums: draw again until none is that close.
+            let (x, w, b) = loop {
+                let x = Tensor::randn(0f32, 1., (n, i), &dev).unwrap();
+                let w = Tensor::randn(0f32, 1. / (i as f32).sqrt(), (o, i), &dev).unwrap();
+                let b = Tensor::randn(0f32, 1., o, &dev).unwrap();
+                let pre = reference(&x, &w, &b).flatten_all().unwrap();
+                if pre.to_vec1::<f32>().unwrap().iter().all(|v| v.abs() > 1e-4) {
+                    break (x, w, b);
+                }
+            };
+            let (x, w, b) = (
+                Var::from_tensor(&x).unwrap(),
+                Var::from_tensor(&w).unwrap(),
+                Var::from_tensor(&b).unwrap(),
+            );
             for act in [None, Some(Act::Relu), Some(Act::Elu(1.0))] {
                 let ours = linear(&x, &w, &b, act).unwrap();
                 let want = reference(&x, &w, &b);
