@@ -11,6 +11,7 @@ use rayon::prelude::*;
 
 use super::conv::slice_of;
 use super::elementwise::Act;
+use super::Activation;
 
 /// Batches up to this size take the streaming kernel: each block of weight rows is read from
 /// memory once and from cache by the other rows of `x`.
@@ -68,7 +69,7 @@ pub(crate) fn linear_rows(
         .zip(b.par_chunks(rows))
         .map(|(wb, bb)| {
             let mut part = Vec::with_capacity(n * bb.len());
-            for xr in x.chunks_exact(i).take(n) {
+            for xr in x.chunks_exact(i) {
                 part.extend(
                     wb.chunks_exact(i)
                         .zip(bb)
@@ -84,8 +85,8 @@ pub(crate) fn linear_rows(
     let mut y = vec![0f32; n * o];
     let mut j0 = 0;
     for part in &blocks {
-        let width = part.len() / n.max(1);
-        for (r, row) in part.chunks_exact(width.max(1)).enumerate().take(n) {
+        let width = part.len() / n;
+        for (r, row) in part.chunks_exact(width).enumerate() {
             y[r * o + j0..r * o + j0 + width].copy_from_slice(row);
         }
         j0 += width;
@@ -152,19 +153,16 @@ impl CustomOp3 for LinearOp {
 
 /// `x W^T + b` then `act`: the streaming kernel for small batches on the CPU, candle's matmul
 /// otherwise.
-pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Option<Act>) -> Result<Tensor> {
+pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Activation) -> Result<Tensor> {
     let (n, _) = x.dims2()?;
     if super::fast_path(x, w, Some(b)) && n <= MAX_STREAMING_BATCH {
-        return x
-            .contiguous()?
-            .apply_op3(&w.contiguous()?, &b.contiguous()?, LinearOp { act });
+        return x.contiguous()?.apply_op3(
+            &w.contiguous()?,
+            &b.contiguous()?,
+            LinearOp { act: act.fused() },
+        );
     }
-    let y = x.matmul(&w.t()?)?.broadcast_add(b)?;
-    match act {
-        None => Ok(y),
-        Some(Act::Relu) => super::relu(&y),
-        Some(Act::Elu(alpha)) => super::elu(&y, alpha as f64),
-    }
+    act.apply(x.matmul(&w.t()?)?.broadcast_add(b)?)
 }
 
 #[cfg(test)]
@@ -222,13 +220,13 @@ mod tests {
                 Var::from_tensor(&w).unwrap(),
                 Var::from_tensor(&b).unwrap(),
             );
-            for act in [None, Some(Act::Relu), Some(Act::Elu(1.0))] {
+            for act in [Activation::None, Activation::Relu, Activation::Elu(1.0)] {
                 let ours = linear(&x, &w, &b, act).unwrap();
                 let want = reference(&x, &w, &b);
                 let want = match act {
-                    None => want,
-                    Some(Act::Relu) => want.relu().unwrap(),
-                    Some(Act::Elu(a)) => want.elu(a as f64).unwrap(),
+                    Activation::None => want,
+                    Activation::Relu => want.relu().unwrap(),
+                    Activation::Elu(a) => want.elu(a).unwrap(),
                 };
                 assert!(
                     max_rel(&ours, &want) < 1e-5,
@@ -262,8 +260,8 @@ mod tests {
         let x = Tensor::randn(0f32, 1., (MAX_STREAMING_BATCH + 3, 300), &dev).unwrap();
         let w = Tensor::randn(0f32, 1., (70, 300), &dev).unwrap();
         let b = Tensor::randn(0f32, 1., 70, &dev).unwrap();
-        let small = linear(&x.narrow(0, 0, 2).unwrap(), &w, &b, None).unwrap();
-        let large = linear(&x, &w, &b, None).unwrap();
+        let small = linear(&x.narrow(0, 0, 2).unwrap(), &w, &b, Activation::None).unwrap();
+        let large = linear(&x, &w, &b, Activation::None).unwrap();
         assert!(max_rel(&large.narrow(0, 0, 2).unwrap(), &small) < 1e-5);
         assert!(max_rel(&large, &reference(&x, &w, &b)) < 1e-6);
     }
@@ -274,7 +272,9 @@ mod tests {
         let x = Tensor::zeros((1, 10), candle_core::DType::F32, &dev).unwrap();
         let w = Tensor::zeros((5, 11), candle_core::DType::F32, &dev).unwrap();
         let b = Tensor::zeros(5, candle_core::DType::F32, &dev).unwrap();
-        let e = linear(&x, &w, &b, None).unwrap_err().to_string();
+        let e = linear(&x, &w, &b, Activation::None)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("do not fit"), "{e}");
     }
 }

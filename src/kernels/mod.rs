@@ -50,12 +50,13 @@ impl Activation {
         }
     }
 
-    /// The activation with candle's ops (the fallback off the CPU).
-    fn apply_reference(self, y: Tensor) -> Result<Tensor> {
+    /// The activation as its own op, for outputs that could not fuse it: [`relu`] / [`elu`],
+    /// which are candle's own ops off the CPU.
+    fn apply(self, y: Tensor) -> Result<Tensor> {
         match self {
             Activation::None => Ok(y),
-            Activation::Relu => y.relu(),
-            Activation::Elu(alpha) => y.elu(alpha),
+            Activation::Relu => relu(&y),
+            Activation::Elu(alpha) => elu(&y, alpha),
         }
     }
 }
@@ -211,7 +212,7 @@ pub fn on_workers<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 /// Small batches on the CPU take a streaming kernel (batch 1 is bound by reading the weights);
 /// larger ones candle's matmul.
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Activation) -> Result<Tensor> {
-    linear::linear(x, w, b, act.fused())
+    linear::linear(x, w, b, act)
 }
 
 fn fast_path(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> bool {
@@ -295,7 +296,7 @@ pub fn conv2d_padded_act(
         } else {
             (0, 0)
         };
-        return act.apply_reference(reference::conv2d(
+        return act.apply(reference::conv2d(
             &xp,
             w,
             b,
@@ -355,7 +356,7 @@ pub fn conv_transpose2d_act(
     check_bias(b, co, "conv_transpose2d")?;
     let (oh, ow) = g.conv_transpose2d_out((h, wd), (kh, kw))?;
     if !fast_path(x, w, b) {
-        return act.apply_reference(reference::conv_transpose2d(x, w, b, g)?);
+        return act.apply(reference::conv_transpose2d(x, w, b, g)?);
     }
     let (sh, sw) = g.stride;
     let (ph, pw) = g.padding;

@@ -559,8 +559,10 @@ impl Trainer {
                         )));
                     }
                     // On rayon's workers, as encode and decode are (see kernels::on_workers).
-                    let grads = kernels::on_workers(|| loss.total.backward())?;
-                    kernels::on_workers(|| self.adam.step(&grads))?;
+                    kernels::on_workers(|| -> Result<()> {
+                        let grads = loss.total.backward()?;
+                        Ok(self.adam.step(&grads)?)
+                    })?;
                     self.state.step += 1;
                     self.state.samples_in_epoch += n as u64;
                     loss_sum += total * n as f64;
