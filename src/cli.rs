@@ -53,6 +53,12 @@ pub enum Command {
     Dataset(crate::commands::dataset::DatasetCommand),
     /// Train a collision encoder (DCE) or a vanilla VAE.
     Train(crate::commands::train::Args),
+    /// Store free-space margins in a DCE model (split conformal, per distance band).
+    Calibrate(crate::commands::calibrate::Args),
+    /// Write a model file for shipping: weights and metadata only, optionally float16.
+    Export(crate::commands::export::Args),
+    /// Plot the learning curves of training runs (test loss against images seen).
+    Curves(crate::commands::curves::Args),
     /// Add latent (and reconstruction) channels for every depth frame.
     Encode(crate::commands::encode::Args),
     /// Bring a PyTorch checkpoint of this network into a dce model file.
@@ -64,6 +70,10 @@ pub enum Command {
     View(crate::commands::view::Args),
     /// Measure the speed of the kernels against the reference figures.
     Bench(crate::commands::bench::Args),
+    /// Print a shell completion script (bash, zsh, fish, powershell, elvish).
+    Completions(crate::commands::completions::CompletionsArgs),
+    /// Write man pages for dce and every subcommand.
+    Man(crate::commands::completions::ManArgs),
 }
 
 /// `--rerun-save FILE.rrd` / `--rerun-connect [URL]`: stream what a command computes to the
@@ -105,5 +115,39 @@ impl RerunArgs {
             );
         }
         Ok(())
+    }
+}
+
+/// The model to train.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum KindArg {
+    /// Depth in, collision image out (the paper's DCE).
+    Dce,
+    /// Depth in, depth out (the vanilla VAE baseline).
+    Vae,
+}
+
+impl From<KindArg> for crate::model::ModelKind {
+    fn from(k: KindArg) -> Self {
+        match k {
+            KindArg::Dce => crate::model::ModelKind::Dce,
+            KindArg::Vae => crate::model::ModelKind::Vae,
+        }
+    }
+}
+
+/// `--method`, as clap sees [`crate::collision::CollisionMethod`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    Exact,
+    Paper,
+}
+
+impl From<MethodArg> for crate::collision::CollisionMethod {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Exact => crate::collision::CollisionMethod::Exact,
+            MethodArg::Paper => crate::collision::CollisionMethod::Paper,
+        }
     }
 }

@@ -10,11 +10,12 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A file could not be read or written.
-    #[error("{}: {source}", path.display())]
+    // The io error is part of the message, not a `source`: a chain printed with `{:#}` would
+    // say it twice ("no such file or folder: no such file or folder").
+    #[error("{}: {error}", path.display())]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The container (MCAP, bag) is damaged or not what it claims to be.
     #[error("{}: {reason}", path.display())]
@@ -45,7 +46,7 @@ impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
     pub fn log(path: impl Into<PathBuf>, reason: impl Into<String>) -> Self {

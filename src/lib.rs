@@ -25,6 +25,8 @@ pub mod metrics;
 pub mod model;
 pub mod msg;
 pub mod plot;
+pub mod scoring;
+pub mod source;
 pub mod synth;
 #[cfg(feature = "rerun")]
 pub mod view;

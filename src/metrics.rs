@@ -9,7 +9,8 @@
 //! - `image_sse_unit`: the other reading of the paper, the mean over frames of each frame's sum of
 //!   squared errors on the [0, 1] scale (the training loss);
 //! - `over_claim`: share of valid pixels where the prediction is more than
-//!   [`OVER_CLAIM_MARGIN_M`] beyond the truth, i.e. claims free space that is not there;
+//!   [`OVER_CLAIM_MARGIN_M`] beyond the truth, i.e. claims free space that is not there, and
+//!   `over_claim_0_5m` the same beyond [`LARGE_OVER_CLAIM_MARGIN_M`];
 //! - `mae_by_band_m`: MAE by the truth's distance band, [`DISTANCE_BANDS`].
 //!
 //! A pixel counts when its truth is finite and above 0: invalid pixels (truth 0, as both the
@@ -22,6 +23,8 @@ use crate::{Error, Result};
 
 /// How far (metres) beyond the truth a prediction may be before it counts as an over-claim.
 pub const OVER_CLAIM_MARGIN_M: f32 = 0.05;
+/// The second, coarser over-claim margin (metres): a claim a robot at speed would fly into.
+pub const LARGE_OVER_CLAIM_MARGIN_M: f32 = 0.5;
 
 /// A distance band of the truth: `[from_m, to_m)`; the last one reaches to any range.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -70,6 +73,9 @@ pub struct ErrorSums {
     /// Sum over images of each image's sum of squared errors on the [0, 1] scale.
     pub sum_image_sse_unit: f64,
     pub over_claims: u64,
+    /// Pixels more than [`LARGE_OVER_CLAIM_MARGIN_M`] beyond the truth.
+    #[serde(default)]
+    pub large_over_claims: u64,
     pub band_pixels: [u64; 3],
     pub band_sum_abs_m: [f64; 3],
 }
@@ -84,6 +90,9 @@ pub struct ErrorSummary {
     pub mae_m: Option<f64>,
     pub image_sse_unit: Option<f64>,
     pub over_claim: Option<f64>,
+    /// Share of valid pixels more than [`LARGE_OVER_CLAIM_MARGIN_M`] beyond the truth.
+    #[serde(default)]
+    pub over_claim_0_5m: Option<f64>,
     /// Band name ("0-2", "2-5", "5-10") to MAE in metres, for each of [`DISTANCE_BANDS`]
     /// (the names sort in distance order).
     pub mae_by_band_m: BTreeMap<String, Option<f64>>,
@@ -102,6 +111,7 @@ impl ErrorSums {
             sum_abs_m: 0.0,
             sum_image_sse_unit: 0.0,
             over_claims: 0,
+            large_over_claims: 0,
             band_pixels: [0; 3],
             band_sum_abs_m: [0.0; 3],
         }
@@ -136,6 +146,9 @@ impl ErrorSums {
             if p > t + OVER_CLAIM_MARGIN_M {
                 self.over_claims += 1;
             }
+            if p > t + LARGE_OVER_CLAIM_MARGIN_M {
+                self.large_over_claims += 1;
+            }
             let b = band_of(t);
             self.band_pixels[b] += 1;
             self.band_sum_abs_m[b] += abs;
@@ -161,6 +174,7 @@ impl ErrorSums {
         self.sum_abs_m += other.sum_abs_m;
         self.sum_image_sse_unit += other.sum_image_sse_unit;
         self.over_claims += other.over_claims;
+        self.large_over_claims += other.large_over_claims;
         for b in 0..DISTANCE_BANDS.len() {
             self.band_pixels[b] += other.band_pixels[b];
             self.band_sum_abs_m[b] += other.band_sum_abs_m[b];
@@ -181,6 +195,7 @@ impl ErrorSums {
             mae_m: per_pixel(self.sum_abs_m),
             image_sse_unit: (self.images > 0).then(|| self.sum_image_sse_unit / self.images as f64),
             over_claim: per_pixel(self.over_claims as f64),
+            over_claim_0_5m: per_pixel(self.large_over_claims as f64),
             mae_by_band_m: DISTANCE_BANDS
                 .iter()
                 .enumerate()

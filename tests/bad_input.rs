@@ -344,10 +344,11 @@ fn not_mcap_missing_and_output_is_input() {
         &["tiny.mcap", "shorter than the 8 magic bytes"],
     );
     let missing = dir.path().join("missing.mcap");
-    assert_failed(
-        &dce(&["info", missing.to_str().unwrap()]),
-        &["missing.mcap", "no such file"],
-    );
+    let o = dce(&["info", missing.to_str().unwrap()]);
+    assert_failed(&o, &["missing.mcap", "no such file"]);
+    // Said once: the io error is the message, not also its cause.
+    let (_, err) = text(&o);
+    assert_eq!(err.matches("no such file").count(), 1, "{err}");
 
     let input = write_log(&dir.path().join("in.mcap"), &Spec::default());
     let before = files_in(dir.path());

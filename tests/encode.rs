@@ -28,6 +28,8 @@ fn write_model(path: &Path, kind: ModelKind, width: u32, height: u32, latent: us
         limits: RangeLimits::default(),
         training_data: "test".into(),
         dce_version: dce::VERSION.into(),
+        logvar_bound: None,
+        calibration: None,
     };
     io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
 }

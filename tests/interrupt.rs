@@ -191,6 +191,8 @@ fn write_model(path: &Path) {
         limits: dce::RangeLimits::default(),
         training_data: "test".into(),
         dce_version: dce::VERSION.into(),
+        logvar_bound: None,
+        calibration: None,
     };
     io::write(path, &meta, &params, &Default::default()).unwrap();
 }

@@ -581,8 +581,22 @@ fn elementwise_ops_match_candle() {
         },
         "sigmoid_masked_sse",
     );
+    // The asymmetric loss: errors that claim more than the target count 4 times.
+    compare_elementwise(
+        &[a.clone()],
+        |t| kernels::sigmoid_masked_weighted_sse(&t[0], &target, 4.0),
+        |t| {
+            let mask = target.gt(0.0)?.to_dtype(DType::F32)?;
+            let err = ((candle_nn::ops::sigmoid(&t[0])? - &target)? * mask)?;
+            let over = err.gt(0.0)?.to_dtype(DType::F32)?.detach();
+            let weight = ((over * 3.0)? + 1.0)?;
+            (err.sqr()? * weight)?.sum((1, 2, 3))
+        },
+        "sigmoid_masked_weighted_sse",
+    );
     assert!(kernels::add_elu(&a, &randn(&[3, 5, 17, 22]), 1.0).is_err());
     assert!(kernels::sigmoid_masked_sse(&a, &randn(&[3, 5, 17, 22])).is_err());
+    assert!(kernels::sigmoid_masked_weighted_sse(&a, &target, 0.0).is_err());
 }
 
 #[test]

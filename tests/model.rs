@@ -28,6 +28,8 @@ fn meta(kind: ModelKind, preset: Preset, latent: usize) -> ModelMeta {
         limits: RangeLimits::default(),
         training_data: "test".into(),
         dce_version: dce::VERSION.into(),
+        logvar_bound: None,
+        calibration: None,
     }
 }
 
@@ -201,7 +203,14 @@ fn loss_is_the_masked_sum_plus_weighted_kl() {
         *t = 0.0; // ignored by the loss
     }
     let t = network::batch_tensor(std::slice::from_ref(&target), 48, 64, &Device::Cpu).unwrap();
-    let loss = net.loss(&x, &t, None, 3.0).unwrap();
+    let loss = net
+        .loss(
+            &x,
+            &t,
+            None,
+            dce::model::network::LossWeights::symmetric(3.0),
+        )
+        .unwrap();
     let (mean, logvar) = net.encode(&x).unwrap();
     let probs = candle_nn::ops::sigmoid(&net.decode(&mean).unwrap())
         .unwrap()

@@ -138,6 +138,8 @@ fn model_file(path: &Path, kind: ModelKind, latent: usize) {
         limits: RangeLimits::default(),
         training_data: "test".into(),
         dce_version: dce::VERSION.into(),
+        logvar_bound: None,
+        calibration: None,
     };
     io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
 }

@@ -19,6 +19,9 @@ fn metrics(path: &Path) -> (Vec<(u64, f64)>, Vec<serde_json::Value>) {
     let mut epochs = Vec::new();
     for line in text.lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        if v.get("eval_step").is_some() {
+            continue;
+        }
         if v.get("loss").is_some() {
             for key in [
                 "step",
@@ -179,6 +182,8 @@ fn loss_falls_when_overfitting_eight_frames() {
         "30",
         "--test-fraction",
         "0",
+        "--recipe",
+        "authors",
         "--lr",
         "1e-3",
         "--metrics",
@@ -362,6 +367,8 @@ fn a_nan_loss_stops_training_with_a_clear_error() {
         "1",
         "--epochs",
         "5",
+        "--recipe",
+        "authors",
         "--lr",
         "1e12",
         "--test-fraction",
@@ -610,4 +617,135 @@ fn the_preview_pair_does_not_count_skipped_frames_twice() {
     assert_eq!(all.len(), 4);
     assert_eq!(all[0].log_time_ns, first.log_time_ns);
     assert_eq!(set.stats().skipped_frames, 2, "{:?}", set.stats());
+}
+
+/// Eval lines of a metrics file: (step, images seen, test loss, best).
+fn evals(path: &Path) -> Vec<(u64, u64, f64, bool)> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v.get("eval_step").is_some())
+        .map(|v| {
+            assert_eq!(
+                v["test"]["kl_per_dim"].as_array().map(|a| a.len()),
+                Some(8),
+                "{v}"
+            );
+            (
+                v["eval_step"].as_u64().unwrap(),
+                v["images_seen"].as_u64().unwrap(),
+                v["test"]["loss"].as_f64().unwrap(),
+                v["best"].as_bool().unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn the_dce_recipe_warms_up_decays_and_clips() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("ten.mcap");
+    write_log(&log, 0, 10, 64, 48, true);
+    let out = dir.path().join("m.safetensors");
+    let jsonl = dir.path().join("m.jsonl");
+    let mut args = train_args(&log, &out, &jsonl);
+    args.extend([
+        "--max-steps",
+        "12",
+        "--warmup-steps",
+        "4",
+        "--clip-grad-norm",
+        "0.5",
+        "--lr",
+        "2e-3",
+    ]);
+    let (code, _, err) = dce(&args);
+    assert_eq!(code, 0, "{err}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&jsonl)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|v: &serde_json::Value| v.get("loss").is_some())
+        .collect();
+    let lr: Vec<f64> = lines.iter().map(|v| v["lr"].as_f64().unwrap()).collect();
+    assert_eq!(lr.len(), 12);
+    // Warm-up: 1/4, 2/4, 3/4 of the peak, then half a cosine over the 12 steps.
+    for (i, want) in [0.25, 0.5, 0.75].iter().enumerate() {
+        let cos = 0.02 + 0.98 * 0.5 * (1.0 + (std::f64::consts::PI * i as f64 / 12.0).cos());
+        assert!((lr[i] - 2e-3 * want * cos).abs() < 1e-9, "{lr:?}");
+    }
+    assert!(lr.windows(2).skip(4).all(|w| w[1] < w[0]), "{lr:?}");
+    assert!(lr[11] < 0.1 * 2e-3, "{lr:?}");
+    for v in &lines {
+        assert!(v["grad_norm"].as_f64().unwrap() > 0.0, "{v}");
+    }
+    // The output bias starts at the logit of the mean target, not at PyTorch's uniform draw.
+    let m = dce::model::io::read(&dir.path().join("m.checkpoint.safetensors")).unwrap();
+    let bias = m.tensors["img_decoder.deconv7.bias"]
+        .to_vec1::<f32>()
+        .unwrap()[0];
+    assert!(bias.abs() > 0.3, "output bias {bias}");
+    assert_eq!(m.meta.logvar_bound, Some(8.0));
+}
+
+#[test]
+fn a_time_budget_ends_the_run_and_keep_best_keeps_the_best_evaluation() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("ten.mcap");
+    write_log(&log, 0, 10, 64, 48, true);
+    let out = dir.path().join("m.safetensors");
+    let jsonl = dir.path().join("m.jsonl");
+    let mut args = train_args(&log, &out, &jsonl);
+    args.extend([
+        "--time-budget",
+        "2s",
+        "--eval-every",
+        "3",
+        "--keep-best",
+        "--epochs",
+        "100000",
+        "--json",
+    ]);
+    let (code, stdout, err) = dce(&args);
+    assert_eq!(code, 0, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(summary["stopped"], "TimeBudget", "{summary}");
+    assert!(
+        summary["train_seconds"].as_f64().unwrap() >= 2.0,
+        "{summary}"
+    );
+    let e = evals(&jsonl);
+    assert!(e.len() >= 2, "{e:?}");
+    assert!(e.windows(2).all(|w| w[1].1 >= w[0].1), "{e:?}");
+    // `best` marks each new minimum, and the summary's best is the lowest of them.
+    let mut low = f64::INFINITY;
+    for &(_, _, loss, best) in &e {
+        assert_eq!(best, loss < low, "{e:?}");
+        low = low.min(loss);
+    }
+    assert_eq!(summary["best_test_loss"].as_f64().unwrap(), low);
+    // The model file is the best evaluation's weights; the checkpoint the last ones.
+    let best_step = summary["best_step"].as_u64().unwrap();
+    let steps = summary["steps"].as_u64().unwrap();
+    let model = dce::model::io::read(&out).unwrap();
+    let last = dce::model::io::read(&dir.path().join("m.checkpoint.safetensors")).unwrap();
+    let w = |f: &dce::model::io::ModelFile| {
+        f.tensors["encoder.dense1.weight"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert_eq!(
+        w(&model) == w(&last),
+        best_step == steps,
+        "best {best_step} of {steps}"
+    );
+    // A budget that is not a duration is a usage error.
+    let mut bad = train_args(&log, &out, &jsonl);
+    bad.extend(["--time-budget", "soon"]);
+    let (code, _, err) = dce(&bad);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("45m"), "{err}");
 }

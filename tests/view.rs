@@ -385,6 +385,8 @@ fn tiny_models(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
             limits: dce::RangeLimits::default(),
             training_data: "test".into(),
             dce_version: dce::VERSION.into(),
+            logvar_bound: None,
+            calibration: None,
         };
         let path = dir.join(format!("{}.safetensors", kind.name()));
         io::write(&path, &meta, &params, &BTreeMap::new()).unwrap();
@@ -680,6 +682,8 @@ fn train_streams_loss_curves_and_samples() {
         rrd.to_str().unwrap(),
         "--rerun-every",
         "2",
+        "--recipe",
+        "authors",
     ]);
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(&metrics)
         .unwrap()

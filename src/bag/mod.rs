@@ -1,4 +1,4 @@
-//! ROS 1 `.bag` files and ROS 2 bag folders as [`crate::log::MessageSource`]s.
+//! ROS 1 `.bag` files and ROS 2 bag folders as [`crate::source::MessageSource`]s.
 //!
 //! CONTRACT: `is_bag(path)` says whether a path is a bag (a `.bag` file / ROS 1 magic, or a
 //! folder with `metadata.yaml`, or a `.db3` file); `open(path)` opens it. `crate::log::Log::open`
@@ -15,7 +15,7 @@ use std::borrow::Cow;
 use std::io::Read;
 use std::path::Path;
 
-use crate::log::MessageSource;
+use crate::source::MessageSource;
 
 pub mod defs;
 pub mod ros1;

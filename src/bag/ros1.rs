@@ -15,7 +15,7 @@ use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
-use crate::log::{MessageSource, SourceChannel, SourceMessage, SourceSchema};
+use crate::source::{MessageSource, SourceChannel, SourceMessage, SourceSchema};
 use crate::{Error, Result};
 
 /// The first bytes of every ROS 1 bag of format 2.0.

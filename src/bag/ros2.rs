@@ -10,7 +10,7 @@
 //! Files are read one after the other in the order `metadata.yaml` lists them (rosbag2 splits a
 //! recording into files by time), each in timestamp order. A `.db3` is read by a thread that
 //! hands rows over a small bounded queue, so memory holds a few messages, not the file. An
-//! `.mcap` is read by dce's own MCAP reader (`crate::log::reader`, the one plain `.mcap` logs go
+//! `.mcap` is read by dce's own MCAP reader (`crate::source::reader`, the one plain `.mcap` logs go
 //! through: one chunk in memory, CRCs checked, every length bounded by the file), its channels
 //! taken from its summary section, or from a pass over the file where it has none.
 
@@ -21,9 +21,9 @@ use std::io::{BufReader, Read, Seek};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 
-use crate::log::reader::{read_summary_section, McapReader, MAGIC, MAX_RECORD_BYTES};
-use crate::log::records::{op, parse, split_records, Rec};
-use crate::log::{MessageSource, SourceChannel, SourceMessage, SourceSchema};
+use crate::source::reader::{read_summary_section, McapReader, MAGIC, MAX_RECORD_BYTES};
+use crate::source::records::{op, parse, split_records, Rec};
+use crate::source::{MessageSource, SourceChannel, SourceMessage, SourceSchema};
 use crate::{Error, Result};
 
 const SQLITE_MAGIC: &[u8] = b"SQLite format 3\0";
@@ -618,7 +618,7 @@ fn named(e: Error, path: &Path, shown: &Path) -> Error {
         Error::Log { path: p, reason } if p == path => {
             Error::log(shown, format!("MCAP storage file: {reason}"))
         }
-        Error::Io { path: p, source } if p == path => Error::io(shown, source),
+        Error::Io { path: p, error } if p == path => Error::io(shown, error),
         other => other,
     }
 }

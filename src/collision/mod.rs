@@ -230,6 +230,28 @@ pub fn brute_force_at(
     out
 }
 
+/// The `dce.collision` metadata record: how a log's collision images were made (robot, method,
+/// range limits), as the key-value pairs `dce collide` and `dce dataset build` record.
+pub fn metadata_record(
+    robot: &RobotShape,
+    method: CollisionMethod,
+    limits: crate::RangeLimits,
+) -> std::collections::BTreeMap<String, String> {
+    let RobotShape::Cube { half_size_m } = robot;
+    std::collections::BTreeMap::from([
+        ("robot_shape".to_string(), "cube".to_string()),
+        ("robot_radius_m".to_string(), half_size_m.to_string()),
+        ("method".to_string(), method.as_str().to_string()),
+        ("min_range_m".to_string(), limits.min_m.to_string()),
+        ("max_range_m".to_string(), limits.max_m.to_string()),
+        (
+            "units".to_string(),
+            "metres along the optical axis, 0 where the depth is invalid".to_string(),
+        ),
+        ("dce_version".to_string(), crate::VERSION.to_string()),
+    ])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

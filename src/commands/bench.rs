@@ -14,6 +14,7 @@ use super::{Context, Outcome};
 use crate::bench_util::{measure, median};
 use crate::kernels::bench::{paper_layers, time_layer, Implementation, LayerSpec, LayerTiming};
 use crate::kernels::{Adam, AdamConfig};
+use crate::model::network::LossWeights;
 use crate::model::{Architecture, Network};
 
 /// The PyTorch model (a copy of shared/reference/dce_torch.py) and the per-layer timer.
@@ -299,7 +300,7 @@ fn network_figures(args: &Args) -> anyhow::Result<NetworkFigures> {
     let eps = Tensor::randn(0f32, 1f32, (args.batch, args.latent), &dev)?;
     let mut step = || -> anyhow::Result<()> {
         crate::kernels::on_workers(|| -> anyhow::Result<()> {
-            let loss = net.loss(&x, &target, Some(&eps), 3.0)?;
+            let loss = net.loss(&x, &target, Some(&eps), LossWeights::symmetric(3.0))?;
             let grads = loss.total.backward()?;
             opt.step(&grads)?;
             Ok(())

@@ -29,7 +29,7 @@ pub struct Args {
     /// exact: first entry of each ray into the union of cubes around every valid pixel;
     /// paper: the authors' approximation (Canny edges, every 5th edge as a cube, depth shortened by r).
     #[arg(long, default_value = "exact", value_name = "METHOD")]
-    pub method: MethodArg,
+    pub method: crate::cli::MethodArg,
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
@@ -37,22 +37,6 @@ pub struct Args {
     pub read: ReadArgs,
     #[command(flatten)]
     pub rerun: crate::cli::RerunArgs,
-}
-
-/// `--method`, as clap sees [`CollisionMethod`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum MethodArg {
-    Exact,
-    Paper,
-}
-
-impl From<MethodArg> for CollisionMethod {
-    fn from(m: MethodArg) -> Self {
-        match m {
-            MethodArg::Exact => CollisionMethod::Exact,
-            MethodArg::Paper => CollisionMethod::Paper,
-        }
-    }
 }
 
 /// What `dce collide` did (the `--json` output).
@@ -78,27 +62,6 @@ pub struct SkippedFrame {
     pub reason: String,
 }
 
-/// The `dce.collision` metadata record.
-pub fn metadata(
-    robot: &RobotShape,
-    method: CollisionMethod,
-    limits: crate::RangeLimits,
-) -> BTreeMap<String, String> {
-    let RobotShape::Cube { half_size_m } = robot;
-    BTreeMap::from([
-        ("robot_shape".to_string(), "cube".to_string()),
-        ("robot_radius_m".to_string(), half_size_m.to_string()),
-        ("method".to_string(), method.as_str().to_string()),
-        ("min_range_m".to_string(), limits.min_m.to_string()),
-        ("max_range_m".to_string(), limits.max_m.to_string()),
-        (
-            "units".to_string(),
-            "metres along the optical axis, 0 where the depth is invalid".to_string(),
-        ),
-        ("dce_version".to_string(), crate::VERSION.to_string()),
-    ])
-}
-
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let robot = RobotShape::cube(args.robot_radius_m)
         .map_err(|e| anyhow::anyhow!("--robot-radius: {e}"))?;
@@ -107,7 +70,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let limits = opts.limits;
     let meta = vec![(
         "dce.collision".to_string(),
-        metadata(&robot, method, limits),
+        crate::collision::metadata_record(&robot, method, limits),
     )];
     args.rerun.check_available().map_err(anyhow::Error::msg)?;
     #[cfg(feature = "rerun")]

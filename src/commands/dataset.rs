@@ -9,7 +9,6 @@ use std::time::Instant;
 use anyhow::Context as _;
 use rayon::prelude::*;
 
-use super::collide::MethodArg;
 use super::{Context, Outcome};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
 use crate::dataset::{self as ds, Histogram, SplitRecord};
@@ -42,7 +41,7 @@ pub struct BuildArgs {
     pub robot_radius_m: f32,
     /// exact or paper (see `dce collide --help`).
     #[arg(long, default_value = "exact", value_name = "METHOD")]
-    pub method: MethodArg,
+    pub method: crate::cli::MethodArg,
     /// Keep every Nth depth frame of each stream (1: all).
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub every: u64,
@@ -103,10 +102,6 @@ struct Totals {
     width: Option<u32>,
     height: Option<u32>,
     mixed_sizes: bool,
-}
-
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 fn size_of(path: &Path) -> std::io::Result<u64> {
@@ -242,7 +237,7 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         let mut src = SourceSummary {
             path: path.clone(),
             size_bytes,
-            sha256: hex(&id),
+            sha256: crate::model::data::content_id_hex(&id),
             depth_topics: streams.iter().map(|s| s.topic.clone()).collect(),
             frames_read: 0,
             frames_written: 0,
@@ -449,7 +444,7 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     }
     w.write_metadata(
         "dce.collision",
-        &super::collide::metadata(&robot, method, limits),
+        &crate::collision::metadata_record(&robot, method, limits),
     )?;
     let command_line: Vec<String> = std::env::args().collect();
     let size_text = if totals.mixed_sizes {

@@ -35,10 +35,33 @@ pub struct Args {
     /// Seed of the synthetic scenes and of training.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Folder holding the shipped models (`dce-small-64.safetensors`, `vae-small-64.safetensors`),
+    /// scored and recorded beside the one-minute ones [default: samples/ here, else the source
+    /// tree's].
+    #[arg(long, value_name = "DIR")]
+    pub shipped: Option<PathBuf>,
 }
 
-/// Steps the demo runs (the rerun recording is the sixth where dce has rerun).
-const TOTAL: usize = if cfg!(feature = "rerun") { 6 } else { 5 };
+/// The shipped models' file names in `samples/`.
+pub const SHIPPED_DCE: &str = "dce-small-64.safetensors";
+pub const SHIPPED_VAE: &str = "vae-small-64.safetensors";
+
+/// The folder of the shipped models: `--shipped`, else `samples/` in the working folder, else
+/// the source tree's (a binary built from it); `None` where neither holds them.
+fn shipped_dir(given: Option<&PathBuf>) -> Option<PathBuf> {
+    if let Some(d) = given {
+        return Some(d.clone());
+    }
+    [
+        PathBuf::from("samples"),
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/samples")),
+    ]
+    .into_iter()
+    .find(|d| d.join(SHIPPED_DCE).exists() && d.join(SHIPPED_VAE).exists())
+}
+
+/// Steps the demo runs (the rerun recording is the last where dce has rerun).
+const TOTAL: usize = if cfg!(feature = "rerun") { 7 } else { 6 };
 /// Frames the rerun recording holds.
 #[cfg(feature = "rerun")]
 const RECORDED_FRAMES: u64 = 64;
@@ -175,8 +198,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 &preset.name(),
                 &"--batch",
                 &"8",
-                &"--lr",
-                &"0.0003",
+                &"--warmup-steps",
+                &"20",
                 &"--max-steps",
                 &args.steps,
                 &"--seed",
@@ -215,21 +238,65 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         ]),
     )?;
     lost |= outcome == Outcome::LostData;
+    // The shipped models (hours of training, calibrated margins) on the same test frames.
+    let shipped = shipped_dir(args.shipped.as_ref());
+    let (shipped_json, shipped_md, shipped_plots) = (
+        dir.join("score-shipped.json"),
+        dir.join("score-shipped.md"),
+        dir.join("plots-shipped"),
+    );
+    match &shipped {
+        Some(d) => {
+            let outcome = step(
+                ctx,
+                &format!("6/{TOTAL} score the shipped models ({}) on the same test split", d.display()),
+                &words(&[
+                    &"score",
+                    &collided.display(),
+                    &"--models",
+                    &d.join(SHIPPED_DCE).display(),
+                    &d.join(SHIPPED_VAE).display(),
+                    &"--latent-dims",
+                    &"32,64,128,256",
+                    &"--test-fraction",
+                    &TEST_FRACTION,
+                    &"--grid-latent",
+                    &64,
+                    &"--json",
+                    &shipped_json.display(),
+                    &"--markdown",
+                    &shipped_md.display(),
+                    &"--plots",
+                    &shipped_plots.display(),
+                ]),
+            )?;
+            lost |= outcome == Outcome::LostData;
+        }
+        None => ctx.say(format!(
+            "\n== 6/{TOTAL} shipped models: not found (looked in samples/ and {}/samples; give --shipped DIR)",
+            env!("CARGO_MANIFEST_DIR")
+        )),
+    }
     #[cfg(feature = "rerun")]
     let recording = {
         let rrd = dir.join("demo.rrd");
+        // The recording shows the shipped models where they are there: a DCE that sees obstacles.
+        let (dce_shown, vae_shown, latent) = match &shipped {
+            Some(d) => (d.join(SHIPPED_DCE), d.join(SHIPPED_VAE), 64),
+            None => (dce_model.clone(), vae_model.clone(), args.latent),
+        };
         let outcome = step(
             ctx,
-            &format!("6/{TOTAL} rerun recording of the first {RECORDED_FRAMES} frames (open with: rerun {})", rrd.display()),
+            &format!("7/{TOTAL} rerun recording of the first {RECORDED_FRAMES} frames (open with: rerun {})", rrd.display()),
             &words(&[
                 &"view",
                 &collided.display(),
                 &"--model",
-                &dce_model.display(),
+                &dce_shown.display(),
                 &"--vae",
-                &vae_model.display(),
+                &vae_shown.display(),
                 &"--latent",
-                &args.latent,
+                &latent,
                 &"--max-frames",
                 &RECORDED_FRAMES,
                 &"--save",
@@ -249,6 +316,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         (markdown.clone(), "both tables next to the paper's numbers"),
         (csv.clone(), "scores as CSV"),
         (plots.clone(), "MSE and over-claim charts, image grids (frame_*.png)"),
+        (shipped_json.clone(), "scores of the shipped models (samples/), raw and with margins"),
+        (shipped_md.clone(), "the same as tables"),
+        (shipped_plots.clone(), "the shipped models' charts and image grids"),
     ];
     #[cfg(feature = "rerun")]
     written.push((
@@ -270,8 +340,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         println!("  {:<width$}  {}", path.display().to_string(), what);
     }
     println!(
-        "The models trained for only {} steps: they show the pipeline, not the paper's numbers \
-         (docs/reproduction.md has a real run).",
+        "The demo's own models trained for only {} steps: they show training, not the method; the \
+         shipped models (score-shipped.md) show what hours of training give (docs/reproduction.md).",
         args.steps
     );
     Ok(if lost {

@@ -17,6 +17,9 @@ use crate::log::{rewrite, Derived, ReadArgs};
 use crate::model::{resize_nearest, Model};
 use crate::RangeLimits;
 
+/// The channel suffix of a calibrated DCE's conservative reconstruction.
+pub const CONSERVATIVE_SUFFIX: &str = "collision_conservative";
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// The log to read (MCAP or bag).
@@ -29,6 +32,10 @@ pub struct Args {
     /// Write only the latents, no reconstruction images.
     #[arg(long)]
     pub no_recon: bool,
+    /// Also write `<T>/collision_conservative`: the DCE's reconstruction less the free-space
+    /// margins stored by `dce calibrate` (over-claims at most its alpha per distance band).
+    #[arg(long, conflicts_with = "no_recon")]
+    pub conservative: bool,
     /// Encode on the CPU even when dce was built with CUDA and a GPU is there.
     #[arg(long)]
     pub cpu: bool,
@@ -61,7 +68,7 @@ pub struct EncodeSummary {
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     rewrite::check_not_input(&args.input, &args.output)?;
-    let device = super::train::pick_device(args.cpu);
+    let device = crate::model::pick_device(args.cpu);
     let model = Model::load_on(&args.model, &device)?;
     let meta = model.meta().clone();
     // The network was trained with its own range limits: read the log with those, unless the
@@ -102,6 +109,15 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             }
         }
     }
+    let calibration = match (args.conservative, &meta.calibration) {
+        (false, _) => None,
+        (true, Some(c)) => Some(c.clone()),
+        (true, None) => anyhow::bail!(
+            "--conservative: {} has no free-space margins; make them with `dce calibrate {} CALIBRATION_LOGS -o CALIBRATED.safetensors`",
+            args.model.display(),
+            args.model.display()
+        ),
+    };
     let recon_suffix = meta.kind.reconstruction_suffix().to_string();
     let model_id = model.id().to_string();
     let with_recon = !args.no_recon;
@@ -116,11 +132,14 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let recorder = match args.rerun.wanted() {
         true => {
             let topics = crate::view::depth_topics(&args.input, &opts)?;
-            let layers: Vec<String> = if with_recon {
+            let mut layers: Vec<String> = if with_recon {
                 vec![view_layer.to_string()]
             } else {
                 Vec::new()
             };
+            if calibration.is_some() {
+                layers.push(crate::view::CONSERVATIVE_LAYER.to_string());
+            }
             crate::view::SharedRecorder::from_args(
                 &args.rerun,
                 &args.input,
@@ -149,6 +168,18 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 suffix: recon_suffix.clone(),
                 metres,
             });
+            if let Some(c) = &calibration {
+                let mut safe = e.reconstruction_m.clone();
+                c.apply_all(&mut safe);
+                out.push(Derived::Image {
+                    suffix: CONSERVATIVE_SUFFIX.into(),
+                    metres: resize_nearest(
+                        &safe,
+                        model.input_size(),
+                        (frame.image.width, frame.image.height),
+                    ),
+                });
+            }
         } else {
             let (mut m, mut lv) = model.encode(std::slice::from_ref(&frame.image))?;
             let (Some(mean), Some(log_variance)) = (m.pop(), lv.pop()) else {
@@ -175,8 +206,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             };
             for d in &out {
                 match d {
-                    Derived::Image { metres, .. } => view.layers.push(crate::view::Layer {
-                        name: view_layer.to_string(),
+                    Derived::Image { metres, suffix } => view.layers.push(crate::view::Layer {
+                        name: if suffix == CONSERVATIVE_SUFFIX {
+                            crate::view::CONSERVATIVE_LAYER.to_string()
+                        } else {
+                            view_layer.to_string()
+                        },
                         metres,
                         truth: view_truth,
                     }),
@@ -204,6 +239,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             "none".into()
         },
     );
+    if let Some(c) = &calibration {
+        record.insert(
+            "conservative".to_string(),
+            format!("{CONSERVATIVE_SUFFIX} (alpha {})", c.alpha),
+        );
+    }
     record.insert("dce_version".to_string(), crate::VERSION.to_string());
     let progress = ctx.progress(None, "encoding");
     let summary = rewrite::rewrite(

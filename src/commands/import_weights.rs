@@ -10,7 +10,6 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 
-use super::train::KindArg;
 use super::{Context, Outcome};
 use crate::model::{io, pth, ModelKind, ModelMeta, Preset};
 
@@ -22,7 +21,7 @@ pub struct Args {
     pub output: PathBuf,
     /// What the weights were trained for: dce (depth -> collision image) or vae (depth -> depth).
     #[arg(long = "model", value_enum, default_value = "dce")]
-    pub kind: KindArg,
+    pub kind: crate::cli::KindArg,
     /// Input size the weights were trained at: paper, small or WIDTHxHEIGHT [default: inferred
     /// from the decoder's first layer, paper or small].
     #[arg(long, value_name = "PRESET")]
@@ -75,6 +74,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         limits: ctx.limits,
         training_data: format!("imported:{}", imported.sha256),
         dce_version: crate::VERSION.to_string(),
+        logvar_bound: None,
+        calibration: None,
     };
     let params = imported.network.params();
     io::write(&args.output, &meta, &params, &BTreeMap::new())?;

@@ -7,11 +7,15 @@ use crate::cli::{Cli, Command, GlobalArgs};
 use crate::RangeLimits;
 
 pub mod bench;
+pub mod calibrate;
 pub mod collide;
+pub mod completions;
 pub mod convert;
+pub mod curves;
 pub mod dataset;
 pub mod demo;
 pub mod encode;
+pub mod export;
 pub mod import_weights;
 pub mod info;
 pub mod score;
@@ -111,11 +115,16 @@ fn dispatch(command: &Command, ctx: &Context) -> anyhow::Result<Outcome> {
         Command::Convert(a) => convert::run(a, ctx),
         Command::Dataset(a) => dataset::run(a, ctx),
         Command::Train(a) => train::run(a, ctx),
+        Command::Calibrate(a) => calibrate::run(a, ctx),
+        Command::Curves(a) => curves::run(a, ctx),
+        Command::Export(a) => export::run(a, ctx),
         Command::Encode(a) => encode::run(a, ctx),
         Command::ImportWeights(a) => import_weights::run(a, ctx),
         Command::Score(a) => score::run(a, ctx),
         #[cfg(feature = "rerun")]
         Command::View(a) => view::run(a, ctx),
         Command::Bench(a) => bench::run(a, ctx),
+        Command::Completions(a) => completions::completions(a, ctx),
+        Command::Man(a) => completions::man(a, ctx),
     }
 }

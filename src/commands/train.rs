@@ -18,26 +18,91 @@ use crate::log::ReadArgs;
 use crate::model::augment::AugmentOptions;
 use crate::model::data::{DataOptions, TrainingSet};
 use crate::model::train::{
-    default_checkpoint_path, Event, OutputPaths, StopReason, TrainConfig, Trainer,
+    default_checkpoint_path, Event, LrSchedule, OutputPaths, Recipe, RunLimits, StopReason,
+    TrainConfig, Trainer,
 };
 use crate::model::{ModelKind, Preset};
 
-/// The model to train.
+/// `--recipe`: which defaults the training settings take.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum KindArg {
-    /// Depth in, collision image out (the paper's DCE).
+pub enum RecipeArg {
     Dce,
-    /// Depth in, depth out (the vanilla VAE baseline).
-    Vae,
+    Authors,
 }
 
-impl From<KindArg> for ModelKind {
-    fn from(k: KindArg) -> Self {
-        match k {
-            KindArg::Dce => ModelKind::Dce,
-            KindArg::Vae => ModelKind::Vae,
-        }
+/// `--lr-schedule`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ScheduleArg {
+    Constant,
+    Cosine,
+}
+
+/// A duration such as `45m`, `2h`, `1h30m`, `90s` or `600` (seconds), in seconds.
+pub fn parse_duration_s(text: &str) -> Result<f64, String> {
+    let bad = || format!("{text:?}: give a duration such as 45m, 2h, 1h30m or 90s");
+    let t = text.trim();
+    if let Ok(s) = t.parse::<f64>() {
+        return (s.is_finite() && s > 0.0).then_some(s).ok_or_else(bad);
     }
+    let (mut total, mut number) = (0f64, String::new());
+    for c in t.chars() {
+        if c.is_ascii_digit() || c == '.' {
+            number.push(c);
+            continue;
+        }
+        let unit = match c {
+            'h' => 3600.0,
+            'm' => 60.0,
+            's' => 1.0,
+            _ => return Err(bad()),
+        };
+        let n: f64 = number.parse().map_err(|_| bad())?;
+        total += n * unit;
+        number.clear();
+    }
+    if !number.is_empty() || !(total.is_finite() && total > 0.0) {
+        return Err(bad());
+    }
+    Ok(total)
+}
+
+/// The recipe the command line asks for: `--recipe`'s defaults, each flag given overriding.
+fn recipe_of(args: &Args) -> Recipe {
+    let mut r = match args.recipe.unwrap_or(RecipeArg::Dce) {
+        RecipeArg::Dce => Recipe::dce(),
+        RecipeArg::Authors => Recipe::authors(),
+    };
+    if let Some(s) = args.lr_schedule {
+        r.schedule = match s {
+            ScheduleArg::Constant => LrSchedule::Constant,
+            ScheduleArg::Cosine => LrSchedule::Cosine,
+        };
+    }
+    if let Some(w) = args.warmup_steps {
+        r.warmup_steps = w;
+    }
+    if let Some(m) = args.min_lr_ratio {
+        r.min_lr_ratio = m;
+    }
+    if r.schedule == LrSchedule::Cosine && args.min_lr_ratio.is_none() && r.min_lr_ratio == 1.0 {
+        r.min_lr_ratio = Recipe::dce().min_lr_ratio;
+    }
+    if let Some(c) = args.clip_grad_norm {
+        r.clip_grad_norm = (c != 0.0).then_some(c);
+    }
+    if let Some(k) = args.kl_warmup_steps {
+        r.kl_warmup_steps = k;
+    }
+    if let Some(b) = args.logvar_bound {
+        r.logvar_bound = (b != 0.0).then_some(b);
+    }
+    if let Some(w) = args.over_claim_weight {
+        r.over_claim_weight = w;
+    }
+    if args.no_init_bias {
+        r.init_output_bias = false;
+    }
+    r
 }
 
 #[derive(Debug, clap::Args)]
@@ -47,7 +112,7 @@ pub struct Args {
     pub data: Vec<PathBuf>,
     /// What to train [default: dce].
     #[arg(long = "model", value_enum)]
-    pub kind: Option<KindArg>,
+    pub kind: Option<crate::cli::KindArg>,
     /// Latent size (the paper: 32, 64, 128, 256) [default: 64].
     #[arg(long, value_name = "N")]
     pub latent: Option<usize>,
@@ -63,9 +128,53 @@ pub struct Args {
     /// Images per optimizer step [default: 16].
     #[arg(long)]
     pub batch: Option<usize>,
-    /// Adam learning rate [default: 1e-4].
+    /// Defaults of the schedule, clipping and loss: dce (warm-up, cosine, clipping; converges in
+    /// CPU-hours) or authors (the paper's: constant Adam 1e-4, nothing else) [default: dce].
+    #[arg(long, value_enum, value_name = "RECIPE")]
+    pub recipe: Option<RecipeArg>,
+    /// Peak Adam learning rate [default: 1e-3 with --recipe dce, 1e-4 with authors].
     #[arg(long)]
     pub lr: Option<f64>,
+    /// constant or cosine (warm-up, then half a cosine over the run's steps, epochs or time
+    /// budget) [default: the recipe's].
+    #[arg(long, value_enum, value_name = "SCHEDULE")]
+    pub lr_schedule: Option<ScheduleArg>,
+    /// Steps of linear learning-rate warm-up [default: 100 with --recipe dce, 0 with authors].
+    #[arg(long, value_name = "N")]
+    pub warmup_steps: Option<u64>,
+    /// Where a cosine ends, as a share of the peak rate [default: 0.02].
+    #[arg(long, value_name = "F")]
+    pub min_lr_ratio: Option<f64>,
+    /// Rescale gradients to at most this global L2 norm; 0 turns clipping off [default: 1 with
+    /// --recipe dce, off with authors].
+    #[arg(long, value_name = "NORM")]
+    pub clip_grad_norm: Option<f64>,
+    /// Grow the KL weight linearly from 0 to --beta over this many steps [default: 0].
+    #[arg(long, value_name = "N")]
+    pub kl_warmup_steps: Option<u64>,
+    /// Bound the latent log-variance softly to (-B, B); 0 turns it off [default: 8 with --recipe
+    /// dce, off with authors].
+    #[arg(long, value_name = "B")]
+    pub logvar_bound: Option<f64>,
+    /// Squared error times W where the reconstruction claims more free space than the truth
+    /// (an asymmetric loss; 1 = the paper's) [default: 1].
+    #[arg(long, value_name = "W")]
+    pub over_claim_weight: Option<f64>,
+    /// Start the decoder's last bias at 0 instead of the logit of the mean training target.
+    #[arg(long)]
+    pub no_init_bias: bool,
+    /// Stop after this much training time in all (e.g. 45m, 2h, 1h30m, 90s); the learning-rate
+    /// schedule is fitted to it; the model and a checkpoint are written at the end.
+    #[arg(long, value_name = "DURATION", value_parser = parse_duration_s)]
+    pub time_budget: Option<f64>,
+    /// Evaluate on the test split every N steps (besides every epoch end) and write the
+    /// learning curve to --metrics.
+    #[arg(long, value_name = "N")]
+    pub eval_every: Option<u64>,
+    /// The model file holds the weights of the best evaluation (lowest test loss), not the last;
+    /// the checkpoint always holds the last.
+    #[arg(long)]
+    pub keep_best: bool,
     /// Weight of the KL term (times latent / pixels) [default: 3].
     #[arg(long)]
     pub beta: Option<f64>,
@@ -121,7 +230,6 @@ pub struct Args {
 struct TrainStream {
     rec: crate::view::Recorder,
     every: u64,
-    lr: f64,
     sample: crate::model::data::Pair,
     /// The sample's target as `dce view` shows a truth (metres, 0 invalid, free at max range).
     sample_target: Vec<f32>,
@@ -172,7 +280,6 @@ impl TrainStream {
         Ok(Some(TrainStream {
             rec,
             every: args.rerun_every,
-            lr: config.lr,
             sample,
             sample_target,
             meta,
@@ -199,21 +306,21 @@ impl TrainStream {
                     ("loss/total", m.loss),
                     ("loss/reconstruction", m.reconstruction),
                     ("loss/kl", m.kl),
-                    ("learning_rate", self.lr),
+                    ("learning_rate", m.lr),
+                    ("grad_norm", m.grad_norm),
                 ] {
                     self.rec.log_scalar(&format!("{TRAIN_ROOT}/{name}"), v)?;
                 }
             }
-            Event::Epoch(e) => {
-                self.rec.set_step(e.step);
+            Event::Eval(e) => {
+                self.rec.set_step(e.eval_step);
                 for (name, v) in [
-                    ("test_loss/total", e.test_loss),
-                    ("test_loss/reconstruction", e.test_reconstruction),
-                    ("test_loss/kl", e.test_kl),
+                    ("test_loss/total", e.test.loss),
+                    ("test_loss/reconstruction", e.test.reconstruction),
+                    ("test_loss/kl", e.test.kl),
+                    ("active_latent_dims", e.active_dims as f64),
                 ] {
-                    if let Some(v) = v {
-                        self.rec.log_scalar(&format!("{TRAIN_ROOT}/{name}"), v)?;
-                    }
+                    self.rec.log_scalar(&format!("{TRAIN_ROOT}/{name}"), v)?;
                 }
             }
             Event::Weights { step, network } => {
@@ -250,7 +357,7 @@ impl TrainStream {
                 self.rec.set_step(*step);
                 self.rec.log_frame_at_set_time(&view)?;
             }
-            Event::Checkpoint { .. } => {}
+            Event::Checkpoint { .. } | Event::Epoch(_) => {}
         }
         Ok(())
     }
@@ -279,6 +386,11 @@ pub struct TrainSummary {
     pub stopped: StopReason,
     pub last_loss: Option<f64>,
     pub last_test_loss: Option<f64>,
+    /// The lowest test loss of any evaluation, and its step (the model file with --keep-best).
+    pub best_test_loss: Option<f64>,
+    pub best_step: Option<u64>,
+    pub images_seen: u64,
+    pub train_seconds: f64,
     pub train_pairs_per_epoch: Option<u64>,
     pub images_per_s: f64,
     pub seconds: f64,
@@ -286,22 +398,6 @@ pub struct TrainSummary {
     pub device: String,
     pub skipped_frames: u64,
     pub unpaired_frames: u64,
-}
-
-/// The device to train or infer on: CUDA when built with it and available, else the CPU.
-pub fn pick_device(force_cpu: bool) -> Device {
-    if force_cpu {
-        return Device::Cpu;
-    }
-    Device::cuda_if_available(0).unwrap_or(Device::Cpu)
-}
-
-fn device_name(d: &Device) -> String {
-    if d.is_cuda() {
-        "cuda:0".into()
-    } else {
-        "cpu".into()
-    }
 }
 
 /// Settings given on the command line that a resumed run would change: an error.
@@ -318,7 +414,7 @@ fn check_same<T: PartialEq + std::fmt::Debug>(
 
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let started = Instant::now();
-    let device = pick_device(args.cpu);
+    let device = crate::model::pick_device(args.cpu);
     let mut trainer = match &args.resume {
         Some(path) => {
             let t = Trainer::resume(path, &device)
@@ -337,6 +433,26 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             )?;
             check_same("--batch", args.batch, c.batch)?;
             check_same("--lr", args.lr, c.lr)?;
+            let recipe_given = args.recipe.is_some()
+                || args.lr_schedule.is_some()
+                || args.warmup_steps.is_some()
+                || args.min_lr_ratio.is_some()
+                || args.clip_grad_norm.is_some()
+                || args.kl_warmup_steps.is_some()
+                || args.logvar_bound.is_some()
+                || args.over_claim_weight.is_some()
+                || args.no_init_bias;
+            if recipe_given {
+                let mut asked = recipe_of(args);
+                // The bias is set once, at the start: a resumed run has no choice left there.
+                asked.init_output_bias = c.recipe.init_output_bias;
+                if asked != c.recipe {
+                    anyhow::bail!(
+                        "the recipe given ({asked:?}) differs from the checkpoint's ({:?}): a resumed run keeps its settings",
+                        c.recipe
+                    );
+                }
+            }
             check_same("--beta", args.beta, c.beta)?;
             check_same("--seed", args.seed, c.seed)?;
             check_same("--shuffle-buffer", args.shuffle_buffer, c.shuffle_buffer)?;
@@ -373,7 +489,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 preset: preset.name(),
                 latent: args.latent.unwrap_or(64),
                 batch: args.batch.unwrap_or(16),
-                lr: args.lr.unwrap_or(1e-4),
+                lr: args
+                    .lr
+                    .unwrap_or(match args.recipe.unwrap_or(RecipeArg::Dce) {
+                        RecipeArg::Dce => 1e-3,
+                        RecipeArg::Authors => 1e-4,
+                    }),
                 beta: args.beta.unwrap_or(3.0),
                 seed: args.seed.unwrap_or(0),
                 shuffle_buffer: args.shuffle_buffer.unwrap_or(512),
@@ -385,6 +506,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 collision_method: None,
                 limits: ctx.limits,
                 test_fraction: args.test_fraction.unwrap_or(0.15),
+                recipe: recipe_of(args),
             }
         }
     };
@@ -452,7 +574,34 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     }
     let mut trainer = match trainer.take() {
         Some(t) => t,
-        None => Trainer::new(config.clone(), data.fingerprint(), &device)?,
+        None => {
+            let mut t = Trainer::new(config.clone(), data.fingerprint(), &device)?;
+            t.set_training_logs(
+                data.sources()
+                    .iter()
+                    .map(|s| crate::model::data::content_id_hex(&s.id))
+                    .collect(),
+            );
+            if config.recipe.init_output_bias {
+                if let Some(mean) = t
+                    .init_output_bias(&data, 256)
+                    .context("setting the output bias from the training data")?
+                {
+                    ctx.say(format!(
+                        "output bias at the logit of the mean target {:.3} (first 256 training pairs)",
+                        mean
+                    ));
+                }
+            }
+            t
+        }
+    };
+    let limits = RunLimits {
+        max_steps: args.max_steps,
+        time_budget_s: args.time_budget,
+        eval_every: args.eval_every,
+        keep_best: args.keep_best,
+        train_pairs_hint: data.stored_train_pairs(),
     };
     args.rerun.check_available().map_err(anyhow::Error::msg)?;
     #[cfg(feature = "rerun")]
@@ -489,7 +638,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         } else {
             "from scratch".into()
         },
-        device_name(&device),
+        crate::model::device_name(&device),
         if config.augment.is_some() {
             ", augmented"
         } else {
@@ -513,7 +662,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let result = trainer.run(
         &data,
         args.epochs,
-        args.max_steps,
+        &limits,
         &paths,
         &interrupt::requested,
         &mut |event| {
@@ -530,9 +679,26 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                     }
                     pb.set_position(m.step);
                     pb.set_message(format!(
-                        "epoch {} loss {:.2} {:.1} img/s",
-                        m.epoch, m.loss, m.images_per_s
+                        "epoch {} loss {:.2} lr {:.1e} {:.1} img/s",
+                        m.epoch, m.loss, m.lr, m.images_per_s
                     ));
+                }
+                Event::Eval(e) => {
+                    {
+                        pb.suspend(|| {
+                            ctx.say(format!(
+                                "step {} ({} images): test loss {:.3} (reconstruction {:.3}, KL {:.1}), {} of {} latent dims active{}",
+                                e.eval_step,
+                                e.images_seen,
+                                e.test.loss,
+                                e.test.reconstruction,
+                                e.test.kl,
+                                e.active_dims,
+                                e.test.kl_per_dim.len(),
+                                if e.best { ", best so far" } else { "" }
+                            ))
+                        });
+                    }
                 }
                 Event::Epoch(e) => {
                     if pb.length().is_none() {
@@ -594,6 +760,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         stopped,
         last_loss,
         last_test_loss: trainer.state().last_test_loss,
+        best_test_loss: trainer.state().best_test_loss,
+        best_step: trainer.state().best_step,
+        images_seen: trainer.state().images_seen,
+        train_seconds: trainer.state().train_seconds,
         train_pairs_per_epoch: trainer.state().train_pairs_per_epoch,
         images_per_s: if busy_s > 0.0 {
             images as f64 / busy_s
@@ -602,7 +772,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         },
         seconds,
         training_data: data.fingerprint().to_string(),
-        device: device_name(&device),
+        device: crate::model::device_name(&device),
         skipped_frames: stats.skipped_frames,
         unpaired_frames: stats.unpaired,
     };
@@ -612,7 +782,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         paths.model.display(),
         summary.epochs_done,
         summary.steps,
-        if stopped == StopReason::MaxSteps { " (--max-steps)" } else { "" },
+        match stopped {
+            StopReason::MaxSteps => " (--max-steps)",
+            StopReason::TimeBudget => " (--time-budget)",
+            StopReason::Finished => "",
+        },
         last_loss.map_or("-".into(), |l| format!("{l:.3}")),
         summary.last_test_loss.map_or("-".into(), |l| format!("{l:.3}")),
         summary.images_per_s,
@@ -635,4 +809,22 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     } else {
         Outcome::Success
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_duration_s;
+
+    #[test]
+    fn durations_read_as_seconds() {
+        assert_eq!(parse_duration_s("45m"), Ok(2700.0));
+        assert_eq!(parse_duration_s("2h"), Ok(7200.0));
+        assert_eq!(parse_duration_s("1h30m"), Ok(5400.0));
+        assert_eq!(parse_duration_s("90s"), Ok(90.0));
+        assert_eq!(parse_duration_s("600"), Ok(600.0));
+        assert_eq!(parse_duration_s("1.5h"), Ok(5400.0));
+        for bad in ["", "m", "10x", "-5", "0", "5m3"] {
+            assert!(parse_duration_s(bad).is_err(), "{bad}");
+        }
+    }
 }

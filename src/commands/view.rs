@@ -20,7 +20,7 @@ use crate::baselines::{baseline_input, Baseline, Compressor};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
 use crate::log::{FrameItem, Log, ReadArgs};
 use crate::model::{resize_nearest, Model, ModelKind};
-use crate::view::{FrameView, Layer, Recorder, Sink, Truth};
+use crate::view::{FrameView, Layer, Recorder, Sink, Truth, CONSERVATIVE_LAYER};
 use crate::{DepthImage, RangeLimits};
 
 #[derive(Debug, clap::Args)]
@@ -209,8 +209,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
 
     let mut layers: Vec<String> = Vec::new();
     let mut latents: Vec<String> = Vec::new();
-    if dce.is_some() {
+    if let Some(m) = &dce {
         layers.push("dce".into());
+        if m.meta().calibration.is_some() {
+            layers.push(CONSERVATIVE_LAYER.into());
+        }
         latents.push("dce".into());
     }
     if vae.is_some() {
@@ -296,6 +299,16 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 resize_nearest(&e.reconstruction_m, m.input_size(), (w, h)),
                 Truth::Collision,
             ));
+            // A calibrated DCE is also shown with its margins: what a planner would fly on.
+            if let Some(c) = &m.meta().calibration {
+                let mut safe = e.reconstruction_m.clone();
+                c.apply_all(&mut safe);
+                images.push((
+                    CONSERVATIVE_LAYER.into(),
+                    resize_nearest(&safe, m.input_size(), (w, h)),
+                    Truth::Collision,
+                ));
+            }
             codes.push(("dce".into(), e.mean));
         }
         if let Some(m) = &vae {

@@ -121,6 +121,22 @@ impl Adam {
         self.config.lr = lr;
     }
 
+    /// Overwrites the value of the variable `name` in place (every tensor sharing it sees the
+    /// new value); its moments are left as they are.
+    pub fn set_variable(&mut self, name: &str, value: &Tensor) -> Result<()> {
+        let Some(p) = self.params.iter().find(|p| p.name == name) else {
+            bail!("adam: no variable {name}")
+        };
+        if value.dims() != p.var.dims() {
+            bail!(
+                "adam: {name} has shape {:?}, the new value {:?}",
+                p.var.dims(),
+                value.dims()
+            )
+        }
+        p.var.set(value)
+    }
+
     /// Steps taken so far (PyTorch's `state['step']`).
     pub fn step_count(&self) -> u64 {
         self.step
@@ -128,6 +144,32 @@ impl Adam {
 
     /// One Adam step with the gradients in `grads`; variables without a gradient are left as they are.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step_scaled(grads, 1.0)
+    }
+
+    /// The L2 norm of all the parameters' gradients in `grads` together (summed in f64).
+    pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+        let mut sum = 0f64;
+        for p in &self.params {
+            if let Some(g) = grads.get(p.var.as_tensor()) {
+                let g = g.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+                sum += g
+                    .par_chunks(CHUNK)
+                    .map(|c| c.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>())
+                    .collect::<Vec<f64>>()
+                    .iter()
+                    .sum::<f64>();
+            }
+        }
+        Ok(sum.sqrt())
+    }
+
+    /// One Adam step with every gradient multiplied by `grad_scale` first (gradient-norm
+    /// clipping: `min(1, max_norm / norm)`), as `torch.nn.utils.clip_grad_norm_` before the step.
+    pub fn step_scaled(&mut self, grads: &GradStore, grad_scale: f64) -> Result<()> {
+        if !(grad_scale.is_finite() && grad_scale > 0.0) {
+            bail!("adam: gradient scale {grad_scale} must be a positive number")
+        }
         self.step += 1;
         let c = self.config;
         let t = self.step as f64;
@@ -140,6 +182,7 @@ impl Adam {
             weight_decay: c.weight_decay as f32,
             step_size: (c.lr / bc1) as f32,
             bc2_sqrt: bc2.sqrt() as f32,
+            grad_scale: grad_scale as f32,
         };
         for p in self.params.iter_mut() {
             let Some(grad) = grads.get(p.var.as_tensor()) else {
@@ -164,6 +207,11 @@ impl Adam {
                 }
                 Moments::Device { m, v } => {
                     let theta = p.var.as_tensor();
+                    let grad = &if grad_scale != 1.0 {
+                        (grad * grad_scale)?
+                    } else {
+                        grad.clone()
+                    };
                     let g = if c.weight_decay != 0.0 {
                         (grad + (theta * c.weight_decay)?)?
                     } else {
@@ -264,6 +312,7 @@ struct Coefficients {
     weight_decay: f32,
     step_size: f32,
     bc2_sqrt: f32,
+    grad_scale: f32,
 }
 
 /// The in-place update of one parameter buffer (dst) from its gradient (src).
@@ -323,6 +372,7 @@ fn update_chunk(c: Coefficients, theta: &mut [f32], m: &mut [f32], v: &mut [f32]
         .zip(v.iter_mut())
         .zip(grad)
     {
+        let g = g * c.grad_scale;
         let g = if c.weight_decay != 0.0 {
             g + c.weight_decay * *t
         } else {

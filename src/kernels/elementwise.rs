@@ -264,7 +264,21 @@ pub fn add_elu(a: &Tensor, b: &Tensor, alpha: f64) -> Result<Tensor> {
         .apply_op2(&b.contiguous()?, AddElu(alpha as f32))
 }
 
-struct MaskedSse;
+/// `over_weight` multiplies the squared error where the prediction is above the target (claims
+/// more free space than there is); 1 is the plain masked sum of squares.
+struct MaskedSse {
+    over_weight: f32,
+}
+
+/// The weight of one pixel's squared error: `over_weight` where `err = prediction - target > 0`.
+#[inline]
+fn side_weight(err: f32, over_weight: f32) -> f32 {
+    if err > 0.0 {
+        over_weight
+    } else {
+        1.0
+    }
+}
 
 #[inline]
 fn sigmoid(x: f32) -> f32 {
@@ -310,10 +324,11 @@ impl CustomOp2 for MaskedSse {
                     .zip(t.par_chunks(CHUNK))
                     .map(|(l, t)| {
                         let mut s = 0f32;
+                        let w = self.over_weight;
                         for (&l, &t) in l.iter().zip(t) {
                             if t > 0.0 {
                                 let e = sigmoid(l) - t;
-                                s += e * e;
+                                s += side_weight(e, w) * e * e;
                             }
                         }
                         s as f64
@@ -349,7 +364,8 @@ impl CustomOp2 for MaskedSse {
                         let tv = t[i];
                         *o = if tv > 0.0 {
                             let s = sigmoid(l[i]);
-                            2.0 * g[i / per] * (s - tv) * s * (1.0 - s)
+                            let e = s - tv;
+                            2.0 * g[i / per] * side_weight(e, self.over_weight) * e * s * (1.0 - s)
                         } else {
                             0.0
                         };
@@ -368,6 +384,20 @@ impl CustomOp2 for MaskedSse {
 /// Per image (first axis), the sum over pixels with `target > 0` of `(sigmoid(logits) - target)^2`:
 /// the reconstruction term of the loss in one pass, with the gradient for the logits only.
 pub fn sigmoid_masked_sse(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
+    sigmoid_masked_weighted_sse(logits, target, 1.0)
+}
+
+/// [`sigmoid_masked_sse`] with the squared error of each pixel whose prediction is above its
+/// target multiplied by `over_weight` (an asymmetric loss that penalises claimed free space that
+/// is not there, as NTNU ARL's sdf-nmpc weights its errors).
+pub fn sigmoid_masked_weighted_sse(
+    logits: &Tensor,
+    target: &Tensor,
+    over_weight: f64,
+) -> Result<Tensor> {
+    if !(over_weight.is_finite() && over_weight > 0.0) {
+        bail!("sigmoid_masked_sse: over-claim weight {over_weight} must be a positive number")
+    }
     if logits.dims() != target.dims() || logits.rank() == 0 {
         bail!(
             "sigmoid_masked_sse: shapes {:?} and {:?} differ",
@@ -377,13 +407,21 @@ pub fn sigmoid_masked_sse(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
     }
     if !is_fast(logits) || !is_fast(target) {
         let mask = target.gt(0.0)?.to_dtype(logits.dtype())?;
-        let err = ((candle_nn::ops::sigmoid(logits)? - target)? * mask)?;
+        let err = ((candle_nn::ops::sigmoid(logits)? - target.detach())? * mask)?;
         let dims: Vec<usize> = (1..logits.rank()).collect();
-        return err.sqr()?.sum(dims);
+        if over_weight == 1.0 {
+            return err.sqr()?.sum(dims);
+        }
+        let over = err.gt(0.0)?.to_dtype(logits.dtype())?.detach();
+        let weight = ((over * (over_weight - 1.0))? + 1.0)?;
+        return (err.sqr()? * weight)?.sum(dims);
     }
-    logits
-        .contiguous()?
-        .apply_op2(&target.contiguous()?.detach(), MaskedSse)
+    logits.contiguous()?.apply_op2(
+        &target.contiguous()?.detach(),
+        MaskedSse {
+            over_weight: over_weight as f32,
+        },
+    )
 }
 
 #[cfg(test)]

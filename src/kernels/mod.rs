@@ -28,7 +28,7 @@ mod linear;
 pub mod reference;
 
 pub use adam::{Adam, AdamConfig};
-pub use elementwise::{add_elu, elu, relu, sigmoid_masked_sse};
+pub use elementwise::{add_elu, elu, relu, sigmoid_masked_sse, sigmoid_masked_weighted_sse};
 
 /// An activation a convolution can apply to its own output ([`conv2d_padded_act`],
 /// [`conv_transpose2d_act`]): the same result as the convolution followed by [`relu`] / [`elu`],

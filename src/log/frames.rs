@@ -7,10 +7,10 @@ use std::sync::{Arc, Mutex};
 use rayon::prelude::*;
 
 use super::discovery::StreamPlan;
-use super::reader::{Group, RecordStream};
-use super::records::Rec;
 use super::{DepthFrame, FrameItem};
 use crate::depth::{DepthImage, PixelEncoding, RangeLimits};
+use crate::source::reader::{Group, RecordStream};
+use crate::source::records::Rec;
 use crate::{msg, Error, Result};
 
 /// A message on a selected topic, not decoded yet.

@@ -57,8 +57,6 @@ pub mod args;
 pub mod discovery;
 mod frames;
 pub mod interrupt;
-pub(crate) mod reader;
-pub(crate) mod records;
 pub mod rewrite;
 pub(crate) mod scan;
 pub mod writer;
@@ -67,7 +65,9 @@ pub use args::ReadArgs;
 pub use frames::FrameIter;
 pub use writer::LogWriter;
 
-use reader::{GroupKind, McapReader, RecordStream, SourceReader};
+use crate::source::reader::{self, GroupKind, McapReader, RecordStream, SourceReader};
+use crate::source::records;
+pub use crate::source::{MessageSource, SourceChannel, SourceMessage, SourceSchema};
 use scan::{Scan, SegmentLoc};
 
 /// `--intrinsics fx,fy,cx,cy` or `--hfov DEG`, which win over any camera info in the log.
@@ -176,56 +176,6 @@ pub struct RewriteSummary {
     pub skipped: Vec<(String, u64, String)>,
     /// What `--recover` could not read, in words.
     pub lost: Vec<String>,
-}
-
-/// A schema as the source has it.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SourceSchema {
-    pub name: String,
-    pub encoding: String,
-    pub data: Vec<u8>,
-}
-
-/// A channel as the source has it.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SourceChannel {
-    pub id: u16,
-    pub topic: String,
-    pub message_encoding: String,
-    pub schema: Option<SourceSchema>,
-    pub metadata: BTreeMap<String, String>,
-}
-
-/// A message as the source has it.
-#[derive(Debug, Clone)]
-pub struct SourceMessage<'a> {
-    pub channel_id: u16,
-    pub sequence: u32,
-    pub log_time_ns: u64,
-    pub publish_time_ns: u64,
-    pub data: Cow<'a, [u8]>,
-}
-
-/// Anything that yields MCAP-like channels and messages: bags implement it, so every command
-/// reads them directly.
-pub trait MessageSource: Send {
-    fn channels(&self) -> &[SourceChannel];
-    /// The profile an MCAP made from this source should carry ("ros1", "ros2").
-    fn profile(&self) -> &str;
-    /// Messages in log-time order (or file order where the source has no index), memory bounded.
-    fn messages(&mut self) -> Box<dyn Iterator<Item = crate::Result<SourceMessage<'static>>> + '_>;
-    /// What the user should be told about this source (read by scanning for lack of an index,
-    /// channels left without a schema, ...): one line each, for a reader to print as warnings.
-    fn warnings(&self) -> Vec<String> {
-        Vec::new()
-    }
-    /// `--recover` for the next [`Self::messages`] pass. Without it the first damage is an
-    /// `Err` that ends the stream. With it the stream yields an `Err` for each damaged part it
-    /// went past (a chunk, a run of bytes, a truncated tail: what was lost, where, and the
-    /// message count and time range where the source knows them) and goes on after it; the
-    /// reader records those as lost (`Log::lost`). Sources that cannot go past damage keep the
-    /// default, which ignores the flag.
-    fn set_recover(&mut self, _recover: bool) {}
 }
 
 /// A log opened for reading: an MCAP file or a bag. Reading passes are independent; the index

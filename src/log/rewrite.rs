@@ -21,10 +21,10 @@ use rayon::prelude::*;
 
 use super::discovery::{self, StreamPlan};
 use super::frames::{decode, strictly, PendingFrame};
-use super::records::Rec;
 use super::writer::{mcap_err, write_options, OutputFile};
 use super::{DepthFrame, Derived, FrameItem, Log, ReadOptions, RewriteSummary};
 use crate::msg::{self, RawImage, SchemaKind};
+use crate::source::records::Rec;
 use crate::{Error, Result};
 
 /// Frames decoded and transformed together.

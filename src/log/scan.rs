@@ -7,10 +7,10 @@
 
 use std::collections::BTreeMap;
 
-use super::reader::{Group, GroupKind, RecordStream, MESSAGES_PER_PSEUDO_CHUNK};
-use super::records::Rec;
 use crate::camera::Intrinsics;
 use crate::msg::{self, ImageFamily};
+use crate::source::reader::{Group, GroupKind, RecordStream, MESSAGES_PER_PSEUDO_CHUNK};
+use crate::source::records::Rec;
 use crate::{Error, Result};
 
 /// A schema record.

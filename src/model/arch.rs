@@ -503,6 +503,11 @@ impl Architecture {
     }
 
     /// Number of trainable numbers.
+    /// The bias of the decoder's last layer (whose sigmoid is the output).
+    pub fn output_bias_name(&self) -> String {
+        format!("img_decoder.{}.bias", self.decoder.deconv7.name)
+    }
+
     pub fn parameter_count(&self) -> usize {
         self.parameters()
             .iter()

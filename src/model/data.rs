@@ -54,6 +54,11 @@ pub fn split_of(log_id: &[u8; 32], log_time_ns: u64, test_fraction: f64) -> Spli
 
 /// The content id of a log: SHA-256 of the file, or for a bag folder of its files (relative
 /// name and bytes, in name order).
+/// A content id as lowercase hex (how files and model headers write it).
+pub fn content_id_hex(id: &[u8; 32]) -> String {
+    id.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 pub fn content_id(path: &Path) -> Result<[u8; 32]> {
     let mut h = Sha256::new();
     if path.is_dir() {
@@ -526,6 +531,18 @@ impl TrainingSet {
             *s = before;
         }
         first
+    }
+
+    /// Training pairs per epoch where every source is a dataset with a stored split (the frames
+    /// it marks as training); `None` otherwise (known only once an epoch has been read).
+    pub fn stored_train_pairs(&self) -> Option<u64> {
+        let mut n = 0u64;
+        for s in &self.sources {
+            let split = s.stored_split.as_ref()?;
+            let per_topic = split.test_at.values().filter(|&&test| !test).count() as u64;
+            n += per_topic;
+        }
+        Some(n)
     }
 
     /// What reading has gone past so far.

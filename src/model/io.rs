@@ -22,6 +22,10 @@ use crate::{Error, RangeLimits, Result};
 pub const FORMAT_KEY: &str = "dce.format";
 /// Value of [`FORMAT_KEY`].
 pub const FORMAT: &str = "dce-model-1";
+/// Header key of the free-space margins of `dce calibrate` (JSON, [`super::Calibration`]).
+pub const CALIBRATION_KEY: &str = "dce.calibration";
+/// Header key of the training logs' SHA-256 (hex, comma-separated), written by `dce train`.
+pub const TRAINING_LOGS_KEY: &str = "dce.training_logs";
 /// Header key of a checkpoint's training state (JSON).
 pub const CHECKPOINT_KEY: &str = "dce.checkpoint";
 
@@ -55,6 +59,15 @@ impl ModelMeta {
         m.insert("dce.max_range_m".into(), self.limits.max_m.to_string());
         m.insert("dce.training_data".into(), self.training_data.clone());
         m.insert("dce.version".into(), self.dce_version.clone());
+        if let Some(b) = self.logvar_bound {
+            m.insert("dce.logvar_bound".into(), b.to_string());
+        }
+        if let Some(c) = &self.calibration {
+            m.insert(
+                CALIBRATION_KEY.into(),
+                serde_json::to_string(c).unwrap_or_default(),
+            );
+        }
         m
     }
 
@@ -115,6 +128,22 @@ impl ModelMeta {
             },
             training_data: get("dce.training_data")?.clone(),
             dce_version: get("dce.version")?.clone(),
+            logvar_bound: match header.get("dce.logvar_bound") {
+                None => None,
+                Some(_) => Some(num("dce.logvar_bound")?),
+            },
+            calibration: match header.get(CALIBRATION_KEY) {
+                None => None,
+                Some(text) => {
+                    let c: super::Calibration = serde_json::from_str(text).map_err(|e| {
+                        model_err(path, format!("bad {CALIBRATION_KEY} entry: {e}"))
+                    })?;
+                    c.check().map_err(|e| {
+                        model_err(path, format!("bad {CALIBRATION_KEY} entry: {e}"))
+                    })?;
+                    Some(c)
+                }
+            },
         };
         let (pw, ph) = meta.preset.size();
         if (pw, ph) != (meta.input_width, meta.input_height) {
@@ -190,15 +219,22 @@ pub fn read(path: &Path) -> Result<ModelFile> {
     for (name, view) in st.tensors() {
         let dtype = match view.dtype() {
             Dtype::F32 => DType::F32,
+            Dtype::F16 => DType::F16,
+            Dtype::BF16 => DType::BF16,
             Dtype::I64 => DType::I64,
             other => {
                 return Err(model_err(
                     path,
-                    format!("tensor {name} is {other:?}; dce files hold f32 (and i64 counters)"),
+                    format!("tensor {name} is {other:?}; dce files hold f32, f16 or bf16 (and i64 counters)"),
                 ))
             }
         };
+        // Half-precision files (shipped models) are computed in f32.
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)
+            .and_then(|t| match dtype {
+                DType::F16 | DType::BF16 => t.to_dtype(DType::F32),
+                _ => Ok(t),
+            })
             .map_err(|e| model_err(path, format!("tensor {name}: {e}")))?;
         tensors.insert(name, t);
     }
@@ -211,11 +247,20 @@ pub fn read(path: &Path) -> Result<ModelFile> {
     })
 }
 
-fn tensor_bytes(t: &Tensor) -> Result<(Dtype, Vec<usize>, Vec<u8>)> {
+/// The floating-point type a model file stores its weights in (counters stay i64).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    #[default]
+    F32,
+    /// Half the size; read back into f32 for computing (the shipped models).
+    F16,
+}
+
+fn tensor_bytes(t: &Tensor, precision: Precision) -> Result<(Dtype, Vec<usize>, Vec<u8>)> {
     let shape = t.dims().to_vec();
     let flat = t.to_device(&Device::Cpu)?.flatten_all()?;
-    match t.dtype() {
-        DType::I64 => Ok((
+    match (t.dtype(), precision) {
+        (DType::I64, _) => Ok((
             Dtype::I64,
             shape,
             flat.to_vec1::<i64>()?
@@ -223,7 +268,16 @@ fn tensor_bytes(t: &Tensor) -> Result<(Dtype, Vec<usize>, Vec<u8>)> {
                 .flat_map(|v| v.to_le_bytes())
                 .collect(),
         )),
-        _ => Ok((
+        (_, Precision::F16) => Ok((
+            Dtype::F16,
+            shape,
+            flat.to_dtype(DType::F32)?
+                .to_vec1::<f32>()?
+                .iter()
+                .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
+                .collect(),
+        )),
+        (_, Precision::F32) => Ok((
             Dtype::F32,
             shape,
             flat.to_dtype(DType::F32)?
@@ -242,6 +296,17 @@ pub fn write(
     tensors: &[(String, Tensor)],
     extra_header: &BTreeMap<String, String>,
 ) -> Result<()> {
+    write_as(path, meta, tensors, extra_header, Precision::F32)
+}
+
+/// [`write`] with the weights stored in `precision`.
+pub fn write_as(
+    path: &Path,
+    meta: &ModelMeta,
+    tensors: &[(String, Tensor)],
+    extra_header: &BTreeMap<String, String>,
+    precision: Precision,
+) -> Result<()> {
     let mut header = meta.to_header();
     for (k, v) in extra_header {
         header.insert(k.clone(), v.clone());
@@ -249,7 +314,7 @@ pub fn write(
     type Owned = (Dtype, Vec<usize>, Vec<u8>);
     let owned: Vec<(String, Owned)> = tensors
         .iter()
-        .map(|(n, t)| Ok((n.clone(), tensor_bytes(t)?)))
+        .map(|(n, t)| Ok((n.clone(), tensor_bytes(t, precision)?)))
         .collect::<Result<_>>()?;
     let views: Vec<(String, TensorView<'_>)> = owned
         .iter()

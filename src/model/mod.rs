@@ -19,6 +19,7 @@ use crate::{DepthImage, Error, RangeLimits, Result};
 
 pub mod arch;
 pub mod augment;
+pub mod calibration;
 pub mod data;
 pub mod io;
 pub mod network;
@@ -27,6 +28,7 @@ pub mod rng;
 pub mod train;
 
 pub use arch::Architecture;
+pub use calibration::Calibration;
 pub use network::Network;
 
 /// What the network is trained to reconstruct.
@@ -139,6 +141,11 @@ pub struct ModelMeta {
     pub training_data: String,
     /// The dce version that wrote the file.
     pub dce_version: String,
+    /// The soft bound on the encoder's log-variance the model was trained with
+    /// (`dce.logvar_bound`; `None`: unbounded).
+    pub logvar_bound: Option<f64>,
+    /// Free-space margins from `dce calibrate` (`dce.calibration`), used by `--conservative`.
+    pub calibration: Option<Calibration>,
 }
 
 impl ModelMeta {
@@ -149,6 +156,22 @@ impl ModelMeta {
             self.input_width as usize,
             self.latent,
         )
+    }
+}
+
+/// The device to train or infer on: CUDA when built with it and available, else the CPU.
+pub fn pick_device(force_cpu: bool) -> Device {
+    if force_cpu {
+        return Device::Cpu;
+    }
+    Device::cuda_if_available(0).unwrap_or(Device::Cpu)
+}
+
+pub fn device_name(d: &Device) -> String {
+    if d.is_cuda() {
+        "cuda:0".into()
+    } else {
+        "cpu".into()
     }
 }
 
@@ -210,6 +233,7 @@ impl Model {
             })
             .collect::<Result<Vec<_>>>()?;
         let net = Network::new(arch, params)
+            .and_then(|n| n.with_logvar_bound(file.meta.logvar_bound))
             .map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
         Ok(Model {
             meta: file.meta,

@@ -18,6 +18,29 @@ use crate::{DepthImage, Error, Result};
 pub struct Network {
     arch: Architecture,
     params: HashMap<String, Tensor>,
+    /// Where set, the encoder's log-variance is bounded softly to (-b, b) as `b * tanh(x / b)`
+    /// (a model trained that way records it: `dce.logvar_bound`).
+    logvar_bound: Option<f64>,
+}
+
+/// What the training loss weighs, besides the network's outputs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossWeights {
+    /// Weight of the KL term (times latent / pixels): the paper's beta.
+    pub beta: f64,
+    /// Squared errors of pixels whose prediction is above the target (claims free space that is
+    /// not there) count this many times; 1 = the paper's symmetric loss.
+    pub over_claim_weight: f64,
+}
+
+impl LossWeights {
+    /// The paper's loss: symmetric squared error plus `beta`-weighted KL.
+    pub fn symmetric(beta: f64) -> Self {
+        LossWeights {
+            beta,
+            over_claim_weight: 1.0,
+        }
+    }
 }
 
 /// The loss of one batch, each a scalar tensor (so the total can be differentiated).
@@ -29,6 +52,9 @@ pub struct Loss {
     pub reconstruction: Tensor,
     /// Mean over images of the KL divergence to N(0, I).
     pub kl: Tensor,
+    /// The same per latent dimension, shape (L,): a dimension near 0 carries no information
+    /// (a collapsed latent).
+    pub kl_per_dim: Tensor,
 }
 
 impl Network {
@@ -68,7 +94,25 @@ impl Network {
         Ok(Network {
             arch,
             params: checked,
+            logvar_bound: None,
         })
+    }
+
+    /// The network with its log-variance bounded softly to (-b, b) (`None`: unbounded).
+    pub fn with_logvar_bound(mut self, bound: Option<f64>) -> Result<Self> {
+        if let Some(b) = bound {
+            if !(b.is_finite() && b > 0.0) {
+                return Err(Error::Model(format!(
+                    "log-variance bound {b}: need a positive number"
+                )));
+            }
+        }
+        self.logvar_bound = bound;
+        Ok(self)
+    }
+
+    pub fn logvar_bound(&self) -> Option<f64> {
+        self.logvar_bound
     }
 
     /// PyTorch's default initialisation (uniform in +-1/sqrt(fan_in) for weights and biases),
@@ -169,7 +213,13 @@ impl Network {
         let h = self.linear(&x3, "encoder", &e.dense0, Activation::Elu(1.0))?;
         let out = self.linear(&h, "encoder", &e.dense1, Activation::None)?;
         let l = self.arch.latent;
-        Ok((out.narrow(1, 0, l)?, out.narrow(1, l, l)?))
+        let logvar = out.narrow(1, l, l)?;
+        let logvar = match self.logvar_bound {
+            // Soft, so no value is ever cut off from its gradient (a hard clamp would strand it).
+            Some(b) => ((logvar / b)?.tanh()? * b)?,
+            None => logvar,
+        };
+        Ok((out.narrow(1, 0, l)?, logvar))
     }
 
     /// Decoder: (N, L) latent -> (N, 1, H, W) logits, cropped to the input size.
@@ -203,7 +253,7 @@ impl Network {
         x: &Tensor,
         target: &Tensor,
         eps: Option<&Tensor>,
-        beta: f64,
+        weights: LossWeights,
     ) -> Result<Loss> {
         let (mean, logvar) = self.encode(x)?;
         let z = match eps {
@@ -211,7 +261,7 @@ impl Network {
             None => mean.clone(),
         };
         let logits = self.decode(&z)?;
-        loss_from(&logits, target, &mean, &logvar, beta, &self.arch)
+        loss_from(&logits, target, &mean, &logvar, weights, &self.arch)
     }
 }
 
@@ -221,19 +271,22 @@ pub fn loss_from(
     target: &Tensor,
     mean: &Tensor,
     logvar: &Tensor,
-    beta: f64,
+    weights: LossWeights,
     arch: &Architecture,
 ) -> Result<Loss> {
-    let reconstruction = kernels::sigmoid_masked_sse(logits, target)?.mean(0)?;
-    let kl_terms = ((logvar - mean.sqr()?)? - logvar.exp()?)? + 1.0;
-    let kl = (kl_terms?.sum(1)?.mean(0)? * -0.5)?;
+    let reconstruction =
+        kernels::sigmoid_masked_weighted_sse(logits, target, weights.over_claim_weight)?.mean(0)?;
+    let kl_terms = (((logvar - mean.sqr()?)? - logvar.exp()?)? + 1.0)?;
+    let kl = (kl_terms.sum(1)?.mean(0)? * -0.5)?;
+    let kl_per_dim = (kl_terms.detach().mean(0)? * -0.5)?;
     let (h, w) = arch.input;
-    let weight = beta * arch.latent as f64 / (h * w) as f64;
+    let weight = weights.beta * arch.latent as f64 / (h * w) as f64;
     let total = (&reconstruction + (&kl * weight)?)?;
     Ok(Loss {
         total,
         reconstruction,
         kl,
+        kl_per_dim,
     })
 }
 

@@ -21,7 +21,7 @@ use candle_core::{Device, Tensor, Var};
 
 use super::augment::{self, AugmentOptions};
 use super::data::{Pair, Split, TrainingSet};
-use super::network::{self, Network};
+use super::network::{self, LossWeights, Network};
 use super::rng::Rng;
 use super::{io, Architecture, ModelKind, ModelMeta, Preset};
 use crate::kernels::{self, Adam, AdamConfig};
@@ -46,6 +46,102 @@ pub struct TrainConfig {
     pub collision_method: Option<String>,
     pub limits: RangeLimits,
     pub test_fraction: f64,
+    /// Schedule, clipping and loss shape; checkpoints written before dce had them read as
+    /// [`Recipe::authors`] (what those runs did).
+    #[serde(default = "Recipe::authors")]
+    pub recipe: Recipe,
+}
+
+/// How the learning rate moves over a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// The peak rate throughout (after any warm-up): the authors' recipe.
+    Constant,
+    /// Half a cosine from the peak down to `min_lr_ratio` of it over the run (its steps, its
+    /// epochs or its time budget, whichever ends it first).
+    Cosine,
+}
+
+/// The training recipe besides learning rate, batch and beta: what makes a run converge in
+/// CPU-hours (docs/training.md has the experiments behind the defaults).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Recipe {
+    pub schedule: LrSchedule,
+    /// Steps of linear learning-rate warm-up from 0.
+    pub warmup_steps: u64,
+    /// Where a cosine ends, as a share of the peak rate.
+    pub min_lr_ratio: f64,
+    /// Gradients rescaled to at most this global L2 norm before each step (`None`: never).
+    pub clip_grad_norm: Option<f64>,
+    /// Steps over which the KL weight grows linearly from 0 to beta (0: beta from the start).
+    pub kl_warmup_steps: u64,
+    /// Soft bound on the encoder's log-variance, `b * tanh(x / b)` (`None`: unbounded).
+    pub logvar_bound: Option<f64>,
+    /// Squared errors of pixels that claim more free space than the truth, times this (1: symmetric).
+    pub over_claim_weight: f64,
+    /// The decoder's last bias starts at the logit of the mean training target, so the first
+    /// steps are not spent learning the mean scene.
+    pub init_output_bias: bool,
+}
+
+impl Recipe {
+    /// What the authors' sevae training did: constant rate, no warm-up, no clipping, no bounds.
+    pub fn authors() -> Self {
+        Recipe {
+            schedule: LrSchedule::Constant,
+            warmup_steps: 0,
+            min_lr_ratio: 1.0,
+            clip_grad_norm: None,
+            kl_warmup_steps: 0,
+            logvar_bound: None,
+            over_claim_weight: 1.0,
+            init_output_bias: false,
+        }
+    }
+
+    /// dce's default: warm-up then cosine decay, gradient clipping at norm 1, a bounded
+    /// log-variance and the output bias at the mean target.
+    pub fn dce() -> Self {
+        Recipe {
+            schedule: LrSchedule::Cosine,
+            warmup_steps: 100,
+            min_lr_ratio: 0.02,
+            clip_grad_norm: Some(1.0),
+            kl_warmup_steps: 0,
+            logvar_bound: Some(8.0),
+            over_claim_weight: 1.0,
+            init_output_bias: true,
+        }
+    }
+
+    /// The learning rate at `step` (0-based: the rate of the step about to be taken) for a
+    /// peak `lr`, `progress` in [0, 1] being how far through the run the step is.
+    pub fn learning_rate(&self, lr: f64, step: u64, progress: f64) -> f64 {
+        let warm = if self.warmup_steps > 0 {
+            ((step + 1) as f64 / self.warmup_steps as f64).min(1.0)
+        } else {
+            1.0
+        };
+        let decay = match self.schedule {
+            LrSchedule::Constant => 1.0,
+            LrSchedule::Cosine => {
+                let p = progress.clamp(0.0, 1.0);
+                let floor = self.min_lr_ratio.clamp(0.0, 1.0);
+                floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+            }
+        };
+        lr * warm * decay
+    }
+
+    /// The KL weight's share of beta at `step`.
+    pub fn kl_share(&self, step: u64) -> f64 {
+        if self.kl_warmup_steps == 0 {
+            1.0
+        } else {
+            (step as f64 / self.kl_warmup_steps as f64).min(1.0)
+        }
+    }
 }
 
 /// Where a run is (stored in its checkpoints).
@@ -63,10 +159,57 @@ pub struct TrainState {
     pub training_data: String,
     /// Test loss after the last finished epoch.
     pub last_test_loss: Option<f64>,
+    /// Training images seen in all (with repeats over epochs).
+    #[serde(default)]
+    pub images_seen: u64,
+    /// Seconds spent in training steps in all (what `--time-budget` counts).
+    #[serde(default)]
+    pub train_seconds: f64,
+    /// The best test loss of any evaluation so far and the step it was reached at
+    /// (`--keep-best` writes that model).
+    #[serde(default)]
+    pub best_test_loss: Option<f64>,
+    #[serde(default)]
+    pub best_step: Option<u64>,
+    /// SHA-256 (hex) of every training log, written to the model as `dce.training_logs` so that
+    /// `dce calibrate` can refuse them.
+    #[serde(default)]
+    pub training_logs: Vec<String>,
 }
 
-/// Mean (loss, reconstruction, KL) over the test split.
-pub type TestLoss = (f64, f64, f64);
+/// Mean losses over the test split (z = mean, no noise, no augmentation).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TestLoss {
+    pub loss: f64,
+    pub reconstruction: f64,
+    pub kl: f64,
+    /// Mean KL per latent dimension (nats): dimensions near 0 carry nothing.
+    pub kl_per_dim: Vec<f64>,
+}
+
+impl TestLoss {
+    /// Latent dimensions carrying more than 0.01 nats on average (the rest have collapsed).
+    pub fn active_dims(&self) -> usize {
+        self.kl_per_dim.iter().filter(|&&k| k > 0.01).count()
+    }
+}
+
+/// How long a run goes and how it is watched, besides its epochs.
+#[derive(Debug, Clone, Default)]
+pub struct RunLimits {
+    /// Stop at this global step.
+    pub max_steps: Option<u64>,
+    /// Stop when the run's training time (all sessions of it) reaches this many seconds; the
+    /// learning-rate schedule is fitted to it.
+    pub time_budget_s: Option<f64>,
+    /// Evaluate on the test split every this many steps (besides every epoch end).
+    pub eval_every: Option<u64>,
+    /// Write the model file only when an evaluation beats the best so far.
+    pub keep_best: bool,
+    /// Training pairs per epoch where known before the first epoch ends (a dataset's stored
+    /// split), so an epoch-long cosine knows its length from the start.
+    pub train_pairs_hint: Option<u64>,
+}
 
 #[derive(serde::Serialize, serde::Deserialize)]
 struct CheckpointHeader {
@@ -84,6 +227,24 @@ pub struct StepMetrics {
     pub kl: f64,
     pub images_per_s: f64,
     pub batch_images: usize,
+    /// The learning rate of this step.
+    pub lr: f64,
+    /// The gradient's global L2 norm before any clipping.
+    pub grad_norm: f64,
+}
+
+/// One evaluation on the test split (every `--eval-every` steps and at every epoch end), as
+/// written to `--metrics`: the learning curve.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalMetrics {
+    pub eval_step: u64,
+    pub images_seen: u64,
+    pub train_seconds: f64,
+    pub test: TestLoss,
+    pub active_dims: usize,
+    pub test_pairs: u64,
+    /// This evaluation is the best so far.
+    pub best: bool,
 }
 
 /// One finished epoch, as written to `--metrics`.
@@ -100,11 +261,40 @@ pub struct EpochMetrics {
     pub test_pairs: u64,
 }
 
+/// One point of a learning curve, read back from a `--metrics` file.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct CurvePoint {
+    pub step: u64,
+    pub images_seen: u64,
+    pub train_seconds: f64,
+    pub test_loss: f64,
+    pub test_reconstruction: f64,
+}
+
+/// The evaluations of a `--metrics` file in order (lines that are not evaluations, and lines
+/// that do not parse, are passed over: a file cut by a crash still gives its curve so far).
+pub fn learning_curve(metrics_jsonl: &str) -> Vec<CurvePoint> {
+    metrics_jsonl
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| {
+            Some(CurvePoint {
+                step: v.get("eval_step")?.as_u64()?,
+                images_seen: v.get("images_seen")?.as_u64()?,
+                train_seconds: v.get("train_seconds")?.as_f64()?,
+                test_loss: v.get("test")?.get("loss")?.as_f64()?,
+                test_reconstruction: v.get("test")?.get("reconstruction")?.as_f64()?,
+            })
+        })
+        .collect()
+}
+
 /// What the loop reports as it goes.
 #[derive(Debug)]
 pub enum Event<'a> {
     Step(&'a StepMetrics),
     Epoch(&'a EpochMetrics),
+    Eval(&'a EvalMetrics),
     Checkpoint {
         path: &'a Path,
         epoch: u64,
@@ -125,6 +315,8 @@ pub enum StopReason {
     Finished,
     /// `--max-steps` reached.
     MaxSteps,
+    /// `--time-budget` spent.
+    TimeBudget,
 }
 
 /// Where a run writes.
@@ -179,6 +371,33 @@ fn check_config(c: &TrainConfig) -> Result<Preset> {
             c.beta
         )));
     }
+    let r = &c.recipe;
+    if !(r.over_claim_weight.is_finite() && r.over_claim_weight > 0.0) {
+        return Err(Error::usage(format!(
+            "--over-claim-weight {}: need a positive number",
+            r.over_claim_weight
+        )));
+    }
+    if r.clip_grad_norm
+        .is_some_and(|n| !(n.is_finite() && n > 0.0))
+    {
+        return Err(Error::usage(format!(
+            "--clip-grad-norm {:?}: need a positive number (0 turns clipping off)",
+            r.clip_grad_norm
+        )));
+    }
+    if r.logvar_bound.is_some_and(|b| !(b.is_finite() && b > 0.0)) {
+        return Err(Error::usage(format!(
+            "--logvar-bound {:?}: need a positive number (0 turns it off)",
+            r.logvar_bound
+        )));
+    }
+    if !(0.0..=1.0).contains(&r.min_lr_ratio) {
+        return Err(Error::usage(format!(
+            "--min-lr-ratio {}: need a share in [0, 1]",
+            r.min_lr_ratio
+        )));
+    }
     Preset::parse(&c.preset).map_err(Error::usage)
 }
 
@@ -214,7 +433,8 @@ impl Trainer {
             vars.iter()
                 .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
                 .collect(),
-        )?;
+        )?
+        .with_logvar_bound(config.recipe.logvar_bound)?;
         let mut adam = Adam::new(
             vars,
             AdamConfig {
@@ -313,12 +533,68 @@ impl Trainer {
             limits: self.config.limits,
             training_data: self.state.training_data.clone(),
             dce_version: crate::VERSION.to_string(),
+            logvar_bound: self.config.recipe.logvar_bound,
+            calibration: None,
         }
+    }
+
+    /// Sets the decoder's last bias to the logit of the mean target over the valid pixels of the
+    /// first `pairs` training pairs (in file order), so a fresh network starts at the mean scene
+    /// instead of sigmoid(small) = 0.5 everywhere. Returns the mean target on [0, 1].
+    pub fn init_output_bias(&mut self, data: &TrainingSet, pairs: usize) -> Result<Option<f64>> {
+        let max = self.config.limits.max_m;
+        let (mut sum, mut n) = (0f64, 0u64);
+        for pair in data.pairs(Some(Split::Train)).take(pairs) {
+            let pair = pair?;
+            for v in network::target_values(pair.target(self.config.kind), max) {
+                if v > 0.0 {
+                    sum += v as f64;
+                    n += 1;
+                }
+            }
+        }
+        if n == 0 {
+            return Ok(None);
+        }
+        let mean = (sum / n as f64).clamp(1e-3, 1.0 - 1e-3);
+        let logit = (mean / (1.0 - mean)).ln() as f32;
+        let name = self.arch.output_bias_name();
+        let bias = self
+            .net
+            .params()
+            .into_iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, t)| t)
+            .ok_or_else(|| Error::Model(format!("tensor {name} is missing")))?;
+        let value = Tensor::full(logit, bias.dims(), bias.device())?;
+        self.adam.set_variable(&name, &value)?;
+        Ok(Some(mean))
+    }
+
+    /// Records the training logs' content ids ([`crate::model::data::content_id_hex`]).
+    pub fn set_training_logs(&mut self, ids: Vec<String>) {
+        self.state.training_logs = ids;
+    }
+
+    fn provenance_header(&self) -> BTreeMap<String, String> {
+        let mut h = BTreeMap::new();
+        if !self.state.training_logs.is_empty() {
+            h.insert(
+                io::TRAINING_LOGS_KEY.to_string(),
+                self.state.training_logs.join(","),
+            );
+        }
+        h
     }
 
     /// Writes the model file (weights and metadata only).
     pub fn save_model(&self, path: &Path) -> Result<()> {
-        io::write(path, &self.meta(), &self.net.params(), &BTreeMap::new())
+        io::write(
+            path,
+            &self.meta(),
+            &self.net.params(),
+            &self.provenance_header(),
+        )
     }
 
     /// Writes a checkpoint: the model plus Adam's state and the run's config and counters.
@@ -331,12 +607,9 @@ impl Trainer {
         };
         let json = serde_json::to_string(&header)
             .map_err(|e| Error::Model(format!("checkpoint header: {e}")))?;
-        io::write(
-            path,
-            &self.meta(),
-            &tensors,
-            &BTreeMap::from([(io::CHECKPOINT_KEY.to_string(), json)]),
-        )
+        let mut header = self.provenance_header();
+        header.insert(io::CHECKPOINT_KEY.to_string(), json);
+        io::write(path, &self.meta(), &tensors, &header)
     }
 
     fn tensors(&self, b: &Batch) -> Result<(Tensor, Tensor)> {
@@ -347,10 +620,23 @@ impl Trainer {
         ))
     }
 
-    /// Mean (loss, reconstruction, KL) over the test split (z = mean), `None` without test
-    /// pairs, and the number of test pairs.
+    /// The loss weights at the current step (KL warm-up).
+    fn loss_weights(&self) -> LossWeights {
+        LossWeights {
+            beta: self.config.beta * self.config.recipe.kl_share(self.state.step),
+            over_claim_weight: self.config.recipe.over_claim_weight,
+        }
+    }
+
+    /// Mean losses over the test split (z = mean, the full beta), `None` without test pairs,
+    /// and the number of test pairs.
     pub fn evaluate(&self, data: &TrainingSet) -> Result<(Option<TestLoss>, u64)> {
         let (mut sum, mut rec, mut kl, mut n) = (0.0, 0.0, 0.0, 0u64);
+        let mut per_dim = vec![0f64; self.config.latent];
+        let weights = LossWeights {
+            beta: self.config.beta,
+            over_claim_weight: self.config.recipe.over_claim_weight,
+        };
         let mut pending: Vec<Pair> = Vec::new();
         let mut run = |pending: &mut Vec<Pair>| -> Result<()> {
             if pending.is_empty() {
@@ -368,11 +654,14 @@ impl Trainer {
                     .collect(),
             };
             let (x, t) = self.tensors(&batch)?;
-            let loss = self.net.loss(&x, &t, None, self.config.beta)?;
+            let loss = self.net.loss(&x, &t, None, weights)?;
             let k = pending.len() as f64;
             sum += loss.total.to_scalar::<f32>()? as f64 * k;
             rec += loss.reconstruction.to_scalar::<f32>()? as f64 * k;
             kl += loss.kl.to_scalar::<f32>()? as f64 * k;
+            for (acc, v) in per_dim.iter_mut().zip(loss.kl_per_dim.to_vec1::<f32>()?) {
+                *acc += v as f64 * k;
+            }
             n += pending.len() as u64;
             pending.clear();
             Ok(())
@@ -388,7 +677,15 @@ impl Trainer {
             return Ok((None, 0));
         }
         let n_f = n as f64;
-        Ok((Some((sum / n_f, rec / n_f, kl / n_f)), n))
+        Ok((
+            Some(TestLoss {
+                loss: sum / n_f,
+                reconstruction: rec / n_f,
+                kl: kl / n_f,
+                kl_per_dim: per_dim.iter().map(|v| v / n_f).collect(),
+            }),
+            n,
+        ))
     }
 
     /// Drops the lines of a metrics file past this run's checkpoint (steps after it, epochs not
@@ -402,7 +699,9 @@ impl Trainer {
                 Ok(v) => v,
                 Err(_) => continue,
             };
-            let keep = if v.get("loss").is_some() {
+            let keep = if let Some(s) = v.get("eval_step") {
+                s.as_u64().is_some_and(|s| s <= self.state.step)
+            } else if v.get("loss").is_some() {
                 v.get("step")
                     .and_then(|s| s.as_u64())
                     .is_some_and(|s| s <= self.state.step)
@@ -422,14 +721,87 @@ impl Trainer {
         Ok(())
     }
 
-    /// Trains until `epochs` epochs are done or the global step reaches `max_steps`.
+    /// Which limit, if any, ends the run now.
+    fn limit_reached(&self, limits: &RunLimits) -> Option<StopReason> {
+        if limits.max_steps.is_some_and(|m| self.state.step >= m) {
+            return Some(StopReason::MaxSteps);
+        }
+        if limits
+            .time_budget_s
+            .is_some_and(|b| self.state.train_seconds >= b)
+        {
+            return Some(StopReason::TimeBudget);
+        }
+        None
+    }
+
+    /// How far through the run the next step is, in [0, 1]: the larger of its share of the
+    /// known steps (`--max-steps`, or epochs times the steps of an epoch) and of the time budget.
+    /// 0 while neither is known (an epoch-long run on logs without a stored split, before its
+    /// first epoch ends).
+    pub fn progress(&self, epochs: u64, limits: &RunLimits) -> f64 {
+        let per_epoch = self
+            .state
+            .train_pairs_per_epoch
+            .or(limits.train_pairs_hint)
+            .map(|n| n.div_ceil(self.config.batch as u64));
+        let total_steps = match (per_epoch.map(|s| s * epochs), limits.max_steps) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        let by_steps = total_steps
+            .filter(|&t| t > 0)
+            .map(|t| self.state.step as f64 / t as f64);
+        let by_time = limits
+            .time_budget_s
+            .filter(|&b| b > 0.0)
+            .map(|b| self.state.train_seconds / b);
+        by_steps
+            .into_iter()
+            .chain(by_time)
+            .fold(0.0, f64::max)
+            .min(1.0)
+    }
+
+    /// Evaluates on the test split and, with `keep_best`, writes the model when it is the best
+    /// so far. `None` without test pairs.
+    fn eval_point(
+        &mut self,
+        data: &TrainingSet,
+        limits: &RunLimits,
+        paths: &OutputPaths,
+    ) -> Result<Option<EvalMetrics>> {
+        let (test, test_pairs) = self.evaluate(data)?;
+        let Some(test) = test else {
+            return Ok(None);
+        };
+        let best = self.state.best_test_loss.is_none_or(|b| test.loss < b);
+        if best {
+            self.state.best_test_loss = Some(test.loss);
+            self.state.best_step = Some(self.state.step);
+            if limits.keep_best {
+                self.save_model(&paths.model)?;
+            }
+        }
+        Ok(Some(EvalMetrics {
+            eval_step: self.state.step,
+            images_seen: self.state.images_seen,
+            train_seconds: self.state.train_seconds,
+            active_dims: test.active_dims(),
+            test,
+            test_pairs,
+            best,
+        }))
+    }
+
+    /// Trains until `epochs` epochs are done or a limit of `limits` is reached.
     /// `stop` is polled before every step (Ctrl-C): a checkpoint is written and
     /// [`Error::Interrupted`] returned.
     pub fn run(
         &mut self,
         data: &TrainingSet,
         epochs: u64,
-        max_steps: Option<u64>,
+        limits: &RunLimits,
         paths: &OutputPaths,
         stop: &(dyn Fn() -> bool + Sync),
         on_event: &mut dyn FnMut(Event<'_>),
@@ -467,12 +839,14 @@ impl Trainer {
             }
             Ok(())
         };
-        let reached = |step: u64| max_steps.is_some_and(|m| step >= m);
+        let mut last_eval_step = None;
         while self.state.epoch < epochs {
-            if reached(self.state.step) {
+            if let Some(reason) = self.limit_reached(limits) {
                 self.save_checkpoint(&paths.checkpoint)?;
-                self.save_model(&paths.model)?;
-                return Ok(StopReason::MaxSteps);
+                if !limits.keep_best {
+                    self.save_model(&paths.model)?;
+                }
+                return Ok(reason);
             }
             let epoch = self.state.epoch;
             let skip = self.state.samples_in_epoch;
@@ -525,8 +899,8 @@ impl Trainer {
                     if stop() {
                         return Err(Error::Interrupted);
                     }
-                    if reached(self.state.step) {
-                        return Ok(Some(StopReason::MaxSteps));
+                    if let Some(reason) = self.limit_reached(limits) {
+                        return Ok(Some(reason));
                     }
                     let Ok(batch) = rx.recv() else {
                         return Ok(None);
@@ -541,7 +915,13 @@ impl Trainer {
                         self.config.latent,
                         &self.device,
                     )?;
-                    let loss = self.net.loss(&x, &t, Some(&eps), self.config.beta)?;
+                    let lr = self.config.recipe.learning_rate(
+                        self.config.lr,
+                        self.state.step,
+                        self.progress(epochs, limits),
+                    );
+                    self.adam.set_learning_rate(lr);
+                    let loss = self.net.loss(&x, &t, Some(&eps), self.loss_weights())?;
                     let total = loss.total.to_scalar::<f32>()? as f64;
                     let rec = loss.reconstruction.to_scalar::<f32>()? as f64;
                     let kl = loss.kl.to_scalar::<f32>()? as f64;
@@ -559,17 +939,37 @@ impl Trainer {
                         )));
                     }
                     // On rayon's workers, as encode and decode are (see kernels::on_workers).
-                    kernels::on_workers(|| -> Result<()> {
+                    let clip = self.config.recipe.clip_grad_norm;
+                    let grad_norm = kernels::on_workers(|| -> Result<f64> {
                         let grads = loss.total.backward()?;
-                        Ok(self.adam.step(&grads)?)
+                        let norm = self.adam.grad_norm(&grads)?;
+                        if !norm.is_finite() {
+                            return Ok(norm);
+                        }
+                        let scale = match clip {
+                            Some(max) if norm > max => max / norm,
+                            _ => 1.0,
+                        };
+                        self.adam.step_scaled(&grads, scale)?;
+                        Ok(norm)
                     })?;
+                    if !grad_norm.is_finite() {
+                        return Err(Error::Model(format!(
+                            "step {} (epoch {}): the gradient's norm is {grad_norm} (loss {total}); training stopped before \
+                             the update. Try a lower --lr or --clip-grad-norm.",
+                            self.state.step + 1,
+                            epoch + 1,
+                        )));
+                    }
                     self.state.step += 1;
                     self.state.samples_in_epoch += n as u64;
+                    self.state.images_seen += n as u64;
                     loss_sum += total * n as f64;
                     loss_n += n as u64;
                     let now = Instant::now();
                     let dt = now.duration_since(last).as_secs_f64();
                     last = now;
+                    self.state.train_seconds += dt;
                     let m = StepMetrics {
                         step: self.state.step,
                         epoch: epoch + 1,
@@ -578,6 +978,8 @@ impl Trainer {
                         kl,
                         images_per_s: if dt > 0.0 { n as f64 / dt } else { 0.0 },
                         batch_images: n,
+                        lr,
+                        grad_norm,
                     };
                     write_metric(serde_json::to_string(&m).unwrap_or_default())?;
                     on_event(Event::Step(&m));
@@ -585,18 +987,38 @@ impl Trainer {
                         step: self.state.step,
                         network: &self.net,
                     });
+                    if limits
+                        .eval_every
+                        .is_some_and(|e| e > 0 && self.state.step.is_multiple_of(e))
+                    {
+                        if let Some(em) = self.eval_point(data, limits, paths)? {
+                            write_metric(serde_json::to_string(&em).unwrap_or_default())?;
+                            on_event(Event::Eval(&em));
+                        }
+                        last_eval_step = Some(self.state.step);
+                        // Evaluation time is not training time.
+                        last = Instant::now();
+                    }
                 }
             });
             match outcome {
                 Ok(None) => {}
                 Ok(Some(reason)) => {
+                    if limits.keep_best && last_eval_step != Some(self.state.step) {
+                        if let Some(em) = self.eval_point(data, limits, paths)? {
+                            write_metric(serde_json::to_string(&em).unwrap_or_default())?;
+                            on_event(Event::Eval(&em));
+                        }
+                    }
                     self.save_checkpoint(&paths.checkpoint)?;
                     on_event(Event::Checkpoint {
                         path: &paths.checkpoint,
                         epoch: self.state.epoch,
                         step: self.state.step,
                     });
-                    self.save_model(&paths.model)?;
+                    if !limits.keep_best || self.state.best_step.is_none() {
+                        self.save_model(&paths.model)?;
+                    }
                     return Ok(reason);
                 }
                 Err(Error::Interrupted) => {
@@ -616,12 +1038,15 @@ impl Trainer {
                     data.sources().len()
                 )));
             }
-            let (test, test_pairs) = self.evaluate(data)?;
             let pairs_this_epoch = self.state.samples_in_epoch;
             self.state.train_pairs_per_epoch = Some(pairs_this_epoch);
             self.state.epoch += 1;
             self.state.samples_in_epoch = 0;
-            self.state.last_test_loss = test.map(|t| t.0);
+            let eval = self.eval_point(data, limits, paths)?;
+            last_eval_step = Some(self.state.step);
+            let test = eval.as_ref().map(|e| &e.test);
+            let test_pairs = eval.as_ref().map_or(0, |e| e.test_pairs);
+            self.state.last_test_loss = test.map(|t| t.loss);
             let em = EpochMetrics {
                 epoch: epoch + 1,
                 step: self.state.step,
@@ -631,11 +1056,15 @@ impl Trainer {
                     f64::NAN
                 },
                 train_pairs: pairs_this_epoch,
-                test_loss: test.map(|t| t.0),
-                test_reconstruction: test.map(|t| t.1),
-                test_kl: test.map(|t| t.2),
+                test_loss: test.map(|t| t.loss),
+                test_reconstruction: test.map(|t| t.reconstruction),
+                test_kl: test.map(|t| t.kl),
                 test_pairs,
             };
+            if let Some(e) = &eval {
+                write_metric(serde_json::to_string(e).unwrap_or_default())?;
+                on_event(Event::Eval(e));
+            }
             write_metric(serde_json::to_string(&em).unwrap_or_default())?;
             on_event(Event::Epoch(&em));
             self.save_checkpoint(&paths.checkpoint)?;
@@ -644,7 +1073,9 @@ impl Trainer {
                 epoch: self.state.epoch,
                 step: self.state.step,
             });
-            self.save_model(&paths.model)?;
+            if !limits.keep_best || self.state.best_step.is_none() {
+                self.save_model(&paths.model)?;
+            }
         }
         Ok(StopReason::Finished)
     }
@@ -674,4 +1105,42 @@ fn prepare(config: &TrainConfig, pair: Pair, epoch: u64, position: u64) -> (Vec<
 
 fn short(fingerprint: &str) -> &str {
     fingerprint.get(..12).unwrap_or(fingerprint)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_learning_rate_warms_up_then_follows_half_a_cosine() {
+        let r = Recipe {
+            warmup_steps: 10,
+            min_lr_ratio: 0.1,
+            ..Recipe::dce()
+        };
+        assert!((r.learning_rate(1.0, 0, 0.0) - 0.1).abs() < 1e-12);
+        assert!((r.learning_rate(1.0, 9, 0.0) - 1.0).abs() < 1e-12);
+        assert!((r.learning_rate(1.0, 50, 0.5) - 0.55).abs() < 1e-12);
+        assert!((r.learning_rate(1.0, 99, 1.0) - 0.1).abs() < 1e-12);
+        assert!((r.learning_rate(1.0, 99, 7.0) - 0.1).abs() < 1e-12);
+        let a = Recipe::authors();
+        assert_eq!(a.learning_rate(1e-4, 0, 0.0), 1e-4);
+        assert_eq!(a.learning_rate(1e-4, 1000, 0.9), 1e-4);
+        let kl = Recipe {
+            kl_warmup_steps: 4,
+            ..Recipe::authors()
+        };
+        assert_eq!(kl.kl_share(0), 0.0);
+        assert_eq!(kl.kl_share(2), 0.5);
+        assert_eq!(kl.kl_share(9), 1.0);
+    }
+
+    #[test]
+    fn old_checkpoints_read_as_the_authors_recipe() {
+        let json = r#"{"kind":"dce","preset":"small","latent":8,"batch":2,"lr":0.0001,"beta":3.0,"seed":0,
+            "shuffle_buffer":4,"augment":null,"robot_radius_m":0.2,"limits":{"min_m":0.2,"max_m":10.0},
+            "test_fraction":0.15}"#;
+        let c: TrainConfig = serde_json::from_str(json).unwrap();
+        assert_eq!(c.recipe, Recipe::authors());
+    }
 }

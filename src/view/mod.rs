@@ -38,6 +38,8 @@ use crate::metrics::{ErrorSummary, ErrorSums};
 use crate::plot::colormap::{viridis, Scale};
 use crate::{DepthImage, Error, Intrinsics, PixelClass, RangeLimits, Result};
 
+/// The entity (under `T/camera`) of a calibrated DCE's reconstruction less its margins.
+pub const CONSERVATIVE_LAYER: &str = "dce/conservative";
 /// The rerun application id of every dce recording.
 pub const APPLICATION_ID: &str = "dce";
 /// The timeline of MCAP log times (timestamps, ns since the epoch).
@@ -142,7 +144,8 @@ pub fn blueprint(topics: &[String], layers: &[String], latents: &[String]) -> Bl
 }
 
 /// The entity under which `dce train` logs its loss curves (`train/loss/{total,reconstruction,kl}`,
-/// `train/learning_rate`, `train/test_loss/{total,reconstruction,kl}`).
+/// `train/learning_rate`, `train/grad_norm`, `train/test_loss/{total,reconstruction,kl}`,
+/// `train/active_latent_dims`).
 pub const TRAIN_ROOT: &str = "train";
 /// The "topic" of `dce train`'s sample reconstructions: `train/sample/camera/...` like a depth
 /// topic of `dce view`.
@@ -157,7 +160,7 @@ pub fn train_blueprint(layer: &str, latent: &str) -> Blueprint {
         ContainerLike::from(
             TimeSeriesView::new("training loss").with_origin(child_path(TRAIN_ROOT, "loss")),
         ),
-        TimeSeriesView::new("test loss (per epoch)")
+        TimeSeriesView::new("test loss (every evaluation)")
             .with_origin(child_path(TRAIN_ROOT, "test_loss"))
             .into(),
         TimeSeriesView::new("learning rate")
@@ -174,7 +177,10 @@ pub fn train_blueprint(layer: &str, latent: &str) -> Blueprint {
     Blueprint::new(Tabs::new([curves, sample])).with_auto_views(false)
 }
 
-/// One topic's tab of [`blueprint`].
+/// One topic's tab of [`blueprint`]: on the left a tab per model or baseline (the layers
+/// grouped by their first path part: `dce` and `dce/conservative`, `vae/recon` and
+/// `vae/collision`, ...), each a two-column grid of the truth beside the reconstruction and its
+/// error, large enough to read; on the right the 3D view, the latents and the scores.
 fn topic_tab(topic: &str, layers: &[String], latents: &[String]) -> ContainerLike {
     {
         let image = |rel: &str, title: &str| -> ContainerLike {
@@ -184,18 +190,37 @@ fn topic_tab(topic: &str, layers: &[String], latents: &[String]) -> ContainerLik
                 .with_contents([path.to_string()])
                 .into()
         };
-        let mut images = vec![image("depth", "depth"), image("collision", "collision")];
+        let mut groups: Vec<(&str, Vec<&String>)> = Vec::new();
         for l in layers {
-            images.push(image(l, l));
+            let group = l.split('/').next().unwrap_or(l);
+            match groups.iter_mut().find(|(g, _)| *g == group) {
+                Some((_, members)) => members.push(l),
+                None => groups.push((group, vec![l])),
+            }
         }
-        for l in layers {
-            images.push(image(&format!("error/{l}"), &format!("error {l}")));
+        let mut tabs: Vec<ContainerLike> = Vec::new();
+        if groups.is_empty() {
+            tabs.push(
+                Grid::new([image("depth", "depth"), image("collision", "collision")])
+                    .with_grid_columns(2)
+                    .with_name("images")
+                    .into(),
+            );
         }
-        let columns = (2 + layers.len()).clamp(2, 5) as u32;
-        let grid: ContainerLike = Grid::new(images)
-            .with_grid_columns(columns)
-            .with_name("images")
-            .into();
+        for (group, members) in groups {
+            let mut images = vec![image("depth", "depth"), image("collision", "collision")];
+            for l in members {
+                images.push(image(l, l));
+                images.push(image(&format!("error/{l}"), &format!("error {l}")));
+            }
+            tabs.push(
+                Grid::new(images)
+                    .with_grid_columns(2)
+                    .with_name(group)
+                    .into(),
+            );
+        }
+        let grid: ContainerLike = Tabs::new(tabs).into();
         let space: ContainerLike = Spatial3DView::new("3D")
             .with_origin(topic_path(topic))
             .with_contents([format!("{}/**", topic_path(topic))])

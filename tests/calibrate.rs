@@ -1,0 +1,241 @@
+//! `dce calibrate`, and its margins in `dce encode --conservative` and `dce score`; float16
+//! model files.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use crate::support::*;
+use candle_core::Device;
+use dce::log::{FrameItem, Log, ReadOptions};
+use dce::model::{io, Architecture, Model, ModelKind, ModelMeta, Network, Preset};
+use dce::RangeLimits;
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// An untrained DCE at 64x48 written as dce train would (training data "train-set").
+fn write_dce(path: &Path) {
+    let arch = Architecture::derive(48, 64, 8).unwrap();
+    let params = Network::init_params(&arch, 3, &Device::Cpu).unwrap();
+    let meta = ModelMeta {
+        kind: ModelKind::Dce,
+        preset: Preset::Custom {
+            width: 64,
+            height: 48,
+        },
+        latent: 8,
+        input_width: 64,
+        input_height: 48,
+        robot_radius_m: Some(0.2),
+        collision_method: None,
+        limits: RangeLimits::default(),
+        training_data: "train-set".into(),
+        dce_version: dce::VERSION.into(),
+        logvar_bound: Some(8.0),
+        calibration: None,
+    };
+    io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
+}
+
+#[test]
+fn calibrated_margins_keep_the_over_claim_rate_and_reach_encode_and_score() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    // Calibration frames 0-19, fresh frames 20-39 of the same scene family.
+    write_log(&p("cal.mcap"), 0, 20, 64, 48, true);
+    write_log(&p("fresh.mcap"), 20, 20, 64, 48, true);
+    write_dce(&p("m.safetensors"));
+    let (code, stdout, err) = dce(&[
+        "calibrate",
+        s(&p("m.safetensors")),
+        s(&p("cal.mcap")),
+        "-o",
+        s(&p("cal.safetensors")),
+        "--alpha",
+        "0.1",
+        "--f16",
+        "--json",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    // An untrained network claims far too much or too little: raw over-claim is not alpha.
+    let raw = summary["over_claim_raw"].as_f64().unwrap();
+    let calibrated = summary["over_claim_calibrated"].as_f64().unwrap();
+    assert!(calibrated <= 0.1 + 1e-3, "{summary}");
+    assert!(calibrated <= raw, "{summary}");
+    assert_eq!(summary["calibration"]["frames"], 20);
+
+    // Stored as f16 (half the bytes of the f32 file), computed in f32, margins kept.
+    let half = std::fs::metadata(p("cal.safetensors")).unwrap().len();
+    let full = std::fs::metadata(p("m.safetensors")).unwrap().len();
+    assert!(half * 10 < full * 6, "f16 {half} vs f32 {full} bytes");
+    let m32 = Model::load(&p("m.safetensors")).unwrap();
+    let m16 = Model::load(&p("cal.safetensors")).unwrap();
+    let c = m16.meta().calibration.clone().expect("margins in the file");
+    assert_eq!(c.alpha, 0.1);
+    assert_eq!(m16.meta().logvar_bound, Some(8.0));
+    let frames: Vec<_> = Log::open(&p("fresh.mcap"))
+        .unwrap()
+        .frames(&ReadOptions::default())
+        .unwrap()
+        .filter_map(|f| match f.unwrap() {
+            FrameItem::Frame(f) => Some(f.image),
+            _ => None,
+        })
+        .collect();
+    let (a, b) = (
+        m32.reconstruct(&frames[..2]).unwrap(),
+        m16.reconstruct(&frames[..2]).unwrap(),
+    );
+    let worst = a
+        .iter()
+        .flatten()
+        .zip(b.iter().flatten())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(worst < 0.05, "f16 weights move the output by {worst} m");
+
+    // Calibrating on a model's own training logs is refused, naming the log.
+    let (code, _, err) = dce(&[
+        "train",
+        s(&p("fresh.mcap")),
+        "--out",
+        s(&p("t.safetensors")),
+        "--preset",
+        "64x48",
+        "--latent",
+        "4",
+        "--batch",
+        "4",
+        "--max-steps",
+        "1",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = dce(&[
+        "calibrate",
+        s(&p("t.safetensors")),
+        s(&p("cal.mcap")),
+        s(&p("fresh.mcap")),
+        "-o",
+        s(&p("x.safetensors")),
+        "-q",
+    ]);
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("fresh.mcap") && err.contains("trained on"),
+        "{err}"
+    );
+    assert!(!p("x.safetensors").exists());
+
+    // encode --conservative: the reconstruction less the margin of its band, never above it.
+    let (code, _, err) = dce(&[
+        "encode",
+        s(&p("fresh.mcap")),
+        s(&p("out.mcap")),
+        "--model",
+        s(&p("cal.safetensors")),
+        "--conservative",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let out = Log::open(&p("out.mcap")).unwrap();
+    let images = |topic: &str| -> Vec<Vec<f32>> {
+        out.image_frames(
+            &[topic.to_string()],
+            &ReadOptions {
+                limits: RangeLimits {
+                    min_m: 0.0,
+                    ..RangeLimits::default()
+                },
+                ..ReadOptions::default()
+            },
+        )
+        .unwrap()
+        .filter_map(|f| match f.unwrap() {
+            FrameItem::Frame(f) => Some(f.image.depth_m),
+            _ => None,
+        })
+        .collect()
+    };
+    let recon = images("/camera/depth/image_raw/collision_recon");
+    let safe = images("/camera/depth/image_raw/collision_conservative");
+    assert_eq!(recon.len(), 20);
+    assert_eq!(safe.len(), 20);
+    for (r, s) in recon.iter().zip(&safe) {
+        for (&r, &s) in r.iter().zip(s) {
+            let r = if r.is_finite() { r } else { 10.0 };
+            let s = if s.is_finite() { s } else { 10.0 };
+            assert!(s <= r + 1e-6, "conservative {s} above raw {r}");
+            assert!((s - c.apply(r)).abs() < 1e-4, "{s} vs {}", c.apply(r));
+        }
+    }
+    // Without margins, --conservative is refused with what to do.
+    let (code, _, err) = dce(&[
+        "encode",
+        s(&p("fresh.mcap")),
+        s(&p("out2.mcap")),
+        "--model",
+        s(&p("m.safetensors")),
+        "--conservative",
+        "-q",
+    ]);
+    assert_eq!(code, 1);
+    assert!(err.contains("dce calibrate"), "{err}");
+
+    // score: the DCE twice, raw and with margins; the margins cut over-claims on fresh frames.
+    let (code, _, err) = dce(&[
+        "score",
+        s(&p("fresh.mcap")),
+        "--models",
+        s(&p("cal.safetensors")),
+        "--baselines",
+        "none",
+        "--all",
+        "--json",
+        s(&p("score.json")),
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("score.json")).unwrap()).unwrap();
+    let rows = report["table2"].as_array().unwrap();
+    let row = |m: &str| {
+        rows.iter()
+            .find(|r| r["method"] == m)
+            .unwrap_or_else(|| panic!("{m}: {rows:?}"))
+    };
+    let (raw, safe) = (row("dce"), row("dce+margins"));
+    assert!(
+        safe["over_claim"].as_f64() <= raw["over_claim"].as_f64(),
+        "{rows:?}"
+    );
+    assert!(raw["over_claim_0_5m"].as_f64().unwrap() <= raw["over_claim"].as_f64().unwrap());
+
+    // export: a checkpoint becomes a shipping file, weights only, in float16.
+    let ckpt = p("t.checkpoint.safetensors");
+    let (code, _, err) = dce(&[
+        "export",
+        s(&ckpt),
+        "-o",
+        s(&p("t16.safetensors")),
+        "--f16",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let f = io::read(&p("t16.safetensors")).unwrap();
+    assert!(
+        f.tensors.keys().all(|k| !k.starts_with("adam.")),
+        "{:?}",
+        f.tensors.keys()
+    );
+    assert!(!f.header.contains_key(io::CHECKPOINT_KEY));
+    assert!(f.header.contains_key(io::TRAINING_LOGS_KEY));
+    assert!(
+        std::fs::metadata(p("t16.safetensors")).unwrap().len() * 5
+            < std::fs::metadata(&ckpt).unwrap().len()
+    );
+    Model::load(&p("t16.safetensors")).unwrap();
+}
