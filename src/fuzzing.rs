@@ -55,14 +55,18 @@ fn decode_messages(family: ImageFamily, data: &[u8]) {
         );
     }
     let _ = msg::decode_latent(family, data);
+    // Compressed images: the message, then its depth pixels (PNG, RVL, inverse depth).
+    if let Ok(compressed) = msg::decode_compressed_image(family, data) {
+        let _ = msg::compressed_depth::decompress(family, &compressed);
+    }
 }
 
-/// ROS 2 CDR Image, CameraInfo and Latent decoding.
+/// ROS 2 CDR Image, CompressedImage (and its depth pixels), CameraInfo and Latent decoding.
 pub fn msg_cdr(data: &[u8]) {
     decode_messages(ImageFamily::Ros2Cdr, data);
 }
 
-/// ROS 1 Image, CameraInfo and Latent decoding.
+/// ROS 1 Image, CompressedImage (and its depth pixels), CameraInfo and Latent decoding.
 pub fn msg_ros1(data: &[u8]) {
     decode_messages(ImageFamily::Ros1, data);
 }
@@ -74,6 +78,9 @@ pub fn msg_protobuf(data: &[u8]) {
     if std::str::from_utf8(data).is_ok() {
         let _ = msg::decode_image(ImageFamily::FoxgloveJson, data);
         let _ = msg::decode_camera_info(ImageFamily::FoxgloveJson, data);
+        if let Ok(c) = msg::decode_compressed_image(ImageFamily::FoxgloveJson, data) {
+            let _ = msg::compressed_depth::decompress(ImageFamily::FoxgloveJson, &c);
+        }
     }
 }
 

@@ -4,7 +4,7 @@
 //! Classic CDR (`CDR_BE` 0x0000, `CDR_LE` 0x0001, what ROS 2 writes) aligns 8-byte primitives to
 //! 8; plain XCDR2 (`CDR2_BE` 0x0006, `CDR2_LE` 0x0007) caps the alignment at 4. Both are read.
 
-use super::{CameraInfo, Header, Latent, RawImage};
+use super::{CameraInfo, CompressedImage, Header, Latent, RawImage};
 use crate::{Error, Result};
 
 /// Bytes of the encapsulation header.
@@ -330,6 +330,19 @@ pub(crate) fn decode_image(data: &[u8]) -> Result<RawImage> {
         is_bigendian,
         step,
         data: pixels.to_vec(),
+    })
+}
+
+/// `sensor_msgs/msg/CompressedImage`.
+pub(crate) fn decode_compressed_image(data: &[u8]) -> Result<CompressedImage> {
+    let mut r = CdrReader::new(data)?;
+    let header = r.header()?;
+    let format = r.string("format")?;
+    let bytes = r.byte_seq("data")?;
+    Ok(CompressedImage {
+        header,
+        format,
+        data: bytes.to_vec(),
     })
 }
 

@@ -4,7 +4,7 @@
 
 use serde_json::{json, Map, Value};
 
-use super::{CameraInfo, Header, Latent, RawImage};
+use super::{CameraInfo, CompressedImage, Header, Latent, RawImage};
 use crate::{Error, Result};
 
 fn parse<'a>(data: &[u8], what: &str, storage: &'a mut Value) -> Result<&'a Map<String, Value>> {
@@ -134,6 +134,26 @@ pub(crate) fn decode_image(data: &[u8]) -> Result<RawImage> {
         is_bigendian: false,
         step: f.u32("step")?,
         data: pixels,
+    })
+}
+
+/// `foxglove.CompressedImage` in JSON.
+pub(crate) fn decode_compressed_image(data: &[u8]) -> Result<CompressedImage> {
+    const WHAT: &str = "foxglove.CompressedImage";
+    let mut storage = Value::Null;
+    let f = Fields {
+        obj: parse(data, WHAT, &mut storage)?,
+        what: WHAT,
+    };
+    let header = f.header()?;
+    let bytes = match f.required("data")? {
+        Value::String(s) => base64_decode(s).map_err(|e| f.err("data", e))?,
+        v => return Err(f.err("data", format!("is {}, not a base64 string", kind(v)))),
+    };
+    Ok(CompressedImage {
+        header,
+        format: f.string("format", true)?,
+        data: bytes,
     })
 }
 

@@ -18,6 +18,13 @@
 //! - `pub fn schema_for(family, kind: SchemaKind) -> (name, encoding, bytes)` giving the schema
 //!   record dce writes for an output channel, embedded from `schemas/` with include_bytes!.
 //!
+//! Compressed images (`sensor_msgs/msg/CompressedImage`, `sensor_msgs/CompressedImage`,
+//! `foxglove.CompressedImage`) are read too: [`image_channel`] says whether a channel carries
+//! raw or compressed images, [`decode_compressed_image`] reads the message and
+//! [`decode_depth_image`] turns either kind into a [`RawImage`] of depth pixels
+//! (compressedDepth PNG / RVL and 16-bit PNG depth, see [`compressed_depth`]). dce writes its own
+//! outputs for a compressed stream as raw images of the same family.
+//!
 //! Also here: `message_encoding(family, kind)` (the channel message encoding that goes with
 //! `schema_for`), and `encode_image_big_endian` / `encode_camera_info_big_endian` for tests of
 //! big-endian CDR.
@@ -27,6 +34,7 @@
 //! byte offset and the lengths involved.
 
 mod cdr;
+pub mod compressed_depth;
 mod json;
 mod protobuf;
 mod ros1;
@@ -69,6 +77,24 @@ pub struct RawImage {
     pub is_bigendian: bool,
     pub step: u32,
     pub data: Vec<u8>,
+}
+
+/// A compressed image message: `sensor_msgs/CompressedImage` (ROS 1 and ROS 2) or
+/// `foxglove.CompressedImage`; `format` as the message says it (e.g. `"16UC1; compressedDepth png"`,
+/// `"png"`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CompressedImage {
+    pub header: Header,
+    pub format: String,
+    pub data: Vec<u8>,
+}
+
+/// What an image channel carries: its wire family, and whether its messages are compressed
+/// images (whose pixels [`compressed_depth::decompress`] decodes) rather than raw ones.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ImageChannel {
+    pub family: ImageFamily,
+    pub compressed: bool,
 }
 
 /// Camera info / calibration. `k` is the row-major 3x3 camera matrix.
@@ -115,6 +141,38 @@ pub fn image_family(schema_name: &str, message_encoding: &str) -> Option<ImageFa
     }
 }
 
+/// The family of a compressed image channel (`sensor_msgs/msg/CompressedImage`,
+/// `sensor_msgs/CompressedImage`, `foxglove.CompressedImage`), from its schema name and message
+/// encoding.
+pub fn compressed_image_family(schema_name: &str, message_encoding: &str) -> Option<ImageFamily> {
+    match (schema_name, message_encoding) {
+        ("sensor_msgs/msg/CompressedImage" | "sensor_msgs/CompressedImage", "cdr") => {
+            Some(ImageFamily::Ros2Cdr)
+        }
+        ("sensor_msgs/CompressedImage" | "sensor_msgs/msg/CompressedImage", "ros1") => {
+            Some(ImageFamily::Ros1)
+        }
+        ("foxglove.CompressedImage", "protobuf") => Some(ImageFamily::FoxgloveProtobuf),
+        ("foxglove.CompressedImage", "json") => Some(ImageFamily::FoxgloveJson),
+        _ => None,
+    }
+}
+
+/// What an image channel carries (raw or compressed images, and their family); `None` when the
+/// channel is not an image dce knows.
+pub fn image_channel(schema_name: &str, message_encoding: &str) -> Option<ImageChannel> {
+    if let Some(family) = image_family(schema_name, message_encoding) {
+        return Some(ImageChannel {
+            family,
+            compressed: false,
+        });
+    }
+    compressed_image_family(schema_name, message_encoding).map(|family| ImageChannel {
+        family,
+        compressed: true,
+    })
+}
+
 /// The family of a camera info channel (`sensor_msgs/msg/CameraInfo`, `sensor_msgs/CameraInfo`,
 /// `foxglove.CameraCalibration`), from its schema name and message encoding.
 pub fn camera_info_family(schema_name: &str, message_encoding: &str) -> Option<ImageFamily> {
@@ -138,6 +196,28 @@ pub fn decode_image(family: ImageFamily, data: &[u8]) -> Result<RawImage> {
         ImageFamily::Ros1 => ros1::decode_image(data),
         ImageFamily::FoxgloveProtobuf => protobuf::decode_image(data),
         ImageFamily::FoxgloveJson => json::decode_image(data),
+    }
+}
+
+/// Decodes one compressed image message; the pixels stay compressed.
+pub fn decode_compressed_image(family: ImageFamily, data: &[u8]) -> Result<CompressedImage> {
+    match family {
+        ImageFamily::Ros2Cdr => cdr::decode_compressed_image(data),
+        ImageFamily::Ros1 => ros1::decode_compressed_image(data),
+        ImageFamily::FoxgloveProtobuf => protobuf::decode_compressed_image(data),
+        ImageFamily::FoxgloveJson => json::decode_compressed_image(data),
+    }
+}
+
+/// One image message of `channel` as a [`RawImage`]: a raw image as it is, a compressed one
+/// with its depth pixels decoded (16UC1/mono16 or 32FC1, little-endian, rows unpadded). The
+/// one place every reader of depth frames decodes them.
+pub fn decode_depth_image(channel: ImageChannel, data: &[u8]) -> Result<RawImage> {
+    if channel.compressed {
+        let message = decode_compressed_image(channel.family, data)?;
+        compressed_depth::decompress(channel.family, &message)
+    } else {
+        decode_image(channel.family, data)
     }
 }
 

@@ -10,7 +10,7 @@
 //! Unknown fields are skipped, as protobuf readers must; width/height/step are accepted as
 //! varints too (a writer with `uint32` in its schema), repeated doubles packed or not.
 
-use super::{CameraInfo, Header, RawImage};
+use super::{CameraInfo, CompressedImage, Header, RawImage};
 use crate::{Error, Result};
 
 /// One field value as it is on the wire.
@@ -215,6 +215,26 @@ pub(crate) fn decode_image(data: &[u8]) -> Result<RawImage> {
             5 => image.step = r.u32_field(value, "step")?,
             6 => image.data = r.bytes_field(value, "data")?.to_vec(),
             7 => image.header.frame_id = r.string_field(value, "frame_id")?,
+            _ => {}
+        }
+    }
+    Ok(image)
+}
+
+/// `foxglove.CompressedImage` (timestamp = 1, data = 2, format = 3, frame_id = 4).
+pub(crate) fn decode_compressed_image(data: &[u8]) -> Result<CompressedImage> {
+    let mut r = ProtoReader::new(data, "foxglove.CompressedImage");
+    let mut image = CompressedImage::default();
+    while let Some((field, value)) = r.next_field()? {
+        match field {
+            1 => {
+                let (sec, nsec) = decode_timestamp(r.bytes_field(value, "timestamp")?)?;
+                image.header.stamp_sec = sec;
+                image.header.stamp_nsec = nsec;
+            }
+            2 => image.data = r.bytes_field(value, "data")?.to_vec(),
+            3 => image.format = r.string_field(value, "format")?,
+            4 => image.header.frame_id = r.string_field(value, "frame_id")?,
             _ => {}
         }
     }

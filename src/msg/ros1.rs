@@ -1,7 +1,7 @@
 //! ROS 1 serialization: little-endian, packed (no alignment, no header), strings and
 //! variable-length arrays as a u32 count then the items, fixed arrays as the items alone.
 
-use super::{CameraInfo, Header, Latent, RawImage};
+use super::{CameraInfo, CompressedImage, Header, Latent, RawImage};
 use crate::{Error, Result};
 
 /// Bounds-checked reader over one ROS 1 message.
@@ -203,6 +203,19 @@ pub(crate) fn decode_image(data: &[u8]) -> Result<RawImage> {
         is_bigendian,
         step,
         data: pixels.to_vec(),
+    })
+}
+
+/// `sensor_msgs/CompressedImage`.
+pub(crate) fn decode_compressed_image(data: &[u8]) -> Result<CompressedImage> {
+    let mut r = Ros1Reader::new(data);
+    let header = r.header()?;
+    let format = r.string("format")?;
+    let bytes = r.byte_seq("data")?;
+    Ok(CompressedImage {
+        header,
+        format,
+        data: bytes.to_vec(),
     })
 }
 

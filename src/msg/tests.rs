@@ -908,3 +908,209 @@ fn protobuf_nanos_past_int32_are_an_error() {
         .to_string();
     assert!(e.contains("not an int32"), "{e}");
 }
+
+/// A 16-bit greyscale PNG of `values` (row order), as the png crate writes it.
+fn png16(width: u32, height: u32, values: &[u16]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let mut enc = png::Encoder::new(&mut out, width, height);
+    enc.set_color(png::ColorType::Grayscale);
+    enc.set_depth(png::BitDepth::Sixteen);
+    let mut w = enc.write_header().unwrap();
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_be_bytes()).collect();
+    w.write_image_data(&bytes).unwrap();
+    w.finish().unwrap();
+    out
+}
+
+/// compressedDepth data: the config header, then the payload.
+fn compressed_depth(kind: i32, a: f32, b: f32, payload: &[u8]) -> Vec<u8> {
+    let mut data = kind.to_le_bytes().to_vec();
+    data.extend(a.to_le_bytes());
+    data.extend(b.to_le_bytes());
+    data.extend(payload);
+    data
+}
+
+#[test]
+fn compressed_images_decode_in_every_family() {
+    let png = png16(2, 1, &[1000, 0]);
+    let data = compressed_depth(0, 0.0, 0.0, &png);
+    let format = "16UC1; compressedDepth png";
+    let h = header(3, 7, 8, "cam");
+    // ROS 2: header, format, data in CDR.
+    let mut w = cdr::CdrWriter::new(false, 64);
+    w.header(&h);
+    w.string(format);
+    w.byte_seq(&data);
+    let ros2 = w.finish();
+    // ROS 1: the same fields packed, with seq.
+    let mut w = ros1::Ros1Writer::new(64);
+    w.header(&h);
+    w.string(format);
+    w.byte_seq(&data);
+    let ros1 = w.finish();
+    let mut ros2_header = h.clone();
+    ros2_header.seq = 0;
+    for (family, bytes, want_header) in [
+        (ImageFamily::Ros2Cdr, &ros2, &ros2_header),
+        (ImageFamily::Ros1, &ros1, &h),
+    ] {
+        let c = decode_compressed_image(family, bytes).unwrap();
+        assert_eq!(
+            (&c.header, c.format.as_str(), &c.data),
+            (want_header, format, &data)
+        );
+        let channel = ImageChannel {
+            family,
+            compressed: true,
+        };
+        let raw = decode_depth_image(channel, bytes).unwrap();
+        assert_eq!(
+            (raw.width, raw.height, raw.encoding.as_str(), raw.step),
+            (2, 1, "16UC1", 4)
+        );
+        assert_eq!(raw.data, [1000u16.to_le_bytes(), [0, 0]].concat());
+        assert_eq!(&raw.header, want_header);
+        // Cut short: an error naming the field, not a panic.
+        let e = decode_depth_image(channel, &bytes[..bytes.len() - 3])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`data`"), "{e}");
+    }
+    // foxglove.CompressedImage: timestamp = 1, data = 2, format = 3, frame_id = 4.
+    let mut proto = vec![0x0a, 4, 0x08, 7, 0x10, 8];
+    proto.extend([0x12, png.len() as u8]);
+    proto.extend(&png);
+    proto.extend([0x1a, 3]);
+    proto.extend(b"png");
+    proto.extend([0x22, 3]);
+    proto.extend(b"cam");
+    let json = format!(
+        r#"{{"timestamp": {{"sec": 7, "nsec": 8}}, "frame_id": "cam", "format": "png", "data": "{}"}}"#,
+        base64_encode(&png)
+    );
+    for (family, bytes) in [
+        (ImageFamily::FoxgloveProtobuf, proto),
+        (ImageFamily::FoxgloveJson, json.into_bytes()),
+    ] {
+        let c = decode_compressed_image(family, &bytes).unwrap();
+        assert_eq!(
+            (c.format.as_str(), c.data.as_slice()),
+            ("png", png.as_slice())
+        );
+        assert_eq!(c.header, header(0, 7, 8, "cam"));
+        let raw = decode_depth_image(
+            ImageChannel {
+                family,
+                compressed: true,
+            },
+            &bytes,
+        )
+        .unwrap();
+        assert_eq!(raw.encoding, "16UC1");
+        assert_eq!(raw.data, [1000u16.to_le_bytes(), [0, 0]].concat());
+    }
+    assert_eq!(
+        image_channel("sensor_msgs/msg/CompressedImage", "cdr"),
+        Some(ImageChannel {
+            family: ImageFamily::Ros2Cdr,
+            compressed: true
+        })
+    );
+    assert_eq!(
+        image_channel("sensor_msgs/Image", "ros1"),
+        Some(ImageChannel {
+            family: ImageFamily::Ros1,
+            compressed: false
+        })
+    );
+    assert_eq!(image_channel("foxglove.CompressedVideo", "protobuf"), None);
+}
+
+#[test]
+fn inverse_depth_is_decoded_as_the_codec_does() {
+    // A = 10100, B = -1009 (depth_quantization 100, depth_max 10): q = 0 is no data.
+    let (a, b) = (10100.0f32, -1009.0f32);
+    let qs = [0u16, 1, 2000, 65535];
+    let message = CompressedImage {
+        header: Header::default(),
+        format: "32FC1; compressedDepth png".into(),
+        data: compressed_depth(0, a, b, &png16(4, 1, &qs)),
+    };
+    let raw = compressed_depth::decompress(ImageFamily::Ros2Cdr, &message).unwrap();
+    assert_eq!((raw.encoding.as_str(), raw.step), ("32FC1", 16));
+    let got: Vec<f32> = raw
+        .data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    assert!(got[0].is_nan());
+    for (g, q) in got[1..].iter().zip(&qs[1..]) {
+        assert_eq!(g.to_bits(), (a / (*q as f32 - b)).to_bits());
+    }
+    // q = 1 is depth_max: A / (1 - B) = 10.
+    assert_eq!(got[1], 10.0);
+}
+
+#[test]
+fn bad_compressed_depth_is_an_error_saying_what_is_wrong() {
+    let png = png16(2, 2, &[1, 2, 3, 4]);
+    let case = |format: &str, data: Vec<u8>| {
+        let m = CompressedImage {
+            header: Header::default(),
+            format: format.into(),
+            data,
+        };
+        compressed_depth::decompress(ImageFamily::Ros1, &m)
+            .unwrap_err()
+            .to_string()
+    };
+    let fmt = "16UC1; compressedDepth png";
+    let e = case(fmt, compressed_depth(0, 0.0, 0.0, &png[..png.len() / 2]));
+    assert!(e.contains("PNG does not decode"), "{e}");
+    let e = case(fmt, compressed_depth(3, 0.0, 0.0, &png));
+    assert!(e.contains("compression format is 3"), "{e}");
+    let e = case(fmt, vec![0; 12]);
+    assert!(e.contains("not more than the 12-byte config header"), "{e}");
+    let e = case(fmt, compressed_depth(0, 0.0, 0.0, b"not a png at all"));
+    assert!(e.contains("PNG does not decode"), "{e}");
+    let e = case(
+        "32FC1; compressedDepth png",
+        compressed_depth(0, f32::NAN, 1.0, &png),
+    );
+    assert!(e.contains("not an inverse depth quantisation"), "{e}");
+    let e = case(
+        "16UC1; compressedDepth lzw",
+        compressed_depth(0, 0.0, 0.0, &png),
+    );
+    assert!(e.contains("other than png and rvl"), "{e}");
+    // An 8-bit PNG is not depth.
+    let mut png8 = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut png8, 1, 1);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().unwrap();
+        w.write_image_data(&[9]).unwrap();
+    }
+    let e = case(fmt, compressed_depth(0, 0.0, 0.0, &png8));
+    assert!(e.contains("not 16-bit greyscale"), "{e}");
+    // RVL: a size past the cap, a zero size, a short payload.
+    let mut rvl = 70_000u32.to_le_bytes().to_vec();
+    rvl.extend(70_000u32.to_le_bytes());
+    let e = case(
+        "16UC1; compressedDepth rvl",
+        compressed_depth(0, 0.0, 0.0, &rvl),
+    );
+    assert!(e.contains("more than dce decodes"), "{e}");
+    let e = case(
+        "16UC1; compressedDepth rvl",
+        compressed_depth(0, 0.0, 0.0, &[0; 8]),
+    );
+    assert!(e.contains("no pixels"), "{e}");
+    let e = case(
+        "16UC1; compressedDepth rvl",
+        compressed_depth(0, 0.0, 0.0, &[1, 0]),
+    );
+    assert!(e.contains("8-byte size"), "{e}");
+}
