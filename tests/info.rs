@@ -87,6 +87,9 @@ fn info_json_matches_the_independent_writers() {
                 assert!(close(&s[k], &img[k]), "{name} {k}: {} vs {}", s[k], img[k]);
             }
             assert_eq!(s["intrinsics_source"], "camera_info");
+            // The interop fixtures follow the ROS convention, raw images.
+            assert_eq!(s["camera_info_rule"], "sibling", "{name}");
+            assert_eq!(s["compression"], Value::Null, "{name}");
             let times: Vec<u64> = img["frames"]
                 .as_array()
                 .unwrap()
@@ -112,6 +115,8 @@ fn info_json_matches_the_independent_writers() {
                 "cx",
                 "cy",
                 "camera_info_topic",
+                "camera_info_rule",
+                "compression",
                 "first_log_time_ns",
                 "last_log_time_ns",
                 "intrinsics_source",

@@ -9,9 +9,12 @@
 //!   "depth_streams": [{
 //!     "topic": str, "schema": str, "message_encoding": str,
 //!     "encoding": "32FC1" | "16UC1" | "mono16" | null,   (null: the first message is not depth)
+//!     "compression": str | null,  (a compressed stream's format, e.g. "16UC1; compressedDepth png")
 //!     "width": int, "height": int, "frames": int,
 //!     "fx": float, "fy": float, "cx": float, "cy": float, (for width x height; null: none)
 //!     "camera_info_topic": str | null,
+//!     "camera_info_rule": "--camera-info" | "sibling" | "child" | "common_prefix" | "frame_id"
+//!                         | "only" | null,   (which rule paired camera_info_topic)
 //!     "first_log_time_ns": int | null, "last_log_time_ns": int | null,
 //!     "intrinsics_source": "camera_info" | "--intrinsics" | "--hfov"
 //!   }],
@@ -20,8 +23,9 @@
 //! ```
 //!
 //! `channels` lists every channel of the log, depth streams included, in order of appearance.
-//! A log with no depth stream, or a depth stream without intrinsics (no camera info on its
-//! namespace and neither `--intrinsics` nor `--hfov`), is an error that says how to fix it.
+//! A log with no depth stream, or a depth stream without intrinsics (no camera info
+//! pairs with it, see `log::discovery`, and none of `--camera-info`, `--intrinsics`, `--hfov`),
+//! is an error that says how to fix it.
 
 use std::path::PathBuf;
 
@@ -46,6 +50,7 @@ fn stream_json(s: &DepthStream) -> serde_json::Value {
         "schema": s.schema,
         "message_encoding": s.message_encoding,
         "encoding": s.encoding.map(|e| e.ros_name()),
+        "compression": s.compression,
         "width": s.width,
         "height": s.height,
         "frames": s.frames,
@@ -54,6 +59,7 @@ fn stream_json(s: &DepthStream) -> serde_json::Value {
         "cx": i.map(|i| i.cx),
         "cy": i.map(|i| i.cy),
         "camera_info_topic": s.camera_info_topic,
+        "camera_info_rule": s.camera_info_rule,
         "first_log_time_ns": s.first_log_time_ns,
         "last_log_time_ns": s.last_log_time_ns,
         "intrinsics_source": s.intrinsics_source,
@@ -126,8 +132,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         println!("depth streams:");
         for s in &streams {
             println!("  {}", s.topic);
+            let compression = match &s.compression {
+                Some(f) => format!(" compressed as {f:?},"),
+                None => String::new(),
+            };
             println!(
-                "    {} ({}), {} {}x{}, {} frames, log time {} .. {} s",
+                "    {} ({}),{compression} {} {}x{}, {} frames, log time {} .. {} s",
                 s.schema,
                 s.message_encoding,
                 s.encoding.map(|e| e.ros_name()).unwrap_or("not depth"),
@@ -138,9 +148,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 seconds(s.last_log_time_ns)
             );
             if let Some(i) = &s.intrinsics {
-                let from = match &s.camera_info_topic {
-                    Some(t) => format!("camera info {t}"),
-                    None => s.intrinsics_source.clone(),
+                let from = match (&s.camera_info_topic, &s.camera_info_rule) {
+                    (Some(t), Some(rule)) => format!("camera info {t} (paired by rule: {rule})"),
+                    (Some(t), None) => format!("camera info {t}"),
+                    (None, _) => s.intrinsics_source.clone(),
                 };
                 println!(
                     "    intrinsics fx {:.3} fy {:.3} cx {:.3} cy {:.3} ({:.1} deg horizontal field of view), from {from}",

@@ -12,6 +12,11 @@ pub struct ReadArgs {
     /// Camera intrinsics in pixels, instead of the log's camera info.
     #[arg(long, value_name = "FX,FY,CX,CY", conflicts_with = "hfov")]
     pub intrinsics: Option<String>,
+    /// Take the camera intrinsics of every selected depth stream from this camera info topic
+    /// (sensor_msgs CameraInfo or foxglove.CameraCalibration), instead of pairing by topic name
+    /// and frame id.
+    #[arg(long = "camera-info", value_name = "TOPIC", conflicts_with_all = ["intrinsics", "hfov"])]
+    pub camera_info: Option<String>,
     /// Horizontal field of view in degrees (square pixels, principal point at the image centre),
     /// instead of the log's camera info.
     #[arg(long, value_name = "DEG")]
@@ -43,6 +48,7 @@ impl ReadArgs {
             limits: ctx.limits,
             depth_topics: self.depth_topics.clone(),
             intrinsics,
+            camera_info: self.camera_info.clone(),
             recover: ctx.recover,
             strict: ctx.strict,
         })

@@ -6,17 +6,36 @@
 //! are dce's own outputs and are not depth streams (read them with `Log::image_frames`).
 //! `--depth-topic T` (repeatable) reads exactly the named topics instead.
 //!
-//! **Camera info pairing (the longest common prefix rule).** The namespace of a topic is the
-//! topic without its last `/`-separated name: `/cam/depth/image_raw` -> `/cam/depth`,
-//! `/cam/depth/camera_info` -> `/cam/depth`, `/cam/camera_info` -> `/cam`. A camera info channel
-//! (`sensor_msgs/msg/CameraInfo`, `sensor_msgs/CameraInfo`, `foxglove.CameraCalibration`, usually
-//! on `<ns>/camera_info` or `<ns>/calibration`) belongs to a depth topic when its namespace is a
-//! whole-name prefix of the depth topic's namespace; among those the one with the longest
-//! namespace wins (then a topic ending in `camera_info`, then `calibration`, then the first by
-//! name). So `/cam/depth/image_raw` pairs with `/cam/depth/camera_info` if there is one, else
-//! with `/cam/camera_info`, never with `/cam/color/camera_info`. Each frame takes the camera
-//! info nearest to it in log time, scaled when the camera info's size differs from the image.
-//! `--intrinsics fx,fy,cx,cy` or `--hfov DEG` win over any camera info.
+//! Compressed image channels (`sensor_msgs/msg/CompressedImage`, `sensor_msgs/CompressedImage`,
+//! `foxglove.CompressedImage`) are depth streams the same way, when their first messages decode
+//! to depth (compressedDepth PNG or RVL, 16-bit PNG; see `msg::compressed_depth`).
+//!
+//! **Camera info pairing.** A camera info channel is one of `sensor_msgs/msg/CameraInfo`,
+//! `sensor_msgs/CameraInfo`, `foxglove.CameraCalibration`, named freely. The namespace of a topic
+//! is the topic without its last `/`-separated name (`/cam/depth/image_raw` -> `/cam/depth`).
+//! Pairing looks at the image topic less a derived suffix (`/collision`, `/collision_recon`:
+//! dce's outputs take their source's camera info) and an image_transport suffix
+//! (`/compressedDepth`, `/compressed`: the camera info sits beside the base topic). The rules, in
+//! order, the first that picks exactly one topic wins ([`PairingRule`], which `dce info` reports):
+//! 1. `--camera-info TOPIC`: that topic, for every selected stream.
+//! 2. sibling: a camera info in the image's namespace (the ROS convention:
+//!    `/cam/depth/image_raw` + `/cam/depth/camera_info`).
+//! 3. child: a camera info directly under the image topic (`/depth` + `/depth/calibration`, as
+//!    Foxglove's SDK examples name them).
+//! 4. common prefix: the camera info whose namespace shares the most leading names (at least
+//!    one) with the image's (RealSense Viewer's `/device_0/sensor_0/Depth_0/image/data` +
+//!    `/device_0/sensor_0/Depth_0/info/camera_info`, not Color_0's); on a tie, one whose namespace
+//!    is the shared prefix itself (`/cam/camera_info` for `/cam/depth/image_raw`, not
+//!    `/cam/color/camera_info`).
+//! 5. frame id: the camera info whose header `frame_id` is the image's.
+//! 6. only: the log's only camera info topic.
+//!
+//! Within a rule, a topic named exactly `camera_info`, then `calibration`, then ending in either,
+//! beats other names; candidates still tied leave the rule undecided (the next rule may decide;
+//! if none does, the error lists them and says to pass `--camera-info`). Only topics with a
+//! usable message are candidates. Each frame takes the camera info nearest to it in log time,
+//! scaled when the camera info's size differs from the image. `--intrinsics fx,fy,cx,cy` or
+//! `--hfov DEG` win over any camera info.
 
 use std::sync::Arc;
 
@@ -24,11 +43,14 @@ use super::scan::{CameraTrack, ImageMeta, Scan};
 use super::{DepthStream, IntrinsicsOverride, ReadOptions};
 use crate::camera::Intrinsics;
 use crate::depth::PixelEncoding;
-use crate::msg::ImageFamily;
+use crate::msg::{ImageChannel, ImageFamily};
 use crate::{Error, Result};
 
 /// Topic suffixes of dce's own image outputs, which discovery skips.
 pub const DERIVED_IMAGE_SUFFIXES: [&str; 2] = ["/collision", "/collision_recon"];
+
+/// Topic suffixes image_transport gives a compressed stream of a base topic.
+pub const TRANSPORT_SUFFIXES: [&str; 2] = ["/compressedDepth", "/compressed"];
 
 /// Where a stream's intrinsics come from.
 #[derive(Debug, Clone)]
@@ -36,6 +58,7 @@ pub(crate) enum IntrinsicsPlan {
     Override(IntrinsicsOverride),
     CameraInfo {
         topic: String,
+        rule: PairingRule,
         track: Arc<CameraTrack>,
     },
     Missing {
@@ -90,6 +113,14 @@ impl IntrinsicsPlan {
             _ => None,
         }
     }
+
+    /// The rule that paired the camera info ([`PairingRule::as_str`]), if one did.
+    pub fn camera_info_rule(&self) -> Option<PairingRule> {
+        match self {
+            IntrinsicsPlan::CameraInfo { rule, .. } => Some(*rule),
+            _ => None,
+        }
+    }
 }
 
 /// An image topic to read frames from, with everything needed to decode them.
@@ -98,6 +129,8 @@ pub(crate) struct StreamPlan {
     pub topic: String,
     pub channel_ids: Vec<u16>,
     pub family: ImageFamily,
+    /// Compressed image messages (decoded by `msg::decode_depth_image`), not raw ones.
+    pub compressed: bool,
     pub schema: String,
     pub message_encoding: String,
     pub meta: std::result::Result<ImageMeta, String>,
@@ -108,10 +141,23 @@ pub(crate) struct StreamPlan {
 }
 
 impl StreamPlan {
+    /// What the stream's messages are, for `msg::decode_depth_image`.
+    pub fn image_channel(&self) -> ImageChannel {
+        ImageChannel {
+            family: self.family,
+            compressed: self.compressed,
+        }
+    }
+
     pub fn to_stream(&self) -> DepthStream {
-        let (width, height, encoding) = match &self.meta {
-            Ok(m) => (m.width, m.height, PixelEncoding::from_ros(&m.encoding)),
-            Err(_) => (0, 0, None),
+        let (width, height, encoding, compression) = match &self.meta {
+            Ok(m) => (
+                m.width,
+                m.height,
+                PixelEncoding::from_ros(&m.encoding),
+                m.compression.clone(),
+            ),
+            Err(_) => (0, 0, None, None),
         };
         DepthStream {
             topic: self.topic.clone(),
@@ -119,6 +165,7 @@ impl StreamPlan {
             message_encoding: self.message_encoding.clone(),
             family: self.family,
             encoding,
+            compression,
             width,
             height,
             frames: self.frames,
@@ -133,6 +180,10 @@ impl StreamPlan {
             },
             intrinsics_source: self.intrinsics.source().to_string(),
             camera_info_topic: self.intrinsics.camera_info_topic(),
+            camera_info_rule: self
+                .intrinsics
+                .camera_info_rule()
+                .map(|r| r.as_str().to_string()),
         }
     }
 
@@ -151,88 +202,294 @@ impl StreamPlan {
     }
 }
 
+/// Which rule paired a depth stream with its camera info (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PairingRule {
+    /// `--camera-info TOPIC`.
+    Explicit,
+    Sibling,
+    Child,
+    CommonPrefix,
+    FrameId,
+    Only,
+}
+
+impl PairingRule {
+    /// The name `dce info` prints.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PairingRule::Explicit => "--camera-info",
+            PairingRule::Sibling => "sibling",
+            PairingRule::Child => "child",
+            PairingRule::CommonPrefix => "common_prefix",
+            PairingRule::FrameId => "frame_id",
+            PairingRule::Only => "only",
+        }
+    }
+}
+
+/// A camera info topic of the log, the `frame_id` of its messages, and whether it has a usable
+/// message (only those pair).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CameraCandidate<'a> {
+    pub topic: &'a str,
+    pub frame_id: Option<&'a str>,
+    pub usable: bool,
+}
+
+/// What the pairing rules decided for one image topic.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Pairing<'a> {
+    Paired {
+        topic: &'a str,
+        rule: PairingRule,
+    },
+    /// No rule picked exactly one topic; `rule` is the first that found several equally good.
+    Ambiguous {
+        rule: PairingRule,
+        topics: Vec<&'a str>,
+    },
+    Unpaired,
+}
+
+/// The `/`-separated names of a topic.
+fn names(topic: &str) -> Vec<&str> {
+    topic.split('/').filter(|s| !s.is_empty()).collect()
+}
+
 /// The `/`-separated names of a topic's namespace (all but the last name).
 fn namespace(topic: &str) -> Vec<&str> {
-    let mut names: Vec<&str> = topic.split('/').filter(|s| !s.is_empty()).collect();
+    let mut names = names(topic);
     names.pop();
     names
 }
 
-/// The camera info topic for `depth_topic` by the longest common prefix rule (module docs), among
-/// `candidates`; `None` when no candidate's namespace is a prefix of the depth topic's.
-pub fn pair_camera_info<'a>(
-    depth_topic: &str,
-    candidates: impl IntoIterator<Item = &'a str>,
-) -> Option<&'a str> {
-    let ns = namespace(depth_topic);
-    let rank = |t: &str| {
-        if t.ends_with("camera_info") {
-            0
-        } else if t.ends_with("calibration") {
-            1
-        } else {
-            2
+/// The topic whose camera info an image topic takes: less a derived suffix (dce's outputs have
+/// their source's), then less an image_transport suffix (camera info sits beside the base topic).
+fn pairing_topic(topic: &str) -> &str {
+    let mut t = topic;
+    if let Some(base) = DERIVED_IMAGE_SUFFIXES
+        .iter()
+        .find_map(|s| t.strip_suffix(s))
+    {
+        t = base;
+    }
+    if let Some(base) = TRANSPORT_SUFFIXES.iter().find_map(|s| t.strip_suffix(s)) {
+        if !base.is_empty() {
+            t = base;
         }
-    };
-    candidates
-        .into_iter()
-        .filter(|c| {
-            let cns = namespace(c);
-            cns.len() <= ns.len() && cns[..] == ns[..cns.len()]
-        })
-        .min_by(|a, b| {
-            namespace(b)
-                .len()
-                .cmp(&namespace(a).len())
-                .then(rank(a).cmp(&rank(b)))
-                .then(a.cmp(b))
-        })
+    }
+    t
 }
 
-fn plan_intrinsics(scan: &Scan, topic: &str, over: IntrinsicsOverride) -> IntrinsicsPlan {
+/// How conventional a camera info topic's last name is: lower is better.
+fn name_rank(topic: &str) -> u8 {
+    match names(topic).last().copied().unwrap_or("") {
+        "camera_info" => 0,
+        "calibration" => 1,
+        n if n.ends_with("camera_info") => 2,
+        n if n.ends_with("calibration") => 3,
+        _ => 4,
+    }
+}
+
+/// The candidates with the lowest `key`; `None` when there are none.
+fn best_by<'a, K: Ord>(
+    candidates: impl Iterator<Item = &'a str>,
+    key: impl Fn(&str) -> K,
+) -> Option<Vec<&'a str>> {
+    let mut best: Option<(K, Vec<&'a str>)> = None;
+    for c in candidates {
+        let k = key(c);
+        match &mut best {
+            Some((bk, list)) if k == *bk => list.push(c),
+            Some((bk, _)) if k > *bk => {}
+            _ => best = Some((k, vec![c])),
+        }
+    }
+    best.map(|(_, mut list)| {
+        list.sort_unstable();
+        list.dedup();
+        list
+    })
+}
+
+/// The camera info topic for `image_topic` (whose first message has header `frame_id`) among
+/// `candidates`, by the rules of the module docs after `--camera-info`.
+pub fn pair_camera_info<'a>(
+    image_topic: &str,
+    frame_id: Option<&str>,
+    candidates: &[CameraCandidate<'a>],
+) -> Pairing<'a> {
+    let base = pairing_topic(image_topic);
+    let (ns, own) = (namespace(base), names(base));
+    let usable = || candidates.iter().filter(|c| c.usable);
+    let topics = || usable().map(|c| c.topic);
+    let mut first_tie: Option<(PairingRule, Vec<&'a str>)> = None;
+    let mut decide = |rule: PairingRule, found: Option<Vec<&'a str>>| match found {
+        Some(list) if list.len() == 1 => Some(Pairing::Paired {
+            topic: list[0],
+            rule,
+        }),
+        Some(list) => {
+            first_tie.get_or_insert((rule, list));
+            None
+        }
+        None => None,
+    };
+    let sibling = best_by(topics().filter(|c| namespace(c) == ns), name_rank);
+    if let Some(p) = decide(PairingRule::Sibling, sibling) {
+        return p;
+    }
+    let child = best_by(topics().filter(|c| namespace(c) == own), name_rank);
+    if let Some(p) = decide(PairingRule::Child, child) {
+        return p;
+    }
+    let shared = |c: &str| {
+        namespace(c)
+            .iter()
+            .zip(&ns)
+            .take_while(|(a, b)| a == b)
+            .count()
+    };
+    let prefix = best_by(topics().filter(|c| shared(c) > 0), |c| {
+        let k = shared(c);
+        // Most shared names; then a namespace that is the shared prefix itself; then the name.
+        (std::cmp::Reverse(k), namespace(c).len() != k, name_rank(c))
+    });
+    if let Some(p) = decide(PairingRule::CommonPrefix, prefix) {
+        return p;
+    }
+    if let Some(frame) = frame_id.filter(|f| !f.is_empty()) {
+        let same = best_by(
+            usable()
+                .filter(|c| c.frame_id == Some(frame))
+                .map(|c| c.topic),
+            |_| (),
+        );
+        if let Some(p) = decide(PairingRule::FrameId, same) {
+            return p;
+        }
+    }
+    // The log's only camera info topic, counting those without usable messages: with two, one
+    // of them broken, which one the image wants is unknown.
+    if let [only] = candidates {
+        if only.usable {
+            return Pairing::Paired {
+                topic: only.topic,
+                rule: PairingRule::Only,
+            };
+        }
+    }
+    match first_tie {
+        Some((rule, topics)) => Pairing::Ambiguous { rule, topics },
+        None => Pairing::Unpaired,
+    }
+}
+
+/// The frame id of the first decodable image of a topic's channels.
+fn image_frame_id<'a>(scan: &'a Scan, ids: &[u16]) -> Option<&'a str> {
+    ids.iter().find_map(|id| match scan.image_meta.get(id) {
+        Some(Ok(m)) => Some(m.frame_id.as_str()),
+        _ => None,
+    })
+}
+
+fn plan_intrinsics(
+    scan: &Scan,
+    topic: &str,
+    ids: &[u16],
+    over: IntrinsicsOverride,
+    camera_info: Option<&str>,
+) -> IntrinsicsPlan {
     if over != IntrinsicsOverride::FromLog {
         return IntrinsicsPlan::Override(over);
     }
-    let usable = scan
+    let list =
+        |topics: &mut dyn Iterator<Item = &String>| topics.cloned().collect::<Vec<_>>().join(", ");
+    if let Some(t) = camera_info {
+        let reason = match scan.camera.get(t) {
+            Some(track) if !track.runs.is_empty() => {
+                return IntrinsicsPlan::CameraInfo {
+                    topic: t.to_string(),
+                    rule: PairingRule::Explicit,
+                    track: Arc::new(track.clone()),
+                }
+            }
+            Some(track) => match &track.first_problem {
+                Some(p) if track.messages > 0 => {
+                    format!("--camera-info {t} has no usable message ({p})")
+                }
+                _ => format!("--camera-info {t} has no messages"),
+            },
+            None if scan.camera.is_empty() => format!(
+                "--camera-info {t} is not a camera info topic, and the log has none                  (sensor_msgs CameraInfo or foxglove.CameraCalibration)"
+            ),
+            None => format!(
+                "--camera-info {t} is not a camera info topic of the log (camera info topics: {})",
+                list(&mut scan.camera.keys())
+            ),
+        };
+        return IntrinsicsPlan::Missing { reason };
+    }
+    let frame_id = image_frame_id(scan, ids);
+    let mut candidates: Vec<CameraCandidate<'_>> = scan
         .camera
         .iter()
-        .filter(|(_, t)| !t.runs.is_empty())
-        .map(|(k, _)| k.as_str());
-    if let Some(t) = pair_camera_info(topic, usable) {
-        return IntrinsicsPlan::CameraInfo {
-            topic: t.to_string(),
-            track: Arc::new(scan.camera[t].clone()),
-        };
-    }
-    let any = scan.camera.keys().map(String::as_str);
-    let reason = match pair_camera_info(topic, any) {
-        Some(t) => {
-            let track = &scan.camera[t];
-            match &track.first_problem {
-                Some(p) if track.messages > 0 => {
-                    format!("its camera info {t} has no usable message ({p})")
+        .map(|(k, t)| CameraCandidate {
+            topic: k.as_str(),
+            frame_id: t.frame_id.as_deref(),
+            usable: !t.runs.is_empty(),
+        })
+        .collect();
+    let tie = match pair_camera_info(topic, frame_id, &candidates) {
+        Pairing::Paired { topic: t, rule } => {
+            return IntrinsicsPlan::CameraInfo {
+                topic: t.to_string(),
+                rule,
+                track: Arc::new(scan.camera[t].clone()),
+            };
+        }
+        Pairing::Ambiguous { rule, topics } => Some((rule, topics)),
+        Pairing::Unpaired => None,
+    };
+    let reason = if let Some((rule, topics)) = tie {
+        format!(
+            "its camera info is ambiguous: {} pair equally well by the {} rule and no later rule decides;              pass --camera-info TOPIC",
+            topics.join(", "),
+            rule.as_str()
+        )
+    } else if scan.camera.is_empty() {
+        "the log has no camera info (sensor_msgs CameraInfo or foxglove.CameraCalibration)"
+            .to_string()
+    } else {
+        // Would a topic without usable messages have paired? Say what is wrong with it.
+        candidates.iter_mut().for_each(|c| c.usable = true);
+        match pair_camera_info(topic, frame_id, &candidates) {
+            Pairing::Paired { topic: t, .. } => {
+                let track = &scan.camera[t];
+                match &track.first_problem {
+                    Some(p) if track.messages > 0 => {
+                        format!("its camera info {t} has no usable message ({p})")
+                    }
+                    _ => format!("its camera info topic {t} has no messages"),
                 }
-                _ => format!("its camera info topic {t} has no messages"),
             }
+            _ => format!(
+                "no camera info pairs with it by topic name or frame id (camera info topics: {});                  pass --camera-info TOPIC",
+                list(&mut scan.camera.keys())
+            ),
         }
-        None if scan.camera.is_empty() => {
-            "the log has no camera info (sensor_msgs CameraInfo or foxglove.CameraCalibration)"
-                .to_string()
-        }
-        None => format!(
-            "no camera info on its namespace (camera info topics: {})",
-            scan.camera.keys().cloned().collect::<Vec<_>>().join(", ")
-        ),
     };
     IntrinsicsPlan::Missing { reason }
 }
 
 /// Image topics of the log with their channel ids, in order of first appearance.
-fn image_topics(scan: &Scan) -> Vec<(String, Vec<u16>, ImageFamily)> {
-    let mut out: Vec<(String, Vec<u16>, ImageFamily)> = Vec::new();
+fn image_topics(scan: &Scan) -> Vec<(String, Vec<u16>, ImageChannel)> {
+    let mut out: Vec<(String, Vec<u16>, ImageChannel)> = Vec::new();
     for id in &scan.channel_order {
         let ch = &scan.channels[id];
-        let Some(family) = scan.image_family(ch) else {
+        let Some(family) = scan.image_channel(ch) else {
             continue;
         };
         match out.iter_mut().find(|(t, _, _)| *t == ch.topic) {
@@ -247,8 +504,8 @@ fn plan_for(
     scan: &Scan,
     topic: &str,
     ids: &[u16],
-    family: ImageFamily,
-    over: IntrinsicsOverride,
+    image: ImageChannel,
+    opts: &ReadOptions,
 ) -> StreamPlan {
     let first = &scan.channels[&ids[0]];
     let mut frames = 0;
@@ -275,14 +532,21 @@ fn plan_for(
     StreamPlan {
         topic: topic.to_string(),
         channel_ids: ids.to_vec(),
-        family,
+        family: image.family,
+        compressed: image.compressed,
         schema: scan.schema_name(first).to_string(),
         message_encoding: first.message_encoding.clone(),
         meta,
         frames,
         first_ns,
         last_ns,
-        intrinsics: plan_intrinsics(scan, topic, over),
+        intrinsics: plan_intrinsics(
+            scan,
+            topic,
+            ids,
+            opts.intrinsics,
+            opts.camera_info.as_deref(),
+        ),
     }
 }
 
@@ -324,7 +588,7 @@ pub(crate) fn depth_plans(
         if DERIVED_IMAGE_SUFFIXES.iter().any(|s| topic.ends_with(s)) {
             continue;
         }
-        let plan = plan_for(scan, &topic, &ids, family, opts.intrinsics);
+        let plan = plan_for(scan, &topic, &ids, family, opts);
         if matches!(&plan.meta, Ok(m) if PixelEncoding::from_ros(&m.encoding).is_some()) {
             out.push(plan);
         }
@@ -368,9 +632,7 @@ pub(crate) fn image_plans(
     let mut out = Vec::new();
     for t in topics {
         match all.iter().find(|(topic, _, _)| topic == t) {
-            Some((topic, ids, family)) => {
-                out.push(plan_for(scan, topic, ids, *family, opts.intrinsics))
-            }
+            Some((topic, ids, family)) => out.push(plan_for(scan, topic, ids, *family, opts)),
             None => {
                 let why = match scan.channels.values().find(|c| &c.topic == t) {
                     Some(c) => format!(
@@ -402,8 +664,28 @@ pub(crate) fn image_plans(
 mod tests {
     use super::*;
 
+    fn named<'a>(topics: &[&'a str]) -> Vec<CameraCandidate<'a>> {
+        topics
+            .iter()
+            .map(|t| CameraCandidate {
+                topic: t,
+                frame_id: None,
+                usable: true,
+            })
+            .collect()
+    }
+
+    fn pair<'a>(image: &str, topics: &[&'a str]) -> Pairing<'a> {
+        pair_camera_info(image, None, &named(topics))
+    }
+
+    fn paired(topic: &str, rule: PairingRule) -> Pairing<'_> {
+        Pairing::Paired { topic, rule }
+    }
+
     #[test]
-    fn camera_info_pairs_by_longest_namespace_prefix() {
+    fn sibling_then_child_then_common_prefix() {
+        use PairingRule::*;
         let c = [
             "/cam/camera_info",
             "/cam/depth/camera_info",
@@ -411,38 +693,115 @@ mod tests {
             "/other/camera_info",
         ];
         assert_eq!(
-            pair_camera_info("/cam/depth/image_raw", c),
-            Some("/cam/depth/camera_info")
+            pair("/cam/depth/image_raw", &c),
+            paired("/cam/depth/camera_info", Sibling)
         );
+        // An ancestor's camera info beats a cousin's with the same shared prefix.
         assert_eq!(
-            pair_camera_info(
+            pair(
                 "/cam/depth/image_raw",
-                ["/cam/camera_info", "/cam/color/camera_info"]
+                &["/cam/camera_info", "/cam/color/camera_info"]
             ),
-            Some("/cam/camera_info")
+            paired("/cam/camera_info", CommonPrefix)
         );
         assert_eq!(
-            pair_camera_info("/cam/image", ["/cam/calibration", "/cam/camera_info"]),
-            Some("/cam/camera_info")
+            pair("/cam/image", &["/cam/calibration", "/cam/camera_info"]),
+            paired("/cam/camera_info", Sibling)
+        );
+        // Foxglove's layout: the calibration under the image topic.
+        assert_eq!(
+            pair("/depth", &["/depth/calibration", "/color/calibration"]),
+            paired("/depth/calibration", Child)
+        );
+        // Root topics are siblings.
+        assert_eq!(
+            pair("depth", &["camera_info", "x/camera_info"]),
+            paired("camera_info", Sibling)
+        );
+        // Derived and image_transport topics pair as their base topic does.
+        assert_eq!(
+            pair("/cam/depth/image_raw/collision", &c),
+            paired("/cam/depth/camera_info", Sibling)
         );
         assert_eq!(
-            pair_camera_info("/cam/image", ["/cam/calibration"]),
-            Some("/cam/calibration")
+            pair("/cam/depth/image_raw/compressedDepth", &c),
+            paired("/cam/depth/camera_info", Sibling)
         );
         assert_eq!(
-            pair_camera_info("/cam/depth/image_raw", ["/cam/color/camera_info"]),
-            None
+            pair("/cam/depth/image_raw/compressedDepth/collision", &c),
+            paired("/cam/depth/camera_info", Sibling)
         );
-        // A topic at the root pairs with a root camera info; derived topics find their source's.
+        // Whole names only: /cam2 shares nothing with /cam.
         assert_eq!(
-            pair_camera_info("depth", ["camera_info"]),
-            Some("camera_info")
+            pair("/cam2/depth", &["/cam/camera_info", "/x/camera_info"]),
+            Pairing::Unpaired
+        );
+    }
+
+    #[test]
+    fn realsense_depth_pairs_with_its_own_sensor_not_colour_or_infrared() {
+        let c = [
+            "/device_0/sensor_1/Color_0/info/camera_info",
+            "/device_0/sensor_0/Infrared_1/info/camera_info",
+            "/device_0/sensor_0/Depth_0/info/camera_info",
+        ];
+        assert_eq!(
+            pair("/device_0/sensor_0/Depth_0/image/data", &c),
+            paired(
+                "/device_0/sensor_0/Depth_0/info/camera_info",
+                PairingRule::CommonPrefix
+            )
+        );
+    }
+
+    #[test]
+    fn frame_id_then_the_only_camera_info_then_ambiguity() {
+        let mut c = named(&["/calib/front", "/calib/rear"]);
+        c[0].frame_id = Some("front_optical");
+        c[1].frame_id = Some("rear_optical");
+        assert_eq!(
+            pair_camera_info("/robot/depth", Some("rear_optical"), &c),
+            paired("/calib/rear", PairingRule::FrameId)
         );
         assert_eq!(
-            pair_camera_info("/cam/depth/image_raw/collision", c),
-            Some("/cam/depth/camera_info")
+            pair_camera_info("/robot/depth", Some("elsewhere"), &c),
+            Pairing::Unpaired
         );
-        // Whole names only: /cam2 is not inside /cam.
-        assert_eq!(pair_camera_info("/cam2/depth", ["/cam/camera_info"]), None);
+        assert_eq!(
+            pair("/depth_raw", &["/sensors/params"]),
+            paired("/sensors/params", PairingRule::Only)
+        );
+        // Two cousins tie on the shared prefix; no frame id decides.
+        assert_eq!(
+            pair(
+                "/cam/depth/image_raw",
+                &["/cam/ir/camera_info", "/cam/color/camera_info"]
+            ),
+            Pairing::Ambiguous {
+                rule: PairingRule::CommonPrefix,
+                topics: vec!["/cam/color/camera_info", "/cam/ir/camera_info"]
+            }
+        );
+        // A frame id breaks the tie.
+        let mut tied = named(&["/cam/ir/camera_info", "/cam/color/camera_info"]);
+        tied[0].frame_id = Some("depth_optical");
+        assert_eq!(
+            pair_camera_info("/cam/depth/image_raw", Some("depth_optical"), &tied),
+            paired("/cam/ir/camera_info", PairingRule::FrameId)
+        );
+    }
+
+    #[test]
+    fn topics_without_usable_messages_do_not_pair() {
+        let mut c = named(&["/cam/depth/camera_info", "/elsewhere/camera_info"]);
+        c[0].usable = false;
+        // The sibling is broken, the other is not "the only one": no pairing.
+        assert_eq!(
+            pair_camera_info("/cam/depth/image_raw", None, &c),
+            Pairing::Unpaired
+        );
+        let mut one = named(&["/x/camera_info"]);
+        one[0].usable = false;
+        assert_eq!(pair_camera_info("/d", None, &one), Pairing::Unpaired);
     }
 }

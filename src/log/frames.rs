@@ -30,7 +30,7 @@ pub(crate) fn decode(p: &PendingFrame<'_>, limits: RangeLimits) -> FrameItem {
         log_time_ns: p.log_time_ns,
         reason,
     };
-    let raw = match msg::decode_image(p.plan.family, p.data) {
+    let raw = match msg::decode_depth_image(p.plan.image_channel(), p.data) {
         Ok(r) => r,
         Err(e) => return skipped(format!("the image message does not decode: {e}")),
     };

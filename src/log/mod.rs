@@ -40,7 +40,7 @@
 //!   `Error::Log` naming the file, the byte offset and the chunk; with `recover` the reader goes
 //!   past damaged chunks and records and `Log::lost()` / `RewriteSummary::lost` say what was lost.
 //! - Per-frame problems (undecodable message, not a depth encoding, data shorter than
-//!   step x height) are `FrameItem::Skipped`; with `ReadOptions::strict` they are errors.
+//!   step x height, compressed data that does not decompress) are `FrameItem::Skipped`; with `ReadOptions::strict` they are errors.
 //! - Memory: one chunk (decompressed) per reader, and no record or chunk above 1 GiB is read.
 
 use std::borrow::Cow;
@@ -91,6 +91,9 @@ pub struct ReadOptions {
     /// Depth topics to read; empty means every depth stream found.
     pub depth_topics: Vec<String>,
     pub intrinsics: IntrinsicsOverride,
+    /// `--camera-info TOPIC`: the camera info every selected stream takes, instead of pairing
+    /// by the rules of [`discovery`].
+    pub camera_info: Option<String>,
     /// Go past damaged chunks and records instead of stopping at the first.
     pub recover: bool,
     /// Per-frame problems are errors instead of [`FrameItem::Skipped`] (`--strict`).
@@ -121,6 +124,9 @@ pub struct DepthStream {
     pub message_encoding: String,
     pub family: ImageFamily,
     pub encoding: Option<PixelEncoding>,
+    /// The `format` of a compressed stream (e.g. `"16UC1; compressedDepth png"`); `None` for raw
+    /// images.
+    pub compression: Option<String>,
     pub width: u32,
     pub height: u32,
     pub frames: u64,
@@ -130,6 +136,9 @@ pub struct DepthStream {
     /// "camera_info", "--intrinsics", "--hfov" or "none".
     pub intrinsics_source: String,
     pub camera_info_topic: Option<String>,
+    /// Which rule paired `camera_info_topic` (`"--camera-info"`, `"sibling"`, `"child"`,
+    /// `"common_prefix"`, `"frame_id"`, `"only"`; see [`discovery`]).
+    pub camera_info_rule: Option<String>,
 }
 
 /// A channel of a log with its message count.

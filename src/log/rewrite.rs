@@ -623,7 +623,10 @@ impl State<'_> {
             .and_then(|c| self.source_schema.get(c))
             .copied()
             .unwrap_or(0);
-        let (schema_id, message_encoding) = if kind == SchemaKind::Image && source_schema != 0 {
+        // A raw stream's derived images reuse its image schema; a compressed stream's are raw
+        // images of its family, with dce's schema for them.
+        let reuse = kind == SchemaKind::Image && source_schema != 0 && !plan.compressed;
+        let (schema_id, message_encoding) = if reuse {
             (source_schema, plan.message_encoding.clone())
         } else {
             let (name, encoding, data) = msg::schema_for(plan.family, kind);

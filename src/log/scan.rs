@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use super::reader::{Group, GroupKind, RecordStream, MESSAGES_PER_PSEUDO_CHUNK};
 use super::records::Rec;
 use crate::camera::Intrinsics;
-use crate::msg::{self, ImageFamily};
+use crate::msg::{self, ImageChannel, ImageFamily};
 use crate::{Error, Result};
 
 /// A schema record.
@@ -44,7 +44,12 @@ pub(crate) struct ChannelStats {
 pub(crate) struct ImageMeta {
     pub width: u32,
     pub height: u32,
+    /// The pixel encoding (of the decoded pixels, for a compressed image).
     pub encoding: String,
+    /// The header's frame id, for pairing with camera info by frame.
+    pub frame_id: String,
+    /// The `format` of a compressed image (e.g. `"16UC1; compressedDepth png"`); `None` for raw.
+    pub compression: Option<String>,
 }
 
 /// Consecutive camera info messages with the same intrinsics (width/height as the camera info
@@ -63,6 +68,8 @@ pub(crate) struct CameraTrack {
     pub messages: u64,
     pub unusable: u64,
     pub first_problem: Option<String>,
+    /// The frame id of the first usable message, for pairing by frame.
+    pub frame_id: Option<String>,
 }
 
 impl CameraTrack {
@@ -127,10 +134,10 @@ pub(crate) struct Scan {
 }
 
 impl Scan {
-    /// The image family of a channel, when its schema is an image dce reads.
-    pub fn image_family(&self, channel: &ChannelInfo) -> Option<ImageFamily> {
+    /// What an image channel carries, when its schema is an image (raw or compressed) dce reads.
+    pub fn image_channel(&self, channel: &ChannelInfo) -> Option<ImageChannel> {
         let schema = self.schemas.get(&channel.schema_id)?;
-        msg::image_family(&schema.name, &channel.message_encoding)
+        msg::image_channel(&schema.name, &channel.message_encoding)
     }
 
     /// The schema name of a channel ("" when it has none).
@@ -175,7 +182,7 @@ struct Builder {
     open_run: bool,
     peek_tries: BTreeMap<u16, u32>,
     unknown_channel_messages: BTreeMap<u16, u64>,
-    image_family: BTreeMap<u16, Option<ImageFamily>>,
+    image_channel: BTreeMap<u16, Option<ImageChannel>>,
     camera_family: BTreeMap<u16, Option<ImageFamily>>,
 }
 
@@ -192,7 +199,7 @@ pub(crate) fn build(
         open_run: false,
         peek_tries: BTreeMap::new(),
         unknown_channel_messages: BTreeMap::new(),
-        image_family: BTreeMap::new(),
+        image_channel: BTreeMap::new(),
         camera_family: BTreeMap::new(),
     };
     while let Some(group) = stream.next_group() {
@@ -370,12 +377,12 @@ impl Builder {
                         let image = scan
                             .schemas
                             .get(&schema_id)
-                            .and_then(|s| msg::image_family(&s.name, &c.message_encoding));
+                            .and_then(|s| msg::image_channel(&s.name, &c.message_encoding));
                         let camera = scan
                             .schemas
                             .get(&schema_id)
                             .and_then(|s| msg::camera_info_family(&s.name, &c.message_encoding));
-                        self.image_family.insert(id, image);
+                        self.image_channel.insert(id, image);
                         self.camera_family.insert(id, camera);
                         if camera.is_some() {
                             scan.camera.entry(c.topic.clone()).or_default();
@@ -412,19 +419,13 @@ impl Builder {
                         None => seg.counts.push((channel_id, 1)),
                     }
                 }
-                if let Some(Some(family)) = self.image_family.get(&channel_id) {
+                if let Some(Some(image)) = self.image_channel.get(&channel_id) {
                     let tries = self.peek_tries.entry(channel_id).or_default();
                     let have = matches!(scan.image_meta.get(&channel_id), Some(Ok(_)));
                     if !have && *tries < IMAGE_PEEK_TRIES {
                         *tries += 1;
-                        let meta = msg::decode_image(*family, &data)
-                            .map(|img| ImageMeta {
-                                width: img.width,
-                                height: img.height,
-                                encoding: img.encoding,
-                            })
-                            .map_err(|e| e.to_string());
-                        scan.image_meta.insert(channel_id, meta);
+                        scan.image_meta
+                            .insert(channel_id, peek_image(*image, &data));
                     }
                 }
                 if let Some(Some(family)) = self.camera_family.get(&channel_id) {
@@ -433,17 +434,22 @@ impl Builder {
                     track.messages += 1;
                     match msg::decode_camera_info(*family, &data)
                         .map_err(|e| e.to_string())
-                        .and_then(|info| intrinsics_of(&info))
+                        .and_then(|info| intrinsics_of(&info).map(|i| (i, info.header.frame_id)))
                     {
-                        Ok(intr) => match track.runs.last_mut() {
+                        Ok((intr, frame_id)) => match track.runs.last_mut() {
                             Some(r) if r.intrinsics == intr && log_time >= r.last_ns => {
                                 r.last_ns = log_time
                             }
-                            _ => track.runs.push(Run {
-                                first_ns: log_time,
-                                last_ns: log_time,
-                                intrinsics: intr,
-                            }),
+                            _ => {
+                                if track.frame_id.is_none() {
+                                    track.frame_id = Some(frame_id);
+                                }
+                                track.runs.push(Run {
+                                    first_ns: log_time,
+                                    last_ns: log_time,
+                                    intrinsics: intr,
+                                })
+                            }
                         },
                         Err(reason) => {
                             track.unusable += 1;
@@ -459,6 +465,27 @@ impl Builder {
         }
         Ok(())
     }
+}
+
+/// Size, encoding and frame of one image message (a compressed one's pixels decoded, which
+/// also checks they decode), or why it does not decode.
+fn peek_image(image: ImageChannel, data: &[u8]) -> std::result::Result<ImageMeta, String> {
+    let decoded = if image.compressed {
+        msg::decode_compressed_image(image.family, data).and_then(|message| {
+            let raw = msg::compressed_depth::decompress(image.family, &message)?;
+            Ok((raw, Some(message.format)))
+        })
+    } else {
+        msg::decode_image(image.family, data).map(|raw| (raw, None))
+    };
+    let (raw, compression) = decoded.map_err(|e| e.to_string())?;
+    Ok(ImageMeta {
+        width: raw.width,
+        height: raw.height,
+        encoding: raw.encoding,
+        frame_id: raw.header.frame_id,
+        compression,
+    })
 }
 
 /// Camera intrinsics from camera info: fx = K[0], fy = K[4], cx = K[2], cy = K[5].
