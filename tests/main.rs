@@ -27,6 +27,7 @@ mod log_read;
 mod metrics;
 mod model;
 mod msg;
+mod recorded;
 mod rewrite;
 mod score;
 mod synth;
