@@ -276,7 +276,7 @@ fn compressed_depth_decodes_pixel_for_pixel_against_the_raw_frames() {
                     let max = e["depth_max"].as_f64().unwrap() as f32;
                     for (i, (&got, &d)) in f32s(&img.data).iter().zip(&f32s(&raw)).enumerate() {
                         // NaN, +inf and depth_max and past it are sent as q = 0: no data.
-                        if !(d < max) {
+                        if d.is_nan() || d >= max {
                             assert!(got.is_nan(), "{at} pixel {i}: {d} -> {got}");
                             continue;
                         }
