@@ -29,6 +29,7 @@ mod metrics;
 mod model;
 mod msg;
 mod readme;
+mod recorded;
 mod rewrite;
 mod score;
 mod synth;
