@@ -160,8 +160,8 @@ fn calibrated_margins_keep_the_over_claim_rate_and_reach_encode_and_score() {
         })
         .collect()
     };
-    let recon = images("/camera/depth/image_raw/collision_recon");
-    let safe = images("/camera/depth/image_raw/collision_conservative");
+    let recon = images("/cam/depth/collision_recon");
+    let safe = images("/cam/depth/collision_conservative");
     assert_eq!(recon.len(), 20);
     assert_eq!(safe.len(), 20);
     for (r, s) in recon.iter().zip(&safe) {

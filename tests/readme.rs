@@ -63,6 +63,9 @@ fn every_dce_command_in_the_docs_names_real_flags() {
                     break;
                 }
             }
+            if cfg!(not(feature = "rerun")) && cmd == ["view"] {
+                continue;
+            }
             let mut help_args = cmd.clone();
             help_args.push("--help");
             let (code, help, err) = dce(&help_args);

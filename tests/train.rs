@@ -250,8 +250,17 @@ fn resume_reproduces_the_losses_of_an_uninterrupted_run() {
         p("b.safetensors"),
         p("b.jsonl"),
     );
+    // A cosine fits itself to --max-steps, so a run stopped by it is another run: hold the rate
+    // constant after the warm-up (clipping, the bounded log-variance and the bias stay on).
     let mut args = train_args(&log, &a_out, &a_jsonl);
-    args.extend(["--epochs", "3"]);
+    args.extend([
+        "--epochs",
+        "3",
+        "--lr-schedule",
+        "constant",
+        "--warmup-steps",
+        "3",
+    ]);
     let (code, _, err) = dce(&args);
     assert_eq!(code, 0, "{err}");
     let (full, full_epochs) = metrics(&p("a.jsonl"));
@@ -261,7 +270,16 @@ fn resume_reproduces_the_losses_of_an_uninterrupted_run() {
     let per_epoch = full.iter().filter(|s| s.0 <= full.len() as u64 / 3).count() as u64;
     let stop_at = (per_epoch + 1).to_string();
     let mut args = train_args(&log, &b_out, &b_jsonl);
-    args.extend(["--epochs", "3", "--max-steps", &stop_at]);
+    args.extend([
+        "--epochs",
+        "3",
+        "--lr-schedule",
+        "constant",
+        "--warmup-steps",
+        "3",
+        "--max-steps",
+        &stop_at,
+    ]);
     let (code, _, err) = dce(&args);
     assert_eq!(code, 0, "{err}");
     let ckpt = p("b.checkpoint.safetensors");
@@ -680,20 +698,52 @@ fn the_dce_recipe_warms_up_decays_and_clips() {
     for v in &lines {
         assert!(v["grad_norm"].as_f64().unwrap() > 0.0, "{v}");
     }
-    // The output bias starts at the logit of the mean target, not at PyTorch's uniform draw.
     let m = dce::model::io::read(&dir.path().join("m.checkpoint.safetensors")).unwrap();
+    assert_eq!(m.meta.logvar_bound, Some(8.0));
+
+    // The output bias starts at the logit of the mean valid target of the first training pairs.
+    let out0 = dir.path().join("m0.safetensors");
+    let mut args = train_args(&log, &out0, &jsonl);
+    args.extend(["--max-steps", "0"]);
+    let (code, _, err) = dce(&args);
+    assert_eq!(code, 0, "{err}");
+    let m = dce::model::io::read(&dir.path().join("m0.checkpoint.safetensors")).unwrap();
     let bias = m.tensors["img_decoder.deconv7.bias"]
         .to_vec1::<f32>()
-        .unwrap()[0];
-    assert!(bias.abs() > 0.3, "output bias {bias}");
-    assert_eq!(m.meta.logvar_bound, Some(8.0));
+        .unwrap()[0] as f64;
+    let set = TrainingSet::open(
+        &[log.clone()],
+        DataOptions {
+            read: ReadOptions::default(),
+            kind: ModelKind::Dce,
+            test_fraction: 0.25,
+            resize_to: Some((64, 48)),
+        },
+    )
+    .unwrap();
+    let (mut sum, mut n) = (0f64, 0u64);
+    for pair in set.pairs(Some(Split::Train)) {
+        let pair = pair.unwrap();
+        for v in dce::model::network::target_values(pair.target(ModelKind::Dce), 10.0) {
+            if v > 0.0 {
+                sum += v as f64;
+                n += 1;
+            }
+        }
+    }
+    let mean = sum / n as f64;
+    assert!(
+        (bias - (mean / (1.0 - mean)).ln()).abs() < 1e-5,
+        "bias {bias}, mean target {mean}"
+    );
 }
 
 #[test]
 fn a_time_budget_ends_the_run_and_keep_best_keeps_the_best_evaluation() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("ten.mcap");
-    write_log(&log, 0, 10, 64, 48, true);
+    // Twenty frames: the hash split leaves some in the test split to evaluate on.
+    write_log(&log, 0, 20, 64, 48, true);
     let out = dir.path().join("m.safetensors");
     let jsonl = dir.path().join("m.jsonl");
     let mut args = train_args(&log, &out, &jsonl);

@@ -34,13 +34,19 @@ pub fn man(args: &ManArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let cmd = Cli::command();
+    // A page's title is its command's name; clap wants a &'static str there, and this process
+    // ends right after writing the pages.
+    let titled = |c: &clap::Command, name: &str| {
+        c.clone()
+            .name(&*Box::leak(name.to_string().into_boxed_str()))
+    };
     let mut pages = vec![("dce".to_string(), cmd.clone())];
     for sub in cmd.get_subcommands() {
         let name = format!("dce-{}", sub.get_name());
-        pages.push((name.clone(), sub.clone().name(name)));
+        pages.push((name.clone(), titled(sub, &name)));
         for subsub in sub.get_subcommands() {
             let name = format!("dce-{}-{}", sub.get_name(), subsub.get_name());
-            pages.push((name.clone(), subsub.clone().name(name)));
+            pages.push((name.clone(), titled(subsub, &name)));
         }
     }
     for (name, page) in &pages {

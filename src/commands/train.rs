@@ -10,7 +10,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context as _;
-use candle_core::Device;
 
 use super::{Context, Outcome};
 use crate::log::interrupt;
@@ -234,7 +233,7 @@ struct TrainStream {
     /// The sample's target as `dce view` shows a truth (metres, 0 invalid, free at max range).
     sample_target: Vec<f32>,
     meta: crate::model::ModelMeta,
-    device: Device,
+    device: candle_core::Device,
     /// The first error, after which nothing more is streamed (training goes on).
     failed: Option<String>,
 }
@@ -246,7 +245,7 @@ impl TrainStream {
         config: &TrainConfig,
         data: &TrainingSet,
         meta: crate::model::ModelMeta,
-        device: &Device,
+        device: &candle_core::Device,
     ) -> anyhow::Result<Option<TrainStream>> {
         if !args.rerun.wanted() {
             return Ok(None);

@@ -43,8 +43,7 @@
 //!   step x height, compressed data that does not decompress) are `FrameItem::Skipped`; with `ReadOptions::strict` they are errors.
 //! - Memory: one chunk (decompressed) per reader, and no record or chunk above 1 GiB is read.
 
-use std::borrow::Cow;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
