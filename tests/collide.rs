@@ -10,12 +10,12 @@ use dce::log::{FrameItem, Log, ReadOptions};
 use dce::msg::{self, ImageFamily};
 
 /// Messages of an MCAP: (topic, log time, publish time, bytes), and its metadata records.
-fn read_mcap(
-    path: &Path,
-) -> (
-    Vec<(String, u64, u64, Vec<u8>)>,
-    Vec<(String, BTreeMap<String, String>)>,
-) {
+/// (topic, log time, publish time, bytes) of each message.
+type Messages = Vec<(String, u64, u64, Vec<u8>)>;
+/// (name, entries) of each metadata record.
+type MetadataRecords = Vec<(String, BTreeMap<String, String>)>;
+
+fn read_mcap(path: &Path) -> (Messages, MetadataRecords) {
     use mcap::records::Record;
     let buf = std::fs::read(path).unwrap();
     let mut topics = BTreeMap::new();

@@ -313,7 +313,7 @@ fn two_runs_writing_one_path_each_leave_a_whole_file() {
         // And it reads as an MCAP with every message.
         let n = mcap::MessageStream::new(&got)
             .unwrap()
-            .map(|m| m.unwrap())
+            .inspect(|m| assert!(m.is_ok(), "{m:?}"))
             .count();
         assert!(n > 0);
         assert_eq!(files(&out_dir), vec!["same.mcap".to_string()]);

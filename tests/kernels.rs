@@ -545,19 +545,19 @@ fn elementwise_ops_match_candle() {
     let shape = [3, 5, 17, 23];
     let (a, b) = (randn(&shape), randn(&shape));
     compare_elementwise(
-        &[a.clone()],
+        std::slice::from_ref(&a),
         |t| kernels::elu(&t[0], 1.0),
         |t| t[0].elu(1.0),
         "elu",
     );
     compare_elementwise(
-        &[a.clone()],
+        std::slice::from_ref(&a),
         |t| kernels::elu(&t[0], 0.5),
         |t| t[0].elu(0.5),
         "elu alpha 0.5",
     );
     compare_elementwise(
-        &[a.clone()],
+        std::slice::from_ref(&a),
         |t| kernels::relu(&t[0]),
         |t| t[0].relu(),
         "relu",
@@ -571,7 +571,7 @@ fn elementwise_ops_match_candle() {
     // The target of the loss: zeros and negatives are masked out.
     let target = (Tensor::rand(0f32, 1f32, &shape, &Device::Cpu).unwrap() - 0.3).unwrap();
     compare_elementwise(
-        &[a.clone()],
+        std::slice::from_ref(&a),
         |t| kernels::sigmoid_masked_sse(&t[0], &target),
         |t| {
             let mask = target.gt(0.0)?.to_dtype(DType::F32)?;
@@ -583,7 +583,7 @@ fn elementwise_ops_match_candle() {
     );
     // The asymmetric loss: errors that claim more than the target count 4 times.
     compare_elementwise(
-        &[a.clone()],
+        std::slice::from_ref(&a),
         |t| kernels::sigmoid_masked_weighted_sse(&t[0], &target, 4.0),
         |t| {
             let mask = target.gt(0.0)?.to_dtype(DType::F32)?;

@@ -712,7 +712,7 @@ fn the_dce_recipe_warms_up_decays_and_clips() {
         .to_vec1::<f32>()
         .unwrap()[0] as f64;
     let set = TrainingSet::open(
-        &[log.clone()],
+        std::slice::from_ref(&log),
         DataOptions {
             read: ReadOptions::default(),
             kind: ModelKind::Dce,

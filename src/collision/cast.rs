@@ -139,9 +139,10 @@ impl CubeTree {
                     let before = cubes.len();
                     let mut bounds = EMPTY;
                     for v in ly * leaf_px..((ly + 1) * leaf_px).min(height) {
-                        let row = &centre_depth_m[v * width..(v + 1) * width];
-                        for u in lx * leaf_px..((lx + 1) * leaf_px).min(width) {
-                            let z = row[u];
+                        let u0 = lx * leaf_px;
+                        let row = &centre_depth_m[v * width + u0..v * width + ((lx + 1) * leaf_px).min(width)];
+                        for (du, &z) in row.iter().enumerate() {
+                            let u = u0 + du;
                             if !(z > 0.0 && z.is_finite()) || z - half_size_m >= beyond_m {
                                 continue;
                             }

@@ -59,7 +59,7 @@ pub fn parse_duration_s(text: &str) -> Result<f64, String> {
         total += n * unit;
         number.clear();
     }
-    if !number.is_empty() || !(total.is_finite() && total > 0.0) {
+    if !number.is_empty() || !total.is_finite() || total <= 0.0 {
         return Err(bad());
     }
     Ok(total)

@@ -65,7 +65,7 @@ impl Histogram {
     /// Counts `values` (canonical: 0 invalid, +inf or >= `max_m` free).
     pub fn add(&mut self, values: &[f32], max_m: f32) {
         for &v in values {
-            let bin = if !(v > 0.0) {
+            let bin = if v.is_nan() || v <= 0.0 {
                 0
             } else if v >= max_m {
                 4

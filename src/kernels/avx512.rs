@@ -213,6 +213,7 @@ impl<B: Rows> Operands<B> {
 mod tests {
     use super::*;
 
+    #[allow(clippy::too_many_arguments)] // the kernel's own signature, as the reference
     fn naive(
         m: usize,
         n: usize,

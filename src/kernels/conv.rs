@@ -9,6 +9,7 @@
 //! - [`matmul_col2im`]: `image = col2im(W^T * grid)` (conv2d input gradient, conv_transpose2d
 //!   forward);
 //! - [`patches_weight_grad`]: `dW = sum_n grid_n * im2col(image_n)^T` (both weight gradients).
+//!
 //! A conv2d has the input as image and the output as grid; a transposed convolution is the
 //! reverse, with its PyTorch weight (C_in, C_out, KH, KW) read as `W (C_in x C_out*KH*KW)`.
 
@@ -132,6 +133,8 @@ fn patches_matmul_im2col(
         let (r0, r1) = (ti * rows, ((ti + 1) * rows).min(p.oh));
         let (o0, o1) = ((pi * block).min(o), ((pi + 1) * block).min(o));
         let t = (r1 - r0) * p.ow;
+        // The closure must capture the whole SendPtr (which is Send), not its raw field.
+        #[allow(clippy::redundant_locals)]
         let out_ptr = out_ptr;
         with_scratch(k * t, |cols| {
             im2col(p, &image[ni * il..(ni + 1) * il], r0, r1, cols);
@@ -313,6 +316,8 @@ fn patches_matmul_direct(
             let dst_ptr = SendPtr(dst.as_mut_ptr() as *mut f32);
             let rows = p.oh.div_ceil(bands);
             (0..bands * parts).into_par_iter().for_each(|item| {
+                // The closure must capture the whole SendPtr (which is Send), not its raw field.
+                #[allow(clippy::redundant_locals)]
                 let dst_ptr = dst_ptr;
                 let (bi, pi) = (item / parts, item % parts);
                 let (o0, o1) = ((pi * block).min(o), ((pi + 1) * block).min(o));
@@ -350,6 +355,8 @@ fn patches_matmul_direct(
         let mut wide_out = unwritten_vec(o * wide);
         let wide_ptr = SendPtr(wide_out.as_mut_ptr() as *mut f32);
         (0..tiles * parts).into_par_iter().for_each(|item| {
+            // The closure must capture the whole SendPtr (which is Send), not its raw field.
+            #[allow(clippy::redundant_locals)]
             let wide_ptr = wide_ptr;
             let (ti, pi) = (item / parts, item % parts);
             let (j0, j1) = (ti * tile, ((ti + 1) * tile).min(wide));
@@ -643,6 +650,8 @@ fn matmul_col2im_direct(
     let mut out = unwritten_vec(n * il);
     let out_ptr = SendPtr(out.as_mut_ptr() as *mut f32);
     items.par_iter().for_each(|&(ni, pi, q0)| {
+        // The closure must capture the whole SendPtr (which is Send), not its raw field.
+        #[allow(clippy::redundant_locals)]
         let out_ptr = out_ptr;
         let ph = &phases[pi];
         let q1 = (q0 + tile_rows).min(ph.qy.1);

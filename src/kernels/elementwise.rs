@@ -309,7 +309,7 @@ impl CustomOp2 for MaskedSse {
             slice(s1, l1, "sigmoid_masked_sse")?,
             slice(s2, l2, "sigmoid_masked_sse")?,
         );
-        let per = if n == 0 { 0 } else { logits.len() / n };
+        let per = logits.len().checked_div(n).unwrap_or(0);
         let sums: Vec<f32> = (0..n)
             .into_par_iter()
             .map(|i| {
@@ -355,7 +355,7 @@ impl CustomOp2 for MaskedSse {
         let g = grad.to_vec1::<f32>()?;
         let v = with_f32(logits, |l| {
             with_f32(target, |t| {
-                let per = if n == 0 { 0 } else { l.len() / n };
+                let per = l.len().checked_div(n).unwrap_or(0);
                 let mut out = vec![0f32; l.len()];
                 out.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, o)| {
                     let start = ci * CHUNK;

@@ -216,6 +216,7 @@ impl Mat<'_> {
 
 /// `dst (m x n) = [dst +] a (m x k) * b (k x n)`, single-threaded (callers parallelise over
 /// images and tiles). `dst` is row-major with row stride `dst_rs`. Bounds are checked.
+#[allow(clippy::too_many_arguments)] // BLAS's sgemm shape: sizes, operands and strides
 pub(crate) fn sgemm(
     m: usize,
     n: usize,

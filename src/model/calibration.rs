@@ -45,7 +45,7 @@ impl Calibration {
     /// The conservative distance for a prediction: the prediction less its band's margin, at
     /// least 0. Invalid (<= 0) predictions stay as they are.
     pub fn apply(&self, predicted_m: f32) -> f32 {
-        if !(predicted_m > 0.0) {
+        if predicted_m.is_nan() || predicted_m <= 0.0 {
             return predicted_m;
         }
         (predicted_m - self.margins_m[self.band_of(predicted_m)]).max(0.0)
