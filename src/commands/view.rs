@@ -68,7 +68,7 @@ pub struct Args {
     pub read: ReadArgs,
 }
 
-fn load(path: &PathBuf, kind: ModelKind, flag: &str) -> anyhow::Result<Model> {
+fn load(path: &std::path::Path, kind: ModelKind, flag: &str) -> anyhow::Result<Model> {
     let m = Model::load(path).with_context(|| format!("{flag} {}", path.display()))?;
     m.require_kind(kind, &format!("dce view {flag}"))?;
     Ok(m)
