@@ -140,7 +140,8 @@ impl CubeTree {
                     let mut bounds = EMPTY;
                     for v in ly * leaf_px..((ly + 1) * leaf_px).min(height) {
                         let u0 = lx * leaf_px;
-                        let row = &centre_depth_m[v * width + u0..v * width + ((lx + 1) * leaf_px).min(width)];
+                        let row = &centre_depth_m
+                            [v * width + u0..v * width + ((lx + 1) * leaf_px).min(width)];
                         for (du, &z) in row.iter().enumerate() {
                             let u = u0 + du;
                             if !(z > 0.0 && z.is_finite()) || z - half_size_m >= beyond_m {
