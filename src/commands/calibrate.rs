@@ -115,23 +115,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     pb.finish_and_clear();
     let mut out_meta = file.meta.clone();
     out_meta.calibration = Some(report.calibration.clone());
-    let tensors: Vec<_> = meta
-        .architecture()?
-        .parameters()
-        .into_iter()
-        .filter_map(|s| file.tensors.get(&s.name).map(|t| (s.name, t.clone())))
-        .collect();
-    let provenance: std::collections::BTreeMap<String, String> = file
-        .header
-        .get(io::TRAINING_LOGS_KEY)
-        .map(|v| (io::TRAINING_LOGS_KEY.to_string(), v.clone()))
-        .into_iter()
-        .collect();
-    io::write_as(
+    file.write_weights_only(
         &args.output,
         &out_meta,
-        &tensors,
-        &provenance,
         if args.f16 {
             Precision::F16
         } else {

@@ -169,12 +169,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 metres,
             });
             if let Some(c) = &calibration {
-                let mut safe = e.reconstruction_m.clone();
-                c.apply_all(&mut safe);
                 out.push(Derived::Image {
                     suffix: CONSERVATIVE_SUFFIX.into(),
                     metres: resize_nearest(
-                        &safe,
+                        &c.conservative(&e.reconstruction_m),
                         model.input_size(),
                         (frame.image.width, frame.image.height),
                     ),

@@ -23,32 +23,10 @@ pub struct Args {
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     crate::log::rewrite::check_not_input(&args.model, &args.output)?;
     let file = io::read(&args.model)?;
-    let tensors: Vec<_> = file
-        .meta
-        .architecture()?
-        .parameters()
-        .into_iter()
-        .map(|s| {
-            file.tensors
-                .get(&s.name)
-                .map(|t| (s.name.clone(), t.clone()))
-                .ok_or_else(|| {
-                    anyhow::anyhow!("{}: tensor {} is missing", args.model.display(), s.name)
-                })
-        })
-        .collect::<anyhow::Result<_>>()?;
     // Provenance travels with the weights; the checkpoint's state does not.
-    let kept: std::collections::BTreeMap<String, String> = file
-        .header
-        .iter()
-        .filter(|(k, _)| k.as_str() == io::TRAINING_LOGS_KEY)
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    io::write_as(
+    file.write_weights_only(
         &args.output,
         &file.meta,
-        &tensors,
-        &kept,
         if args.f16 {
             Precision::F16
         } else {

@@ -301,11 +301,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             ));
             // A calibrated DCE is also shown with its margins: what a planner would fly on.
             if let Some(c) = &m.meta().calibration {
-                let mut safe = e.reconstruction_m.clone();
-                c.apply_all(&mut safe);
                 images.push((
                     CONSERVATIVE_LAYER.into(),
-                    resize_nearest(&safe, m.input_size(), (w, h)),
+                    resize_nearest(&c.conservative(&e.reconstruction_m), m.input_size(), (w, h)),
                     Truth::Collision,
                 ));
             }

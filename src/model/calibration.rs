@@ -10,6 +10,7 @@
 //! Residuals go into fixed 1 mm histograms per band: memory is bounded by the bins, not by the
 //! number of pixels, and a quantile read off the upper edge of its bin errs on the safe side.
 
+use crate::metrics::OVER_CLAIM_MARGIN_M as OVER_CLAIM_M;
 use crate::{Error, Result};
 
 /// Default band edges of predicted distance, in metres (the last band runs to the max range).
@@ -51,11 +52,9 @@ impl Calibration {
         (predicted_m - self.margins_m[self.band_of(predicted_m)]).max(0.0)
     }
 
-    /// [`Calibration::apply`] over an image in place.
-    pub fn apply_all(&self, values_m: &mut [f32]) {
-        for v in values_m {
-            *v = self.apply(*v);
-        }
+    /// A copy of an image with [`Calibration::apply`] on every pixel: what a planner flies on.
+    pub fn conservative(&self, values_m: &[f32]) -> Vec<f32> {
+        values_m.iter().map(|&v| self.apply(v)).collect()
     }
 
     /// Checks a calibration read from a file.
@@ -280,8 +279,6 @@ struct OverClaim {
 
 /// Frames kept to check the calibrated over-claim rate (memory: ~2 x 130 kB each at 240x135).
 const CHECK_FRAMES: usize = 256;
-
-use crate::metrics::OVER_CLAIM_MARGIN_M as OVER_CLAIM_M;
 
 impl OverClaim {
     fn add_raw(&mut self, p: &[f32], t: &[f32]) {

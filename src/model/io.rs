@@ -180,6 +180,36 @@ pub struct ModelFile {
     pub id: String,
 }
 
+impl ModelFile {
+    /// Writes the network's weights (no optimizer state or counters) with `meta` and this
+    /// file's provenance (`dce.training_logs`) to `path`, in `precision`: a file to ship.
+    pub fn write_weights_only(
+        &self,
+        path: &Path,
+        meta: &ModelMeta,
+        precision: Precision,
+    ) -> Result<()> {
+        let tensors = meta
+            .architecture()?
+            .parameters()
+            .into_iter()
+            .map(|s| {
+                self.tensors
+                    .get(&s.name)
+                    .map(|t| (s.name.clone(), t.clone()))
+                    .ok_or_else(|| model_err(&self.path, format!("tensor {} is missing", s.name)))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let provenance: BTreeMap<String, String> = self
+            .header
+            .get_key_value(TRAINING_LOGS_KEY)
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .into_iter()
+            .collect();
+        write_as(path, meta, &tensors, &provenance, precision)
+    }
+}
+
 /// The short id of a model file's bytes (first 12 hex digits of their SHA-256).
 pub fn model_id(bytes: &[u8]) -> String {
     let d = Sha256::digest(bytes);

@@ -627,8 +627,6 @@ fn score_frame(
                 }
                 // Scored twice where calibrated, so the MSE price of the margins is visible.
                 if let Some(c) = &model.meta().calibration {
-                    let mut safe = recon.to_vec();
-                    c.apply_all(&mut safe);
                     out.push((
                         Key {
                             table: 2,
@@ -636,7 +634,7 @@ fn score_frame(
                             latent,
                             model: Some(i),
                         },
-                        sums_of(&safe, &collision_truth)?,
+                        sums_of(&c.conservative(recon), &collision_truth)?,
                     ));
                 }
             }
