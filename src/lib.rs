@@ -26,6 +26,7 @@ pub mod model;
 pub mod msg;
 pub mod plot;
 pub mod scoring;
+pub mod shard;
 pub mod source;
 pub mod synth;
 #[cfg(feature = "rerun")]

@@ -18,6 +18,7 @@ mod collide;
 mod collision;
 mod convert;
 mod dataset;
+mod dataset_shard;
 mod encode;
 mod fuzz_corpus;
 mod info;

@@ -13,9 +13,10 @@ use super::{Context, Outcome};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
 use crate::dataset::{self as ds, Histogram, SplitRecord};
 use crate::log::{DepthFrame, FrameItem, Log, LogWriter, ReadArgs};
-use crate::model::data::{content_id, expand_paths, split_of, Split};
+use crate::model::data::{content_id, expand_paths_named, split_of, Split};
 use crate::model::Preset;
 use crate::msg::{encode_camera_info, encode_image, CameraInfo, ImageFamily, RawImage, SchemaKind};
+use crate::shard::{Shard, ShardSpec};
 
 /// Frames decoded and processed together (bounds memory: a batch of frames at a time).
 const BATCH_FRAMES: usize = 32;
@@ -26,6 +27,9 @@ pub enum DatasetCommand {
     Build(BuildArgs),
     /// What a dataset holds: frames per split, sources, parameters, image size, value statistics.
     Info(InfoArgs),
+    /// Combine the parts of a sharded build (`dataset build --shard I/N`), given in any order,
+    /// into the file a build of all inputs on one machine writes, byte for byte.
+    Merge(super::dataset_merge::MergeArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -54,6 +58,11 @@ pub struct BuildArgs {
     /// Share of frames in the test split (by a hash of the source's SHA-256 and the frame's log time).
     #[arg(long = "test-fraction", default_value_t = 0.15, value_name = "F")]
     pub test_fraction: f64,
+    /// Build only part I of N of the inputs (`I/N`), or the part a job array's task is given
+    /// (`auto`: Slurm, AWS Batch, GCP Batch, Cloud Run; `auto/N` on Kubernetes Indexed Jobs).
+    /// Parts combine with `dce dataset merge` into the file a build of all inputs writes.
+    #[arg(long, value_name = "I/N|auto")]
+    pub shard: Option<ShardSpec>,
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
@@ -74,6 +83,7 @@ pub fn run(cmd: &DatasetCommand, ctx: &Context) -> anyhow::Result<Outcome> {
     match cmd {
         DatasetCommand::Build(a) => build(a, ctx),
         DatasetCommand::Info(a) => info(a, ctx),
+        DatasetCommand::Merge(a) => super::dataset_merge::run(a, ctx),
     }
 }
 
@@ -91,17 +101,107 @@ struct SourceSummary {
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
-struct Totals {
-    train: u64,
-    test: u64,
-    skipped_low_valid: u64,
-    skipped_unreadable: u64,
-    skipped_by_every: u64,
-    depth_hist: Histogram,
-    collision_hist: Histogram,
-    width: Option<u32>,
-    height: Option<u32>,
-    mixed_sizes: bool,
+pub(super) struct Totals {
+    pub train: u64,
+    pub test: u64,
+    pub skipped_low_valid: u64,
+    pub skipped_unreadable: u64,
+    pub skipped_by_every: u64,
+    pub depth_hist: Histogram,
+    pub collision_hist: Histogram,
+    pub width: Option<u32>,
+    pub height: Option<u32>,
+    pub mixed_sizes: bool,
+}
+
+impl Totals {
+    /// The `image_size` of the dataset record: WIDTHxHEIGHT, "mixed", or "0x0" with no frame.
+    pub fn size_text(&self) -> String {
+        if self.mixed_sizes {
+            "mixed".to_string()
+        } else {
+            format!("{}x{}", self.width.unwrap_or(0), self.height.unwrap_or(0))
+        }
+    }
+
+    /// The [`ds::META_STATS`] record.
+    pub fn stats_record(&self) -> BTreeMap<String, String> {
+        BTreeMap::from([
+            ("frames".to_string(), (self.train + self.test).to_string()),
+            ("frames_train".to_string(), self.train.to_string()),
+            ("frames_test".to_string(), self.test.to_string()),
+            (
+                "skipped_low_valid".to_string(),
+                self.skipped_low_valid.to_string(),
+            ),
+            (
+                "skipped_unreadable".to_string(),
+                self.skipped_unreadable.to_string(),
+            ),
+            (
+                "skipped_by_every".to_string(),
+                self.skipped_by_every.to_string(),
+            ),
+            ("bands".to_string(), ds::BAND_NAMES.join(",")),
+            ("depth_histogram".to_string(), self.depth_hist.to_text()),
+            (
+                "collision_histogram".to_string(),
+                self.collision_hist.to_text(),
+            ),
+        ])
+    }
+}
+
+/// The dataset's four channels, added in this order by both build and merge (so that their ids
+/// and schemas, and with them the bytes of the file, are the same).
+pub(super) struct Channels {
+    pub depth: u16,
+    pub collision: u16,
+    pub camera_info: u16,
+    pub split: u16,
+}
+
+pub(super) fn add_channels(w: &mut LogWriter) -> crate::Result<Channels> {
+    let fam = ImageFamily::Ros2Cdr;
+    let depth = w.add_channel(ds::DEPTH_TOPIC, fam, SchemaKind::Image, &BTreeMap::new())?;
+    let collision = w.add_channel(
+        ds::COLLISION_TOPIC,
+        fam,
+        SchemaKind::Image,
+        &BTreeMap::new(),
+    )?;
+    let camera_info = w.add_channel(
+        ds::CAMERA_INFO_TOPIC,
+        fam,
+        SchemaKind::CameraInfo,
+        &BTreeMap::new(),
+    )?;
+    let split = w.add_channel_with_schema(
+        ds::SPLIT_TOPIC,
+        "dce.Split",
+        "jsonschema",
+        ds::SPLIT_SCHEMA.as_bytes(),
+        "json",
+        &BTreeMap::new(),
+    )?;
+    Ok(Channels {
+        depth,
+        collision,
+        camera_info,
+        split,
+    })
+}
+
+/// Ties the parts of a sharded build to one set of inputs: SHA-256 of their relative names,
+/// one per line, in build order.
+pub(super) fn inputs_fingerprint(names: &[String]) -> String {
+    use sha2::Digest;
+    let mut h = sha2::Sha256::new();
+    for n in names {
+        h.update(n.as_bytes());
+        h.update(b"\n");
+    }
+    crate::model::data::content_id_hex(&h.finalize().into())
 }
 
 fn size_of(path: &Path) -> std::io::Result<u64> {
@@ -155,8 +255,18 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     };
     let opts = args.read.to_options(ctx)?;
     let limits = opts.limits;
-    let sources = expand_paths(&args.inputs)?;
-    for s in &sources {
+    let named = expand_paths_named(&args.inputs)?;
+    let names: Vec<String> = named.iter().map(|(_, n)| n.clone()).collect();
+    let shard: Option<Shard> = args.shard.map(|s| s.resolve()).transpose()?;
+    // Sources keep their place k in the whole set: it decides their dataset times, so a part
+    // holds exactly the records a build of everything writes for its sources.
+    let sources: Vec<(usize, PathBuf)> = named
+        .into_iter()
+        .enumerate()
+        .filter(|(_, (_, name))| shard.is_none_or(|s| s.contains(name)))
+        .map(|(k, (path, _))| (k, path))
+        .collect();
+    for (_, s) in &sources {
         if s.canonicalize()
             .ok()
             .is_some_and(|c| args.output.canonicalize().ok().is_some_and(|o| o == c))
@@ -172,7 +282,7 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     // Open every source first so that a bad one fails before any work.
     let mut logs = Vec::new();
     let mut total_frames = 0u64;
-    for path in &sources {
+    for (k, path) in &sources {
         let log = Log::open(path).with_context(|| format!("opening {}", path.display()))?;
         let streams = log
             .depth_streams(&opts)
@@ -184,32 +294,17 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
             );
         }
         total_frames += streams.iter().map(|s| s.frames).sum::<u64>();
-        logs.push((log, streams));
+        logs.push((*k, log, streams));
     }
 
     let mut w = LogWriter::create(&args.output, "ros2")?;
     let fam = ImageFamily::Ros2Cdr;
-    let depth_ch = w.add_channel(ds::DEPTH_TOPIC, fam, SchemaKind::Image, &BTreeMap::new())?;
-    let coll_ch = w.add_channel(
-        ds::COLLISION_TOPIC,
-        fam,
-        SchemaKind::Image,
-        &BTreeMap::new(),
-    )?;
-    let info_ch = w.add_channel(
-        ds::CAMERA_INFO_TOPIC,
-        fam,
-        SchemaKind::CameraInfo,
-        &BTreeMap::new(),
-    )?;
-    let split_ch = w.add_channel_with_schema(
-        ds::SPLIT_TOPIC,
-        "dce.Split",
-        "jsonschema",
-        ds::SPLIT_SCHEMA.as_bytes(),
-        "json",
-        &BTreeMap::new(),
-    )?;
+    let Channels {
+        depth: depth_ch,
+        collision: coll_ch,
+        camera_info: info_ch,
+        split: split_ch,
+    } = add_channels(&mut w)?;
 
     let progress = ctx.progress(Some(total_frames), "dataset");
     let mut totals = Totals::default();
@@ -219,15 +314,16 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     // are written in order so that a rebuild is byte-identical.
     let paths: Vec<PathBuf> = logs
         .iter()
-        .map(|(log, _)| log.path().to_path_buf())
+        .map(|(_, log, _)| log.path().to_path_buf())
         .collect();
     let ids: Vec<[u8; 32]> = paths
         .par_iter()
         .map(|p| content_id(p))
         .collect::<crate::Result<_>>()?;
-    for (k, (log, streams)) in logs.iter().enumerate() {
+    for (i, (k, log, streams)) in logs.iter().enumerate() {
+        let k = *k;
         let path = log.path().to_path_buf();
-        let id = ids[k];
+        let id = ids[i];
         let size_bytes = size_of(&path).map_err(|e| crate::Error::io(&path, e))?;
         let base_ns = streams
             .iter()
@@ -401,12 +497,13 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
                 )?;
             }
         }
-        summaries.push(src);
+        summaries.push((k, src));
     }
     progress.finish_and_clear();
 
     let written = totals.train + totals.test;
-    if written == 0 {
+    // A part may hold nothing (more shards than logs): merge still needs it.
+    if written == 0 && shard.is_none() {
         anyhow::bail!(
             "no frame left to write (all skipped: {} below --min-valid, {} unreadable)",
             totals.skipped_low_valid,
@@ -415,7 +512,7 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     }
 
     // Metadata: no wall-clock time anywhere, so that a rebuild is byte-identical.
-    for (k, s) in summaries.iter().enumerate() {
+    for (k, s) in &summaries {
         let m = BTreeMap::from([
             ("path".to_string(), s.path.display().to_string()),
             ("size_bytes".to_string(), s.size_bytes.to_string()),
@@ -437,7 +534,7 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
             ),
             (
                 "dataset_time_base_ns".to_string(),
-                (k as u64 * ds::SOURCE_GAP_NS).to_string(),
+                (*k as u64 * ds::SOURCE_GAP_NS).to_string(),
             ),
         ]);
         w.write_metadata(&format!("{}{k}", ds::META_SOURCE_PREFIX), &m)?;
@@ -446,22 +543,20 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         "dce.collision",
         &crate::collision::metadata_record(&robot, method, limits),
     )?;
-    let command_line: Vec<String> = std::env::args().collect();
-    let size_text = if totals.mixed_sizes {
-        "mixed".to_string()
-    } else {
-        format!(
-            "{}x{}",
-            totals.width.unwrap_or(0),
-            totals.height.unwrap_or(0)
-        )
-    };
+    // The inputs as given, not the command line: the output's name and --shard are not part of
+    // what the dataset is, and a merge of parts must write the same record as one build.
+    let inputs: Vec<String> = args
+        .inputs
+        .iter()
+        .map(|p| p.display().to_string())
+        .collect();
+    let size_text = totals.size_text();
     w.write_metadata(
         ds::META_DATASET,
         &BTreeMap::from([
             ("dce_version".to_string(), crate::VERSION.to_string()),
-            ("command_line".to_string(), serde_json::to_string(&command_line)?),
-            ("sources".to_string(), summaries.len().to_string()),
+            ("inputs".to_string(), serde_json::to_string(&inputs)?),
+            ("sources".to_string(), names.len().to_string()),
             ("every".to_string(), args.every.to_string()),
             ("resize".to_string(), args.resize.clone().unwrap_or_else(|| "none".to_string())),
             ("min_valid".to_string(), args.min_valid.to_string()),
@@ -474,38 +569,32 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
             ("split_topic".to_string(), ds::SPLIT_TOPIC.to_string()),
         ]),
     )?;
-    w.write_metadata(
-        ds::META_STATS,
-        &BTreeMap::from([
-            ("frames".to_string(), written.to_string()),
-            ("frames_train".to_string(), totals.train.to_string()),
-            ("frames_test".to_string(), totals.test.to_string()),
-            (
-                "skipped_low_valid".to_string(),
-                totals.skipped_low_valid.to_string(),
-            ),
-            (
-                "skipped_unreadable".to_string(),
-                totals.skipped_unreadable.to_string(),
-            ),
-            (
-                "skipped_by_every".to_string(),
-                totals.skipped_by_every.to_string(),
-            ),
-            ("bands".to_string(), ds::BAND_NAMES.join(",")),
-            ("depth_histogram".to_string(), totals.depth_hist.to_text()),
-            (
-                "collision_histogram".to_string(),
-                totals.collision_hist.to_text(),
-            ),
-        ]),
-    )?;
+    w.write_metadata(ds::META_STATS, &totals.stats_record())?;
+    if let Some(shard) = shard {
+        w.write_metadata(
+            ds::META_PART,
+            &BTreeMap::from([
+                ("shard".to_string(), shard.to_string()),
+                ("sources_total".to_string(), names.len().to_string()),
+                (
+                    "sources".to_string(),
+                    summaries
+                        .iter()
+                        .map(|(k, _)| k.to_string())
+                        .collect::<Vec<_>>()
+                        .join(","),
+                ),
+                ("inputs_sha256".to_string(), inputs_fingerprint(&names)),
+            ]),
+        )?;
+    }
     w.finish()?;
 
     let seconds = started.elapsed().as_secs_f64();
     ctx.say(format!(
-        "{} -> {}: {} frames ({} train, {} test) from {} sources in {:.2} s; skipped {} below --min-valid, {} unreadable, {} by --every",
+        "{}{} -> {}: {} frames ({} train, {} test) from {} sources in {:.2} s; skipped {} below --min-valid, {} unreadable, {} by --every",
         args.inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" "),
+        shard.map(|s| format!(" (shard {s}: {} of {} sources)", summaries.len(), names.len())).unwrap_or_default(),
         args.output.display(),
         written,
         totals.train,
@@ -518,8 +607,8 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     ));
     if args.json {
         let out = serde_json::json!({
-            "output": args.output, "frames": written, "train": totals.train, "test": totals.test,
-            "sources": summaries, "skipped_low_valid": totals.skipped_low_valid,
+            "output": args.output, "shard": shard.map(|s| s.to_string()), "frames": written, "train": totals.train, "test": totals.test,
+            "sources": summaries.iter().map(|(_, s)| s).collect::<Vec<_>>(), "skipped_low_valid": totals.skipped_low_valid,
             "skipped_unreadable": totals.skipped_unreadable, "skipped_by_every": totals.skipped_by_every,
             "seconds": seconds,
         });

@@ -35,6 +35,11 @@ pub const META_DATASET: &str = "dce.dataset";
 pub const META_STATS: &str = "dce.dataset.stats";
 /// Prefix of the per-source metadata records (`dce.dataset.source.0`, ...).
 pub const META_SOURCE_PREFIX: &str = "dce.dataset.source.";
+/// In a part of a sharded build only (`dce dataset build --shard I/N`): `shard` ("I/N"),
+/// `sources_total` (inputs of the whole build), `sources` (the places k of this part's sources,
+/// comma-separated) and `inputs_sha256` (of the whole build's relative input names), which
+/// `dce dataset merge` checks before combining parts.
+pub const META_PART: &str = "dce.dataset.part";
 
 /// JSON schema of the split messages.
 pub const SPLIT_SCHEMA: &str = r#"{"type":"object","properties":{"split":{"type":"string","enum":["train","test"]},"source":{"type":"integer","description":"index of the source log (metadata dce.dataset.source.<k>)"},"source_topic":{"type":"string"},"source_log_time_ns":{"type":"integer"}},"required":["split","source","source_log_time_ns"]}"#;

@@ -95,31 +95,70 @@ fn collect_files(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> 
 /// Expands the paths given on the command line: files and bags as they are; a folder that is
 /// not a bag gives its `.mcap` and `.bag` files and bag folders, in name order.
 pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    Ok(expand_paths_named(paths)?
+        .into_iter()
+        .map(|(p, _)| p)
+        .collect())
+}
+
+/// [`expand_paths`], each log with its relative name: the path below the folder it was found
+/// in, or its file name when it was given by itself (what `--shard` hashes: [`crate::shard`]).
+/// A folder of logs is walked down (a fleet's `robot/date/` layout), in order of relative name;
+/// a ROS 2 bag folder inside it is one log.
+pub fn expand_paths_named(paths: &[PathBuf]) -> Result<Vec<(PathBuf, String)>> {
     let mut out = Vec::new();
     for p in paths {
-        if p.is_dir() && !crate::bag::is_bag(p) {
-            let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
-                .map_err(|e| Error::io(p, e))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|e| {
-                    let ext = e.extension().and_then(|x| x.to_str()).unwrap_or("");
-                    (e.is_file() && (ext == "mcap" || ext == "bag"))
-                        || (e.is_dir() && crate::bag::is_bag(e))
-                })
-                .collect();
-            entries.sort();
+        if p.is_dir() && !is_bag_folder(p) {
+            let mut entries = Vec::new();
+            collect_logs(p, &mut entries)?;
             if entries.is_empty() {
                 return Err(Error::usage(format!(
-                    "{}: a folder with no .mcap or .bag logs in it",
+                    "{}: a folder with no .mcap or .bag logs or ROS 2 bag folders in it",
                     p.display()
                 )));
             }
-            out.extend(entries);
+            let mut named: Vec<(PathBuf, String)> = entries
+                .into_iter()
+                .map(|e| {
+                    let name = crate::shard::relative_name(&e, Some(p));
+                    (e, name)
+                })
+                .collect();
+            named.sort_by(|a, b| a.1.cmp(&b.1));
+            out.extend(named);
         } else {
-            out.push(p.clone());
+            let name = crate::shard::relative_name(p, None);
+            out.push((p.clone(), name));
         }
     }
     Ok(out)
+}
+
+/// A ROS 2 bag folder (metadata.yaml, or .db3 files whose metadata is missing: opening it
+/// then says so), rather than a folder of logs.
+fn is_bag_folder(dir: &Path) -> bool {
+    dir.join("metadata.yaml").is_file()
+        || std::fs::read_dir(dir).is_ok_and(|entries| {
+            entries
+                .filter_map(|e| e.ok())
+                .any(|e| e.path().extension().is_some_and(|x| x == "db3"))
+        })
+}
+
+fn collect_logs(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    for e in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let path = e.map_err(|e| Error::io(dir, e))?.path();
+        if path.is_dir() {
+            if is_bag_folder(&path) {
+                out.push(path);
+            } else {
+                collect_logs(&path, out)?;
+            }
+        } else if path.extension().is_some_and(|x| x == "mcap" || x == "bag") {
+            out.push(path);
+        }
+    }
+    Ok(())
 }
 
 /// The `dce.collision` metadata record of an MCAP log (how `dce collide` made its collision
