@@ -27,6 +27,8 @@ pub mod msg;
 pub mod plot;
 pub mod scoring;
 pub mod source;
+/// Local paths and object storage URLs: where inputs are read and outputs written.
+pub mod storage;
 pub mod synth;
 #[cfg(feature = "rerun")]
 pub mod view;

@@ -2,5 +2,12 @@ use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     let cli = dce::cli::Cli::parse();
-    dce::commands::run(cli)
+    let code = dce::commands::run(cli);
+    // What a run cost in object storage reads (for measuring; see docs/object-storage.md).
+    #[cfg(feature = "remote")]
+    if std::env::var_os("DCE_REMOTE_STATS").is_some() {
+        let (requests, bytes) = dce::storage::remote::stats();
+        eprintln!("dce remote reads: {requests} requests, {bytes} bytes");
+    }
+    code
 }

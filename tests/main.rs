@@ -30,6 +30,7 @@ mod model;
 mod msg;
 mod readme;
 mod recorded;
+mod remote;
 mod rewrite;
 mod score;
 mod synth;

@@ -27,6 +27,9 @@ pub mod ros2;
 /// [`open`] rather than "is a directory"), as do `.bag` and `.db3` files, a bag's
 /// `metadata.yaml`, and any file starting with the ROS 1 bag magic.
 pub fn is_bag(path: &Path) -> bool {
+    if crate::storage::is_url(path) {
+        return is_remote_bag(path);
+    }
     if path.is_dir() {
         return true;
     }
@@ -39,8 +42,73 @@ pub fn is_bag(path: &Path) -> bool {
     ) || ros1::has_magic(path)
 }
 
+/// [`is_bag`] for a URL: a prefix counts as a folder (a ROS 2 bag), an object by its name or
+/// its first bytes (read through the block cache, so the MCAP reader that follows reuses them).
+fn is_remote_bag(url: &Path) -> bool {
+    let local = crate::storage::localize(url);
+    if !crate::storage::is_remote(url) {
+        return is_bag(&local);
+    }
+    if url.to_string_lossy().ends_with('/')
+        || url.file_name().is_some_and(|n| n == "metadata.yaml")
+        || matches!(url.extension().and_then(|e| e.to_str()), Some("bag") | Some("db3"))
+    {
+        return true;
+    }
+    if url.extension().is_some_and(|e| e == "mcap") {
+        return false;
+    }
+    crate::storage::is_dir(url) || ros1::has_magic(url)
+}
+
+/// A source read from a local copy of a remote bag, which it keeps until dropped.
+struct LocalCopy {
+    source: Box<dyn MessageSource>,
+    _dir: tempfile::TempDir,
+}
+
+impl MessageSource for LocalCopy {
+    fn channels(&self) -> &[crate::source::SourceChannel] {
+        self.source.channels()
+    }
+    fn profile(&self) -> &str {
+        self.source.profile()
+    }
+    fn messages(
+        &mut self,
+    ) -> Box<dyn Iterator<Item = crate::Result<crate::source::SourceMessage<'static>>> + '_> {
+        self.source.messages()
+    }
+    fn warnings(&self) -> Vec<String> {
+        self.source.warnings()
+    }
+    fn set_recover(&mut self, recover: bool) {
+        self.source.set_recover(recover)
+    }
+}
+
 /// Opens a bag as a message source.
 pub fn open(path: &Path) -> crate::Result<Box<dyn MessageSource>> {
+    if crate::storage::is_url(path) {
+        let local = crate::storage::localize(path);
+        if !crate::storage::is_remote(path) {
+            return open(&local);
+        }
+        // A ROS 1 bag is read in ranges like an MCAP file; ROS 2 bags (sqlite needs a local
+        // file, and a folder is several objects) are copied to a temporary folder first.
+        let is_ros1 = path.extension().is_some_and(|e| e == "bag")
+            || (!path.to_string_lossy().ends_with('/')
+                && path.extension().is_none_or(|e| e != "db3" && e != "yaml")
+                && ros1::has_magic(path));
+        if is_ros1 {
+            return Ok(Box::new(ros1::Ros1Bag::open(path)?));
+        }
+        let Some((dir, local)) = crate::storage::local_copy(path)? else {
+            return open(path);
+        };
+        let source = open(&local)?;
+        return Ok(Box::new(LocalCopy { source, _dir: dir }));
+    }
     if path.is_dir() {
         return Ok(Box::new(ros2::Ros2Bag::open_folder(path)?));
     }

@@ -11,7 +11,7 @@
 use std::borrow::Cow;
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap, HashMap};
-use std::fs::File;
+use crate::storage::{self, InputFile};
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
@@ -174,7 +174,7 @@ impl ScanDamage {
 /// A ROS 1 bag opened for reading.
 pub struct Ros1Bag {
     path: PathBuf,
-    file: BufReader<File>,
+    file: BufReader<InputFile>,
     file_len: u64,
     /// Where `file` reads next, so sequential reads keep their buffer (u64::MAX: unknown).
     at: u64,
@@ -201,7 +201,7 @@ impl std::fmt::Debug for Ros1Bag {
 /// Whether the file starts with the ROS 1 bag magic.
 pub fn has_magic(path: &Path) -> bool {
     let mut head = [0u8; MAGIC.len()];
-    File::open(path)
+    storage::open(path)
         .and_then(|mut f| f.read_exact(&mut head))
         .is_ok()
         && head == MAGIC
@@ -210,8 +210,8 @@ pub fn has_magic(path: &Path) -> bool {
 impl Ros1Bag {
     /// Opens a bag: reads its header and its index, or scans it when it has none.
     pub fn open(path: &Path) -> Result<Self> {
-        let file = File::open(path).map_err(|e| Error::io(path, e))?;
-        let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+        let file = storage::open(path).map_err(|e| Error::io(path, e))?;
+        let file_len = file.len().map_err(|e| Error::io(path, e))?;
         let mut bag = Ros1Bag {
             path: path.to_path_buf(),
             file: BufReader::with_capacity(1 << 16, file),

@@ -630,8 +630,8 @@ fn mcap_err(shown: &Path, e: impl std::fmt::Display) -> Error {
 /// The file's channels (id, channel with its schema) from its summary section: `None` where
 /// the file has no footer or summary that reads whole (an unfinished file: the caller scans).
 fn read_mcap_summary(shown: &Path, path: &Path) -> Result<Option<Vec<(u16, SourceChannel)>>> {
-    let mut file = File::open(path).map_err(|e| Error::io(shown, e))?;
-    let file_len = file.metadata().map_err(|e| Error::io(shown, e))?.len();
+    let mut file = crate::storage::open(path).map_err(|e| Error::io(shown, e))?;
+    let file_len = file.len().map_err(|e| Error::io(shown, e))?;
     // Past the magic and header, and no bigger than dce reads.
     let summary = match read_summary_section(&mut file, file_len, MAX_RECORD_BYTES) {
         Some(s) if s.start >= MAGIC.len() as u64 && s.crc_holds() => s.bytes,

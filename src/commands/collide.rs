@@ -17,11 +17,14 @@ use super::{Context, Outcome};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
 use crate::log::{rewrite, DepthFrame, Derived, ReadArgs, RewriteSummary};
 
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct Args {
-    /// The log to read: an MCAP file, a ROS 1 .bag or a ROS 2 bag folder.
+    /// The log to read: an MCAP file, a ROS 1 .bag or a ROS 2 bag folder; or a folder of
+    /// them (then OUT is a folder: one output per log under the same name). A path or a URL
+    /// (s3://, gs://, az://, http(s)://, file://; a prefix ending in / is a folder).
     pub input: PathBuf,
-    /// The MCAP file to write (replaced atomically if it exists; never the input).
+    /// The MCAP file to write (replaced atomically if it exists; never the input), or a URL
+    /// (uploaded, appearing only when complete).
     pub output: PathBuf,
     /// Half the edge of the robot's axis-aligned cube, in metres (the paper uses 0.2).
     #[arg(long = "robot-radius", value_name = "M")]
@@ -33,6 +36,11 @@ pub struct Args {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub batch: super::batch::BatchArgs,
+    /// The `dce.batch` record of this output (batch mode sets it).
+    #[arg(skip)]
+    pub batch_record: Option<BTreeMap<String, String>>,
     #[command(flatten)]
     pub read: ReadArgs,
     #[command(flatten)]
@@ -62,16 +70,53 @@ pub struct SkippedFrame {
     pub reason: String,
 }
 
+/// One log, or with a folder (prefix) as input every log under it ([`super::batch`]).
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
+    if !super::batch::is_batch(&args.input) {
+        let (outcome, value) = run_file(args, ctx)?;
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&value)?);
+        }
+        return Ok(outcome);
+    }
+    let opts = args.read.to_options(ctx)?;
+    let options = format!(
+        "robot_radius_m={} method={} read={opts:?}",
+        args.robot_radius_m,
+        CollisionMethod::from(args.method)
+    );
+    let batch = super::batch::Batch {
+        command: "collide",
+        input: &args.input,
+        output: &args.output,
+        args: &args.batch,
+        json: args.json,
+        options,
+        keep: &|_| true,
+    };
+    super::batch::run(batch, ctx, &|job, record| {
+        let mut a = args.clone();
+        a.input = job.input.clone();
+        a.output = job.output.clone();
+        a.batch_record = Some(record);
+        run_file(&a, ctx)
+    })
+}
+
+/// One log.
+pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_json::Value)> {
     let robot = RobotShape::cube(args.robot_radius_m)
         .map_err(|e| anyhow::anyhow!("--robot-radius: {e}"))?;
     let method = CollisionMethod::from(args.method);
     let opts = args.read.to_options(ctx)?;
     let limits = opts.limits;
-    let meta = vec![(
+    let mut meta = vec![(
         "dce.collision".to_string(),
         crate::collision::metadata_record(&robot, method, limits),
     )];
+    if let Some(record) = &args.batch_record {
+        meta.push((super::batch::META_BATCH.to_string(), record.clone()));
+    }
     args.rerun.check_available().map_err(anyhow::Error::msg)?;
     #[cfg(feature = "rerun")]
     let recorder = match args.rerun.wanted() {
@@ -157,14 +202,15 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         },
     };
     report(ctx, &out);
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&out)?);
-    }
-    Ok(if out.skipped.is_empty() && out.lost.is_empty() {
-        Outcome::Success
-    } else {
-        Outcome::LostData
-    })
+    let value = serde_json::to_value(&out)?;
+    Ok((
+        if out.skipped.is_empty() && out.lost.is_empty() {
+            Outcome::Success
+        } else {
+            Outcome::LostData
+        },
+        value,
+    ))
 }
 
 fn report(ctx: &Context, s: &CollideSummary) {

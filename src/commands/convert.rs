@@ -14,7 +14,7 @@ use super::{Context, Outcome};
 use crate::log::writer::LogWriter;
 use crate::log::MessageSource;
 
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct Args {
     /// The bag: a ROS 1 .bag file, a ROS 2 bag folder (with metadata.yaml) or a lone .db3 file.
     pub input: PathBuf,
@@ -23,6 +23,11 @@ pub struct Args {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub batch: super::batch::BatchArgs,
+    /// The `dce.batch` record of this output (batch mode sets it).
+    #[arg(skip)]
+    pub batch_record: Option<BTreeMap<String, String>>,
 }
 
 /// What a conversion wrote.
@@ -62,9 +67,13 @@ pub fn convert_source(
     input: &Path,
     output: &Path,
     recover: bool,
+    batch_record: Option<&BTreeMap<String, String>>,
     on_message: &dyn Fn(u64),
 ) -> crate::Result<ConvertSummary> {
     let mut writer = LogWriter::create(output, source.profile())?;
+    if let Some(record) = batch_record {
+        writer.write_metadata(super::batch::META_BATCH, record)?;
+    }
     let mut summary = ConvertSummary {
         input: input.to_path_buf(),
         output: output.to_path_buf(),
@@ -143,18 +152,54 @@ pub fn convert_source(
         on_message(summary.messages);
     }
     writer.finish()?;
-    summary.output_bytes = std::fs::metadata(output).map(|m| m.len()).unwrap_or(0);
+    summary.output_bytes = crate::storage::size(output).unwrap_or(0);
     Ok(summary)
 }
 
+/// One bag, or with a folder (prefix) as input every bag under it ([`super::batch`]; MCAP
+/// files there are left out: they need no conversion).
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
+    if !super::batch::is_batch(&args.input) {
+        let (outcome, value) = run_file(args, ctx)?;
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&value)?);
+        }
+        return Ok(outcome);
+    }
+    let options = format!("recover={}", ctx.recover);
+    let batch = super::batch::Batch {
+        command: "convert",
+        input: &args.input,
+        output: &args.output,
+        args: &args.batch,
+        json: args.json,
+        options,
+        keep: &|rel| rel.extension().is_none_or(|e| e != "mcap"),
+    };
+    super::batch::run(batch, ctx, &|job, record| {
+        let mut a = args.clone();
+        a.input = job.input.clone();
+        a.output = job.output.clone();
+        a.batch_record = Some(record);
+        run_file(&a, ctx)
+    })
+}
+
+/// One bag.
+pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_json::Value)> {
     if !crate::bag::is_bag(&args.input) {
         anyhow::bail!(
             "{}: not a bag (dce convert reads ROS 1 .bag files, ROS 2 bag folders and .db3 files; MCAP files need no conversion)",
             args.input.display()
         );
     }
-    let same_file = |a: &Path, b: &Path| matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y);
+    let same_file = |a: &Path, b: &Path| {
+        if crate::storage::is_remote(a) || crate::storage::is_remote(b) {
+            return a == b;
+        }
+        let (a, b) = (crate::storage::localize(a), crate::storage::localize(b));
+        matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y)
+    };
     if same_file(&args.input, &args.output) {
         anyhow::bail!(
             "{}: the output would replace the bag being read; give another output path",
@@ -172,6 +217,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         &args.input,
         &args.output,
         ctx.recover,
+        args.batch_record.as_ref(),
         &|n| {
             if n % 256 == 0 {
                 progress.set_position(n);
@@ -212,12 +258,13 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     for lost in &summary.lost {
         ctx.say(format!("lost: {lost}"));
     }
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-    }
-    Ok(if summary.lost.is_empty() {
-        Outcome::Success
-    } else {
-        Outcome::LostData
-    })
+    let value = serde_json::to_value(&summary)?;
+    Ok((
+        if summary.lost.is_empty() {
+            Outcome::Success
+        } else {
+            Outcome::LostData
+        },
+        value,
+    ))
 }

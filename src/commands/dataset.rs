@@ -105,15 +105,7 @@ struct Totals {
 }
 
 fn size_of(path: &Path) -> std::io::Result<u64> {
-    if path.is_dir() {
-        let mut total = 0;
-        for e in std::fs::read_dir(path)? {
-            total += size_of(&e?.path())?;
-        }
-        Ok(total)
-    } else {
-        Ok(std::fs::metadata(path)?.len())
-    }
+    crate::storage::size(path).map_err(|e| std::io::Error::other(e.to_string()))
 }
 
 /// A frame ready to write.

@@ -20,7 +20,7 @@ use crate::RangeLimits;
 /// The channel suffix of a calibrated DCE's conservative reconstruction.
 pub const CONSERVATIVE_SUFFIX: &str = "collision_conservative";
 
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct Args {
     /// The log to read (MCAP or bag).
     pub input: PathBuf,
@@ -45,6 +45,11 @@ pub struct Args {
     #[arg(long)]
     pub json: bool,
     #[command(flatten)]
+    pub batch: super::batch::BatchArgs,
+    /// The `dce.batch` record of this output (batch mode sets it).
+    #[arg(skip)]
+    pub batch_record: Option<BTreeMap<String, String>>,
+    #[command(flatten)]
     pub rerun: crate::cli::RerunArgs,
 }
 
@@ -65,7 +70,40 @@ pub struct EncodeSummary {
     pub lost: Vec<String>,
 }
 
+/// One log, or with a folder (prefix) as input every log under it ([`super::batch`]).
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
+    if !super::batch::is_batch(&args.input) {
+        let (outcome, value) = run_file(args, ctx)?;
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&value)?);
+        }
+        return Ok(outcome);
+    }
+    let model_sha = crate::model::data::content_id_hex(&crate::model::data::content_id(&args.model)?);
+    let options = format!(
+        "model_sha256={model_sha} no_recon={} conservative={} read={:?} limits={:?} strict={} recover={}",
+        args.no_recon, args.conservative, args.read, ctx.limits, ctx.strict, ctx.recover
+    );
+    let batch = super::batch::Batch {
+        command: "encode",
+        input: &args.input,
+        output: &args.output,
+        args: &args.batch,
+        json: args.json,
+        options,
+        keep: &|_| true,
+    };
+    super::batch::run(batch, ctx, &|job, record| {
+        let mut a = args.clone();
+        a.input = job.input.clone();
+        a.output = job.output.clone();
+        a.batch_record = Some(record);
+        run_file(&a, ctx)
+    })
+}
+
+/// One log.
+pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_json::Value)> {
     let started = Instant::now();
     rewrite::check_not_input(&args.input, &args.output)?;
     let device = crate::model::pick_device(args.cpu);
@@ -244,12 +282,16 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         );
     }
     record.insert("dce_version".to_string(), crate::VERSION.to_string());
+    let mut metadata = vec![("dce.encode".to_string(), record)];
+    if let Some(record) = &args.batch_record {
+        metadata.push((super::batch::META_BATCH.to_string(), record.clone()));
+    }
     let progress = ctx.progress(None, "encoding");
     let summary = rewrite::rewrite(
         &args.input,
         &args.output,
         &opts,
-        &[("dce.encode".to_string(), record)],
+        &metadata,
         &transform,
         &progress,
     )
@@ -305,12 +347,13 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     for lost in &summary.lost {
         ctx.say(format!("lost: {lost}"));
     }
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&out)?);
-    }
-    Ok(if summary.skipped.is_empty() && summary.lost.is_empty() {
-        Outcome::Success
-    } else {
-        Outcome::LostData
-    })
+    let value = serde_json::to_value(&out)?;
+    Ok((
+        if summary.skipped.is_empty() && summary.lost.is_empty() {
+            Outcome::Success
+        } else {
+            Outcome::LostData
+        },
+        value,
+    ))
 }

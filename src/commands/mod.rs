@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use crate::cli::{Cli, Command, GlobalArgs};
 use crate::RangeLimits;
 
+pub mod batch;
 pub mod bench;
 pub mod calibrate;
 pub mod collide;

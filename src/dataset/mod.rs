@@ -123,8 +123,8 @@ impl Histogram {
 pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, BTreeMap<String, String>>> {
     use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
     use std::io::{Read, Seek, SeekFrom};
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+    let mut f = crate::storage::open(path).map_err(|e| Error::io(path, e))?;
+    let len = f.len().map_err(|e| Error::io(path, e))?;
     let mut reader =
         SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
     while let Some(event) = reader.next_event() {
@@ -205,7 +205,7 @@ pub fn is_dataset(metadata: &BTreeMap<String, BTreeMap<String, String>>) -> bool
 pub fn read_splits(path: &Path) -> Result<std::collections::HashMap<u64, bool>> {
     use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
     use std::io::Read;
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let file = crate::storage::open(path).map_err(|e| Error::io(path, e))?;
     let mut file = std::io::BufReader::new(file);
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default().with_validate_chunk_crcs(true),

@@ -211,7 +211,16 @@ impl std::fmt::Debug for Log {
 impl Log {
     /// Opens an MCAP file, a ROS 1 `.bag` or a ROS 2 bag; checks the MCAP magic bytes at once.
     pub fn open(path: &Path) -> Result<Log> {
-        if !path.exists() {
+        // A URL's first request says whether the object is there (and answers for the
+        // readers that follow: the block cache keeps what it fetched).
+        if crate::storage::is_url(path) {
+            if crate::storage::kind(path)? == crate::storage::Kind::Missing {
+                return Err(Error::io(
+                    path,
+                    std::io::Error::new(std::io::ErrorKind::NotFound, "no such object or prefix"),
+                ));
+            }
+        } else if !path.exists() {
             return Err(Error::io(
                 path,
                 std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder"),

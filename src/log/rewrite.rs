@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 use super::discovery::{self, StreamPlan};
 use super::frames::{decode, strictly, PendingFrame};
-use super::writer::{mcap_err, write_options, OutputFile};
+use super::writer::{mcap_err, OutputFile};
 use super::{DepthFrame, Derived, FrameItem, Log, ReadOptions, RewriteSummary};
 use crate::msg::{self, RawImage, SchemaKind};
 use crate::source::records::Rec;
@@ -64,6 +64,21 @@ pub fn copy(
 
 /// Refuses to write over the input.
 pub fn check_not_input(input: &Path, output: &Path) -> Result<()> {
+    if crate::storage::is_remote(input) || crate::storage::is_remote(output) {
+        // Object names have no aliases to resolve: the same URL is the same object.
+        let (i, o) = (input.to_string_lossy(), output.to_string_lossy());
+        if i == o || (i.ends_with('/') && o.starts_with(i.as_ref())) {
+            return Err(Error::usage(format!(
+                "{}: the output is the input (or inside it); dce never overwrites its input, choose another output path",
+                output.display()
+            )));
+        }
+        return Ok(());
+    }
+    let (input, output) = (
+        &crate::storage::localize(input),
+        &crate::storage::localize(output),
+    );
     let canon_in = std::fs::canonicalize(input).map_err(|e| Error::io(input, e))?;
     let canon_out = match std::fs::canonicalize(output) {
         Ok(p) => Some(p),
@@ -113,7 +128,7 @@ struct State<'a> {
     input: &'a Path,
     output: &'a Path,
     opts: &'a ReadOptions,
-    w: mcap::Writer<std::io::BufWriter<std::fs::File>>,
+    w: mcap::Writer<super::writer::Sink>,
     existing_topics: HashSet<String>,
     source_schema: HashMap<u16, u16>,
     channels_written: HashSet<u16>,
@@ -166,7 +181,8 @@ fn run(
     progress.set_length(total);
 
     let (out, file) = OutputFile::create(output)?;
-    let w = write_options(&scan.profile, &scan.library)
+    let w = out
+        .write_options(&scan.profile, &scan.library)
         .create(file)
         .map_err(|e| mcap_err(output, e))?;
     let mut st = State {

@@ -42,17 +42,75 @@ pub(crate) fn mcap_err(path: &Path, e: mcap::McapError) -> Error {
     }
 }
 
+/// Where an output's bytes go: a temporary local file, or (for a URL) a multipart upload.
+/// The mcap writer needs `Seek`; an upload cannot seek, so it gets `NoSeek` (which only tells
+/// the position) and a writer made with `disable_seeking` (see [`OutputFile::write_options`]),
+/// which writes the same bytes.
+pub(crate) enum Sink {
+    Local(BufWriter<File>),
+    #[cfg(feature = "remote")]
+    Remote(mcap::write::NoSeek<BufWriter<crate::storage::remote::Upload>>),
+}
+
+impl std::io::Write for Sink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match self {
+            Sink::Local(w) => w.write(buf),
+            #[cfg(feature = "remote")]
+            Sink::Remote(w) => w.write(buf),
+        }
+    }
+    fn write_all(&mut self, buf: &[u8]) -> std::io::Result<()> {
+        match self {
+            Sink::Local(w) => w.write_all(buf),
+            #[cfg(feature = "remote")]
+            Sink::Remote(w) => w.write_all(buf),
+        }
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self {
+            Sink::Local(w) => w.flush(),
+            #[cfg(feature = "remote")]
+            Sink::Remote(w) => w.flush(),
+        }
+    }
+}
+
+impl std::io::Seek for Sink {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        match self {
+            Sink::Local(w) => w.seek(pos),
+            #[cfg(feature = "remote")]
+            Sink::Remote(w) => w.seek(pos),
+        }
+    }
+    fn stream_position(&mut self) -> std::io::Result<u64> {
+        match self {
+            Sink::Local(w) => w.stream_position(),
+            #[cfg(feature = "remote")]
+            Sink::Remote(w) => w.stream_position(),
+        }
+    }
+}
+
 /// A file being written: a temporary file beside its target, renamed into place by
-/// [`OutputFile::persist`], removed when dropped before that.
+/// [`OutputFile::persist`], removed when dropped before that. For a URL target the bytes are
+/// streamed as a multipart upload, completed by `persist` and aborted when dropped before.
 pub(crate) struct OutputFile {
-    temp: tempfile::NamedTempFile,
+    temp: Option<tempfile::NamedTempFile>,
     target: PathBuf,
     _guard: super::interrupt::OutputGuard,
 }
 
 impl OutputFile {
-    /// Creates the temporary file for `target` and a buffered handle to write it.
-    pub fn create(target: &Path) -> Result<(Self, BufWriter<File>)> {
+    /// Creates the temporary file (or starts the upload) for `target` and a buffered handle
+    /// to write it.
+    pub fn create(target: &Path) -> Result<(Self, Sink)> {
+        if crate::storage::is_remote(target) {
+            return Self::create_remote(target);
+        }
+        let local = crate::storage::localize(target);
+        let target = local.as_path();
         let dir = match target.parent() {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
             _ => PathBuf::from("."),
@@ -88,24 +146,77 @@ impl OutputFile {
             .map_err(|e| Error::io(temp.path(), e))?;
         Ok((
             OutputFile {
-                temp,
+                temp: Some(temp),
                 target: target.to_path_buf(),
                 _guard: guard,
             },
-            BufWriter::with_capacity(1 << 20, file),
+            Sink::Local(BufWriter::with_capacity(1 << 20, file)),
         ))
+    }
+
+    #[cfg(feature = "remote")]
+    fn create_remote(target: &Path) -> Result<(Self, Sink)> {
+        if target.to_string_lossy().ends_with('/') {
+            return Err(Error::usage(format!(
+                "{}: is a prefix (ends in /); give an object name for the output",
+                target.display()
+            )));
+        }
+        // As for a file: a signal from now on stops the work, so the upload can be aborted.
+        let guard = super::interrupt::OutputGuard::new();
+        let upload = crate::storage::remote::Upload::start(target)?;
+        Ok((
+            OutputFile {
+                temp: None,
+                target: target.to_path_buf(),
+                _guard: guard,
+            },
+            Sink::Remote(mcap::write::NoSeek::new(BufWriter::with_capacity(
+                1 << 20,
+                upload,
+            ))),
+        ))
+    }
+
+    #[cfg(not(feature = "remote"))]
+    fn create_remote(target: &Path) -> Result<(Self, Sink)> {
+        // Reading the URL gives the error that says how to get a build that writes it.
+        Err(match crate::storage::open(target) {
+            Err(e) => Error::io(target, e),
+            Ok(_) => Error::usage(format!("{}: cannot write URLs", target.display())),
+        })
+    }
+
+    /// The mcap writer options for this output: seeking is off for an upload.
+    pub fn write_options(&self, profile: &str, library: &str) -> mcap::WriteOptions {
+        write_options(profile, library).disable_seeking(self.temp.is_none())
     }
 
     pub fn target(&self) -> &Path {
         &self.target
     }
 
-    /// Flushes `writer`, gives the file the usual permissions and renames it into place.
-    pub fn persist(self, writer: BufWriter<File>) -> Result<()> {
+    /// Flushes `writer`, gives the file the usual permissions and renames it into place (or
+    /// completes the upload).
+    pub fn persist(self, writer: Sink) -> Result<()> {
         if super::interrupt::requested() {
             return Err(Error::Interrupted);
         }
-        let file = writer
+        let file = match writer {
+            Sink::Local(w) => w,
+            #[cfg(feature = "remote")]
+            Sink::Remote(w) => {
+                let upload = w
+                    .into_inner()
+                    .into_inner()
+                    .map_err(|e| Error::io(&self.target, e.into_error()))?;
+                return upload.finish().map_err(|e| Error::io(&self.target, e));
+            }
+        };
+        let Some(temp) = self.temp else {
+            return Err(Error::log(&self.target, "no temporary file to persist"));
+        };
+        let file = file
             .into_inner()
             .map_err(|e| Error::io(&self.target, e.into_error()))?;
         file.sync_all().map_err(|e| Error::io(&self.target, e))?;
@@ -114,11 +225,10 @@ impl OutputFile {
         {
             use std::os::unix::fs::PermissionsExt;
             // tempfile makes files 0600; outputs are ordinary files.
-            std::fs::set_permissions(self.temp.path(), std::fs::Permissions::from_mode(0o644))
-                .map_err(|e| Error::io(self.temp.path(), e))?;
+            std::fs::set_permissions(temp.path(), std::fs::Permissions::from_mode(0o644))
+                .map_err(|e| Error::io(temp.path(), e))?;
         }
-        self.temp
-            .persist(&self.target)
+        temp.persist(&self.target)
             .map_err(|e| Error::io(&self.target, e.error))?;
         Ok(())
     }
@@ -127,7 +237,7 @@ impl OutputFile {
 /// A new MCAP log: zstd chunks, written to a temporary file and renamed into place by
 /// [`LogWriter::finish`]. Dropping it unfinished removes the temporary file.
 pub struct LogWriter {
-    writer: Option<mcap::Writer<BufWriter<File>>>,
+    writer: Option<mcap::Writer<Sink>>,
     out: Option<OutputFile>,
     sequences: HashMap<u16, u32>,
     messages: u64,
@@ -137,7 +247,8 @@ impl LogWriter {
     /// Starts a log at `path` with MCAP profile `profile` (`"ros2"`, `"ros1"`, or `""`).
     pub fn create(path: &Path, profile: &str) -> Result<Self> {
         let (out, file) = OutputFile::create(path)?;
-        let writer = write_options(profile, &library())
+        let writer = out
+            .write_options(profile, &library())
             .create(file)
             .map_err(|e| mcap_err(path, e))?;
         Ok(LogWriter {
@@ -155,7 +266,7 @@ impl LogWriter {
             .unwrap_or_default()
     }
 
-    fn w(&mut self) -> Result<&mut mcap::Writer<BufWriter<File>>> {
+    fn w(&mut self) -> Result<&mut mcap::Writer<Sink>> {
         let path = self.path();
         self.writer
             .as_mut()

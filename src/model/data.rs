@@ -61,35 +61,19 @@ pub fn content_id_hex(id: &[u8; 32]) -> String {
 
 pub fn content_id(path: &Path) -> Result<[u8; 32]> {
     let mut h = Sha256::new();
-    if path.is_dir() {
-        let mut files = Vec::new();
-        collect_files(path, path, &mut files)?;
-        files.sort();
-        for rel in files {
+    if crate::storage::is_dir(path) {
+        for rel in crate::storage::list_files(path)? {
             h.update(rel.to_string_lossy().as_bytes());
             h.update([0u8]);
-            let full = path.join(&rel);
-            let mut f = std::fs::File::open(&full).map_err(|e| Error::io(&full, e))?;
+            let full = crate::storage::join(path, &rel);
+            let mut f = crate::storage::open(&full).map_err(|e| Error::io(&full, e))?;
             std::io::copy(&mut f, &mut h).map_err(|e| Error::io(&full, e))?;
         }
     } else {
-        let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        let mut f = crate::storage::open(path).map_err(|e| Error::io(path, e))?;
         std::io::copy(&mut f, &mut h).map_err(|e| Error::io(path, e))?;
     }
     Ok(h.finalize().into())
-}
-
-fn collect_files(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
-        let entry = entry.map_err(|e| Error::io(dir, e))?;
-        let p = entry.path();
-        if p.is_dir() {
-            collect_files(root, &p, out)?;
-        } else if let Ok(rel) = p.strip_prefix(root) {
-            out.push(rel.to_path_buf());
-        }
-    }
-    Ok(())
 }
 
 /// Expands the paths given on the command line: files and bags as they are; a folder that is
@@ -97,17 +81,11 @@ fn collect_files(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> 
 pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in paths {
-        if p.is_dir() && !crate::bag::is_bag(p) {
-            let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
-                .map_err(|e| Error::io(p, e))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|e| {
-                    let ext = e.extension().and_then(|x| x.to_str()).unwrap_or("");
-                    (e.is_file() && (ext == "mcap" || ext == "bag"))
-                        || (e.is_dir() && crate::bag::is_bag(e))
-                })
+        if crate::storage::is_dir(p) && !is_bag_folder(p) {
+            let entries: Vec<PathBuf> = log_entries(p)?
+                .into_iter()
+                .map(|rel| crate::storage::join(p, &rel))
                 .collect();
-            entries.sort();
             if entries.is_empty() {
                 return Err(Error::usage(format!(
                     "{}: a folder with no .mcap or .bag logs in it",
@@ -122,6 +100,38 @@ pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// Whether a folder (or prefix) is one ROS 2 bag: it has a `metadata.yaml`.
+pub fn is_bag_folder(p: &Path) -> bool {
+    if crate::storage::is_url(p) {
+        return crate::storage::exists(&crate::storage::join(p, Path::new("metadata.yaml")));
+    }
+    p.join("metadata.yaml").is_file()
+}
+
+/// The logs under a folder or prefix, relative to it, in name order: `.mcap` and `.bag` files
+/// at any depth, and ROS 2 bag folders (a folder with a `metadata.yaml`; the files in it are
+/// the bag's, not logs of their own).
+pub fn log_entries(dir: &Path) -> Result<Vec<PathBuf>> {
+    let files = crate::storage::list_files(dir)?;
+    let bags: std::collections::BTreeSet<PathBuf> = files
+        .iter()
+        .filter(|rel| rel.file_name().is_some_and(|n| n == "metadata.yaml"))
+        .filter_map(|rel| rel.parent().map(Path::to_path_buf))
+        .filter(|p| !p.as_os_str().is_empty())
+        .collect();
+    let mut out = bags.clone();
+    for rel in files {
+        if bags.iter().any(|b| rel.starts_with(b)) {
+            continue;
+        }
+        let ext = rel.extension().and_then(|x| x.to_str()).unwrap_or("");
+        if ext == "mcap" || ext == "bag" {
+            out.insert(rel);
+        }
+    }
+    Ok(out.into_iter().collect())
+}
+
 /// The `dce.collision` metadata record of an MCAP log (how `dce collide` made its collision
 /// images: `robot_radius_m`, `method`, `min_range_m`, `max_range_m`, ...), found through the
 /// summary's metadata index; `None` for bags, logs without a summary or without the record.
@@ -130,11 +140,11 @@ pub fn collision_metadata(
 ) -> Result<Option<std::collections::BTreeMap<String, String>>> {
     use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
     use std::io::{Read, Seek, SeekFrom};
-    if path.is_dir() {
+    if crate::storage::is_dir(path) {
         return Ok(None);
     }
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+    let mut f = crate::storage::open(path).map_err(|e| Error::io(path, e))?;
+    let len = f.len().map_err(|e| Error::io(path, e))?;
     let mut reader =
         SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
     while let Some(event) = reader.next_event() {
@@ -189,7 +199,7 @@ pub fn collision_metadata(
 /// The stored split of a dataset built by `dce dataset build` (its `dce.dataset` metadata
 /// record says so); `None` for any other log.
 fn stored_split_of(path: &Path) -> Result<Option<StoredSplit>> {
-    if path.is_dir() {
+    if crate::storage::is_dir(path) {
         return Ok(None);
     }
     // Not a finished MCAP (a bag, no summary): not a dataset; the log layer reads it as a log.

@@ -6,7 +6,7 @@
 //! group is the unit of memory (a chunk is decompressed whole, its CRC checked before any of its
 //! records is used) and of chunk-level access.
 
-use std::fs::File;
+use crate::storage::{self, InputFile};
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver};
@@ -49,7 +49,7 @@ pub(crate) struct Group {
 /// Reads an MCAP file's data section group by group.
 pub(crate) struct McapReader {
     path: PathBuf,
-    file: BufReader<File>,
+    file: BufReader<InputFile>,
     file_len: u64,
     pos: u64,
     chunks_seen: usize,
@@ -80,9 +80,9 @@ fn io_err(path: &Path, e: std::io::Error) -> Error {
 }
 
 /// Opens `path` and checks the magic bytes. Shared by [`McapReader::new`] and `Log::open`.
-pub(crate) fn open_mcap(path: &Path) -> Result<(BufReader<File>, u64)> {
-    let file = File::open(path).map_err(|e| io_err(path, e))?;
-    let file_len = file.metadata().map_err(|e| io_err(path, e))?.len();
+pub(crate) fn open_mcap(path: &Path) -> Result<(BufReader<InputFile>, u64)> {
+    let file = storage::open(path).map_err(|e| io_err(path, e))?;
+    let file_len = file.len().map_err(|e| io_err(path, e))?;
     let mut file = BufReader::with_capacity(1 << 16, file);
     if file_len < MAGIC.len() as u64 {
         return Err(Error::log(
@@ -246,7 +246,7 @@ impl McapReader {
             .filter(|&o| o >= from)
             .collect();
         offsets.sort_unstable();
-        let mut f = File::open(&self.path).map_err(|e| io_err(&self.path, e))?;
+        let mut f = storage::open(&self.path).map_err(|e| io_err(&self.path, e))?;
         for at in offsets {
             if let Some((op::CHUNK, len)) = read_header_at(&mut f, at) {
                 if len <= self.file_len - at - 9 {
@@ -260,7 +260,7 @@ impl McapReader {
     /// The first offset at or after `from` holding a whole, valid record: see [`Self::resync`].
     fn scan_for_record(&self, from: u64) -> Result<Option<u64>> {
         const WINDOW: u64 = 1 << 20;
-        let mut f = File::open(&self.path).map_err(|e| io_err(&self.path, e))?;
+        let mut f = storage::open(&self.path).map_err(|e| io_err(&self.path, e))?;
         let mut start = from;
         let mut buf = Vec::new();
         while start + 9 <= self.file_len {
@@ -646,7 +646,7 @@ fn resumes_at(buf: &[u8]) -> bool {
 }
 
 /// The opcode and length of the record header at `at`, if 9 bytes are there.
-fn read_header_at(f: &mut File, at: u64) -> Option<(u8, u64)> {
+fn read_header_at(f: &mut InputFile, at: u64) -> Option<(u8, u64)> {
     let mut head = [0u8; 9];
     f.seek(SeekFrom::Start(at)).ok()?;
     f.read_exact(&mut head).ok()?;
@@ -655,7 +655,7 @@ fn read_header_at(f: &mut File, at: u64) -> Option<(u8, u64)> {
     Some((head[0], u64::from_le_bytes(l)))
 }
 
-fn read_at(f: &mut File, at: u64, len: u64) -> Option<Vec<u8>> {
+fn read_at(f: &mut InputFile, at: u64, len: u64) -> Option<Vec<u8>> {
     let mut buf = vec![0u8; usize::try_from(len).ok()?];
     f.seek(SeekFrom::Start(at)).ok()?;
     f.read_exact(&mut buf).ok()?;
@@ -669,7 +669,7 @@ const MAX_RESYNC_RECORD_BYTES: u64 = 64 << 20;
 /// verifies (or whose records parse, without a CRC), the data end record followed by the
 /// footer, or a schema, channel, metadata or message record that parses and is followed by
 /// `chain - 1` more such records (or a chunk, or the data end).
-fn valid_record_at(f: &mut File, at: u64, file_len: u64, chain: u32) -> bool {
+fn valid_record_at(f: &mut InputFile, at: u64, file_len: u64, chain: u32) -> bool {
     let Some((opcode, len)) = read_header_at(f, at) else {
         return false;
     };
@@ -757,7 +757,7 @@ impl SummarySection {
 /// footer and the magic, the footer points outside the file, the section is longer than
 /// `max_len`, or a read fails.
 pub(crate) fn read_summary_section(
-    f: &mut File,
+    f: &mut InputFile,
     file_len: u64,
     max_len: u64,
 ) -> Option<SummarySection> {
@@ -783,7 +783,7 @@ pub(crate) fn read_summary_section(
 
 /// The summary's chunk index (empty when the file has no footer or summary that reads).
 fn read_chunk_index(path: &Path, file_len: u64) -> Option<Vec<ChunkIndexEntry>> {
-    let mut f = File::open(path).ok()?;
+    let mut f = storage::open(path).ok()?;
     let summary = read_summary_section(&mut f, file_len, MAX_RESYNC_RECORD_BYTES)?.bytes;
     let (raw, _) = records::split_records_prefix(&summary);
     let mut out = Vec::new();

@@ -1,0 +1,284 @@
+//! Many inputs in one command: `dce collide|encode|convert IN_FOLDER OUT_FOLDER` (folders or
+//! object storage prefixes). Every log under the input (`.mcap` and `.bag` files at any depth,
+//! and ROS 2 bag folders: a folder with a `metadata.yaml`) gives one output under the same
+//! relative name, with the extension `.mcap` (`a/run.bag` -> `a/run.mcap`, the bag folder
+//! `b/` -> `b.mcap`).
+//!
+//! Each output records, in its `dce.batch` metadata record, the command, the input's relative
+//! name and SHA-256 and the options that made it; `--skip-existing` leaves an output whose
+//! record matches, so a retried job redoes only what is missing or stale. A file that fails
+//! does not stop the others: the run goes on, says which failed and why, and exits with an
+//! error at the end (exit code 3 when no file failed but data was lost in some).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use super::{Context, Outcome};
+use crate::model::data::{content_id, content_id_hex};
+use crate::storage;
+
+/// The metadata record a batch output carries (see the module docs).
+pub const META_BATCH: &str = "dce.batch";
+
+/// The arguments batch mode adds to `collide`, `encode` and `convert`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct BatchArgs {
+    /// With a folder or prefix as input: leave an output whose recorded input SHA-256 and
+    /// options match this run's (a retried job resumes where it stopped).
+    #[arg(long)]
+    pub skip_existing: bool,
+}
+
+/// Whether `input` is a folder (or prefix) of logs rather than one log (a ROS 2 bag folder is
+/// one log).
+pub fn is_batch(input: &Path) -> bool {
+    storage::is_dir(input) && !crate::model::data::is_bag_folder(input)
+}
+
+/// One input and the output it gives.
+#[derive(Debug, Clone)]
+pub struct Job {
+    /// The input's name relative to the input folder.
+    pub rel: PathBuf,
+    pub input: PathBuf,
+    pub output: PathBuf,
+}
+
+/// The inputs under `input` that `keep` accepts (given the relative name), and their outputs
+/// under `output`, in name order.
+pub fn jobs(input: &Path, output: &Path, keep: &dyn Fn(&Path) -> bool) -> anyhow::Result<Vec<Job>> {
+    let mut out: Vec<Job> = Vec::new();
+    let mut seen: BTreeMap<PathBuf, PathBuf> = BTreeMap::new();
+    for rel in crate::model::data::log_entries(input)? {
+        if !keep(&rel) {
+            continue;
+        }
+        let out_rel = rel.with_extension("mcap");
+        if let Some(other) = seen.insert(out_rel.clone(), rel.clone()) {
+            anyhow::bail!(
+                "{} and {} under {} would both be written to {}; rename one of them",
+                other.display(),
+                rel.display(),
+                input.display(),
+                storage::join(output, &out_rel).display()
+            );
+        }
+        out.push(Job {
+            input: storage::join(input, &rel),
+            output: storage::join(output, &out_rel),
+            rel,
+        });
+    }
+    if out.is_empty() {
+        anyhow::bail!(
+            "{}: no logs under it that this command reads (.mcap and .bag files, ROS 2 bag \
+             folders)",
+            input.display()
+        );
+    }
+    Ok(out)
+}
+
+/// How one file of a batch went.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct FileResult {
+    pub input: PathBuf,
+    pub output: PathBuf,
+    /// `done`, `lost_data` (done, with frames skipped or damage gone past), `up_to_date`
+    /// (`--skip-existing` left it) or `failed`.
+    pub status: String,
+    pub seconds: f64,
+    pub error: Option<String>,
+    /// The command's own summary of the file (its `--json` output for one file).
+    pub summary: Option<serde_json::Value>,
+}
+
+/// What a batch did (the `--json` output).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BatchSummary {
+    pub command: String,
+    pub input: PathBuf,
+    pub output: PathBuf,
+    pub files: usize,
+    pub done: usize,
+    pub lost_data: usize,
+    pub up_to_date: usize,
+    pub failed: usize,
+    pub seconds: f64,
+    pub results: Vec<FileResult>,
+}
+
+/// The `dce.batch` record an output made now would carry.
+fn record(command: &str, job: &Job, sha: &str, options: &str) -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("command".to_string(), command.to_string()),
+        (
+            "input".to_string(),
+            job.rel.to_string_lossy().replace('\\', "/"),
+        ),
+        ("input_sha256".to_string(), sha.to_string()),
+        ("options".to_string(), options.to_string()),
+        ("dce_version".to_string(), crate::VERSION.to_string()),
+    ])
+}
+
+/// Whether the output exists and its `dce.batch` record says it was made from this input
+/// with these options.
+fn up_to_date(output: &Path, want: &BTreeMap<String, String>) -> bool {
+    if !storage::exists(output) {
+        return false;
+    }
+    let Ok(meta) = crate::dataset::read_metadata(output) else {
+        return false;
+    };
+    let Some(have) = meta.get(META_BATCH) else {
+        return false;
+    };
+    ["command", "input_sha256", "options"]
+        .iter()
+        .all(|k| have.get(*k) == want.get(*k))
+}
+
+/// Everything a command gives [`run`].
+pub struct Batch<'a> {
+    pub command: &'a str,
+    pub input: &'a Path,
+    pub output: &'a Path,
+    pub args: &'a BatchArgs,
+    pub json: bool,
+    /// The options that make an output what it is, as text (compared by `--skip-existing`).
+    pub options: String,
+    /// Which inputs (by relative name) the command reads.
+    pub keep: &'a dyn Fn(&Path) -> bool,
+}
+
+/// Runs `one` over every job: `one(job, record)` writes `job.output` with `record` as its
+/// `dce.batch` metadata record and gives its outcome and summary.
+pub fn run(
+    b: Batch<'_>,
+    ctx: &Context,
+    one: &dyn Fn(&Job, BTreeMap<String, String>) -> anyhow::Result<(Outcome, serde_json::Value)>,
+) -> anyhow::Result<Outcome> {
+    let started = Instant::now();
+    if !storage::is_remote(b.output) {
+        // A local output folder is made if missing; its parent must exist (a typo should not
+        // make a tree of folders).
+        let out = storage::localize(b.output);
+        if out.exists() && !out.is_dir() {
+            anyhow::bail!(
+                "{}: with a folder of logs as input the output is a folder, and this is a file",
+                b.output.display()
+            );
+        }
+        if !out.exists() {
+            std::fs::create_dir(&out).map_err(|e| crate::Error::io(&out, e))?;
+        }
+    }
+    let jobs = jobs(b.input, b.output, b.keep)?;
+    let mut results = Vec::new();
+    for job in &jobs {
+        if crate::log::interrupt::requested() {
+            return Err(crate::Error::Interrupted.into());
+        }
+        let t0 = Instant::now();
+        let result = (|| -> anyhow::Result<(String, Option<serde_json::Value>)> {
+            let sha = content_id_hex(&content_id(&job.input)?);
+            let rec = record(b.command, job, &sha, &b.options);
+            if b.args.skip_existing && up_to_date(&job.output, &rec) {
+                ctx.say(format!(
+                    "{} -> {}: up to date (same input SHA-256 and options), left as it is",
+                    job.input.display(),
+                    job.output.display()
+                ));
+                return Ok(("up_to_date".to_string(), None));
+            }
+            if !storage::is_remote(&job.output) {
+                if let Some(parent) = storage::localize(&job.output).parent() {
+                    std::fs::create_dir_all(parent).map_err(|e| crate::Error::io(parent, e))?;
+                }
+            }
+            let (outcome, summary) = one(job, rec)?;
+            let status = match outcome {
+                Outcome::Success => "done",
+                Outcome::LostData => "lost_data",
+            };
+            Ok((status.to_string(), Some(summary)))
+        })();
+        let seconds = t0.elapsed().as_secs_f64();
+        let r = match result {
+            Ok((status, summary)) => FileResult {
+                input: job.input.clone(),
+                output: job.output.clone(),
+                status,
+                seconds,
+                error: None,
+                summary,
+            },
+            Err(e) => {
+                if crate::log::interrupt::requested()
+                    || matches!(e.downcast_ref::<crate::Error>(), Some(crate::Error::Interrupted))
+                {
+                    return Err(e);
+                }
+                ctx.say(format!("{}: failed: {e:#}", job.input.display()));
+                FileResult {
+                    input: job.input.clone(),
+                    output: job.output.clone(),
+                    status: "failed".to_string(),
+                    seconds,
+                    error: Some(format!("{e:#}")),
+                    summary: None,
+                }
+            }
+        };
+        results.push(r);
+    }
+    let count = |s: &str| results.iter().filter(|r| r.status == s).count();
+    let summary = BatchSummary {
+        command: b.command.to_string(),
+        input: b.input.to_path_buf(),
+        output: b.output.to_path_buf(),
+        files: results.len(),
+        done: count("done"),
+        lost_data: count("lost_data"),
+        up_to_date: count("up_to_date"),
+        failed: count("failed"),
+        seconds: started.elapsed().as_secs_f64(),
+        results,
+    };
+    ctx.say(format!(
+        "{} {} -> {}: {} files: {} done, {} with lost data, {} up to date, {} failed, in {:.2} s",
+        b.command,
+        b.input.display(),
+        b.output.display(),
+        summary.files,
+        summary.done,
+        summary.lost_data,
+        summary.up_to_date,
+        summary.failed,
+        summary.seconds
+    ));
+    if b.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    if summary.failed > 0 {
+        let first = summary
+            .results
+            .iter()
+            .find(|r| r.status == "failed")
+            .map(|r| format!("{}: {}", r.input.display(), r.error.as_deref().unwrap_or("")))
+            .unwrap_or_default();
+        anyhow::bail!(
+            "{} of {} files failed (the others were written; run again with --skip-existing to \
+             redo only those); first: {first}",
+            summary.failed,
+            summary.files
+        );
+    }
+    Ok(if summary.lost_data > 0 {
+        Outcome::LostData
+    } else {
+        Outcome::Success
+    })
+}
