@@ -50,8 +50,14 @@ pub struct Job {
 pub fn jobs(input: &Path, output: &Path, keep: &dyn Fn(&Path) -> bool) -> anyhow::Result<Vec<Job>> {
     let mut out: Vec<Job> = Vec::new();
     let mut seen: BTreeMap<PathBuf, PathBuf> = BTreeMap::new();
+    // An output folder inside the input folder holds outputs, not inputs.
+    let (in_text, out_text) = (input.to_string_lossy(), output.to_string_lossy());
+    let outputs_inside = out_text
+        .strip_prefix(in_text.trim_end_matches('/'))
+        .filter(|rest| rest.starts_with('/'))
+        .map(|rest| PathBuf::from(rest.trim_matches('/')));
     for rel in crate::model::data::log_entries(input)? {
-        if !keep(&rel) {
+        if !keep(&rel) || outputs_inside.as_ref().is_some_and(|o| rel.starts_with(o)) {
             continue;
         }
         let out_rel = rel.with_extension("mcap");

@@ -217,7 +217,10 @@ impl Log {
             if crate::storage::kind(path)? == crate::storage::Kind::Missing {
                 return Err(Error::io(
                     path,
-                    std::io::Error::new(std::io::ErrorKind::NotFound, "no such object or prefix"),
+                    std::io::Error::new(
+                        std::io::ErrorKind::NotFound,
+                        "no such object or prefix (HTTP 404)",
+                    ),
                 ));
             }
         } else if !path.exists() {

@@ -88,19 +88,19 @@ fn retry_config() -> RetryConfig {
     }
 }
 
-/// An object store error as an io error; the text names the URL (the caller's path does too,
-/// but an error deep in a reader may be wrapped) and keeps object_store's own words, which
-/// include the HTTP status of a refused request.
-pub(crate) fn os_err(url: &str, e: object_store::Error) -> std::io::Error {
+/// An object store error as an io error (the caller's path names the URL), in object_store's
+/// own words, which name the request and the HTTP status of a refused one.
+pub(crate) fn os_err(e: object_store::Error) -> std::io::Error {
     let kind = match &e {
         object_store::Error::NotFound { .. } => std::io::ErrorKind::NotFound,
         object_store::Error::PermissionDenied { .. }
         | object_store::Error::Unauthenticated { .. } => std::io::ErrorKind::PermissionDenied,
         _ => std::io::ErrorKind::Other,
     };
+    // The caller names the URL; object_store's text has the request and the HTTP status.
     let text = match &e {
-        object_store::Error::NotFound { .. } => format!("no such object ({url}; HTTP 404)"),
-        _ => format!("{url}: {e}"),
+        object_store::Error::NotFound { .. } => "no such object (HTTP 404)".to_string(),
+        _ => e.to_string(),
     };
     std::io::Error::new(kind, text)
 }
@@ -189,7 +189,7 @@ impl RemoteObject {
             }
         }
         let (store, path) = store_for(url)?;
-        let meta = block_on(store.head(&path)).map_err(|e| os_err(url, e))?;
+        let meta = block_on(store.head(&path)).map_err(os_err)?;
         let block = env_u64("DCE_REMOTE_BLOCK_MB", 4).clamp(1, 1024) << 20;
         let blocks = meta.size.div_ceil(block) as usize;
         let spill = tempfile::tempfile()?;
@@ -225,7 +225,7 @@ impl RemoteObject {
         let end = (start + self.block).min(self.len);
         REQUESTS.fetch_add(1, Ordering::Relaxed);
         let bytes = block_on(self.store.get_range(&self.path, start..end)).map_err(|e| {
-            let e = os_err(&self.url, e);
+            let e = os_err(e);
             std::io::Error::new(e.kind(), format!("reading bytes {start}..{end}: {e}"))
         })?;
         BYTES.fetch_add(bytes.len() as u64, Ordering::Relaxed);
@@ -322,7 +322,7 @@ pub fn kind(path: &Path) -> Result<Kind> {
     match block_on(listing.try_next()) {
         Ok(Some(_)) => Ok(Kind::Folder),
         Ok(None) => Ok(Kind::Missing),
-        Err(e) => Err(Error::io(path, os_err(&url, e))),
+        Err(e) => Err(Error::io(path, os_err(e))),
     }
 }
 
@@ -331,7 +331,7 @@ pub fn list(dir: &Path) -> Result<Vec<PathBuf>> {
     let url = url_of(dir);
     let (store, prefix) = store_for(&url).map_err(|e| Error::io(dir, e))?;
     let metas: Vec<object_store::ObjectMeta> = block_on(store.list(Some(&prefix)).try_collect())
-        .map_err(|e| Error::io(dir, os_err(&url, e)))?;
+        .map_err(|e| Error::io(dir, os_err(e)))?;
     let base = prefix.as_ref().to_string();
     let mut out: Vec<PathBuf> = metas
         .iter()
@@ -399,7 +399,7 @@ pub fn download(path: &Path) -> Result<(tempfile::TempDir, PathBuf)> {
             }
             Ok::<_, object_store::Error>(())
         })
-        .map_err(|e| Error::io(&u, os_err(&u, e)))?;
+        .map_err(|e| Error::io(&u, os_err(e)))?;
     }
     Ok((dir, local))
 }
@@ -410,7 +410,7 @@ pub fn size(path: &Path) -> Result<u64> {
     let (store, obj) = store_for(&url).map_err(|e| Error::io(path, e))?;
     block_on(store.head(&obj))
         .map(|m| m.size)
-        .map_err(|e| Error::io(path, os_err(&url, e)))
+        .map_err(|e| Error::io(path, os_err(e)))
 }
 
 /// An output streamed as a multipart upload (see the module docs).
@@ -425,7 +425,7 @@ impl Upload {
         let (store, obj) = store_for(&url).map_err(|e| Error::io(path, e))?;
         let upload = block_on(store.put_multipart(&obj)).map_err(|e| {
             Error::io(path, {
-                let e = os_err(&url, e);
+                let e = os_err(e);
                 std::io::Error::new(e.kind(), format!("starting the upload: {e}"))
             })
         })?;
@@ -442,7 +442,7 @@ impl Upload {
         };
         let _rt = runtime().enter();
         block_on(up.finish()).map(|_| ()).map_err(|e| {
-            let e = os_err(&self.url, e);
+            let e = os_err(e);
             std::io::Error::new(e.kind(), format!("completing the upload: {e}"))
         })
     }
@@ -463,7 +463,7 @@ impl Write for Upload {
         // brings back the error of a part that failed (after its retries).
         let _rt = runtime().enter();
         block_on(up.wait_for_capacity(PARTS_IN_FLIGHT)).map_err(|e| {
-            let e = os_err(&self.url, e);
+            let e = os_err(e);
             std::io::Error::new(e.kind(), format!("uploading: {e}"))
         })?;
         up.write(buf);
