@@ -26,6 +26,7 @@ pub mod model;
 pub mod msg;
 pub mod plot;
 pub mod scoring;
+pub mod shard;
 pub mod source;
 /// Local paths and object storage URLs: where inputs are read and outputs written.
 pub mod storage;

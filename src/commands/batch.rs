@@ -28,12 +28,28 @@ pub struct BatchArgs {
     /// options match this run's (a retried job resumes where it stopped).
     #[arg(long)]
     pub skip_existing: bool,
+    /// With a folder or prefix as input: only the logs of part I of N (`I/N`, by a stable hash
+    /// of the relative name), or the part a job array's task is given (`auto`: Slurm, AWS
+    /// Batch, GCP Batch, Cloud Run; `auto/N` on Kubernetes Indexed Jobs).
+    #[arg(long, value_name = "I/N|auto")]
+    pub shard: Option<crate::shard::ShardSpec>,
 }
 
 /// Whether `input` is a folder (or prefix) of logs rather than one log (a ROS 2 bag folder is
 /// one log).
 pub fn is_batch(input: &Path) -> bool {
     storage::is_dir(input) && !crate::model::data::is_bag_folder(input)
+}
+
+/// The batch flags are an error with one log as input (they would be silently ignored).
+pub fn check_single(args: &BatchArgs) -> anyhow::Result<()> {
+    if args.shard.is_some() || args.skip_existing {
+        anyhow::bail!(
+            "--shard and --skip-existing need a folder or prefix of logs as input (one output \
+             per log); with one log, give it to one task"
+        );
+    }
+    Ok(())
 }
 
 /// One input and the output it gives.
@@ -104,6 +120,9 @@ pub struct FileResult {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct BatchSummary {
     pub command: String,
+    /// `I/N` with `--shard`; `files` counts this shard's inputs, `files_in_all_shards` all.
+    pub shard: Option<String>,
+    pub files_in_all_shards: usize,
     pub input: PathBuf,
     pub output: PathBuf,
     pub files: usize,
@@ -181,7 +200,16 @@ pub fn run(
             std::fs::create_dir(&out).map_err(|e| crate::Error::io(&out, e))?;
         }
     }
-    let jobs = jobs(b.input, b.output, b.keep)?;
+    let shard = b.args.shard.map(|s| s.resolve()).transpose()?;
+    let all = jobs(b.input, b.output, b.keep)?;
+    let files_in_all = all.len();
+    // The same relative names `dataset build --shard` hashes, so the two agree on a folder.
+    let jobs: Vec<Job> = all
+        .into_iter()
+        .filter(|j| {
+            shard.is_none_or(|s| s.contains(&crate::shard::relative_name(&j.input, Some(b.input))))
+        })
+        .collect();
     let mut results = Vec::new();
     for job in &jobs {
         if crate::log::interrupt::requested() {
@@ -243,6 +271,8 @@ pub fn run(
     let count = |s: &str| results.iter().filter(|r| r.status == s).count();
     let summary = BatchSummary {
         command: b.command.to_string(),
+        shard: shard.map(|s| s.to_string()),
+        files_in_all_shards: files_in_all,
         input: b.input.to_path_buf(),
         output: b.output.to_path_buf(),
         files: results.len(),
@@ -254,11 +284,14 @@ pub fn run(
         results,
     };
     ctx.say(format!(
-        "{} {} -> {}: {} files: {} done, {} with lost data, {} up to date, {} failed, in {:.2} s",
+        "{} {} -> {}: {} files{}: {} done, {} with lost data, {} up to date, {} failed, in {:.2} s",
         b.command,
         b.input.display(),
         b.output.display(),
         summary.files,
+        shard
+            .map(|s| format!(" (shard {s} of {files_in_all})"))
+            .unwrap_or_default(),
         summary.done,
         summary.lost_data,
         summary.up_to_date,

@@ -160,6 +160,7 @@ pub fn convert_source(
 /// files there are left out: they need no conversion).
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     if !super::batch::is_batch(&args.input) {
+        super::batch::check_single(&args.batch)?;
         let (outcome, value) = run_file(args, ctx)?;
         if args.json {
             println!("{}", serde_json::to_string_pretty(&value)?);

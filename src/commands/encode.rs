@@ -73,6 +73,7 @@ pub struct EncodeSummary {
 /// One log, or with a folder (prefix) as input every log under it ([`super::batch`]).
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     if !super::batch::is_batch(&args.input) {
+        super::batch::check_single(&args.batch)?;
         let (outcome, value) = run_file(args, ctx)?;
         if args.json {
             println!("{}", serde_json::to_string_pretty(&value)?);

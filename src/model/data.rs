@@ -79,6 +79,17 @@ pub fn content_id(path: &Path) -> Result<[u8; 32]> {
 /// Expands the paths given on the command line: files and bags as they are; a folder that is
 /// not a bag gives its `.mcap` and `.bag` files and bag folders, in name order.
 pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    Ok(expand_paths_named(paths)?
+        .into_iter()
+        .map(|(p, _)| p)
+        .collect())
+}
+
+/// [`expand_paths`], each log with its relative name: the path below the folder it was found
+/// in, or its file name when it was given by itself (what `--shard` hashes: [`crate::shard`]).
+/// A folder of logs is walked down (a fleet's `robot/date/` layout), in order of relative name;
+/// a ROS 2 bag folder inside it is one log.
+pub fn expand_paths_named(paths: &[PathBuf]) -> Result<Vec<(PathBuf, String)>> {
     let mut out = Vec::new();
     for p in paths {
         if crate::storage::is_dir(p) && !is_bag_folder(p) {
@@ -88,34 +99,52 @@ pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
                 .collect();
             if entries.is_empty() {
                 return Err(Error::usage(format!(
-                    "{}: a folder with no .mcap or .bag logs in it",
+                    "{}: a folder with no .mcap or .bag logs or ROS 2 bag folders in it",
                     p.display()
                 )));
             }
-            out.extend(entries);
+            let mut named: Vec<(PathBuf, String)> = entries
+                .into_iter()
+                .map(|e| {
+                    let name = crate::shard::relative_name(&e, Some(p));
+                    (e, name)
+                })
+                .collect();
+            named.sort_by(|a, b| a.1.cmp(&b.1));
+            out.extend(named);
         } else {
-            out.push(p.clone());
+            let name = crate::shard::relative_name(p, None);
+            out.push((p.clone(), name));
         }
     }
     Ok(out)
 }
 
-/// Whether a folder (or prefix) is one ROS 2 bag: it has a `metadata.yaml`.
+/// Whether a folder (or prefix) is one ROS 2 bag rather than a folder of logs: it has a
+/// `metadata.yaml`, or `.db3` files whose metadata is missing (opening it then says so).
 pub fn is_bag_folder(p: &Path) -> bool {
     if crate::storage::is_url(p) {
         return crate::storage::exists(&crate::storage::join(p, Path::new("metadata.yaml")));
     }
     p.join("metadata.yaml").is_file()
+        || std::fs::read_dir(p).is_ok_and(|entries| {
+            entries
+                .filter_map(|e| e.ok())
+                .any(|e| e.path().extension().is_some_and(|x| x == "db3"))
+        })
 }
 
 /// The logs under a folder or prefix, relative to it, in name order: `.mcap` and `.bag` files
-/// at any depth, and ROS 2 bag folders (a folder with a `metadata.yaml`; the files in it are
-/// the bag's, not logs of their own).
+/// at any depth, and ROS 2 bag folders (a folder with a `metadata.yaml` or `.db3` files; the
+/// files in it are the bag's, not logs of their own).
 pub fn log_entries(dir: &Path) -> Result<Vec<PathBuf>> {
     let files = crate::storage::list_files(dir)?;
     let bags: std::collections::BTreeSet<PathBuf> = files
         .iter()
-        .filter(|rel| rel.file_name().is_some_and(|n| n == "metadata.yaml"))
+        .filter(|rel| {
+            rel.file_name().is_some_and(|n| n == "metadata.yaml")
+                || rel.extension().is_some_and(|x| x == "db3")
+        })
         .filter_map(|rel| rel.parent().map(Path::to_path_buf))
         .filter(|p| !p.as_os_str().is_empty())
         .collect();

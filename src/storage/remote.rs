@@ -190,7 +190,11 @@ impl RemoteObject {
         }
         let (store, path) = store_for(url)?;
         let meta = block_on(store.head(&path)).map_err(os_err)?;
-        let block = env_u64("DCE_REMOTE_BLOCK_MB", 4).clamp(1, 1024) << 20;
+        // KiB granularity for tests (small blocks on small logs); MiB is what users set.
+        let block = match std::env::var("DCE_REMOTE_BLOCK_KB") {
+            Ok(_) => env_u64("DCE_REMOTE_BLOCK_KB", 4096).clamp(64, 1 << 20) << 10,
+            Err(_) => env_u64("DCE_REMOTE_BLOCK_MB", 4).clamp(1, 1024) << 20,
+        };
         let blocks = meta.size.div_ceil(block) as usize;
         let spill = tempfile::tempfile()?;
         let o = Arc::new(RemoteObject {
