@@ -177,7 +177,9 @@ impl S3 {
             .env("AWS_REGION", "us-east-1")
             .env("DCE_REMOTE_RETRIES", "3")
             .env("DCE_REMOTE_RETRY_TIMEOUT_S", "4")
-            .env("DCE_REMOTE_STATS", "1");
+            .env("DCE_REMOTE_STATS", "1")
+            // 1 MiB blocks: a dozen ranged reads per test log.
+            .env("DCE_REMOTE_BLOCK_KB", "1024");
         c
     }
 
@@ -269,18 +271,45 @@ fn pump(
     let _ = to.shutdown(Shutdown::Both);
 }
 
-/// A log of several chunks (4 MiB each uncompressed): `frames` 160x120 depth frames.
+/// A log of several chunks and blocks: `frames` 320x240 depth frames of noise (which zstd
+/// cannot shrink, so the file is about 300 kB a frame), with camera info.
 fn big_log(path: &Path, frames: u32) -> Vec<u8> {
-    write_log(
-        path,
-        &Spec {
-            frames,
-            width: 160,
-            height: 120,
-            info: Some((160, 120)),
-            ..Spec::default()
-        },
-    );
+    use dce::log::LogWriter;
+    use dce::msg::{self, ImageFamily, RawImage, SchemaKind};
+    let (width, height) = (320u32, 240u32);
+    let family = ImageFamily::Ros2Cdr;
+    let mut w = LogWriter::create(path, "ros2").unwrap();
+    let none = std::collections::BTreeMap::new();
+    let depth = w.add_channel(DEPTH, family, SchemaKind::Image, &none).unwrap();
+    let info = w
+        .add_channel(INFO, family, SchemaKind::CameraInfo, &none)
+        .unwrap();
+    let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+    for i in 0..frames {
+        let t = frame_time(i);
+        let ci = msg::encode_camera_info(family, &camera_info(width, height, 200.0));
+        w.write(info, t - 1_000_000, t - 1_000_000, &ci).unwrap();
+        let mut data = Vec::with_capacity((width * height * 4) as usize);
+        for _ in 0..width * height {
+            // xorshift: depths from 0.5 to 9.5 m.
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let d = 0.5 + (x >> 40) as f32 / (1u64 << 24) as f32 * 9.0;
+            data.extend_from_slice(&d.to_le_bytes());
+        }
+        let img = RawImage {
+            header: header(i),
+            height,
+            width,
+            encoding: "32FC1".into(),
+            is_bigendian: false,
+            step: width * 4,
+            data,
+        };
+        w.write(depth, t, t, &msg::encode_image(family, &img)).unwrap();
+    }
+    w.finish().unwrap();
     std::fs::read(path).unwrap()
 }
 
@@ -309,7 +338,7 @@ fn collide_s3_to_s3_is_the_local_run_and_reads_each_byte_once() {
     let Some(s3) = S3::start() else { return };
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("in.mcap");
-    let bytes = big_log(&input, 120);
+    let bytes = big_log(&input, 40);
     let local_out = dir.path().join("local.mcap");
     let t0 = Instant::now();
     ok(&dce(&[
@@ -339,7 +368,7 @@ fn collide_s3_to_s3_is_the_local_run_and_reads_each_byte_once() {
          ({:.4} of the file), {relayed} bytes from the server in all (headers, listing, upload \
          replies); {remote_s:.2} s remote, {local_s:.2} s local",
         bytes.len(),
-        120,
+        40,
         read as f64 / bytes.len() as f64
     );
     assert!(
@@ -412,7 +441,7 @@ fn an_upload_that_fails_leaves_no_object() {
     let Some(s3) = S3::start() else { return };
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("in.mcap");
-    let bytes = big_log(&input, 120);
+    let bytes = big_log(&input, 40);
     // Cut short: the rewrite fails on the truncated tail after writing most of the output.
     s3.put("cut.mcap", &bytes[..bytes.len() * 3 / 4]);
     let o = s3.dce(&[
@@ -433,7 +462,7 @@ fn a_truncated_object_errors_and_recovers_like_a_local_file() {
     let Some(s3) = S3::start() else { return };
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("in.mcap");
-    let bytes = big_log(&input, 120);
+    let bytes = big_log(&input, 40);
     let cut = dir.path().join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() * 3 / 4]).unwrap();
     s3.put("cut.mcap", &bytes[..bytes.len() * 3 / 4]);
@@ -473,7 +502,7 @@ fn the_server_stopping_mid_read_fails_cleanly_and_a_retry_completes() {
     let Some(s3) = S3::start() else { return };
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("in.mcap");
-    let bytes = big_log(&input, 120);
+    let bytes = big_log(&input, 40);
     s3.put("in.mcap", &bytes);
     let out = dir.path().join("out.mcap");
     s3.relay.cut_after.store(
@@ -496,7 +525,7 @@ fn the_server_stopping_mid_upload_leaves_no_object_and_a_retry_completes() {
     let Some(s3) = S3::start() else { return };
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("in.mcap");
-    let bytes = big_log(&input, 240);
+    let bytes = big_log(&input, 40);
     // From a local file, so that only the upload crosses the relay.
     s3.relay.cut_after.store(
         s3.relay.up.load(Ordering::SeqCst).max(s3.relay.down.load(Ordering::SeqCst))
@@ -606,4 +635,47 @@ fn a_batch_with_a_bad_file_does_the_others_and_fails_naming_it() {
     assert!(err.contains("b.mcap") && err.contains("1 of 2 files failed"), "{err}");
     assert!(out.join("a.mcap").exists());
     assert!(!out.join("b.mcap").exists());
+}
+
+#[test]
+fn shards_split_a_folder_and_together_make_the_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    for name in ["a", "b", "c", "d", "e"] {
+        write_log(&logs.join(format!("{name}.mcap")), &Spec::default());
+    }
+    let out = dir.path().join("out");
+    let mut total = 0;
+    for i in 0..3 {
+        let shard = format!("{i}/3");
+        let o = dce(&[
+            "collide",
+            logs.to_str().unwrap(),
+            out.to_str().unwrap(),
+            "--robot-radius",
+            "0.2",
+            "--json",
+            "--shard",
+            &shard,
+        ]);
+        let (stdout, _) = ok(&o);
+        let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        assert_eq!(v["files_in_all_shards"], 5, "{stdout}");
+        total += v["done"].as_u64().unwrap();
+    }
+    assert_eq!(total, 5);
+    assert_eq!(files_in(&out).len(), 5);
+    // One log and --shard: an error, not a silent full run.
+    let o = dce(&[
+        "collide",
+        logs.join("a.mcap").to_str().unwrap(),
+        dir.path().join("x.mcap").to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+        "--shard",
+        "0/2",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).1.contains("--shard"), "{}", text(&o).1);
 }

@@ -419,7 +419,6 @@ pub fn size(path: &Path) -> Result<u64> {
 
 /// An output streamed as a multipart upload (see the module docs).
 pub struct Upload {
-    url: String,
     upload: Option<WriteMultipart>,
 }
 
@@ -434,7 +433,6 @@ impl Upload {
             })
         })?;
         Ok(Upload {
-            url,
             upload: Some(WriteMultipart::new_with_chunk_size(upload, PART_BYTES)),
         })
     }
