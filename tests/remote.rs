@@ -42,7 +42,10 @@ fn free_port() -> u16 {
 fn wait_for_port(port: u16) {
     let deadline = Instant::now() + Duration::from_secs(20);
     while TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(Instant::now() < deadline, "s3s-fs did not start on port {port}");
+        assert!(
+            Instant::now() < deadline,
+            "s3s-fs did not start on port {port}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
 }
@@ -156,7 +159,11 @@ impl S3 {
                 if p.is_dir() {
                     stack.push(p);
                 } else {
-                    let rel = p.strip_prefix(&base).unwrap().to_string_lossy().into_owned();
+                    let rel = p
+                        .strip_prefix(&base)
+                        .unwrap()
+                        .to_string_lossy()
+                        .into_owned();
                     if !rel.starts_with('.') && !rel.contains("/.") {
                         out.push(rel);
                     }
@@ -170,7 +177,10 @@ impl S3 {
     fn command(&self, args: &[&str]) -> Command {
         let mut c = Command::new(env!("CARGO_BIN_EXE_dce"));
         c.args(args)
-            .env("AWS_ENDPOINT_URL", format!("http://127.0.0.1:{}", self.relay.port))
+            .env(
+                "AWS_ENDPOINT_URL",
+                format!("http://127.0.0.1:{}", self.relay.port),
+            )
             .env("AWS_ALLOW_HTTP", "true")
             .env("AWS_ACCESS_KEY_ID", KEY_ID)
             .env("AWS_SECRET_ACCESS_KEY", SECRET)
@@ -280,7 +290,9 @@ fn big_log(path: &Path, frames: u32) -> Vec<u8> {
     let family = ImageFamily::Ros2Cdr;
     let mut w = LogWriter::create(path, "ros2").unwrap();
     let none = std::collections::BTreeMap::new();
-    let depth = w.add_channel(DEPTH, family, SchemaKind::Image, &none).unwrap();
+    let depth = w
+        .add_channel(DEPTH, family, SchemaKind::Image, &none)
+        .unwrap();
     let info = w
         .add_channel(INFO, family, SchemaKind::CameraInfo, &none)
         .unwrap();
@@ -307,7 +319,8 @@ fn big_log(path: &Path, frames: u32) -> Vec<u8> {
             step: width * 4,
             data,
         };
-        w.write(depth, t, t, &msg::encode_image(family, &img)).unwrap();
+        w.write(depth, t, t, &msg::encode_image(family, &img))
+            .unwrap();
     }
     w.finish().unwrap();
     std::fs::read(path).unwrap()
@@ -378,7 +391,10 @@ fn collide_s3_to_s3_is_the_local_run_and_reads_each_byte_once() {
     );
     let remote = std::fs::read(s3.file("out/in.mcap")).unwrap();
     let local = std::fs::read(&local_out).unwrap();
-    assert!(remote == local, "the uploaded output differs from the local run's");
+    assert!(
+        remote == local,
+        "the uploaded output differs from the local run's"
+    );
     // And the result reads back through the URL.
     let (info, _) = ok(&s3.dce(&["info", &s3.url("out/in.mcap"), "--json"]));
     assert!(info.contains("/collision"), "{info}");
@@ -454,7 +470,11 @@ fn an_upload_that_fails_leaves_no_object() {
     let (_, err) = text(&o);
     assert!(!o.status.success());
     assert!(err.contains("s3://bucket/cut.mcap"), "{err}");
-    assert!(!s3.objects().contains(&"out.mcap".to_string()), "{:?}", s3.objects());
+    assert!(
+        !s3.objects().contains(&"out.mcap".to_string()),
+        "{:?}",
+        s3.objects()
+    );
 }
 
 #[test]
@@ -483,15 +503,42 @@ fn a_truncated_object_errors_and_recovers_like_a_local_file() {
     assert_eq!(local.status.code(), remote.status.code());
     let (_, lerr) = text(&local);
     let (_, rerr) = text(&remote);
-    let lerr = lerr.replace(cut.to_str().unwrap(), "IN").replace(dir.path().join("x.mcap").to_str().unwrap(), "OUT");
-    let rerr = rerr.replace("s3://bucket/cut.mcap", "IN").replace(dir.path().join("y.mcap").to_str().unwrap(), "OUT");
-    let first = |s: &str| s.lines().find(|l| l.contains("error")).unwrap_or("").to_string();
-    assert_eq!(first(&lerr), first(&rerr), "local:\n{lerr}\nremote:\n{rerr}");
+    let lerr = lerr
+        .replace(cut.to_str().unwrap(), "IN")
+        .replace(dir.path().join("x.mcap").to_str().unwrap(), "OUT");
+    let rerr = rerr
+        .replace("s3://bucket/cut.mcap", "IN")
+        .replace(dir.path().join("y.mcap").to_str().unwrap(), "OUT");
+    let first = |s: &str| {
+        s.lines()
+            .find(|l| l.contains("error"))
+            .unwrap_or("")
+            .to_string()
+    };
+    assert_eq!(
+        first(&lerr),
+        first(&rerr),
+        "local:\n{lerr}\nremote:\n{rerr}"
+    );
     // --recover keeps the same frames and exits with 3 (data lost) both ways.
     let lx = dir.path().join("lr.mcap");
     let rx = dir.path().join("rr.mcap");
-    let l = dce(&["--recover", "collide", cut.to_str().unwrap(), lx.to_str().unwrap(), "--robot-radius", "0.2"]);
-    let r = s3.dce(&["--recover", "collide", &s3.url("cut.mcap"), rx.to_str().unwrap(), "--robot-radius", "0.2"]);
+    let l = dce(&[
+        "--recover",
+        "collide",
+        cut.to_str().unwrap(),
+        lx.to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+    ]);
+    let r = s3.dce(&[
+        "--recover",
+        "collide",
+        &s3.url("cut.mcap"),
+        rx.to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+    ]);
     assert_eq!(l.status.code(), Some(3), "{}", text(&l).1);
     assert_eq!(r.status.code(), Some(3), "{}", text(&r).1);
     assert!(std::fs::read(&lx).unwrap() == std::fs::read(&rx).unwrap());
@@ -509,14 +556,30 @@ fn the_server_stopping_mid_read_fails_cleanly_and_a_retry_completes() {
         s3.relay.down.load(Ordering::SeqCst) + bytes.len() as u64 / 2,
         Ordering::SeqCst,
     );
-    let o = s3.dce(&["collide", &s3.url("in.mcap"), out.to_str().unwrap(), "--robot-radius", "0.2"]);
+    let o = s3.dce(&[
+        "collide",
+        &s3.url("in.mcap"),
+        out.to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+    ]);
     let (_, err) = text(&o);
     assert!(!o.status.success(), "{err}");
     assert!(err.contains("s3://bucket/in.mcap"), "{err}");
     assert!(!out.exists());
-    assert_eq!(files_in(dir.path()), vec!["in.mcap".to_string()], "no temporary file left");
+    assert_eq!(
+        files_in(dir.path()),
+        vec!["in.mcap".to_string()],
+        "no temporary file left"
+    );
     s3.restart();
-    ok(&s3.dce(&["collide", &s3.url("in.mcap"), out.to_str().unwrap(), "--robot-radius", "0.2"]));
+    ok(&s3.dce(&[
+        "collide",
+        &s3.url("in.mcap"),
+        out.to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+    ]));
     assert!(out.exists());
 }
 
@@ -528,19 +591,44 @@ fn the_server_stopping_mid_upload_leaves_no_object_and_a_retry_completes() {
     let bytes = big_log(&input, 40);
     // From a local file, so that only the upload crosses the relay.
     s3.relay.cut_after.store(
-        s3.relay.up.load(Ordering::SeqCst).max(s3.relay.down.load(Ordering::SeqCst))
+        s3.relay
+            .up
+            .load(Ordering::SeqCst)
+            .max(s3.relay.down.load(Ordering::SeqCst))
             + bytes.len() as u64 / 2,
         Ordering::SeqCst,
     );
-    let o = s3.dce(&["collide", input.to_str().unwrap(), &s3.url("up.mcap"), "--robot-radius", "0.2"]);
+    let o = s3.dce(&[
+        "collide",
+        input.to_str().unwrap(),
+        &s3.url("up.mcap"),
+        "--robot-radius",
+        "0.2",
+    ]);
     let (_, err) = text(&o);
     assert!(!o.status.success(), "{err}");
     assert!(err.contains("s3://bucket/up.mcap"), "{err}");
     s3.restart();
-    assert!(!s3.objects().contains(&"up.mcap".to_string()), "{:?}", s3.objects());
-    ok(&s3.dce(&["collide", input.to_str().unwrap(), &s3.url("up.mcap"), "--robot-radius", "0.2"]));
+    assert!(
+        !s3.objects().contains(&"up.mcap".to_string()),
+        "{:?}",
+        s3.objects()
+    );
+    ok(&s3.dce(&[
+        "collide",
+        input.to_str().unwrap(),
+        &s3.url("up.mcap"),
+        "--robot-radius",
+        "0.2",
+    ]));
     let local = dir.path().join("local.mcap");
-    ok(&dce(&["collide", input.to_str().unwrap(), local.to_str().unwrap(), "--robot-radius", "0.2"]));
+    ok(&dce(&[
+        "collide",
+        input.to_str().unwrap(),
+        local.to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+    ]));
     assert!(std::fs::read(s3.file("up.mcap")).unwrap() == std::fs::read(&local).unwrap());
 }
 
@@ -550,7 +638,10 @@ fn a_missing_object_names_the_url_and_the_status() {
     let o = s3.dce(&["info", &s3.url("nope.mcap")]);
     let (_, err) = text(&o);
     assert!(!o.status.success());
-    assert!(err.contains("s3://bucket/nope.mcap") && err.contains("404"), "{err}");
+    assert!(
+        err.contains("s3://bucket/nope.mcap") && err.contains("404"),
+        "{err}"
+    );
     // Bad credentials: a permanent error, not retried for minutes.
     let t0 = Instant::now();
     let o = s3
@@ -560,7 +651,10 @@ fn a_missing_object_names_the_url_and_the_status() {
         .unwrap();
     let (_, err) = text(&o);
     assert!(!o.status.success());
-    assert!(err.contains("s3://bucket/nope.mcap") && err.contains("403"), "{err}");
+    assert!(
+        err.contains("s3://bucket/nope.mcap") && err.contains("403"),
+        "{err}"
+    );
     assert!(t0.elapsed() < Duration::from_secs(30));
 }
 
@@ -585,7 +679,13 @@ fn batch_mode_over_local_folders() {
     assert_eq!(v["done"], 2, "{stdout}");
     // The same bytes as one file at a time, but for the dce.batch record.
     let single = dir.path().join("single.mcap");
-    ok(&dce(&["collide", logs.join("a.mcap").to_str().unwrap(), single.to_str().unwrap(), "--robot-radius", "0.2"]));
+    ok(&dce(&[
+        "collide",
+        logs.join("a.mcap").to_str().unwrap(),
+        single.to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+    ]));
     let meta = dce::dataset::read_metadata(&out.join("a.mcap")).unwrap();
     let rec = &meta["dce.batch"];
     assert_eq!(rec["input"], "a.mcap");
@@ -605,7 +705,13 @@ fn batch_mode_over_local_folders() {
     let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(v["up_to_date"], 2, "{stdout}");
     // A changed input is redone.
-    write_log(&logs.join("a.mcap"), &Spec { frames: 3, ..Spec::default() });
+    write_log(
+        &logs.join("a.mcap"),
+        &Spec {
+            frames: 3,
+            ..Spec::default()
+        },
+    );
     let o = dce(&[
         "collide",
         logs.to_str().unwrap(),
@@ -629,10 +735,19 @@ fn a_batch_with_a_bad_file_does_the_others_and_fails_naming_it() {
     write_log(&logs.join("a.mcap"), &Spec::default());
     std::fs::write(logs.join("b.mcap"), b"not an mcap file at all").unwrap();
     let out = dir.path().join("out");
-    let o = dce(&["collide", logs.to_str().unwrap(), out.to_str().unwrap(), "--robot-radius", "0.2"]);
+    let o = dce(&[
+        "collide",
+        logs.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--robot-radius",
+        "0.2",
+    ]);
     let (_, err) = text(&o);
     assert!(!o.status.success());
-    assert!(err.contains("b.mcap") && err.contains("1 of 2 files failed"), "{err}");
+    assert!(
+        err.contains("b.mcap") && err.contains("1 of 2 files failed"),
+        "{err}"
+    );
     assert!(out.join("a.mcap").exists());
     assert!(!out.join("b.mcap").exists());
 }
@@ -678,4 +793,107 @@ fn shards_split_a_folder_and_together_make_the_whole() {
     ]);
     assert!(!o.status.success());
     assert!(text(&o).1.contains("--shard"), "{}", text(&o).1);
+}
+
+#[test]
+fn ctrl_c_mid_upload_aborts_it_and_leaves_no_object() {
+    let Some(s3) = S3::start() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in.mcap");
+    let bytes = big_log(&input, 40);
+    let up_before = s3.relay.up.load(Ordering::SeqCst);
+    let mut child = s3
+        .command(&[
+            "collide",
+            input.to_str().unwrap(),
+            &s3.url("int.mcap"),
+            "--robot-radius",
+            "0.2",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Mid-upload is known, not guessed: a part's bytes have gone through the relay.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while s3.relay.up.load(Ordering::SeqCst) < up_before + (bytes.len() as u64).min(4 << 20) {
+        assert!(Instant::now() < deadline, "the upload did not start");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "dce ended before the signal"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let ok = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok);
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        !s3.objects().contains(&"int.mcap".to_string()),
+        "{:?}",
+        s3.objects()
+    );
+}
+
+#[test]
+fn bags_in_a_bucket_convert_as_local_ones() {
+    let Some(s3) = S3::start() else { return };
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/bags");
+    let dir = tempfile::tempdir().unwrap();
+    for (name, key) in [
+        (
+            "ros2_db3_defs/metadata.yaml",
+            "bags/ros2_db3_defs/metadata.yaml",
+        ),
+        (
+            "ros2_db3_defs/ros2_db3_defs.db3",
+            "bags/ros2_db3_defs/ros2_db3_defs.db3",
+        ),
+        ("depth_lz4.bag", "bags/depth_lz4.bag"),
+    ] {
+        s3.put(key, &std::fs::read(fixtures.join(name)).unwrap());
+    }
+    // A ROS 2 bag folder (a prefix with metadata.yaml, copied to a temporary folder for
+    // sqlite) and a ROS 1 bag (read in ranges), one at a time and as a batch.
+    for (local, url) in [
+        (
+            fixtures.join("ros2_db3_defs"),
+            s3.url("bags/ros2_db3_defs/"),
+        ),
+        (fixtures.join("depth_lz4.bag"), s3.url("bags/depth_lz4.bag")),
+    ] {
+        let a = dir.path().join("a.mcap");
+        let b = dir.path().join("b.mcap");
+        ok(&dce(&[
+            "convert",
+            local.to_str().unwrap(),
+            a.to_str().unwrap(),
+        ]));
+        ok(&s3.dce(&["convert", &url, b.to_str().unwrap()]));
+        assert!(
+            std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(),
+            "{url}"
+        );
+    }
+    let (out, _) = ok(&s3.dce(&["convert", &s3.url("bags/"), &s3.url("mcap/"), "--json"]));
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["done"], 2, "{out}");
+    let objects = s3.objects();
+    assert!(
+        objects.contains(&"mcap/ros2_db3_defs.mcap".to_string()),
+        "{objects:?}"
+    );
+    assert!(
+        objects.contains(&"mcap/depth_lz4.mcap".to_string()),
+        "{objects:?}"
+    );
 }

@@ -51,7 +51,10 @@ fn is_remote_bag(url: &Path) -> bool {
     }
     if url.to_string_lossy().ends_with('/')
         || url.file_name().is_some_and(|n| n == "metadata.yaml")
-        || matches!(url.extension().and_then(|e| e.to_str()), Some("bag") | Some("db3"))
+        || matches!(
+            url.extension().and_then(|e| e.to_str()),
+            Some("bag") | Some("db3")
+        )
     {
         return true;
     }
@@ -64,7 +67,7 @@ fn is_remote_bag(url: &Path) -> bool {
 /// A source read from a local copy of a remote bag, which it keeps until dropped.
 struct LocalCopy {
     source: Box<dyn MessageSource>,
-    _dir: tempfile::TempDir,
+    _dir: crate::storage::LocalCopyGuard,
 }
 
 impl MessageSource for LocalCopy {

@@ -8,10 +8,10 @@
 //! in bags recorded the usual way). Without it (an unclosed recording writes `index_pos = 0`)
 //! the file is scanned twice, once for the connections and once for the messages, in file order.
 
+use crate::storage::{self, InputFile};
 use std::borrow::Cow;
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap, HashMap};
-use crate::storage::{self, InputFile};
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 

@@ -178,13 +178,14 @@ pub struct Batch<'a> {
     pub keep: &'a dyn Fn(&Path) -> bool,
 }
 
+/// What a command does with one file of a batch: `(job, dce.batch record)` -> its outcome and
+/// summary.
+pub type OneFile<'a> =
+    dyn Fn(&Job, BTreeMap<String, String>) -> anyhow::Result<(Outcome, serde_json::Value)> + 'a;
+
 /// Runs `one` over every job: `one(job, record)` writes `job.output` with `record` as its
 /// `dce.batch` metadata record and gives its outcome and summary.
-pub fn run(
-    b: Batch<'_>,
-    ctx: &Context,
-    one: &dyn Fn(&Job, BTreeMap<String, String>) -> anyhow::Result<(Outcome, serde_json::Value)>,
-) -> anyhow::Result<Outcome> {
+pub fn run(b: Batch<'_>, ctx: &Context, one: &OneFile<'_>) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     if !storage::is_remote(b.output) {
         // A local output folder is made if missing; its parent must exist (a typo should not
@@ -251,7 +252,10 @@ pub fn run(
             },
             Err(e) => {
                 if crate::log::interrupt::requested()
-                    || matches!(e.downcast_ref::<crate::Error>(), Some(crate::Error::Interrupted))
+                    || matches!(
+                        e.downcast_ref::<crate::Error>(),
+                        Some(crate::Error::Interrupted)
+                    )
                 {
                     return Err(e);
                 }
@@ -306,7 +310,13 @@ pub fn run(
             .results
             .iter()
             .find(|r| r.status == "failed")
-            .map(|r| format!("{}: {}", r.input.display(), r.error.as_deref().unwrap_or("")))
+            .map(|r| {
+                format!(
+                    "{}: {}",
+                    r.input.display(),
+                    r.error.as_deref().unwrap_or("")
+                )
+            })
             .unwrap_or_default();
         anyhow::bail!(
             "{} of {} files failed (the others were written; run again with --skip-existing to \

@@ -255,11 +255,14 @@ fn check_parts(parts: &[Part]) -> anyhow::Result<()> {
 }
 
 /// A part read front to back: its messages, by topic, one chunk in memory at a time.
+/// A message of a part: (channel, log time, publish time, data).
+type PartMessage = (u16, u64, u64, Vec<u8>);
+
 struct PartMessages {
     path: PathBuf,
     reader: McapReader,
     topics: BTreeMap<u16, String>,
-    pending: VecDeque<(u16, u64, u64, Vec<u8>)>,
+    pending: VecDeque<PartMessage>,
     done: bool,
 }
 
@@ -275,7 +278,7 @@ impl PartMessages {
     }
 
     /// The next message (topic, log time, publish time, data) without taking it.
-    fn peek(&mut self) -> anyhow::Result<Option<&(u16, u64, u64, Vec<u8>)>> {
+    fn peek(&mut self) -> anyhow::Result<Option<&PartMessage>> {
         while self.pending.is_empty() && !self.done {
             match self.reader.next_group() {
                 None => self.done = true,

@@ -80,7 +80,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         }
         return Ok(outcome);
     }
-    let model_sha = crate::model::data::content_id_hex(&crate::model::data::content_id(&args.model)?);
+    let model_sha =
+        crate::model::data::content_id_hex(&crate::model::data::content_id(&args.model)?);
     let options = format!(
         "model_sha256={model_sha} no_recon={} conservative={} read={:?} limits={:?} strict={} recover={}",
         args.no_recon, args.conservative, args.read, ctx.limits, ctx.strict, ctx.recover

@@ -47,7 +47,9 @@ fn percent_decode(s: &str) -> String {
     let mut out = Vec::with_capacity(b.len());
     let mut i = 0;
     while i < b.len() {
-        let hex = b.get(i + 1..i + 3).and_then(|h| std::str::from_utf8(h).ok());
+        let hex = b
+            .get(i + 1..i + 3)
+            .and_then(|h| std::str::from_utf8(h).ok());
         if b[i] == b'%' {
             if let Some(v) = hex.and_then(|h| u8::from_str_radix(h, 16).ok()) {
                 out.push(v);
@@ -231,15 +233,25 @@ pub fn join(dir: &Path, rel: &Path) -> PathBuf {
     if is_url(dir) {
         let d = dir.to_string_lossy();
         let r = rel.to_string_lossy().replace('\\', "/");
-        PathBuf::from(format!("{}/{}", d.trim_end_matches('/'), r.trim_start_matches('/')))
+        PathBuf::from(format!(
+            "{}/{}",
+            d.trim_end_matches('/'),
+            r.trim_start_matches('/')
+        ))
     } else {
         dir.join(rel)
     }
 }
 
+/// Keeps a local copy of a remote object (see [`local_copy`]) while it is held.
+#[cfg(feature = "remote")]
+pub type LocalCopyGuard = std::sync::Arc<tempfile::TempDir>;
+#[cfg(not(feature = "remote"))]
+pub type LocalCopyGuard = ();
+
 /// A local copy of a remote ROS 2 bag folder or `.db3` file (sqlite reads only files), in a
 /// temporary folder removed when the returned guard is dropped; `None` for local paths.
-pub fn local_copy(path: &Path) -> Result<Option<(tempfile::TempDir, PathBuf)>> {
+pub fn local_copy(path: &Path) -> Result<Option<(LocalCopyGuard, PathBuf)>> {
     if !is_remote(path) {
         return Ok(None);
     }
@@ -266,7 +278,10 @@ mod tests {
         assert!(!is_url(Path::new("relative/file.mcap")));
         assert!(is_remote(Path::new("gs://b/k")));
         assert!(!is_remote(Path::new("file:///tmp/x.mcap")));
-        assert_eq!(localize(Path::new("file:///tmp/a%20b.mcap")), PathBuf::from("/tmp/a b.mcap"));
+        assert_eq!(
+            localize(Path::new("file:///tmp/a%20b.mcap")),
+            PathBuf::from("/tmp/a b.mcap")
+        );
         assert_eq!(
             join(Path::new("s3://b/logs/"), Path::new("a/x.mcap")),
             PathBuf::from("s3://b/logs/a/x.mcap")

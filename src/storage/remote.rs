@@ -49,7 +49,10 @@ static BYTES: AtomicU64 = AtomicU64::new(0);
 
 /// (GET requests, bytes received) of ranged reads and downloads so far in this process.
 pub fn stats() -> (u64, u64) {
-    (REQUESTS.load(Ordering::Relaxed), BYTES.load(Ordering::Relaxed))
+    (
+        REQUESTS.load(Ordering::Relaxed),
+        BYTES.load(Ordering::Relaxed),
+    )
 }
 
 fn runtime() -> &'static tokio::runtime::Runtime {
@@ -111,8 +114,11 @@ fn store_for(url_text: &str) -> std::io::Result<(Arc<dyn ObjectStore>, ObjPath)>
     static STORES: OnceLock<Mutex<HashMap<String, Arc<dyn ObjectStore>>>> = OnceLock::new();
     let bad = |why: String| std::io::Error::new(std::io::ErrorKind::InvalidInput, why);
     let url = url::Url::parse(url_text).map_err(|e| bad(format!("{url_text}: not a URL: {e}")))?;
-    let (scheme, path) = ObjectStoreScheme::parse(&url)
-        .map_err(|e| bad(format!("{url_text}: not an object storage URL dce knows: {e}")))?;
+    let (scheme, path) = ObjectStoreScheme::parse(&url).map_err(|e| {
+        bad(format!(
+            "{url_text}: not an object storage URL dce knows: {e}"
+        ))
+    })?;
     let key = url[..url::Position::BeforePath].to_string();
     let stores = STORES.get_or_init(Default::default);
     if let Some(s) = stores.lock().ok().and_then(|m| m.get(&key).cloned()) {
@@ -334,8 +340,8 @@ pub fn kind(path: &Path) -> Result<Kind> {
 pub fn list(dir: &Path) -> Result<Vec<PathBuf>> {
     let url = url_of(dir);
     let (store, prefix) = store_for(&url).map_err(|e| Error::io(dir, e))?;
-    let metas: Vec<object_store::ObjectMeta> = block_on(store.list(Some(&prefix)).try_collect())
-        .map_err(|e| Error::io(dir, os_err(e)))?;
+    let metas: Vec<object_store::ObjectMeta> =
+        block_on(store.list(Some(&prefix)).try_collect()).map_err(|e| Error::io(dir, os_err(e)))?;
     let base = prefix.as_ref().to_string();
     let mut out: Vec<PathBuf> = metas
         .iter()
@@ -355,7 +361,34 @@ pub fn list(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// Downloads an object, or every object under a prefix, into a new temporary folder (for
 /// sqlite, which reads only local files); streamed to disk, never whole in memory.
-pub fn download(path: &Path) -> Result<(tempfile::TempDir, PathBuf)> {
+///
+/// The copies of the last few URLs are kept (each pass over a bag reopens it): a later call
+/// for the same URL gives the same copy.
+pub fn download(path: &Path) -> Result<(Arc<tempfile::TempDir>, PathBuf)> {
+    type Copies = Vec<(String, Arc<tempfile::TempDir>, PathBuf)>;
+    static COPIES: OnceLock<Mutex<Copies>> = OnceLock::new();
+    let url = url_of(path);
+    let copies = COPIES.get_or_init(Default::default);
+    if let Some((_, dir, local)) = copies
+        .lock()
+        .ok()
+        .and_then(|c| c.iter().find(|(u, _, _)| *u == url).cloned())
+    {
+        return Ok((dir, local));
+    }
+    let (dir, local) = download_new(path)?;
+    let dir = Arc::new(dir);
+    if let Ok(mut c) = copies.lock() {
+        c.push((url, dir.clone(), local.clone()));
+        // Holders keep their own reference: the folder goes when the last one is dropped.
+        while c.len() > 2 {
+            c.remove(0);
+        }
+    }
+    Ok((dir, local))
+}
+
+fn download_new(path: &Path) -> Result<(tempfile::TempDir, PathBuf)> {
     let url = url_of(path);
     let dir = tempfile::Builder::new()
         .prefix("dce-remote")
@@ -396,10 +429,11 @@ pub fn download(path: &Path) -> Result<(tempfile::TempDir, PathBuf)> {
             let mut stream = store.get(&obj).await?.into_stream();
             while let Some(b) = stream.try_next().await? {
                 BYTES.fetch_add(b.len() as u64, Ordering::Relaxed);
-                file.write_all(&b).map_err(|e| object_store::Error::Generic {
-                    store: "local copy",
-                    source: Box::new(e),
-                })?;
+                file.write_all(&b)
+                    .map_err(|e| object_store::Error::Generic {
+                        store: "local copy",
+                        source: Box::new(e),
+                    })?;
             }
             Ok::<_, object_store::Error>(())
         })
@@ -452,12 +486,9 @@ impl Upload {
 
 impl Write for Upload {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        if crate::log::interrupt::requested() {
-            return Err(std::io::Error::new(
-                std::io::ErrorKind::Interrupted,
-                "interrupted",
-            ));
-        }
+        // No check of the interrupt flag here: the writers notice it between records, as for
+        // a local file, and return `Error::Interrupted` (exit code 130); dropping the upload
+        // then aborts it. (An `Interrupted` io error would only make `write_all` retry.)
         let Some(up) = self.upload.as_mut() else {
             return Err(std::io::Error::other("the upload was finished already"));
         };
