@@ -326,6 +326,23 @@ fn big_log(path: &Path, frames: u32) -> Vec<u8> {
     std::fs::read(path).unwrap()
 }
 
+/// (topic, log time, publish time, data) of every message of an MCAP file.
+fn messages(path: &Path) -> Vec<(String, u64, u64, Vec<u8>)> {
+    let buf = std::fs::read(path).unwrap();
+    mcap::MessageStream::new(&buf)
+        .unwrap()
+        .map(|m| {
+            let m = m.unwrap();
+            (
+                m.channel.topic.clone(),
+                m.log_time,
+                m.publish_time,
+                m.data.into_owned(),
+            )
+        })
+        .collect()
+}
+
 /// (requests, bytes) from `DCE_REMOTE_STATS`'s line on stderr.
 fn remote_reads(stderr: &str) -> (u64, u64) {
     let line = stderr
@@ -800,7 +817,7 @@ fn ctrl_c_mid_upload_aborts_it_and_leaves_no_object() {
     let Some(s3) = S3::start() else { return };
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("in.mcap");
-    let bytes = big_log(&input, 40);
+    big_log(&input, 40);
     let up_before = s3.relay.up.load(Ordering::SeqCst);
     let mut child = s3
         .command(&[
@@ -814,9 +831,10 @@ fn ctrl_c_mid_upload_aborts_it_and_leaves_no_object() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Mid-upload is known, not guessed: a part's bytes have gone through the relay.
+    // Mid-upload is known, not guessed: the upload's first request (made before the first
+    // frame is computed) has gone through the relay.
     let deadline = Instant::now() + Duration::from_secs(60);
-    while s3.relay.up.load(Ordering::SeqCst) < up_before + (bytes.len() as u64).min(4 << 20) {
+    while s3.relay.up.load(Ordering::SeqCst) == up_before {
         assert!(Instant::now() < deadline, "the upload did not start");
         assert!(
             child.try_wait().unwrap().is_none(),
@@ -879,10 +897,8 @@ fn bags_in_a_bucket_convert_as_local_ones() {
             a.to_str().unwrap(),
         ]));
         ok(&s3.dce(&["convert", &url, b.to_str().unwrap()]));
-        assert!(
-            std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(),
-            "{url}"
-        );
+        // The same messages (the files differ only by the input's name, which convert records).
+        assert_eq!(messages(&a), messages(&b), "{url}");
     }
     let (out, _) = ok(&s3.dce(&["convert", &s3.url("bags/"), &s3.url("mcap/"), "--json"]));
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();

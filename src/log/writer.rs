@@ -202,6 +202,8 @@ impl OutputFile {
         if super::interrupt::requested() {
             return Err(Error::Interrupted);
         }
+        // One variant in a build without `remote`: a `let` would not compile with it.
+        #[allow(clippy::infallible_destructuring_match)]
         let file = match writer {
             Sink::Local(w) => w,
             #[cfg(feature = "remote")]
