@@ -87,7 +87,7 @@ pub fn jobs(input: &Path, output: &Path, keep: &dyn Fn(&Path) -> bool) -> anyhow
             );
         }
         out.push(Job {
-            input: storage::join(input, &rel),
+            input: crate::model::data::entry_path(input, &rel),
             output: storage::join(output, &out_rel),
             rel,
         });

@@ -95,7 +95,7 @@ pub fn expand_paths_named(paths: &[PathBuf]) -> Result<Vec<(PathBuf, String)>> {
         if crate::storage::is_dir(p) && !is_bag_folder(p) {
             let entries: Vec<PathBuf> = log_entries(p)?
                 .into_iter()
-                .map(|rel| crate::storage::join(p, &rel))
+                .map(|rel| entry_path(p, &rel))
                 .collect();
             if entries.is_empty() {
                 return Err(Error::usage(format!(
@@ -132,6 +132,19 @@ pub fn is_bag_folder(p: &Path) -> bool {
                 .filter_map(|e| e.ok())
                 .any(|e| e.path().extension().is_some_and(|x| x == "db3"))
         })
+}
+
+/// The path of an entry [`log_entries`] gave. Under a URL a ROS 2 bag folder gets a trailing
+/// `/`: it is a prefix, not an object (asking for it as an object costs a request, and some
+/// servers answer it with an error rather than 404).
+pub fn entry_path(dir: &Path, rel: &Path) -> PathBuf {
+    let p = crate::storage::join(dir, rel);
+    let is_file = rel.extension().is_some_and(|x| x == "mcap" || x == "bag");
+    if crate::storage::is_url(dir) && !is_file {
+        PathBuf::from(format!("{}/", p.to_string_lossy()))
+    } else {
+        p
+    }
 }
 
 /// The logs under a folder or prefix, relative to it, in name order: `.mcap` and `.bag` files
