@@ -28,6 +28,8 @@ pub mod plot;
 pub mod scoring;
 pub mod shard;
 pub mod source;
+/// Local paths and object storage URLs: where inputs are read and outputs written.
+pub mod storage;
 pub mod synth;
 #[cfg(feature = "rerun")]
 pub mod view;
