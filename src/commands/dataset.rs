@@ -259,9 +259,11 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         .map(|(k, (path, _))| (k, path))
         .collect();
     for (_, s) in &sources {
-        if s.canonicalize()
-            .ok()
-            .is_some_and(|c| args.output.canonicalize().ok().is_some_and(|o| o == c))
+        // URLs do not canonicalize: the same name is the same object.
+        if *s == args.output
+            || s.canonicalize()
+                .ok()
+                .is_some_and(|c| args.output.canonicalize().ok().is_some_and(|o| o == c))
         {
             anyhow::bail!(
                 "{}: the output would replace one of the inputs",

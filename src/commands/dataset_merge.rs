@@ -322,9 +322,11 @@ impl PartMessages {
 pub fn run(args: &MergeArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     for p in &args.parts {
-        if p.canonicalize()
-            .ok()
-            .is_some_and(|c| args.output.canonicalize().ok().is_some_and(|o| o == c))
+        // URLs do not canonicalize: the same name is the same object.
+        if *p == args.output
+            || p.canonicalize()
+                .ok()
+                .is_some_and(|c| args.output.canonicalize().ok().is_some_and(|o| o == c))
         {
             anyhow::bail!(
                 "{}: the output would replace one of the parts",
