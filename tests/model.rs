@@ -92,6 +92,28 @@ fn paper_preset_matches_pytorch_reference_within_1e4() {
     check_parity(&model, &npz("paper_parity.npz"), 1e-4);
 }
 
+/// The same network on the GPU (a `--features cuda` build on a machine with one: `.ci/gpu-check`).
+/// The tolerance is looser than on the CPU: cuBLAS and candle's CUDA convolutions sum in other
+/// orders.
+#[cfg(feature = "cuda")]
+#[test]
+fn paper_preset_on_cuda_matches_pytorch_reference_within_1e3() {
+    let dev = Device::new_cuda(0).expect("a CUDA device (this test runs in cuda builds only)");
+    let arch = Architecture::derive(270, 480, 64).unwrap();
+    let params = formula_params(&arch, false)
+        .into_iter()
+        .map(|(n, t)| (n, t.to_device(&dev).unwrap()))
+        .collect();
+    let net = Network::new(arch.clone(), params).unwrap();
+    let model = Model::from_network(
+        meta(ModelKind::Dce, Preset::Paper, 64),
+        net,
+        dev,
+        "formula".into(),
+    );
+    check_parity(&model, &npz("paper_parity.npz"), 1e-3);
+}
+
 fn gunzip_fixture(name: &str, dir: &std::path::Path) -> std::path::PathBuf {
     let mut bytes = Vec::new();
     flate2::read::GzDecoder::new(std::fs::File::open(fixture(name)).unwrap())

@@ -214,6 +214,11 @@ impl CubeTree {
     /// where that is nearer. A pixel whose best is 0 is never touched (use it for pixels
     /// that need no ray). `best_m` is row-major `width` x `height`, as the rays.
     pub fn cast(&self, rays: &Rays, best_m: &mut [f32]) {
+        self.cast_on(rays, best_m, avx_lanes(crate::kernels::Isa::current()))
+    }
+
+    /// [`CubeTree::cast`] on AVX lanes or not; `avx` must come from [`avx_lanes`].
+    fn cast_on(&self, rays: &Rays, best_m: &mut [f32], avx: bool) {
         let width = rays.a_f64.len();
         if width == 0 {
             return;
@@ -240,7 +245,15 @@ impl CubeTree {
                             p.best[r][..n_cols]
                                 .copy_from_slice(&rows[r * width + u0..r * width + u0 + n_cols]);
                         }
-                        self.cast_packet(&mut p, stack);
+                        if avx {
+                            // SAFETY: avx is true only where the CPU has AVX.
+                            #[cfg(target_arch = "x86_64")]
+                            unsafe {
+                                self.cast_packet_avx(&mut p, stack)
+                            }
+                        } else {
+                            self.cast_packet_portable(&mut p, stack);
+                        }
                         for r in 0..n_rows {
                             rows[r * width + u0..r * width + u0 + n_cols]
                                 .copy_from_slice(&p.best[r][..n_cols]);
@@ -250,15 +263,32 @@ impl CubeTree {
             );
     }
 
-    fn cast_packet(&self, p: &mut Packet, stack: &mut Vec<(u32, u32, f32)>) {
+    /// The packet's traversal on the portable lanes.
+    fn cast_packet_portable(&self, p: &mut Packet, stack: &mut Vec<(u32, u32, f32)>) {
+        self.cast_packet::<Portable>(p, stack)
+    }
+
+    /// The packet's traversal on AVX lanes, chosen at run time (the binaries are built for a
+    /// baseline without AVX): the lanes' methods are inlined here, where AVX is enabled.
+    ///
+    /// # Safety
+    /// The CPU has AVX.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    unsafe fn cast_packet_avx(&self, p: &mut Packet, stack: &mut Vec<(u32, u32, f32)>) {
+        self.cast_packet::<Avx>(p, stack)
+    }
+
+    #[inline(always)]
+    fn cast_packet<L: Lanes>(&self, p: &mut Packet, stack: &mut Vec<(u32, u32, f32)>) {
         let top = self.levels.len() - 1;
-        let mut worst = p.worst();
+        let mut worst = L::worst(p);
         if worst <= 0.0 {
             return;
         }
         stack.clear();
         for (i, b) in self.levels[top].bounds.iter().enumerate() {
-            if let Some(t) = p.first_entry(b) {
+            if let Some(t) = L::first_entry(p, b) {
                 stack.push((top as u32, i as u32, t));
             }
         }
@@ -273,9 +303,9 @@ impl CubeTree {
                 let cubes =
                     &self.cubes[self.leaf_start[node] as usize..self.leaf_start[node + 1] as usize];
                 for c in cubes {
-                    p.lower_to_entry(c);
+                    L::lower_to_entry(p, c);
                 }
-                worst = p.worst();
+                worst = L::worst(p);
                 if worst <= 0.0 {
                     return;
                 }
@@ -293,7 +323,7 @@ impl CubeTree {
                     if is_empty(b) {
                         continue;
                     }
-                    if let Some(t) = p.first_entry(b) {
+                    if let Some(t) = L::first_entry(p, b) {
                         children[n] = (child as u32, t);
                         n += 1;
                     }
@@ -319,14 +349,12 @@ struct Packet {
 }
 
 impl Packet {
-    #[cfg(not(target_feature = "avx"))]
     #[inline(always)]
     fn worst(&self) -> f32 {
         self.best.iter().flatten().fold(0.0f32, |a, b| mx(a, *b))
     }
 
     /// Per column the entry and exit depth of the x slab.
-    #[cfg(not(target_feature = "avx"))]
     #[inline(always)]
     fn x_slabs(&self, b: &Bounds, x_in: &mut [f32; TILE_W], x_out: &mut [f32; TILE_W]) {
         for c in 0..TILE_W {
@@ -338,7 +366,6 @@ impl Packet {
     }
 
     /// Per row the entry and exit depth of the y slab combined with the z slab (t >= 0).
-    #[cfg(not(target_feature = "avx"))]
     #[inline(always)]
     fn yz_slab(&self, b: &Bounds, r: usize) -> (f32, f32) {
         let y1 = b[2] * self.inv_b[r];
@@ -347,7 +374,6 @@ impl Packet {
     }
 
     /// The smallest entry depth into the box over the rays whose best it would lower; None if none.
-    #[cfg(not(target_feature = "avx"))]
     #[inline(always)]
     fn first_entry(&self, b: &Bounds) -> Option<f32> {
         let mut x_in = [0.0f32; TILE_W];
@@ -373,7 +399,6 @@ impl Packet {
     }
 
     /// Lowers each ray's best to its entry depth into the box where it enters nearer.
-    #[cfg(not(target_feature = "avx"))]
     #[inline(always)]
     fn lower_to_entry(&mut self, b: &Bounds) {
         let mut x_in = [0.0f32; TILE_W];
@@ -393,13 +418,14 @@ impl Packet {
 
 /// The same two tests in AVX, a row of the packet per 8-lane vector: `_mm256_min_ps(a, b)` is
 /// `a < b ? a : b` and `_mm256_max_ps(a, b)` is `a > b ? a : b`, as `mn` and `mx`, so the
-/// results are bit for bit those of the portable code.
-#[cfg(target_feature = "avx")]
+/// results are bit for bit those of the portable code. Each is `unsafe`: the CPU must have AVX.
+/// They are inlined into [`CubeTree::cast_packet_avx`], which enables it.
+#[cfg(target_arch = "x86_64")]
 impl Packet {
     /// The x slabs of the packet's 8 columns (entry, exit), and per row the y slab combined
     /// with the z slab, clipped to t >= 0 (entries, exits).
     #[inline(always)]
-    fn slabs_avx(
+    unsafe fn slabs_avx(
         &self,
         b: &Bounds,
     ) -> (
@@ -410,7 +436,7 @@ impl Packet {
     ) {
         use std::arch::x86_64::*;
         const _: () = assert!(TILE_W == 8 && TILE_H == 4);
-        // SAFETY: AVX is enabled at compile time (cfg above); loads and stores are of whole
+        // SAFETY: the CPU has AVX (this function's contract); loads and stores are of whole
         // [f32; 8] and [f32; 4] arrays.
         unsafe {
             let inv_a = _mm256_loadu_ps(self.inv_a.as_ptr());
@@ -432,7 +458,7 @@ impl Packet {
     }
 
     #[inline(always)]
-    fn worst(&self) -> f32 {
+    unsafe fn worst_avx(&self) -> f32 {
         use std::arch::x86_64::*;
         // SAFETY: as in slabs_avx.
         unsafe {
@@ -449,9 +475,10 @@ impl Packet {
     }
 
     #[inline(always)]
-    fn first_entry(&self, b: &Bounds) -> Option<f32> {
+    unsafe fn first_entry_avx(&self, b: &Bounds) -> Option<f32> {
         use std::arch::x86_64::*;
-        let (x_in, x_out, yz_in, yz_out) = self.slabs_avx(b);
+        // SAFETY: the CPU has AVX (this function's contract).
+        let (x_in, x_out, yz_in, yz_out) = unsafe { self.slabs_avx(b) };
         // SAFETY: as in slabs_avx.
         unsafe {
             let inf = _mm256_set1_ps(f32::INFINITY);
@@ -478,9 +505,10 @@ impl Packet {
     }
 
     #[inline(always)]
-    fn lower_to_entry(&mut self, b: &Bounds) {
+    unsafe fn lower_to_entry_avx(&mut self, b: &Bounds) {
         use std::arch::x86_64::*;
-        let (x_in, x_out, yz_in, yz_out) = self.slabs_avx(b);
+        // SAFETY: the CPU has AVX (this function's contract).
+        let (x_in, x_out, yz_in, yz_out) = unsafe { self.slabs_avx(b) };
         // SAFETY: as in slabs_avx.
         unsafe {
             let inf = _mm256_set1_ps(f32::INFINITY);
@@ -492,6 +520,111 @@ impl Packet {
                 let lowered = _mm256_min_ps(best, _mm256_blendv_ps(inf, t_in, hit));
                 _mm256_storeu_ps(self.best[r].as_mut_ptr(), lowered);
             }
+        }
+    }
+}
+
+/// Whether the ray packets run on AVX lanes under the kernels' instruction set `isa`: any path
+/// but the portable one, where the CPU has AVX (the AVX-512 and AVX2 paths imply it).
+fn avx_lanes(isa: crate::kernels::Isa) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        isa != crate::kernels::Isa::Portable && std::arch::is_x86_feature_detected!("avx")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = isa;
+        false
+    }
+}
+
+/// A packet's three tests on some lanes: [`Portable`] or [`Avx`], the same results bit for bit.
+trait Lanes {
+    fn worst(p: &Packet) -> f32;
+    fn first_entry(p: &Packet, b: &Bounds) -> Option<f32>;
+    fn lower_to_entry(p: &mut Packet, b: &Bounds);
+}
+
+struct Portable;
+
+impl Lanes for Portable {
+    #[inline(always)]
+    fn worst(p: &Packet) -> f32 {
+        p.worst()
+    }
+    #[inline(always)]
+    fn first_entry(p: &Packet, b: &Bounds) -> Option<f32> {
+        p.first_entry(b)
+    }
+    #[inline(always)]
+    fn lower_to_entry(p: &mut Packet, b: &Bounds) {
+        p.lower_to_entry(b)
+    }
+}
+
+/// Only ever run inside [`CubeTree::cast_packet_avx`] (AVX enabled, the CPU checked).
+#[cfg(target_arch = "x86_64")]
+struct Avx;
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes for Avx {
+    #[inline(always)]
+    fn worst(p: &Packet) -> f32 {
+        // SAFETY: see the type: this runs only where the CPU has AVX.
+        unsafe { p.worst_avx() }
+    }
+    #[inline(always)]
+    fn first_entry(p: &Packet, b: &Bounds) -> Option<f32> {
+        // SAFETY: as in worst.
+        unsafe { p.first_entry_avx(b) }
+    }
+    #[inline(always)]
+    fn lower_to_entry(p: &mut Packet, b: &Bounds) {
+        // SAFETY: as in worst.
+        unsafe { p.lower_to_entry_avx(b) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::Isa;
+
+    #[test]
+    fn avx_and_portable_packets_agree_bit_for_bit() {
+        let (w, h) = (37, 22);
+        let rays = Rays::new(w, h, 30.0, 30.0, 18.0, 11.0);
+        let mut seed = 5u64;
+        let depth: Vec<f32> = (0..w * h)
+            .map(|_| {
+                seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                match (seed >> 33) % 7 {
+                    0 => 0.0,
+                    1 => f32::NAN,
+                    v => 0.5 + v as f32 * 0.7 + ((seed >> 20) % 100) as f32 * 0.01,
+                }
+            })
+            .collect();
+        let tree = CubeTree::build(&depth, w, h, &rays, 0.2, 10.0);
+        assert!(tree.len() > 0);
+        let start: Vec<f32> = depth
+            .iter()
+            .map(|&d| if d > 0.0 { 10.0 } else { 0.0 })
+            .collect();
+        let mut portable = start.clone();
+        tree.cast_on(&rays, &mut portable, false);
+        assert!(portable.iter().zip(&start).any(|(p, s)| p < s), "some ray hits");
+        let avx = avx_lanes(Isa::best());
+        #[cfg(target_arch = "x86_64")]
+        assert_eq!(avx, std::arch::is_x86_feature_detected!("avx"));
+        assert!(!avx_lanes(Isa::Portable), "the portable path never takes AVX lanes");
+        if avx {
+            let mut fast = start.clone();
+            tree.cast_on(&rays, &mut fast, true);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&fast), bits(&portable));
         }
     }
 }

@@ -55,6 +55,10 @@ pub struct Args {
     /// Print one JSON object on stdout instead of the tables.
     #[arg(long)]
     pub json: bool,
+    /// Time the whole network on the first CUDA GPU (a build with `--features cuda`), and
+    /// PyTorch on CUDA too; the per-layer table (CPU kernels) is skipped.
+    #[arg(long)]
+    pub cuda: bool,
 }
 
 impl Default for Args {
@@ -70,6 +74,7 @@ impl Default for Args {
             no_torch: false,
             python: "python3".into(),
             json: false,
+            cuda: false,
         }
     }
 }
@@ -98,6 +103,13 @@ pub struct NetworkFigures {
 /// Everything `dce bench` measured.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Report {
+    /// The kernels' instruction set that ran (`DCE_KERNELS`, or the best this CPU has).
+    pub kernels: crate::kernels::Isa,
+    /// The CPU capability PyTorch's own kernels ran with
+    /// (`torch.backends.cpu.get_cpu_capability()`: follows `ATEN_CPU_CAPABILITY`).
+    pub torch_cpu_capability: Option<String>,
+    /// Where the network ran: "cpu" or "cuda:0" (both implementations).
+    pub device: String,
     pub batch: usize,
     pub steps: usize,
     pub latent: usize,
@@ -145,13 +157,24 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         torch_missing(&args.python)
     };
     let use_torch = torch_note.is_none();
+    let kernels = crate::kernels::Isa::selected()?;
+    let torch_cpu_capability = if use_torch {
+        torch_capability(&args.python)
+    } else {
+        None
+    };
     if use_torch {
         std::fs::write(torch_dir.path().join("dce_torch.py"), DCE_TORCH_PY)?;
         std::fs::write(torch_dir.path().join("torch_layers.py"), TORCH_LAYERS_PY)?;
     }
 
+    let dev = if args.cuda {
+        Device::new_cuda(0).context("--cuda: no CUDA device (is this a --features cuda build?)")?
+    } else {
+        Device::Cpu
+    };
     let mut layers = Vec::new();
-    if !args.no_layers {
+    if !args.no_layers && !args.cuda {
         let specs = paper_layers();
         let torch_layers = if use_torch {
             ctx.say("timing the layers in PyTorch ...");
@@ -216,7 +239,7 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
             String::new()
         };
         ctx.say(format!("timing the network{of} ..."));
-        let dce = network_figures(args)?;
+        let dce = network_figures(args, &dev)?;
         let torch = if use_torch {
             ctx.say(format!("timing the network in PyTorch{of} ..."));
             Some(torch_network(&args.python, torch_dir.path(), args)?)
@@ -259,6 +282,9 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         })
     };
     Ok(Report {
+        kernels,
+        torch_cpu_capability,
+        device: crate::model::device_name(&dev),
         batch: args.batch,
         steps: args.steps,
         latent: args.latent,
@@ -275,8 +301,8 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
 }
 
 /// Training images/s at `args.batch` and the batch-1 encode latencies of the paper network.
-fn network_figures(args: &Args) -> anyhow::Result<NetworkFigures> {
-    let dev = Device::Cpu;
+fn network_figures(args: &Args, dev: &Device) -> anyhow::Result<NetworkFigures> {
+    let dev = dev.clone();
     let arch = Architecture::derive(270, 480, args.latent)?;
     let vars: Vec<(String, Var)> = Network::init_params(&arch, 0, &dev)?
         .into_iter()
@@ -307,10 +333,13 @@ fn network_figures(args: &Args) -> anyhow::Result<NetworkFigures> {
         })
     };
     step()?;
+    dev.synchronize()?;
     let t0 = Instant::now();
     for _ in 0..args.steps {
         step()?;
     }
+    // A GPU runs the queued work asynchronously: the time counts once it is done.
+    dev.synchronize()?;
     let train_images_per_s = (args.batch * args.steps) as f64 / t0.elapsed().as_secs_f64();
 
     let x1 = x.narrow(0, 0, 1)?;
@@ -318,12 +347,16 @@ fn network_figures(args: &Args) -> anyhow::Result<NetworkFigures> {
     let runs = args.runs.max(20);
     let mut err = None;
     let encode = measure(runs, budget, || {
-        if let Err(e) = net.encode(&x1) {
+        if let Err(e) = net.encode(&x1).and_then(|_| Ok(dev.synchronize()?)) {
             err = Some(e);
         }
     });
     let full = measure(runs, budget, || {
-        if let Err(e) = net.encode(&x1).and_then(|(m, _)| net.decode(&m)) {
+        if let Err(e) = net
+            .encode(&x1)
+            .and_then(|(m, _)| net.decode(&m))
+            .and_then(|_| Ok(dev.synchronize()?))
+        {
             err = Some(e);
         }
     });
@@ -335,6 +368,20 @@ fn network_figures(args: &Args) -> anyhow::Result<NetworkFigures> {
         encode_ms: encode.median_ms,
         encode_decode_ms: full.median_ms,
     })
+}
+
+/// The CPU capability PyTorch picked (None when it cannot say).
+fn torch_capability(python: &str) -> Option<String> {
+    let out = Command::new(python)
+        .args([
+            "-c",
+            "import torch; print(torch.backends.cpu.get_cpu_capability())",
+        ])
+        .stderr(Stdio::null())
+        .output()
+        .ok()?;
+    let s = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    (out.status.success() && !s.is_empty()).then_some(s)
 }
 
 /// `None` when `python` can import torch; otherwise why not.
@@ -422,6 +469,8 @@ fn torch_network(python: &str, dir: &Path, args: &Args) -> anyhow::Result<Networ
         args.batch.to_string(),
         "--steps".to_string(),
         args.steps.to_string(),
+        "--device".to_string(),
+        if args.cuda { "cuda" } else { "cpu" }.to_string(),
     ];
     let out = run_python(python, dir, "dce_torch.py", &a, None)?;
     parse_torch_output(&out).with_context(|| format!("dce_torch.py printed:\n{out}"))
@@ -539,8 +588,15 @@ pub fn render(r: &Report) -> String {
     }
     let _ = writeln!(
         s,
-        "Paper network (270x480, latent {}), {} threads",
-        r.latent, r.threads
+        "Paper network (270x480, latent {}) on {}, {} threads, dce kernels: {}{}",
+        r.latent,
+        r.device,
+        r.threads,
+        r.kernels,
+        r.torch_cpu_capability
+            .as_ref()
+            .map(|c| format!(", PyTorch CPU capability: {c}"))
+            .unwrap_or_default()
     );
     let _ = writeln!(
         s,

@@ -90,7 +90,11 @@ pub enum Outcome {
 
 /// Exit codes: 0 success, 1 error, 2 usage (clap), 3 finished but lost data.
 pub fn run(cli: Cli) -> ExitCode {
-    let result = Context::from_args(&cli.global).and_then(|ctx| dispatch(&cli.command, &ctx));
+    // A bad DCE_KERNELS is reported before any work starts, not deep inside the first kernel.
+    let result = crate::kernels::Isa::selected()
+        .map_err(anyhow::Error::from)
+        .and_then(|_| Context::from_args(&cli.global))
+        .and_then(|ctx| dispatch(&cli.command, &ctx));
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
         Ok(Outcome::LostData) => ExitCode::from(3),

@@ -11,74 +11,15 @@
 //! Batch-1 inference is where this matters: packing was ~12 % of an encode.
 
 use std::arch::x86_64::*;
-use std::sync::OnceLock;
 
-/// Positions per register block: three 16-lane vectors.
-pub(crate) const BLOCK_COLS: usize = 48;
-
-/// How many rows of B ahead of the sum to prefetch.
-const PREFETCH_ROWS: usize = 8;
-
-/// Whether [`sgemm_b_rows`] beats the `gemm` crate on `n` columns and `k` sums. Measured
-/// single-threaded on the paper network's layers (AVX-512, 2.6 GHz): 10-40 % faster at
-/// k <= 800 with 480 or more columns per tile; 6-15 % slower at k = 1600-3200 (B's block then
-/// falls out of L2's fast reach) or with under ~200 columns (masked tails), where the crate's
-/// packing pays for itself.
-pub(crate) fn suits(n: usize, k: usize) -> bool {
-    k <= 1024 && n >= 192
-}
-
-/// Whether this CPU runs [`sgemm_b_rows`] (checked once).
-pub(crate) fn available() -> bool {
-    static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| std::arch::is_x86_feature_detected!("avx512f"))
-}
-
-/// Where row `l` of B starts, in floats from B's start.
-pub(crate) trait Rows: Copy {
-    fn offset(&self, l: usize) -> usize;
-}
-
-/// Rows `stride` floats apart (an im2col tile, a grid).
-#[derive(Clone, Copy)]
-pub(crate) struct Strided(pub usize);
-
-impl Rows for Strided {
-    #[inline(always)]
-    fn offset(&self, l: usize) -> usize {
-        l * self.0
-    }
-}
-
-/// Rows anywhere, from a table (a convolution's taps in its stride phases: see
-/// `conv::patches_matmul_direct`), made by [`Table::padded`].
-#[derive(Clone, Copy)]
-pub(crate) struct Table(pub *const usize);
-
-impl Table {
-    /// `offsets` as a table needs them: followed by [`PREFETCH_ROWS`] copies of the last, which
-    /// the kernel reads to prefetch past the final row.
-    pub(crate) fn padded(mut offsets: Vec<usize>) -> Vec<usize> {
-        let last = offsets.last().copied().unwrap_or(0);
-        offsets.resize(offsets.len() + PREFETCH_ROWS, last);
-        offsets
-    }
-}
-
-impl Rows for Table {
-    #[inline(always)]
-    fn offset(&self, l: usize) -> usize {
-        // SAFETY: the table covers every row the kernel asks for (its contract).
-        unsafe { *self.0.add(l) }
-    }
-}
+use super::micro::{Rows, BLOCK_COLS, PREFETCH_ROWS};
 
 /// `dst (m x n, row stride dst_rs) = [dst +] A * B`, where `A(i, l) = a[i * a_rs + l * a_cs]`
 /// and `B(l, j) = b[rows.offset(l) + j]`.
 ///
 /// # Safety
-/// The CPU supports AVX-512F ([`available`]); every element named above lies inside its
-/// allocation (a [`Table`] from [`Table::padded`] over k offsets), and `dst` does not overlap `a`
+/// The CPU supports AVX-512F; every element named above lies inside its allocation (a
+/// [`super::micro::Table`] from `Table::padded` over k offsets), and `dst` does not overlap `a`
 /// or `b`.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -206,118 +147,5 @@ impl<B: Rows> Operands<B> {
             }
         }
         R
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[allow(clippy::too_many_arguments)] // the kernel's own signature, as the reference
-    fn naive(
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        a_rs: usize,
-        a_cs: usize,
-        b: &[f32],
-        b_rs: usize,
-    ) -> Vec<f64> {
-        let mut out = vec![0f64; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                out[i * n + j] = (0..k)
-                    .map(|l| a[i * a_rs + l * a_cs] as f64 * b[l * b_rs + j] as f64)
-                    .sum();
-            }
-        }
-        out
-    }
-
-    #[test]
-    fn matches_a_plain_sum_on_ragged_shapes_both_weight_layouts_and_accumulating() {
-        if !available() {
-            eprintln!("no AVX-512 here: nothing to test");
-            return;
-        }
-        let mut seed = 7u64;
-        let mut next = move || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-        };
-        for &(m, n, k) in &[
-            (1, 1, 1),
-            (3, 47, 5),
-            (8, 48, 9),
-            (13, 100, 33),
-            (32, 97, 160),
-            (17, 200, 1),
-        ] {
-            let b_rs = n + 3;
-            let b: Vec<f32> = (0..k * b_rs).map(|_| next()).collect();
-            let a_rows: Vec<f32> = (0..m * k).map(|_| next()).collect();
-            // A stored row-major (weights O x K) and column-major (transposed weights).
-            for (a_rs, a_cs) in [(k, 1), (1, m)] {
-                let a: Vec<f32> = if a_cs == 1 {
-                    a_rows.clone()
-                } else {
-                    let mut t = vec![0f32; m * k];
-                    for i in 0..m {
-                        for l in 0..k {
-                            t[l * m + i] = a_rows[i * k + l];
-                        }
-                    }
-                    t
-                };
-                let want = naive(m, n, k, &a, a_rs, a_cs, &b, b_rs);
-                for accumulate in [false, true] {
-                    let dst_rs = n + 5;
-                    let start: Vec<f32> = (0..m * dst_rs).map(|_| next()).collect();
-                    let mut dst = start.clone();
-                    // SAFETY: AVX-512 checked above; all operands sized for their strides.
-                    unsafe {
-                        sgemm_b_rows(
-                            m,
-                            n,
-                            k,
-                            dst.as_mut_ptr(),
-                            dst_rs,
-                            accumulate,
-                            a.as_ptr(),
-                            a_rs,
-                            a_cs,
-                            b.as_ptr(),
-                            Strided(b_rs),
-                        )
-                    };
-                    for i in 0..m {
-                        for j in 0..dst_rs {
-                            let got = dst[i * dst_rs + j];
-                            if j >= n {
-                                assert_eq!(
-                                    got,
-                                    start[i * dst_rs + j],
-                                    "wrote past n at ({i}, {j})"
-                                );
-                                continue;
-                            }
-                            let base = if accumulate {
-                                start[i * dst_rs + j] as f64
-                            } else {
-                                0.0
-                            };
-                            let w = want[i * n + j] + base;
-                            assert!(
-                                (got as f64 - w).abs() < 1e-4 * (1.0 + w.abs()),
-                                "{m}x{n}x{k} ({i}, {j}): {got} vs {w}"
-                            );
-                        }
-                    }
-                }
-            }
-        }
     }
 }

@@ -222,6 +222,7 @@ pub fn time_parts(spec: &LayerSpec, batch: usize, runs: usize) -> Result<[f64; 4
         .map(|i| ((i * 31) % 100) as f32 * 1e-3)
         .collect();
     let budget = Duration::from_secs(2);
+    let isa = super::Isa::current();
     let t = |f: &mut dyn FnMut()| measure(runs, budget, f).median_ms;
     Ok(if spec.transposed {
         let p = Patch {
@@ -238,9 +239,9 @@ pub fn time_parts(spec: &LayerSpec, batch: usize, runs: usize) -> Result<[f64; 4
             ow: w,
         };
         [
-            t(&mut || drop(matmul_col2im(&p, batch, &x, &wt, ci, None, None))),
-            t(&mut || drop(patches_matmul(&p, batch, &y, &wt, ci, None, None))),
-            t(&mut || drop(patches_weight_grad(&p, batch, &y, &x, ci))),
+            t(&mut || drop(matmul_col2im(isa, &p, batch, &x, &wt, ci, None, None))),
+            t(&mut || drop(patches_matmul(isa, &p, batch, &y, &wt, ci, None, None))),
+            t(&mut || drop(patches_weight_grad(isa, &p, batch, &y, &x, ci))),
             t(&mut || drop(bias_grad(batch, co, oh * ow, &y))),
         ]
     } else {
@@ -258,9 +259,9 @@ pub fn time_parts(spec: &LayerSpec, batch: usize, runs: usize) -> Result<[f64; 4
             ow,
         };
         [
-            t(&mut || drop(patches_matmul(&p, batch, &x, &wt, co, None, None))),
-            t(&mut || drop(matmul_col2im(&p, batch, &y, &wt, co, None, None))),
-            t(&mut || drop(patches_weight_grad(&p, batch, &x, &y, co))),
+            t(&mut || drop(patches_matmul(isa, &p, batch, &x, &wt, co, None, None))),
+            t(&mut || drop(matmul_col2im(isa, &p, batch, &y, &wt, co, None, None))),
+            t(&mut || drop(patches_weight_grad(isa, &p, batch, &x, &y, co))),
             t(&mut || drop(bias_grad(batch, co, oh * ow, &y))),
         ]
     })

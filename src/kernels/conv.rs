@@ -20,7 +20,9 @@ use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape,
 use rayon::prelude::*;
 
 use super::elementwise::Act;
+use super::isa::Isa;
 use super::im2col::{col2im_add, gemm_raw, im2col, sgemm, Mat, Patch};
+use super::micro::{self, Table};
 
 /// Bytes of column matrix per tile: about a quarter of this machine's 4 MiB L2 per core.
 const TILE_BYTES: usize = 1 << 20;
@@ -77,7 +79,9 @@ fn channel_parts(o: usize, items: usize) -> usize {
 }
 
 /// `grid[n] (O x G) = W (O x K) * im2col(image[n])`, plus `bias[o]` on row o when given.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn patches_matmul(
+    isa: Isa,
     p: &Patch,
     n: usize,
     image: &[f32],
@@ -86,6 +90,7 @@ pub(crate) fn patches_matmul(
     bias: Option<&[f32]>,
     act: Option<Act>,
 ) -> Vec<f32> {
+    let isa = isa.or_portable();
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     assert!(image.len() >= n * il && w.len() >= o * k && bias.is_none_or(|b| b.len() >= o));
     if k == 0 {
@@ -99,19 +104,20 @@ pub(crate) fn patches_matmul(
         }
         return out;
     }
-    #[cfg(target_arch = "x86_64")]
-    if direct_suits(p) {
-        return patches_matmul_direct(p, n, image, w, o, bias, act);
+    if direct_suits(p, isa) {
+        return patches_matmul_direct(isa, p, n, image, w, o, bias, act);
     }
-    let mut out = patches_matmul_im2col(p, n, image, w, o, bias);
+    let mut out = patches_matmul_im2col(isa, p, n, image, w, o, bias);
     if let Some(a) = act {
         a.apply_par(&mut out);
     }
     out
 }
 
-/// [`patches_matmul`] through column-matrix tiles (im2col) and a GEMM per tile.
+/// [`patches_matmul`] through column-matrix tiles (im2col) and a GEMM per tile; `isa` is
+/// supported.
 fn patches_matmul_im2col(
+    isa: Isa,
     p: &Patch,
     n: usize,
     image: &[f32],
@@ -151,9 +157,11 @@ fn patches_matmul_im2col(
                 }
             }
             // SAFETY: m = o1 - o0 rows of t columns at row stride g from `dst`, all inside
-            // this task's part of the output; w from row o0 holds (o - o0)*k floats, cols k*t.
+            // this task's part of the output; w from row o0 holds (o - o0)*k floats, cols k*t;
+            // isa is supported (the caller's).
             unsafe {
                 gemm_raw(
+                    isa,
                     o1 - o0,
                     t,
                     k,
@@ -171,17 +179,15 @@ fn patches_matmul_im2col(
     unsafe { assume_written(out) }
 }
 
-/// Whether [`patches_matmul_direct`] runs `p`.
-#[cfg(target_arch = "x86_64")]
-fn direct_suits(p: &Patch) -> bool {
+/// Whether [`patches_matmul_direct`] runs `p` on `isa`.
+fn direct_suits(p: &Patch, isa: Isa) -> bool {
     // The phases of one image must stay in L2 while the taps read them: past that (conv0_1,
     // 4.4 MB) the scattered reads of 288 taps ran 10-25 % slower than im2col's tiles.
-    Phases::of(p).len(p) * 4 <= 2 * TILE_BYTES && super::avx512::available()
+    isa.has_micro_kernel() && Phases::of(p).len(p) * 4 <= 2 * TILE_BYTES
 }
 
 /// A convolution's input split into its stride phases and zero-padded, so that every tap reads
 /// a contiguous run of the grid (see [`patches_matmul_direct`]).
-#[cfg(target_arch = "x86_64")]
 struct Phases {
     /// Width of a phase plane: the grid's width plus the taps' reach to the right.
     wq: usize,
@@ -190,7 +196,6 @@ struct Phases {
     hq: usize,
 }
 
-#[cfg(target_arch = "x86_64")]
 impl Phases {
     fn of(p: &Patch) -> Phases {
         Phases {
@@ -209,7 +214,7 @@ impl Phases {
     }
 
     /// Where tap (c, ky, kx) of grid position 0 lies; position (oy, ox) reads `oy * wq + ox`
-    /// further on. A [`super::avx512::Table`]'s offsets.
+    /// further on. A [`Table`]'s offsets.
     fn taps(&self, p: &Patch) -> Vec<usize> {
         let mut t = Vec::with_capacity(p.k());
         for c in 0..p.c {
@@ -220,7 +225,7 @@ impl Phases {
                 }
             }
         }
-        super::avx512::Table::padded(t)
+        Table::padded(t)
     }
 
     /// Fills `out` (`len` floats): plane (c, py, px) at (qy, qx) holds the image at
@@ -277,8 +282,9 @@ impl Phases {
 /// those runs in place through a table of where each tap starts; the wide grid's extra
 /// columns (the taps' reach, 2-6 % here) are computed and dropped. im2col wrote `k / (sh * sw)`
 /// times the image instead: ~25 % of a layer.
-#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
 fn patches_matmul_direct(
+    isa: Isa,
     p: &Patch,
     n: usize,
     image: &[f32],
@@ -302,7 +308,7 @@ fn patches_matmul_direct(
     // Where each grid row's own columns are whole register blocks (conv0: 240 = 5 x 48), the
     // kernel writes every output row in place, row by row: no wide grid to compact afterwards
     // (for conv0 that pass wrote and read 4 MB more than the output itself).
-    let in_place = p.ow.is_multiple_of(super::avx512::BLOCK_COLS);
+    let in_place = p.ow.is_multiple_of(micro::BLOCK_COLS);
     let bands = want.min(p.oh);
     let parts = channel_parts(o, n * if in_place { bands } else { tiles });
     let block = o.div_ceil(parts).div_ceil(8) * 8;
@@ -322,13 +328,14 @@ fn patches_matmul_direct(
                 let (bi, pi) = (item / parts, item % parts);
                 let (o0, o1) = ((pi * block).min(o), ((pi + 1) * block).min(o));
                 for oy in (bi * rows).min(p.oh)..((bi + 1) * rows).min(p.oh) {
-                    // SAFETY: AVX-512 was checked (direct_suits). Rows [o0, o1) of grid row oy
+                    // SAFETY: isa was checked (direct_suits). Rows [o0, o1) of grid row oy
                     // (columns [oy * ow, (oy + 1) * ow) of each channel's plane) are this
                     // item's alone; the taps read the phases as in the wide case below, at
                     // wide positions [oy * wq, oy * wq + ow).
                     let d = unsafe {
                         let d = dst_ptr.0.add(o0 * g + oy * p.ow);
-                        super::avx512::sgemm_b_rows(
+                        let ran = micro::sgemm_b_rows(
+                            isa,
                             o1 - o0,
                             p.ow,
                             k,
@@ -339,8 +346,10 @@ fn patches_matmul_direct(
                             k,
                             1,
                             phases.as_ptr().add(oy * ph.wq),
-                            super::avx512::Table(taps.as_ptr()),
+                            Table(taps.as_ptr()),
                         );
+                        // Otherwise the rows would stay unwritten.
+                        assert!(ran, "direct_suits admits only paths with a micro-kernel");
                         d
                     };
                     for oi in 0..o1 - o0 {
@@ -361,12 +370,13 @@ fn patches_matmul_direct(
             let (ti, pi) = (item / parts, item % parts);
             let (j0, j1) = (ti * tile, ((ti + 1) * tile).min(wide));
             let (o0, o1) = ((pi * block).min(o), ((pi + 1) * block).min(o));
-            // SAFETY: AVX-512 was checked (direct_suits). Rows [o0, o1) x columns [j0, j1) of
+            // SAFETY: isa was checked (direct_suits). Rows [o0, o1) x columns [j0, j1) of
             // this image's wide grid are this item's alone. Tap l of column j reads
             // phases[taps[l] + j] < len: the planes' rows and columns cover the taps' reach
             // from every position; taps is a Table::padded.
-            unsafe {
-                super::avx512::sgemm_b_rows(
+            let ran = unsafe {
+                micro::sgemm_b_rows(
+                    isa,
                     o1 - o0,
                     j1 - j0,
                     k,
@@ -377,9 +387,10 @@ fn patches_matmul_direct(
                     k,
                     1,
                     phases.as_ptr().add(j0),
-                    super::avx512::Table(taps.as_ptr()),
+                    Table(taps.as_ptr()),
                 )
-            }
+            };
+            assert!(ran, "direct_suits admits only paths with a micro-kernel");
         });
         // SAFETY: the items partition the o x wide grid, and each wrote all of its part.
         let wide_out = unsafe { assume_written(wide_out) };
@@ -404,7 +415,6 @@ fn patches_matmul_direct(
 }
 
 /// `row + bias`, then the activation, in place (the direct paths' rows as the kernel leaves them).
-#[cfg(target_arch = "x86_64")]
 fn add_bias_act(row: &mut [f32], bias: f32, act: Option<Act>) {
     row.iter_mut().for_each(move |v| *v += bias);
     if let Some(a) = act {
@@ -434,7 +444,9 @@ unsafe fn assume_written(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
 
 /// `image[n] = col2im(W^T * grid[n])` for W (O x K), grid (N, O, G); the image starts from
 /// `bias[c]` on channel c (or zero).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn matmul_col2im(
+    isa: Isa,
     p: &Patch,
     n: usize,
     grid: &[f32],
@@ -443,13 +455,13 @@ pub(crate) fn matmul_col2im(
     bias: Option<&[f32]>,
     act: Option<Act>,
 ) -> Vec<f32> {
+    let isa = isa.or_portable();
     let (k, g) = (p.k(), p.grid());
     assert!(grid.len() >= n * o * g && w.len() >= o * k && bias.is_none_or(|b| b.len() >= p.c));
-    #[cfg(target_arch = "x86_64")]
-    if scatter_direct_suits(p, o) {
-        return matmul_col2im_direct(p, n, grid, w, o, bias, act);
+    if scatter_direct_suits(p, o, isa) {
+        return matmul_col2im_direct(isa, p, n, grid, w, o, bias, act);
     }
-    let mut out = matmul_col2im_tiles(p, n, grid, w, o, bias);
+    let mut out = matmul_col2im_tiles(isa, p, n, grid, w, o, bias);
     if let Some(a) = act {
         a.apply_par(&mut out);
     }
@@ -458,6 +470,7 @@ pub(crate) fn matmul_col2im(
 
 /// [`matmul_col2im`] through column-matrix tiles: a GEMM per tile, then col2im adds it in.
 fn matmul_col2im_tiles(
+    isa: Isa,
     p: &Patch,
     n: usize,
     grid: &[f32],
@@ -512,7 +525,7 @@ fn matmul_col2im_tiles(
                             rs: g,
                             cs: 1,
                         };
-                        sgemm(kg, t, o, cols, t, false, wt, gr);
+                        sgemm(isa, kg, t, o, cols, t, false, wt, gr);
                         col2im_add(p, cols, r0, r1, c0, chans, part);
                     });
                     r0 = r1;
@@ -522,9 +535,8 @@ fn matmul_col2im_tiles(
     out
 }
 
-/// Whether [`matmul_col2im_direct`] runs `p` with `o` grid channels.
-#[cfg(target_arch = "x86_64")]
-fn scatter_direct_suits(p: &Patch, o: usize) -> bool {
+/// Whether [`matmul_col2im_direct`] runs `p` with `o` grid channels on `isa`.
+fn scatter_direct_suits(p: &Patch, o: usize, isa: Isa) -> bool {
     // Eight image channels fill the kernel's row panel (deconv7's one channel does not); the
     // padded grid must stay in L2 as for conv2d. Past ~512 sums per phase (deconv1 and 2:
     // 1152) the kernel's blocks of the grid and of the weights no longer stay close to the
@@ -533,11 +545,10 @@ fn scatter_direct_suits(p: &Patch, o: usize) -> bool {
         && p.k() > 0
         && o * p.kh.div_ceil(p.sh) * p.kw.div_ceil(p.sw) <= 512
         && o * (p.oh + p.kh + 1) * (p.ow + p.kw) * 4 <= 2 * TILE_BYTES
-        && super::avx512::available()
+        && isa.has_micro_kernel()
 }
 
 /// One output phase of a transposed convolution seen as a stride-1 convolution of the grid.
-#[cfg(target_arch = "x86_64")]
 struct ScatterPhase {
     /// Phase rows and columns (`q`) whose image row `q * s + r - pad` is inside the image.
     qy: (usize, usize),
@@ -555,8 +566,9 @@ struct ScatterPhase {
 /// phase is a stride-1 convolution of the zero-padded grid with a sub-kernel, so it runs like
 /// [`patches_matmul_direct`] (taps read contiguous runs in place) and its sums land on
 /// disjoint image positions: no scatter-add passes, no column matrix.
-#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
 fn matmul_col2im_direct(
+    isa: Isa,
     p: &Patch,
     n: usize,
     grid: &[f32],
@@ -620,7 +632,7 @@ fn matmul_col2im_direct(
                     }
                 }
             }
-            super::avx512::Table::padded(t)
+            Table::padded(t)
         })
         .collect();
     // Tiles of whole phase rows, about two per thread per image.
@@ -661,13 +673,14 @@ fn matmul_col2im_direct(
             if kp == 0 {
                 dst.fill(0.0);
             } else {
-                // SAFETY: AVX-512 was checked (scatter_direct_suits). Tap l of position j
+                // SAFETY: isa was checked (scatter_direct_suits). Tap l of position j
                 // (phase row q0 + j / wp) reads padded[taps[l] + (q0 - qy.0) * wp + j]: rows
                 // up to q1 - 1 + pad_y < hp and, for valid positions, columns below wp (the
                 // rest lands in the next row or the spare row: garbage, dropped below); taps
                 // is a Table::padded.
-                unsafe {
-                    super::avx512::sgemm_b_rows(
+                let ran = unsafe {
+                    micro::sgemm_b_rows(
+                        isa,
                         c_img,
                         wide,
                         kp,
@@ -678,9 +691,10 @@ fn matmul_col2im_direct(
                         kp,
                         1,
                         padded.as_ptr().add(ni * o * plane + (q0 - ph.qy.0) * wp),
-                        super::avx512::Table(taps[pi].as_ptr()),
+                        Table(taps[pi].as_ptr()),
                     )
                 };
+                assert!(ran, "scatter_direct_suits admits only paths with a micro-kernel");
             }
             let cols = ph.qx.1 - ph.qx.0;
             for (c, src) in dst.chunks_exact_mut(wide).enumerate() {
@@ -711,6 +725,7 @@ fn matmul_col2im_direct(
 /// `dW (O x K) = sum_n grid[n] (O x G) * im2col(image[n])^T`. The work is split into fixed,
 /// ordered parts (one per thread) and the parts summed in order, so results are reproducible.
 pub(crate) fn patches_weight_grad(
+    isa: Isa,
     p: &Patch,
     n: usize,
     image: &[f32],
@@ -744,7 +759,7 @@ pub(crate) fn patches_weight_grad(
                         rs: 1,
                         cs: t,
                     };
-                    sgemm(o, k, t, &mut acc, k, !first, gr, ct);
+                    sgemm(isa, o, k, t, &mut acc, k, !first, gr, ct);
                 });
                 first = false;
             }
@@ -807,6 +822,8 @@ pub(crate) struct ConvOp {
     /// An activation applied to the output inside the op: one pass over the output less, and
     /// one tensor (and its gradient) less in the graph.
     pub act: Option<Act>,
+    /// The kernels' instruction set (supported by this CPU).
+    pub isa: Isa,
 }
 
 pub(super) fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -858,10 +875,10 @@ impl ConvOp {
     fn fwd(&self, x: &[f32], n: usize, w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
         match self.dir {
             Direction::Forward => {
-                patches_matmul(&self.patch, n, x, w, self.grid_channels, b, self.act)
+                patches_matmul(self.isa, &self.patch, n, x, w, self.grid_channels, b, self.act)
             }
             Direction::Transposed => {
-                matmul_col2im(&self.patch, n, x, w, self.grid_channels, b, self.act)
+                matmul_col2im(self.isa, &self.patch, n, x, w, self.grid_channels, b, self.act)
             }
         }
     }
@@ -912,8 +929,12 @@ impl ConvOp {
             let dx = if x.track_op() {
                 let v = with_f32(w, |ws| {
                     Ok(match self.dir {
-                        Direction::Forward => matmul_col2im(&p, n, dy, ws, o, None, None),
-                        Direction::Transposed => patches_matmul(&p, n, dy, ws, o, None, None),
+                        Direction::Forward => {
+                            matmul_col2im(self.isa, &p, n, dy, ws, o, None, None)
+                        }
+                        Direction::Transposed => {
+                            patches_matmul(self.isa, &p, n, dy, ws, o, None, None)
+                        }
                     })
                 })?;
                 Some(Tensor::from_vec(v, x.shape(), x.device())?)
@@ -923,8 +944,8 @@ impl ConvOp {
             let dw = if w.track_op() {
                 let v = with_f32(x, |xs| {
                     Ok(match self.dir {
-                        Direction::Forward => patches_weight_grad(&p, n, xs, dy, o),
-                        Direction::Transposed => patches_weight_grad(&p, n, dy, xs, o),
+                        Direction::Forward => patches_weight_grad(self.isa, &p, n, xs, dy, o),
+                        Direction::Transposed => patches_weight_grad(self.isa, &p, n, dy, xs, o),
                     })
                 })?;
                 Some(Tensor::from_vec(v, w.shape(), w.device())?)
@@ -1114,26 +1135,151 @@ mod tests {
                     );
                 }
             };
-            check(
-                &patches_matmul_im2col(&p, n, &image, &wt, o, Some(&bias)),
-                "im2col",
-            );
-            #[cfg(target_arch = "x86_64")]
-            if super::super::avx512::available() {
+            for isa in Isa::available() {
                 check(
-                    &patches_matmul_direct(&p, n, &image, &wt, o, Some(&bias), None),
-                    "direct",
+                    &patches_matmul_im2col(isa, &p, n, &image, &wt, o, Some(&bias)),
+                    &format!("{isa} im2col"),
+                );
+                // What the op runs: direct where it suits, im2col elsewhere.
+                check(
+                    &patches_matmul(isa, &p, n, &image, &wt, o, Some(&bias), None),
+                    &format!("{isa} chosen"),
+                );
+                if !isa.has_micro_kernel() {
+                    continue;
+                }
+                check(
+                    &patches_matmul_direct(isa, &p, n, &image, &wt, o, Some(&bias), None),
+                    &format!("{isa} direct"),
                 );
                 // The fused activation, applied where each path writes its output.
                 let relu =
-                    patches_matmul_direct(&p, n, &image, &wt, o, Some(&bias), Some(Act::Relu));
+                    patches_matmul_direct(isa, &p, n, &image, &wt, o, Some(&bias), Some(Act::Relu));
                 for (i, (g, w)) in relu.iter().zip(&want).enumerate() {
                     assert!(
                         (*g as f64 - w.max(0.0)).abs() < 1e-4 * (1.0 + w.abs()),
-                        "case {case} direct+relu {p:?} at {i}: {g} vs {w}"
+                        "case {case} {isa} direct+relu {p:?} at {i}: {g} vs {w}"
                     );
                 }
             }
         }
+    }
+
+    /// col2im(W^T * grid) by its definition, in f64: every grid position scatters its taps.
+    fn naive_scatter(
+        p: &Patch,
+        n: usize,
+        grid: &[f32],
+        w: &[f32],
+        o: usize,
+        bias: &[f32],
+    ) -> Vec<f64> {
+        let il = p.image_len();
+        let mut out = vec![0f64; n * il];
+        for ni in 0..n {
+            for c in 0..p.c {
+                out[ni * il + c * p.h * p.w..ni * il + (c + 1) * p.h * p.w].fill(bias[c] as f64);
+            }
+            for oi in 0..o {
+                for oy in 0..p.oh {
+                    for ox in 0..p.ow {
+                        let gv = grid[(ni * o + oi) * p.grid() + oy * p.ow + ox] as f64;
+                        for c in 0..p.c {
+                            for ky in 0..p.kh {
+                                for kx in 0..p.kw {
+                                    let (iy, ix) = (oy * p.sh + ky, ox * p.sw + kx);
+                                    if iy < p.ph
+                                        || ix < p.pw
+                                        || iy - p.ph >= p.h
+                                        || ix - p.pw >= p.w
+                                    {
+                                        continue;
+                                    }
+                                    let wv = w[oi * p.k() + (c * p.kh + ky) * p.kw + kx] as f64;
+                                    out[ni * il + (c * p.h + iy - p.ph) * p.w + ix - p.pw] +=
+                                        gv * wv;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn transposed_paths_match_the_definition_on_every_instruction_set() {
+        let mut seed = 23u64;
+        let mut next = move |m: usize| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as usize % m
+        };
+        let mut direct_cases = 0;
+        for case in 0..60 {
+            let (kh, kw) = (1 + next(6), 1 + next(6));
+            let (sh, sw) = (1 + next(4), 1 + next(4));
+            let (ph, pw) = (next(kh), next(kw));
+            // Image channels from 8 up half of the time: what the phase path takes.
+            let c = if case % 2 == 0 { 8 + next(9) } else { 1 + next(7) };
+            let (o, n) = (1 + next(12), 1 + next(3));
+            let (gh, gw) = (1 + next(9), 1 + next(21));
+            let (oph, opw) = (next(sh), next(sw));
+            // The transposed convolution's output; the grid is its input.
+            let (h, w) = ((gh - 1) * sh + kh + oph, (gw - 1) * sw + kw + opw);
+            if h <= 2 * ph || w <= 2 * pw {
+                continue;
+            }
+            let (h, w) = (h - 2 * ph, w - 2 * pw);
+            let p = Patch {
+                c,
+                h,
+                w,
+                kh,
+                kw,
+                sh,
+                sw,
+                ph,
+                pw,
+                oh: gh,
+                ow: gw,
+            };
+            let grid: Vec<f32> = (0..n * o * p.grid())
+                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
+                .collect();
+            let wt: Vec<f32> = (0..o * p.k())
+                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
+                .collect();
+            let bias: Vec<f32> = (0..c).map(|_| next(2001) as f32 / 1000.0 - 1.0).collect();
+            let want = naive_scatter(&p, n, &grid, &wt, o, &bias);
+            for isa in Isa::available() {
+                let direct = scatter_direct_suits(&p, o, isa);
+                direct_cases += direct as usize;
+                let runs = [
+                    ("chosen", matmul_col2im(isa, &p, n, &grid, &wt, o, Some(&bias), None)),
+                    ("tiles", matmul_col2im_tiles(isa, &p, n, &grid, &wt, o, Some(&bias))),
+                ];
+                for (path, got) in runs {
+                    assert_eq!(got.len(), want.len());
+                    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                        assert!(
+                            (*g as f64 - w).abs() < 1e-4 * (1.0 + w.abs()),
+                            "case {case} {isa} {path} (direct {direct}) {p:?} n {n} o {o} at {i}: {g} vs {w}"
+                        );
+                    }
+                }
+            }
+        }
+        // The phase path was taken on every instruction set with a micro-kernel.
+        let with_kernel = Isa::available()
+            .into_iter()
+            .filter(|i| i.has_micro_kernel())
+            .count();
+        assert!(
+            with_kernel == 0 || direct_cases >= 10 * with_kernel,
+            "phase path ran {direct_cases} times"
+        );
     }
 }

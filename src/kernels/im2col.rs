@@ -8,6 +8,8 @@
 //! The column matrix has `k = c*kh*kw` rows, ordered (channel, ky, kx) like PyTorch's weights,
 //! and one column per grid position.
 
+use super::isa::Isa;
+
 /// Geometry of a convolution seen from the image side (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct Patch {
@@ -215,9 +217,11 @@ impl Mat<'_> {
 }
 
 /// `dst (m x n) = [dst +] a (m x k) * b (k x n)`, single-threaded (callers parallelise over
-/// images and tiles). `dst` is row-major with row stride `dst_rs`. Bounds are checked.
+/// images and tiles) on `isa`'s kernels ([`gemm_raw`]), which this CPU must support. `dst` is
+/// row-major with row stride `dst_rs`. Bounds are checked.
 #[allow(clippy::too_many_arguments)] // BLAS's sgemm shape: sizes, operands and strides
 pub(crate) fn sgemm(
+    isa: Isa,
     m: usize,
     n: usize,
     k: usize,
@@ -243,10 +247,13 @@ pub(crate) fn sgemm(
         }
         return;
     }
-    // SAFETY: the asserts above keep every element the kernel touches inside the slices, and
-    // `dst` is borrowed mutably so it does not alias `a` or `b`.
+    // A safe function cannot trust its caller's isa: an unsupported one runs the portable path.
+    let isa = if isa.supported() { isa } else { Isa::Portable };
+    // SAFETY: the asserts above keep every element the kernel touches inside the slices,
+    // `dst` is borrowed mutably so it does not alias `a` or `b`, and isa is supported.
     unsafe {
         gemm_raw(
+            isa,
             m,
             n,
             k,
@@ -262,13 +269,16 @@ pub(crate) fn sgemm(
 /// `dst (m x n, row stride dst_rs, columns contiguous) = [dst +] A * B`, where each operand is
 /// `(pointer, row stride, column stride)`; single-threaded, m, n, k > 0.
 ///
-/// B with contiguous columns (an im2col tile, a grid) goes to the AVX-512 kernel where the CPU
-/// has one, everything else to the `gemm` crate.
+/// B with contiguous columns (an im2col tile, a grid) goes to `isa`'s kernel in
+/// [`super::micro`] where it has one and the shape suits it, everything else to the `gemm`
+/// crate.
 ///
 /// # Safety
-/// Every element the strides name lies inside its allocation; dst does not overlap a or b.
+/// `isa` is supported by this CPU; every element the strides name lies inside its allocation;
+/// dst does not overlap a or b.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn gemm_raw(
+    isa: Isa,
     m: usize,
     n: usize,
     k: usize,
@@ -278,11 +288,12 @@ pub(crate) unsafe fn gemm_raw(
     a: (*const f32, usize, usize),
     b: (*const f32, usize, usize),
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if b.2 == 1 && super::avx512::suits(n, k) && super::avx512::available() {
-        // SAFETY: AVX-512F is there; the operands are the caller's.
-        unsafe {
-            super::avx512::sgemm_b_rows(
+    // SAFETY: the caller's contract, and isa is this CPU's (the caller's too).
+    if b.2 == 1
+        && super::micro::suits(n, k)
+        && unsafe {
+            super::micro::sgemm_b_rows(
+                isa,
                 m,
                 n,
                 k,
@@ -293,9 +304,10 @@ pub(crate) unsafe fn gemm_raw(
                 a.1,
                 a.2,
                 b.0,
-                super::avx512::Strided(b.1),
+                super::micro::Strided(b.1),
             )
-        };
+        }
+    {
         return;
     }
     // SAFETY: the caller's contract.

@@ -11,6 +11,7 @@ use rayon::prelude::*;
 
 use super::conv::slice_of;
 use super::elementwise::Act;
+use super::isa::Isa;
 use super::Activation;
 
 /// Batches up to this size take the streaming kernel: each block of weight rows is read from
@@ -25,8 +26,41 @@ fn rows_per_task(o: usize, i: usize) -> usize {
     by_cache.min(by_threads)
 }
 
-/// `a . b` in 32 independent lanes (so it vectorises without reassociating a single sum).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+/// `a . b` in 32 independent lanes (so it vectorises without reassociating a single sum), on
+/// the widest vectors the kernels' instruction set allows: the binaries are built for a
+/// baseline without FMA, where `f32::mul_add` would be a libm call per element.
+fn dot(isa: Isa, a: &[f32], b: &[f32]) -> f32 {
+    match isa {
+        // SAFETY: isa is supported by this CPU (the callers pass Isa::current()).
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { dot_avx512(a, b) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { dot_avx2(a, b) },
+        // aarch64's baseline has fused multiply-add.
+        #[cfg(target_arch = "aarch64")]
+        Isa::Neon => dot_lanes::<true>(a, b),
+        _ => dot_lanes::<false>(a, b),
+    }
+}
+
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn dot_avx512(a: &[f32], b: &[f32]) -> f32 {
+    dot_lanes::<true>(a, b)
+}
+
+/// # Safety
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
+    dot_lanes::<true>(a, b)
+}
+
+#[inline(always)]
+fn dot_lanes<const FUSED: bool>(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 32];
     let (ac, bc) = (a.chunks_exact(32), b.chunks_exact(32));
     let tail: f32 = ac
@@ -37,7 +71,11 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
         .sum();
     for (ca, cb) in ac.zip(bc) {
         for l in 0..32 {
-            acc[l] = ca[l].mul_add(cb[l], acc[l]);
+            acc[l] = if FUSED {
+                ca[l].mul_add(cb[l], acc[l])
+            } else {
+                ca[l] * cb[l] + acc[l]
+            };
         }
     }
     acc.iter().sum::<f32>() + tail
@@ -63,6 +101,7 @@ pub(crate) fn linear_rows(
         return y;
     }
     let rows = rows_per_task(o, i);
+    let isa = Isa::current();
     // Output column blocks of every batch row, computed per task as (block x n), then laid out.
     let blocks: Vec<Vec<f32>> = w
         .par_chunks(rows * i)
@@ -73,7 +112,7 @@ pub(crate) fn linear_rows(
                 part.extend(
                     wb.chunks_exact(i)
                         .zip(bb)
-                        .map(|(wr, &bias)| bias + dot(xr, wr)),
+                        .map(|(wr, &bias)| bias + dot(isa, xr, wr)),
                 );
             }
             if let Some(a) = act {
@@ -155,6 +194,7 @@ impl CustomOp3 for LinearOp {
 /// otherwise.
 pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Activation) -> Result<Tensor> {
     let (n, _) = x.dims2()?;
+    super::isa_for_op()?;
     if super::fast_path(x, w, Some(b)) && n <= MAX_STREAMING_BATCH {
         return x.contiguous()?.apply_op3(
             &w.contiguous()?,
@@ -185,6 +225,22 @@ mod tests {
         a.iter()
             .zip(&b)
             .fold(0f32, |m, (x, y)| m.max((x - y).abs() / scale))
+    }
+
+    #[test]
+    fn dot_matches_a_plain_sum_on_every_instruction_set() {
+        for len in [0usize, 1, 31, 32, 33, 100, 2304] {
+            let a: Vec<f32> = (0..len).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
+            let b: Vec<f32> = (0..len).map(|i| ((i * 53 % 97) as f32 - 48.0) / 48.0).collect();
+            let want: f64 = a.iter().zip(&b).map(|(x, y)| *x as f64 * *y as f64).sum();
+            for isa in Isa::available() {
+                let got = dot(isa, &a, &b) as f64;
+                assert!(
+                    (got - want).abs() <= 1e-5 * (1.0 + len as f64),
+                    "{isa} len {len}: {got} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]

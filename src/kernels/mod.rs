@@ -19,15 +19,22 @@
 
 mod adam;
 #[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
 mod avx512;
 pub mod bench;
 mod conv;
 mod elementwise;
 mod im2col;
+mod isa;
 mod linear;
+mod micro;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 pub mod reference;
 
 pub use adam::{Adam, AdamConfig};
+pub use isa::{Isa, IsaError, ENV as ISA_ENV};
 pub use elementwise::{add_elu, elu, relu, sigmoid_masked_sse, sigmoid_masked_weighted_sse};
 
 /// An activation a convolution can apply to its own output ([`conv2d_padded_act`],
@@ -215,6 +222,11 @@ pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Activation) -> Result<Ten
     linear::linear(x, w, b, act)
 }
 
+/// The kernels' instruction set for an op (a bad `DCE_KERNELS` is this op's error).
+fn isa_for_op() -> Result<Isa> {
+    Isa::selected().map_err(|e| candle_core::Error::Msg(e.to_string()))
+}
+
 fn fast_path(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> bool {
     keep_freed_memory();
     let ok = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
@@ -284,6 +296,7 @@ pub fn conv2d_padded_act(
         bail!("conv2d: kernel {kh}x{kw} does not fit the padded input {hp}x{wp} (input {h}x{wd}, padding {pad:?})")
     }
     let (oh, ow) = ((hp - kh) / stride.0 + 1, (wp - kw) / stride.1 + 1);
+    let isa = isa_for_op()?;
     if !fast_path(x, w, b) {
         let xp = if top == bottom && left == right {
             x.clone()
@@ -322,6 +335,7 @@ pub fn conv2d_padded_act(
             patch,
             grid_channels: o,
             act: act.fused(),
+            isa,
         },
         x,
         w,
@@ -355,6 +369,7 @@ pub fn conv_transpose2d_act(
     }
     check_bias(b, co, "conv_transpose2d")?;
     let (oh, ow) = g.conv_transpose2d_out((h, wd), (kh, kw))?;
+    let isa = isa_for_op()?;
     if !fast_path(x, w, b) {
         return act.apply(reference::conv_transpose2d(x, w, b, g)?);
     }
@@ -379,6 +394,7 @@ pub fn conv_transpose2d_act(
             patch,
             grid_channels: ci,
             act: act.fused(),
+            isa,
         },
         x,
         w,
