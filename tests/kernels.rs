@@ -641,3 +641,40 @@ fn fused_activations_match_the_convolution_then_the_activation() {
         compare(&got, &want, &format!("conv_transpose2d + {name}"));
     }
 }
+
+/// Runs `dce completions bash` (a command that does no work of its own) with `DCE_KERNELS`.
+fn dce_with_kernels(value: &str) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_dce"))
+        .args(["completions", "bash"])
+        .env(kernels::ISA_ENV, value)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn dce_kernels_names_a_path_or_the_command_stops_with_a_clear_error() {
+    let o = dce_with_kernels("sse9");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("DCE_KERNELS=\"sse9\" is not a kernel path")
+            && err.contains("portable, avx2, avx512, neon"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    for isa in kernels::Isa::ALL {
+        let o = dce_with_kernels(isa.name());
+        let err = String::from_utf8_lossy(&o.stderr);
+        if isa.supported() {
+            assert!(o.status.success(), "{isa}: {err}");
+        } else {
+            assert_eq!(o.status.code(), Some(1), "{isa}: {err}");
+            assert!(
+                err.contains(&format!(
+                    "DCE_KERNELS={isa} asks for a kernel path this CPU does not have"
+                )) && err.contains("portable"),
+                "{isa}: {err}"
+            );
+        }
+    }
+}

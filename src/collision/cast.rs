@@ -615,11 +615,17 @@ mod tests {
             .collect();
         let mut portable = start.clone();
         tree.cast_on(&rays, &mut portable, false);
-        assert!(portable.iter().zip(&start).any(|(p, s)| p < s), "some ray hits");
+        assert!(
+            portable.iter().zip(&start).any(|(p, s)| p < s),
+            "some ray hits"
+        );
         let avx = avx_lanes(Isa::best());
         #[cfg(target_arch = "x86_64")]
         assert_eq!(avx, std::arch::is_x86_feature_detected!("avx"));
-        assert!(!avx_lanes(Isa::Portable), "the portable path never takes AVX lanes");
+        assert!(
+            !avx_lanes(Isa::Portable),
+            "the portable path never takes AVX lanes"
+        );
         if avx {
             let mut fast = start.clone();
             tree.cast_on(&rays, &mut fast, true);

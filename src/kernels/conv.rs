@@ -20,8 +20,8 @@ use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape,
 use rayon::prelude::*;
 
 use super::elementwise::Act;
-use super::isa::Isa;
 use super::im2col::{col2im_add, gemm_raw, im2col, sgemm, Mat, Patch};
+use super::isa::Isa;
 use super::micro::{self, Table};
 
 /// Bytes of column matrix per tile: about a quarter of this machine's 4 MiB L2 per core.
@@ -694,7 +694,10 @@ fn matmul_col2im_direct(
                         Table(taps[pi].as_ptr()),
                     )
                 };
-                assert!(ran, "scatter_direct_suits admits only paths with a micro-kernel");
+                assert!(
+                    ran,
+                    "scatter_direct_suits admits only paths with a micro-kernel"
+                );
             }
             let cols = ph.qx.1 - ph.qx.0;
             for (c, src) in dst.chunks_exact_mut(wide).enumerate() {
@@ -874,12 +877,26 @@ impl ConvOp {
 
     fn fwd(&self, x: &[f32], n: usize, w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
         match self.dir {
-            Direction::Forward => {
-                patches_matmul(self.isa, &self.patch, n, x, w, self.grid_channels, b, self.act)
-            }
-            Direction::Transposed => {
-                matmul_col2im(self.isa, &self.patch, n, x, w, self.grid_channels, b, self.act)
-            }
+            Direction::Forward => patches_matmul(
+                self.isa,
+                &self.patch,
+                n,
+                x,
+                w,
+                self.grid_channels,
+                b,
+                self.act,
+            ),
+            Direction::Transposed => matmul_col2im(
+                self.isa,
+                &self.patch,
+                n,
+                x,
+                w,
+                self.grid_channels,
+                b,
+                self.act,
+            ),
         }
     }
 
@@ -929,9 +946,7 @@ impl ConvOp {
             let dx = if x.track_op() {
                 let v = with_f32(w, |ws| {
                     Ok(match self.dir {
-                        Direction::Forward => {
-                            matmul_col2im(self.isa, &p, n, dy, ws, o, None, None)
-                        }
+                        Direction::Forward => matmul_col2im(self.isa, &p, n, dy, ws, o, None, None),
                         Direction::Transposed => {
                             patches_matmul(self.isa, &p, n, dy, ws, o, None, None)
                         }
@@ -1223,7 +1238,11 @@ mod tests {
             let (sh, sw) = (1 + next(4), 1 + next(4));
             let (ph, pw) = (next(kh), next(kw));
             // Image channels from 8 up half of the time: what the phase path takes.
-            let c = if case % 2 == 0 { 8 + next(9) } else { 1 + next(7) };
+            let c = if case % 2 == 0 {
+                8 + next(9)
+            } else {
+                1 + next(7)
+            };
             let (o, n) = (1 + next(12), 1 + next(3));
             let (gh, gw) = (1 + next(9), 1 + next(21));
             let (oph, opw) = (next(sh), next(sw));
@@ -1258,8 +1277,14 @@ mod tests {
                 let direct = scatter_direct_suits(&p, o, isa);
                 direct_cases += direct as usize;
                 let runs = [
-                    ("chosen", matmul_col2im(isa, &p, n, &grid, &wt, o, Some(&bias), None)),
-                    ("tiles", matmul_col2im_tiles(isa, &p, n, &grid, &wt, o, Some(&bias))),
+                    (
+                        "chosen",
+                        matmul_col2im(isa, &p, n, &grid, &wt, o, Some(&bias), None),
+                    ),
+                    (
+                        "tiles",
+                        matmul_col2im_tiles(isa, &p, n, &grid, &wt, o, Some(&bias)),
+                    ),
                 ];
                 for (path, got) in runs {
                     assert_eq!(got.len(), want.len());

@@ -34,8 +34,8 @@ mod neon;
 pub mod reference;
 
 pub use adam::{Adam, AdamConfig};
-pub use isa::{Isa, IsaError, ENV as ISA_ENV};
 pub use elementwise::{add_elu, elu, relu, sigmoid_masked_sse, sigmoid_masked_weighted_sse};
+pub use isa::{Isa, IsaError, ENV as ISA_ENV};
 
 /// An activation a convolution can apply to its own output ([`conv2d_padded_act`],
 /// [`conv_transpose2d_act`]): the same result as the convolution followed by [`relu`] / [`elu`],
