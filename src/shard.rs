@@ -158,7 +158,8 @@ impl ShardSpec {
                         count_env.unwrap_or(1).saturating_sub(1)
                     )));
                 }
-                if let (Some(max), Some(n)) = (read("SLURM_ARRAY_TASK_MAX")?, count_env) {
+                let max = read("SLURM_ARRAY_TASK_MAX")?;
+                if let (Some(max), Some(n)) = (max, count_env) {
                     if max < min || max - min + 1 != n {
                         return Err(Error::usage(format!(
                             "--shard auto: Slurm array {min}-{max} has gaps ({n} tasks): use a contiguous --array"
@@ -171,8 +172,8 @@ impl ShardSpec {
                     ))
                 })?;
                 // A single task has no count variable on some Slurm versions.
-                if count_env.is_none() && read("SLURM_ARRAY_TASK_MAX")?.is_some() {
-                    count_env = read("SLURM_ARRAY_TASK_MAX")?.map(|m| m + 1 - min);
+                if count_env.is_none() {
+                    count_env = max.map(|m| m + 1 - min);
                 }
             }
             let count = match (count_given, count_env) {

@@ -615,7 +615,8 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     })
 }
 
-fn get<'a>(
+/// `key` of the metadata record `record` of `path`, or an error naming all three.
+pub(super) fn get<'a>(
     m: &'a BTreeMap<String, String>,
     key: &str,
     record: &str,

@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use super::dataset::{add_channels, Channels, Totals};
+use super::dataset::{add_channels, get as field, Channels, Totals};
 use super::{Context, Outcome};
 use crate::dataset::{self as ds, Histogram};
 use crate::log::LogWriter;
@@ -45,17 +45,6 @@ struct Part {
     meta: BTreeMap<String, BTreeMap<String, String>>,
     totals: Totals,
     image_size: String,
-}
-
-fn field<'a>(
-    m: &'a BTreeMap<String, String>,
-    key: &str,
-    record: &str,
-    path: &Path,
-) -> anyhow::Result<&'a str> {
-    m.get(key)
-        .map(|s| s.as_str())
-        .ok_or_else(|| anyhow::anyhow!("{}: metadata {record} has no {key:?}", path.display()))
 }
 
 fn count(
