@@ -799,3 +799,103 @@ fn a_time_budget_ends_the_run_and_keep_best_keeps_the_best_evaluation() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("45m"), "{err}");
 }
+
+#[test]
+fn init_fine_tunes_from_a_models_weights_and_keeps_its_provenance() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    write_log(&p("first.mcap"), 0, 8, 64, 48, true);
+    write_log(&p("second.mcap"), 30, 8, 64, 48, true);
+    let run = |log: &str, out: &str, extra: &[&str]| {
+        let (log, out, jsonl) = (p(log), p(out), p(&format!("{out}.jsonl")));
+        let mut args = vec![
+            "train",
+            s(&log),
+            "--out",
+            s(&out),
+            "--batch",
+            "8",
+            "--test-fraction",
+            "0",
+            "--metrics",
+            s(&jsonl),
+            "-q",
+        ];
+        args.extend_from_slice(extra);
+        let (code, _, err) = dce(&args);
+        (code, err, jsonl)
+    };
+    let shape = ["--preset", "64x48", "--latent", "8"];
+    let (code, err, _) = run(
+        "first.mcap",
+        "a.safetensors",
+        &[
+            &shape[..],
+            &["--recipe", "authors", "--lr", "1e-3", "--max-steps", "40"],
+        ]
+        .concat(),
+    );
+    assert_eq!(code, 0, "{err}");
+
+    // The same first step from scratch (the output bias at the mean scene) and from the trained
+    // model: fine-tuning starts where the model left off.
+    let a = s(&p("a.safetensors")).to_string();
+    let (code, err, scratch) = run(
+        "first.mcap",
+        "scratch.safetensors",
+        &[&shape[..], &["--max-steps", "1"]].concat(),
+    );
+    assert_eq!(code, 0, "{err}");
+    let (code, err, again) = run(
+        "first.mcap",
+        "again.safetensors",
+        &["--init", &a, "--max-steps", "1"],
+    );
+    assert_eq!(code, 0, "{err}");
+    let (scratch, again) = (metrics(&scratch).0[0].1, metrics(&again).0[0].1);
+    assert!(
+        again < 0.5 * scratch,
+        "first loss fine-tuned {again}, from scratch {scratch}"
+    );
+
+    // Fine-tuning on other logs with another loss.
+    let (code, err, _) = run(
+        "second.mcap",
+        "tuned.safetensors",
+        &["--init", &a, "--max-steps", "1", "--over-claim-weight", "4"],
+    );
+    assert_eq!(code, 0, "{err}");
+
+    // The fine-tuned model is the same architecture, names its start, and counts both logs as
+    // training logs (so calibrating on either is refused).
+    let (start, tuned) = (
+        dce::model::io::read(&p("a.safetensors")).unwrap(),
+        dce::model::io::read(&p("tuned.safetensors")).unwrap(),
+    );
+    assert_eq!((tuned.meta.latent, tuned.meta.input_width), (8, 64));
+    assert_eq!(tuned.header[dce::model::io::INIT_MODEL_KEY], start.id);
+    let logs = &tuned.header[dce::model::io::TRAINING_LOGS_KEY];
+    assert_eq!(logs.split(',').count(), 2, "{logs}");
+    assert!(logs.contains(start.header[dce::model::io::TRAINING_LOGS_KEY].as_str()));
+
+    // Settings that contradict the model are refused, naming it; --init and --resume exclude
+    // each other.
+    let (code, err, _) = run(
+        "second.mcap",
+        "bad.safetensors",
+        &["--init", &a, "--latent", "16"],
+    );
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("--latent") && err.contains("a.safetensors"),
+        "{err}"
+    );
+    let ckpt = s(&p("a.checkpoint.safetensors")).to_string();
+    let (code, err, _) = run(
+        "second.mcap",
+        "bad.safetensors",
+        &["--init", &a, "--resume", &ckpt],
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(!p("bad.safetensors").exists());
+}

@@ -186,6 +186,10 @@ pub struct Args {
     /// Continue the run saved in this checkpoint (same data; its settings are kept).
     #[arg(long, value_name = "CHECKPOINT")]
     pub resume: Option<PathBuf>,
+    /// Fine-tune: start from this model's weights (a model or checkpoint file; its kind, latent,
+    /// preset, robot radius and ranges are kept) with a fresh optimizer, schedule and recipe.
+    #[arg(long, value_name = "MODEL.safetensors", conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
     /// Where to write checkpoints [default: MODEL.checkpoint.safetensors, or the --resume file].
     #[arg(long, value_name = "PATH")]
     pub checkpoint: Option<PathBuf>,
@@ -477,16 +481,66 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         }
         None => None,
     };
+    let init = match &args.init {
+        Some(path) => Some(crate::model::io::read(path).with_context(|| {
+            format!("reading the model to fine-tune (--init {})", path.display())
+        })?),
+        None => None,
+    };
+    if let Some(m) = &init {
+        let meta = &m.meta;
+        let from = |what: &str| format!("{what} of --init {}", m.path.display());
+        check_same("--model", args.kind.map(ModelKind::from), meta.kind)
+            .with_context(|| from("the kind"))?;
+        check_same("--latent", args.latent, meta.latent).with_context(|| from("the latent"))?;
+        check_same(
+            "--preset",
+            args.preset.as_deref().map(|p| {
+                Preset::parse(p)
+                    .map(|p| p.name())
+                    .unwrap_or_else(|_| p.to_string())
+            }),
+            meta.preset.name(),
+        )
+        .with_context(|| from("the preset"))?;
+        check_same(
+            "--robot-radius",
+            args.robot_radius.map(Some),
+            meta.robot_radius_m,
+        )
+        .with_context(|| from("the robot radius"))?;
+        if ctx.limits != crate::RangeLimits::default() && meta.limits != ctx.limits {
+            anyhow::bail!(
+                "--min-range/--max-range {}/{} differ from those of --init {} ({}/{})",
+                ctx.limits.min_m,
+                ctx.limits.max_m,
+                m.path.display(),
+                meta.limits.min_m,
+                meta.limits.max_m
+            );
+        }
+    }
+    // Settings the run cannot choose: a resumed run's, or those of the model it fine-tunes.
+    let settled = trainer.is_some() || init.is_some();
     let mut config = match &trainer {
         Some(t) => t.config().clone(),
         None => {
-            let kind = args.kind.map(ModelKind::from).unwrap_or(ModelKind::Dce);
-            let preset = Preset::parse(args.preset.as_deref().unwrap_or("small"))
-                .map_err(anyhow::Error::msg)?;
+            let kind = args
+                .kind
+                .map(ModelKind::from)
+                .or(init.as_ref().map(|m| m.meta.kind))
+                .unwrap_or(ModelKind::Dce);
+            let preset = match (&args.preset, &init) {
+                (None, Some(m)) => m.meta.preset,
+                (p, _) => {
+                    Preset::parse(p.as_deref().unwrap_or("small")).map_err(anyhow::Error::msg)?
+                }
+            };
+            let init_meta = init.as_ref().map(|m| &m.meta);
             TrainConfig {
                 kind,
                 preset: preset.name(),
-                latent: args.latent.unwrap_or(64),
+                latent: args.latent.or(init_meta.map(|m| m.latent)).unwrap_or(64),
                 batch: args.batch.unwrap_or(16),
                 lr: args
                     .lr
@@ -498,14 +552,19 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 seed: args.seed.unwrap_or(0),
                 shuffle_buffer: args.shuffle_buffer.unwrap_or(512),
                 augment: args.augment.then(AugmentOptions::standard),
-                robot_radius_m: match kind {
-                    ModelKind::Dce => Some(args.robot_radius.unwrap_or(0.2)),
-                    ModelKind::Vae => args.robot_radius,
+                robot_radius_m: match (kind, init_meta) {
+                    (_, Some(m)) => m.robot_radius_m,
+                    (ModelKind::Dce, None) => Some(args.robot_radius.unwrap_or(0.2)),
+                    (ModelKind::Vae, None) => args.robot_radius,
                 },
-                collision_method: None,
-                limits: ctx.limits,
+                collision_method: init_meta.and_then(|m| m.collision_method.clone()),
+                limits: init_meta.map(|m| m.limits).unwrap_or(ctx.limits),
                 test_fraction: args.test_fraction.unwrap_or(0.15),
-                recipe: recipe_of(args),
+                recipe: Recipe {
+                    // The starting weights already hold the mean scene.
+                    init_output_bias: init.is_none() && recipe_of(args).init_output_bias,
+                    ..recipe_of(args)
+                },
             }
         }
     };
@@ -536,11 +595,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             }
         }
         let data_method = data.collision_method()?;
-        if trainer.is_some() {
+        if settled {
             if let (Some(saved), Some(now)) = (&config.collision_method, &data_method) {
                 if saved != now {
                     anyhow::bail!(
-                        "the logs' collision images were made with --method {now}, the checkpoint's model was trained on --method {saved}"
+                        "the logs' collision images were made with --method {now}, the {} model was trained on --method {saved}",
+                        if init.is_some() { "--init" } else { "checkpoint's" }
                     );
                 }
             }
@@ -556,8 +616,9 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             anyhow::bail!("{m}: pass the same --min-range/--max-range as the data was made with");
         }
         match data.robot_radius_m()? {
-            Some(r) if trainer.is_some() && config.robot_radius_m != Some(r) => anyhow::bail!(
-                "the logs' collision images are for a robot radius of {r} m, the checkpoint's model was trained for {:?} m",
+            Some(r) if settled && config.robot_radius_m != Some(r) => anyhow::bail!(
+                "the logs' collision images are for a robot radius of {r} m, the {} model was trained for {:?} m",
+                if init.is_some() { "--init" } else { "checkpoint's" },
                 config.robot_radius_m
             ),
             Some(r) if args.robot_radius.is_some_and(|given| (given - r).abs() > 1e-6) => anyhow::bail!(
@@ -565,7 +626,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 args.robot_radius.unwrap_or_default()
             ),
             Some(r) => config.robot_radius_m = Some(r),
-            None if args.robot_radius.is_none() && trainer.is_none() => {
+            None if args.robot_radius.is_none() && !settled => {
                 ctx.say("note: the logs do not say their robot radius (no dce.collision record); recording 0.2 m (--robot-radius)")
             }
             None => {}
@@ -574,8 +635,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let mut trainer = match trainer.take() {
         Some(t) => t,
         None => {
-            let mut t = Trainer::new(config.clone(), data.fingerprint(), &device)?;
-            t.set_training_logs(
+            let mut t = match &init {
+                Some(m) => Trainer::from_model(config.clone(), data.fingerprint(), m, &device)?,
+                None => Trainer::new(config.clone(), data.fingerprint(), &device)?,
+            };
+            t.add_training_logs(
                 data.sources()
                     .iter()
                     .map(|s| crate::model::data::content_id_hex(&s.id))
@@ -634,6 +698,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 trainer.state().step,
                 trainer.state().epoch + 1
             )
+        } else if let Some(m) = &init {
+            format!("fine-tuning {} (model {})", m.path.display(), m.id)
         } else {
             "from scratch".into()
         },

@@ -26,6 +26,8 @@ pub const FORMAT: &str = "dce-model-1";
 pub const CALIBRATION_KEY: &str = "dce.calibration";
 /// Header key of the training logs' SHA-256 (hex, comma-separated), written by `dce train`.
 pub const TRAINING_LOGS_KEY: &str = "dce.training_logs";
+/// Header key of the id of the model a fine-tuned model started from (`dce train --init`).
+pub const INIT_MODEL_KEY: &str = "dce.init_model";
 /// Header key of a checkpoint's training state (JSON).
 pub const CHECKPOINT_KEY: &str = "dce.checkpoint";
 
@@ -200,11 +202,10 @@ impl ModelFile {
                     .ok_or_else(|| model_err(&self.path, format!("tensor {} is missing", s.name)))
             })
             .collect::<Result<Vec<_>>>()?;
-        let provenance: BTreeMap<String, String> = self
-            .header
-            .get_key_value(TRAINING_LOGS_KEY)
-            .map(|(k, v)| (k.clone(), v.clone()))
+        let provenance: BTreeMap<String, String> = [TRAINING_LOGS_KEY, INIT_MODEL_KEY]
             .into_iter()
+            .filter_map(|key| self.header.get_key_value(key))
+            .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
         write_as(path, meta, &tensors, &provenance, precision)
     }

@@ -175,6 +175,9 @@ pub struct TrainState {
     /// `dce calibrate` can refuse them.
     #[serde(default)]
     pub training_logs: Vec<String>,
+    /// The id ([`io::model_id`]) of the model file a fine-tuning run started from (`--init`).
+    #[serde(default)]
+    pub init_model: Option<String>,
 }
 
 /// Mean losses over the test split (z = mean, no noise, no augmentation).
@@ -415,6 +418,62 @@ impl Trainer {
         Self::assemble(config, state, arch, preset, params, None, device)
     }
 
+    /// A fine-tuning run: the weights of `init` (a model or checkpoint file of the same kind and
+    /// architecture), a fresh optimizer and schedule. The new model keeps the ids of the logs
+    /// `init` was trained on, so `dce calibrate` refuses those as well.
+    pub fn from_model(
+        config: TrainConfig,
+        training_data: &str,
+        init: &io::ModelFile,
+        device: &Device,
+    ) -> Result<Self> {
+        let preset = check_config(&config)?;
+        let (w, h) = preset.size();
+        let arch = Architecture::derive(h as usize, w as usize, config.latent)?;
+        let init_err = |why: String| Error::Model(format!("{}: {why}", init.path.display()));
+        if init.meta.kind != config.kind {
+            return Err(init_err(format!(
+                "a {} model; this run trains a {}",
+                init.meta.kind, config.kind
+            )));
+        }
+        if init.meta.architecture()? != arch {
+            return Err(init_err(format!(
+                "preset {} latent {}; this run trains preset {} latent {}",
+                init.meta.preset.name(),
+                init.meta.latent,
+                config.preset,
+                config.latent
+            )));
+        }
+        let params: Vec<(String, Tensor)> = arch
+            .parameters()
+            .into_iter()
+            .map(|s| {
+                init.tensors
+                    .get(&s.name)
+                    .map(|t| (s.name.clone(), t.clone()))
+                    .ok_or_else(|| init_err(format!("tensor {} is missing", s.name)))
+            })
+            .collect::<Result<_>>()?;
+        let state = TrainState {
+            training_data: training_data.to_string(),
+            training_logs: init
+                .header
+                .get(io::TRAINING_LOGS_KEY)
+                .map(|v| {
+                    v.split(',')
+                        .filter(|s| !s.is_empty())
+                        .map(String::from)
+                        .collect()
+                })
+                .unwrap_or_default(),
+            init_model: Some(init.id.clone()),
+            ..TrainState::default()
+        };
+        Self::assemble(config, state, arch, preset, params, None, device)
+    }
+
     fn assemble(
         config: TrainConfig,
         state: TrainState,
@@ -571,9 +630,14 @@ impl Trainer {
         Ok(Some(mean))
     }
 
-    /// Records the training logs' content ids ([`crate::model::data::content_id_hex`]).
-    pub fn set_training_logs(&mut self, ids: Vec<String>) {
-        self.state.training_logs = ids;
+    /// Adds the training logs' content ids ([`crate::model::data::content_id_hex`]) to those
+    /// already recorded (a fine-tuning run keeps its starting model's).
+    pub fn add_training_logs(&mut self, ids: Vec<String>) {
+        for id in ids {
+            if !self.state.training_logs.contains(&id) {
+                self.state.training_logs.push(id);
+            }
+        }
     }
 
     fn provenance_header(&self) -> BTreeMap<String, String> {
@@ -583,6 +647,9 @@ impl Trainer {
                 io::TRAINING_LOGS_KEY.to_string(),
                 self.state.training_logs.join(","),
             );
+        }
+        if let Some(id) = &self.state.init_model {
+            h.insert(io::INIT_MODEL_KEY.to_string(), id.clone());
         }
         h
     }
