@@ -12,14 +12,16 @@ use candle_core::{Device, Tensor, Var};
 
 use super::{Context, Outcome};
 use crate::bench_util::{measure, median};
-use crate::kernels::bench::{paper_layers, time_layer, Implementation, LayerSpec, LayerTiming};
+use crate::kernels::bench::{time_layer, Implementation, LayerSpec, LayerTiming};
 use crate::kernels::{Adam, AdamConfig};
 use crate::model::network::LossWeights;
-use crate::model::{Architecture, Network};
+use crate::model::{Architecture, Network, Preset};
 
 /// The PyTorch model (a copy of shared/reference/dce_torch.py) and the per-layer timer.
 const DCE_TORCH_PY: &str = include_str!("../../benches/dce_torch.py");
 const TORCH_LAYERS_PY: &str = include_str!("../../benches/torch_layers.py");
+/// The network's layer table for dce_torch.py (`--arch`), in the scripts' folder.
+const ARCH_JSON: &str = "arch.json";
 
 /// Options of `dce bench` (also built by `cargo bench --bench kernels`).
 #[derive(Debug, Clone, clap::Args)]
@@ -30,9 +32,13 @@ pub struct Args {
     /// Training steps timed, after one warm-up step.
     #[arg(long, default_value_t = 5)]
     pub steps: usize,
-    /// Latent size of the network (paper preset, 270x480 input).
+    /// Latent size of the network.
     #[arg(long, default_value_t = 32)]
     pub latent: usize,
+    /// Input size of the network: paper (480x270), small (240x135) or WIDTHxHEIGHT; PyTorch
+    /// builds the same layers from dce's table.
+    #[arg(long, default_value = "paper", value_name = "PRESET")]
+    pub preset: String,
     /// Runs per timing in the per-layer table and for the encode latency (medians are reported).
     #[arg(long, default_value_t = 5)]
     pub runs: usize,
@@ -67,6 +73,7 @@ impl Default for Args {
             batch: 16,
             steps: 5,
             latent: 32,
+            preset: "paper".into(),
             runs: 5,
             rounds: 1,
             stock: false,
@@ -113,6 +120,9 @@ pub struct Report {
     pub batch: usize,
     pub steps: usize,
     pub latent: usize,
+    /// The preset's name and the network's input (height, width).
+    pub preset: String,
+    pub input: (usize, usize),
     pub threads: usize,
     pub layers: Vec<LayerRow>,
     /// Medians over the rounds.
@@ -150,6 +160,9 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
     {
         bail!("--batch, --steps, --latent, --runs and --rounds must be at least 1");
     }
+    let preset = Preset::parse(&args.preset).map_err(anyhow::Error::msg)?;
+    let (w, h) = preset.size();
+    let arch = Architecture::derive(h as usize, w as usize, args.latent)?;
     let torch_dir = tempfile::tempdir().context("temporary folder for the PyTorch scripts")?;
     let torch_note = if args.no_torch {
         Some("--no-torch".to_string())
@@ -166,6 +179,10 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
     if use_torch {
         std::fs::write(torch_dir.path().join("dce_torch.py"), DCE_TORCH_PY)?;
         std::fs::write(torch_dir.path().join("torch_layers.py"), TORCH_LAYERS_PY)?;
+        std::fs::write(
+            torch_dir.path().join(ARCH_JSON),
+            serde_json::to_string(&arch)?,
+        )?;
     }
 
     let dev = if args.cuda {
@@ -175,7 +192,7 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
     };
     let mut layers = Vec::new();
     if !args.no_layers && !args.cuda {
-        let specs = paper_layers();
+        let specs = layer_specs(&arch)?;
         let torch_layers = if use_torch {
             ctx.say("timing the layers in PyTorch ...");
             Some(torch_layer_times(
@@ -239,7 +256,7 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
             String::new()
         };
         ctx.say(format!("timing the network{of} ..."));
-        let dce = network_figures(args, &dev)?;
+        let dce = network_figures(args, &arch, &dev)?;
         let torch = if use_torch {
             ctx.say(format!("timing the network in PyTorch{of} ..."));
             Some(torch_network(&args.python, torch_dir.path(), args)?)
@@ -288,6 +305,8 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         batch: args.batch,
         steps: args.steps,
         latent: args.latent,
+        preset: preset.name(),
+        input: arch.input,
         threads: rayon::current_num_threads(),
         layers,
         dce: of(false).unwrap_or_default(),
@@ -300,10 +319,69 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
     })
 }
 
-/// Training images/s at `args.batch` and the batch-1 encode latencies of the paper network.
-fn network_figures(args: &Args, dev: &Device) -> anyhow::Result<NetworkFigures> {
+/// The convolutions of `arch` as the per-layer table times them (the fully connected layers
+/// are left out: they are a few per cent of a step).
+fn layer_specs(arch: &Architecture) -> anyhow::Result<Vec<LayerSpec>> {
+    let (e, d) = (&arch.encoder, &arch.decoder);
+    let mut specs = Vec::new();
+    for c in [
+        &e.conv0,
+        &e.conv0_1,
+        &e.conv1_0,
+        &e.conv1_1,
+        &e.conv0_jump_2,
+        &e.conv2_0,
+        &e.conv2_1,
+        &e.conv1_jump_3,
+        &e.conv3_0,
+    ] {
+        if !(c.pad[0].is_symmetric() && c.pad[1].is_symmetric()) {
+            bail!(
+                "{}: padding {:?} is asymmetric, which the per-layer table does not time (pass --no-layers)",
+                c.name,
+                c.pad
+            );
+        }
+        specs.push(LayerSpec {
+            name: c.name,
+            transposed: false,
+            in_channels: c.in_channels,
+            out_channels: c.out_channels,
+            kernel: (c.kernel, c.kernel),
+            stride: (c.stride, c.stride),
+            padding: (c.pad[0].before, c.pad[1].before),
+            output_padding: (0, 0),
+            input: c.input,
+            // The network's input needs no gradient.
+            input_grad: c.name != e.conv0.name,
+        });
+    }
+    for c in [&d.deconv1, &d.deconv2, &d.deconv4, &d.deconv6, &d.deconv7] {
+        specs.push(LayerSpec {
+            name: c.name,
+            transposed: true,
+            in_channels: c.in_channels,
+            out_channels: c.out_channels,
+            kernel: (c.kernel, c.kernel),
+            stride: (c.stride, c.stride),
+            padding: (c.padding, c.padding),
+            output_padding: c.output_padding,
+            input: c.input,
+            input_grad: true,
+        });
+    }
+    Ok(specs)
+}
+
+/// Training images/s at `args.batch` and the batch-1 encode latencies of the network `arch`.
+fn network_figures(
+    args: &Args,
+    arch: &Architecture,
+    dev: &Device,
+) -> anyhow::Result<NetworkFigures> {
     let dev = dev.clone();
-    let arch = Architecture::derive(270, 480, args.latent)?;
+    let arch = arch.clone();
+    let (h, w) = arch.input;
     let vars: Vec<(String, Var)> = Network::init_params(&arch, 0, &dev)?
         .into_iter()
         .map(|(n, t)| Ok((n, Var::from_tensor(&t)?)))
@@ -321,8 +399,8 @@ fn network_figures(args: &Args, dev: &Device) -> anyhow::Result<NetworkFigures> 
             ..Default::default()
         },
     )?;
-    let x = Tensor::rand(0f32, 1f32, (args.batch, 1, 270, 480), &dev)?;
-    let target = Tensor::rand(0f32, 1f32, (args.batch, 1, 270, 480), &dev)?;
+    let x = Tensor::rand(0f32, 1f32, (args.batch, 1, h, w), &dev)?;
+    let target = Tensor::rand(0f32, 1f32, (args.batch, 1, h, w), &dev)?;
     let eps = Tensor::randn(0f32, 1f32, (args.batch, args.latent), &dev)?;
     let mut step = || -> anyhow::Result<()> {
         crate::kernels::on_workers(|| -> anyhow::Result<()> {
@@ -471,6 +549,8 @@ fn torch_network(python: &str, dir: &Path, args: &Args) -> anyhow::Result<Networ
         args.steps.to_string(),
         "--device".to_string(),
         if args.cuda { "cuda" } else { "cpu" }.to_string(),
+        "--arch".to_string(),
+        dir.join(ARCH_JSON).display().to_string(),
     ];
     let out = run_python(python, dir, "dce_torch.py", &a, None)?;
     parse_torch_output(&out).with_context(|| format!("dce_torch.py printed:\n{out}"))
@@ -588,7 +668,14 @@ pub fn render(r: &Report) -> String {
     }
     let _ = writeln!(
         s,
-        "Paper network (270x480, latent {}) on {}, {} threads, dce kernels: {}{}",
+        "{} network ({}x{}, latent {}) on {}, {} threads, dce kernels: {}{}",
+        if r.preset == "paper" {
+            "Paper"
+        } else {
+            "Derived"
+        },
+        r.input.0,
+        r.input.1,
         r.latent,
         r.device,
         r.threads,
@@ -700,6 +787,20 @@ mod tests {
             (10.3, 24.76, 12.57)
         );
         assert!(parse_torch_output("train: fast\n").is_err());
+    }
+
+    #[test]
+    fn the_paper_architecture_gives_the_paper_layer_table() {
+        let arch = Architecture::derive(270, 480, 32).unwrap();
+        let json = |v: Vec<LayerSpec>| serde_json::to_value(v).unwrap();
+        assert_eq!(
+            json(layer_specs(&arch).unwrap()),
+            json(crate::kernels::bench::paper_layers())
+        );
+        // The small preset's table: the same 14 layers at its derived shapes.
+        let small = layer_specs(&Architecture::derive(135, 240, 32).unwrap()).unwrap();
+        assert_eq!(small.len(), 14);
+        assert_eq!((small[0].input, small[13].input), ((135, 240), (72, 121)));
     }
 
     #[test]
