@@ -678,3 +678,45 @@ fn dce_kernels_names_a_path_or_the_command_stops_with_a_clear_error() {
         }
     }
 }
+
+/// Grids of a few positions run several images per GEMM in the gradients (the layers at the
+/// end of the encoder and the start of the decoder): batches that make several such groups,
+/// the last one short, against candle's ops.
+#[test]
+fn small_grids_batched_per_gemm_match_candle() {
+    for (n, c, o, hw) in [
+        (16, 16, 24, (5, 5)),
+        (37, 8, 20, (4, 7)),
+        (5, 33, 9, (9, 15)),
+    ] {
+        let geom = ConvGeom::new((2, 2), (1, 1));
+        let (x, wt, b) = (
+            randn(&[n, c, hw.0, hw.1]),
+            randn(&[o, c, 3, 3]),
+            randn(&[o]),
+        );
+        let what = format!("conv2d n{n} c{c} {hw:?} o{o}");
+        let (fast, gy) = run(&x, &wt, &b, None, |x, w, b| {
+            kernels::conv2d(x, w, Some(b), geom)
+        });
+        let (want, _) = run(&x, &wt, &b, Some(&gy), |x, w, b| {
+            reference::conv2d(x, w, Some(b), geom)
+        });
+        compare(&fast, &want, &what);
+
+        let geom = ConvGeom::new((1, 1), (1, 1));
+        let (x, wt, b) = (
+            randn(&[n, o, hw.0, hw.1]),
+            randn(&[o, c, 3, 3]),
+            randn(&[c]),
+        );
+        let what = format!("conv_transpose2d n{n} ci{o} {hw:?} co{c}");
+        let (fast, gy) = run(&x, &wt, &b, None, |x, w, b| {
+            kernels::conv_transpose2d(x, w, Some(b), geom)
+        });
+        let (want, _) = run(&x, &wt, &b, Some(&gy), |x, w, b| {
+            reference::conv_transpose2d(x, w, Some(b), geom)
+        });
+        compare(&fast, &want, &what);
+    }
+}

@@ -20,7 +20,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape,
 use rayon::prelude::*;
 
 use super::elementwise::Act;
-use super::im2col::{col2im_add, gemm_raw, im2col, sgemm, Mat, Patch};
+use super::im2col::{col2im_add, col2im_add_rs, gemm_raw, im2col, im2col_rs, sgemm, Mat, Patch};
 use super::isa::Isa;
 use super::micro::{self, Table};
 
@@ -57,6 +57,35 @@ const MIN_TILE_COLS: usize = 48;
 /// Output-channel rows per GEMM call that still run at full speed when a grid is split by
 /// channels instead of positions (32 rows ran at half the speed of 64 on narrow tiles).
 const MIN_CHANNEL_ROWS: usize = 64;
+
+/// Grids of fewer positions than this have several images' columns side by side in one GEMM
+/// for the gradients (the small grids at the end of the encoder and the start of the decoder:
+/// 2 to 135 positions). One GEMM per image there sums over a handful of positions and spends
+/// its time streaming the whole O x K weight matrix (or its gradient) through the cache, once
+/// per image.
+const GROUP_COLS: usize = 128;
+
+/// Images per GEMM for a grid of `p` with `k` sums per position: 1 unless the grid is small
+/// (see [`GROUP_COLS`]), and never more than the cache budget's share of columns.
+fn images_per_gemm(p: &Patch, k: usize) -> usize {
+    let g = p.grid();
+    if g == 0 || g >= GROUP_COLS || k * g * 4 > TILE_BYTES {
+        return 1;
+    }
+    (GROUP_COLS / g).min(TILE_BYTES / (k * g * 4)).max(1)
+}
+
+/// Copies the grids of images `images` (`o x g` each, in `grid`) side by side into `dst`
+/// (`o x images.len() * g`, row-major).
+fn gather_grids(grid: &[f32], o: usize, g: usize, images: std::ops::Range<usize>, dst: &mut [f32]) {
+    let t = images.len() * g;
+    for (j, ni) in images.enumerate() {
+        for oi in 0..o {
+            let src = &grid[(ni * o + oi) * g..(ni * o + oi + 1) * g];
+            dst[oi * t + j * g..oi * t + (j + 1) * g].copy_from_slice(src);
+        }
+    }
+}
 
 /// Grid rows per tile: within the cache budget, small enough that `n` images give every
 /// thread at least two tiles, but not narrower than [`MIN_TILE_COLS`] positions.
@@ -494,13 +523,18 @@ fn matmul_col2im_tiles(
     if n == 0 || il == 0 {
         return out;
     }
+    let khw = p.kh * p.kw;
+    let per_gemm = images_per_gemm(p, k);
+    if per_gemm > 1 {
+        col2im_grouped(isa, p, n, grid, w, o, per_gemm, &mut out);
+        return out;
+    }
     // Channels of one image are independent: split them into groups so a batch of one still
     // keeps every thread busy.
     let groups = (2 * rayon::current_num_threads())
         .div_ceil(n)
         .clamp(1, p.c.max(1));
     let group_ch = p.c.div_ceil(groups);
-    let khw = p.kh * p.kw;
     out.par_chunks_mut(il).enumerate().for_each(|(ni, img)| {
         let grid_n = &grid[ni * o * g..(ni + 1) * o * g];
         img.par_chunks_mut(group_ch * plane)
@@ -533,6 +567,68 @@ fn matmul_col2im_tiles(
             });
     });
     out
+}
+
+/// [`matmul_col2im_tiles`] on a small grid: `per_gemm` images' grids side by side in one GEMM
+/// per channel group, whose columns col2im then adds into each image. `out` holds the images
+/// (bias or zero already there); `p`'s grid fits the cache budget whole (`images_per_gemm`).
+#[allow(clippy::too_many_arguments)]
+fn col2im_grouped(
+    isa: Isa,
+    p: &Patch,
+    n: usize,
+    grid: &[f32],
+    w: &[f32],
+    o: usize,
+    per_gemm: usize,
+    out: &mut [f32],
+) {
+    let (k, g, il) = (p.k(), p.grid(), p.image_len());
+    let (plane, khw) = (p.h * p.w, p.kh * p.kw);
+    let image_groups = n.div_ceil(per_gemm);
+    // Channel groups keep the threads busy when the images make few groups.
+    let groups = (2 * rayon::current_num_threads())
+        .div_ceil(image_groups)
+        .clamp(1, p.c.max(1));
+    let group_ch = p.c.div_ceil(groups);
+    let groups = p.c.div_ceil(group_ch.max(1));
+    let out_ptr = SendPtr(out.as_mut_ptr());
+    (0..image_groups * groups).into_par_iter().for_each(|item| {
+        // The closure must capture the whole SendPtr (which is Send), not its raw field.
+        #[allow(clippy::redundant_locals)]
+        let out_ptr = out_ptr;
+        let (gi, ci) = (item / groups, item % groups);
+        let (q0, q1) = (gi * per_gemm, ((gi + 1) * per_gemm).min(n));
+        let c0 = ci * group_ch;
+        let chans = group_ch.min(p.c - c0);
+        let (kg, t) = (chans * khw, (q1 - q0) * g);
+        with_scratch((kg + o) * t, |buf| {
+            let (cols, grids) = buf.split_at_mut(kg * t);
+            gather_grids(grid, o, g, q0..q1, grids);
+            let wt = Mat {
+                data: &w[c0 * khw..],
+                rs: 1,
+                cs: k,
+            };
+            let gr = Mat {
+                data: grids,
+                rs: t,
+                cs: 1,
+            };
+            sgemm(isa, kg, t, o, cols, t, false, wt, gr);
+            for (j, ni) in (q0..q1).enumerate() {
+                // SAFETY: channels [c0, c0 + chans) of image ni are this item's alone (the
+                // items partition images x channel groups), inside out's n * il floats.
+                let part = unsafe {
+                    std::slice::from_raw_parts_mut(
+                        out_ptr.0.add(ni * il + c0 * plane),
+                        chans * plane,
+                    )
+                };
+                col2im_add_rs(p, &cols[j * g..], t, 0, p.oh, c0, chans, part);
+            }
+        });
+    });
 }
 
 /// Whether [`matmul_col2im_direct`] runs `p` with `o` grid channels on `isa`.
@@ -741,9 +837,47 @@ pub(crate) fn patches_weight_grad(
     let tiles = p.oh.div_ceil(rows);
     let items = n * tiles;
     let parts = rayon::current_num_threads().min(items).max(1);
+    let per_gemm = images_per_gemm(p, k);
     let partials: Vec<Vec<f32>> = (0..parts)
         .into_par_iter()
         .map(|part| {
+            if per_gemm > 1 && tiles == 1 {
+                // Small grids: the part's images in GEMMs of `per_gemm` images' columns.
+                let mut acc = vec![0f32; o * k];
+                let (i0, i1) = (part * n / parts, (part + 1) * n / parts);
+                let mut q0 = i0;
+                while q0 < i1 {
+                    let q1 = (q0 + per_gemm).min(i1);
+                    let t = (q1 - q0) * g;
+                    with_scratch((k + o) * t, |buf| {
+                        let (cols, grids) = buf.split_at_mut(k * t);
+                        for (j, ni) in (q0..q1).enumerate() {
+                            im2col_rs(
+                                p,
+                                &image[ni * il..(ni + 1) * il],
+                                0,
+                                p.oh,
+                                &mut cols[j * g..],
+                                t,
+                            );
+                        }
+                        gather_grids(grid, o, g, q0..q1, grids);
+                        let gr = Mat {
+                            data: grids,
+                            rs: t,
+                            cs: 1,
+                        };
+                        let ct = Mat {
+                            data: cols,
+                            rs: 1,
+                            cs: t,
+                        };
+                        sgemm(isa, o, k, t, &mut acc, k, q0 > i0, gr, ct);
+                    });
+                    q0 = q1;
+                }
+                return acc;
+            }
             let mut acc = vec![0f32; o * k];
             let mut first = true;
             for item in part * items / parts..(part + 1) * items / parts {

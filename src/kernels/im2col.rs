@@ -76,14 +76,25 @@ impl Patch {
 
 /// Columns of grid rows `[r0, r1)` of `img` (`c*h*w`) into `cols` (`k x (r1-r0)*ow`, row-major).
 pub(crate) fn im2col(p: &Patch, img: &[f32], r0: usize, r1: usize, cols: &mut [f32]) {
+    im2col_rs(p, img, r0, r1, cols, (r1 - r0) * p.ow)
+}
+
+/// [`im2col`] into a wider matrix: row `l` of the columns starts at `cols[l * rs]` (`rs` at
+/// least the tile's width), so that several images' columns sit side by side.
+pub(crate) fn im2col_rs(p: &Patch, img: &[f32], r0: usize, r1: usize, cols: &mut [f32], rs: usize) {
     let t = (r1 - r0) * p.ow;
-    assert!(img.len() >= p.image_len() && cols.len() >= p.k() * t && r1 <= p.oh);
+    assert!(
+        img.len() >= p.image_len()
+            && rs >= t
+            && (p.k() == 0 || cols.len() >= (p.k() - 1) * rs + t)
+            && r1 <= p.oh
+    );
     for c in 0..p.c {
         let plane = &img[c * p.h * p.w..(c + 1) * p.h * p.w];
         for ky in 0..p.kh {
             for kx in 0..p.kw {
                 let row = (c * p.kh + ky) * p.kw + kx;
-                let dst = &mut cols[row * t..(row + 1) * t];
+                let dst = &mut cols[row * rs..row * rs + t];
                 let (xlo, xhi) = p.x_range(kx);
                 for oy in r0..r1 {
                     let d = &mut dst[(oy - r0) * p.ow..(oy - r0 + 1) * p.ow];
@@ -156,11 +167,28 @@ pub(crate) fn col2im_add(
     channels: usize,
     img: &mut [f32],
 ) {
+    col2im_add_rs(p, cols, (r1 - r0) * p.ow, r0, r1, c0, channels, img)
+}
+
+/// [`col2im_add`] from a wider matrix whose rows start every `rs` floats (see [`im2col_rs`]).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn col2im_add_rs(
+    p: &Patch,
+    cols: &[f32],
+    rs: usize,
+    r0: usize,
+    r1: usize,
+    c0: usize,
+    channels: usize,
+    img: &mut [f32],
+) {
     let t = (r1 - r0) * p.ow;
     let plane_len = p.h * p.w;
+    let rows = channels * p.kh * p.kw;
     assert!(
         img.len() >= channels * plane_len
-            && cols.len() >= channels * p.kh * p.kw * t
+            && rs >= t
+            && (rows == 0 || cols.len() >= (rows - 1) * rs + t)
             && r1 <= p.oh
             && c0 + channels <= p.c
     );
@@ -169,7 +197,7 @@ pub(crate) fn col2im_add(
         for ky in 0..p.kh {
             for kx in 0..p.kw {
                 let row = (c * p.kh + ky) * p.kw + kx;
-                let src = &cols[row * t..(row + 1) * t];
+                let src = &cols[row * rs..row * rs + t];
                 let (xlo, xhi) = p.x_range(kx);
                 if xlo == xhi {
                     continue;
