@@ -322,19 +322,8 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
 /// The convolutions of `arch` as the per-layer table times them (the fully connected layers
 /// are left out: they are a few per cent of a step).
 fn layer_specs(arch: &Architecture) -> anyhow::Result<Vec<LayerSpec>> {
-    let (e, d) = (&arch.encoder, &arch.decoder);
     let mut specs = Vec::new();
-    for c in [
-        &e.conv0,
-        &e.conv0_1,
-        &e.conv1_0,
-        &e.conv1_1,
-        &e.conv0_jump_2,
-        &e.conv2_0,
-        &e.conv2_1,
-        &e.conv1_jump_3,
-        &e.conv3_0,
-    ] {
+    for c in arch.encoder_convs() {
         if !(c.pad[0].is_symmetric() && c.pad[1].is_symmetric()) {
             bail!(
                 "{}: padding {:?} is asymmetric, which the per-layer table does not time (pass --no-layers)",
@@ -353,10 +342,10 @@ fn layer_specs(arch: &Architecture) -> anyhow::Result<Vec<LayerSpec>> {
             output_padding: (0, 0),
             input: c.input,
             // The network's input needs no gradient.
-            input_grad: c.name != e.conv0.name,
+            input_grad: c.name != arch.encoder.conv0.name,
         });
     }
-    for c in [&d.deconv1, &d.deconv2, &d.deconv4, &d.deconv6, &d.deconv7] {
+    for c in arch.decoder_deconvs() {
         specs.push(LayerSpec {
             name: c.name,
             transposed: true,

@@ -403,6 +403,15 @@ pub struct TrainSummary {
     pub unpaired_frames: u64,
 }
 
+/// `--preset` as its canonical name (as given when it does not parse), for comparing.
+fn preset_given(args: &Args) -> Option<String> {
+    args.preset.as_deref().map(|p| {
+        Preset::parse(p)
+            .map(|p| p.name())
+            .unwrap_or_else(|_| p.to_string())
+    })
+}
+
 /// Settings given on the command line that a resumed run would change: an error.
 fn check_same<T: PartialEq + std::fmt::Debug>(
     what: &str,
@@ -425,15 +434,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             let c = t.config().clone();
             check_same("--model", args.kind.map(ModelKind::from), c.kind)?;
             check_same("--latent", args.latent, c.latent)?;
-            check_same(
-                "--preset",
-                args.preset.as_deref().map(|p| {
-                    Preset::parse(p)
-                        .map(|p| p.name())
-                        .unwrap_or_else(|_| p.to_string())
-                }),
-                c.preset.clone(),
-            )?;
+            check_same("--preset", preset_given(args), c.preset.clone())?;
             check_same("--batch", args.batch, c.batch)?;
             check_same("--lr", args.lr, c.lr)?;
             let recipe_given = args.recipe.is_some()
@@ -493,16 +494,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         check_same("--model", args.kind.map(ModelKind::from), meta.kind)
             .with_context(|| from("the kind"))?;
         check_same("--latent", args.latent, meta.latent).with_context(|| from("the latent"))?;
-        check_same(
-            "--preset",
-            args.preset.as_deref().map(|p| {
-                Preset::parse(p)
-                    .map(|p| p.name())
-                    .unwrap_or_else(|_| p.to_string())
-            }),
-            meta.preset.name(),
-        )
-        .with_context(|| from("the preset"))?;
+        check_same("--preset", preset_given(args), meta.preset.name())
+            .with_context(|| from("the preset"))?;
         check_same(
             "--robot-radius",
             args.robot_radius.map(Some),
