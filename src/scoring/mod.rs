@@ -583,7 +583,24 @@ fn score_frame(
         .depth_m
     };
 
-    for (i, ((_, model), recon)) in setup.models.iter().zip(model_recons).enumerate() {
+    // Models of one kind shown side by side in the grid are told apart by file name.
+    let shown = |kind: ModelKind| {
+        setup
+            .models
+            .iter()
+            .filter(|(_, m)| m.meta().kind == kind && m.meta().latent == setup.grid_latent)
+            .count()
+    };
+    let grid_name = |what: &str, path: &Path, kind: ModelKind| {
+        if shown(kind) > 1 {
+            let stem = path.file_stem().map(|f| f.to_string_lossy().into_owned());
+            format!("{what} ({})", stem.unwrap_or_default())
+        } else {
+            what.to_string()
+        }
+    };
+    let mut dces_in_grid = 0;
+    for (i, ((path, model), recon)) in setup.models.iter().zip(model_recons).enumerate() {
         let latent = model.meta().latent;
         let show = latent == setup.grid_latent;
         match model.meta().kind {
@@ -608,8 +625,10 @@ fn score_frame(
                     sums_of(&p, &collision_truth)?,
                 ));
                 if let (Some(g), true) = (grid.as_mut(), show) {
-                    g.table1.push(("vae".into(), recon.to_vec()));
-                    g.table2.push(("P(vae)".into(), p));
+                    g.table1
+                        .push((grid_name("vae", path, ModelKind::Vae), recon.to_vec()));
+                    g.table2
+                        .push((grid_name("P(vae)", path, ModelKind::Vae), p));
                 }
             }
             ModelKind::Dce => {
@@ -623,7 +642,10 @@ fn score_frame(
                     sums_of(recon, &collision_truth)?,
                 ));
                 if let (Some(g), true) = (grid.as_mut(), show) {
-                    g.table2.insert(0, ("dce".into(), recon.to_vec()));
+                    // The DCEs first, in the order given.
+                    let name = grid_name("dce", path, ModelKind::Dce);
+                    g.table2.insert(dces_in_grid, (name, recon.to_vec()));
+                    dces_in_grid += 1;
                 }
                 // Scored twice where calibrated, so the MSE price of the margins is visible.
                 if let Some(c) = &model.meta().calibration {
