@@ -45,6 +45,8 @@ pub struct Args {
 /// The shipped models' file names in `samples/`.
 pub const SHIPPED_DCE: &str = "dce-small-64.safetensors";
 pub const SHIPPED_VAE: &str = "vae-small-64.safetensors";
+/// The latent-32 DCE, scored too where the folder has it.
+pub const SHIPPED_DCE_32: &str = "dce-small-32.safetensors";
 
 /// The folder of the shipped models: `--shipped`, else `samples/` in the working folder, else
 /// the source tree's (a binary built from it); `None` where neither holds them.
@@ -247,28 +249,37 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     );
     match &shipped {
         Some(d) => {
+            let mut command = words(&[
+                &"score",
+                &collided.display(),
+                &"--models",
+                &d.join(SHIPPED_DCE).display(),
+                &d.join(SHIPPED_VAE).display(),
+            ]);
+            // The latent-32 DCE where the folder has it (an older samples folder has not).
+            command.extend(
+                Some(d.join(SHIPPED_DCE_32))
+                    .filter(|p| p.exists())
+                    .map(|p| p.display().to_string()),
+            );
+            command.extend(words(&[
+                &"--latent-dims",
+                &"32,64,128,256",
+                &"--test-fraction",
+                &TEST_FRACTION,
+                &"--grid-latent",
+                &64,
+                &"--json",
+                &shipped_json.display(),
+                &"--markdown",
+                &shipped_md.display(),
+                &"--plots",
+                &shipped_plots.display(),
+            ]));
             let outcome = step(
                 ctx,
                 &format!("6/{TOTAL} score the shipped models ({}) on the same test split", d.display()),
-                &words(&[
-                    &"score",
-                    &collided.display(),
-                    &"--models",
-                    &d.join(SHIPPED_DCE).display(),
-                    &d.join(SHIPPED_VAE).display(),
-                    &"--latent-dims",
-                    &"32,64,128,256",
-                    &"--test-fraction",
-                    &TEST_FRACTION,
-                    &"--grid-latent",
-                    &64,
-                    &"--json",
-                    &shipped_json.display(),
-                    &"--markdown",
-                    &shipped_md.display(),
-                    &"--plots",
-                    &shipped_plots.display(),
-                ]),
+                &command,
             )?;
             lost |= outcome == Outcome::LostData;
         }
