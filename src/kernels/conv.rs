@@ -841,8 +841,9 @@ pub(crate) fn patches_weight_grad(
     let partials: Vec<Vec<f32>> = (0..parts)
         .into_par_iter()
         .map(|part| {
-            if per_gemm > 1 && tiles == 1 {
-                // Small grids: the part's images in GEMMs of `per_gemm` images' columns.
+            if per_gemm > 1 {
+                // Small grids (whole images within the tile budget, so `tiles` is 1): the
+                // part's images in GEMMs of `per_gemm` images' columns.
                 let mut acc = vec![0f32; o * k];
                 let (i0, i1) = (part * n / parts, (part + 1) * n / parts);
                 let mut q0 = i0;
