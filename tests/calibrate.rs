@@ -66,6 +66,47 @@ fn calibrated_margins_keep_the_over_claim_rate_and_reach_encode_and_score() {
     assert!(calibrated <= 0.1 + 1e-3, "{summary}");
     assert!(calibrated <= raw, "{summary}");
     assert_eq!(summary["calibration"]["frames"], 20);
+    // --inflate auto (the default): every candidate radius tried, the lowest MSE kept.
+    let trials = summary["inflate_trials"].as_array().unwrap();
+    assert_eq!(trials.len(), 6, "{summary}");
+    let best = trials
+        .iter()
+        .min_by(|a, b| {
+            a["mse_255"]
+                .as_f64()
+                .unwrap()
+                .total_cmp(&b["mse_255"].as_f64().unwrap())
+        })
+        .unwrap();
+    assert_eq!(summary["calibration"]["inflate_px"], best["inflate_px"]);
+    // A fixed radius is stored as given, with no trials.
+    let (code, stdout, err) = dce(&[
+        "calibrate",
+        s(&p("m.safetensors")),
+        s(&p("cal.mcap")),
+        "-o",
+        s(&p("cal3.safetensors")),
+        "--inflate",
+        "3",
+        "--json",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let fixed: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(fixed["calibration"]["inflate_px"], 3);
+    assert_eq!(fixed["inflate_trials"].as_array().unwrap().len(), 0);
+    let (code, _, err) = dce(&[
+        "calibrate",
+        s(&p("m.safetensors")),
+        s(&p("cal.mcap")),
+        "-o",
+        s(&p("x.safetensors")),
+        "--inflate",
+        "wide",
+        "-q",
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--inflate") && err.contains("auto"), "{err}");
 
     // Stored as f16 (half the bytes of the f32 file), computed in f32, margins kept.
     let half = std::fs::metadata(p("cal.safetensors")).unwrap().len();
@@ -164,12 +205,18 @@ fn calibrated_margins_keep_the_over_claim_rate_and_reach_encode_and_score() {
     let safe = images("/cam/depth/collision_conservative");
     assert_eq!(recon.len(), 20);
     assert_eq!(safe.len(), 20);
+    let finite = |v: &[f32]| -> Vec<f32> {
+        v.iter()
+            .map(|&x| if x.is_finite() { x } else { 10.0 })
+            .collect()
+    };
     for (r, s) in recon.iter().zip(&safe) {
-        for (&r, &s) in r.iter().zip(s) {
-            let r = if r.is_finite() { r } else { 10.0 };
-            let s = if s.is_finite() { s } else { 10.0 };
+        let (r, s) = (finite(r), finite(s));
+        // The model's input size is the log's here: no resizing between the two.
+        let expected = c.conservative(&r, 64);
+        for ((&r, &s), &e) in r.iter().zip(&s).zip(&expected) {
             assert!(s <= r + 1e-6, "conservative {s} above raw {r}");
-            assert!((s - c.apply(r)).abs() < 1e-4, "{s} vs {}", c.apply(r));
+            assert!((s - e).abs() < 1e-4, "{s} vs {e}");
         }
     }
     // Without margins, --conservative is refused with what to do.

@@ -9,7 +9,7 @@ use anyhow::Context as _;
 
 use super::{Context, Outcome};
 use crate::log::ReadArgs;
-use crate::model::calibration::{self, CalibrationReport, DEFAULT_BAND_EDGES_M};
+use crate::model::calibration::{self, CalibrationReport, Inflate, DEFAULT_BAND_EDGES_M};
 use crate::model::data::{DataOptions, TrainingSet};
 use crate::model::io::{self, Precision};
 use crate::model::{Model, ModelKind};
@@ -31,6 +31,12 @@ pub struct Args {
     /// Lower edges of the bands of predicted distance, metres, from 0.
     #[arg(long, value_delimiter = ',', value_name = "M,M,...")]
     pub bands: Option<Vec<f32>>,
+    /// Spread each predicted obstacle over this many pixels of the model's input around it
+    /// before the margins (a square minimum filter), or `auto`: try 0, 1, 2, 4, 8 and 16 and
+    /// keep the one whose calibrated output has the lowest MSE (margins from the even frames,
+    /// scored on the odd ones).
+    #[arg(long, default_value = "auto", value_name = "PX|auto", value_parser = parse_inflate)]
+    pub inflate: Inflate,
     /// Store the weights as float16 (half the size; computed in f32 when loaded).
     #[arg(long)]
     pub f16: bool,
@@ -39,6 +45,16 @@ pub struct Args {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+fn parse_inflate(s: &str) -> Result<Inflate, String> {
+    match s {
+        "auto" => Ok(Inflate::Auto),
+        _ => s
+            .parse::<u32>()
+            .map(Inflate::Px)
+            .map_err(|_| format!("{s:?}: need a radius in pixels (0, 1, 2, ...) or auto")),
+    }
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -111,7 +127,15 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             (p.depth, collision)
         })
     });
-    let report = calibration::calibrate(&model, pairs, &edges, args.alpha, data.fingerprint(), 16)?;
+    let report = calibration::calibrate(
+        &model,
+        pairs,
+        &edges,
+        args.alpha,
+        data.fingerprint(),
+        16,
+        args.inflate,
+    )?;
     pb.finish_and_clear();
     let mut out_meta = file.meta.clone();
     out_meta.calibration = Some(report.calibration.clone());
@@ -134,6 +158,18 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         100.0 * report.over_claim_raw,
         100.0 * report.over_claim_calibrated
     ));
+    for t in &report.inflate_trials {
+        ctx.say(format!(
+            "  inflate {:>2} px: MSE {:.0}, over-claim {:.1} % on the odd frames (margins from the even){}",
+            t.inflate_px,
+            t.mse_255,
+            100.0 * t.over_claim,
+            if t.inflate_px == c.inflate_px { "  <- kept" } else { "" }
+        ));
+    }
+    if report.inflate_trials.is_empty() {
+        ctx.say(format!("  inflate {} px", c.inflate_px));
+    }
     for (i, (&edge, (&margin, &pixels))) in c
         .band_edges_m
         .iter()

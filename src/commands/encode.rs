@@ -212,7 +212,7 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
                 out.push(Derived::Image {
                     suffix: CONSERVATIVE_SUFFIX.into(),
                     metres: resize_nearest(
-                        &c.conservative(&e.reconstruction_m),
+                        &c.conservative(&e.reconstruction_m, model.input_size().0 as usize),
                         model.input_size(),
                         (frame.image.width, frame.image.height),
                     ),

@@ -303,7 +303,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             if let Some(c) = &m.meta().calibration {
                 images.push((
                     CONSERVATIVE_LAYER.into(),
-                    resize_nearest(&c.conservative(&e.reconstruction_m), m.input_size(), (w, h)),
+                    resize_nearest(
+                        &c.conservative(&e.reconstruction_m, m.input_size().0 as usize),
+                        m.input_size(),
+                        (w, h),
+                    ),
                     Truth::Collision,
                 ));
             }

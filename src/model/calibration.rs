@@ -9,6 +9,13 @@
 //!
 //! Residuals go into fixed 1 mm histograms per band: memory is bounded by the bins, not by the
 //! number of pixels, and a quantile read off the upper edge of its bin errs on the safe side.
+//!
+//! Before its margin, a prediction is *inflated*: each pixel takes the nearest prediction in a
+//! square around it. A reconstruction errs most at obstacle edges, where a blurred edge gives
+//! an obstacle's pixels the distance behind it; those few pixels set the band quantiles, so
+//! without inflation every pixel of a band pays for them. The radius is chosen on the
+//! calibration frames ([`calibrate`]): on the held-out seed of docs/reproduction.md, 8 pixels at
+//! 240x135 cut the calibrated MSE by about a tenth at the same over-claim rate.
 
 use crate::metrics::OVER_CLAIM_MARGIN_M as OVER_CLAIM_M;
 use crate::{Error, Result};
@@ -35,6 +42,10 @@ pub struct Calibration {
     pub frames: u64,
     /// Fingerprint of the calibration data (as a model's `dce.training_data`).
     pub data: String,
+    /// Radius, in pixels of the model's input, of the square whose nearest prediction a pixel
+    /// takes before its margin (0: none; files from before inflation have none).
+    #[serde(default)]
+    pub inflate_px: u32,
 }
 
 impl Calibration {
@@ -43,18 +54,24 @@ impl Calibration {
         band_index(&self.band_edges_m, predicted_m)
     }
 
-    /// The conservative distance for a prediction: the prediction less its band's margin, at
-    /// least 0. Invalid (<= 0) predictions stay as they are.
-    pub fn apply(&self, predicted_m: f32) -> f32 {
+    /// An (already inflated) prediction less its band's margin, at least 0. Invalid (<= 0)
+    /// predictions stay as they are.
+    pub fn apply_margin(&self, predicted_m: f32) -> f32 {
         if predicted_m.is_nan() || predicted_m <= 0.0 {
             return predicted_m;
         }
         (predicted_m - self.margins_m[self.band_of(predicted_m)]).max(0.0)
     }
 
-    /// A copy of an image with [`Calibration::apply`] on every pixel: what a planner flies on.
-    pub fn conservative(&self, values_m: &[f32]) -> Vec<f32> {
-        values_m.iter().map(|&v| self.apply(v)).collect()
+    /// The conservative image of a prediction (`width` pixels a row, at the model's input
+    /// size): inflated by [`Calibration::inflate_px`], then less its margins. What a planner
+    /// flies on.
+    pub fn conservative(&self, values_m: &[f32], width: usize) -> Vec<f32> {
+        let mut out = inflate(values_m, width, self.inflate_px as usize);
+        for v in &mut out {
+            *v = self.apply_margin(*v);
+        }
+        out
     }
 
     /// Checks a calibration read from a file.
@@ -89,6 +106,44 @@ impl Calibration {
 
 fn band_index(edges: &[f32], v: f32) -> usize {
     edges.iter().rposition(|&e| v >= e).unwrap_or(0)
+}
+
+/// Radii `dce calibrate --inflate auto` tries, in pixels of the model's input.
+pub const INFLATE_CANDIDATES_PX: [u32; 6] = [0, 1, 2, 4, 8, 16];
+
+/// Each pixel of an image (`width` pixels a row) takes the smallest valid (> 0) value within
+/// `radius` pixels of it, rows and columns (a square, cut at the image's edges); invalid pixels
+/// take part in no minimum and stay as they are.
+pub fn inflate(values_m: &[f32], width: usize, radius: usize) -> Vec<f32> {
+    if radius == 0 || width == 0 {
+        return values_m.to_vec();
+    }
+    let height = values_m.len() / width;
+    let valid = |v: f32| if v > 0.0 { v } else { f32::INFINITY };
+    // A square's minimum is the minimum over its columns of their minima: rows, then columns.
+    let mut rows = vec![f32::INFINITY; values_m.len()];
+    for (src, dst) in values_m
+        .chunks_exact(width)
+        .zip(rows.chunks_exact_mut(width))
+    {
+        for (x, d) in dst.iter_mut().enumerate() {
+            let (lo, hi) = (x.saturating_sub(radius), (x + radius + 1).min(width));
+            *d = src[lo..hi]
+                .iter()
+                .fold(f32::INFINITY, |m, &v| m.min(valid(v)));
+        }
+    }
+    let mut out = values_m.to_vec();
+    for y in 0..height {
+        let (lo, hi) = (y.saturating_sub(radius), (y + radius + 1).min(height));
+        for x in 0..width {
+            let i = y * width + x;
+            if values_m[i] > 0.0 {
+                out[i] = (lo..hi).fold(f32::INFINITY, |m, yy| m.min(rows[yy * width + x]));
+            }
+        }
+    }
+    out
 }
 
 /// Accumulates `prediction - truth` residuals per band of prediction.
@@ -141,6 +196,11 @@ impl Calibrator {
         Ok(())
     }
 
+    /// Valid pixels added so far.
+    pub fn valid_pixels(&self) -> u64 {
+        self.bins.iter().map(|b| b.iter().sum::<u64>()).sum()
+    }
+
     /// The margins for over-claim rate `alpha`. A band with too few pixels for its quantile
     /// (fewer than 1/alpha) takes the quantile of all pixels together.
     pub fn finish(&self, alpha: f64, data: &str) -> Result<Calibration> {
@@ -184,6 +244,7 @@ impl Calibrator {
             pixels,
             frames: self.frames,
             data: data.to_string(),
+            inflate_px: 0,
         })
     }
 }
@@ -206,6 +267,27 @@ fn quantile_upper(bins: &[u64], alpha: f64) -> Option<f64> {
     Some(RESIDUAL_SPAN_M)
 }
 
+/// How [`calibrate`] picks the inflation radius.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Inflate {
+    /// Each radius of [`INFLATE_CANDIDATES_PX`]; the one whose calibrated output has the
+    /// lowest MSE wins (see [`calibrate`]).
+    Auto,
+    /// This radius, in pixels of the model's input.
+    Px(u32),
+}
+
+/// One inflation radius tried by [`Inflate::Auto`]: its calibrated output on the frames that
+/// chose (margins from the other frames).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct InflateTrial {
+    pub inflate_px: u32,
+    /// Per-pixel MSE on the paper's 0..255 scale.
+    pub mse_255: f64,
+    /// Share of valid pixels claiming more than 5 cm too much free space.
+    pub over_claim: f64,
+}
+
 /// What calibrating a model on some pairs found.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct CalibrationReport {
@@ -215,10 +297,17 @@ pub struct CalibrationReport {
     /// the 1 mm bins).
     pub over_claim_raw: f64,
     pub over_claim_calibrated: f64,
+    /// With [`Inflate::Auto`], every radius tried; empty with a fixed radius.
+    pub inflate_trials: Vec<InflateTrial>,
 }
 
 /// Calibrates a DCE on (depth, collision image) pairs at the model's input size, in batches of
-/// `batch` frames (memory bounded by a batch and the histograms).
+/// `batch` frames (memory bounded by a batch, the histograms and [`CHECK_FRAMES`] frames).
+///
+/// With [`Inflate::Auto`] the radius is chosen without touching the margins' guarantee much:
+/// each candidate's margins come from the even frames and are scored on odd frames (at most
+/// [`CHECK_FRAMES`]); the lowest MSE wins (ties: the smaller radius), and its final margins come
+/// from all frames. The choice looks at MSE only, never at which pixels over-claim.
 pub fn calibrate<I>(
     model: &super::Model,
     pairs: I,
@@ -226,14 +315,31 @@ pub fn calibrate<I>(
     alpha: f64,
     data: &str,
     batch: usize,
+    inflate: Inflate,
 ) -> Result<CalibrationReport>
 where
     I: IntoIterator<Item = Result<(crate::DepthImage, crate::DepthImage)>>,
 {
     model.require_kind(super::ModelKind::Dce, "dce calibrate")?;
     let max = model.meta().limits.max_m;
-    let mut cal = Calibrator::new(band_edges_m)?;
-    let mut over = OverClaim::default();
+    let width = model.input_size().0 as usize;
+    let radii: Vec<u32> = match inflate {
+        Inflate::Auto => INFLATE_CANDIDATES_PX.to_vec(),
+        Inflate::Px(r) => vec![r],
+    };
+    let choose = radii.len() > 1;
+    let fresh = || -> Result<Vec<Calibrator>> {
+        radii
+            .iter()
+            .map(|_| Calibrator::new(band_edges_m))
+            .collect()
+    };
+    // Per radius: the residuals of every frame (the final margins) and, when choosing, of the
+    // even frames alone (the margins each radius is tried with).
+    let mut all = fresh()?;
+    let mut even = if choose { fresh()? } else { Vec::new() };
+    let mut kept = Kept::default();
+    let mut index = 0u64;
     let mut run = |pending: &mut Vec<(crate::DepthImage, crate::DepthImage)>| -> Result<()> {
         if pending.is_empty() {
             return Ok(());
@@ -245,9 +351,20 @@ where
             .zip(pending.drain(..))
         {
             let truth = crate::baselines::baseline_input(&truth, max);
-            cal.add(&pred, &truth)?;
-            over.add_raw(&pred, &truth);
-            over.keep(pred, truth);
+            for (j, &r) in radii.iter().enumerate() {
+                let inflated = inflate_image(&pred, width, r);
+                all[j].add(&inflated, &truth)?;
+                if index % 2 == 0 {
+                    if let Some(c) = even.get_mut(j) {
+                        c.add(&inflated, &truth)?;
+                    }
+                }
+            }
+            kept.add_raw(&pred, &truth);
+            if !choose || index % 2 == 1 {
+                kept.keep(pred, truth);
+            }
+            index += 1;
         }
         Ok(())
     };
@@ -259,28 +376,59 @@ where
         }
     }
     run(&mut pending)?;
-    let calibration = cal.finish(alpha, data)?;
-    let over_claim_calibrated = over.calibrated(&calibration);
+    let mut inflate_trials = Vec::new();
+    if choose && !kept.sample.is_empty() && even[0].valid_pixels() > 0 {
+        for (c, &r) in even.iter().zip(&radii) {
+            let mut margins = c.finish(alpha, data)?;
+            margins.inflate_px = r;
+            let (mse_255, over_claim) = kept.score(&margins, width, max);
+            inflate_trials.push(InflateTrial {
+                inflate_px: r,
+                mse_255,
+                over_claim,
+            });
+        }
+    }
+    let chosen = match inflate {
+        Inflate::Px(r) => r,
+        // The first of equal minima: the smaller radius.
+        Inflate::Auto => inflate_trials
+            .iter()
+            .min_by(|a, b| a.mse_255.total_cmp(&b.mse_255))
+            .map_or(0, |t| t.inflate_px),
+    };
+    let j = radii.iter().position(|&r| r == chosen).unwrap_or(0);
+    let mut calibration = all[j].finish(alpha, data)?;
+    calibration.inflate_px = chosen;
+    let (_, over_claim_calibrated) = kept.score(&calibration, width, max);
     Ok(CalibrationReport {
-        over_claim_raw: over.raw_rate(),
+        over_claim_raw: kept.raw_rate(),
         over_claim_calibrated,
         calibration,
+        inflate_trials,
     })
 }
 
-/// Over-claim counts on the calibration pairs: raw as they stream, calibrated from a bounded
-/// sample of frames kept for the check after the margins are known.
+fn inflate_image(values_m: &[f32], width: usize, radius_px: u32) -> std::borrow::Cow<'_, [f32]> {
+    match radius_px {
+        0 => std::borrow::Cow::Borrowed(values_m),
+        r => std::borrow::Cow::Owned(inflate(values_m, width, r as usize)),
+    }
+}
+
+/// Raw over-claim counts on the calibration pairs as they stream, and a bounded sample of
+/// frames kept to score margins once they are known.
 #[derive(Default)]
-struct OverClaim {
+struct Kept {
     raw_over: u64,
     raw_valid: u64,
     sample: Vec<(Vec<f32>, Vec<f32>)>,
 }
 
-/// Frames kept to check the calibrated over-claim rate (memory: ~2 x 130 kB each at 240x135).
+/// Frames kept to score margins (memory: ~2 x 130 kB each at 240x135).
 const CHECK_FRAMES: usize = 256;
 
-impl OverClaim {
+impl Kept {
     fn add_raw(&mut self, p: &[f32], t: &[f32]) {
         for (&p, &t) in p.iter().zip(t) {
             if t > 0.0 {
@@ -299,19 +447,24 @@ impl OverClaim {
     fn raw_rate(&self) -> f64 {
         self.raw_over as f64 / self.raw_valid.max(1) as f64
     }
-    fn calibrated(&self, c: &Calibration) -> f64 {
-        let (mut over, mut valid) = (0u64, 0u64);
+    /// The conservative output's MSE (0..255 at max range `max_m`) and over-claim rate on the
+    /// kept frames.
+    fn score(&self, c: &Calibration, width: usize, max_m: f32) -> (f64, f64) {
+        let (mut sse, mut over, mut valid) = (0f64, 0u64, 0u64);
         for (p, t) in &self.sample {
-            for (&p, &t) in p.iter().zip(t) {
+            for (&s, &t) in c.conservative(p, width).iter().zip(t) {
                 if t > 0.0 {
                     valid += 1;
-                    if c.apply(p) > t + OVER_CLAIM_M {
+                    sse += (s as f64 - t as f64).powi(2);
+                    if s > t + OVER_CLAIM_M {
                         over += 1;
                     }
                 }
             }
         }
-        over as f64 / valid.max(1) as f64
+        let n = valid.max(1) as f64;
+        let to_255 = 255.0 / max_m as f64;
+        (sse / n * to_255 * to_255, over as f64 / n)
     }
 }
 
@@ -347,10 +500,99 @@ mod tests {
         assert!((c.margins_m[0] - 0.9).abs() < 0.03, "{:?}", c.margins_m);
         assert!((c.margins_m[1] - 0.56).abs() < 0.03, "{:?}", c.margins_m);
         let (p, t) = draw(&mut rng, 20_000);
-        let over =
-            p.iter().zip(&t).filter(|(&p, &t)| c.apply(p) > t).count() as f64 / p.len() as f64;
+        let over = p
+            .iter()
+            .zip(&t)
+            .filter(|(&p, &t)| c.apply_margin(p) > t)
+            .count() as f64
+            / p.len() as f64;
         assert!(over <= 0.06, "over-claim {over}");
         assert!(over >= 0.03, "margins far too wide: over-claim {over}");
+    }
+
+    #[test]
+    fn inflate_takes_the_nearest_valid_prediction_in_the_square() {
+        let (w, h) = (13, 7);
+        let mut rng = crate::model::rng::Rng::derive(3, "inflate", &[]);
+        let img: Vec<f32> = (0..w * h)
+            .map(|i| match i % 11 {
+                0 => 0.0,
+                5 => f32::NAN,
+                _ => (rng.uniform() * 9.0 + 0.5) as f32,
+            })
+            .collect();
+        for r in [0usize, 1, 2, 5, 20] {
+            let got = inflate(&img, w, r);
+            for y in 0..h {
+                for x in 0..w {
+                    let v = img[y * w + x];
+                    let g = got[y * w + x];
+                    if !(v > 0.0) {
+                        // Invalid pixels stay as they are (NaN stays NaN).
+                        assert!(g.to_bits() == v.to_bits(), "({x}, {y}) r {r}: {v} -> {g}");
+                        continue;
+                    }
+                    let mut m = f32::INFINITY;
+                    for yy in y.saturating_sub(r)..(y + r + 1).min(h) {
+                        for xx in x.saturating_sub(r)..(x + r + 1).min(w) {
+                            let u = img[yy * w + xx];
+                            if u > 0.0 {
+                                m = m.min(u);
+                            }
+                        }
+                    }
+                    assert_eq!(g, m, "({x}, {y}) r {r}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn inflation_narrows_margins_set_by_blurred_obstacle_edges() {
+        // A 1 m obstacle (columns 8-11) in front of a 6 m wall; the prediction is right
+        // everywhere but on the obstacle's edge columns, where it claims the wall behind.
+        let (w, h) = (20, 10);
+        let truth: Vec<f32> = (0..w * h)
+            .map(|i| if (8..12).contains(&(i % w)) { 1.0 } else { 6.0 })
+            .collect();
+        let pred: Vec<f32> = (0..w * h)
+            .map(|i| if (9..11).contains(&(i % w)) { 1.0 } else { 6.0 })
+            .collect();
+        let margins = |r: usize| {
+            let mut cal = Calibrator::new(&DEFAULT_BAND_EDGES_M).unwrap();
+            cal.add(&inflate(&pred, w, r), &truth).unwrap();
+            let mut c = cal.finish(0.05, "x").unwrap();
+            c.inflate_px = r as u32;
+            c
+        };
+        let over = |c: &Calibration| {
+            let out = c.conservative(&pred, w);
+            out.iter()
+                .zip(&truth)
+                .filter(|(&s, &t)| s > t + 0.05)
+                .count()
+        };
+        // Without inflation the wall's band (5-7 m) must cover a 5 m error on 2 pixels in 18:
+        // over 5 % of that band, so every wall pixel loses 5 m.
+        let plain = margins(0);
+        assert!(plain.margins_m[5] > 4.9, "{:?}", plain.margins_m);
+        assert_eq!(over(&plain), 0);
+        // One pixel of inflation covers the edges: no margin, no over-claim.
+        let inflated = margins(1);
+        assert!(
+            inflated.margins_m.iter().all(|&m| m < 0.01),
+            "{:?}",
+            inflated.margins_m
+        );
+        assert_eq!(over(&inflated), 0);
+        let cost = |c: &Calibration| -> f32 {
+            c.conservative(&pred, w)
+                .iter()
+                .zip(&truth)
+                .map(|(s, t)| (s - t).powi(2))
+                .sum()
+        };
+        assert!(cost(&inflated) * 10.0 < cost(&plain));
     }
 
     #[test]
@@ -362,7 +604,7 @@ mod tests {
         let c = cal.finish(0.1, "x").unwrap();
         assert!(c.margins_m.iter().all(|&m| m == 0.0), "{:?}", c.margins_m);
         assert_eq!(c.pixels.iter().sum::<u64>(), 3);
-        assert_eq!(c.apply(0.0), 0.0);
+        assert_eq!(c.apply_margin(0.0), 0.0);
         assert!(Calibrator::new(&[1.0, 2.0]).is_err());
         assert!(cal.finish(1.5, "x").is_err());
     }

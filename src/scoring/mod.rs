@@ -394,14 +394,27 @@ pub fn score(opts: &ScoreOptions, progress: &indicatif::ProgressBar) -> anyhow::
             .collect::<crate::Result<_>>()?;
         // Models run batched (candle parallelises inside); the rest is parallel over frames.
         let depths: Vec<DepthImage> = batch.iter().map(|p| p.depth.clone()).collect();
-        let mut model_outputs: Vec<Vec<Vec<f32>>> = Vec::with_capacity(setup.models.len());
+        // Per model and frame: the reconstruction and, for a calibrated DCE, its conservative
+        // image, both made at the model's input size (where the inflation radius is counted)
+        // and then resized to the frame's.
+        let mut model_outputs: Vec<Vec<ModelOutput>> = Vec::with_capacity(setup.models.len());
         for (path, m) in &setup.models {
             let out = m
                 .reconstruct(&depths)
                 .with_context(|| format!("running {}", path.display()))?;
+            let calibration = m.meta().calibration.as_ref();
             model_outputs.push(
                 out.into_iter()
-                    .map(|o| resize_nearest(&o, m.input_size(), (w, h)))
+                    .map(|o| ModelOutput {
+                        conservative: calibration.map(|c| {
+                            resize_nearest(
+                                &c.conservative(&o, m.input_size().0 as usize),
+                                m.input_size(),
+                                (w, h),
+                            )
+                        }),
+                        recon: resize_nearest(&o, m.input_size(), (w, h)),
+                    })
                     .collect(),
             );
         }
@@ -410,9 +423,9 @@ pub fn score(opts: &ScoreOptions, progress: &indicatif::ProgressBar) -> anyhow::
             .par_iter()
             .enumerate()
             .map(|(i, pair)| {
-                let recons: Vec<&[f32]> = model_outputs.iter().map(|o| o[i].as_slice()).collect();
+                let outputs: Vec<&ModelOutput> = model_outputs.iter().map(|o| &o[i]).collect();
                 let want_grid = ((first_index + i as u64) as usize) < args.grid_frames;
-                score_frame(pair, &recons, &compressors, &setup, want_grid).with_context(|| {
+                score_frame(pair, &outputs, &compressors, &setup, want_grid).with_context(|| {
                     format!("scoring {} at log time {} ns", pair.topic, pair.log_time_ns)
                 })
             })
@@ -529,10 +542,17 @@ pub fn score(opts: &ScoreOptions, progress: &indicatif::ProgressBar) -> anyhow::
     })
 }
 
+/// One model's output for one frame, at the frame's size.
+struct ModelOutput {
+    recon: Vec<f32>,
+    /// A calibrated DCE's conservative image ([`crate::model::Calibration::conservative`]).
+    conservative: Option<Vec<f32>>,
+}
+
 /// The sums one frame adds to, and its grid images when asked.
 fn score_frame(
     pair: &Pair,
-    model_recons: &[&[f32]],
+    model_outputs: &[&ModelOutput],
     compressors: &[Compressor],
     setup: &Setup,
     want_grid: bool,
@@ -600,7 +620,8 @@ fn score_frame(
         }
     };
     let mut dces_in_grid = 0;
-    for (i, ((path, model), recon)) in setup.models.iter().zip(model_recons).enumerate() {
+    for (i, ((path, model), output)) in setup.models.iter().zip(model_outputs).enumerate() {
+        let recon = &output.recon;
         let latent = model.meta().latent;
         let show = latent == setup.grid_latent;
         match model.meta().kind {
@@ -648,7 +669,7 @@ fn score_frame(
                     dces_in_grid += 1;
                 }
                 // Scored twice where calibrated, so the MSE price of the margins is visible.
-                if let Some(c) = &model.meta().calibration {
+                if let Some(conservative) = &output.conservative {
                     out.push((
                         Key {
                             table: 2,
@@ -656,7 +677,7 @@ fn score_frame(
                             latent,
                             model: Some(i),
                         },
-                        sums_of(&c.conservative(recon), &collision_truth)?,
+                        sums_of(conservative, &collision_truth)?,
                     ));
                 }
             }
