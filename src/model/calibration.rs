@@ -354,14 +354,14 @@ where
             for (j, &r) in radii.iter().enumerate() {
                 let inflated = inflate_image(&pred, width, r);
                 all[j].add(&inflated, &truth)?;
-                if index % 2 == 0 {
+                if index.is_multiple_of(2) {
                     if let Some(c) = even.get_mut(j) {
                         c.add(&inflated, &truth)?;
                     }
                 }
             }
             kept.add_raw(&pred, &truth);
-            if !choose || index % 2 == 1 {
+            if !choose || !index.is_multiple_of(2) {
                 kept.keep(pred, truth);
             }
             index += 1;
@@ -527,7 +527,7 @@ mod tests {
                 for x in 0..w {
                     let v = img[y * w + x];
                     let g = got[y * w + x];
-                    if !(v > 0.0) {
+                    if v.is_nan() || v <= 0.0 {
                         // Invalid pixels stay as they are (NaN stays NaN).
                         assert!(g.to_bits() == v.to_bits(), "({x}, {y}) r {r}: {v} -> {g}");
                         continue;
