@@ -352,7 +352,7 @@ where
         {
             let truth = crate::baselines::baseline_input(&truth, max);
             for (j, &r) in radii.iter().enumerate() {
-                let inflated = inflate_image(&pred, width, r);
+                let inflated = self::inflate(&pred, width, r as usize);
                 all[j].add(&inflated, &truth)?;
                 if index.is_multiple_of(2) {
                     if let Some(c) = even.get_mut(j) {
@@ -407,13 +407,6 @@ where
         calibration,
         inflate_trials,
     })
-}
-
-fn inflate_image(values_m: &[f32], width: usize, radius_px: u32) -> std::borrow::Cow<'_, [f32]> {
-    match radius_px {
-        0 => std::borrow::Cow::Borrowed(values_m),
-        r => std::borrow::Cow::Owned(inflate(values_m, width, r as usize)),
-    }
 }
 
 /// Raw over-claim counts on the calibration pairs as they stream, and a bounded sample of

@@ -404,7 +404,7 @@ pub fn score(opts: &ScoreOptions, progress: &indicatif::ProgressBar) -> anyhow::
                 .with_context(|| format!("running {}", path.display()))?;
             let calibration = m.meta().calibration.as_ref();
             model_outputs.push(
-                out.into_iter()
+                out.into_par_iter()
                     .map(|o| ModelOutput {
                         conservative: calibration.map(|c| {
                             resize_nearest(
