@@ -14,6 +14,7 @@ fn small(seed: u64) -> Synth {
         hfov_deg: 87.0,
         seed,
         noise: None,
+        ..SynthConfig::default()
     })
     .unwrap()
 }
@@ -134,6 +135,7 @@ fn odd_sizes_render_at_their_size() {
         hfov_deg: 70.0,
         seed: 5,
         noise: Some(Default::default()),
+        ..SynthConfig::default()
     })
     .unwrap();
     let f = synth.frame(3);
@@ -401,4 +403,92 @@ fn committed_sample_is_what_synth_makes() {
         i += 1;
     }
     assert_eq!(i, 4);
+}
+
+#[test]
+fn families_sensors_and_camera_ranges_reach_the_log() {
+    use dce::log::{FrameItem, Log, ReadOptions};
+    use dce::synth::{FamilySet, SensorSet};
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mix.mcap");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dce"))
+        .arg("synth")
+        .arg(&out)
+        .args([
+            "--frames",
+            "24",
+            "--width",
+            "64",
+            "--height",
+            "36",
+            "--seed",
+            "4",
+            "--family",
+            "indoor,warehouse",
+            "--sensor",
+            "stereo,tof",
+            "--hfov-range",
+            "60-110",
+            "-q",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let log = Log::open(&out).unwrap();
+    let opts = ReadOptions::default();
+    let synth = Synth::new(SynthConfig {
+        width: 64,
+        height: 36,
+        seed: 4,
+        families: FamilySet::parse("indoor,warehouse").unwrap(),
+        sensors: Some(SensorSet::parse("stereo,tof").unwrap()),
+        hfov_range_deg: Some((60.0, 110.0)),
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let mut cameras = std::collections::BTreeSet::new();
+    for (i, item) in log.frames(&opts).unwrap().enumerate() {
+        let FrameItem::Frame(f) = item.unwrap() else {
+            panic!("frame {i} skipped")
+        };
+        let want = synth.frame(i as u64);
+        // Each scene's own camera is in the camera info beside its frames.
+        assert!(
+            (f.intrinsics.fx - want.intrinsics.fx).abs() < 1e-6,
+            "frame {i}"
+        );
+        assert!(
+            (f.intrinsics.fy - want.intrinsics.fy).abs() < 1e-6,
+            "frame {i}"
+        );
+        let hfov = f.intrinsics.hfov_deg();
+        assert!((59.9..110.1).contains(&hfov), "frame {i}: {hfov} deg");
+        cameras.insert(f.intrinsics.fx.to_bits());
+        assert_eq!(f.image, want.canonical(opts.limits), "frame {i}");
+    }
+    assert_eq!(cameras.len(), 3, "one camera per scene of 8 frames");
+    let conditions: Vec<_> = (0..3).map(|e| synth.conditions(e)).collect();
+    assert!(conditions.iter().all(|c| c.sensor.is_some()));
+    // The record says what was drawn from.
+    let bytes = std::fs::read(&out).unwrap();
+    let text = String::from_utf8_lossy(&bytes);
+    assert!(text.contains("indoor,warehouse") && text.contains("stereo,tof"));
+    // Unknown names are usage errors naming the choices, and leave no file.
+    for (flag, value, needle) in [
+        ("--family", "moon", "warehouse"),
+        ("--sensor", "lidar", "tof"),
+        ("--hfov-range", "110-60", "LOW <= HIGH"),
+    ] {
+        let bad = dir.path().join("bad.mcap");
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_dce"))
+            .arg("synth")
+            .arg(&bad)
+            .args([flag, value])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}: {err}");
+        assert!(err.contains(needle), "{flag} {value}: {err}");
+        assert!(!bad.exists());
+    }
 }

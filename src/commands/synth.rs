@@ -61,14 +61,39 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = Encoding::Float32)]
     pub encoding: Encoding,
     /// Add stereo-like noise: error growing with depth squared, dropouts (more at depth edges).
-    #[arg(long)]
+    /// `--sensor` is the fuller model.
+    #[arg(long, conflicts_with = "sensor")]
     pub noise: bool,
+    /// Scene families, one drawn per scene: yard, forest, indoor, urban, wires, warehouse
+    /// (comma-separated), `training` (all but the held-out warehouse) or `all`.
+    #[arg(long, value_name = "FAMILIES", default_value = "yard", value_parser = crate::synth::FamilySet::parse)]
+    pub family: crate::synth::FamilySet,
+    /// Sensor models, one drawn per scene: ideal, stereo, tof (comma-separated), `training`
+    /// (ideal, stereo: all but the held-out time-of-flight) or `all` [default: clean depth].
+    #[arg(long, value_name = "SENSORS", value_parser = crate::synth::SensorSet::parse)]
+    pub sensor: Option<crate::synth::SensorSet>,
+    /// Draw each scene's horizontal field of view from LOW-HIGH degrees (e.g. 60-110), and its
+    /// pixel aspect as a 16:9, 16:10 or 4:3 camera resized to --width x --height; replaces --hfov.
+    #[arg(long, value_name = "LOW-HIGH", value_parser = parse_degree_range)]
+    pub hfov_range: Option<(f64, f64)>,
     /// Image topic; camera info goes to `camera_info` in the same namespace.
     #[arg(long, default_value = "/camera/depth/image_raw")]
     pub topic: String,
     /// Print a JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+/// `60-110` -> (60, 110).
+pub fn parse_degree_range(text: &str) -> Result<(f64, f64), String> {
+    let bad = || format!("{text:?}: expected LOW-HIGH in degrees, e.g. 60-110");
+    let (a, b) = text.split_once('-').ok_or_else(bad)?;
+    let lo: f64 = a.trim().parse().map_err(|_| bad())?;
+    let hi: f64 = b.trim().parse().map_err(|_| bad())?;
+    if !(lo > 1.0 && hi < 179.0 && lo <= hi) {
+        return Err(format!("{text:?}: need 1 < LOW <= HIGH < 179 degrees"));
+    }
+    Ok((lo, hi))
 }
 
 /// One frame's messages, ready to write.
@@ -155,6 +180,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         hfov_deg: args.hfov,
         seed: args.seed,
         noise: args.noise.then(NoiseModel::default),
+        families: args.family,
+        sensors: args.sensor,
+        hfov_range_deg: args.hfov_range,
+        quantise_mm_share: 0.0,
     };
     let synth = Synth::new(config)?;
     let pixel_encoding = match args.encoding {
@@ -175,7 +204,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         SchemaKind::CameraInfo,
         &none,
     )?;
-    let about: BTreeMap<String, String> = [
+    let mut about: BTreeMap<String, String> = [
         ("generator", format!("dce {} synth", crate::VERSION)),
         ("seed", args.seed.to_string()),
         ("frames", args.frames.to_string()),
@@ -188,11 +217,20 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect();
+    // Only where they differ from the defaults, so older commands still give the same file.
+    if args.family != crate::synth::FamilySet::single(crate::synth::SceneFamily::Yard) {
+        about.insert("families".into(), args.family.to_string());
+    }
+    if let Some(s) = args.sensor {
+        about.insert("sensors".into(), s.to_string());
+    }
+    if let Some((lo, hi)) = args.hfov_range {
+        about.insert("hfov_range_deg".into(), format!("{lo}-{hi}"));
+    }
     log.write_metadata("dce.synth", &about)?;
 
     let started = Instant::now();
     let pb = ctx.progress(Some(args.frames), "synth");
-    let intrinsics = synth.intrinsics();
     let bpp = pixel_encoding.bytes_per_pixel() as u32;
     let encode = |frame: crate::synth::SynthFrame| -> Encoded {
         let log_time_ns = EPOCH_NS + frame.index * FRAME_PERIOD_NS;
@@ -215,7 +253,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             index: frame.index,
             log_time_ns,
             image: msg::encode_image(ImageFamily::Ros2Cdr, &image),
-            info: msg::encode_camera_info(ImageFamily::Ros2Cdr, &camera_info(&intrinsics, header)),
+            info: msg::encode_camera_info(
+                ImageFamily::Ros2Cdr,
+                &camera_info(&frame.intrinsics, header),
+            ),
         }
     };
     // Rendering and encoding on one thread (itself parallel over rows), writing and chunk

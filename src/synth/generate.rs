@@ -15,7 +15,7 @@ pub const FRAMES_PER_SCENE: u64 = 8;
 const STEP_M: Real = 0.25;
 /// No solid comes nearer than this to any camera position of the path: just over the paper's
 /// robot radius (0.2 m), so that some views are near misses with pixels under min range.
-const CLEARANCE_M: Real = 0.25;
+pub(super) const CLEARANCE_M: Real = 0.25;
 /// Objects are placed out to this distance from the start of the path.
 const SCENE_RADIUS_M: Real = 22.0;
 
@@ -28,7 +28,7 @@ pub struct Episode {
 
 /// Builds the episode that `rng` describes: first the camera path, then clutter around it.
 pub fn episode(rng: &mut SplitMix64) -> Episode {
-    let poses = camera_path(rng);
+    let poses = camera_path(rng, &PathStyle::OUTDOOR);
     let positions: Vec<Vector> = poses.iter().map(|p| p.position).collect();
     let start = positions[0];
     let heading = yaw_of(&poses[0]);
@@ -44,10 +44,7 @@ pub fn episode(rng: &mut SplitMix64) -> Episode {
         (mean * rng.range(0.6, 1.4)).round() as u32
     };
 
-    let mut placer = Placer {
-        positions: &positions,
-        primitives: Vec::new(),
-    };
+    let mut placer = Placer::new(&positions);
     let kinds: [(Kind, f32); 7] = [
         (Kind::Tree, 9.0),
         (Kind::Pole, 10.0),
@@ -82,17 +79,42 @@ pub fn episode(rng: &mut SplitMix64) -> Episode {
     }
 }
 
-fn yaw_of(pose: &CameraPose) -> Real {
+pub(super) fn yaw_of(pose: &CameraPose) -> Real {
     let f = pose.rotation * Vector::Z;
     f.y.atan2(f.x)
 }
 
-/// A short, smooth path: height 0.4-2.6 m, a gentle turn, pitch and roll that vary per frame.
-fn camera_path(rng: &mut SplitMix64) -> Vec<CameraPose> {
-    let mut position = Vector::new(0.0, 0.0, rng.range(0.4, 2.6));
+/// How a family's camera path moves: the yard's (and the outdoor families') is
+/// [`PathStyle::OUTDOOR`].
+#[derive(Debug, Clone, Copy)]
+pub(super) struct PathStyle {
+    /// Start height range, metres.
+    pub height_m: (Real, Real),
+    /// Largest turn per frame, radians.
+    pub yaw_rate: Real,
+    /// Largest climb per frame, metres.
+    pub climb_m: Real,
+    /// The path never goes below / above these heights.
+    pub floor_m: Real,
+    pub ceiling_m: Real,
+}
+
+impl PathStyle {
+    pub const OUTDOOR: PathStyle = PathStyle {
+        height_m: (0.4, 2.6),
+        yaw_rate: 0.09,
+        climb_m: 0.05,
+        floor_m: 0.3,
+        ceiling_m: Real::INFINITY,
+    };
+}
+
+/// A short, smooth path: a start height, a gentle turn, pitch and roll that vary per frame.
+pub(super) fn camera_path(rng: &mut SplitMix64, style: &PathStyle) -> Vec<CameraPose> {
+    let mut position = Vector::new(0.0, 0.0, rng.range(style.height_m.0, style.height_m.1));
     let mut yaw = rng.range(0.0, TAU);
-    let yaw_rate = rng.range(-0.09, 0.09);
-    let climb = rng.range(-0.05, 0.05);
+    let yaw_rate = rng.range(-style.yaw_rate, style.yaw_rate);
+    let climb = rng.range(-style.climb_m, style.climb_m);
     // Mostly level, some looking down at the ground, some up into the sky.
     let base_pitch = match rng.int(0, 9) {
         0 | 1 => rng.range(-0.45, -0.2),
@@ -105,7 +127,7 @@ fn camera_path(rng: &mut SplitMix64) -> Vec<CameraPose> {
         let roll = rng.range(-0.08, 0.08);
         poses.push(CameraPose::looking(position, yaw, pitch, roll));
         position += Vector::new(yaw.cos(), yaw.sin(), 0.0) * STEP_M + Vector::new(0.0, 0.0, climb);
-        position.z = position.z.max(0.3);
+        position.z = position.z.max(style.floor_m).min(style.ceiling_m);
         yaw += yaw_rate;
     }
     poses
@@ -122,12 +144,37 @@ enum Kind {
     Fence,
 }
 
-struct Placer<'a> {
+pub(super) struct Placer<'a> {
     positions: &'a [Vector],
-    primitives: Vec<Primitive>,
+    pub primitives: Vec<Primitive>,
 }
 
-impl Placer<'_> {
+impl<'a> Placer<'a> {
+    pub fn new(positions: &'a [Vector]) -> Self {
+        Placer {
+            positions,
+            primitives: Vec::new(),
+        }
+    }
+
+    /// Whether every part keeps [`CLEARANCE_M`] from every camera position of the path.
+    pub fn is_clear(&self, parts: &[Primitive]) -> bool {
+        parts.iter().all(|p| {
+            self.positions
+                .iter()
+                .all(|c| p.distance_to(*c) >= CLEARANCE_M)
+        })
+    }
+
+    /// Adds the parts that keep clear of the path (a wall piece too near is left out).
+    pub fn add_clear(&mut self, parts: Vec<Primitive>) {
+        for p in parts {
+            if self.is_clear(std::slice::from_ref(&p)) {
+                self.primitives.push(p);
+            }
+        }
+    }
+
     /// Places one object of `kind` near the path start, mostly within the view; at
     /// `distance` straight ahead when given. Tries a few spots, then gives up (the path must
     /// stay clear).
@@ -139,12 +186,34 @@ impl Placer<'_> {
         heading: Real,
         distance: Option<Real>,
     ) {
+        self.place_with(
+            rng,
+            start,
+            heading,
+            distance,
+            SCENE_RADIUS_M,
+            |rng, at, out| build(rng, kind, at, heading, out),
+        );
+    }
+
+    /// Places one object that `build` makes at a ground point: near the path start, mostly in
+    /// view, within `radius_m`; at `distance` straight ahead when given. Tries a few spots, then
+    /// gives up (the path must stay clear).
+    pub fn place_with(
+        &mut self,
+        rng: &mut SplitMix64,
+        start: Vector,
+        heading: Real,
+        distance: Option<Real>,
+        radius_m: Real,
+        mut build: impl FnMut(&mut SplitMix64, Vector, &mut Vec<Primitive>),
+    ) {
         for _ in 0..4 {
             let (r, bearing) = match distance {
                 Some(d) => (d, heading + rng.range(-0.35, 0.35)),
                 None => {
                     // Denser near the camera; 80% inside a +-60 deg wedge ahead.
-                    let r = 0.8 + (SCENE_RADIUS_M - 0.8) * rng.unit().powf(1.4);
+                    let r = 0.8 + (radius_m - 0.8) * rng.unit().powf(1.4);
                     let spread = if rng.chance(0.8) { PI / 3.0 } else { PI };
                     (r, heading + rng.range(-spread, spread))
                 }
@@ -155,13 +224,8 @@ impl Placer<'_> {
                 0.0,
             );
             let mut parts = Vec::new();
-            build(rng, kind, at, heading, &mut parts);
-            let clear = parts.iter().all(|p| {
-                self.positions
-                    .iter()
-                    .all(|c| p.distance_to(*c) >= CLEARANCE_M)
-            });
-            if clear {
+            build(rng, at, &mut parts);
+            if self.is_clear(&parts) {
                 self.primitives.extend(parts);
                 return;
             }
@@ -182,7 +246,7 @@ fn build(rng: &mut SplitMix64, kind: Kind, at: Vector, heading: Real, out: &mut 
 }
 
 /// A unit vector at angle `tilt` from `axis`, turned by `spin` around it.
-fn tilted(axis: Vector, tilt: Real, spin: Real) -> Vector {
+pub(super) fn tilted(axis: Vector, tilt: Real, spin: Real) -> Vector {
     let helper = if axis.z.abs() < 0.9 {
         Vector::Z
     } else {
@@ -195,7 +259,7 @@ fn tilted(axis: Vector, tilt: Real, spin: Real) -> Vector {
 }
 
 /// A trunk, then three levels of ever thinner branches (2-4 children each), some leaning.
-fn tree(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
+pub(super) fn tree(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let height = rng.range(2.5, 8.0);
     let trunk_len = height * rng.range(0.35, 0.55);
     let trunk_r = rng.range(0.05, 0.22);
@@ -205,7 +269,7 @@ fn tree(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     branch(rng, top, lean, height - trunk_len, trunk_r * 0.7, 1, out);
 }
 
-fn branch(
+pub(super) fn branch(
     rng: &mut SplitMix64,
     from: Vector,
     parent: Vector,
@@ -247,7 +311,7 @@ fn branch(
 }
 
 /// A thin pole, upright or leaning, sometimes with a cross bar.
-fn pole(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
+pub(super) fn pole(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let height = rng.range(1.2, 5.0);
     let r = rng.range(0.012, 0.06);
     let dir = tilted(
@@ -271,7 +335,7 @@ fn pole(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
 }
 
 /// A rectangular window frame of four bars, standing or raised, sometimes with a mullion.
-fn frame(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
+pub(super) fn frame(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let w = rng.range(0.8, 3.0);
     let h = rng.range(0.8, 2.8);
     let t = rng.range(0.03, 0.12);
@@ -322,7 +386,7 @@ fn frame(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
 }
 
 /// A box of five plates open on one side (a crate or a shelf with a board inside), on the ground or raised.
-fn open_box(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
+pub(super) fn open_box(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let half = Vector::new(
         rng.range(0.25, 1.0),
         rng.range(0.25, 1.0),
@@ -389,7 +453,7 @@ fn open_box(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
 }
 
 /// A wall 3-12 m long, facing the camera more or less, sometimes with a door or window opening.
-fn wall(rng: &mut SplitMix64, at: Vector, heading: Real, out: &mut Vec<Primitive>) {
+pub(super) fn wall(rng: &mut SplitMix64, at: Vector, heading: Real, out: &mut Vec<Primitive>) {
     let len = rng.range(3.0, 12.0);
     let h = rng.range(1.5, 4.0);
     let t = rng.range(0.08, 0.3);
@@ -424,7 +488,7 @@ fn wall(rng: &mut SplitMix64, at: Vector, heading: Real, out: &mut Vec<Primitive
 }
 
 /// A ball or a tumbled block lying on the ground.
-fn boulder(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
+pub(super) fn boulder(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let r = rng.range(0.15, 0.8);
     if rng.chance(0.5) {
         out.push(Primitive::ball(
@@ -444,7 +508,7 @@ fn boulder(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
 }
 
 /// Posts joined by thin rails or wires.
-fn fence(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
+pub(super) fn fence(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
     let posts = rng.int(2, 5);
     let gap = rng.range(1.0, 2.5);
     let yaw = rng.range(0.0, PI);

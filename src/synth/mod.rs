@@ -12,14 +12,18 @@
 //! [`FAR_M`] (sky, far ground), `0.0` for a noise dropout. [`SynthFrame::canonical`] gives the
 //! [`DepthImage`] canonical form for given range limits.
 
+mod families;
 mod generate;
 mod noise;
 pub mod rng;
 mod scene;
+mod sensor;
 
+pub use families::{FamilySet, SceneFamily};
 pub use generate::{Episode, FRAMES_PER_SCENE};
 pub use noise::NoiseModel;
 pub use scene::{render, CameraPose, Primitive, Scene};
+pub use sensor::{SensorModel, SensorSet, StereoModel, TofModel};
 
 /// The parry3d vector type the scenes are built from (glam, f32).
 pub use parry3d::math::Vector;
@@ -38,8 +42,28 @@ pub struct SynthConfig {
     /// Horizontal field of view in degrees (square pixels, principal point at the centre).
     pub hfov_deg: f64,
     pub seed: u64,
-    /// Stereo-like noise and dropouts on top of the exact depth.
+    /// Stereo-like noise and dropouts on top of the exact depth (`--noise`; `sensors` replaces
+    /// it when set).
     pub noise: Option<NoiseModel>,
+    /// The scene families an episode is drawn from.
+    pub families: FamilySet,
+    /// The sensor models an episode is drawn from; `None`: clean depth (or `noise`).
+    pub sensors: Option<SensorSet>,
+    /// Per episode, a horizontal field of view drawn uniformly from this range (degrees) and a
+    /// pixel aspect fy / fx from {1, 0.9, 0.75} (16:9, 16:10 and 4:3 cameras resized to this
+    /// image size); `None`: `hfov_deg`, square pixels.
+    pub hfov_range_deg: Option<(f64, f64)>,
+    /// Share of episodes whose depth is rounded to millimetres (a 16UC1 camera).
+    pub quantise_mm_share: f32,
+}
+
+/// What an episode is made of besides its scene: drawn per episode from the config.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Conditions {
+    pub family: SceneFamily,
+    pub sensor: Option<SensorModel>,
+    pub intrinsics: Intrinsics,
+    pub quantise_mm: bool,
 }
 
 impl Default for SynthConfig {
@@ -51,6 +75,10 @@ impl Default for SynthConfig {
             hfov_deg: 87.0,
             seed: 0,
             noise: None,
+            families: FamilySet::single(SceneFamily::Yard),
+            sensors: None,
+            hfov_range_deg: None,
+            quantise_mm_share: 0.0,
         }
     }
 }
@@ -104,8 +132,47 @@ impl Synth {
                 config.hfov_deg
             )));
         }
+        if let Some((lo, hi)) = config.hfov_range_deg {
+            if !(lo > 1.0 && hi < 179.0 && lo <= hi) {
+                return Err(Error::usage(format!(
+                    "field of view range {lo}-{hi} degrees: need 1 < low <= high < 179"
+                )));
+            }
+        }
         let intrinsics = Intrinsics::from_hfov(config.width, config.height, config.hfov_deg);
         Ok(Synth { config, intrinsics })
+    }
+
+    /// The family, sensor and camera of episode `episode`. With one family, no sensor set and
+    /// no field-of-view range nothing is drawn (the frames of older versions, bit for bit).
+    pub fn conditions(&self, episode: u64) -> Conditions {
+        let c = &self.config;
+        let mut rng = SplitMix64::derive(c.seed, Stream::Conditions, episode);
+        let families = c.families.families();
+        let family = match families.as_slice() {
+            [one] => *one,
+            _ => c.families.pick(rng.next_u64()),
+        };
+        let sensor = c.sensors.map(|s| s.pick(rng.next_u64()));
+        let intrinsics = match c.hfov_range_deg {
+            None => self.intrinsics,
+            Some((lo, hi)) => {
+                let hfov = lo + (hi - lo) * rng.unit() as f64;
+                let aspect = [1.0, 0.9, 0.75][rng.int(0, 2) as usize];
+                let k = Intrinsics::from_hfov(c.width, c.height, hfov);
+                Intrinsics {
+                    fy: k.fx * aspect,
+                    ..k
+                }
+            }
+        };
+        let quantise_mm = c.quantise_mm_share > 0.0 && rng.chance(c.quantise_mm_share);
+        Conditions {
+            family,
+            sensor,
+            intrinsics,
+            quantise_mm,
+        }
     }
 
     pub fn config(&self) -> &SynthConfig {
@@ -118,11 +185,13 @@ impl Synth {
 
     /// The scene and camera path of episode `episode` (frames `episode * FRAMES_PER_SCENE ..`).
     pub fn episode(&self, episode: u64) -> Episode {
-        generate::episode(&mut SplitMix64::derive(
-            self.config.seed,
-            Stream::Scene,
-            episode,
-        ))
+        self.conditions(episode)
+            .family
+            .episode(&mut SplitMix64::derive(
+                self.config.seed,
+                Stream::Scene,
+                episode,
+            ))
     }
 
     /// Frame `index`, built from scratch (prefer [`Synth::frames`] for runs of frames: it
@@ -134,15 +203,22 @@ impl Synth {
     /// Frame `index` of `episode`, which must be episode `index / FRAMES_PER_SCENE`.
     pub fn frame_in(&self, episode: &Episode, index: u64) -> SynthFrame {
         let pose = episode.poses[(index % FRAMES_PER_SCENE) as usize];
-        let clean = render(&episode.scene, &pose, &self.intrinsics, FAR_M);
-        let image = match &self.config.noise {
-            Some(model) => model.apply(&clean, self.config.seed, index),
-            None => clean,
+        let cond = self.conditions(index / FRAMES_PER_SCENE);
+        let k = cond.intrinsics;
+        let clean = render(&episode.scene, &pose, &k, FAR_M);
+        let seed = self.config.seed;
+        let image = match (&cond.sensor, &self.config.noise) {
+            (Some(sensor), _) => sensor.apply(&clean, &k, seed, index, cond.quantise_mm),
+            (None, Some(model)) => model.apply(&clean, seed, index),
+            (None, None) if cond.quantise_mm => {
+                SensorModel::Ideal.apply(&clean, &k, seed, index, true)
+            }
+            (None, None) => clean,
         };
         SynthFrame {
             index,
             image,
-            intrinsics: self.intrinsics,
+            intrinsics: k,
             pose,
         }
     }

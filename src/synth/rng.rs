@@ -18,6 +18,9 @@ const GOLDEN_GAMMA: u64 = 0x9e37_79b9_7f4a_7c15;
 pub enum Stream {
     Scene = 1,
     Noise = 2,
+    Sensor = 3,
+    /// Per episode: its family, sensor and camera.
+    Conditions = 4,
 }
 
 /// SplitMix64 (Steele, Lea, Flood 2014): tiny, fast and plenty for procedural content.
