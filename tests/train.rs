@@ -899,3 +899,126 @@ fn init_fine_tunes_from_a_models_weights_and_keeps_its_provenance() {
     assert_eq!(code, 2, "{err}");
     assert!(!p("bad.safetensors").exists());
 }
+
+/// Synthetic-only arguments at a tiny size: epochs of 16 pairs, 4 test pairs.
+fn synth_args<'a>(out: &'a Path, jsonl: &'a Path) -> Vec<&'a str> {
+    vec![
+        "train",
+        "--synth",
+        "--synth-epoch",
+        "16",
+        "--synth-test-frames",
+        "4",
+        "--out",
+        s(out),
+        "--preset",
+        "64x48",
+        "--latent",
+        "8",
+        "--batch",
+        "4",
+        "--seed",
+        "5",
+        "--lr-schedule",
+        "constant",
+        "--warmup-steps",
+        "2",
+        "--metrics",
+        s(jsonl),
+        "-q",
+    ]
+}
+
+#[test]
+fn synthetic_training_draws_fresh_pairs_resumes_at_the_same_pair_and_mixes_with_logs() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    let (a, a_jsonl) = (p("a.safetensors"), p("a.jsonl"));
+    let mut args = synth_args(&a, &a_jsonl);
+    args.extend(["--epochs", "2"]);
+    let (code, _, err) = dce(&args);
+    assert_eq!(code, 0, "{err}");
+    let (full, epochs) = metrics(&a_jsonl);
+    assert_eq!(full.len(), 8, "2 epochs of 16 pairs in batches of 4");
+    assert!(
+        epochs
+            .iter()
+            .all(|e| e["train_pairs"] == 16 && e["test_pairs"] == 4),
+        "{epochs:?}"
+    );
+    // The model says what it saw.
+    let model = Model::load(&a).unwrap();
+    assert_eq!(model.meta().collision_method.as_deref(), Some("exact"));
+    let header = std::fs::read(&a).unwrap();
+    let text = String::from_utf8_lossy(&header[..4096.min(header.len())]);
+    assert!(
+        text.contains("dce.synth") && !text.contains("warehouse"),
+        "{text}"
+    );
+
+    // Stopped mid-epoch 2 and resumed: the same steps with the same losses.
+    let (b, b_jsonl) = (p("b.safetensors"), p("b.jsonl"));
+    let mut args = synth_args(&b, &b_jsonl);
+    args.extend(["--epochs", "2", "--max-steps", "6"]);
+    let (code, _, err) = dce(&args);
+    assert_eq!(code, 0, "{err}");
+    let ckpt = p("b.checkpoint.safetensors");
+    let resume = [
+        "train",
+        "--out",
+        s(&b),
+        "--resume",
+        s(&ckpt),
+        "--epochs",
+        "2",
+        "--metrics",
+        s(&b_jsonl),
+        "-q",
+    ];
+    let (code, _, err) = dce(&resume);
+    assert_eq!(code, 0, "{err}");
+    let (resumed, _) = metrics(&b_jsonl);
+    assert_eq!(resumed, full);
+    // Other synthetic data on resume is refused.
+    let mut changed = resume.to_vec();
+    changed.extend(["--synth", "--synth-family", "forest"]);
+    let (code, _, err) = dce(&changed);
+    assert_ne!(code, 0);
+    assert!(err.contains("--synth flags"), "{err}");
+
+    // Half synthetic beside a log: an epoch is the log's training pairs and as many synthetic ones.
+    let log = p("log.mcap");
+    write_log(&log, 0, 10, 64, 48, true);
+    let (c, c_jsonl) = (p("c.safetensors"), p("c.jsonl"));
+    let mut args = synth_args(&c, &c_jsonl);
+    args.extend([
+        s(&log),
+        "--epochs",
+        "1",
+        "--synth-share",
+        "0.5",
+        "--test-fraction",
+        "0.25",
+    ]);
+    let (code, _, err) = dce(&args);
+    assert_eq!(code, 0, "{err}");
+    let (_, epochs) = metrics(&c_jsonl);
+    let train_pairs = epochs[0]["train_pairs"].as_u64().unwrap();
+    let test_pairs = epochs[0]["test_pairs"].as_u64().unwrap();
+    let log_train = 10 - (test_pairs - 4);
+    assert_eq!(train_pairs, 2 * log_train, "{epochs:?}");
+
+    // Bad settings are usage errors that say why.
+    for (extra, needle, exit) in [
+        (vec![s(&log), "--synth-share", "1"], "--synth-share 1", 1),
+        (vec!["--synth-family", "moon"], "unknown scene family", 2),
+        (vec!["--synth-hfov", "120-60"], "LOW <= HIGH", 2),
+    ] {
+        let (d, d_jsonl) = (p("d.safetensors"), p("d.jsonl"));
+        let mut args = synth_args(&d, &d_jsonl);
+        args.extend(extra);
+        let (code, _, err) = dce(&args);
+        assert_eq!(code, exit, "{needle}: {err}");
+        assert!(err.contains(needle), "{needle}: {err}");
+    }
+}

@@ -106,9 +106,12 @@ fn recipe_of(args: &Args) -> Recipe {
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Training logs from `dce collide` (MCAP files, bags, or folders of them).
-    #[arg(required = true, value_name = "DATA")]
+    /// Training logs from `dce collide` (MCAP files, bags, or folders of them); none with
+    /// --synth trains on synthetic data only.
+    #[arg(required_unless_present_any = ["synth", "resume"], value_name = "DATA")]
     pub data: Vec<PathBuf>,
+    #[command(flatten)]
+    pub synth: SynthArgs,
     /// What to train [default: dce].
     #[arg(long = "model", value_enum)]
     pub kind: Option<crate::cli::KindArg>,
@@ -225,6 +228,64 @@ pub struct Args {
     /// this many steps, and after the first.
     #[arg(long, default_value_t = 100, value_name = "N")]
     pub rerun_every: u64,
+}
+
+/// Fresh procedural training data (see `dce::model::synth_data`).
+#[derive(Debug, clap::Args)]
+pub struct SynthArgs {
+    /// Mix fresh synthetic frames into training, their exact collision images made on the fly
+    /// on worker threads: every pair is new, seeded by --seed and resumable. Without DATA the
+    /// run is synthetic only.
+    #[arg(long)]
+    pub synth: bool,
+    /// Scene families to draw from [default: training = all but the held-out warehouse].
+    #[arg(long, value_name = "FAMILIES", requires = "synth", value_parser = crate::synth::FamilySet::parse)]
+    pub synth_family: Option<crate::synth::FamilySet>,
+    /// Sensor models to draw from [default: training = ideal, stereo; not the held-out tof].
+    #[arg(long, value_name = "SENSORS", requires = "synth", value_parser = crate::synth::SensorSet::parse)]
+    pub synth_sensor: Option<crate::synth::SensorSet>,
+    /// Horizontal field of view range of the synthetic cameras [default: 60-110].
+    #[arg(long, value_name = "LOW-HIGH", requires = "synth", value_parser = crate::commands::synth::parse_degree_range)]
+    pub synth_hfov: Option<(f64, f64)>,
+    /// With DATA: the share of training pairs that are synthetic [default: 0.5].
+    #[arg(long, value_name = "F", requires = "synth")]
+    pub synth_share: Option<f64>,
+    /// Synthetic pairs per epoch without DATA [default: 16384].
+    #[arg(long, value_name = "N", requires = "synth")]
+    pub synth_epoch: Option<u64>,
+    /// Held-out synthetic test pairs, made once [default: 256].
+    #[arg(long, value_name = "N", requires = "synth")]
+    pub synth_test_frames: Option<u64>,
+    /// Render (and compute collision images) at this many times the network's size, then
+    /// resize: targets as `dce collide` makes them from a camera of higher resolution
+    /// (4x the work at 2) [default: 1].
+    #[arg(long, value_name = "S", requires = "synth")]
+    pub synth_render_scale: Option<u32>,
+}
+
+impl SynthArgs {
+    fn given(&self) -> bool {
+        self.synth
+    }
+
+    /// The spec these flags ask for, `seed` from --seed.
+    fn spec(&self, seed: u64, with_logs: bool) -> crate::model::synth_data::SynthSpec {
+        let d = crate::model::synth_data::SynthSpec::training(seed);
+        crate::model::synth_data::SynthSpec {
+            families: self.synth_family.map_or(d.families, |f| f.to_string()),
+            sensors: self.synth_sensor.map_or(d.sensors, |s| s.to_string()),
+            hfov_range_deg: self.synth_hfov.unwrap_or(d.hfov_range_deg),
+            frames_per_epoch: self.synth_epoch.unwrap_or(d.frames_per_epoch),
+            test_frames: self.synth_test_frames.unwrap_or(d.test_frames),
+            render_scale: self.synth_render_scale.unwrap_or(d.render_scale),
+            share: match (self.synth_share, with_logs) {
+                (Some(s), _) => s,
+                (None, true) => 0.5,
+                (None, false) => 1.0,
+            },
+            ..d
+        }
+    }
 }
 
 /// `--rerun-save`/`--rerun-connect` of `dce train`: loss curves on the `step` timeline under
@@ -558,22 +619,41 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                     init_output_bias: init.is_none() && recipe_of(args).init_output_bias,
                     ..recipe_of(args)
                 },
+                synth: args.synth.given().then(|| {
+                    args.synth
+                        .spec(args.seed.unwrap_or(0), !args.data.is_empty())
+                }),
             }
         }
     };
+    if let (Some(t), true) = (&trainer, args.synth.given()) {
+        let asked = args.synth.spec(t.config().seed, !args.data.is_empty());
+        if t.config().synth.as_ref() != Some(&asked) {
+            anyhow::bail!(
+                "--synth flags ({asked:?}) differ from the checkpoint's synthetic data ({:?}): a resumed run keeps its \
+                 settings; leave the --synth flags out to continue as it was",
+                t.config().synth
+            );
+        }
+    }
     let preset = Preset::parse(&config.preset).map_err(anyhow::Error::msg)?;
-    let data = TrainingSet::open(
-        &args.data,
-        DataOptions {
-            read: crate::log::ReadOptions {
-                limits: config.limits,
-                ..args.read.to_options(ctx)?
-            },
-            kind: config.kind,
-            test_fraction: config.test_fraction,
-            resize_to: Some(preset.size()),
+    let data_options = DataOptions {
+        read: crate::log::ReadOptions {
+            limits: config.limits,
+            ..args.read.to_options(ctx)?
         },
-    )
+        kind: config.kind,
+        test_fraction: config.test_fraction,
+        resize_to: Some(preset.size()),
+    };
+    let data = if args.data.is_empty() {
+        if config.synth.is_none() {
+            anyhow::bail!("no training logs given, and the checkpoint's run had no --synth data");
+        }
+        TrainingSet::without_logs(data_options)
+    } else {
+        TrainingSet::open(&args.data, data_options)
+    }
     .context("opening the training data")?;
     data.check_test_fraction(args.test_fraction)?;
     if config.kind == ModelKind::Dce {
@@ -619,12 +699,29 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 args.robot_radius.unwrap_or_default()
             ),
             Some(r) => config.robot_radius_m = Some(r),
-            None if args.robot_radius.is_none() && !settled => {
+            None if args.robot_radius.is_none() && !settled && !data.sources().is_empty() => {
                 ctx.say("note: the logs do not say their robot radius (no dce.collision record); recording 0.2 m (--robot-radius)")
             }
             None => {}
         }
     }
+    let data = match &config.synth {
+        Some(spec) => {
+            if data.collision_method()?.as_deref() == Some("paper") {
+                anyhow::bail!(
+                    "the logs' collision images were made with --method paper; synthetic pairs are exact: \
+                     mix them only with logs made with the exact method"
+                );
+            }
+            if config.kind == ModelKind::Dce {
+                config.collision_method = Some("exact".into());
+                config.robot_radius_m = config.robot_radius_m.or(Some(0.2));
+            }
+            data.with_synth(spec.clone(), config.robot_radius_m)
+                .context("setting up the synthetic training data")?
+        }
+        None => data,
+    };
     let mut trainer = match trainer.take() {
         Some(t) => t,
         None => {
@@ -680,11 +777,24 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let arch = trainer.architecture().clone();
     let (w, h) = preset.size();
     ctx.say(format!(
-        "training a {} ({} parameters, latent {}, input {w}x{h}) on {} log(s), {} on {}{}",
+        "training a {} ({} parameters, latent {}, input {w}x{h}) on {}, {} on {}{}",
         config.kind,
         arch.parameter_count(),
         config.latent,
-        data.sources().len(),
+        match data.synth_spec() {
+            None => format!("{} log(s)", data.sources().len()),
+            Some(s) if data.sources().is_empty() => format!(
+                "fresh synthetic frames ({}; sensors {}; {}-{} deg)",
+                s.families, s.sensors, s.hfov_range_deg.0, s.hfov_range_deg.1
+            ),
+            Some(s) => format!(
+                "{} log(s) and {:.0} % fresh synthetic frames ({}; sensors {})",
+                data.sources().len(),
+                s.share * 100.0,
+                s.families,
+                s.sensors
+            ),
+        },
         if trainer.state().step > 0 {
             format!(
                 "resuming at step {} (epoch {})",

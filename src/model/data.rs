@@ -20,11 +20,12 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use sha2::{Digest, Sha256};
 
 use super::rng::Rng;
+use super::synth_data::{self, SynthSource, SynthSpec, SynthStream};
 use super::ModelKind;
 use crate::log::{FrameItem, Log, ReadOptions};
 use crate::{DepthImage, Error, Intrinsics, Result};
@@ -347,6 +348,8 @@ pub struct TrainingSet {
     opts: DataOptions,
     fingerprint: String,
     stats: Mutex<ReadStats>,
+    /// Fresh procedural pairs mixed into training ([`TrainingSet::with_synth`]).
+    synth: Option<Arc<SynthSource>>,
 }
 
 /// The collision topic of a depth topic.
@@ -368,6 +371,15 @@ impl TrainingSet {
         if paths.is_empty() {
             return Err(Error::usage("no training logs given"));
         }
+        Self::open_expanded(paths, opts)
+    }
+
+    /// A set with no logs, for synthetic data only ([`TrainingSet::with_synth`]).
+    pub fn without_logs(opts: DataOptions) -> Result<Self> {
+        Self::open_expanded(Vec::new(), opts)
+    }
+
+    fn open_expanded(paths: Vec<PathBuf>, opts: DataOptions) -> Result<Self> {
         let mut sources = Vec::new();
         for path in paths {
             let log = Log::open(&path)?;
@@ -422,7 +434,46 @@ impl TrainingSet {
             opts,
             fingerprint,
             stats: Mutex::new(ReadStats::default()),
+            synth: None,
         })
+    }
+
+    /// Mixes fresh synthetic pairs of `spec` into training (and its held-out synthetic test
+    /// pairs into the test split), at the set's resize size, with collision images for
+    /// `robot_radius_m` (a DCE). The fingerprint then covers the spec too.
+    pub fn with_synth(mut self, spec: SynthSpec, robot_radius_m: Option<f32>) -> Result<Self> {
+        let size = self.opts.resize_to.ok_or_else(|| {
+            Error::usage("synthetic training data needs the network's input size")
+        })?;
+        let mut spec = spec;
+        if self.sources.is_empty() {
+            spec.share = 1.0;
+        } else if spec.share >= 1.0 {
+            return Err(Error::usage(
+                "--synth-share 1 with logs given: the logs would never be read; give a share below 1",
+            ));
+        }
+        let radius = (self.opts.kind == ModelKind::Dce).then_some(robot_radius_m.unwrap_or(0.2));
+        let source = SynthSource::new(spec, size, radius, self.opts.read.limits)?;
+        let mut h = Sha256::new();
+        h.update(b"dce-training-data-synth-1");
+        h.update(self.fingerprint.as_bytes());
+        h.update(
+            serde_json::to_string(source.spec())
+                .unwrap_or_default()
+                .as_bytes(),
+        );
+        h.update(radius.unwrap_or(0.0).to_le_bytes());
+        h.update(size.0.to_le_bytes());
+        h.update(size.1.to_le_bytes());
+        self.fingerprint = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+        self.synth = Some(Arc::new(source));
+        Ok(self)
+    }
+
+    /// The synthetic part's spec, if any.
+    pub fn synth_spec(&self) -> Option<&SynthSpec> {
+        self.synth.as_deref().map(SynthSource::spec)
     }
 
     pub fn sources(&self) -> &[Source] {
@@ -588,13 +639,21 @@ impl TrainingSet {
     /// Training pairs per epoch where every source is a dataset with a stored split (the frames
     /// it marks as training); `None` otherwise (known only once an epoch has been read).
     pub fn stored_train_pairs(&self) -> Option<u64> {
+        if let Some(spec) = self.synth_spec() {
+            if self.sources.is_empty() {
+                return Some(spec.frames_per_epoch);
+            }
+        }
         let mut n = 0u64;
         for s in &self.sources {
             let split = s.stored_split.as_ref()?;
             let per_topic = split.test_at.values().filter(|&&test| !test).count() as u64;
             n += per_topic;
         }
-        Some(n)
+        Some(match self.synth_spec() {
+            Some(spec) => n + synth_data::synth_before(n, spec.share),
+            None => n,
+        })
     }
 
     /// What reading has gone past so far.
@@ -793,8 +852,16 @@ impl TrainingSet {
         Ok(out)
     }
 
-    /// The pairs of `split` (`None`: all), in file order.
+    /// The pairs of `split` (`None`: all), in file order; then, with synthetic data, its
+    /// held-out test pairs (for `Test` and `None`) or the first epoch's training pairs (`Train`).
     pub fn pairs(&self, split: Option<Split>) -> Pairs<'_> {
+        let synth = self.synth.as_ref().map(|s| match split {
+            Some(Split::Train) => SynthTail::Train(
+                SynthStream::new(Arc::clone(s), synth_data::epoch_start(0)),
+                s.spec().frames_per_epoch,
+            ),
+            _ => SynthTail::Test(0),
+        });
         Pairs {
             set: self,
             units: self.units(),
@@ -802,7 +869,65 @@ impl TrainingSet {
             queue: std::collections::VecDeque::new(),
             split,
             failed: false,
+            synth,
         }
+    }
+
+    /// [`TrainingSet::shuffled`], from its `skip`-th pair on, with the synthetic pairs mixed in
+    /// (for `Train`): what one training epoch reads. A synthetic pair is skipped without being
+    /// made.
+    pub fn epoch_pairs(
+        &self,
+        split: Split,
+        seed: u64,
+        epoch: u64,
+        buffer: usize,
+        skip: u64,
+    ) -> Box<dyn Iterator<Item = Result<Pair>> + '_> {
+        let synth = match (&self.synth, split) {
+            (Some(s), Split::Train) => s,
+            _ => return Box::new(skip_pairs(self.shuffled(split, seed, epoch, buffer), skip)),
+        };
+        let share = synth.spec().share;
+        let has_logs = !self.sources.is_empty();
+        // How many of the first `skip` pairs were log pairs and how many synthetic.
+        let (mut log_skip, mut synth_skip) = (0u64, 0u64);
+        if has_logs {
+            for _ in 0..skip {
+                if synth_skip < synth_data::synth_before(log_skip, share) {
+                    synth_skip += 1;
+                } else {
+                    log_skip += 1;
+                }
+            }
+        } else {
+            synth_skip = skip;
+        }
+        let logs = has_logs.then(|| self.shuffled(split, seed, epoch, buffer));
+        let mut logs = logs.map(|l| skip_pairs(l, log_skip));
+        let mut stream = SynthStream::new(
+            Arc::clone(synth),
+            synth_data::epoch_start(epoch) + synth_skip,
+        );
+        let limit = synth.spec().frames_per_epoch;
+        let (mut log_n, mut synth_n) = (log_skip, synth_skip);
+        Box::new(std::iter::from_fn(move || match logs.as_mut() {
+            None => (synth_n < limit).then(|| {
+                synth_n += 1;
+                Ok(stream.next_pair())
+            }),
+            Some(logs) => {
+                if synth_n < synth_data::synth_before(log_n, share) {
+                    synth_n += 1;
+                    return Some(Ok(stream.next_pair()));
+                }
+                let next = logs.next();
+                if next.is_some() {
+                    log_n += 1;
+                }
+                next
+            }
+        }))
     }
 
     /// The pairs of `split` for one epoch, in an order drawn from `seed` and `epoch`: units in a
@@ -823,6 +948,22 @@ impl TrainingSet {
     }
 }
 
+/// `pairs` without its first `n` good pairs; an error is passed on, not skipped.
+fn skip_pairs<'a>(
+    mut pairs: impl Iterator<Item = Result<Pair>> + 'a,
+    n: u64,
+) -> impl Iterator<Item = Result<Pair>> + 'a {
+    let mut left = n;
+    std::iter::from_fn(move || loop {
+        let item = pairs.next()?;
+        if left > 0 && item.is_ok() {
+            left -= 1;
+            continue;
+        }
+        return Some(item);
+    })
+}
+
 /// See [`TrainingSet::pairs`].
 pub struct Pairs<'a> {
     set: &'a TrainingSet,
@@ -831,6 +972,14 @@ pub struct Pairs<'a> {
     queue: std::collections::VecDeque<Pair>,
     split: Option<Split>,
     failed: bool,
+    synth: Option<SynthTail>,
+}
+
+/// The synthetic pairs after the logs' ones: the next test pair's index, or a training stream
+/// and how many pairs are left of it.
+enum SynthTail {
+    Test(usize),
+    Train(SynthStream, u64),
 }
 
 impl Iterator for Pairs<'_> {
@@ -843,7 +992,24 @@ impl Iterator for Pairs<'_> {
             if let Some(p) = self.queue.pop_front() {
                 return Some(Ok(p));
             }
-            let unit = *self.units.get(self.next)?;
+            if self.next >= self.units.len() {
+                let synth = self.set.synth.as_deref()?;
+                return match self.synth.as_mut()? {
+                    SynthTail::Test(i) => {
+                        let p = synth.test_pairs().get(*i)?.clone();
+                        *i += 1;
+                        Some(Ok(p))
+                    }
+                    SynthTail::Train(stream, left) => {
+                        if *left == 0 {
+                            return None;
+                        }
+                        *left -= 1;
+                        Some(Ok(stream.next_pair()))
+                    }
+                };
+            }
+            let unit = self.units[self.next];
             self.next += 1;
             match self.set.read_unit(unit) {
                 Ok(pairs) => self.queue.extend(

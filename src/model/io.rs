@@ -28,6 +28,8 @@ pub const CALIBRATION_KEY: &str = "dce.calibration";
 pub const TRAINING_LOGS_KEY: &str = "dce.training_logs";
 /// Header key of the id of the model a fine-tuned model started from (`dce train --init`).
 pub const INIT_MODEL_KEY: &str = "dce.init_model";
+/// Header key of the synthetic training data a model saw (JSON, [`super::synth_data::SynthSpec`]).
+pub const SYNTH_KEY: &str = "dce.synth";
 /// Header key of a checkpoint's training state (JSON).
 pub const CHECKPOINT_KEY: &str = "dce.checkpoint";
 
@@ -202,7 +204,7 @@ impl ModelFile {
                     .ok_or_else(|| model_err(&self.path, format!("tensor {} is missing", s.name)))
             })
             .collect::<Result<Vec<_>>>()?;
-        let provenance: BTreeMap<String, String> = [TRAINING_LOGS_KEY, INIT_MODEL_KEY]
+        let provenance: BTreeMap<String, String> = [TRAINING_LOGS_KEY, INIT_MODEL_KEY, SYNTH_KEY]
             .into_iter()
             .filter_map(|key| self.header.get_key_value(key))
             .map(|(k, v)| (k.clone(), v.clone()))

@@ -25,6 +25,7 @@ pub mod io;
 pub mod network;
 pub mod pth;
 pub mod rng;
+pub mod synth_data;
 pub mod train;
 
 pub use arch::Architecture;

@@ -50,6 +50,9 @@ pub struct TrainConfig {
     /// [`Recipe::authors`] (what those runs did).
     #[serde(default = "Recipe::authors")]
     pub recipe: Recipe,
+    /// Fresh synthetic pairs mixed into the training stream (`dce train --synth`).
+    #[serde(default)]
+    pub synth: Option<super::synth_data::SynthSpec>,
 }
 
 /// How the learning rate moves over a run.
@@ -651,6 +654,12 @@ impl Trainer {
         if let Some(id) = &self.state.init_model {
             h.insert(io::INIT_MODEL_KEY.to_string(), id.clone());
         }
+        if let Some(spec) = &self.config.synth {
+            h.insert(
+                io::SYNTH_KEY.to_string(),
+                serde_json::to_string(spec).unwrap_or_default(),
+            );
+        }
         h
     }
 
@@ -922,14 +931,19 @@ impl Trainer {
                 let (tx, rx) = mpsc::sync_channel::<Result<Batch>>(2);
                 let config = self.config.clone();
                 scope.spawn(move || {
-                    let mut position = 0u64;
                     let mut batch = Batch {
                         inputs: Vec::new(),
                         targets: Vec::new(),
                     };
-                    for item in
-                        data.shuffled(Split::Train, config.seed, epoch, config.shuffle_buffer)
-                    {
+                    // A resumed epoch continues at the pair after the checkpoint's.
+                    let mut position = skip;
+                    for item in data.epoch_pairs(
+                        Split::Train,
+                        config.seed,
+                        epoch,
+                        config.shuffle_buffer,
+                        skip,
+                    ) {
                         let pair = match item {
                             Ok(p) => p,
                             Err(e) => {
@@ -938,9 +952,6 @@ impl Trainer {
                             }
                         };
                         position += 1;
-                        if position <= skip {
-                            continue;
-                        }
                         let (x, t) = prepare(&config, pair, epoch, position - 1);
                         batch.inputs.push(x);
                         batch.targets.push(t);
