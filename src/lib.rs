@@ -7,6 +7,7 @@
 //!   are the math and know nothing about logs.
 //! - [`commands`] holds one module per subcommand; [`cli`] their arguments.
 
+pub mod audit;
 pub mod bag;
 pub mod baselines;
 pub mod bench_util;

@@ -253,3 +253,138 @@ fn a_log_made_for_another_robot_gets_a_note() {
     assert_eq!(code, 0, "{err}");
     assert!(!err.contains("note:"), "{err}");
 }
+
+/// A synthetic log of `family` at the small preset's 240x135 with its exact collision images.
+fn synth_log(dir: &Path, name: &str, family: &str, seed: &str, frames: &str) -> std::path::PathBuf {
+    let raw = dir.join(format!("{name}-raw.mcap"));
+    let out = dir.join(format!("{name}.mcap"));
+    let (code, _, err) = dce(&[
+        "synth",
+        s(&raw),
+        "--frames",
+        frames,
+        "--width",
+        "240",
+        "--height",
+        "135",
+        "--seed",
+        seed,
+        "--family",
+        family,
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = dce(&["collide", s(&raw), s(&out), "--robot-radius", "0.2", "-q"]);
+    assert_eq!(code, 0, "{err}");
+    out
+}
+
+#[test]
+fn the_audit_flags_a_shifted_log_and_stays_quiet_on_an_exchangeable_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    // The shipped DCE (a trained model: an untrained one's margins are the whole range),
+    // calibrated on indoor scenes, audited on other indoor scenes and on a forest, where it
+    // misses thin branches (measured with this seed: 7 % against alpha 10 %, and 23 %).
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64.safetensors");
+    let cal = synth_log(dir.path(), "cal", "indoor", "1", "64");
+    let same = synth_log(dir.path(), "same", "indoor", "2", "48");
+    let shifted = synth_log(dir.path(), "shifted", "forest", "3", "48");
+    let (code, _, err) = dce(&[
+        "calibrate",
+        s(&shipped),
+        s(&cal),
+        "-o",
+        s(&p("cal.safetensors")),
+        "--alpha",
+        "0.1",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let audit = |log: &Path, out: &str| {
+        let (code, stdout, err) = dce(&[
+            "encode",
+            s(log),
+            s(&p(out)),
+            "--model",
+            s(&p("cal.safetensors")),
+            "--conservative",
+            "--audit",
+            "--json",
+        ]);
+        assert_eq!(code, 0, "{err}");
+        let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        (v["audit"].clone(), err)
+    };
+    let (quiet, said) = audit(&same, "same-enc.mcap");
+    assert_eq!(quiet["verdict"]["verdict"], "holds", "{quiet}\n{said}");
+    assert!(!said.contains("warning"), "{said}");
+    assert_eq!(quiet["frames"], 48);
+    let (loud, said) = audit(&shifted, "shifted-enc.mcap");
+    assert_eq!(loud["verdict"]["verdict"], "exceeded", "{loud}\n{said}");
+    assert!(
+        loud["conservative_over_5cm"].as_f64().unwrap() > 0.1,
+        "{loud}"
+    );
+    assert!(
+        said.contains("warning") && said.contains("do not hold") && said.contains("dce calibrate"),
+        "{said}"
+    );
+    assert!(said.contains("shifted.mcap"), "{said}");
+
+    // One audit record per frame on <T>/audit, JSON with the frame's stamp.
+    let msgs = messages(&p("shifted-enc.mcap"));
+    let records = &msgs["/camera/depth/image_raw/audit"];
+    assert_eq!(records.len(), 48);
+    assert_eq!(records[0].2, "dce.CollisionAudit");
+    let first: serde_json::Value = serde_json::from_slice(&records[0].1).unwrap();
+    for key in [
+        "timestamp",
+        "frame_id",
+        "model_id",
+        "reconstruction",
+        "conservative",
+        "band_edges_m",
+    ] {
+        assert!(first.get(key).is_some(), "{key} missing: {first}");
+    }
+    assert!((first["alpha"].as_f64().unwrap() - 0.1).abs() < 1e-12);
+    // The per-frame rates are the summary's: their mean is the conservative over-claim.
+    let mean = records
+        .iter()
+        .map(|r| {
+            serde_json::from_slice::<serde_json::Value>(&r.1).unwrap()["conservative"]["over_5cm"]
+                .as_f64()
+                .unwrap()
+        })
+        .sum::<f64>()
+        / 48.0;
+    assert!((mean - loud["conservative_over_5cm"].as_f64().unwrap()).abs() < 1e-9);
+
+    // A VAE cannot be audited against collision images; without margins nothing is promised.
+    write_model(&p("m.safetensors"), ModelKind::Dce, 64, 48, 8);
+    write_model(&p("vae.safetensors"), ModelKind::Vae, 64, 48, 8);
+    let (code, _, err) = dce(&[
+        "encode",
+        s(&same),
+        s(&p("v.mcap")),
+        "--model",
+        s(&p("vae.safetensors")),
+        "--audit",
+    ]);
+    assert_ne!(code, 0);
+    assert!(err.contains("--audit") && err.contains("vae"), "{err}");
+    let (code, stdout, err) = dce(&[
+        "encode",
+        s(&same),
+        s(&p("r.mcap")),
+        "--model",
+        s(&p("m.safetensors")),
+        "--audit",
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(v["audit"]["verdict"]["verdict"], "no_promise");
+    assert!(v["audit"]["reconstruction_over_5cm"].as_f64().is_some());
+}

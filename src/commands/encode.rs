@@ -19,6 +19,8 @@ use crate::RangeLimits;
 
 /// The channel suffix of a calibrated DCE's conservative reconstruction.
 pub const CONSERVATIVE_SUFFIX: &str = "collision_conservative";
+/// The channel suffix of `--audit`'s per-frame records.
+pub const AUDIT_SUFFIX: &str = "audit";
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct Args {
@@ -36,6 +38,12 @@ pub struct Args {
     /// margins stored by `dce calibrate` (over-claims at most its alpha per distance band).
     #[arg(long, conflicts_with = "no_recon")]
     pub conservative: bool,
+    /// Check every frame against its exact collision image (computed from the frame itself, no
+    /// labels needed): the over-claim of the reconstruction (and with --conservative of the
+    /// conservative image) per frame on `<T>/audit` (dce.CollisionAudit, JSON), in the summary and
+    /// --json, and a warning naming the bands when the model's promised rate does not hold here.
+    #[arg(long, conflicts_with = "no_recon")]
+    pub audit: bool,
     /// Encode on the CPU even when dce was built with CUDA and a GPU is there.
     #[arg(long)]
     pub cpu: bool,
@@ -68,6 +76,9 @@ pub struct EncodeSummary {
     pub seconds: f64,
     pub ms_per_frame: f64,
     pub lost: Vec<String>,
+    /// With --audit: the log's over-claim against the exact collision images, and the verdict.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub audit: Option<crate::audit::LogAudit>,
 }
 
 /// One log, or with a folder (prefix) as input every log under it ([`super::batch`]).
@@ -158,6 +169,21 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
             args.model.display()
         ),
     };
+    if args.audit && meta.kind != crate::model::ModelKind::Dce {
+        anyhow::bail!(
+            "--audit: {} is a {}; the audit checks a DCE's collision reconstruction against the exact collision image",
+            args.model.display(),
+            meta.kind
+        );
+    }
+    let robot = crate::collision::RobotShape::cube(meta.robot_radius_m.unwrap_or(0.2))?;
+    let band_edges: Vec<f32> = match &calibration {
+        Some(c) => c.band_edges_m.clone(),
+        None => crate::audit::DEFAULT_BAND_EDGES_M.to_vec(),
+    };
+    // (log time, topic, audit) of every frame, in whatever order the workers finish.
+    let audits: std::sync::Mutex<Vec<(u64, String, crate::audit::FrameAudit)>> =
+        std::sync::Mutex::new(Vec::new());
     let recon_suffix = meta.kind.reconstruction_suffix().to_string();
     let model_id = model.id().to_string();
     let with_recon = !args.no_recon;
@@ -204,18 +230,61 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
                 model.input_size(),
                 (frame.image.width, frame.image.height),
             );
+            let conservative = calibration.as_ref().map(|c| {
+                resize_nearest(
+                    &c.conservative(&e.reconstruction_m, model.input_size().0 as usize),
+                    model.input_size(),
+                    (frame.image.width, frame.image.height),
+                )
+            });
+            if args.audit {
+                let truth = crate::collision::collision_image(
+                    &frame.image,
+                    &frame.intrinsics,
+                    &robot,
+                    crate::collision::CollisionMethod::Exact,
+                    meta.limits,
+                );
+                let audit = crate::audit::FrameAudit {
+                    reconstruction: crate::audit::OverClaim::of(
+                        &metres,
+                        &truth.depth_m,
+                        &band_edges,
+                    ),
+                    conservative: conservative
+                        .as_ref()
+                        .map(|c| crate::audit::OverClaim::of(c, &truth.depth_m, &band_edges)),
+                };
+                let mut fields = serde_json::Map::new();
+                fields.insert("model_id".into(), model_id.clone().into());
+                fields.insert("robot_radius_m".into(), robot.half_size_m().into());
+                fields.insert("band_edges_m".into(), serde_json::json!(band_edges));
+                fields.insert(
+                    "alpha".into(),
+                    serde_json::json!(calibration.as_ref().map(|c| c.alpha)),
+                );
+                fields.insert(
+                    "reconstruction".into(),
+                    serde_json::json!(audit.reconstruction),
+                );
+                fields.insert("conservative".into(), serde_json::json!(audit.conservative));
+                out.push(Derived::Record {
+                    suffix: AUDIT_SUFFIX.into(),
+                    kind: crate::msg::SchemaKind::Audit,
+                    fields,
+                });
+                if let Ok(mut all) = audits.lock() {
+                    all.push((frame.log_time_ns, frame.topic.clone(), audit));
+                }
+            }
             out.push(Derived::Image {
                 suffix: recon_suffix.clone(),
                 metres,
             });
-            if let Some(c) = &calibration {
+            if let Some(c) = conservative {
                 out.push(Derived::Image {
                     suffix: CONSERVATIVE_SUFFIX.into(),
-                    metres: resize_nearest(
-                        &c.conservative(&e.reconstruction_m, model.input_size().0 as usize),
-                        model.input_size(),
-                        (frame.image.width, frame.image.height),
-                    ),
+                    metres: c,
                 });
             }
         } else {
@@ -312,6 +381,12 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
         }
     }
     let seconds = started.elapsed().as_secs_f64();
+    let audit = args.audit.then(|| {
+        let mut all = audits.into_inner().unwrap_or_default();
+        all.sort_by(|a, b| (a.0, &a.1).cmp(&(b.0, &b.1)));
+        let frames: Vec<_> = all.into_iter().map(|(_, _, a)| a).collect();
+        crate::audit::LogAudit::of(&frames, calibration.as_ref().map(|c| c.alpha), &band_edges)
+    });
     let out = EncodeSummary {
         input: args.input.clone(),
         output: args.output.clone(),
@@ -329,6 +404,7 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
             0.0
         },
         lost: summary.lost.clone(),
+        audit,
     };
     ctx.say(format!(
         "{} -> {}: {} frames encoded with {} model {} (latent {}, {}), {} messages added, {:.1} s ({:.1} ms/frame)",
@@ -343,6 +419,9 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
         seconds,
         out.ms_per_frame
     ));
+    if let Some(a) = &out.audit {
+        say_audit(ctx, args, a);
+    }
     for (topic, t, reason) in summary.skipped.iter().take(5) {
         ctx.say(format!("skipped: {topic} at {t} ns: {reason}"));
     }
@@ -358,4 +437,60 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
         },
         value,
     ))
+}
+
+/// The audit in words: the rates reached and, when a calibrated model's promise does not hold
+/// on this log, which bands and what to run.
+fn say_audit(ctx: &Context, args: &Args, a: &crate::audit::LogAudit) {
+    use crate::audit::Verdict;
+    let pct = |v: f64| format!("{:.1} %", v * 100.0);
+    ctx.say(format!(
+        "audit of {} against its exact collision images ({} frames): the reconstruction claims free space that is not \
+         there on {} of pixels by > 5 cm (95th percentile of frames {}), {} by > 0.5 m",
+        args.input.display(),
+        a.frames,
+        pct(a.reconstruction_over_5cm),
+        pct(a.reconstruction_over_5cm_p95),
+        pct(a.reconstruction_over_50cm)
+    ));
+    if let (Some(c), Some(alpha)) = (a.conservative_over_5cm, a.alpha) {
+        ctx.say(format!(
+            "audit: the conservative image over-claims on {} of pixels by > 5 cm (+- {} over blocks of {} frames; \
+             95th percentile of frames {}); the model promises at most {}",
+            pct(c),
+            pct(a.conservative_standard_error.unwrap_or(0.0)),
+            crate::audit::BLOCK_FRAMES,
+            pct(a.conservative_over_5cm_p95.unwrap_or(0.0)),
+            pct(alpha)
+        ));
+    }
+    match &a.verdict {
+        Verdict::Exceeded { z, bands } => {
+            let bands: Vec<String> = bands
+                .iter()
+                .map(|&b| format!("{} ({})", a.band_name(b), pct(a.conservative_band_over_5cm[b])))
+                .collect();
+            ctx.warn(format!(
+                "warning: {}: the margins of {} do not hold on this log: over-claim {} against alpha {}, {:.1} standard \
+                 errors above it{}. This log is unlike the calibration logs; recalibrate on logs like it: \
+                 dce calibrate {} LOGS_LIKE_THIS -o CALIBRATED.safetensors",
+                args.input.display(),
+                args.model.display(),
+                pct(a.conservative_over_5cm.unwrap_or(0.0)),
+                pct(a.alpha.unwrap_or(0.0)),
+                z,
+                if bands.is_empty() {
+                    String::new()
+                } else {
+                    format!(", in bands {}", bands.join(", "))
+                },
+                args.model.display()
+            ));
+        }
+        Verdict::TooFewFrames { blocks } => ctx.say(format!(
+            "audit: {blocks} block(s) of {} frames are too few to judge whether the margins hold here",
+            crate::audit::BLOCK_FRAMES
+        )),
+        Verdict::Holds { .. } | Verdict::NoPromise => {}
+    }
 }

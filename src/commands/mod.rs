@@ -80,6 +80,11 @@ impl Context {
             eprintln!("{}", text.as_ref());
         }
     }
+
+    /// A warning on stderr, even with `--quiet`: something the user must not miss.
+    pub fn warn(&self, text: impl AsRef<str>) {
+        eprintln!("{}", text.as_ref());
+    }
 }
 
 /// How a command that did not fail ended.

@@ -172,6 +172,12 @@ pub enum Derived {
         mean: Vec<f32>,
         log_variance: Vec<f32>,
     },
+    /// A JSON record (an object) of `kind`; the frame's `timestamp` and `frame_id` are added.
+    Record {
+        suffix: String,
+        kind: crate::msg::SchemaKind,
+        fields: serde_json::Map<String, serde_json::Value>,
+    },
 }
 
 /// What a rewrite did.

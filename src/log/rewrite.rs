@@ -433,6 +433,21 @@ fn process(
                     msg::encode_latent(plan.family, &latent),
                 ));
             }
+            Derived::Record {
+                suffix,
+                kind,
+                mut fields,
+            } => {
+                let h = &frame.header;
+                fields.insert(
+                    "timestamp".into(),
+                    serde_json::json!({ "sec": h.stamp_sec, "nsec": h.stamp_nsec }),
+                );
+                fields.insert("frame_id".into(), h.frame_id.clone().into());
+                let bytes = serde_json::to_vec(&fields)
+                    .map_err(|e| at(format!("derived record {suffix}: {e}")))?;
+                out.push((suffix, kind, bytes));
+            }
         }
     }
     Ok(Outcome::Added(out))

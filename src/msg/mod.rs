@@ -127,6 +127,8 @@ pub enum SchemaKind {
     Image,
     CameraInfo,
     Latent,
+    /// `dce encode --audit`'s per-frame record (JSON in every family).
+    Audit,
 }
 
 /// The family of an image channel, from its schema name and message encoding; `None` when the

@@ -20,6 +20,7 @@ const PROTOBUF_CAMERA_CALIBRATION: &[u8] = schema_file!("protobuf/foxglove.Camer
 const JSON_RAW_IMAGE: &[u8] = schema_file!("jsonschema/foxglove.RawImage.json");
 const JSON_CAMERA_CALIBRATION: &[u8] = schema_file!("jsonschema/foxglove.CameraCalibration.json");
 const JSON_LATENT: &[u8] = schema_file!("jsonschema/dce.Latent.json");
+const JSON_AUDIT: &[u8] = schema_file!("jsonschema/dce.CollisionAudit.json");
 
 /// The schema record for an output channel of `kind` in `family`:
 /// `(schema name, schema encoding, schema data)`. Latent codes of Foxglove logs are JSON in both
@@ -50,6 +51,8 @@ pub fn schema_for(
             JSON_CAMERA_CALIBRATION,
         ),
         (FoxgloveProtobuf | FoxgloveJson, Latent) => ("dce.Latent", "jsonschema", JSON_LATENT),
+        // A record for plots, not a ROS message: JSON in every family.
+        (_, Audit) => ("dce.CollisionAudit", "jsonschema", JSON_AUDIT),
     }
 }
 
@@ -57,6 +60,7 @@ pub fn schema_for(
 /// [`super::encode_camera_info`] and [`super::encode_latent`] write for `family` and `kind`.
 pub fn message_encoding(family: ImageFamily, kind: SchemaKind) -> &'static str {
     match (family, kind) {
+        (_, SchemaKind::Audit) => "json",
         (ImageFamily::Ros2Cdr, _) => "cdr",
         (ImageFamily::Ros1, _) => "ros1",
         (ImageFamily::FoxgloveProtobuf, SchemaKind::Latent) => "json",
