@@ -78,6 +78,10 @@ pub struct ErrorSums {
     pub large_over_claims: u64,
     pub band_pixels: [u64; 3],
     pub band_sum_abs_m: [f64; 3],
+    /// Each frame's own over-claim rate (> [`OVER_CLAIM_MARGIN_M`]), for the spread over frames
+    /// (a robot lives frame by frame); frames without a valid pixel are left out.
+    #[serde(default)]
+    pub frame_over_claims: Vec<f32>,
 }
 
 /// What [`ErrorSums`] amount to; `None` where no pixel counted.
@@ -98,6 +102,9 @@ pub struct ErrorSummary {
     pub mae_by_band_m: BTreeMap<String, Option<f64>>,
     /// Band name to how many valid pixels fell in it.
     pub band_pixels: BTreeMap<String, u64>,
+    /// 95th percentile over frames of each frame's over-claim rate (> 5 cm).
+    #[serde(default)]
+    pub over_claim_frame_p95: Option<f64>,
 }
 
 impl ErrorSums {
@@ -114,6 +121,7 @@ impl ErrorSums {
             large_over_claims: 0,
             band_pixels: [0; 3],
             band_sum_abs_m: [0.0; 3],
+            frame_over_claims: Vec::new(),
         }
     }
 
@@ -127,6 +135,7 @@ impl ErrorSums {
             )));
         }
         let mut image_sse_m2 = 0.0f64;
+        let (valid_before, over_before) = (self.valid_pixels, self.over_claims);
         for (&p, &t) in prediction_m.iter().zip(truth_m) {
             if !(t.is_finite() && t > 0.0) {
                 continue;
@@ -152,6 +161,11 @@ impl ErrorSums {
             let b = band_of(t);
             self.band_pixels[b] += 1;
             self.band_sum_abs_m[b] += abs;
+        }
+        let valid = self.valid_pixels - valid_before;
+        if valid > 0 {
+            self.frame_over_claims
+                .push(((self.over_claims - over_before) as f64 / valid as f64) as f32);
         }
         self.sum_squared_m2 += image_sse_m2;
         let scale = self.max_range_m as f64;
@@ -179,6 +193,8 @@ impl ErrorSums {
             self.band_pixels[b] += other.band_pixels[b];
             self.band_sum_abs_m[b] += other.band_sum_abs_m[b];
         }
+        self.frame_over_claims
+            .extend_from_slice(&other.frame_over_claims);
         Ok(())
     }
 
@@ -212,6 +228,10 @@ impl ErrorSums {
                 .enumerate()
                 .map(|(b, band)| (band.name.to_string(), self.band_pixels[b]))
                 .collect(),
+            over_claim_frame_p95: (!self.frame_over_claims.is_empty()).then(|| {
+                let rates: Vec<f64> = self.frame_over_claims.iter().map(|r| *r as f64).collect();
+                crate::audit::quantile(&rates, 0.95)
+            }),
         }
     }
 }
@@ -236,6 +256,29 @@ mod tests {
         assert_eq!(band_of(5.0), 2);
         assert_eq!(band_of(10.0), 2);
         assert_eq!(band_of(25.0), 2);
+    }
+
+    #[test]
+    fn the_spread_over_frames_is_kept_through_merges() {
+        let mut a = ErrorSums::new(10.0);
+        let mut b = ErrorSums::new(10.0);
+        // 19 frames that never over-claim, one that over-claims on half its pixels.
+        for _ in 0..19 {
+            a.add_image(&[1.0, 2.0], &[1.0, 2.0]).unwrap();
+        }
+        b.add_image(&[1.5, 2.0], &[1.0, 2.0]).unwrap();
+        b.add_image(&[1.5], &[0.0]).unwrap();
+        a.merge(&b).unwrap();
+        let s = a.summary();
+        assert_eq!(
+            a.frame_over_claims.len(),
+            20,
+            "the frame without valid pixels is left out"
+        );
+        assert_eq!(s.over_claim_frame_p95, Some(0.0));
+        a.add_image(&[1.5, 2.5], &[1.0, 2.0]).unwrap();
+        assert_eq!(a.summary().over_claim_frame_p95, Some(0.5));
+        assert_eq!(ErrorSums::new(10.0).summary().over_claim_frame_p95, None);
     }
 
     #[test]

@@ -111,6 +111,9 @@ pub struct Row {
     /// The same beyond 0.5 m.
     #[serde(default)]
     pub over_claim_0_5m: Option<f64>,
+    /// 95th percentile over frames of each frame's over-claim rate (> 5 cm).
+    #[serde(default)]
+    pub over_claim_frame_p95: Option<f64>,
     /// MAE in metres by distance band of the truth: "0-2", "2-5", "5-10".
     pub mae_by_band_m: BTreeMap<String, Option<f64>>,
     /// The paper's MSE for this method and latent size, where it has one.
@@ -488,6 +491,7 @@ pub fn score(opts: &ScoreOptions, progress: &indicatif::ProgressBar) -> anyhow::
             image_sse_unit: summary.image_sse_unit,
             over_claim: summary.over_claim,
             over_claim_0_5m: summary.over_claim_0_5m,
+            over_claim_frame_p95: summary.over_claim_frame_p95,
             mae_by_band_m: summary.mae_by_band_m,
         }
     };
@@ -764,6 +768,7 @@ fn table_lines(rows: &[Row], report: &ScoreReport, with_robot_columns: bool) -> 
     ];
     if with_robot_columns {
         header.push("over-claim >5cm".into());
+        header.push("frame p95".into());
         header.push(">0.5m".into());
         for b in DISTANCE_BANDS {
             header.push(format!("MAE {} m", b.name));
@@ -782,6 +787,7 @@ fn table_lines(rows: &[Row], report: &ScoreReport, with_robot_columns: bool) -> 
         ];
         if with_robot_columns {
             line.push(fmt_percent(r.over_claim));
+            line.push(fmt_percent(r.over_claim_frame_p95));
             line.push(fmt_percent(r.over_claim_0_5m));
             for b in DISTANCE_BANDS {
                 line.push(fmt_opt(r.mae_by_band_m.get(b.name).copied().flatten(), 3));
