@@ -32,6 +32,7 @@ fn collided_log(path: &Path, frames: u64) {
         hfov_deg: 87.0,
         seed: 7,
         noise: None,
+        ..SynthConfig::default()
     })
     .unwrap();
     let cam = synth.intrinsics();
