@@ -83,6 +83,62 @@ pub struct FrameAudit {
     pub conservative: Option<OverClaim>,
 }
 
+/// A margin that follows the stream (adaptive conformal inference in its quantile-tracking
+/// form, Gibbs & Candes 2021; Angelopoulos et al. 2023): after each frame the offset added to
+/// the calibrated margins moves by `rate_m * (over-claim of that frame - alpha)`. Whatever the
+/// shift, the mean over-claim of `T` frames is within `(offset range) / (rate_m * T)` of alpha,
+/// because the offset stays bounded.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct OnlineMargin {
+    pub alpha: f64,
+    /// Metres per unit of over-claim rate above alpha.
+    pub rate_m: f64,
+    /// Metres taken off the conservative image (negative: given back to the reconstruction).
+    pub offset_m: f64,
+    /// The offset's bounds: at most the max range, at least minus the largest calibrated margin.
+    pub min_offset_m: f64,
+    pub max_offset_m: f64,
+    /// Frames it was updated with.
+    pub updates: u64,
+}
+
+impl OnlineMargin {
+    pub fn new(alpha: f64, rate_m: f64, largest_margin_m: f64, max_range_m: f64) -> Self {
+        OnlineMargin {
+            alpha,
+            rate_m,
+            offset_m: 0.0,
+            min_offset_m: -largest_margin_m,
+            max_offset_m: max_range_m,
+            updates: 0,
+        }
+    }
+
+    /// The conservative image with the offset: less `offset_m`, never below 0 nor above the
+    /// reconstruction (a negative offset gives margin back, never more than all of it).
+    pub fn apply(&self, conservative_m: &[f32], reconstruction_m: &[f32]) -> Vec<f32> {
+        let off = self.offset_m as f32;
+        conservative_m
+            .iter()
+            .zip(reconstruction_m)
+            .map(|(&c, &r)| {
+                if !(c > 0.0) {
+                    c
+                } else {
+                    (c - off).min(r.max(c)).max(0.0)
+                }
+            })
+            .collect()
+    }
+
+    /// One frame's over-claim rate (> 5 cm) seen: the offset moves towards alpha.
+    pub fn update(&mut self, over_claim: f64) {
+        self.offset_m = (self.offset_m + self.rate_m * (over_claim - self.alpha))
+            .clamp(self.min_offset_m, self.max_offset_m);
+        self.updates += 1;
+    }
+}
+
 /// Where a log stands against the model's promise.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 #[serde(rename_all = "snake_case", tag = "verdict")]
@@ -324,6 +380,51 @@ mod tests {
             LogAudit::of(&raw, None, &DEFAULT_BAND_EDGES_M).verdict,
             Verdict::NoPromise
         );
+    }
+
+    #[test]
+    fn the_online_margin_tracks_alpha_through_a_shift() {
+        // A stream whose truth moves nearer halfway: the fixed margin over-claims on a quarter
+        // of the pixels there; the online margin brings the long-run rate back to alpha.
+        let n = 1000usize;
+        let recon = vec![5.0f32; n];
+        let conservative = vec![4.0f32; n];
+        let truth_for = |t: usize, i: usize| -> f32 {
+            let near = if t < 200 { 0.08 } else { 0.25 };
+            // Pixel i is `near`-likely to be an obstacle 1-3 m away, else far.
+            let u = ((i * 7919 + t * 104729) % n) as f64 / n as f64;
+            if u < near {
+                1.0 + 2.0 * u as f32 / near as f32
+            } else {
+                9.0
+            }
+        };
+        let mut online = OnlineMargin::new(0.05, 2.0, 1.0, 10.0);
+        let (mut fixed_sum, mut online_sum) = (0.0, 0.0);
+        for t in 0..400 {
+            let truth: Vec<f32> = (0..n).map(|i| truth_for(t, i)).collect();
+            fixed_sum += OverClaim::of(&conservative, &truth, &DEFAULT_BAND_EDGES_M).over_5cm;
+            let adapted = online.apply(&conservative, &recon);
+            let rate = OverClaim::of(&adapted, &truth, &DEFAULT_BAND_EDGES_M).over_5cm;
+            online_sum += rate;
+            online.update(rate);
+        }
+        let (fixed, adaptive) = (fixed_sum / 400.0, online_sum / 400.0);
+        assert!(fixed > 0.1, "fixed margin {fixed}");
+        assert!((adaptive - 0.05).abs() < 0.01, "online margin {adaptive}");
+        assert!(online.offset_m > 1.0, "offset {}", online.offset_m);
+        // The offset never takes the image below 0 or above the reconstruction.
+        let mut back = OnlineMargin::new(0.05, 2.0, 1.0, 10.0);
+        for _ in 0..100 {
+            back.update(0.0);
+        }
+        assert_eq!(back.offset_m, -1.0);
+        assert_eq!(back.apply(&[4.0, 0.0], &[5.0, 5.0]), vec![5.0, 0.0]);
+        let mut far = OnlineMargin::new(0.05, 2.0, 1.0, 10.0);
+        far.update(1.0);
+        far.update(1.0);
+        far.update(1.0);
+        assert_eq!(far.apply(&[4.0], &[5.0]), vec![0.0]);
     }
 
     #[test]

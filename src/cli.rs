@@ -52,7 +52,7 @@ pub enum Command {
     #[command(subcommand)]
     Dataset(crate::commands::dataset::DatasetCommand),
     /// Train a collision encoder (DCE) or a vanilla VAE.
-    Train(crate::commands::train::Args),
+    Train(Box<crate::commands::train::Args>),
     /// Store free-space margins in a DCE model (split conformal, per distance band).
     Calibrate(crate::commands::calibrate::Args),
     /// Write a model file for shipping: weights and metadata only, optionally float16.

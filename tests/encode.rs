@@ -388,3 +388,148 @@ fn the_audit_flags_a_shifted_log_and_stays_quiet_on_an_exchangeable_one() {
     assert_eq!(v["audit"]["verdict"]["verdict"], "no_promise");
     assert!(v["audit"]["reconstruction_over_5cm"].as_f64().is_some());
 }
+
+/// One log of `parts` in turn, each later part's times shifted to follow the one before.
+fn concatenate(out: &Path, parts: &[&Path]) {
+    let file = std::io::BufWriter::new(std::fs::File::create(out).unwrap());
+    let mut w = mcap::WriteOptions::new()
+        .profile("ros2")
+        .create(file)
+        .unwrap();
+    let mut end = 0u64;
+    for part in parts {
+        let bytes = std::fs::read(part).unwrap();
+        let msgs: Vec<mcap::Message> = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .map(|m| m.unwrap())
+            .collect();
+        let first = msgs.iter().map(|m| m.log_time).min().unwrap();
+        let shift = if end == 0 {
+            0
+        } else {
+            end + 100_000_000 - first
+        };
+        for m in &msgs {
+            let shifted = mcap::Message {
+                log_time: m.log_time + shift,
+                publish_time: m.publish_time + shift,
+                ..m.clone()
+            };
+            end = end.max(shifted.log_time);
+            w.write(&shifted).unwrap();
+        }
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn the_online_margin_keeps_the_long_run_rate_near_alpha_when_the_scenes_change() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64.safetensors");
+    // Calibrated on indoor scenes; the log flies 48 indoor frames, then 48 in a forest.
+    let cal = synth_log(dir.path(), "cal", "indoor", "1", "64");
+    let (code, _, err) = dce(&[
+        "calibrate",
+        s(&shipped),
+        s(&cal),
+        "-o",
+        s(&p("cal.safetensors")),
+        "--alpha",
+        "0.1",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    for (name, family, seed) in [("a", "indoor", "2"), ("b", "forest", "3")] {
+        let (code, _, err) = dce(&[
+            "synth",
+            s(&p(&format!("{name}-raw.mcap"))),
+            "--frames",
+            "48",
+            "--width",
+            "240",
+            "--height",
+            "135",
+            "--seed",
+            seed,
+            "--family",
+            family,
+            "-q",
+        ]);
+        assert_eq!(code, 0, "{err}");
+    }
+    concatenate(
+        &p("changing-raw.mcap"),
+        &[&p("a-raw.mcap"), &p("b-raw.mcap")],
+    );
+    let (code, _, err) = dce(&[
+        "collide",
+        s(&p("changing-raw.mcap")),
+        s(&p("changing.mcap")),
+        "--robot-radius",
+        "0.2",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (input, output, model) = (p("changing.mcap"), p("out.mcap"), p("cal.safetensors"));
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "encode",
+            s(&input),
+            s(&output),
+            "--model",
+            s(&model),
+            "--conservative",
+            "--audit",
+            "--json",
+            "-q",
+        ];
+        args.extend(extra);
+        let (code, stdout, err) = dce(&args);
+        assert_eq!(code, 0, "{err}");
+        serde_json::from_str::<serde_json::Value>(&stdout).unwrap()
+    };
+    // Measured with these seeds: 15 % with the fixed margins, 10.4 % online (alpha 10 %).
+    let fixed = run(&[]);
+    let fixed_rate = fixed["audit"]["conservative_over_5cm"].as_f64().unwrap();
+    assert!(fixed_rate > 0.12, "{}", fixed["audit"]);
+    let online = run(&["--adaptive"]);
+    let rate = online["audit"]["conservative_over_5cm"].as_f64().unwrap();
+    assert!(
+        (rate - 0.1).abs() <= 0.01,
+        "long-run {rate}: {}",
+        online["online_margin"]
+    );
+    assert_eq!(online["online_margin"]["updates"], 96);
+    // Every record says the offset its frame used; the first batch of 16 frames uses none.
+    let msgs = messages(&p("out.mcap"));
+    let offsets: Vec<f64> = msgs["/camera/depth/image_raw/audit"]
+        .iter()
+        .map(|r| {
+            serde_json::from_slice::<serde_json::Value>(&r.1).unwrap()["margin_offset_m"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(offsets.len(), 96);
+    assert_eq!(offsets[0], 0.0);
+    // The offset moves between batches of frames only, and does move.
+    for batch in offsets.chunks(16) {
+        assert!(batch.iter().all(|o| *o == batch[0]), "{offsets:?}");
+    }
+    assert!(offsets.iter().any(|o| *o != 0.0));
+    // The same run again gives the same bytes (updates in log order, not in finishing order).
+    let first = std::fs::read(p("out.mcap")).unwrap();
+    run(&["--adaptive"]);
+    assert_eq!(first, std::fs::read(p("out.mcap")).unwrap());
+    // --adaptive needs margins to adapt.
+    let (code, _, err) = dce(&[
+        "encode",
+        s(&p("changing.mcap")),
+        s(&p("x.mcap")),
+        "--model",
+        s(&shipped),
+        "--adaptive",
+    ]);
+    assert_eq!(code, 2, "{err}");
+}

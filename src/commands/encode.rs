@@ -44,6 +44,12 @@ pub struct Args {
     /// --json, and a warning naming the bands when the model's promised rate does not hold here.
     #[arg(long, conflicts_with = "no_recon")]
     pub audit: bool,
+    /// With --conservative: follow the stream's shift with an online margin (adaptive conformal
+    /// inference): after each batch of frames the margin offset moves by RATE metres times each
+    /// frame's audited over-claim minus alpha, so the long-run rate stays near alpha. Implies
+    /// --audit.
+    #[arg(long, value_name = "RATE_M", requires = "conservative", num_args = 0..=1, default_missing_value = "1")]
+    pub adaptive: Option<f64>,
     /// Encode on the CPU even when dce was built with CUDA and a GPU is there.
     #[arg(long)]
     pub cpu: bool,
@@ -79,6 +85,9 @@ pub struct EncodeSummary {
     /// With --audit: the log's over-claim against the exact collision images, and the verdict.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub audit: Option<crate::audit::LogAudit>,
+    /// With --adaptive: the online margin at the end of the log.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub online_margin: Option<crate::audit::OnlineMargin>,
 }
 
 /// One log, or with a folder (prefix) as input every log under it ([`super::batch`]).
@@ -93,10 +102,17 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     }
     let model_sha =
         crate::model::data::content_id_hex(&crate::model::data::content_id(&args.model)?);
-    let options = format!(
+    let mut options = format!(
         "model_sha256={model_sha} no_recon={} conservative={} read={:?} limits={:?} strict={} recover={}",
         args.no_recon, args.conservative, args.read, ctx.limits, ctx.strict, ctx.recover
     );
+    // Only when asked, so outputs made before these options existed are still found.
+    if args.audit || args.adaptive.is_some() {
+        options.push_str(&format!(
+            " audit={} adaptive={:?}",
+            args.audit, args.adaptive
+        ));
+    }
     let batch = super::batch::Batch {
         command: "encode",
         input: &args.input,
@@ -169,7 +185,13 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
             args.model.display()
         ),
     };
-    if args.audit && meta.kind != crate::model::ModelKind::Dce {
+    let audit_on = args.audit || args.adaptive.is_some();
+    if let Some(rate) = args.adaptive {
+        if !(rate.is_finite() && rate > 0.0) {
+            anyhow::bail!("--adaptive {rate}: the rate must be a positive number of metres");
+        }
+    }
+    if audit_on && meta.kind != crate::model::ModelKind::Dce {
         anyhow::bail!(
             "--audit: {} is a {}; the audit checks a DCE's collision reconstruction against the exact collision image",
             args.model.display(),
@@ -184,6 +206,18 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     // (log time, topic, audit) of every frame, in whatever order the workers finish.
     let audits: std::sync::Mutex<Vec<(u64, String, crate::audit::FrameAudit)>> =
         std::sync::Mutex::new(Vec::new());
+    // The online margin: read by every frame of a batch, updated after it in log order from
+    // the batch's audits (`pending`).
+    let online = match (args.adaptive, &calibration) {
+        (Some(rate), Some(c)) => Some(std::sync::Mutex::new(crate::audit::OnlineMargin::new(
+            c.alpha,
+            rate,
+            c.margins_m.iter().fold(0.0f32, |a, m| a.max(*m)) as f64,
+            meta.limits.max_m as f64,
+        ))),
+        _ => None,
+    };
+    let pending: std::sync::Mutex<Vec<(u64, String, f64)>> = std::sync::Mutex::new(Vec::new());
     let recon_suffix = meta.kind.reconstruction_suffix().to_string();
     let model_id = model.id().to_string();
     let with_recon = !args.no_recon;
@@ -230,14 +264,21 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
                 model.input_size(),
                 (frame.image.width, frame.image.height),
             );
+            let offset = online
+                .as_ref()
+                .and_then(|o| o.lock().ok().map(|o| o.clone()));
             let conservative = calibration.as_ref().map(|c| {
-                resize_nearest(
+                let fixed = resize_nearest(
                     &c.conservative(&e.reconstruction_m, model.input_size().0 as usize),
                     model.input_size(),
                     (frame.image.width, frame.image.height),
-                )
+                );
+                match &offset {
+                    Some(o) => o.apply(&fixed, &metres),
+                    None => fixed,
+                }
             });
-            if args.audit {
+            if audit_on {
                 let truth = crate::collision::collision_image(
                     &frame.image,
                     &frame.intrinsics,
@@ -268,6 +309,14 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
                     serde_json::json!(audit.reconstruction),
                 );
                 fields.insert("conservative".into(), serde_json::json!(audit.conservative));
+                if let Some(o) = &offset {
+                    fields.insert("margin_offset_m".into(), o.offset_m.into());
+                }
+                if let (Some(_), Some(c)) = (&offset, &audit.conservative) {
+                    if let Ok(mut p) = pending.lock() {
+                        p.push((frame.log_time_ns, frame.topic.clone(), c.over_5cm));
+                    }
+                }
                 out.push(Derived::Record {
                     suffix: AUDIT_SUFFIX.into(),
                     kind: crate::msg::SchemaKind::Audit,
@@ -325,6 +374,8 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
                     Derived::Latent { mean, .. } => {
                         view.latents.push((meta.kind.name().to_string(), mean))
                     }
+                    // The audit is in the log and the summary, not an image to show.
+                    Derived::Record { .. } => {}
                 }
             }
             rec.log_frame(&view)?;
@@ -352,18 +403,39 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
             format!("{CONSERVATIVE_SUFFIX} (alpha {})", c.alpha),
         );
     }
+    if audit_on {
+        record.insert(
+            "audit".to_string(),
+            format!("{AUDIT_SUFFIX} (dce.CollisionAudit)"),
+        );
+    }
+    if let Some(rate) = args.adaptive {
+        record.insert("adaptive_rate_m".to_string(), rate.to_string());
+    }
     record.insert("dce_version".to_string(), crate::VERSION.to_string());
     let mut metadata = vec![("dce.encode".to_string(), record)];
     if let Some(record) = &args.batch_record {
         metadata.push((super::batch::META_BATCH.to_string(), record.clone()));
     }
     let progress = ctx.progress(None, "encoding");
-    let summary = rewrite::rewrite(
+    let after_batch = || {
+        let (Some(online), Ok(mut p)) = (&online, pending.lock()) else {
+            return;
+        };
+        p.sort_by(|a, b| (a.0, &a.1).cmp(&(b.0, &b.1)));
+        if let Ok(mut o) = online.lock() {
+            for (_, _, rate) in p.drain(..) {
+                o.update(rate);
+            }
+        }
+    };
+    let summary = rewrite::rewrite_in_batches(
         &args.input,
         &args.output,
         &opts,
         &metadata,
         &transform,
+        &after_batch,
         &progress,
     )
     .with_context(|| {
@@ -381,12 +453,13 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
         }
     }
     let seconds = started.elapsed().as_secs_f64();
-    let audit = args.audit.then(|| {
+    let audit = audit_on.then(|| {
         let mut all = audits.into_inner().unwrap_or_default();
         all.sort_by(|a, b| (a.0, &a.1).cmp(&(b.0, &b.1)));
         let frames: Vec<_> = all.into_iter().map(|(_, _, a)| a).collect();
         crate::audit::LogAudit::of(&frames, calibration.as_ref().map(|c| c.alpha), &band_edges)
     });
+    let online = online.and_then(|o| o.into_inner().ok());
     let out = EncodeSummary {
         input: args.input.clone(),
         output: args.output.clone(),
@@ -405,6 +478,7 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
         },
         lost: summary.lost.clone(),
         audit,
+        online_margin: online.clone(),
     };
     ctx.say(format!(
         "{} -> {}: {} frames encoded with {} model {} (latent {}, {}), {} messages added, {:.1} s ({:.1} ms/frame)",
@@ -421,6 +495,12 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     ));
     if let Some(a) = &out.audit {
         say_audit(ctx, args, a);
+    }
+    if let Some(o) = &out.online_margin {
+        ctx.say(format!(
+            "online margin: {} updates at {} m per unit of over-claim; the margins end {:+.2} m from the calibrated ones",
+            o.updates, o.rate_m, o.offset_m
+        ));
     }
     for (topic, t, reason) in summary.skipped.iter().take(5) {
         ctx.say(format!("skipped: {topic} at {t} ns: {reason}"));

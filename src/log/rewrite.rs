@@ -47,7 +47,37 @@ pub fn rewrite(
     transform: Transform<'_>,
     progress: &indicatif::ProgressBar,
 ) -> Result<RewriteSummary> {
-    run(input, output, opts, metadata, Some(transform), progress)
+    run(
+        input,
+        output,
+        opts,
+        metadata,
+        Some((transform, &|| {})),
+        progress,
+    )
+}
+
+/// [`rewrite`], calling `after_batch` once the frames of each batch are transformed and before
+/// the next batch's are: a transform whose state follows the log (an online margin) reads it
+/// per batch and updates it here, in log order, so the output does not depend on which
+/// worker finished first.
+pub fn rewrite_in_batches(
+    input: &Path,
+    output: &Path,
+    opts: &ReadOptions,
+    metadata: &[(String, BTreeMap<String, String>)],
+    transform: Transform<'_>,
+    after_batch: &(dyn Fn() + Sync),
+    progress: &indicatif::ProgressBar,
+) -> Result<RewriteSummary> {
+    run(
+        input,
+        output,
+        opts,
+        metadata,
+        Some((transform, after_batch)),
+        progress,
+    )
 }
 
 /// Copies `input` (an MCAP or a bag) to the MCAP `output` record for record, adding only the
@@ -147,9 +177,13 @@ fn run(
     output: &Path,
     opts: &ReadOptions,
     metadata: &[(String, BTreeMap<String, String>)],
-    transform: Option<Transform<'_>>,
+    transform: Option<(Transform<'_>, &(dyn Fn() + Sync))>,
     progress: &indicatif::ProgressBar,
 ) -> Result<RewriteSummary> {
+    let (transform, after_batch) = match transform {
+        Some((t, after)) => (Some(t), Some(after)),
+        None => (None, None),
+    };
     check_not_input(input, output)?;
     let log = Log::open(input)?;
     let scan = log.scan(opts.recover)?;
@@ -224,6 +258,9 @@ fn run(
         scope.spawn(move || {
             for batch in rx {
                 let outcomes = compute(&batch, transform, opts, input);
+                if let Some(after) = after_batch {
+                    after();
+                }
                 // A closed queue means the writer stopped on an error: it reports it.
                 if tx_out.send((batch, outcomes)).is_err() {
                     return;

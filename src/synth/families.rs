@@ -123,7 +123,7 @@ impl FamilySet {
     /// The family that `draw` (a uniform 64-bit word) picks.
     pub fn pick(self, draw: u64) -> SceneFamily {
         let fs = self.families();
-        fs[((draw >> 32) * fs.len() as u64 >> 32) as usize]
+        fs[super::rng::index_below(draw, fs.len())]
     }
 }
 

@@ -75,6 +75,12 @@ impl SplitMix64 {
     }
 }
 
+/// The index below `n` that a uniform 64-bit `draw` picks (its top 32 bits, scaled).
+#[inline]
+pub fn index_below(draw: u64, n: usize) -> usize {
+    (((draw >> 32) * n as u64) >> 32) as usize
+}
+
 /// Hash of three words, for counter-based draws (one per pixel).
 #[inline]
 pub fn hash3(a: u64, b: u64, c: u64) -> u64 {

@@ -184,7 +184,7 @@ impl SensorSet {
     /// The model that `draw` (a uniform 64-bit word) picks, with default parameters.
     pub fn pick(self, draw: u64) -> SensorModel {
         let names = self.names();
-        let name = names[((draw >> 32) * names.len() as u64 >> 32) as usize];
+        let name = names[super::rng::index_below(draw, names.len())];
         SensorModel::parse(name).expect("a name of SensorModel::NAMES")
     }
 }
