@@ -122,10 +122,11 @@ impl OnlineMargin {
             .iter()
             .zip(reconstruction_m)
             .map(|(&c, &r)| {
-                if !(c > 0.0) {
-                    c
-                } else {
+                // Invalid (0) and NaN pixels stay as they are.
+                if c > 0.0 {
                     (c - off).min(r.max(c)).max(0.0)
+                } else {
+                    c
                 }
             })
             .collect()

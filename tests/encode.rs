@@ -283,10 +283,11 @@ fn synth_log(dir: &Path, name: &str, family: &str, seed: &str, frames: &str) -> 
 fn the_audit_flags_a_shifted_log_and_stays_quiet_on_an_exchangeable_one() {
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n);
-    // The shipped DCE (a trained model: an untrained one's margins are the whole range),
-    // calibrated on indoor scenes, audited on other indoor scenes and on a forest, where it
-    // misses thin branches (measured with this seed: 7 % against alpha 10 %, and 23 %).
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64.safetensors");
+    // The yard-trained DCE of samples/ (a trained model: an untrained one's margins are the
+    // whole range), calibrated on indoor scenes, audited on other indoor scenes and on a
+    // forest, where it misses thin branches (measured with this seed: 7 % against alpha 10 %,
+    // and 23 %).
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64-yard.safetensors");
     let cal = synth_log(dir.path(), "cal", "indoor", "1", "64");
     let same = synth_log(dir.path(), "same", "indoor", "2", "48");
     let shifted = synth_log(dir.path(), "shifted", "forest", "3", "48");
@@ -426,7 +427,7 @@ fn concatenate(out: &Path, parts: &[&Path]) {
 fn the_online_margin_keeps_the_long_run_rate_near_alpha_when_the_scenes_change() {
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n);
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64.safetensors");
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64-yard.safetensors");
     // Calibrated on indoor scenes; the log flies 48 indoor frames, then 48 in a forest.
     let cal = synth_log(dir.path(), "cal", "indoor", "1", "64");
     let (code, _, err) = dce(&[
