@@ -279,29 +279,37 @@ fn synth_log(dir: &Path, name: &str, family: &str, seed: &str, frames: &str) -> 
     out
 }
 
-#[test]
-fn the_audit_flags_a_shifted_log_and_stays_quiet_on_an_exchangeable_one() {
-    let dir = tempfile::tempdir().unwrap();
-    let p = |n: &str| dir.path().join(n);
-    // The yard-trained DCE of samples/ (a trained model: an untrained one's margins are the
-    // whole range), calibrated on indoor scenes, audited on other indoor scenes and on a
-    // forest, where it misses thin branches (measured with this seed: 7 % against alpha 10 %,
-    // and 23 %).
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64-yard.safetensors");
-    let cal = synth_log(dir.path(), "cal", "indoor", "1", "64");
-    let same = synth_log(dir.path(), "same", "indoor", "2", "48");
-    let shifted = synth_log(dir.path(), "shifted", "forest", "3", "48");
+/// The yard-trained DCE of samples/ (a trained model: an untrained one's margins are the whole
+/// range) calibrated at alpha 10 % on 64 indoor frames, as `DIR/cal.safetensors`; returns the
+/// uncalibrated model's path.
+fn calibrated_on_indoor(dir: &Path) -> std::path::PathBuf {
+    let shipped =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64-yard.safetensors");
+    let cal = synth_log(dir, "cal", "indoor", "1", "64");
+    let out = dir.join("cal.safetensors");
     let (code, _, err) = dce(&[
         "calibrate",
         s(&shipped),
         s(&cal),
         "-o",
-        s(&p("cal.safetensors")),
+        s(&out),
         "--alpha",
         "0.1",
         "-q",
     ]);
     assert_eq!(code, 0, "{err}");
+    shipped
+}
+
+#[test]
+fn the_audit_flags_a_shifted_log_and_stays_quiet_on_an_exchangeable_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    // Audited on other indoor scenes and on a forest, where the yard model misses thin
+    // branches (measured with these seeds: 7 % against alpha 10 %, and 23 %).
+    calibrated_on_indoor(dir.path());
+    let same = synth_log(dir.path(), "same", "indoor", "2", "48");
+    let shifted = synth_log(dir.path(), "shifted", "forest", "3", "48");
     let audit = |log: &Path, out: &str| {
         let (code, stdout, err) = dce(&[
             "encode",
@@ -427,20 +435,8 @@ fn concatenate(out: &Path, parts: &[&Path]) {
 fn the_online_margin_keeps_the_long_run_rate_near_alpha_when_the_scenes_change() {
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n);
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64-yard.safetensors");
-    // Calibrated on indoor scenes; the log flies 48 indoor frames, then 48 in a forest.
-    let cal = synth_log(dir.path(), "cal", "indoor", "1", "64");
-    let (code, _, err) = dce(&[
-        "calibrate",
-        s(&shipped),
-        s(&cal),
-        "-o",
-        s(&p("cal.safetensors")),
-        "--alpha",
-        "0.1",
-        "-q",
-    ]);
-    assert_eq!(code, 0, "{err}");
+    // The log flies 48 indoor frames, then 48 in a forest.
+    let shipped = calibrated_on_indoor(dir.path());
     for (name, family, seed) in [("a", "indoor", "2"), ("b", "forest", "3")] {
         let (code, _, err) = dce(&[
             "synth",
