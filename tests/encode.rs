@@ -254,10 +254,9 @@ fn a_log_made_for_another_robot_gets_a_note() {
     assert!(!err.contains("note:"), "{err}");
 }
 
-/// A synthetic log of `family` at the small preset's 240x135 with its exact collision images.
-fn synth_log(dir: &Path, name: &str, family: &str, seed: &str, frames: &str) -> std::path::PathBuf {
+/// A raw synthetic log of `family` at the small preset's 240x135.
+fn synth_raw(dir: &Path, name: &str, family: &str, seed: &str, frames: &str) -> std::path::PathBuf {
     let raw = dir.join(format!("{name}-raw.mcap"));
-    let out = dir.join(format!("{name}.mcap"));
     let (code, _, err) = dce(&[
         "synth",
         s(&raw),
@@ -274,6 +273,13 @@ fn synth_log(dir: &Path, name: &str, family: &str, seed: &str, frames: &str) -> 
         "-q",
     ]);
     assert_eq!(code, 0, "{err}");
+    raw
+}
+
+/// [`synth_raw`] with its exact collision images.
+fn synth_log(dir: &Path, name: &str, family: &str, seed: &str, frames: &str) -> std::path::PathBuf {
+    let raw = synth_raw(dir, name, family, seed, frames);
+    let out = dir.join(format!("{name}.mcap"));
     let (code, _, err) = dce(&["collide", s(&raw), s(&out), "--robot-radius", "0.2", "-q"]);
     assert_eq!(code, 0, "{err}");
     out
@@ -437,28 +443,9 @@ fn the_online_margin_keeps_the_long_run_rate_near_alpha_when_the_scenes_change()
     let p = |n: &str| dir.path().join(n);
     // The log flies 48 indoor frames, then 48 in a forest.
     let shipped = calibrated_on_indoor(dir.path());
-    for (name, family, seed) in [("a", "indoor", "2"), ("b", "forest", "3")] {
-        let (code, _, err) = dce(&[
-            "synth",
-            s(&p(&format!("{name}-raw.mcap"))),
-            "--frames",
-            "48",
-            "--width",
-            "240",
-            "--height",
-            "135",
-            "--seed",
-            seed,
-            "--family",
-            family,
-            "-q",
-        ]);
-        assert_eq!(code, 0, "{err}");
-    }
-    concatenate(
-        &p("changing-raw.mcap"),
-        &[&p("a-raw.mcap"), &p("b-raw.mcap")],
-    );
+    let a = synth_raw(dir.path(), "a", "indoor", "2", "48");
+    let b = synth_raw(dir.path(), "b", "forest", "3", "48");
+    concatenate(&p("changing-raw.mcap"), &[&a, &b]);
     let (code, _, err) = dce(&[
         "collide",
         s(&p("changing-raw.mcap")),

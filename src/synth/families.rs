@@ -409,9 +409,7 @@ fn indoor(rng: &mut SplitMix64) -> Episode {
                 parts.push(Primitive::ball(l.at(x, y, z), rng.range(0.08, 0.25)));
             }
         }
-        if placer.is_clear(&parts) {
-            placer.primitives.extend(parts);
-        }
+        placer.add_if_clear(parts);
     }
     near_ahead(rng, &mut placer, start, heading, 0.5, |rng, at, out| {
         let lo = Local::of(at, heading);
@@ -523,9 +521,7 @@ fn urban(rng: &mut SplitMix64) -> Episode {
         let (x, y) = (rng.range(-2.0, length), curb(rng));
         let mut parts = Vec::new();
         car(rng, &l, x, y, &mut parts);
-        if placer.is_clear(&parts) {
-            placer.primitives.extend(parts);
-        }
+        placer.add_if_clear(parts);
     }
     let mut lamp_tops = Vec::new();
     for _ in 0..count(rng, d, 8.0) {
@@ -536,8 +532,7 @@ fn urban(rng: &mut SplitMix64) -> Episode {
             l.capsule((x, y, 0.0), (x, y, h), rng.range(0.05, 0.12)),
             l.capsule((x, y, h), (x, y + arm, h), 0.04),
         ];
-        if placer.is_clear(&parts) {
-            placer.primitives.extend(parts);
+        if placer.add_if_clear(parts) {
             lamp_tops.push((x, y, h));
         }
     }
@@ -567,9 +562,7 @@ fn urban(rng: &mut SplitMix64) -> Episode {
             }
             _ => generate::tree(rng, l.at(x, y, 0.0), &mut parts),
         }
-        if placer.is_clear(&parts) {
-            placer.primitives.extend(parts);
-        }
+        placer.add_if_clear(parts);
     }
     // Overhead wires between lamp tops and across the street.
     for pair in lamp_tops.windows(2) {
@@ -720,9 +713,7 @@ fn wires(rng: &mut SplitMix64) -> Episode {
             let (px, py) = along(-len / 2.0 + len * k as Real / cols as Real);
             parts.push(l.capsule((px, py, 0.0), (px, py, h), 0.003));
         }
-        if placer.is_clear(&parts) {
-            placer.primitives.extend(parts);
-        }
+        placer.add_if_clear(parts);
     }
     for _ in 0..count(rng, d, 8.0) {
         placer.place_with(rng, start, heading, None, 18.0, generate::pole);
@@ -868,9 +859,7 @@ fn warehouse(rng: &mut SplitMix64) -> Episode {
                 ));
             }
         }
-        if placer.is_clear(&parts) {
-            placer.primitives.extend(parts);
-        }
+        placer.add_if_clear(parts);
     }
     near_ahead(rng, &mut placer, start, heading, 0.4, generate::open_box);
     Episode {

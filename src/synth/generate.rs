@@ -166,6 +166,15 @@ impl<'a> Placer<'a> {
         })
     }
 
+    /// Adds an object's parts when all of them keep clear of the path; whether it did.
+    pub fn add_if_clear(&mut self, parts: Vec<Primitive>) -> bool {
+        let clear = self.is_clear(&parts);
+        if clear {
+            self.primitives.extend(parts);
+        }
+        clear
+    }
+
     /// Adds the parts that keep clear of the path (a wall piece too near is left out).
     pub fn add_clear(&mut self, parts: Vec<Primitive>) {
         for p in parts {
