@@ -55,6 +55,8 @@ pub enum Command {
     Train(Box<crate::commands::train::Args>),
     /// Store free-space margins in a DCE model (split conformal, per distance band).
     Calibrate(crate::commands::calibrate::Args),
+    /// Fit a DCE to your own logs without labels: fine-tune, calibrate and score on separate parts of their frames.
+    Adapt(crate::commands::adapt::Args),
     /// Write a model file for shipping: weights and metadata only, optionally float16.
     Export(crate::commands::export::Args),
     /// Plot the learning curves of training runs (test loss against images seen).
@@ -132,6 +134,22 @@ impl From<KindArg> for crate::model::ModelKind {
         match k {
             KindArg::Dce => crate::model::ModelKind::Dce,
             KindArg::Vae => crate::model::ModelKind::Vae,
+        }
+    }
+}
+
+/// `--input-holes`, as clap sees [`crate::model::InputHoles`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum InputHolesArg {
+    Fill,
+    Mark,
+}
+
+impl From<InputHolesArg> for crate::model::InputHoles {
+    fn from(a: InputHolesArg) -> Self {
+        match a {
+            InputHolesArg::Fill => crate::model::InputHoles::Fill,
+            InputHolesArg::Mark => crate::model::InputHoles::Mark,
         }
     }
 }

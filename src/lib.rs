@@ -6,6 +6,9 @@
 //! - [`camera`], [`depth`], [`collision`], [`synth`], [`model`], [`kernels`], [`baselines`], [`metrics`]
 //!   are the math and know nothing about logs.
 //! - [`commands`] holds one module per subcommand; [`cli`] their arguments.
+//!
+//! To encode depth frames from your own code, start at [`Encoder`] (`examples/encode_log.rs`
+//! runs it over a log).
 
 pub mod audit;
 pub mod bag;
@@ -17,6 +20,7 @@ pub mod collision;
 pub mod commands;
 pub mod dataset;
 pub mod depth;
+pub mod encoder;
 pub mod error;
 /// Entry points of the fuzz targets (`fuzz/`) and of the corpus replay test.
 pub mod fuzzing;
@@ -37,6 +41,7 @@ pub mod view;
 
 pub use camera::Intrinsics;
 pub use depth::{CollisionImage, DepthImage, PixelClass, PixelEncoding, RangeLimits};
+pub use encoder::{Encoder, Latent};
 pub use error::{Error, Result};
 
 /// The dce version, written into every file dce makes.

@@ -34,6 +34,7 @@ fn write_dce(path: &Path) {
         dce_version: dce::VERSION.into(),
         logvar_bound: Some(8.0),
         calibration: None,
+        input_holes: dce::model::InputHoles::Fill,
     };
     io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
 }

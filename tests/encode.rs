@@ -30,6 +30,7 @@ fn write_model(path: &Path, kind: ModelKind, width: u32, height: u32, latent: us
         dce_version: dce::VERSION.into(),
         logvar_bound: None,
         calibration: None,
+        input_holes: dce::model::InputHoles::Fill,
     };
     io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
 }

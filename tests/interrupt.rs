@@ -193,6 +193,7 @@ fn write_model(path: &Path) {
         dce_version: dce::VERSION.into(),
         logvar_bound: None,
         calibration: None,
+        input_holes: dce::model::InputHoles::Fill,
     };
     io::write(path, &meta, &params, &Default::default()).unwrap();
 }

@@ -9,6 +9,7 @@ mod log_support;
 
 mod bag_fixtures;
 
+mod adapt;
 mod bad_input;
 mod bag;
 mod bag_recover;
@@ -20,6 +21,7 @@ mod convert;
 mod dataset;
 mod dataset_shard;
 mod encode;
+mod encoder;
 mod fuzz_corpus;
 mod info;
 mod interrupt;

@@ -30,6 +30,8 @@ fn meta(kind: ModelKind, preset: Preset, latent: usize) -> ModelMeta {
         dce_version: dce::VERSION.into(),
         logvar_bound: None,
         calibration: None,
+        // The paper's rule: the PyTorch references read -1 at holes.
+        input_holes: dce::model::InputHoles::Mark,
     }
 }
 
@@ -196,7 +198,9 @@ fn shapes_for_each_preset() {
         )
         .unwrap();
         let images: Vec<Vec<f32>> = (0..2)
-            .map(|i| network::input_values(&formula_depth(w, h, i), 10.0))
+            .map(|i| {
+                network::input_values(&formula_depth(w, h, i), 10.0, network::InputHoles::Fill)
+            })
             .collect();
         let x = network::batch_tensor(&images, h as usize, w as usize, &Device::Cpu).unwrap();
         let (mean, logvar) = net.encode(&x).unwrap();
@@ -218,8 +222,17 @@ fn loss_is_the_masked_sum_plus_weighted_kl() {
     )
     .unwrap();
     let depth = formula_depth(64, 48, 0);
-    let x = network::batch_tensor(&[network::input_values(&depth, 10.0)], 48, 64, &Device::Cpu)
-        .unwrap();
+    let x = network::batch_tensor(
+        &[network::input_values(
+            &depth,
+            10.0,
+            network::InputHoles::Fill,
+        )],
+        48,
+        64,
+        &Device::Cpu,
+    )
+    .unwrap();
     let mut target = network::target_values(&depth, 10.0);
     for t in target.iter_mut().step_by(3) {
         *t = 0.0; // ignored by the loss
@@ -300,6 +313,66 @@ fn save_and_load_give_identical_outputs() {
         .unwrap_err()
         .to_string()
         .contains("needs a dce model"));
+}
+
+#[test]
+fn the_input_hole_rule_travels_with_the_model_and_acts_only_at_holes() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset = Preset::Custom {
+        width: 80,
+        height: 60,
+    };
+    let arch = Architecture::derive(60, 80, 16).unwrap();
+    let params = Network::init_params(&arch, 5, &Device::Cpu).unwrap();
+    let mut models = Vec::new();
+    for rule in [network::InputHoles::Fill, network::InputHoles::Mark] {
+        let m = ModelMeta {
+            input_holes: rule,
+            ..meta(ModelKind::Dce, preset, 16)
+        };
+        let path = dir.path().join(format!("{rule}.safetensors"));
+        io::write(&path, &m, &params, &BTreeMap::new()).unwrap();
+        let loaded = Model::load(&path).unwrap();
+        assert_eq!(loaded.meta().input_holes, rule);
+        models.push(loaded);
+    }
+    let mut whole = formula_depth(80, 60, 1);
+    for d in &mut whole.depth_m {
+        if *d <= 0.0 {
+            *d = 5.0;
+        }
+    }
+    let mut holed = whole.clone();
+    for v in 20..35 {
+        for u in 30..50 {
+            holed.depth_m[v * 80 + u] = 0.0;
+        }
+    }
+    let latents = |img: &DepthImage| -> Vec<Vec<f32>> {
+        models
+            .iter()
+            .map(|m| m.encode(std::slice::from_ref(img)).unwrap().0[0].clone())
+            .collect()
+    };
+    let (w, h) = (latents(&whole), latents(&holed));
+    assert_eq!(w[0], w[1], "no holes: both rules read the same input");
+    assert_ne!(h[0], h[1], "holes: fill and mark read different inputs");
+
+    // Files written before the rule was recorded read as the paper's rule; a bad value is a
+    // clear error naming the file.
+    let path = std::path::Path::new("old.safetensors");
+    let mut header = meta(ModelKind::Dce, preset, 16).to_header();
+    header.remove(io::INPUT_HOLES_KEY);
+    let old = ModelMeta::from_header(&header, path).unwrap();
+    assert_eq!(old.input_holes, network::InputHoles::Mark);
+    header.insert(io::INPUT_HOLES_KEY.into(), "inpaint".into());
+    let e = ModelMeta::from_header(&header, path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("old.safetensors") && e.contains("inpaint"),
+        "{e}"
+    );
 }
 
 #[test]

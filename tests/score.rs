@@ -141,6 +141,7 @@ fn model_file(path: &Path, kind: ModelKind, latent: usize) {
         dce_version: dce::VERSION.into(),
         logvar_bound: None,
         calibration: None,
+        input_holes: dce::model::InputHoles::Fill,
     };
     io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
 }

@@ -387,6 +387,7 @@ fn tiny_models(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
             dce_version: dce::VERSION.into(),
             logvar_bound: None,
             calibration: None,
+            input_holes: dce::model::InputHoles::Fill,
         };
         let path = dir.join(format!("{}.safetensors", kind.name()));
         io::write(&path, &meta, &params, &BTreeMap::new()).unwrap();

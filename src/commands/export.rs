@@ -18,15 +18,24 @@ pub struct Args {
     /// Store the weights as float16.
     #[arg(long)]
     pub f16: bool,
+    /// Record a different rule for invalid input pixels (`fill` or `mark`; see `dce train
+    /// --input-holes`): the same weights read holes the other way. Score the result before
+    /// shipping it.
+    #[arg(long, value_enum, value_name = "RULE")]
+    pub input_holes: Option<crate::cli::InputHolesArg>,
 }
 
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     crate::log::rewrite::check_not_input(&args.model, &args.output)?;
     let file = io::read(&args.model)?;
+    let mut meta = file.meta.clone();
+    if let Some(rule) = args.input_holes {
+        meta.input_holes = rule.into();
+    }
     // Provenance travels with the weights; the checkpoint's state does not.
     file.write_weights_only(
         &args.output,
-        &file.meta,
+        &meta,
         if args.f16 {
             Precision::F16
         } else {
@@ -37,11 +46,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         .map(|m| m.len())
         .unwrap_or(0);
     ctx.say(format!(
-        "{} -> {} ({} model, latent {}, {}, {:.1} MB)",
+        "{} -> {} ({} model, latent {}, holes {}, {}, {:.1} MB)",
         args.model.display(),
         args.output.display(),
-        file.meta.kind,
-        file.meta.latent,
+        meta.kind,
+        meta.latent,
+        meta.input_holes,
         if args.f16 { "float16" } else { "float32" },
         size as f64 / 1e6
     ));

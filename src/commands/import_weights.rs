@@ -76,6 +76,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         dce_version: crate::VERSION.to_string(),
         logvar_bound: None,
         calibration: None,
+        // The paper's preprocessing, which a PyTorch checkpoint of its network was trained with.
+        input_holes: crate::model::InputHoles::Mark,
     };
     let params = imported.network.params();
     io::write(&args.output, &meta, &params, &BTreeMap::new())?;

@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use crate::cli::{Cli, Command, GlobalArgs};
 use crate::RangeLimits;
 
+pub mod adapt;
 pub mod batch;
 pub mod bench;
 pub mod calibrate;
@@ -127,6 +128,7 @@ fn dispatch(command: &Command, ctx: &Context) -> anyhow::Result<Outcome> {
         Command::Dataset(a) => dataset::run(a, ctx),
         Command::Train(a) => train::run(a, ctx),
         Command::Calibrate(a) => calibrate::run(a, ctx),
+        Command::Adapt(a) => adapt::run(a, ctx),
         Command::Curves(a) => curves::run(a, ctx),
         Command::Export(a) => export::run(a, ctx),
         Command::Encode(a) => encode::run(a, ctx),

@@ -20,7 +20,7 @@ use crate::model::train::{
     default_checkpoint_path, Event, LrSchedule, OutputPaths, Recipe, RunLimits, StopReason,
     TrainConfig, Trainer,
 };
-use crate::model::{ModelKind, Preset};
+use crate::model::{InputHoles, ModelKind, Preset};
 
 /// `--recipe`: which defaults the training settings take.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -206,6 +206,11 @@ pub struct Args {
     /// Augment: horizontal flips (centred cameras), invalid-pixel dropouts, depth noise.
     #[arg(long)]
     pub augment: bool,
+    /// What the network reads at invalid depth pixels: `fill` (the mean of the valid pixels
+    /// around each hole) or `mark` (-1, the paper's rule) [default: fill; a resumed run keeps
+    /// its checkpoint's].
+    #[arg(long, value_enum, value_name = "RULE")]
+    pub input_holes: Option<crate::cli::InputHolesArg>,
     /// Share of frames in the test split (by a hash of log and log time) [default: 0.15].
     #[arg(long, value_name = "F")]
     pub test_fraction: Option<f64>,
@@ -486,6 +491,15 @@ fn check_same<T: PartialEq + std::fmt::Debug>(
 }
 
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
+    let (summary, outcome) = train(args, ctx)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    Ok(outcome)
+}
+
+/// The training run `args` describe, to its summary (what `dce adapt` fine-tunes with).
+pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcome)> {
     let started = Instant::now();
     let device = crate::model::pick_device(args.cpu);
     let mut trainer = match &args.resume {
@@ -623,6 +637,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                     args.synth
                         .spec(args.seed.unwrap_or(0), !args.data.is_empty())
                 }),
+                input_holes: args.input_holes.map_or(InputHoles::Fill, InputHoles::from),
             }
         }
     };
@@ -633,6 +648,15 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 "--synth flags ({asked:?}) differ from the checkpoint's synthetic data ({:?}): a resumed run keeps its \
                  settings; leave the --synth flags out to continue as it was",
                 t.config().synth
+            );
+        }
+    }
+    if let (Some(t), Some(asked)) = (&trainer, args.input_holes) {
+        if t.config().input_holes != InputHoles::from(asked) {
+            anyhow::bail!(
+                "--input-holes {} differs from the checkpoint's {}: a resumed run keeps its settings",
+                InputHoles::from(asked),
+                t.config().input_holes
             );
         }
     }
@@ -969,14 +993,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             stats.unpaired
         ));
     }
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-    }
-    Ok(if stats.skipped_frames > 0 || stats.unpaired > 0 {
+    let outcome = if stats.skipped_frames > 0 || stats.unpaired > 0 {
         Outcome::LostData
     } else {
         Outcome::Success
-    })
+    };
+    Ok((summary, outcome))
 }
 
 #[cfg(test)]

@@ -15,7 +15,7 @@ use candle_core::{DType, Device, Tensor};
 use safetensors::tensor::{Dtype, TensorView};
 use sha2::{Digest, Sha256};
 
-use super::{ModelKind, ModelMeta, Preset};
+use super::{InputHoles, ModelKind, ModelMeta, Preset};
 use crate::{Error, RangeLimits, Result};
 
 /// Header key that marks a file as a dce model.
@@ -30,6 +30,10 @@ pub const TRAINING_LOGS_KEY: &str = "dce.training_logs";
 pub const INIT_MODEL_KEY: &str = "dce.init_model";
 /// Header key of the synthetic training data a model saw (JSON, [`super::synth_data::SynthSpec`]).
 pub const SYNTH_KEY: &str = "dce.synth";
+/// Header key of an adapted model's provenance (`dce adapt`; JSON).
+pub const ADAPT_KEY: &str = "dce.adapt";
+/// Header key of what the network reads at invalid depth pixels (`fill` or `mark`).
+pub const INPUT_HOLES_KEY: &str = "dce.input_holes";
 /// Header key of a checkpoint's training state (JSON).
 pub const CHECKPOINT_KEY: &str = "dce.checkpoint";
 
@@ -66,6 +70,7 @@ impl ModelMeta {
         if let Some(b) = self.logvar_bound {
             m.insert("dce.logvar_bound".into(), b.to_string());
         }
+        m.insert(INPUT_HOLES_KEY.into(), self.input_holes.name().into());
         if let Some(c) = &self.calibration {
             m.insert(
                 CALIBRATION_KEY.into(),
@@ -136,6 +141,15 @@ impl ModelMeta {
                 None => None,
                 Some(_) => Some(num("dce.logvar_bound")?),
             },
+            input_holes: match header.get(INPUT_HOLES_KEY) {
+                None => InputHoles::legacy(),
+                Some(v) => InputHoles::parse(v).ok_or_else(|| {
+                    model_err(
+                        path,
+                        format!("{INPUT_HOLES_KEY} = {v:?}: expected fill or mark"),
+                    )
+                })?,
+            },
             calibration: match header.get(CALIBRATION_KEY) {
                 None => None,
                 Some(text) => {
@@ -204,7 +218,7 @@ impl ModelFile {
                     .ok_or_else(|| model_err(&self.path, format!("tensor {} is missing", s.name)))
             })
             .collect::<Result<Vec<_>>>()?;
-        let provenance: BTreeMap<String, String> = [TRAINING_LOGS_KEY, INIT_MODEL_KEY, SYNTH_KEY]
+        let provenance: BTreeMap<String, String> = [TRAINING_LOGS_KEY, INIT_MODEL_KEY, SYNTH_KEY, ADAPT_KEY]
             .into_iter()
             .filter_map(|key| self.header.get_key_value(key))
             .map(|(k, v)| (k.clone(), v.clone()))

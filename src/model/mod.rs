@@ -30,7 +30,7 @@ pub mod train;
 
 pub use arch::Architecture;
 pub use calibration::Calibration;
-pub use network::Network;
+pub use network::{InputHoles, Network};
 
 /// What the network is trained to reconstruct.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -147,6 +147,9 @@ pub struct ModelMeta {
     pub logvar_bound: Option<f64>,
     /// Free-space margins from `dce calibrate` (`dce.calibration`), used by `--conservative`.
     pub calibration: Option<Calibration>,
+    /// What the network reads at invalid depth pixels (`dce.input_holes`; files that do not
+    /// say were trained with [`InputHoles::Mark`]).
+    pub input_holes: InputHoles,
 }
 
 impl ModelMeta {
@@ -297,7 +300,7 @@ impl Model {
                 } else {
                     std::borrow::Cow::Owned(img.resized_nearest(w, h))
                 };
-                network::input_values(&img, self.meta.limits.max_m)
+                network::input_values(&img, self.meta.limits.max_m, self.meta.input_holes)
             })
             .collect();
         network::batch_tensor(&values, h as usize, w as usize, &self.device)

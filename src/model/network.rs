@@ -290,10 +290,52 @@ pub fn loss_from(
     })
 }
 
+/// What the network reads where a depth pixel is invalid (a stereo shadow, a dark surface
+/// without a time-of-flight return, a speckle hole).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InputHoles {
+    /// Filled with the mean of the valid values around the hole (push-pull over a 2x2
+    /// pyramid): a hole reads as the surface around it. dce's default since holes of a sensor a
+    /// model never saw (time-of-flight dropouts covering 5-12 % of a frame) made `mark` models
+    /// collapse to zero free space on the whole frame.
+    Fill,
+    /// -1, the paper's rule (and that of models trained before dce recorded the rule).
+    Mark,
+}
+
+impl InputHoles {
+    /// The rule of models and checkpoints that do not say.
+    pub fn legacy() -> Self {
+        InputHoles::Mark
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            InputHoles::Fill => "fill",
+            InputHoles::Mark => "mark",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "fill" => Some(InputHoles::Fill),
+            "mark" => Some(InputHoles::Mark),
+            _ => None,
+        }
+    }
+}
+
+impl std::fmt::Display for InputHoles {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// Network input from a depth image already at the network's size: depth clipped to
-/// `max_range_m` and divided by it; no return = 1; invalid = -1.
-pub fn input_values(image: &DepthImage, max_range_m: f32) -> Vec<f32> {
-    image
+/// `max_range_m` and divided by it; no return = 1; invalid pixels as `holes` says.
+pub fn input_values(image: &DepthImage, max_range_m: f32, holes: InputHoles) -> Vec<f32> {
+    let mut values: Vec<f32> = image
         .depth_m
         .iter()
         .map(|&d| {
@@ -305,7 +347,86 @@ pub fn input_values(image: &DepthImage, max_range_m: f32) -> Vec<f32> {
                 -1.0
             }
         })
-        .collect()
+        .collect();
+    if holes == InputHoles::Fill {
+        fill_holes(&mut values, image.width as usize, image.height as usize);
+    }
+    values
+}
+
+/// Replaces the holes (negative values) of a `width x height` image by the mean of the valid
+/// values of the smallest aligned 2^k x 2^k block around each that has any (push-pull over a
+/// 2x2 mean pyramid): small holes get their near neighbours, large ones a wider average.
+/// An image with no valid value is left as it is. Linear in the pixels.
+pub fn fill_holes(values: &mut [f32], width: usize, height: usize) {
+    debug_assert_eq!(values.len(), width * height);
+    if !values.iter().any(|&v| v < 0.0) {
+        return;
+    }
+    struct Level {
+        width: usize,
+        height: usize,
+        sum: Vec<f32>,
+        weight: Vec<f32>,
+    }
+    let mut levels = vec![Level {
+        width,
+        height,
+        sum: values.iter().map(|&v| v.max(0.0)).collect(),
+        weight: values
+            .iter()
+            .map(|&v| if v < 0.0 { 0.0 } else { 1.0 })
+            .collect(),
+    }];
+    // Push: sums and counts of valid values over 2x2 blocks, up to one pixel.
+    loop {
+        let fine = &levels[levels.len() - 1];
+        if fine.width <= 1 && fine.height <= 1 {
+            break;
+        }
+        let (w, h) = (fine.width.div_ceil(2), fine.height.div_ceil(2));
+        let (mut sum, mut weight) = (vec![0f32; w * h], vec![0f32; w * h]);
+        for y in 0..fine.height {
+            for x in 0..fine.width {
+                let (i, j) = (y * fine.width + x, (y / 2) * w + x / 2);
+                sum[j] += fine.sum[i];
+                weight[j] += fine.weight[i];
+            }
+        }
+        levels.push(Level {
+            width: w,
+            height: h,
+            sum,
+            weight,
+        });
+    }
+    let top = &levels[levels.len() - 1];
+    if top.weight[0] == 0.0 {
+        return;
+    }
+    // Pull: each level's mean where it has valid values, its parent's value elsewhere.
+    let mut parent = vec![top.sum[0] / top.weight[0]];
+    let mut parent_width = 1;
+    for level in levels.iter().rev().skip(1) {
+        let mut value = vec![0f32; level.width * level.height];
+        for y in 0..level.height {
+            for x in 0..level.width {
+                let i = y * level.width + x;
+                value[i] = if level.weight[i] > 0.0 {
+                    level.sum[i] / level.weight[i]
+                } else {
+                    parent[(y / 2) * parent_width + x / 2]
+                };
+            }
+        }
+        parent = value;
+        parent_width = level.width;
+    }
+    for (v, filled) in values.iter_mut().zip(parent) {
+        if *v < 0.0 {
+            *v = filled;
+        }
+    }
 }
 
 /// Training target from a collision image (DCE) or the depth image itself (VAE), in the
@@ -359,4 +480,68 @@ pub fn step_noise(
     let mut rng = Rng::derive(seed, "eps", &[step]);
     let values: Vec<f32> = (0..batch * latent).map(|_| rng.normal() as f32).collect();
     Ok(Tensor::from_vec(values, (batch, latent), device)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn filled_holes_take_the_values_around_them() {
+        // A 4x4 image of 0.5 with one hole, and a 2x2 block of holes in a field of 0.25.
+        let mut one = vec![0.5f32; 16];
+        one[5] = -1.0;
+        fill_holes(&mut one, 4, 4);
+        assert!(one.iter().all(|&v| (v - 0.5).abs() < 1e-6), "{one:?}");
+
+        let mut block = vec![0.25f32; 64];
+        for i in [27, 28, 35, 36] {
+            block[i] = -1.0;
+        }
+        fill_holes(&mut block, 8, 8);
+        assert!(block.iter().all(|&v| (v - 0.25).abs() < 1e-6), "{block:?}");
+    }
+
+    #[test]
+    fn a_hole_between_two_surfaces_gets_a_value_between_them() {
+        // Left half near (0.1), right half far (0.9), a hole on the border of a 6x2 image.
+        let mut v = vec![
+            0.1, 0.1, -1.0, -1.0, 0.9, 0.9, 0.1, 0.1, -1.0, -1.0, 0.9, 0.9,
+        ];
+        fill_holes(&mut v, 6, 2);
+        for &x in &v {
+            assert!((0.1..=0.9).contains(&x), "{v:?}");
+        }
+        // The hole fills from the smallest aligned block with valid pixels: columns 0-3.
+        assert_eq!(&v[2..4], &[0.1, 0.1]);
+        // Valid values are never touched.
+        assert_eq!((v[0], v[1], v[4], v[5]), (0.1, 0.1, 0.9, 0.9));
+    }
+
+    #[test]
+    fn an_image_without_valid_values_stays_as_it_is() {
+        let mut v = vec![-1.0f32; 15];
+        fill_holes(&mut v, 5, 3);
+        assert!(v.iter().all(|&x| x == -1.0));
+    }
+
+    #[test]
+    fn input_rules_differ_only_at_holes() {
+        let image = DepthImage {
+            width: 3,
+            height: 1,
+            depth_m: vec![2.0, 0.0, f32::INFINITY],
+        };
+        assert_eq!(
+            input_values(&image, 10.0, InputHoles::Mark),
+            vec![0.2, -1.0, 1.0]
+        );
+        let filled = input_values(&image, 10.0, InputHoles::Fill);
+        assert_eq!((filled[0], filled[2]), (0.2, 1.0));
+        // Its 2x1 block holds the valid 2 m pixel.
+        assert_eq!(filled[1], 0.2);
+        for rule in [InputHoles::Fill, InputHoles::Mark] {
+            assert_eq!(InputHoles::parse(rule.name()), Some(rule));
+        }
+    }
 }

@@ -21,7 +21,7 @@ use candle_core::{Device, Tensor, Var};
 
 use super::augment::{self, AugmentOptions};
 use super::data::{Pair, Split, TrainingSet};
-use super::network::{self, LossWeights, Network};
+use super::network::{self, InputHoles, LossWeights, Network};
 use super::rng::Rng;
 use super::{io, Architecture, ModelKind, ModelMeta, Preset};
 use crate::kernels::{self, Adam, AdamConfig};
@@ -53,6 +53,10 @@ pub struct TrainConfig {
     /// Fresh synthetic pairs mixed into the training stream (`dce train --synth`).
     #[serde(default)]
     pub synth: Option<super::synth_data::SynthSpec>,
+    /// What the network reads at invalid depth pixels; checkpoints written before dce had
+    /// the choice read as [`InputHoles::legacy`].
+    #[serde(default = "InputHoles::legacy")]
+    pub input_holes: InputHoles,
 }
 
 /// How the learning rate moves over a run.
@@ -597,6 +601,7 @@ impl Trainer {
             dce_version: crate::VERSION.to_string(),
             logvar_bound: self.config.recipe.logvar_bound,
             calibration: None,
+            input_holes: self.config.input_holes,
         }
     }
 
@@ -722,7 +727,7 @@ impl Trainer {
             let batch = Batch {
                 inputs: pending
                     .iter()
-                    .map(|p| network::input_values(&p.depth, max))
+                    .map(|p| network::input_values(&p.depth, max, self.config.input_holes))
                     .collect(),
                 targets: pending
                     .iter()
@@ -1176,7 +1181,7 @@ fn prepare(config: &TrainConfig, pair: Pair, epoch: u64, position: u64) -> (Vec<
         );
     }
     (
-        network::input_values(&input, max),
+        network::input_values(&input, max, config.input_holes),
         network::target_values(&target, max),
     )
 }

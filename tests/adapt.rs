@@ -1,0 +1,175 @@
+//! `dce adapt`: fine-tune, calibrate and score on three parts of the user's own logs.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use crate::support::*;
+use candle_core::Device;
+use dce::model::{io, Architecture, Model, ModelKind, ModelMeta, Network, Preset};
+use dce::RangeLimits;
+use sha2::{Digest, Sha256};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn write_model(path: &Path, kind: ModelKind) {
+    let arch = Architecture::derive(48, 64, 8).unwrap();
+    let params = Network::init_params(&arch, 3, &Device::Cpu).unwrap();
+    let meta = ModelMeta {
+        kind,
+        preset: Preset::Custom {
+            width: 64,
+            height: 48,
+        },
+        latent: 8,
+        input_width: 64,
+        input_height: 48,
+        robot_radius_m: Some(0.2),
+        collision_method: None,
+        limits: RangeLimits::default(),
+        training_data: "train-set".into(),
+        dce_version: dce::VERSION.into(),
+        logvar_bound: Some(8.0),
+        calibration: None,
+        input_holes: dce::model::InputHoles::Fill,
+    };
+    io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
+}
+
+#[test]
+fn adapt_fine_tunes_calibrates_and_scores_on_separate_parts() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    write_log(&p("a.mcap"), 0, 40, 64, 48, true);
+    write_log(&p("b.mcap"), 40, 30, 64, 48, true);
+    write_model(&p("m.safetensors"), ModelKind::Dce);
+    let (code, stdout, err) = dce(&[
+        "adapt",
+        s(&p("m.safetensors")),
+        s(&p("a.mcap")),
+        s(&p("b.mcap")),
+        "-o",
+        s(&p("adapted.safetensors")),
+        "--time-budget",
+        "2s",
+        "--alpha",
+        "0.1",
+        "--json",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let prov = &summary["provenance"];
+    let frames = &prov["frames"];
+    let part = |k: &str| frames[k].as_u64().unwrap();
+    assert_eq!(
+        part("fine_tune") + part("calibration") + part("test"),
+        70,
+        "{frames}"
+    );
+    assert!(
+        part("fine_tune") > 30 && part("calibration") > 3 && part("test") > 3,
+        "{frames}"
+    );
+    let sha = |n: &str| format!("{:x}", Sha256::digest(std::fs::read(p(n)).unwrap()));
+    assert_eq!(
+        prov["logs_sha256"],
+        serde_json::json!([sha("a.mcap"), sha("b.mcap")])
+    );
+    // Both models scored on the same test frames; only the adapted one has margins.
+    for side in ["before", "after"] {
+        assert_eq!(
+            prov[side]["raw"]["images"].as_u64(),
+            Some(part("test")),
+            "{prov}"
+        );
+        assert!(prov[side]["raw"]["mse_255"].as_f64().unwrap().is_finite());
+    }
+    assert!(prov["before"]["conservative"].is_null());
+    let safe = prov["after"]["conservative"]["over_claim"]
+        .as_f64()
+        .unwrap();
+    let raw = prov["after"]["raw"]["over_claim"].as_f64().unwrap();
+    assert!(safe <= raw, "{prov}");
+    assert!(summary["training"]["steps"].as_u64().unwrap() > 0);
+
+    // The adapted model: calibrated at the asked alpha, its provenance in the header, the
+    // logs listed as training logs (so `dce calibrate` will not take them), nothing left over.
+    let model = Model::load(&p("adapted.safetensors")).unwrap();
+    assert_eq!(model.meta().calibration.as_ref().unwrap().alpha, 0.1);
+    let file = io::read(&p("adapted.safetensors")).unwrap();
+    let stored: serde_json::Value =
+        serde_json::from_str(&file.header[dce::commands::adapt::ADAPT_KEY]).unwrap();
+    assert_eq!(&stored["frames"], frames);
+    assert!(file.header[io::TRAINING_LOGS_KEY].contains(&sha("a.mcap")));
+    let mut left: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(
+        left,
+        ["a.mcap", "adapted.safetensors", "b.mcap", "m.safetensors"]
+    );
+    let (code, _, err) = dce(&[
+        "calibrate",
+        s(&p("adapted.safetensors")),
+        s(&p("a.mcap")),
+        "-o",
+        s(&p("again.safetensors")),
+        "-q",
+    ]);
+    assert_ne!(code, 0);
+    assert!(err.contains("trained on this log"), "{err}");
+}
+
+#[test]
+fn adapt_refuses_what_it_cannot_do_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    write_log(&p("a.mcap"), 0, 20, 64, 48, true);
+    write_log(&p("raw.mcap"), 0, 20, 64, 48, false);
+    write_model(&p("m.safetensors"), ModelKind::Dce);
+    write_model(&p("vae.safetensors"), ModelKind::Vae);
+    let run = |args: &[&str]| {
+        let mut all = vec!["adapt", "-q"];
+        all.extend_from_slice(args);
+        let (code, _, err) = dce(&all);
+        assert_ne!(code, 0, "{args:?}");
+        err
+    };
+    let out = s(&p("out.safetensors")).to_string();
+    let e = run(&[
+        s(&p("m.safetensors")),
+        s(&p("a.mcap")),
+        "-o",
+        &out,
+        "--calibration-fraction",
+        "0.6",
+        "--test-fraction",
+        "0.5",
+    ]);
+    assert!(
+        e.contains("--calibration-fraction 0.6") && e.contains("below 1"),
+        "{e}"
+    );
+    let e = run(&[s(&p("vae.safetensors")), s(&p("a.mcap")), "-o", &out]);
+    assert!(e.contains("needs a dce model"), "{e}");
+    let e = run(&[s(&p("m.safetensors")), s(&p("raw.mcap")), "-o", &out]);
+    assert!(e.contains("raw.mcap") && e.contains("dce collide"), "{e}");
+    let e = run(&[
+        s(&p("m.safetensors")),
+        s(&p("a.mcap")),
+        "-o",
+        &out,
+        "--resume",
+        "--time-budget",
+        "1s",
+    ]);
+    assert!(
+        e.contains("--resume") && e.contains("out.finetune.checkpoint.safetensors"),
+        "{e}"
+    );
+    assert!(!p("out.safetensors").exists());
+}
