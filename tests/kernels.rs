@@ -720,3 +720,43 @@ fn small_grids_batched_per_gemm_match_candle() {
         compare(&fast, &want, &what);
     }
 }
+
+/// `dce bench` states the work of a step and the share of this CPU's measured peak it reaches.
+#[test]
+fn bench_reports_flops_and_the_share_of_the_measured_peak() {
+    let (code, stdout, err) = crate::support::dce(&[
+        "bench",
+        "--preset",
+        "64x48",
+        "--latent",
+        "8",
+        "--batch",
+        "2",
+        "--steps",
+        "1",
+        "--runs",
+        "1",
+        "--no-layers",
+        "--no-torch",
+        "--json",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let arch = dce::model::Architecture::derive(48, 64, 8).unwrap();
+    let macs = arch.forward_macs();
+    assert_eq!(r["flops"]["encode"].as_u64(), Some(2 * macs.encoder));
+    assert_eq!(
+        r["flops"]["train_per_image"].as_u64(),
+        Some(macs.train_flops_per_image())
+    );
+    let images_per_s = r["dce"]["train_images_per_s"].as_f64().unwrap();
+    let gflops = r["dce_gflops"]["train"].as_f64().unwrap();
+    let expected = macs.train_flops_per_image() as f64 * images_per_s / 1e9;
+    assert!((gflops - expected).abs() <= 1e-9 * expected.max(1.0), "{r}");
+    let peak = &r["peak"];
+    assert_eq!(peak["threads"], r["threads"]);
+    let p = peak["gflops"].as_f64().unwrap();
+    // A real network step cannot beat a loop of nothing but FMAs.
+    assert!(p > 0.0 && gflops < p, "{r}");
+}

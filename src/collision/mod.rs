@@ -6,10 +6,10 @@
 //!   ray point t * (a, b, 1), touches one of them. For a cube robot of half-size r that is the
 //!   ray's first entry into the union of axis-aligned cubes of half-size r around every obstacle
 //!   point. Computed exactly (to float rounding, always on the side of less free space) by a
-//!   packet ray caster over a quadtree of the cubes ([`cast`]).
+//!   packet ray caster over a quadtree of the cubes (`cast`).
 //! - [`CollisionMethod::Paper`]: the approximation of the authors' `aerial_gym` code: Canny edges
 //!   of the 8-bit depth, cubes at every 5th edge point, ray cast, and the depth shortened by r
-//!   along each ray ([`paper`]).
+//!   along each ray (`paper`).
 //!
 //! Both give metres along the optical axis, capped at max range, and 0 where the input pixel is
 //! invalid. Pixels with no return are free out to max range unless a cube around another

@@ -107,6 +107,39 @@ pub struct NetworkFigures {
     pub encode_decode_ms: f64,
 }
 
+/// The work of the network's convolutions and dense layers, in FLOPs (2 per multiply-add).
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct NetworkFlops {
+    pub train_per_image: u64,
+    pub encode: u64,
+    pub encode_decode: u64,
+}
+
+/// What [`NetworkFigures`] amount to in GFLOP/s, given [`NetworkFlops`].
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct NetworkGflops {
+    pub train: f64,
+    pub encode: f64,
+    pub encode_decode: f64,
+}
+
+impl NetworkGflops {
+    pub fn of(f: &NetworkFigures, flops: &NetworkFlops) -> Self {
+        let per_ms = |flops: u64, ms: f64| {
+            if ms > 0.0 {
+                flops as f64 / ms / 1e6
+            } else {
+                0.0
+            }
+        };
+        NetworkGflops {
+            train: flops.train_per_image as f64 * f.train_images_per_s / 1e9,
+            encode: per_ms(flops.encode, f.encode_ms),
+            encode_decode: per_ms(flops.encode_decode, f.encode_decode_ms),
+        }
+    }
+}
+
 /// Everything `dce bench` measured.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Report {
@@ -139,6 +172,26 @@ pub struct Report {
     pub encode_ratio: Option<f64>,
     /// dce / PyTorch encode + decode latency (<= 1 is as fast or faster).
     pub encode_decode_ratio: Option<f64>,
+    /// FLOPs of a training step per image and of the batch-1 encodes.
+    pub flops: NetworkFlops,
+    /// The medians above in GFLOP/s.
+    pub dce_gflops: NetworkGflops,
+    pub torch_gflops: Option<NetworkGflops>,
+    /// This CPU's f32 peak on `threads` threads, measured with an FMA loop of the kernels'
+    /// path ([`crate::kernels::peak`]); `None` on a GPU.
+    pub peak: Option<crate::kernels::peak::PeakFlops>,
+}
+
+impl Report {
+    /// Share of the measured peak an implementation's figures reach.
+    pub fn peak_share(&self, g: &NetworkGflops) -> Option<NetworkGflops> {
+        let p = self.peak.as_ref().filter(|p| p.gflops > 0.0)?.gflops;
+        Some(NetworkGflops {
+            train: g.train / p,
+            encode: g.encode / p,
+            encode_decode: g.encode_decode / p,
+        })
+    }
 }
 
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
@@ -291,6 +344,20 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
             .collect();
         v.map(median)
     };
+    let macs = arch.forward_macs();
+    let flops = NetworkFlops {
+        train_per_image: macs.train_flops_per_image(),
+        encode: macs.encode_flops(),
+        encode_decode: macs.encode_decode_flops(),
+    };
+    let peak = (!args.cuda).then(|| {
+        ctx.say("measuring this CPU's peak with an FMA loop ...");
+        crate::kernels::peak::measure(
+            kernels,
+            rayon::current_num_threads(),
+            Duration::from_millis(1500),
+        )
+    });
     let of = |torch: bool| -> Option<NetworkFigures> {
         Some(NetworkFigures {
             train_images_per_s: figures(&train, torch)?,
@@ -298,7 +365,12 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
             encode_decode_ms: figures(&full, torch)?,
         })
     };
+    let (dce, torch) = (of(false).unwrap_or_default(), of(true));
     Ok(Report {
+        dce_gflops: NetworkGflops::of(&dce, &flops),
+        torch_gflops: torch.as_ref().map(|t| NetworkGflops::of(t, &flops)),
+        flops,
+        peak,
         kernels,
         torch_cpu_capability,
         device: crate::model::device_name(&dev),
@@ -309,8 +381,8 @@ pub fn report(args: &Args, ctx: &Context) -> anyhow::Result<Report> {
         input: arch.input,
         threads: rayon::current_num_threads(),
         layers,
-        dce: of(false).unwrap_or_default(),
-        torch: of(true),
+        dce,
+        torch,
         train_ratio: ratio(&train),
         encode_ratio: ratio(&encode),
         encode_decode_ratio: ratio(&full),
@@ -718,6 +790,54 @@ pub fn render(r: &Report) -> String {
         r.encode_decode_ratio,
         "(<= 1 is faster)",
     );
+    let gflop = |f: u64| f as f64 / 1e9;
+    let _ = writeln!(
+        s,
+        "work (convolutions and dense layers): training {:.2} GFLOP per image, encode {:.2} GFLOP, encode + decode {:.2} GFLOP",
+        gflop(r.flops.train_per_image),
+        gflop(r.flops.encode),
+        gflop(r.flops.encode_decode)
+    );
+    if let Some(p) = &r.peak {
+        let _ = writeln!(
+            s,
+            "this CPU's peak: {:.1} GFLOP/s ({} thread(s) x {} FMA loop, {} lanes; {} GFLOP/s each)",
+            p.gflops,
+            p.threads,
+            p.isa,
+            p.lanes,
+            p.per_thread_gflops
+                .iter()
+                .map(|g| format!("{g:.1}"))
+                .collect::<Vec<_>>()
+                .join(" + ")
+        );
+    }
+    let share = |g: &NetworkGflops| r.peak_share(g);
+    let cell = |g: f64, sh: Option<f64>| match sh {
+        Some(sh) => format!("{g:8.1} ({:4.1} %)", 100.0 * sh),
+        None => format!("{g:8.1}         "),
+    };
+    let _ = writeln!(
+        s,
+        "{:34} {:>17} {:>17}",
+        "GFLOP/s (share of peak)", "dce", "PyTorch"
+    );
+    type Pick = fn(&NetworkGflops) -> f64;
+    let rows: [(&str, Pick); 3] = [
+        ("training", |g| g.train),
+        ("encode, batch 1", |g| g.encode),
+        ("encode + decode, batch 1", |g| g.encode_decode),
+    ];
+    for (what, pick) in rows {
+        let d = cell(pick(&r.dce_gflops), share(&r.dce_gflops).map(|x| pick(&x)));
+        let t = r
+            .torch_gflops
+            .as_ref()
+            .map(|t| cell(pick(t), share(t).map(|x| pick(&x))))
+            .unwrap_or_else(|| format!("{:>17}", "-"));
+        let _ = writeln!(s, "{what:34} {d} {t}");
+    }
     if r.rounds.len() > 1 {
         let _ = writeln!(
             s,

@@ -231,7 +231,7 @@ impl Adam {
         Ok(())
     }
 
-    /// The optimizer state as named tensors (on the CPU): `adam.step` (i64, shape [1]) and the
+    /// The optimizer state as named tensors (on the CPU): `adam.step` (i64, shape `[1]`) and the
     /// first and second moments of every parameter.
     pub fn state_tensors(&self) -> Result<Vec<(String, Tensor)>> {
         let cpu = candle_core::Device::Cpu;

@@ -31,6 +31,7 @@ mod linear;
 mod micro;
 #[cfg(target_arch = "aarch64")]
 mod neon;
+pub mod peak;
 pub mod reference;
 
 pub use adam::{Adam, AdamConfig};

@@ -122,6 +122,34 @@ pub struct Architecture {
     pub decoder: DecoderSpec,
 }
 
+/// Multiply-adds of one image through the network ([`Architecture::forward_macs`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct MacCount {
+    pub encoder: u64,
+    pub decoder: u64,
+    /// Of the first convolution, whose input (the depth image) needs no gradient.
+    pub first_layer: u64,
+}
+
+impl MacCount {
+    /// FLOPs (2 per multiply-add) of a batch-1 encode: the encoder alone.
+    pub fn encode_flops(&self) -> u64 {
+        2 * self.encoder
+    }
+
+    /// FLOPs of a batch-1 encode and decode.
+    pub fn encode_decode_flops(&self) -> u64 {
+        2 * (self.encoder + self.decoder)
+    }
+
+    /// FLOPs per image of a training step: the forward pass, the weight gradients (as many
+    /// multiply-adds again) and the input gradients (again, except the first layer's).
+    pub fn train_flops_per_image(&self) -> u64 {
+        let forward = self.encoder + self.decoder;
+        2 * (3 * forward - self.first_layer)
+    }
+}
+
 /// Smallest input side accepted: below it the deeper layers see only padding.
 pub const MIN_SIDE: usize = 32;
 
@@ -502,12 +530,35 @@ impl Architecture {
         out
     }
 
-    /// Number of trainable numbers.
     /// The bias of the decoder's last layer (whose sigmoid is the output).
     pub fn output_bias_name(&self) -> String {
         format!("img_decoder.{}.bias", self.decoder.deconv7.name)
     }
 
+    /// Multiply-adds of one image through the network's convolutions and dense layers (the
+    /// element-wise work, a few per cent, is left out).
+    pub fn forward_macs(&self) -> MacCount {
+        let conv = |c: &ConvSpec| {
+            (c.output.0 * c.output.1 * c.out_channels * c.in_channels * c.kernel * c.kernel) as u64
+        };
+        // Each input pixel of a transposed convolution scatters kernel x kernel x out channels.
+        let deconv = |d: &DeconvSpec| {
+            (d.input.0 * d.input.1 * d.in_channels * d.out_channels * d.kernel * d.kernel) as u64
+        };
+        let dense = |l: &LinearSpec| (l.in_features * l.out_features) as u64;
+        let (e, d) = (&self.encoder, &self.decoder);
+        MacCount {
+            encoder: self.encoder_convs().into_iter().map(conv).sum::<u64>()
+                + dense(&e.dense0)
+                + dense(&e.dense1),
+            decoder: self.decoder_deconvs().into_iter().map(deconv).sum::<u64>()
+                + dense(&d.dense)
+                + dense(&d.dense1),
+            first_layer: conv(&e.conv0),
+        }
+    }
+
+    /// Number of trainable numbers.
     pub fn parameter_count(&self) -> usize {
         self.parameters()
             .iter()
@@ -518,28 +569,6 @@ impl Architecture {
     /// The decoder's output (height, width) before cropping to the input.
     pub fn decoder_output(&self) -> (usize, usize) {
         self.decoder.deconv7.output
-    }
-
-    /// Multiply-adds of one forward pass of one image (encoder, decoder), for speed reports.
-    pub fn forward_macs(&self) -> (u64, u64) {
-        let conv = |c: &ConvSpec| {
-            (c.output.0 * c.output.1 * c.out_channels * c.in_channels * c.kernel * c.kernel) as u64
-        };
-        let deconv = |d: &DeconvSpec| {
-            (d.input.0 * d.input.1 * d.in_channels * d.out_channels * d.kernel * d.kernel) as u64
-        };
-        let lin = |l: &LinearSpec| (l.in_features * l.out_features) as u64;
-        let enc = self.encoder_convs().iter().map(|c| conv(c)).sum::<u64>()
-            + lin(&self.encoder.dense0)
-            + lin(&self.encoder.dense1);
-        let dec = self
-            .decoder_deconvs()
-            .iter()
-            .map(|d| deconv(d))
-            .sum::<u64>()
-            + lin(&self.decoder.dense)
-            + lin(&self.decoder.dense1);
-        (enc, dec)
     }
 }
 
@@ -556,6 +585,30 @@ pub struct ParameterSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn multiply_adds_are_the_layer_tables_plus_the_dense_layers() {
+        let a = Architecture::derive(270, 480, 32).unwrap();
+        let m = a.forward_macs();
+        // conv0: 1 -> 32 channels, 5x5, onto 135 x 240.
+        assert_eq!(m.first_layer, 135 * 240 * 32 * 25);
+        // The benchmark's per-layer table (an independent list of the paper's 14 layers).
+        let table: u64 = crate::kernels::bench::paper_layers()
+            .iter()
+            .map(|l| l.macs().unwrap())
+            .sum();
+        let dense = |l: &LinearSpec| (l.in_features * l.out_features) as u64;
+        let dense_all = dense(&a.encoder.dense0)
+            + dense(&a.encoder.dense1)
+            + dense(&a.decoder.dense)
+            + dense(&a.decoder.dense1);
+        assert_eq!(m.encoder + m.decoder, table + dense_all);
+        assert_eq!(m.encode_flops(), 2 * m.encoder);
+        assert_eq!(
+            m.train_flops_per_image(),
+            6 * (m.encoder + m.decoder) - 2 * m.first_layer
+        );
+    }
 
     #[test]
     fn paper_size_is_the_authors_table() {

@@ -302,11 +302,11 @@ pub struct CalibrationReport {
 }
 
 /// Calibrates a DCE on (depth, collision image) pairs at the model's input size, in batches of
-/// `batch` frames (memory bounded by a batch, the histograms and [`CHECK_FRAMES`] frames).
+/// `batch` frames (memory bounded by a batch, the histograms and `CHECK_FRAMES` frames).
 ///
 /// With [`Inflate::Auto`] the radius is chosen without touching the margins' guarantee much:
 /// each candidate's margins come from the even frames and are scored on odd frames (at most
-/// [`CHECK_FRAMES`]); the lowest MSE wins (ties: the smaller radius), and its final margins come
+/// `CHECK_FRAMES`); the lowest MSE wins (ties: the smaller radius), and its final margins come
 /// from all frames. The choice looks at MSE only, never at which pixels over-claim.
 pub fn calibrate<I>(
     model: &super::Model,

@@ -218,11 +218,12 @@ impl ModelFile {
                     .ok_or_else(|| model_err(&self.path, format!("tensor {} is missing", s.name)))
             })
             .collect::<Result<Vec<_>>>()?;
-        let provenance: BTreeMap<String, String> = [TRAINING_LOGS_KEY, INIT_MODEL_KEY, SYNTH_KEY, ADAPT_KEY]
-            .into_iter()
-            .filter_map(|key| self.header.get_key_value(key))
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
+        let provenance: BTreeMap<String, String> =
+            [TRAINING_LOGS_KEY, INIT_MODEL_KEY, SYNTH_KEY, ADAPT_KEY]
+                .into_iter()
+                .filter_map(|key| self.header.get_key_value(key))
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect();
         write_as(path, meta, &tensors, &provenance, precision)
     }
 }
@@ -346,7 +347,7 @@ pub fn write(
     write_as(path, meta, tensors, extra_header, Precision::F32)
 }
 
-/// [`write`] with the weights stored in `precision`.
+/// [`write()`] with the weights stored in `precision`.
 pub fn write_as(
     path: &Path,
     meta: &ModelMeta,

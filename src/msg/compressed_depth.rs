@@ -8,7 +8,7 @@
 //!   RVL wrote `"<encoding>; compressedDepth"` (PNG). The encoding is the raw image's: `16UC1` /
 //!   `mono16` (millimetres) or `32FC1` (metres).
 //! - `data` is a 12-byte `ConfigHeader` (native = little-endian: int32 format, 0 = INV_DEPTH;
-//!   float32 depthParam[2]) followed by the compressed pixels. The publisher fills depthParam
+//!   `float32 depthParam[2]`) followed by the compressed pixels. The publisher fills depthParam
 //!   only for 32-bit images; for 16-bit ones it is whatever was on the stack, so it is ignored.
 //! - 16-bit images are sent as they are (pixels above depth_max zeroed by the publisher).
 //!   32-bit images are sent as quantised inverse depth: `q = (u16)(A / d + B)` for `d < depth_max`
@@ -25,7 +25,7 @@
 use super::{CompressedImage, ImageFamily, RawImage};
 use crate::{Error, Result};
 
-/// Bytes of compressed_depth_image_transport's `ConfigHeader` (int32 + float32[2]).
+/// Bytes of compressed_depth_image_transport's `ConfigHeader` (`int32 + float32[2]`).
 pub const CONFIG_HEADER_LEN: usize = 12;
 
 /// `ConfigHeader::format` for inverse depth, the only value the publisher writes.

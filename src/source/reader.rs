@@ -2,7 +2,7 @@
 //! (one chunk in memory at a time, chunk CRCs and the data section CRC checked), and bag
 //! [`MessageSource`]s presented as the same records.
 //!
-//! Records come in [`Group`]s: all the records of one chunk, or one record outside chunks. A
+//! Records come in `Group`s: all the records of one chunk, or one record outside chunks. A
 //! group is the unit of memory (a chunk is decompressed whole, its CRC checked before any of its
 //! records is used) and of chunk-level access.
 

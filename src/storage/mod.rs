@@ -3,8 +3,8 @@
 //!
 //! A URL travels through dce as a `Path` holding the URL text (`Path::new("s3://b/k.mcap")`), so
 //! every error that names a path names the URL, and `join` builds the names under a prefix. The
-//! readers open their inputs through [`open`], which gives a local file or a ranged reader over
-//! the object ([`InputFile`], `Read + Seek`); outputs go through [`crate::log::writer`], which
+//! readers open their inputs through [`open`](crate::storage::open), which gives a local file or a ranged reader over
+//! the object ([`InputFile`](crate::storage::InputFile), `Read + Seek`); outputs go through [`crate::log::writer`], which
 //! streams a URL target as a multipart upload completed only on success.
 //!
 //! A URL ending in `/` (or one that names a prefix with objects under it) is a folder of logs;
