@@ -171,5 +171,33 @@ fn adapt_refuses_what_it_cannot_do_clearly() {
         e.contains("--resume") && e.contains("out.finetune.checkpoint.safetensors"),
         "{e}"
     );
+    // 20 frames hold about 4 calibration frames: alpha 1 % needs 99.
+    let e = run(&[
+        s(&p("m.safetensors")),
+        s(&p("a.mcap")),
+        "-o",
+        &out,
+        "--alpha",
+        "0.01",
+    ]);
+    assert!(
+        e.contains("too few for alpha 0.01") && e.contains("99"),
+        "{e}"
+    );
+    let (code, _, e) = dce(&[
+        "calibrate",
+        "-q",
+        s(&p("m.safetensors")),
+        s(&p("a.mcap")),
+        "-o",
+        &out,
+        "--alpha",
+        "0.01",
+    ]);
+    assert_ne!(code, 0);
+    assert!(
+        e.contains("20 frame(s) are too few for alpha 0.01") && e.contains("99"),
+        "{e}"
+    );
     assert!(!p("out.safetensors").exists());
 }

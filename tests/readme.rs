@@ -186,8 +186,9 @@ fn the_tour_runs_end_to_end_on_a_small_log() {
         s(&p("calib-c.mcap")),
         "-o",
         s(&p("dce-cal.safetensors")),
+        // The tour's 200 frames allow 5 %; these 8 allow 20 % at most (ceil(1 / alpha) - 1).
         "--alpha",
-        "0.05",
+        "0.2",
     ]);
     run(&[
         "-q",

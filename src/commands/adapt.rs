@@ -221,6 +221,13 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             counts.test
         );
     }
+    let needed = calibration::min_frames(alpha);
+    if counts.calibration < needed {
+        anyhow::bail!(
+            "{} calibration frame(s) are too few for alpha {alpha} (at least {needed}): give more logs, a larger --calibration-fraction or a larger --alpha",
+            counts.calibration
+        );
+    }
     ctx.say(format!(
         "{} frame(s): {} fine-tune, {} calibration, {} test; MODEL on the test part: MSE {}, over-claim {}",
         counts.fine_tune + counts.calibration + counts.test,

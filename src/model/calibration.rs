@@ -301,6 +301,15 @@ pub struct CalibrationReport {
     pub inflate_trials: Vec<InflateTrial>,
 }
 
+/// Fewest calibration frames for alpha: with n exchangeable frames the split-conformal
+/// (1 - alpha) quantile is finite only when n >= 1 / alpha - 1.
+pub fn min_frames(alpha: f64) -> u64 {
+    if !(alpha > 0.0 && alpha < 1.0) {
+        return 1;
+    }
+    ((1.0 / alpha).ceil() as u64).saturating_sub(1).max(1)
+}
+
 /// Calibrates a DCE on (depth, collision image) pairs at the model's input size, in batches of
 /// `batch` frames (memory bounded by a batch, the histograms and `CHECK_FRAMES` frames).
 ///
@@ -376,6 +385,14 @@ where
         }
     }
     run(&mut pending)?;
+    let needed = min_frames(alpha);
+    if index < needed {
+        return Err(Error::usage(format!(
+            "calibration: {index} frame(s) are too few for alpha {alpha}: the pixels of a frame move together, so \
+             the promise is about frames, and a (1 - alpha) quantile of them needs at least {needed} \
+             (ceil(1 / alpha) - 1); give more frames or a larger --alpha"
+        )));
+    }
     let mut inflate_trials = Vec::new();
     if choose && !kept.sample.is_empty() && even[0].valid_pixels() > 0 {
         for (c, &r) in even.iter().zip(&radii) {
@@ -464,6 +481,15 @@ impl Kept {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn alpha_needs_at_least_one_over_alpha_less_one_frames() {
+        assert_eq!(min_frames(0.05), 19);
+        assert_eq!(min_frames(0.1), 9);
+        assert_eq!(min_frames(0.01), 99);
+        assert_eq!(min_frames(0.5), 1);
+        assert_eq!(min_frames(0.9), 1);
+    }
 
     #[test]
     fn margins_keep_the_over_claim_rate_on_fresh_draws() {
