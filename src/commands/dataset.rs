@@ -11,11 +11,13 @@ use rayon::prelude::*;
 
 use super::{Context, Outcome};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
-use crate::dataset::{self as ds, Histogram, SplitRecord};
+use crate::dataset::{
+    self as ds, add_channels, metadata_field as get, Channels, Histogram, SplitRecord, Totals,
+};
 use crate::log::{DepthFrame, FrameItem, Log, LogWriter, ReadArgs};
 use crate::model::data::{content_id, expand_paths_named, split_of, Split};
 use crate::model::Preset;
-use crate::msg::{encode_camera_info, encode_image, CameraInfo, ImageFamily, RawImage, SchemaKind};
+use crate::msg::{encode_camera_info, encode_image, CameraInfo, ImageFamily, RawImage};
 use crate::shard::{Shard, ShardSpec};
 
 /// Frames decoded and processed together (bounds memory: a batch of frames at a time).
@@ -98,98 +100,6 @@ struct SourceSummary {
     frames_written: u64,
     first_log_time_ns: Option<u64>,
     last_log_time_ns: Option<u64>,
-}
-
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub(super) struct Totals {
-    pub train: u64,
-    pub test: u64,
-    pub skipped_low_valid: u64,
-    pub skipped_unreadable: u64,
-    pub skipped_by_every: u64,
-    pub depth_hist: Histogram,
-    pub collision_hist: Histogram,
-    pub width: Option<u32>,
-    pub height: Option<u32>,
-    pub mixed_sizes: bool,
-}
-
-impl Totals {
-    /// The `image_size` of the dataset record: WIDTHxHEIGHT, "mixed", or "0x0" with no frame.
-    pub fn size_text(&self) -> String {
-        if self.mixed_sizes {
-            "mixed".to_string()
-        } else {
-            format!("{}x{}", self.width.unwrap_or(0), self.height.unwrap_or(0))
-        }
-    }
-
-    /// The [`ds::META_STATS`] record.
-    pub fn stats_record(&self) -> BTreeMap<String, String> {
-        BTreeMap::from([
-            ("frames".to_string(), (self.train + self.test).to_string()),
-            ("frames_train".to_string(), self.train.to_string()),
-            ("frames_test".to_string(), self.test.to_string()),
-            (
-                "skipped_low_valid".to_string(),
-                self.skipped_low_valid.to_string(),
-            ),
-            (
-                "skipped_unreadable".to_string(),
-                self.skipped_unreadable.to_string(),
-            ),
-            (
-                "skipped_by_every".to_string(),
-                self.skipped_by_every.to_string(),
-            ),
-            ("bands".to_string(), ds::BAND_NAMES.join(",")),
-            ("depth_histogram".to_string(), self.depth_hist.to_text()),
-            (
-                "collision_histogram".to_string(),
-                self.collision_hist.to_text(),
-            ),
-        ])
-    }
-}
-
-/// The dataset's four channels, added in this order by both build and merge (so that their ids
-/// and schemas, and with them the bytes of the file, are the same).
-pub(super) struct Channels {
-    pub depth: u16,
-    pub collision: u16,
-    pub camera_info: u16,
-    pub split: u16,
-}
-
-pub(super) fn add_channels(w: &mut LogWriter) -> crate::Result<Channels> {
-    let fam = ImageFamily::Ros2Cdr;
-    let depth = w.add_channel(ds::DEPTH_TOPIC, fam, SchemaKind::Image, &BTreeMap::new())?;
-    let collision = w.add_channel(
-        ds::COLLISION_TOPIC,
-        fam,
-        SchemaKind::Image,
-        &BTreeMap::new(),
-    )?;
-    let camera_info = w.add_channel(
-        ds::CAMERA_INFO_TOPIC,
-        fam,
-        SchemaKind::CameraInfo,
-        &BTreeMap::new(),
-    )?;
-    let split = w.add_channel_with_schema(
-        ds::SPLIT_TOPIC,
-        "dce.Split",
-        "jsonschema",
-        ds::SPLIT_SCHEMA.as_bytes(),
-        "json",
-        &BTreeMap::new(),
-    )?;
-    Ok(Channels {
-        depth,
-        collision,
-        camera_info,
-        split,
-    })
 }
 
 /// Ties the parts of a sharded build to one set of inputs: SHA-256 of their relative names,
@@ -613,18 +523,6 @@ fn build(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     } else {
         Outcome::Success
     })
-}
-
-/// `key` of the metadata record `record` of `path`, or an error naming all three.
-pub(super) fn get<'a>(
-    m: &'a BTreeMap<String, String>,
-    key: &str,
-    record: &str,
-    path: &Path,
-) -> anyhow::Result<&'a str> {
-    m.get(key)
-        .map(|s| s.as_str())
-        .ok_or_else(|| anyhow::anyhow!("{}: metadata {record} has no {key:?}", path.display()))
 }
 
 fn info(args: &InfoArgs, ctx: &Context) -> anyhow::Result<Outcome> {

@@ -13,9 +13,9 @@ use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use super::dataset::{add_channels, get as field, Channels, Totals};
 use super::{Context, Outcome};
 use crate::dataset::{self as ds, Histogram};
+use crate::dataset::{add_channels, metadata_field as field, Channels, Totals};
 use crate::log::LogWriter;
 use crate::source::reader::McapReader;
 use crate::source::records::Rec;

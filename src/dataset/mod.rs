@@ -305,3 +305,116 @@ mod tests {
         assert!((h.shares()[0] - 0.2).abs() < 1e-12);
     }
 }
+
+/// What a build or a merge counted, for the [`META_STATS`] record.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct Totals {
+    pub train: u64,
+    pub test: u64,
+    pub skipped_low_valid: u64,
+    pub skipped_unreadable: u64,
+    pub skipped_by_every: u64,
+    pub depth_hist: Histogram,
+    pub collision_hist: Histogram,
+    pub width: Option<u32>,
+    pub height: Option<u32>,
+    pub mixed_sizes: bool,
+}
+
+impl Totals {
+    /// The `image_size` of the dataset record: WIDTHxHEIGHT, "mixed", or "0x0" with no frame.
+    pub fn size_text(&self) -> String {
+        if self.mixed_sizes {
+            "mixed".to_string()
+        } else {
+            format!("{}x{}", self.width.unwrap_or(0), self.height.unwrap_or(0))
+        }
+    }
+
+    /// The [`META_STATS`] record.
+    pub fn stats_record(&self) -> BTreeMap<String, String> {
+        BTreeMap::from([
+            ("frames".to_string(), (self.train + self.test).to_string()),
+            ("frames_train".to_string(), self.train.to_string()),
+            ("frames_test".to_string(), self.test.to_string()),
+            (
+                "skipped_low_valid".to_string(),
+                self.skipped_low_valid.to_string(),
+            ),
+            (
+                "skipped_unreadable".to_string(),
+                self.skipped_unreadable.to_string(),
+            ),
+            (
+                "skipped_by_every".to_string(),
+                self.skipped_by_every.to_string(),
+            ),
+            ("bands".to_string(), BAND_NAMES.join(",")),
+            ("depth_histogram".to_string(), self.depth_hist.to_text()),
+            (
+                "collision_histogram".to_string(),
+                self.collision_hist.to_text(),
+            ),
+        ])
+    }
+}
+
+/// The dataset's four channels, added in this order by both build and merge (so that their ids
+/// and schemas, and with them the bytes of the file, are the same).
+pub struct Channels {
+    pub depth: u16,
+    pub collision: u16,
+    pub camera_info: u16,
+    pub split: u16,
+}
+
+pub fn add_channels(w: &mut crate::log::LogWriter) -> Result<Channels> {
+    let fam = crate::msg::ImageFamily::Ros2Cdr;
+    let depth = w.add_channel(
+        DEPTH_TOPIC,
+        fam,
+        crate::msg::SchemaKind::Image,
+        &BTreeMap::new(),
+    )?;
+    let collision = w.add_channel(
+        COLLISION_TOPIC,
+        fam,
+        crate::msg::SchemaKind::Image,
+        &BTreeMap::new(),
+    )?;
+    let camera_info = w.add_channel(
+        CAMERA_INFO_TOPIC,
+        fam,
+        crate::msg::SchemaKind::CameraInfo,
+        &BTreeMap::new(),
+    )?;
+    let split = w.add_channel_with_schema(
+        SPLIT_TOPIC,
+        "dce.Split",
+        "jsonschema",
+        SPLIT_SCHEMA.as_bytes(),
+        "json",
+        &BTreeMap::new(),
+    )?;
+    Ok(Channels {
+        depth,
+        collision,
+        camera_info,
+        split,
+    })
+}
+
+/// `key` of the metadata record `record` of `path`, or an error naming all three.
+pub fn metadata_field<'a>(
+    m: &'a BTreeMap<String, String>,
+    key: &str,
+    record: &str,
+    path: &Path,
+) -> Result<&'a str> {
+    m.get(key).map(|s| s.as_str()).ok_or_else(|| {
+        Error::decode(format!(
+            "{}: metadata {record} has no {key:?}",
+            path.display()
+        ))
+    })
+}

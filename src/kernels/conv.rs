@@ -23,6 +23,7 @@ use super::elementwise::Act;
 use super::im2col::{col2im_add, col2im_add_rs, gemm_raw, im2col, im2col_rs, sgemm, Mat, Patch};
 use super::isa::Isa;
 use super::micro::{self, Table};
+use super::storage::slice_of;
 
 /// Bytes of column matrix per tile: about a quarter of this machine's 4 MiB L2 per core.
 const TILE_BYTES: usize = 1 << 20;
@@ -962,16 +963,6 @@ pub(crate) struct ConvOp {
     pub act: Option<Act>,
     /// The kernels' instruction set (supported by this CPU).
     pub isa: Isa,
-}
-
-pub(super) fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        bail!("{what}: f32 storage expected")
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        bail!("{what}: contiguous tensor expected")
-    };
-    Ok(&v[a..b])
 }
 
 /// Runs `f` on the f32 contents of `t` (made contiguous first when needed).

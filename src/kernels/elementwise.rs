@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 const CHUNK: usize = 1 << 15;
 
-use super::conv::slice_of as slice;
+use super::storage::slice_of as slice;
 
 /// Runs `f` on the f32 contents of `t` (made contiguous first when needed).
 fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {

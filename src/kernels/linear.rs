@@ -9,9 +9,9 @@
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::conv::slice_of;
 use super::elementwise::Act;
 use super::isa::Isa;
+use super::storage::slice_of;
 use super::Activation;
 
 /// Batches up to this size take the streaming kernel: each block of weight rows is read from

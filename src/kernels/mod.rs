@@ -33,6 +33,7 @@ mod micro;
 mod neon;
 pub mod peak;
 pub mod reference;
+mod storage;
 
 pub use adam::{Adam, AdamConfig};
 pub use elementwise::{add_elu, elu, relu, sigmoid_masked_sse, sigmoid_masked_weighted_sse};
