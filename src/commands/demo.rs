@@ -352,7 +352,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     }
     println!(
         "The demo's own models trained for only {} steps: they show training, not the method; the \
-         shipped models (score-shipped.md) show what about three hours of CPU training on 11k frames give (docs/reproduction.md).",
+         shipped models (score-shipped.md) show what a few CPU-hours on 11k yard frames and 200k+ fresh synthetic ones give (samples/README.md).",
         args.steps
     );
     Ok(if lost {
