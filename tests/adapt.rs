@@ -1,40 +1,13 @@
 //! `dce adapt`: fine-tune, calibrate and score on three parts of the user's own logs.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use crate::support::*;
-use candle_core::Device;
-use dce::model::{io, Architecture, Model, ModelKind, ModelMeta, Network, Preset};
-use dce::RangeLimits;
+use dce::model::{io, Model, ModelKind};
 use sha2::{Digest, Sha256};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-fn write_model(path: &Path, kind: ModelKind) {
-    let arch = Architecture::derive(48, 64, 8).unwrap();
-    let params = Network::init_params(&arch, 3, &Device::Cpu).unwrap();
-    let meta = ModelMeta {
-        kind,
-        preset: Preset::Custom {
-            width: 64,
-            height: 48,
-        },
-        latent: 8,
-        input_width: 64,
-        input_height: 48,
-        robot_radius_m: Some(0.2),
-        collision_method: None,
-        limits: RangeLimits::default(),
-        training_data: "train-set".into(),
-        dce_version: dce::VERSION.into(),
-        logvar_bound: Some(8.0),
-        calibration: None,
-        input_holes: dce::model::InputHoles::Fill,
-    };
-    io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
 }
 
 #[test]
@@ -43,7 +16,7 @@ fn adapt_fine_tunes_calibrates_and_scores_on_separate_parts() {
     let p = |n: &str| dir.path().join(n);
     write_log(&p("a.mcap"), 0, 40, 64, 48, true);
     write_log(&p("b.mcap"), 40, 30, 64, 48, true);
-    write_model(&p("m.safetensors"), ModelKind::Dce);
+    write_untrained_64x48(&p("m.safetensors"), ModelKind::Dce);
     let (code, stdout, err) = dce(&[
         "adapt",
         s(&p("m.safetensors")),
@@ -130,8 +103,8 @@ fn adapt_refuses_what_it_cannot_do_clearly() {
     let p = |n: &str| dir.path().join(n);
     write_log(&p("a.mcap"), 0, 20, 64, 48, true);
     write_log(&p("raw.mcap"), 0, 20, 64, 48, false);
-    write_model(&p("m.safetensors"), ModelKind::Dce);
-    write_model(&p("vae.safetensors"), ModelKind::Vae);
+    write_untrained_64x48(&p("m.safetensors"), ModelKind::Dce);
+    write_untrained_64x48(&p("vae.safetensors"), ModelKind::Vae);
     let run = |args: &[&str]| {
         let mut all = vec!["adapt", "-q"];
         all.extend_from_slice(args);

@@ -1,13 +1,11 @@
 //! `dce calibrate`, and its margins in `dce encode --conservative` and `dce score`; float16
 //! model files.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use crate::support::*;
-use candle_core::Device;
 use dce::log::{FrameItem, Log, ReadOptions};
-use dce::model::{io, Architecture, Model, ModelKind, ModelMeta, Network, Preset};
+use dce::model::{io, Model, ModelKind};
 use dce::RangeLimits;
 
 fn s(p: &Path) -> &str {
@@ -16,27 +14,7 @@ fn s(p: &Path) -> &str {
 
 /// An untrained DCE at 64x48 written as dce train would (training data "train-set").
 fn write_dce(path: &Path) {
-    let arch = Architecture::derive(48, 64, 8).unwrap();
-    let params = Network::init_params(&arch, 3, &Device::Cpu).unwrap();
-    let meta = ModelMeta {
-        kind: ModelKind::Dce,
-        preset: Preset::Custom {
-            width: 64,
-            height: 48,
-        },
-        latent: 8,
-        input_width: 64,
-        input_height: 48,
-        robot_radius_m: Some(0.2),
-        collision_method: None,
-        limits: RangeLimits::default(),
-        training_data: "train-set".into(),
-        dce_version: dce::VERSION.into(),
-        logvar_bound: Some(8.0),
-        calibration: None,
-        input_holes: dce::model::InputHoles::Fill,
-    };
-    io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
+    write_untrained_64x48(path, ModelKind::Dce);
 }
 
 #[test]
