@@ -5,13 +5,13 @@
 //! Environment: DCE_BENCH_STOCK=1 adds candle's own conv ops to the table (slow);
 //! DCE_BENCH_STEPS=N training steps (default 5); DCE_BENCH_JSON=1 prints JSON.
 
-use dce::commands::bench::{render, report, Args};
+use dce::benchmark::{render, report, BenchOptions};
 use dce::commands::Context;
 
 fn main() -> anyhow::Result<()> {
-    let mut args = Args {
+    let mut args = BenchOptions {
         stock: std::env::var_os("DCE_BENCH_STOCK").is_some(),
-        ..Args::default()
+        ..BenchOptions::default()
     };
     if let Ok(s) = std::env::var("DCE_BENCH_STEPS") {
         args.steps = s

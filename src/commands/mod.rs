@@ -88,6 +88,18 @@ impl Context {
     }
 }
 
+/// Library functions say what they do through the command's context: its `--quiet` and its
+/// terminal check.
+impl crate::progress::Progress for Context {
+    fn say(&self, text: &str) {
+        Context::say(self, text);
+    }
+
+    fn bar(&self, len: Option<u64>, what: &str) -> indicatif::ProgressBar {
+        self.progress(len, what)
+    }
+}
+
 /// How a command that did not fail ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Outcome {
