@@ -15,7 +15,6 @@ pub mod completions;
 pub mod convert;
 pub mod curves;
 pub mod dataset;
-pub mod dataset_merge;
 pub mod demo;
 pub mod encode;
 pub mod export;

@@ -17,6 +17,10 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
+pub mod build;
+pub mod info;
+pub mod merge;
+
 use crate::{Error, Result};
 
 /// Topic of the depth images.

@@ -1,5 +1,5 @@
-//! `dce dataset merge PART... -o DATASET.mcap`: the parts of a sharded build
-//! (`dce dataset build --shard I/N`, one per task of a job array) into the file that
+//! Merging the parts of a sharded build (the library behind `dce dataset merge`; parts from
+//! `dce dataset build --shard I/N`, one per task of a job array) into the file that
 //! `dce dataset build` of all the inputs on one machine writes, byte for byte.
 //!
 //! A part holds exactly the records the whole build writes for its sources (their dataset
@@ -13,25 +13,40 @@ use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use super::{Context, Outcome};
 use crate::dataset::{self as ds, Histogram};
 use crate::dataset::{add_channels, metadata_field as field, Channels, Totals};
 use crate::log::LogWriter;
+use crate::progress::Progress;
 use crate::source::reader::McapReader;
 use crate::source::records::Rec;
 
-#[derive(Debug, clap::Args)]
-pub struct MergeArgs {
-    /// The parts (`dce dataset build --shard I/N -o part-I.mcap`), in any order: every shard of
-    /// one build, each once.
-    #[arg(required = true, value_name = "PARTS")]
-    pub parts: Vec<PathBuf>,
-    /// The dataset MCAP to write (replaced atomically if it exists).
-    #[arg(short = 'o', long = "out", value_name = "DATASET.mcap")]
-    pub output: PathBuf,
-    /// Print the summary as JSON on stdout.
-    #[arg(long)]
-    pub json: bool,
+/// What a merge wrote.
+#[derive(Debug, Clone)]
+pub struct Merged {
+    /// The parts, in the order given.
+    pub parts: Vec<MergedPart>,
+    /// Summed over the parts.
+    pub totals: Totals,
+    pub sources_total: usize,
+    pub seconds: f64,
+}
+
+impl Merged {
+    /// Frames written (train and test).
+    pub fn written(&self) -> u64 {
+        self.totals.train + self.totals.test
+    }
+}
+
+/// One part of a merge.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MergedPart {
+    pub path: PathBuf,
+    /// `I/N`.
+    pub shard: String,
+    /// Sources in this part.
+    pub sources: usize,
+    pub frames: u64,
 }
 
 /// One part as its metadata describes it.
@@ -308,23 +323,23 @@ impl PartMessages {
     }
 }
 
-pub fn run(args: &MergeArgs, ctx: &Context) -> anyhow::Result<Outcome> {
+/// Merges the parts at `paths` into `output`; `progress` counts the frames written.
+pub fn merge(paths: &[PathBuf], output: &Path, progress: &dyn Progress) -> anyhow::Result<Merged> {
     let started = Instant::now();
-    for p in &args.parts {
+    for p in paths {
         // URLs do not canonicalize: the same name is the same object.
-        if *p == args.output
+        if p == output
             || p.canonicalize()
                 .ok()
-                .is_some_and(|c| args.output.canonicalize().ok().is_some_and(|o| o == c))
+                .is_some_and(|c| output.canonicalize().ok().is_some_and(|o| o == c))
         {
             anyhow::bail!(
                 "{}: the output would replace one of the parts",
-                args.output.display()
+                output.display()
             );
         }
     }
-    let parts = args
-        .parts
+    let parts = paths
         .iter()
         .map(|p| Part::read(p))
         .collect::<anyhow::Result<Vec<Part>>>()?;
@@ -365,7 +380,7 @@ pub fn run(args: &MergeArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         _ => "mixed".to_string(),
     };
 
-    let mut w = LogWriter::create(&args.output, "ros2")?;
+    let mut w = LogWriter::create(output, "ros2")?;
     let Channels {
         depth,
         collision,
@@ -383,7 +398,7 @@ pub fn run(args: &MergeArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         .iter()
         .map(|p| PartMessages::open(&p.path))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let progress = ctx.progress(Some(written), "merge");
+    let progress = progress.bar(Some(written), "merge");
     for k in 0..sources_total {
         let r = &mut readers[owner[k]];
         loop {
@@ -448,30 +463,18 @@ pub fn run(args: &MergeArgs, ctx: &Context) -> anyhow::Result<Outcome> {
     w.write_metadata(ds::META_STATS, &totals.stats_record())?;
     w.finish()?;
 
-    let seconds = started.elapsed().as_secs_f64();
-    ctx.say(format!(
-        "{} parts -> {}: {} frames ({} train, {} test) from {} sources in {:.2} s",
-        parts.len(),
-        args.output.display(),
-        written,
-        totals.train,
-        totals.test,
+    Ok(Merged {
+        parts: parts
+            .iter()
+            .map(|p| MergedPart {
+                path: p.path.clone(),
+                shard: format!("{}/{}", p.index, p.count),
+                sources: p.sources.len(),
+                frames: p.totals.train + p.totals.test,
+            })
+            .collect(),
+        totals,
         sources_total,
-        seconds
-    ));
-    if args.json {
-        let out = serde_json::json!({
-            "output": args.output,
-            "parts": parts.iter().map(|p| serde_json::json!({"path": p.path, "shard": format!("{}/{}", p.index, p.count), "sources": p.sources.len(), "frames": p.totals.train + p.totals.test})).collect::<Vec<_>>(),
-            "frames": written, "train": totals.train, "test": totals.test, "sources": sources_total,
-            "skipped_low_valid": totals.skipped_low_valid, "skipped_unreadable": totals.skipped_unreadable,
-            "skipped_by_every": totals.skipped_by_every, "seconds": seconds,
-        });
-        println!("{}", serde_json::to_string_pretty(&out)?);
-    }
-    Ok(if totals.skipped_unreadable > 0 {
-        Outcome::LostData
-    } else {
-        Outcome::Success
+        seconds: started.elapsed().as_secs_f64(),
     })
 }
