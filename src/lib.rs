@@ -13,6 +13,7 @@
 pub mod audit;
 pub mod bag;
 pub mod baselines;
+pub mod batch;
 pub mod bench_util;
 pub mod benchmark;
 pub mod camera;
