@@ -18,6 +18,7 @@ mod noise;
 pub mod rng;
 mod scene;
 mod sensor;
+pub mod write;
 
 pub use families::{FamilySet, SceneFamily};
 pub use generate::{Episode, FRAMES_PER_SCENE};
