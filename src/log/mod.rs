@@ -53,6 +53,8 @@ use crate::msg::{Header, ImageFamily};
 use crate::{Error, Result};
 
 pub mod args;
+pub mod convert;
+pub mod describe;
 pub mod discovery;
 mod frames;
 pub mod interrupt;
