@@ -1,7 +1,16 @@
-//! Command-line arguments (clap). Each subcommand's own arguments live beside its handler
-//! in `commands/<name>.rs`; this file holds the global options and the list of commands.
+//! Command-line arguments (clap) and the entry point. Each subcommand's own arguments live
+//! beside its handler in `commands/<name>.rs` (those several share in `commands/args.rs`); this
+//! file holds the global options, the list of commands and [`Cli::run`], which hands each to its
+//! handler. The dependency goes one way: [`crate::commands`] knows nothing of this file.
 
-use clap::{Args, Parser, Subcommand};
+use std::process::ExitCode;
+
+use clap::{Args, CommandFactory as _, Parser, Subcommand};
+
+/// The argument types several commands share, also reachable here.
+pub use crate::commands::args::{InputHolesArg, KindArg, MethodArg, RerunArgs};
+use crate::commands::{self, Context, Outcome};
+use crate::RangeLimits;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -78,94 +87,74 @@ pub enum Command {
     Man(crate::commands::completions::ManArgs),
 }
 
-/// `--rerun-save FILE.rrd` / `--rerun-connect [URL]`: stream what a command computes to the
-/// rerun viewer as it goes, with the entities and timelines of `dce view` (`dce::view`).
-#[derive(Debug, Clone, Default, Args)]
-pub struct RerunArgs {
-    /// Also stream to this .rrd file as the command goes (written atomically when it ends;
-    /// needs dce built with the `rerun` feature, the default).
-    #[arg(
-        long = "rerun-save",
-        value_name = "FILE.rrd",
-        conflicts_with = "rerun_connect"
-    )]
-    pub rerun_save: Option<std::path::PathBuf>,
-    /// Also stream to a running rerun viewer over gRPC
-    /// [default URL: rerun+http://127.0.0.1:9876/proxy].
-    #[arg(
-        long = "rerun-connect",
-        value_name = "URL",
-        num_args = 0..=1,
-        default_missing_value = ""
-    )]
-    pub rerun_connect: Option<String>,
-}
-
-impl RerunArgs {
-    /// Whether a sink was asked for.
-    pub fn wanted(&self) -> bool {
-        self.rerun_save.is_some() || self.rerun_connect.is_some()
-    }
-
-    /// An error when a sink was asked for but this build has no rerun support.
-    pub fn check_available(&self) -> Result<(), String> {
-        if self.wanted() && !cfg!(feature = "rerun") {
-            return Err(
-                "--rerun-save/--rerun-connect: this dce was built without rerun support \
-                 (cargo feature `rerun`, on by default); rebuild without --no-default-features"
-                    .to_string(),
+impl GlobalArgs {
+    /// The [`Context`] every command gets: these options, the range limits checked.
+    pub fn context(&self) -> anyhow::Result<Context> {
+        if !(self.min_range >= 0.0 && self.max_range > self.min_range && self.max_range.is_finite())
+        {
+            anyhow::bail!(
+                "--min-range {} / --max-range {}: need 0 <= min < max, both finite",
+                self.min_range,
+                self.max_range
             );
         }
-        Ok(())
+        Ok(Context {
+            limits: RangeLimits {
+                min_m: self.min_range,
+                max_m: self.max_range,
+            },
+            strict: self.strict,
+            recover: self.recover,
+            quiet: self.quiet,
+        })
     }
 }
 
-/// The model to train.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum KindArg {
-    /// Depth in, collision image out (the paper's DCE).
-    Dce,
-    /// Depth in, depth out (the vanilla VAE baseline).
-    Vae,
-}
-
-impl From<KindArg> for crate::model::ModelKind {
-    fn from(k: KindArg) -> Self {
-        match k {
-            KindArg::Dce => crate::model::ModelKind::Dce,
-            KindArg::Vae => crate::model::ModelKind::Vae,
+impl Cli {
+    /// Runs the command. Exit codes: 0 success, 1 error, 2 usage (clap), 3 finished but lost
+    /// data, 130 interrupted.
+    pub fn run(self) -> ExitCode {
+        // A bad DCE_KERNELS is reported before any work starts, not deep inside the first kernel.
+        let result = crate::kernels::Isa::selected()
+            .map_err(anyhow::Error::from)
+            .and_then(|_| self.global.context())
+            .and_then(|ctx| dispatch(&self.command, &ctx));
+        match result {
+            Ok(Outcome::Success) => ExitCode::SUCCESS,
+            Ok(Outcome::LostData) => ExitCode::from(3),
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                if e.downcast_ref::<crate::Error>()
+                    .is_some_and(|e| matches!(e, crate::Error::Interrupted))
+                {
+                    return ExitCode::from(130);
+                }
+                ExitCode::FAILURE
+            }
         }
     }
 }
 
-/// `--input-holes`, as clap sees [`crate::model::InputHoles`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum InputHolesArg {
-    Fill,
-    Mark,
-}
-
-impl From<InputHolesArg> for crate::model::InputHoles {
-    fn from(a: InputHolesArg) -> Self {
-        match a {
-            InputHolesArg::Fill => crate::model::InputHoles::Fill,
-            InputHolesArg::Mark => crate::model::InputHoles::Mark,
-        }
-    }
-}
-
-/// `--method`, as clap sees [`crate::collision::CollisionMethod`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum MethodArg {
-    Exact,
-    Paper,
-}
-
-impl From<MethodArg> for crate::collision::CollisionMethod {
-    fn from(m: MethodArg) -> Self {
-        match m {
-            MethodArg::Exact => crate::collision::CollisionMethod::Exact,
-            MethodArg::Paper => crate::collision::CollisionMethod::Paper,
-        }
+fn dispatch(command: &Command, ctx: &Context) -> anyhow::Result<Outcome> {
+    match command {
+        Command::Demo(a) => commands::demo::run(a, ctx),
+        Command::Info(a) => commands::info::run(a, ctx),
+        Command::Synth(a) => commands::synth::run(a, ctx),
+        Command::Collide(a) => commands::collide::run(a, ctx),
+        Command::Convert(a) => commands::convert::run(a, ctx),
+        Command::Dataset(a) => commands::dataset::run(a, ctx),
+        Command::Train(a) => commands::train::run(a, ctx),
+        Command::Calibrate(a) => commands::calibrate::run(a, ctx),
+        Command::Adapt(a) => commands::adapt::run(a, ctx),
+        Command::Curves(a) => commands::curves::run(a, ctx),
+        Command::Export(a) => commands::export::run(a, ctx),
+        Command::Encode(a) => commands::encode::run(a, ctx),
+        Command::ImportWeights(a) => commands::import_weights::run(a, ctx),
+        Command::Score(a) => commands::score::run(a, ctx),
+        #[cfg(feature = "rerun")]
+        Command::View(a) => commands::view::run(a, ctx),
+        Command::Bench(a) => commands::bench::run(a, ctx),
+        Command::Completions(a) => commands::completions::completions(a, Cli::command()),
+        Command::Man(a) => commands::completions::man(a, Cli::command(), ctx),
     }
 }

@@ -1,8 +1,7 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
-    let cli = dce::cli::Cli::parse();
-    let code = dce::commands::run(cli);
+    let code = dce::cli::Cli::parse().run();
     // What a run cost in object storage reads (for measuring; see docs/object-storage.md).
     #[cfg(feature = "remote")]
     if std::env::var_os("DCE_REMOTE_STATS").is_some() {

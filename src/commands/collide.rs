@@ -32,7 +32,7 @@ pub struct Args {
     /// exact: first entry of each ray into the union of cubes around every valid pixel;
     /// paper: the authors' approximation (Canny edges, every 5th edge as a cube, depth shortened by r).
     #[arg(long, default_value = "exact", value_name = "METHOD")]
-    pub method: crate::cli::MethodArg,
+    pub method: super::args::MethodArg,
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
@@ -44,7 +44,7 @@ pub struct Args {
     #[command(flatten)]
     pub read: ReadArgs,
     #[command(flatten)]
-    pub rerun: crate::cli::RerunArgs,
+    pub rerun: super::args::RerunArgs,
 }
 
 /// What `dce collide` did (the `--json` output).
@@ -244,38 +244,5 @@ fn report(ctx: &Context, s: &CollideSummary) {
     }
     for lost in &s.lost {
         ctx.say(format!("lost: {lost}"));
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use crate::cli::RerunArgs;
-
-    #[test]
-    fn rerun_flags_are_an_error_only_without_the_feature() {
-        let none = RerunArgs::default();
-        assert!(none.check_available().is_ok());
-        let save = RerunArgs {
-            rerun_save: Some("x.rrd".into()),
-            rerun_connect: None,
-        };
-        let connect = RerunArgs {
-            rerun_save: None,
-            rerun_connect: Some(String::new()),
-        };
-        for args in [save, connect] {
-            assert!(args.wanted());
-            let result = args.check_available();
-            #[cfg(feature = "rerun")]
-            assert_eq!(result, Ok(()));
-            #[cfg(not(feature = "rerun"))]
-            {
-                let e = result.unwrap_err();
-                assert!(
-                    e.contains("without rerun support") && e.contains("`rerun`"),
-                    "{e}"
-                );
-            }
-        }
     }
 }

@@ -1,14 +1,13 @@
 //! `dce completions bash|zsh|fish|powershell|elvish` (a completion script on stdout) and
 //! `dce man --out DIR` (a roff man page per command), both generated from the clap definitions
-//! in [`crate::cli`], so they never fall behind the options.
+//! (the `clap::Command` of the whole command line, which `cli.rs` hands in), so they never fall
+//! behind the options.
 
 use std::path::PathBuf;
 
 use anyhow::Context as _;
-use clap::CommandFactory as _;
 
 use super::{Context, Outcome};
-use crate::cli::Cli;
 
 #[derive(Debug, clap::Args)]
 pub struct CompletionsArgs {
@@ -24,16 +23,16 @@ pub struct ManArgs {
     pub out: PathBuf,
 }
 
-pub fn completions(args: &CompletionsArgs, _ctx: &Context) -> anyhow::Result<Outcome> {
-    let mut cmd = Cli::command();
+/// The completion script of `cmd` (dce's whole command line).
+pub fn completions(args: &CompletionsArgs, mut cmd: clap::Command) -> anyhow::Result<Outcome> {
     clap_complete::generate(args.shell, &mut cmd, "dce", &mut std::io::stdout());
     Ok(Outcome::Success)
 }
 
-pub fn man(args: &ManArgs, ctx: &Context) -> anyhow::Result<Outcome> {
+/// The man pages of `cmd` (dce's whole command line) and of each of its subcommands.
+pub fn man(args: &ManArgs, cmd: clap::Command, ctx: &Context) -> anyhow::Result<Outcome> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let cmd = Cli::command();
     // A page's title is its command's name; clap wants a &'static str there, and this process
     // ends right after writing the pages.
     let titled = |c: &clap::Command, name: &str| {

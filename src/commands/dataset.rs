@@ -39,7 +39,7 @@ pub struct BuildArgs {
     pub robot_radius_m: f32,
     /// exact or paper (see `dce collide --help`).
     #[arg(long, default_value = "exact", value_name = "METHOD")]
-    pub method: crate::cli::MethodArg,
+    pub method: super::args::MethodArg,
     /// Keep every Nth depth frame of each stream (1: all).
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub every: u64,

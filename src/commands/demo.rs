@@ -10,10 +10,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context as _;
-use clap::Parser as _;
 
 use super::{Context, Outcome};
-use crate::cli::{Cli, Command};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -71,8 +69,15 @@ const RECORDED_FRAMES: u64 = 64;
 /// Share of frames held out for scoring (train and score agree on it).
 const TEST_FRACTION: f64 = 0.2;
 
-/// Runs one dce command line (without the leading `dce`), as the user would type it.
-fn step(ctx: &Context, what: &str, words: &[String]) -> anyhow::Result<Outcome> {
+/// Runs one dce command line (without the leading `dce`), as the user would type it: its first
+/// word names the subcommand, the rest are parsed by that subcommand's arguments `A` and handed
+/// to its handler `run`.
+fn step<A: clap::Args + clap::FromArgMatches>(
+    ctx: &Context,
+    what: &str,
+    words: &[String],
+    run: impl Fn(&A, &Context) -> anyhow::Result<Outcome>,
+) -> anyhow::Result<Outcome> {
     ctx.say(format!(
         "\n== {what}\n$ dce {}",
         words
@@ -81,24 +86,15 @@ fn step(ctx: &Context, what: &str, words: &[String]) -> anyhow::Result<Outcome> 
             .collect::<Vec<_>>()
             .join(" ")
     ));
-    let mut argv = vec!["dce".to_string()];
-    if ctx.quiet {
-        argv.push("--quiet".into());
-    }
-    argv.extend(words.iter().cloned());
-    let cli = Cli::try_parse_from(&argv)
+    let command = A::augment_args(clap::Command::new("dce"));
+    let args = command
+        .try_get_matches_from(
+            std::iter::once("dce").chain(words.iter().skip(1).map(|w| w.as_str())),
+        )
+        .and_then(|m| A::from_arg_matches(&m))
         .with_context(|| format!("the demo's own command line for {what}"))?;
     let started = Instant::now();
-    let outcome = match &cli.command {
-        Command::Synth(a) => super::synth::run(a, ctx),
-        Command::Collide(a) => super::collide::run(a, ctx),
-        Command::Train(a) => super::train::run(a, ctx),
-        Command::Score(a) => super::score::run(a, ctx),
-        #[cfg(feature = "rerun")]
-        Command::View(a) => super::view::run(a, ctx),
-        other => anyhow::bail!("the demo does not run {other:?}"),
-    }
-    .with_context(|| format!("demo step: {what}"))?;
+    let outcome = run(&args, ctx).with_context(|| format!("demo step: {what}"))?;
     ctx.say(format!("   ({:.1} s)", started.elapsed().as_secs_f64()));
     Ok(outcome)
 }
@@ -161,6 +157,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             &args.seed,
             &"--noise",
         ]),
+        super::synth::run,
     )?;
     lost |= outcome == Outcome::LostData;
     let outcome = step(
@@ -173,6 +170,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             &"--robot-radius",
             &"0.2",
         ]),
+        super::collide::run,
     )?;
     lost |= outcome == Outcome::LostData;
     for (kind, model) in [("dce", &dce_model), ("vae", &vae_model)] {
@@ -211,6 +209,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 &"--out",
                 &model.display(),
             ]),
+            super::train::run,
         )?;
         lost |= outcome == Outcome::LostData;
     }
@@ -238,6 +237,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             &"--plots",
             &plots.display(),
         ]),
+        super::score::run,
     )?;
     lost |= outcome == Outcome::LostData;
     // The shipped models (hours of training, calibrated margins) on the same test frames.
@@ -280,6 +280,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 ctx,
                 &format!("6/{TOTAL} score the shipped models ({}) on the same test split", d.display()),
                 &command,
+                super::score::run,
             )?;
             lost |= outcome == Outcome::LostData;
         }
@@ -313,6 +314,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 &"--save",
                 &rrd.display(),
             ]),
+            super::view::run,
         )?;
         lost |= outcome == Outcome::LostData;
         rrd

@@ -22,7 +22,7 @@ pub struct Args {
     /// --input-holes`): the same weights read holes the other way. Score the result before
     /// shipping it.
     #[arg(long, value_enum, value_name = "RULE")]
-    pub input_holes: Option<crate::cli::InputHolesArg>,
+    pub input_holes: Option<super::args::InputHolesArg>,
 }
 
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {

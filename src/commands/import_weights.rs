@@ -21,7 +21,7 @@ pub struct Args {
     pub output: PathBuf,
     /// What the weights were trained for: dce (depth -> collision image) or vae (depth -> depth).
     #[arg(long = "model", value_enum, default_value = "dce")]
-    pub kind: crate::cli::KindArg,
+    pub kind: super::args::KindArg,
     /// Input size the weights were trained at: paper, small or WIDTHxHEIGHT [default: inferred
     /// from the decoder's first layer, paper or small].
     #[arg(long, value_name = "PRESET")]

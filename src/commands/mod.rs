@@ -1,12 +1,11 @@
 //! One module per subcommand, each the story of that command. Handlers take their
-//! arguments and the global [`Context`] and return an [`Outcome`] or an error.
+//! arguments and the global [`Context`] and return an [`Outcome`] or an error; `cli.rs` parses
+//! the command line and calls them (this module does not know it).
 
-use std::process::ExitCode;
-
-use crate::cli::{Cli, Command, GlobalArgs};
 use crate::RangeLimits;
 
 pub mod adapt;
+pub mod args;
 pub mod batch;
 pub mod bench;
 pub mod calibrate;
@@ -36,25 +35,6 @@ pub struct Context {
 }
 
 impl Context {
-    pub fn from_args(g: &GlobalArgs) -> anyhow::Result<Self> {
-        if !(g.min_range >= 0.0 && g.max_range > g.min_range && g.max_range.is_finite()) {
-            anyhow::bail!(
-                "--min-range {} / --max-range {}: need 0 <= min < max, both finite",
-                g.min_range,
-                g.max_range
-            );
-        }
-        Ok(Context {
-            limits: RangeLimits {
-                min_m: g.min_range,
-                max_m: g.max_range,
-            },
-            strict: g.strict,
-            recover: g.recover,
-            quiet: g.quiet,
-        })
-    }
-
     /// A progress bar on stderr when it is a terminal and not `--quiet`; hidden otherwise.
     pub fn progress(&self, len: Option<u64>, what: &str) -> indicatif::ProgressBar {
         use std::io::IsTerminal;
@@ -105,50 +85,4 @@ pub enum Outcome {
     Success,
     /// Finished, but some input could not be read (`--recover`) or frames were skipped: exit code 3.
     LostData,
-}
-
-/// Exit codes: 0 success, 1 error, 2 usage (clap), 3 finished but lost data.
-pub fn run(cli: Cli) -> ExitCode {
-    // A bad DCE_KERNELS is reported before any work starts, not deep inside the first kernel.
-    let result = crate::kernels::Isa::selected()
-        .map_err(anyhow::Error::from)
-        .and_then(|_| Context::from_args(&cli.global))
-        .and_then(|ctx| dispatch(&cli.command, &ctx));
-    match result {
-        Ok(Outcome::Success) => ExitCode::SUCCESS,
-        Ok(Outcome::LostData) => ExitCode::from(3),
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            if e.downcast_ref::<crate::Error>()
-                .is_some_and(|e| matches!(e, crate::Error::Interrupted))
-            {
-                return ExitCode::from(130);
-            }
-            ExitCode::FAILURE
-        }
-    }
-}
-
-fn dispatch(command: &Command, ctx: &Context) -> anyhow::Result<Outcome> {
-    match command {
-        Command::Demo(a) => demo::run(a, ctx),
-        Command::Info(a) => info::run(a, ctx),
-        Command::Synth(a) => synth::run(a, ctx),
-        Command::Collide(a) => collide::run(a, ctx),
-        Command::Convert(a) => convert::run(a, ctx),
-        Command::Dataset(a) => dataset::run(a, ctx),
-        Command::Train(a) => train::run(a, ctx),
-        Command::Calibrate(a) => calibrate::run(a, ctx),
-        Command::Adapt(a) => adapt::run(a, ctx),
-        Command::Curves(a) => curves::run(a, ctx),
-        Command::Export(a) => export::run(a, ctx),
-        Command::Encode(a) => encode::run(a, ctx),
-        Command::ImportWeights(a) => import_weights::run(a, ctx),
-        Command::Score(a) => score::run(a, ctx),
-        #[cfg(feature = "rerun")]
-        Command::View(a) => view::run(a, ctx),
-        Command::Bench(a) => bench::run(a, ctx),
-        Command::Completions(a) => completions::completions(a, ctx),
-        Command::Man(a) => completions::man(a, ctx),
-    }
 }

@@ -580,7 +580,7 @@ impl SharedRecorder {
     /// The recorder `--rerun-save`/`--rerun-connect` ask for (`None`: neither), with
     /// `blueprint`. A `--rerun-save` naming `input` is refused.
     pub fn from_args(
-        args: &crate::cli::RerunArgs,
+        args: &crate::commands::args::RerunArgs,
         input: &Path,
         blueprint: Blueprint,
         limits: RangeLimits,

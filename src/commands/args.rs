@@ -1,0 +1,129 @@
+//! Argument types several commands share (clap): rerun streaming, the model kind, the input
+//! hole handling and the collision method, each as clap sees a library type.
+
+use clap::Args;
+
+/// `--rerun-save FILE.rrd` / `--rerun-connect [URL]`: stream what a command computes to the
+/// rerun viewer as it goes, with the entities and timelines of `dce view` (`dce::view`).
+#[derive(Debug, Clone, Default, Args)]
+pub struct RerunArgs {
+    /// Also stream to this .rrd file as the command goes (written atomically when it ends;
+    /// needs dce built with the `rerun` feature, the default).
+    #[arg(
+        long = "rerun-save",
+        value_name = "FILE.rrd",
+        conflicts_with = "rerun_connect"
+    )]
+    pub rerun_save: Option<std::path::PathBuf>,
+    /// Also stream to a running rerun viewer over gRPC
+    /// [default URL: rerun+http://127.0.0.1:9876/proxy].
+    #[arg(
+        long = "rerun-connect",
+        value_name = "URL",
+        num_args = 0..=1,
+        default_missing_value = ""
+    )]
+    pub rerun_connect: Option<String>,
+}
+
+impl RerunArgs {
+    /// Whether a sink was asked for.
+    pub fn wanted(&self) -> bool {
+        self.rerun_save.is_some() || self.rerun_connect.is_some()
+    }
+
+    /// An error when a sink was asked for but this build has no rerun support.
+    pub fn check_available(&self) -> Result<(), String> {
+        if self.wanted() && !cfg!(feature = "rerun") {
+            return Err(
+                "--rerun-save/--rerun-connect: this dce was built without rerun support \
+                 (cargo feature `rerun`, on by default); rebuild without --no-default-features"
+                    .to_string(),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// The model to train.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum KindArg {
+    /// Depth in, collision image out (the paper's DCE).
+    Dce,
+    /// Depth in, depth out (the vanilla VAE baseline).
+    Vae,
+}
+
+impl From<KindArg> for crate::model::ModelKind {
+    fn from(k: KindArg) -> Self {
+        match k {
+            KindArg::Dce => crate::model::ModelKind::Dce,
+            KindArg::Vae => crate::model::ModelKind::Vae,
+        }
+    }
+}
+
+/// `--input-holes`, as clap sees [`crate::model::InputHoles`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum InputHolesArg {
+    Fill,
+    Mark,
+}
+
+impl From<InputHolesArg> for crate::model::InputHoles {
+    fn from(a: InputHolesArg) -> Self {
+        match a {
+            InputHolesArg::Fill => crate::model::InputHoles::Fill,
+            InputHolesArg::Mark => crate::model::InputHoles::Mark,
+        }
+    }
+}
+
+/// `--method`, as clap sees [`crate::collision::CollisionMethod`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    Exact,
+    Paper,
+}
+
+impl From<MethodArg> for crate::collision::CollisionMethod {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Exact => crate::collision::CollisionMethod::Exact,
+            MethodArg::Paper => crate::collision::CollisionMethod::Paper,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RerunArgs;
+
+    #[test]
+    fn rerun_flags_are_an_error_only_without_the_feature() {
+        let none = RerunArgs::default();
+        assert!(none.check_available().is_ok());
+        let save = RerunArgs {
+            rerun_save: Some("x.rrd".into()),
+            rerun_connect: None,
+        };
+        let connect = RerunArgs {
+            rerun_save: None,
+            rerun_connect: Some(String::new()),
+        };
+        for args in [save, connect] {
+            assert!(args.wanted());
+            let result = args.check_available();
+            #[cfg(feature = "rerun")]
+            assert_eq!(result, Ok(()));
+            #[cfg(not(feature = "rerun"))]
+            {
+                let e = result.unwrap_err();
+                assert!(
+                    e.contains("without rerun support") && e.contains("`rerun`"),
+                    "{e}"
+                );
+            }
+        }
+    }
+}
