@@ -64,7 +64,7 @@ pub struct Args {
     #[arg(skip)]
     pub batch_record: Option<BTreeMap<String, String>>,
     #[command(flatten)]
-    pub rerun: crate::cli::RerunArgs,
+    pub rerun: super::args::RerunArgs,
 }
 
 /// What an encode run did.

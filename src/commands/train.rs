@@ -114,7 +114,7 @@ pub struct Args {
     pub synth: SynthArgs,
     /// What to train [default: dce].
     #[arg(long = "model", value_enum)]
-    pub kind: Option<crate::cli::KindArg>,
+    pub kind: Option<super::args::KindArg>,
     /// Latent size (the paper: 32, 64, 128, 256) [default: 64].
     #[arg(long, value_name = "N")]
     pub latent: Option<usize>,
@@ -210,7 +210,7 @@ pub struct Args {
     /// around each hole) or `mark` (-1, the paper's rule) [default: fill; a resumed run keeps
     /// its checkpoint's].
     #[arg(long, value_enum, value_name = "RULE")]
-    pub input_holes: Option<crate::cli::InputHolesArg>,
+    pub input_holes: Option<super::args::InputHolesArg>,
     /// Share of frames in the test split (by a hash of log and log time) [default: 0.15].
     #[arg(long, value_name = "F")]
     pub test_fraction: Option<f64>,
@@ -228,7 +228,7 @@ pub struct Args {
     pub json: bool,
     /// Stream the loss curves (every step) and the test loss (every epoch); see --rerun-every.
     #[command(flatten)]
-    pub rerun: crate::cli::RerunArgs,
+    pub rerun: super::args::RerunArgs,
     /// With --rerun-save/--rerun-connect: a sample reconstruction (the data's first frame) every
     /// this many steps, and after the first.
     #[arg(long, default_value_t = 100, value_name = "N")]
