@@ -308,21 +308,8 @@ pub fn build(opts: &BuildOptions, progress: &dyn Progress) -> anyhow::Result<Bui
                     step: p.width * 4,
                     data: crate::depth::encode_32fc1_le(metres),
                 };
-                let c = &p.cam;
-                let info = CameraInfo {
-                    header: header.clone(),
-                    height: p.height,
-                    width: p.width,
-                    distortion_model: "plumb_bob".to_string(),
-                    d: vec![0.0; 5],
-                    k: [c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0],
-                    r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                    p: [
-                        c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-                    ],
-                    binning_x: 0,
-                    binning_y: 0,
-                };
+                // The camera scaled to the frame: its width and height are the frame's.
+                let info = CameraInfo::pinhole(&p.cam, header.clone());
                 let rec = SplitRecord {
                     split: if split == Split::Test {
                         "test"

@@ -112,6 +112,26 @@ pub struct CameraInfo {
     pub binning_y: u32,
 }
 
+impl CameraInfo {
+    /// The CameraInfo of a distortion-free pinhole camera (`plumb_bob`, all coefficients 0).
+    pub fn pinhole(k: &crate::Intrinsics, header: Header) -> Self {
+        CameraInfo {
+            header,
+            height: k.height,
+            width: k.width,
+            distortion_model: "plumb_bob".to_string(),
+            d: vec![0.0; 5],
+            k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [
+                k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
+            binning_x: 0,
+            binning_y: 0,
+        }
+    }
+}
+
 /// A latent code of one depth frame (dce's own message).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Latent {

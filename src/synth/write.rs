@@ -18,7 +18,7 @@ use super::{FamilySet, SceneFamily, Synth, SynthConfig};
 use crate::log::writer::LogWriter;
 use crate::msg::{self, CameraInfo, Header, ImageFamily, RawImage, SchemaKind};
 use crate::progress::Progress;
-use crate::{Intrinsics, PixelEncoding};
+use crate::PixelEncoding;
 
 /// Log time of the first frame: 2024-01-01T00:00:00Z (no wall clock: the output depends on the options only).
 pub const EPOCH_NS: u64 = 1_704_067_200_000_000_000;
@@ -71,24 +71,6 @@ pub fn encode_pixels(depth_m: &[f32], encoding: PixelEncoding) -> Vec<u8> {
             }
             out
         }
-    }
-}
-
-/// The CameraInfo of a distortion-free pinhole camera.
-pub fn camera_info(k: &Intrinsics, header: Header) -> CameraInfo {
-    CameraInfo {
-        header,
-        height: k.height,
-        width: k.width,
-        distortion_model: "plumb_bob".to_string(),
-        d: vec![0.0; 5],
-        k: [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
-        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: [
-            k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-        ],
-        binning_x: 0,
-        binning_y: 0,
     }
 }
 
@@ -182,7 +164,7 @@ pub fn write_log(opts: &LogOptions, progress: &dyn Progress) -> anyhow::Result<W
             image: msg::encode_image(ImageFamily::Ros2Cdr, &image),
             info: msg::encode_camera_info(
                 ImageFamily::Ros2Cdr,
-                &camera_info(&frame.intrinsics, header),
+                &CameraInfo::pinhole(&frame.intrinsics, header),
             ),
         }
     };
