@@ -9,19 +9,20 @@
 //! use the same robot and method. `--save` writes the `.rrd` to a temporary file beside it and
 //! renames it when complete.
 
-use std::collections::{HashSet, VecDeque};
+use std::collections::HashSet;
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context as _;
 
 use super::{Context, Outcome};
-use crate::baselines::{baseline_input, Baseline, Compressor};
+use crate::baselines::{baseline_input, Baseline};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
 use crate::log::{FrameItem, Log, ReadArgs};
-use crate::model::{resize_nearest, Model, ModelKind};
-use crate::view::{FrameView, Layer, Recorder, Sink, Truth, CONSERVATIVE_LAYER};
-use crate::{DepthImage, RangeLimits};
+use crate::model::{Model, ModelKind};
+use crate::view::compare::{Compared, Comparison, TruthQueue};
+use crate::view::{FrameView, Layer, Recorder, Sink};
+use crate::RangeLimits;
 
 #[derive(Debug, clap::Args)]
 #[command(group(clap::ArgGroup::new("sink").required(true).args(["save", "connect", "spawn"])))]
@@ -72,44 +73,6 @@ fn load(path: &std::path::Path, kind: ModelKind, flag: &str) -> anyhow::Result<M
     let m = Model::load(path).with_context(|| format!("{flag} {}", path.display()))?;
     m.require_kind(kind, &format!("dce view {flag}"))?;
     Ok(m)
-}
-
-/// Truth collision frames read from the log, matched to depth frames by topic and log time
-/// (both streams come in log order; the ones before the current depth frame are dropped).
-struct TruthQueue<I> {
-    frames: I,
-    queue: VecDeque<(String, u64, DepthImage)>,
-    done: bool,
-}
-
-impl<I: Iterator<Item = crate::Result<FrameItem>>> TruthQueue<I> {
-    fn take(&mut self, topic: &str, log_time_ns: u64) -> anyhow::Result<Option<DepthImage>> {
-        let wanted = format!("{topic}/collision");
-        // Read ahead until something later than this frame arrived.
-        while !self.done && self.queue.back().is_none_or(|(_, t, _)| *t <= log_time_ns) {
-            match self.frames.next() {
-                Some(Ok(FrameItem::Frame(f))) => {
-                    self.queue
-                        .push_back((f.topic.clone(), f.log_time_ns, f.image))
-                }
-                Some(Ok(FrameItem::Skipped { .. })) => {}
-                Some(Err(e)) => return Err(e).context("reading the log's collision images"),
-                None => self.done = true,
-            }
-        }
-        let mut found = None;
-        self.queue.retain(|(t, time, image)| {
-            if *time < log_time_ns && *t == wanted {
-                return false;
-            }
-            if found.is_none() && *time == log_time_ns && *t == wanted {
-                found = Some(image.clone());
-                return false;
-            }
-            true
-        });
-        Ok(found)
-    }
 }
 
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
@@ -200,33 +163,16 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         // Collision values below min range are real (a near wall minus the robot): keep them.
         let mut truth_read = read.clone();
         truth_read.limits.min_m = 0.0;
-        Some(TruthQueue {
-            frames: log.image_frames(&truth_topics, &truth_read)?,
-            queue: VecDeque::new(),
-            done: false,
-        })
+        Some(TruthQueue::new(
+            log.image_frames(&truth_topics, &truth_read)?,
+        ))
     };
 
-    let mut layers: Vec<String> = Vec::new();
-    let mut latents: Vec<String> = Vec::new();
-    if let Some(m) = &dce {
-        layers.push("dce".into());
-        if m.meta().calibration.is_some() {
-            layers.push(CONSERVATIVE_LAYER.into());
-        }
-        latents.push("dce".into());
-    }
-    if vae.is_some() {
-        layers.extend(["vae/recon".to_string(), "vae/collision".to_string()]);
-        latents.push("vae".into());
-    }
-    for b in &baselines {
-        layers.extend([b.name().to_string(), format!("{}/collision", b.name())]);
-    }
+    let mut comparison = Comparison::new(dce, vae, baselines, latent, robot, method, limits);
+    let (layers, latents) = comparison.names();
     let blueprint = crate::view::blueprint(&topics, &layers, &latents);
     let mut recorder = Recorder::new(&sink, Some(blueprint), limits)?;
 
-    let mut compressors: Vec<((u32, u32), Vec<Compressor>)> = Vec::new();
     let max_frames = args.max_frames.unwrap_or(u64::MAX);
     let progress = ctx.progress(
         Some(
@@ -276,80 +222,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 collision_image(&f.image, &f.intrinsics, &robot, method, limits).depth_m
             }
         };
-        let p_of = |recon: &[f32]| -> Vec<f32> {
-            let image = DepthImage {
-                width: w,
-                height: h,
-                depth_m: recon
-                    .iter()
-                    .map(|&d| DepthImage::canonical(d, limits))
-                    .collect(),
-            };
-            collision_image(&image, &f.intrinsics, &robot, method, limits).depth_m
-        };
-
-        let mut images: Vec<(String, Vec<f32>, Truth)> = Vec::new();
-        let mut codes: Vec<(String, Vec<f32>)> = Vec::new();
-        if let Some(m) = &dce {
-            let e = m
-                .encode_one(&f.image)
-                .with_context(|| format!("running --model on {}", at()))?;
-            images.push((
-                "dce".into(),
-                resize_nearest(&e.reconstruction_m, m.input_size(), (w, h)),
-                Truth::Collision,
-            ));
-            // A calibrated DCE is also shown with its margins: what a planner would fly on.
-            if let Some(c) = &m.meta().calibration {
-                images.push((
-                    CONSERVATIVE_LAYER.into(),
-                    resize_nearest(
-                        &c.conservative(&e.reconstruction_m, m.input_size().0 as usize),
-                        m.input_size(),
-                        (w, h),
-                    ),
-                    Truth::Collision,
-                ));
-            }
-            codes.push(("dce".into(), e.mean));
-        }
-        if let Some(m) = &vae {
-            let e = m
-                .encode_one(&f.image)
-                .with_context(|| format!("running --vae on {}", at()))?;
-            let recon = resize_nearest(&e.reconstruction_m, m.input_size(), (w, h));
-            let p = p_of(&recon);
-            images.push(("vae/recon".into(), recon, Truth::Depth));
-            images.push(("vae/collision".into(), p, Truth::Collision));
-            codes.push(("vae".into(), e.mean));
-        }
-        if !baselines.is_empty() {
-            if !compressors.iter().any(|(s, _)| *s == (w, h)) {
-                let c = baselines
-                    .iter()
-                    .map(|b| Compressor::new(*b, w as usize, h as usize))
-                    .collect::<crate::Result<Vec<_>>>()?;
-                compressors.push(((w, h), c));
-            }
-            let input = baseline_input(&f.image, limits.max_m);
-            for c in compressors
-                .iter()
-                .find(|(s, _)| *s == (w, h))
-                .map(|(_, c)| c.as_slice())
-                .unwrap_or(&[])
-            {
-                let recon = c
-                    .compress(&input, latent)
-                    .with_context(|| format!("{} on {}", c.baseline(), at()))?;
-                let p = p_of(&recon);
-                images.push((c.baseline().name().to_string(), recon, Truth::Depth));
-                images.push((
-                    format!("{}/collision", c.baseline().name()),
-                    p,
-                    Truth::Collision,
-                ));
-            }
-        }
+        let Compared { images, codes } = comparison.frame(&f)?;
         let view = FrameView {
             topic: &f.topic,
             index: f.index,

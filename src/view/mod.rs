@@ -38,6 +38,8 @@ use crate::metrics::{ErrorSummary, ErrorSums};
 use crate::plot::colormap::{viridis, Scale};
 use crate::{DepthImage, Error, Intrinsics, PixelClass, RangeLimits, Result};
 
+pub mod compare;
+
 /// The entity (under `T/camera`) of a calibrated DCE's reconstruction less its margins.
 pub const CONSERVATIVE_LAYER: &str = "dce/conservative";
 /// The rerun application id of every dce recording.
