@@ -5,7 +5,9 @@
 //! - [`log`] streams depth frames out of MCAP logs and bags and rewrites logs with new channels.
 //! - [`camera`], [`depth`], [`collision`], [`synth`], [`model`], [`kernels`], [`baselines`], [`metrics`]
 //!   are the math and know nothing about logs.
-//! - [`commands`] holds one module per subcommand; [`cli`] their arguments.
+//! - [`commands`] holds one module per subcommand, the story of each; [`cli`] parses the command
+//!   line and runs them. What the commands share with other callers is library code: [`batch`],
+//!   [`benchmark`], [`dataset`], [`scoring`], ...
 //!
 //! To encode depth frames from your own code, start at [`Encoder`] (`examples/encode_log.rs`
 //! runs it over a log).
