@@ -1,14 +1,15 @@
 //! Many inputs in one command (the library behind `dce collide|encode|convert IN_FOLDER
-//! OUT_FOLDER`, folders or object storage prefixes). Every log under the input (`.mcap` and `.bag` files at any depth,
-//! and ROS 2 bag folders: a folder with a `metadata.yaml`) gives one output under the same
-//! relative name, with the extension `.mcap` (`a/run.bag` -> `a/run.mcap`, the bag folder
-//! `b/` -> `b.mcap`).
+//! OUT_FOLDER`, folders or object storage prefixes). Every log under the input (`.mcap` and
+//! `.bag` files at any depth, and ROS 2 bag folders: a folder with a `metadata.yaml`) gives one
+//! output under the same relative name, with the extension `.mcap` (`a/run.bag` ->
+//! `a/run.mcap`, the bag folder `b/` -> `b.mcap`).
 //!
 //! Each output records, in its `dce.batch` metadata record, the command, the input's relative
 //! name and SHA-256 and the options that made it; `--skip-existing` leaves an output whose
 //! record matches, so a retried job redoes only what is missing or stale. A file that fails
-//! does not stop the others: the run goes on, says which failed and why, and exits with an
-//! error at the end (exit code 3 when no file failed but data was lost in some).
+//! does not stop the others: the run goes on, and its [`BatchSummary`] says which failed and
+//! why (the command then exits with an error; exit code 3 when no file failed but data was
+//! lost in some).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
