@@ -108,9 +108,5 @@ pub fn run(b: Batch<'_>, ctx: &Context, one: &OneFile<'_>) -> anyhow::Result<Out
             summary.files
         );
     }
-    Ok(if summary.lost_data > 0 {
-        Outcome::LostData
-    } else {
-        Outcome::Success
-    })
+    Ok(Outcome::lost_if(summary.lost_data > 0))
 }

@@ -204,14 +204,8 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     };
     report(ctx, &out);
     let value = serde_json::to_value(&out)?;
-    Ok((
-        if out.skipped.is_empty() && out.lost.is_empty() {
-            Outcome::Success
-        } else {
-            Outcome::LostData
-        },
-        value,
-    ))
+    let lost = !(out.skipped.is_empty() && out.lost.is_empty());
+    Ok((Outcome::lost_if(lost), value))
 }
 
 fn report(ctx: &Context, s: &CollideSummary) {

@@ -132,12 +132,5 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
         ctx.say(format!("lost: {lost}"));
     }
     let value = serde_json::to_value(&summary)?;
-    Ok((
-        if summary.lost.is_empty() {
-            Outcome::Success
-        } else {
-            Outcome::LostData
-        },
-        value,
-    ))
+    Ok((Outcome::lost_if(!summary.lost.is_empty()), value))
 }

@@ -158,7 +158,7 @@ fn build_dataset(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
-    Ok(lost_data_if(totals.skipped_unreadable > 0))
+    Ok(Outcome::lost_if(totals.skipped_unreadable > 0))
 }
 
 fn info(args: &InfoArgs) -> anyhow::Result<Outcome> {
@@ -194,14 +194,5 @@ fn merge_parts(args: &MergeArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
-    Ok(lost_data_if(totals.skipped_unreadable > 0))
-}
-
-/// Frames that could not be read make an otherwise good run exit 3.
-fn lost_data_if(lost: bool) -> Outcome {
-    if lost {
-        Outcome::LostData
-    } else {
-        Outcome::Success
-    }
+    Ok(Outcome::lost_if(totals.skipped_unreadable > 0))
 }

@@ -357,9 +357,5 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
          shipped models (score-shipped.md) show what a few CPU-hours on 11k yard frames and 200k+ fresh synthetic ones give (samples/README.md).",
         args.steps
     );
-    Ok(if lost {
-        Outcome::LostData
-    } else {
-        Outcome::Success
-    })
+    Ok(Outcome::lost_if(lost))
 }

@@ -86,3 +86,14 @@ pub enum Outcome {
     /// Finished, but some input could not be read (`--recover`) or frames were skipped: exit code 3.
     LostData,
 }
+
+impl Outcome {
+    /// [`Outcome::LostData`] when something was `lost`, else [`Outcome::Success`].
+    pub fn lost_if(lost: bool) -> Self {
+        if lost {
+            Outcome::LostData
+        } else {
+            Outcome::Success
+        }
+    }
+}

@@ -279,9 +279,5 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     if shown == 0 {
         anyhow::bail!("{}: no depth frame could be shown", args.log.display());
     }
-    Ok(if skipped > 0 || !lost.is_empty() {
-        Outcome::LostData
-    } else {
-        Outcome::Success
-    })
+    Ok(Outcome::lost_if(skipped > 0 || !lost.is_empty()))
 }
