@@ -878,12 +878,29 @@ fn init_fine_tunes_from_a_models_weights_and_keeps_its_provenance() {
     assert_eq!(logs.split(',').count(), 2, "{logs}");
     assert!(logs.contains(start.header[dce::model::io::TRAINING_LOGS_KEY].as_str()));
 
-    // Settings that contradict the model are refused, naming it; --init and --resume exclude
-    // each other.
+    // A larger latent grows the model: its first step starts from the trained model's loss,
+    // not from scratch's (the new dimensions are read through zero weights).
+    let (code, err, grown) = run(
+        "first.mcap",
+        "grown.safetensors",
+        &["--init", &a, "--latent", "16", "--max-steps", "1"],
+    );
+    assert_eq!(code, 0, "{err}");
+    let grown_loss = metrics(&grown).0[0].1;
+    assert!(
+        grown_loss < 0.5 * scratch,
+        "first loss grown {grown_loss}, from scratch {scratch}"
+    );
+    let grown = dce::model::io::read(&p("grown.safetensors")).unwrap();
+    assert_eq!(grown.meta.latent, 16);
+    assert_eq!(grown.header[dce::model::io::INIT_MODEL_KEY], start.id);
+
+    // Settings that contradict the model are refused, naming it (a latent cannot shrink);
+    // --init and --resume exclude each other.
     let (code, err, _) = run(
         "second.mcap",
         "bad.safetensors",
-        &["--init", &a, "--latent", "16"],
+        &["--init", &a, "--latent", "4"],
     );
     assert_eq!(code, 1, "{err}");
     assert!(

@@ -442,8 +442,9 @@ fn network_figures(
     let eps = Tensor::randn(0f32, 1f32, (args.batch, args.latent), &dev)?;
     let mut step = || -> anyhow::Result<()> {
         crate::kernels::on_workers(|| -> anyhow::Result<()> {
-            let loss = net.loss(&x, &target, Some(&eps), LossWeights::symmetric(3.0))?;
-            let grads = loss.total.backward()?;
+            // The trainer's step: the batch in halves side by side, gradients summed.
+            let (_, grads) =
+                net.loss_and_gradients(&x, &target, Some(&eps), LossWeights::symmetric(3.0))?;
             opt.step(&grads)?;
             Ok(())
         })

@@ -189,8 +189,9 @@ pub struct Args {
     /// Continue the run saved in this checkpoint (same data; its settings are kept).
     #[arg(long, value_name = "CHECKPOINT")]
     pub resume: Option<PathBuf>,
-    /// Fine-tune: start from this model's weights (a model or checkpoint file; its kind, latent,
-    /// preset, robot radius and ranges are kept) with a fresh optimizer, schedule and recipe.
+    /// Fine-tune: start from this model's weights (a model or checkpoint file; its kind, preset,
+    /// robot radius and ranges are kept) with a fresh optimizer, schedule and recipe. A larger
+    /// --latent grows the model: the new dimensions start unused and training puts them to work.
     #[arg(long, value_name = "MODEL.safetensors", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
     /// Where to write checkpoints [default: MODEL.checkpoint.safetensors, or the --resume file].
@@ -568,7 +569,16 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
         let from = |what: &str| format!("{what} of --init {}", m.path.display());
         check_same("--model", args.kind.map(ModelKind::from), meta.kind)
             .with_context(|| from("the kind"))?;
-        check_same("--latent", args.latent, meta.latent).with_context(|| from("the latent"))?;
+        // A larger latent grows the model (its old dimensions keep their weights); a smaller
+        // one would have to drop what they carry.
+        if let Some(l) = args.latent.filter(|&l| l < meta.latent) {
+            anyhow::bail!(
+                "--latent {l} is smaller than the latent {} of --init {}: a run can grow a \
+                 model's latent, not shrink it",
+                meta.latent,
+                m.path.display()
+            );
+        }
         check_same("--preset", preset_given(args), meta.preset.name())
             .with_context(|| from("the preset"))?;
         check_same(

@@ -444,16 +444,20 @@ impl Trainer {
                 init.meta.kind, config.kind
             )));
         }
-        if init.meta.architecture()? != arch {
+        let from_arch = init.meta.architecture()?;
+        let grows = from_arch.latent < arch.latent
+            && Architecture::derive(h as usize, w as usize, from_arch.latent)? == from_arch;
+        if from_arch != arch && !grows {
             return Err(init_err(format!(
-                "preset {} latent {}; this run trains preset {} latent {}",
+                "preset {} latent {}; this run trains preset {} latent {} (a run may grow the \
+                 latent of the model it starts from, nothing else)",
                 init.meta.preset.name(),
                 init.meta.latent,
                 config.preset,
                 config.latent
             )));
         }
-        let params: Vec<(String, Tensor)> = arch
+        let mut params: Vec<(String, Tensor)> = arch
             .parameters()
             .into_iter()
             .map(|s| {
@@ -463,6 +467,11 @@ impl Trainer {
                     .ok_or_else(|| init_err(format!("tensor {} is missing", s.name)))
             })
             .collect::<Result<_>>()?;
+        if grows {
+            let fresh = Network::init_params(&arch, config.seed, &Device::Cpu)?;
+            params = grow_latent(&from_arch, &arch, params, fresh)
+                .map_err(|e| init_err(format!("growing its latent: {e}")))?;
+        }
         let state = TrainState {
             training_data: training_data.to_string(),
             training_logs: init
@@ -1004,10 +1013,12 @@ impl Trainer {
                         self.progress(epochs, limits),
                     );
                     self.adam.set_learning_rate(lr);
-                    let loss = self.net.loss(&x, &t, Some(&eps), self.loss_weights())?;
-                    let total = loss.total.to_scalar::<f32>()? as f64;
-                    let rec = loss.reconstruction.to_scalar::<f32>()? as f64;
-                    let kl = loss.kl.to_scalar::<f32>()? as f64;
+                    // On rayon's workers, as encode and decode are (see kernels::on_workers).
+                    let weights = self.loss_weights();
+                    let (loss, grads) = kernels::on_workers(|| {
+                        self.net.loss_and_gradients(&x, &t, Some(&eps), weights)
+                    })?;
+                    let (total, rec, kl) = (loss.total, loss.reconstruction, loss.kl);
                     if !total.is_finite() {
                         return Err(Error::Model(format!(
                             "step {} (epoch {}): the loss is {total} (reconstruction {rec}, KL {kl}); training stopped. {} \
@@ -1021,10 +1032,8 @@ impl Trainer {
                             }
                         )));
                     }
-                    // On rayon's workers, as encode and decode are (see kernels::on_workers).
                     let clip = self.config.recipe.clip_grad_norm;
                     let grad_norm = kernels::on_workers(|| -> Result<f64> {
-                        let grads = loss.total.backward()?;
                         let norm = self.adam.grad_norm(&grads)?;
                         if !norm.is_finite() {
                             return Ok(norm);
@@ -1190,6 +1199,57 @@ fn short(fingerprint: &str) -> &str {
     fingerprint.get(..12).unwrap_or(fingerprint)
 }
 
+/// The parameters of `to` (the same network as `from` with a larger latent) that compute what
+/// `from` computes: the old latent dimensions keep their encoder rows, the new ones take the
+/// rows of `fresh` (a fresh initialisation of `to`), and the decoder reads the new dimensions
+/// through zero weights, so the grown model starts with the old one's output and training
+/// decides what the new dimensions carry. `from_params` are `from`'s tensors in `to`'s order
+/// (the shapes of the two latent layers differ; every other tensor is copied).
+fn grow_latent(
+    from: &Architecture,
+    to: &Architecture,
+    from_params: Vec<(String, Tensor)>,
+    fresh: Vec<(String, Tensor)>,
+) -> Result<Vec<(String, Tensor)>> {
+    let (old, new) = (from.latent, to.latent);
+    let head = format!("encoder.{}.", to.encoder.dense1.name);
+    let decoder_in = format!("img_decoder.{}.weight", to.decoder.dense.name);
+    let fresh: HashMap<String, Tensor> = fresh.into_iter().collect();
+    from_params
+        .into_iter()
+        .map(|(name, t)| {
+            let f = fresh.get(&name).ok_or_else(|| {
+                Error::Model(format!("tensor {name} missing from the grown network"))
+            })?;
+            let grown = if name.starts_with(&head) {
+                // Rows [0, L) are the means, [L, 2L) the log-variances.
+                Tensor::cat(
+                    &[
+                        &t.narrow(0, 0, old)?,
+                        &f.narrow(0, old, new - old)?,
+                        &t.narrow(0, old, old)?,
+                        &f.narrow(0, new + old, new - old)?,
+                    ],
+                    0,
+                )?
+            } else if name == decoder_in {
+                let zeros = Tensor::zeros((t.dim(0)?, new - old), t.dtype(), t.device())?;
+                Tensor::cat(&[&t, &zeros], 1)?
+            } else {
+                t
+            };
+            if grown.dims() != f.dims() {
+                return Err(Error::Model(format!(
+                    "tensor {name}: shape {:?}, the grown network needs {:?}",
+                    grown.dims(),
+                    f.dims()
+                )));
+            }
+            Ok((name, grown))
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1225,5 +1285,36 @@ mod tests {
             "test_fraction":0.15}"#;
         let c: TrainConfig = serde_json::from_str(json).unwrap();
         assert_eq!(c.recipe, Recipe::authors());
+    }
+
+    #[test]
+    fn a_grown_latent_decodes_what_the_smaller_one_did() {
+        let dev = Device::Cpu;
+        let (small, big) = (
+            Architecture::derive(48, 64, 8).unwrap(),
+            Architecture::derive(48, 64, 24).unwrap(),
+        );
+        let old = Network::init_params(&small, 1, &dev).unwrap();
+        let fresh = Network::init_params(&big, 2, &dev).unwrap();
+        let grown = grow_latent(&small, &big, old.clone(), fresh).unwrap();
+        let (a, b) = (
+            Network::new(small, old).unwrap(),
+            Network::new(big, grown).unwrap(),
+        );
+        let x = Tensor::rand(0f32, 1f32, (2, 1, 48, 64), &dev).unwrap();
+        let ((mu_a, lv_a), (mu_b, lv_b)) = (a.encode(&x).unwrap(), b.encode(&x).unwrap());
+        let same = |p: &Tensor, q: &Tensor| {
+            let d = (p - q).unwrap().abs().unwrap().max_all().unwrap();
+            d.to_scalar::<f32>().unwrap()
+        };
+        assert_eq!(same(&mu_a, &mu_b.narrow(1, 0, 8).unwrap()), 0.0);
+        assert_eq!(same(&lv_a, &lv_b.narrow(1, 0, 8).unwrap()), 0.0);
+        // The new dimensions are read through zero weights: whatever they hold, the output is
+        // the smaller model's.
+        let noise = Tensor::rand(-3f32, 3f32, (2, 16), &dev).unwrap();
+        let z_b = Tensor::cat(&[&mu_a, &noise], 1).unwrap();
+        assert!(same(&a.decode(&mu_a).unwrap(), &b.decode(&z_b).unwrap()) < 1e-6);
+        // and the new means are not copies of the old ones.
+        assert!(same(&mu_b.narrow(1, 8, 8).unwrap(), &mu_a) > 0.0);
     }
 }
