@@ -16,11 +16,12 @@ use clap::Parser as _;
 
 use super::train::{parse_duration_s, TrainSummary};
 use super::{Context, Outcome};
-use crate::metrics::{ErrorSummary, ErrorSums};
+use crate::metrics::ErrorSummary;
+use crate::model::adapt::{part_of, score, Part, PartCounts, Provenance};
 use crate::model::calibration::{self, Inflate, DEFAULT_BAND_EDGES_M};
-use crate::model::data::{content_id_hex, split_of, DataOptions, Split, TrainingSet};
+use crate::model::data::{content_id_hex, DataOptions, Split, TrainingSet};
 use crate::model::io::{self, Precision};
-use crate::model::{resize_nearest, Model, ModelKind};
+use crate::model::{Model, ModelKind};
 
 /// Header key of an adapted model's provenance (JSON, [`Provenance`]).
 pub use crate::model::io::ADAPT_KEY;
@@ -66,59 +67,6 @@ pub struct Args {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
-}
-
-/// Which part of the user's logs a frame belongs to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Part {
-    FineTune,
-    Calibration,
-    Test,
-}
-
-/// The part of the frame at `log_time_ns` of the log with content id `log_id`: one hash, the
-/// one [`split_of`] reads, below `test` is the test part, below `test + calibration` the
-/// calibration part, the rest fine-tunes. The fine-tune part is exactly `dce train`'s training
-/// split at test fraction `test + calibration`.
-pub fn part_of(log_id: &[u8; 32], log_time_ns: u64, calibration: f64, test: f64) -> Part {
-    if split_of(log_id, log_time_ns, test) == Split::Test {
-        Part::Test
-    } else if split_of(log_id, log_time_ns, test + calibration) == Split::Test {
-        Part::Calibration
-    } else {
-        Part::FineTune
-    }
-}
-
-/// MODEL and the adapted model on the test part, at the frames' own size.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct Scores {
-    pub raw: ErrorSummary,
-    /// With the model's margins (`--conservative`); `None` for a model without them.
-    pub conservative: Option<ErrorSummary>,
-}
-
-/// What `dce.adapt` records.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct Provenance {
-    pub from_model: String,
-    pub from_model_id: String,
-    /// SHA-256 of every log, in the order given.
-    pub logs_sha256: Vec<String>,
-    pub calibration_fraction: f64,
-    pub test_fraction: f64,
-    pub frames: PartCounts,
-    pub time_budget_s: f64,
-    pub before: Scores,
-    pub after: Scores,
-}
-
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct PartCounts {
-    pub fine_tune: u64,
-    pub calibration: u64,
-    pub test: u64,
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -407,51 +355,6 @@ fn fine_tune(
     Ok(summary)
 }
 
-/// Errors of `model` (raw and with its margins) on the test part, at the frames' own size;
-/// counts every part's frames into `counts` on the way.
-fn score(
-    data: &TrainingSet,
-    model: &Model,
-    part: &dyn Fn(usize, u64) -> Part,
-    mut counts: Option<&mut PartCounts>,
-    ctx: &Context,
-    what: &str,
-) -> anyhow::Result<Scores> {
-    let max = model.meta().limits.max_m;
-    let (mut raw, mut conservative) = (ErrorSums::new(max), ErrorSums::new(max));
-    let calibration = model.meta().calibration.clone();
-    let (w, h) = model.input_size();
-    let pb = ctx.progress(None, what);
-    for pair in data.pairs(None) {
-        let pair = pair?;
-        let p = part(pair.source, pair.log_time_ns);
-        if let Some(c) = counts.as_deref_mut() {
-            match p {
-                Part::FineTune => c.fine_tune += 1,
-                Part::Calibration => c.calibration += 1,
-                Part::Test => c.test += 1,
-            }
-        }
-        if p != Part::Test {
-            continue;
-        }
-        pb.inc(1);
-        let truth = pair.collision.as_ref().unwrap_or(&pair.depth);
-        let size = (truth.width, truth.height);
-        let recon = model.encode_one(&pair.depth)?.reconstruction_m;
-        raw.add_image(&resize_nearest(&recon, (w, h), size), &truth.depth_m)?;
-        if let Some(c) = &calibration {
-            let safe = c.conservative(&recon, w as usize);
-            conservative.add_image(&resize_nearest(&safe, (w, h), size), &truth.depth_m)?;
-        }
-    }
-    pb.finish_and_clear();
-    Ok(Scores {
-        raw: raw.summary(),
-        conservative: calibration.map(|_| conservative.summary()),
-    })
-}
-
 fn fmt_mse(s: &ErrorSummary) -> String {
     s.mse_255.map_or("-".into(), |m| format!("{m:.0}"))
 }
@@ -459,29 +362,4 @@ fn fmt_mse(s: &ErrorSummary) -> String {
 fn fmt_rate(s: &ErrorSummary) -> String {
     s.over_claim
         .map_or("-".into(), |r| format!("{:.1} %", 100.0 * r))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn parts_are_the_train_split_and_two_slices_of_its_test_split() {
-        let id = [7u8; 32];
-        let (mut n, mut cal, mut test) = (0, 0, 0);
-        for t in 0..4000u64 {
-            let p = part_of(&id, t * 100_000_000, 0.2, 0.1);
-            // The fine-tune part is what `dce train --test-fraction 0.3` trains on.
-            assert_eq!(
-                p == Part::FineTune,
-                split_of(&id, t * 100_000_000, 0.3) == Split::Train
-            );
-            n += 1;
-            cal += (p == Part::Calibration) as u32;
-            test += (p == Part::Test) as u32;
-        }
-        let share = |k: u32| k as f64 / n as f64;
-        assert!((share(cal) - 0.2).abs() < 0.03, "{}", share(cal));
-        assert!((share(test) - 0.1).abs() < 0.03, "{}", share(test));
-    }
 }

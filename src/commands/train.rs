@@ -294,152 +294,25 @@ impl SynthArgs {
     }
 }
 
-/// `--rerun-save`/`--rerun-connect` of `dce train`: loss curves on the `step` timeline under
-/// `train/...` and a sample reconstruction under `train/sample/...` (the entities of `dce view`).
+/// Where `--rerun-save`/`--rerun-connect` stream the run; never onto the training data.
 #[cfg(feature = "rerun")]
-struct TrainStream {
-    rec: crate::view::Recorder,
-    every: u64,
-    sample: crate::model::data::Pair,
-    /// The sample's target as `dce view` shows a truth (metres, 0 invalid, free at max range).
-    sample_target: Vec<f32>,
-    meta: crate::model::ModelMeta,
-    device: candle_core::Device,
-    /// The first error, after which nothing more is streamed (training goes on).
-    failed: Option<String>,
-}
-
-#[cfg(feature = "rerun")]
-impl TrainStream {
-    fn open(
-        args: &Args,
-        config: &TrainConfig,
-        data: &TrainingSet,
-        meta: crate::model::ModelMeta,
-        device: &candle_core::Device,
-    ) -> anyhow::Result<Option<TrainStream>> {
-        if !args.rerun.wanted() {
-            return Ok(None);
-        }
-        if args.rerun_every == 0 {
-            anyhow::bail!("--rerun-every 0: give a number of steps of at least 1");
-        }
-        let sample = data
-            .first_pair()
-            .context("reading a sample frame for --rerun-save/--rerun-connect")?
-            .ok_or_else(|| anyhow::anyhow!("no frame in the training data to show"))?;
-        let target = sample.target(config.kind);
-        let sample_target = crate::baselines::baseline_input(target, config.limits.max_m);
-        let layer = view_layer(config.kind);
-        let blueprint = crate::view::train_blueprint(layer, config.kind.name());
-        let sink = match (&args.rerun.rerun_save, &args.rerun.rerun_connect) {
-            (Some(p), _) => {
-                if let Some(d) = args.data.iter().find(|d| crate::view::same_file(p, d)) {
-                    anyhow::bail!(
-                        "--rerun-save {}: that is training data ({}); dce never overwrites its input",
-                        p.display(),
-                        d.display()
-                    );
-                }
-                crate::view::Sink::Save(p.clone())
-            }
-            (None, Some(url)) => crate::view::Sink::Connect((!url.is_empty()).then(|| url.clone())),
-            (None, None) => return Ok(None),
-        };
-        let rec = crate::view::Recorder::new(&sink, Some(blueprint), config.limits)?;
-        Ok(Some(TrainStream {
-            rec,
-            every: args.rerun_every,
-            sample,
-            sample_target,
-            meta,
-            device: device.clone(),
-            failed: None,
-        }))
-    }
-
-    fn on_event(&mut self, event: &Event<'_>) {
-        if self.failed.is_some() {
-            return;
-        }
-        if let Err(e) = self.log_event(event) {
-            self.failed = Some(format!("{e:#}"));
-        }
-    }
-
-    fn log_event(&mut self, event: &Event<'_>) -> anyhow::Result<()> {
-        use crate::view::TRAIN_ROOT;
-        match event {
-            Event::Step(m) => {
-                self.rec.set_step(m.step);
-                for (name, v) in [
-                    ("loss/total", m.loss),
-                    ("loss/reconstruction", m.reconstruction),
-                    ("loss/kl", m.kl),
-                    ("learning_rate", m.lr),
-                    ("grad_norm", m.grad_norm),
-                ] {
-                    self.rec.log_scalar(&format!("{TRAIN_ROOT}/{name}"), v)?;
-                }
-            }
-            Event::Eval(e) => {
-                self.rec.set_step(e.eval_step);
-                for (name, v) in [
-                    ("test_loss/total", e.test.loss),
-                    ("test_loss/reconstruction", e.test.reconstruction),
-                    ("test_loss/kl", e.test.kl),
-                    ("active_latent_dims", e.active_dims as f64),
-                ] {
-                    self.rec.log_scalar(&format!("{TRAIN_ROOT}/{name}"), v)?;
-                }
-            }
-            Event::Weights { step, network } => {
-                if *step != 1 && step % self.every != 0 {
-                    return Ok(());
-                }
-                let model = crate::model::Model::from_network(
-                    self.meta.clone(),
-                    (*network).clone(),
-                    self.device.clone(),
-                    "training".into(),
+fn rerun_sink(args: &Args) -> anyhow::Result<Option<crate::view::Sink>> {
+    Ok(match (&args.rerun.rerun_save, &args.rerun.rerun_connect) {
+        (Some(p), _) => {
+            if let Some(d) = args.data.iter().find(|d| crate::view::same_file(p, d)) {
+                anyhow::bail!(
+                    "--rerun-save {}: that is training data ({}); dce never overwrites its input",
+                    p.display(),
+                    d.display()
                 );
-                let e = model.encode_one(&self.sample.depth)?;
-                let (layer, truth) = match self.meta.kind {
-                    ModelKind::Dce => (view_layer(ModelKind::Dce), crate::view::Truth::Collision),
-                    ModelKind::Vae => (view_layer(ModelKind::Vae), crate::view::Truth::Depth),
-                };
-                let s = &self.sample;
-                let view = crate::view::FrameView {
-                    topic: crate::view::TRAIN_SAMPLE_TOPIC,
-                    index: *step,
-                    log_time_ns: s.log_time_ns,
-                    intrinsics: &s.intrinsics,
-                    depth: &s.depth,
-                    collision: (self.meta.kind == ModelKind::Dce)
-                        .then_some(self.sample_target.as_slice()),
-                    layers: vec![crate::view::Layer {
-                        name: layer.to_string(),
-                        metres: &e.reconstruction_m,
-                        truth,
-                    }],
-                    latents: vec![(self.meta.kind.name().to_string(), &e.mean)],
-                };
-                self.rec.set_step(*step);
-                self.rec.log_frame_at_set_time(&view)?;
             }
-            Event::Checkpoint { .. } | Event::Epoch(_) => {}
+            Some(crate::view::Sink::Save(p.clone()))
         }
-        Ok(())
-    }
-}
-
-/// The entity of a model's reconstruction under `T/camera`, as `dce view` names it.
-#[cfg(feature = "rerun")]
-fn view_layer(kind: ModelKind) -> &'static str {
-    match kind {
-        ModelKind::Dce => "dce",
-        ModelKind::Vae => "vae/recon",
-    }
+        (None, Some(url)) => Some(crate::view::Sink::Connect(
+            (!url.is_empty()).then(|| url.clone()),
+        )),
+        (None, None) => None,
+    })
 }
 
 /// What a training run did.
@@ -792,7 +665,20 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
     };
     args.rerun.check_available().map_err(anyhow::Error::msg)?;
     #[cfg(feature = "rerun")]
-    let mut stream = TrainStream::open(args, &config, &data, trainer.meta(), &device)?;
+    let mut stream = match rerun_sink(args)? {
+        Some(sink) => Some(
+            crate::view::train::TrainStream::new(
+                &sink,
+                args.rerun_every,
+                &config,
+                &data,
+                trainer.meta(),
+                &device,
+            )
+            .context("opening the rerun stream (--rerun-save/--rerun-connect)")?,
+        ),
+        None => None,
+    };
     let paths = OutputPaths {
         model: args.out.clone(),
         checkpoint: args
@@ -926,10 +812,10 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
     pb.finish_and_clear();
     #[cfg(feature = "rerun")]
     if let Some(s) = stream.take() {
-        if let Some(e) = &s.failed {
+        if let Some(e) = s.failed() {
             ctx.say(format!("rerun: streaming stopped early: {e}"));
         }
-        match s.rec.finish() {
+        match s.finish() {
             Ok(Some(p)) => ctx.say(format!("rerun recording saved to {}", p.display())),
             Ok(None) => {}
             Err(e) => ctx.say(format!("rerun: {e}")),

@@ -17,6 +17,7 @@ use candle_core::{Device, Tensor};
 
 use crate::{DepthImage, Error, RangeLimits, Result};
 
+pub mod adapt;
 pub mod arch;
 pub mod augment;
 pub mod calibration;

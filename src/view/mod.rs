@@ -39,6 +39,7 @@ use crate::plot::colormap::{viridis, Scale};
 use crate::{DepthImage, Error, Intrinsics, PixelClass, RangeLimits, Result};
 
 pub mod compare;
+pub mod train;
 
 /// The entity (under `T/camera`) of a calibrated DCE's reconstruction less its margins.
 pub const CONSERVATIVE_LAYER: &str = "dce/conservative";
