@@ -26,7 +26,7 @@ pub const META_BATCH: &str = "dce.batch";
 /// Whether `input` is a folder (or prefix) of logs rather than one log (a ROS 2 bag folder is
 /// one log).
 pub fn is_batch(input: &Path) -> bool {
-    storage::is_dir(input) && !crate::model::data::is_bag_folder(input)
+    crate::log::Input::is_folder_of_logs(input)
 }
 
 /// One input and the output it gives.

@@ -57,6 +57,7 @@ pub mod convert;
 pub mod describe;
 pub mod discovery;
 mod frames;
+pub mod input;
 pub mod interrupt;
 pub mod rewrite;
 pub(crate) mod scan;
@@ -64,6 +65,7 @@ pub mod writer;
 
 pub use args::ReadArgs;
 pub use frames::FrameIter;
+pub use input::{Input, InputKind};
 pub use writer::LogWriter;
 
 use crate::source::reader::{self, GroupKind, McapReader, RecordStream, SourceReader};
@@ -219,26 +221,15 @@ impl std::fmt::Debug for Log {
 impl Log {
     /// Opens an MCAP file, a ROS 1 `.bag` or a ROS 2 bag; checks the MCAP magic bytes at once.
     pub fn open(path: &Path) -> Result<Log> {
-        // A URL's first request says whether the object is there (and answers for the
-        // readers that follow: the block cache keeps what it fetched).
-        if crate::storage::is_url(path) {
-            if crate::storage::kind(path)? == crate::storage::Kind::Missing {
-                return Err(Error::io(
-                    path,
-                    std::io::Error::new(
-                        std::io::ErrorKind::NotFound,
-                        "no such object or prefix (HTTP 404)",
-                    ),
-                ));
-            }
-        } else if !path.exists() {
-            return Err(Error::io(
-                path,
-                std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder"),
-            ));
-        }
+        Self::open_input(&Input::resolve(path)?)
+    }
+
+    /// Opens an input already resolved (by its kind: an MCAP log or a bag; a folder of logs
+    /// is refused, as the bag reader refuses a folder without `metadata.yaml`).
+    pub fn open_input(input: &Input) -> Result<Log> {
+        let path = input.path();
         let mut warnings = Vec::new();
-        let source = if crate::bag::is_bag(path) {
+        let source = if input.kind() != InputKind::Mcap {
             let s = crate::bag::open(path)?;
             warnings = s.warnings();
             Some(Mutex::new(Some(s)))

@@ -93,7 +93,7 @@ pub fn expand_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
 pub fn expand_paths_named(paths: &[PathBuf]) -> Result<Vec<(PathBuf, String)>> {
     let mut out = Vec::new();
     for p in paths {
-        if crate::storage::is_dir(p) && !is_bag_folder(p) {
+        if crate::log::Input::is_folder_of_logs(p) {
             let entries: Vec<PathBuf> = log_entries(p)?
                 .into_iter()
                 .map(|rel| entry_path(p, &rel))
@@ -119,20 +119,6 @@ pub fn expand_paths_named(paths: &[PathBuf]) -> Result<Vec<(PathBuf, String)>> {
         }
     }
     Ok(out)
-}
-
-/// Whether a folder (or prefix) is one ROS 2 bag rather than a folder of logs: it has a
-/// `metadata.yaml`, or `.db3` files whose metadata is missing (opening it then says so).
-pub fn is_bag_folder(p: &Path) -> bool {
-    if crate::storage::is_url(p) {
-        return crate::storage::exists(&crate::storage::join(p, Path::new("metadata.yaml")));
-    }
-    p.join("metadata.yaml").is_file()
-        || std::fs::read_dir(p).is_ok_and(|entries| {
-            entries
-                .filter_map(|e| e.ok())
-                .any(|e| e.path().extension().is_some_and(|x| x == "db3"))
-        })
 }
 
 /// The path of an entry [`log_entries`] gave. Under a URL a ROS 2 bag folder gets a trailing
