@@ -442,7 +442,7 @@ fn network_figures(
     let eps = Tensor::randn(0f32, 1f32, (args.batch, args.latent), &dev)?;
     let mut step = || -> anyhow::Result<()> {
         crate::kernels::on_workers(|| -> anyhow::Result<()> {
-            // The trainer's step: the batch in halves side by side, gradients summed.
+            // The trainer's step (Network::loss_and_gradients).
             let (_, grads) =
                 net.loss_and_gradients(&x, &target, Some(&eps), LossWeights::symmetric(3.0))?;
             opt.step(&grads)?;

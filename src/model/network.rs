@@ -6,6 +6,7 @@
 
 use std::collections::HashMap;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 
 use super::arch::{Architecture, ConvSpec, DeconvSpec, LinearSpec};
@@ -265,9 +266,6 @@ impl Network {
     }
 }
 
-/// Parts a training batch is cut into by [`Network::loss_and_gradients`] on the CPU.
-pub const GRADIENT_SHARDS: usize = 2;
-
 /// The scalars of a batch's loss (batch means, as [`Loss`] holds them).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LossValues {
@@ -277,86 +275,27 @@ pub struct LossValues {
 }
 
 impl Network {
-    /// The loss of a batch and the gradients of its total with respect to the parameters.
+    /// One training step's arithmetic: the loss of a batch and the gradients of its total with
+    /// respect to the parameters (what the trainer and `dce bench` both time). Call it on
+    /// rayon's workers ([`kernels::on_workers`]).
     ///
-    /// On the CPU the batch is cut into [`GRADIENT_SHARDS`] parts whose forward and backward
-    /// passes run side by side on rayon's workers; their gradients are summed, each weighted by
-    /// its share of the batch (the loss is a batch mean, so the sum is the whole batch's
-    /// gradient). Within one layer a batch of 16 leaves the second core waiting at every small
-    /// layer and every element-wise pass; two independent halves keep both cores busy. The cut
-    /// does not depend on the number of threads: one core and two give the same weights. Call
-    /// it on rayon's workers ([`kernels::on_workers`]).
+    /// The whole batch goes through each layer at once: cutting it into two halves whose
+    /// passes run side by side on two threads was slower at the small preset (smaller GEMMs,
+    /// twice the working set in the caches).
     pub fn loss_and_gradients(
         &self,
         x: &Tensor,
         target: &Tensor,
         eps: Option<&Tensor>,
         weights: LossWeights,
-    ) -> Result<(LossValues, candle_core::backprop::GradStore)> {
-        use rayon::prelude::*;
-        let n = x.dim(0)?;
-        let shards = if x.device().is_cpu() {
-            GRADIENT_SHARDS.min(n).max(1)
-        } else {
-            1
+    ) -> Result<(LossValues, GradStore)> {
+        let loss = self.loss(x, target, eps, weights)?;
+        let values = LossValues {
+            total: loss.total.to_scalar::<f32>()? as f64,
+            reconstruction: loss.reconstruction.to_scalar::<f32>()? as f64,
+            kl: loss.kl.to_scalar::<f32>()? as f64,
         };
-        let bounds: Vec<(usize, usize)> = (0..shards)
-            .map(|k| (k * n / shards, (k + 1) * n / shards))
-            .filter(|(a, b)| b > a)
-            .collect();
-        let parts = bounds
-            .par_iter()
-            .map(
-                |&(a, b)| -> Result<(f64, LossValues, candle_core::backprop::GradStore)> {
-                    let len = b - a;
-                    let eps = eps.map(|e| e.narrow(0, a, len)).transpose()?;
-                    let loss = self.loss(
-                        &x.narrow(0, a, len)?,
-                        &target.narrow(0, a, len)?,
-                        eps.as_ref(),
-                        weights,
-                    )?;
-                    let grads = loss.total.backward()?;
-                    let values = LossValues {
-                        total: loss.total.to_scalar::<f32>()? as f64,
-                        reconstruction: loss.reconstruction.to_scalar::<f32>()? as f64,
-                        kl: loss.kl.to_scalar::<f32>()? as f64,
-                    };
-                    Ok((len as f64 / n as f64, values, grads))
-                },
-            )
-            .collect::<Result<Vec<_>>>()?;
-        let mut values = LossValues {
-            total: 0.0,
-            reconstruction: 0.0,
-            kl: 0.0,
-        };
-        for (share, v, _) in &parts {
-            values.total += share * v.total;
-            values.reconstruction += share * v.reconstruction;
-            values.kl += share * v.kl;
-        }
-        let mut grads = candle_core::backprop::GradStore::default();
-        for param in self.params.values() {
-            let mut sum: Option<Tensor> = None;
-            for (share, _, g) in &parts {
-                if let Some(g) = g.get(param) {
-                    let g = if parts.len() > 1 {
-                        (g * *share)?
-                    } else {
-                        g.clone()
-                    };
-                    sum = Some(match sum {
-                        Some(s) => (s + g)?,
-                        None => g,
-                    });
-                }
-            }
-            if let Some(sum) = sum {
-                grads.insert(param, sum);
-            }
-        }
-        Ok((values, grads))
+        Ok((values, loss.total.backward()?))
     }
 }
 
@@ -637,66 +576,6 @@ mod tests {
         assert_eq!(filled[1], 0.2);
         for rule in [InputHoles::Fill, InputHoles::Mark] {
             assert_eq!(InputHoles::parse(rule.name()), Some(rule));
-        }
-    }
-
-    #[test]
-    fn sharded_gradients_are_the_whole_batchs() {
-        let dev = Device::Cpu;
-        let arch = Architecture::derive(48, 64, 8).unwrap();
-        // Trainable tensors (Vars): backward only tracks those.
-        let params = Network::init_params(&arch, 4, &dev)
-            .unwrap()
-            .into_iter()
-            .map(|(n, t)| {
-                (
-                    n,
-                    candle_core::Var::from_tensor(&t)
-                        .unwrap()
-                        .as_tensor()
-                        .clone(),
-                )
-            })
-            .collect();
-        let net = Network::new(arch, params).unwrap();
-        // 5 images: shards of 2 and 3, so the weighting by share is tested too.
-        let x = Tensor::rand(-1f32, 1f32, (5, 1, 48, 64), &dev).unwrap();
-        let t = Tensor::rand(0f32, 1f32, (5, 1, 48, 64), &dev).unwrap();
-        let eps = Tensor::randn(0f32, 1f32, (5, 8), &dev).unwrap();
-        let w = LossWeights {
-            beta: 3.0,
-            over_claim_weight: 2.0,
-        };
-        let whole = net.loss(&x, &t, Some(&eps), w).unwrap();
-        let whole_grads = whole.total.backward().unwrap();
-        let (values, grads) =
-            kernels::on_workers(|| net.loss_and_gradients(&x, &t, Some(&eps), w)).unwrap();
-        let total = whole.total.to_scalar::<f32>().unwrap() as f64;
-        assert!(
-            (values.total - total).abs() < 1e-4 * total.abs(),
-            "{values:?} vs {total}"
-        );
-        for (name, p) in net.params() {
-            let (a, b) = (whole_grads.get(&p).unwrap(), grads.get(&p).unwrap());
-            let scale = a
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            let diff = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(
-                diff <= 1e-4 * scale.max(1e-6),
-                "{name}: {diff} against {scale}"
-            );
         }
     }
 }
