@@ -534,12 +534,19 @@ fn say_audit(ctx: &Context, args: &Args, a: &crate::audit::LogAudit) {
         pct(a.reconstruction_over_50cm)
     ));
     if let (Some(c), Some(alpha)) = (a.conservative_over_5cm, a.alpha) {
+        // One block has no spread to estimate a sampling error from.
+        let error = match a.conservative_standard_error.filter(|e| e.is_finite()) {
+            Some(e) => format!(
+                "+- {} over blocks of {} frames; ",
+                pct(e),
+                crate::audit::BLOCK_FRAMES
+            ),
+            None => String::new(),
+        };
         ctx.say(format!(
-            "audit: the conservative image over-claims on {} of pixels by > 5 cm (+- {} over blocks of {} frames; \
-             95th percentile of frames {}); the model promises at most {}",
+            "audit: the conservative image over-claims on {} of pixels by > 5 cm ({error}95th \
+             percentile of frames {}); the model promises at most {}",
             pct(c),
-            pct(a.conservative_standard_error.unwrap_or(0.0)),
-            crate::audit::BLOCK_FRAMES,
             pct(a.conservative_over_5cm_p95.unwrap_or(0.0)),
             pct(alpha)
         ));
