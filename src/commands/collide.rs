@@ -13,9 +13,10 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
+use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
-use crate::log::{rewrite, DepthFrame, Derived, ReadArgs, RewriteSummary};
+use crate::log::{rewrite, DepthFrame, Derived, RewriteSummary};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct Args {
@@ -123,12 +124,14 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     let recorder = match args.rerun.wanted() {
         true => {
             let topics = crate::view::depth_topics(&args.input, &opts)?;
-            crate::view::SharedRecorder::from_args(
-                &args.rerun,
-                &args.input,
-                crate::view::blueprint(&topics, &[], &[]),
-                limits,
-            )?
+            match args.rerun.sink_beside(&args.input)? {
+                Some(sink) => Some(crate::view::SharedRecorder::new(
+                    &sink,
+                    crate::view::blueprint(&topics, &[], &[]),
+                    limits,
+                )?),
+                None => None,
+            }
         }
         false => None,
     };

@@ -6,12 +6,12 @@
 
 use std::path::PathBuf;
 
+use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::collision::RobotShape;
 use crate::dataset::build::{build, BuildOptions};
 use crate::dataset::info::describe;
 use crate::dataset::merge::merge;
-use crate::log::ReadArgs;
 use crate::model::Preset;
 use crate::shard::ShardSpec;
 

@@ -12,8 +12,9 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
+use super::args::ReadArgs;
 use super::{Context, Outcome};
-use crate::log::{rewrite, Derived, ReadArgs};
+use crate::log::{rewrite, Derived};
 use crate::model::{resize_nearest, Model};
 use crate::RangeLimits;
 
@@ -240,12 +241,14 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
             if calibration.is_some() {
                 layers.push(crate::view::CONSERVATIVE_LAYER.to_string());
             }
-            crate::view::SharedRecorder::from_args(
-                &args.rerun,
-                &args.input,
-                crate::view::blueprint(&topics, &layers, &[meta.kind.name().to_string()]),
-                meta.limits,
-            )?
+            match args.rerun.sink_beside(&args.input)? {
+                Some(sink) => Some(crate::view::SharedRecorder::new(
+                    &sink,
+                    crate::view::blueprint(&topics, &layers, &[meta.kind.name().to_string()]),
+                    meta.limits,
+                )?),
+                None => None,
+            }
         }
         false => None,
     };

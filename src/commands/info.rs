@@ -29,9 +29,10 @@
 
 use std::path::PathBuf;
 
+use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::log::describe::{stream_json, text};
-use crate::log::{Log, ReadArgs};
+use crate::log::Log;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {

@@ -15,10 +15,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 
+use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::baselines::Baseline;
 use crate::collision::CollisionMethod;
-use crate::log::ReadArgs;
 use crate::model::Preset;
 pub use crate::scoring::{csv, markdown, text_tables, ScoreReport, CSV_HEADER};
 use crate::scoring::{write_plots, ScoreOptions};

@@ -11,9 +11,9 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
+use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::log::interrupt;
-use crate::log::ReadArgs;
 use crate::model::augment::AugmentOptions;
 use crate::model::data::{DataOptions, TrainingSet};
 use crate::model::train::{

@@ -15,10 +15,11 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
+use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::baselines::{baseline_input, Baseline};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
-use crate::log::{FrameItem, Log, ReadArgs};
+use crate::log::{FrameItem, Log};
 use crate::model::{Model, ModelKind};
 use crate::view::compare::{Compared, Comparison, TruthQueue};
 use crate::view::{FrameView, Layer, Recorder, Sink};

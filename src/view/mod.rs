@@ -580,29 +580,10 @@ impl Recorder {
 pub struct SharedRecorder(std::sync::Mutex<Recorder>);
 
 impl SharedRecorder {
-    /// The recorder `--rerun-save`/`--rerun-connect` ask for (`None`: neither), with
-    /// `blueprint`. A `--rerun-save` naming `input` is refused.
-    pub fn from_args(
-        args: &crate::commands::args::RerunArgs,
-        input: &Path,
-        blueprint: Blueprint,
-        limits: RangeLimits,
-    ) -> Result<Option<SharedRecorder>> {
-        let sink = match (&args.rerun_save, &args.rerun_connect) {
-            (Some(p), _) => {
-                if same_file(p, input) {
-                    return Err(Error::usage(format!(
-                        "--rerun-save {}: that is the input log; dce never overwrites its input",
-                        p.display()
-                    )));
-                }
-                Sink::Save(p.clone())
-            }
-            (None, Some(url)) => Sink::Connect((!url.is_empty()).then(|| url.clone())),
-            (None, None) => return Ok(None),
-        };
-        let rec = Recorder::new(&sink, Some(blueprint), limits)?;
-        Ok(Some(SharedRecorder(std::sync::Mutex::new(rec))))
+    /// A recorder to `sink`, with `blueprint`.
+    pub fn new(sink: &Sink, blueprint: Blueprint, limits: RangeLimits) -> Result<SharedRecorder> {
+        let rec = Recorder::new(sink, Some(blueprint), limits)?;
+        Ok(SharedRecorder(std::sync::Mutex::new(rec)))
     }
 
     /// [`Recorder::log_frame`] under the lock.
