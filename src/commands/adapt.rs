@@ -14,13 +14,14 @@ use std::time::Instant;
 use anyhow::Context as _;
 use clap::Parser as _;
 
-use super::train::{parse_duration_s, TrainSummary};
+use super::train::TrainSummary;
 use super::{Context, Outcome};
 use crate::metrics::ErrorSummary;
 use crate::model::adapt::{part_of, score, Part, PartCounts, Provenance};
 use crate::model::calibration::{self, Inflate, DEFAULT_BAND_EDGES_M};
 use crate::model::data::{content_id_hex, DataOptions, Split, TrainingSet};
 use crate::model::io::{self, Precision};
+use crate::model::train::parse_duration_s;
 use crate::model::{Model, ModelKind};
 
 /// Header key of an adapted model's provenance (JSON, [`Provenance`]).

@@ -1,10 +1,8 @@
-//! Argument types several commands share (clap): reading logs, rerun streaming, the model kind,
-//! the input hole handling and the collision method, each as clap sees a library type.
+//! Argument types several commands share (clap): rerun streaming, the model kind, the input
+//! hole handling and the collision method, each as clap sees a library type (the reading
+//! options, `ReadArgs`, live beside what they resolve to, in `crate::log`).
 
 use clap::Args;
-
-use super::Context;
-use crate::log::{IntrinsicsOverride, ReadOptions};
 
 /// `--rerun-save FILE.rrd` / `--rerun-connect [URL]`: stream what a command computes to the
 /// rerun viewer as it goes, with the entities and timelines of `dce view` (`dce::view`).
@@ -47,17 +45,22 @@ impl RerunArgs {
         Ok(())
     }
 
-    /// The sink asked for (`None`: neither option), refusing a `--rerun-save` that names the
-    /// command's `input` log.
+    /// The sink asked for (`None`: neither option), refusing a `--rerun-save` that names one of
+    /// `inputs` (`what` they are, for the error: "the input log", "training data").
     #[cfg(feature = "rerun")]
-    pub fn sink_beside(&self, input: &std::path::Path) -> crate::Result<Option<crate::view::Sink>> {
+    pub fn sink_avoiding(
+        &self,
+        inputs: &[std::path::PathBuf],
+        what: &str,
+    ) -> crate::Result<Option<crate::view::Sink>> {
         use crate::view::{same_file, Sink};
         Ok(match (&self.rerun_save, &self.rerun_connect) {
             (Some(p), _) => {
-                if same_file(p, input) {
+                if let Some(d) = inputs.iter().find(|d| same_file(p, d)) {
                     return Err(crate::Error::usage(format!(
-                        "--rerun-save {}: that is the input log; dce never overwrites its input",
-                        p.display()
+                        "--rerun-save {}: that is {what} ({}); dce never overwrites its input",
+                        p.display(),
+                        d.display()
                     )));
                 }
                 Some(Sink::Save(p.clone()))
@@ -115,59 +118,6 @@ impl From<MethodArg> for crate::collision::CollisionMethod {
             MethodArg::Exact => crate::collision::CollisionMethod::Exact,
             MethodArg::Paper => crate::collision::CollisionMethod::Paper,
         }
-    }
-}
-
-/// The reading options every command that reads logs flattens into its arguments: which depth
-/// streams to read and how to find their intrinsics.
-#[derive(Debug, Clone, Default, clap::Args)]
-pub struct ReadArgs {
-    /// Read this image topic as a depth stream (repeatable); default: every depth stream found.
-    #[arg(long = "depth-topic", value_name = "TOPIC")]
-    pub depth_topics: Vec<String>,
-    /// Camera intrinsics in pixels, instead of the log's camera info.
-    #[arg(long, value_name = "FX,FY,CX,CY", conflicts_with = "hfov")]
-    pub intrinsics: Option<String>,
-    /// Take the camera intrinsics of every selected depth stream from this camera info topic
-    /// (sensor_msgs CameraInfo or foxglove.CameraCalibration), instead of pairing by topic name
-    /// and frame id.
-    #[arg(long = "camera-info", value_name = "TOPIC", conflicts_with_all = ["intrinsics", "hfov"])]
-    pub camera_info: Option<String>,
-    /// Horizontal field of view in degrees (square pixels, principal point at the image centre),
-    /// instead of the log's camera info.
-    #[arg(long, value_name = "DEG")]
-    pub hfov: Option<f64>,
-}
-
-impl ReadArgs {
-    /// The [`ReadOptions`] these arguments and the global options give.
-    pub fn to_options(&self, ctx: &Context) -> anyhow::Result<ReadOptions> {
-        let intrinsics = match (&self.intrinsics, self.hfov) {
-            (Some(text), _) => {
-                let i = crate::camera::Intrinsics::parse_fx_fy_cx_cy(text, 1, 1)?;
-                IntrinsicsOverride::Pinhole {
-                    fx: i.fx,
-                    fy: i.fy,
-                    cx: i.cx,
-                    cy: i.cy,
-                }
-            }
-            (None, Some(deg)) => {
-                if !(deg > 0.0 && deg < 180.0) {
-                    anyhow::bail!("--hfov {deg}: expected degrees between 0 and 180");
-                }
-                IntrinsicsOverride::HfovDeg(deg)
-            }
-            (None, None) => IntrinsicsOverride::FromLog,
-        };
-        Ok(ReadOptions {
-            limits: ctx.limits,
-            depth_topics: self.depth_topics.clone(),
-            intrinsics,
-            camera_info: self.camera_info.clone(),
-            recover: ctx.recover,
-            strict: ctx.strict,
-        })
     }
 }
 

@@ -7,8 +7,8 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
-use super::args::ReadArgs;
 use super::{Context, Outcome};
+use crate::log::ReadArgs;
 use crate::model::calibration::{self, CalibrationReport, Inflate, DEFAULT_BAND_EDGES_M};
 use crate::model::data::{DataOptions, TrainingSet};
 use crate::model::io::{self, Precision};
@@ -79,7 +79,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         DataOptions {
             read: crate::log::ReadOptions {
                 limits: meta.limits,
-                ..args.read.to_options(ctx)?
+                ..ctx.read_options(&args.read)?
             },
             kind: ModelKind::Dce,
             test_fraction: 0.0,

@@ -13,9 +13,9 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
-use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
+use crate::log::ReadArgs;
 use crate::log::{rewrite, DepthFrame, Derived, RewriteSummary};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -81,7 +81,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         }
         return Ok(outcome);
     }
-    let opts = args.read.to_options(ctx)?;
+    let opts = ctx.read_options(&args.read)?;
     let options = format!(
         "robot_radius_m={} method={} read={opts:?}",
         args.robot_radius_m,
@@ -110,7 +110,7 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     let robot = RobotShape::cube(args.robot_radius_m)
         .map_err(|e| anyhow::anyhow!("--robot-radius: {e}"))?;
     let method = CollisionMethod::from(args.method);
-    let opts = args.read.to_options(ctx)?;
+    let opts = ctx.read_options(&args.read)?;
     let limits = opts.limits;
     let mut meta = vec![(
         "dce.collision".to_string(),
@@ -124,14 +124,17 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     let recorder = match args.rerun.wanted() {
         true => {
             let topics = crate::view::depth_topics(&args.input, &opts)?;
-            match args.rerun.sink_beside(&args.input)? {
-                Some(sink) => Some(crate::view::SharedRecorder::new(
-                    &sink,
+            let sink = args
+                .rerun
+                .sink_avoiding(std::slice::from_ref(&args.input), "the input log")?;
+            sink.map(|s| {
+                crate::view::SharedRecorder::new(
+                    &s,
                     crate::view::blueprint(&topics, &[], &[]),
                     limits,
-                )?),
-                None => None,
-            }
+                )
+            })
+            .transpose()?
         }
         false => None,
     };

@@ -6,12 +6,12 @@
 
 use std::path::PathBuf;
 
-use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::collision::RobotShape;
 use crate::dataset::build::{build, BuildOptions};
 use crate::dataset::info::describe;
 use crate::dataset::merge::merge;
+use crate::log::ReadArgs;
 use crate::model::Preset;
 use crate::shard::ShardSpec;
 
@@ -130,7 +130,7 @@ fn build_dataset(args: &BuildArgs, ctx: &Context) -> anyhow::Result<Outcome> {
         min_valid: args.min_valid,
         test_fraction: args.test_fraction,
         shard: args.shard,
-        read: args.read.to_options(ctx)?,
+        read: ctx.read_options(&args.read)?,
     };
     let built = build(&opts, ctx)?;
 

@@ -12,8 +12,8 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
-use super::args::ReadArgs;
 use super::{Context, Outcome};
+use crate::log::ReadArgs;
 use crate::log::{rewrite, Derived};
 use crate::model::{resize_nearest, Model};
 use crate::RangeLimits;
@@ -151,7 +151,7 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
             args.model.display()
         );
     }
-    let mut opts = args.read.to_options(ctx)?;
+    let mut opts = ctx.read_options(&args.read)?;
     opts.limits = meta.limits;
     // A DCE's reconstruction beside collision images made for another robot or range would
     // invite a wrong comparison: say so (the latents themselves do not depend on them).
@@ -241,14 +241,17 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
             if calibration.is_some() {
                 layers.push(crate::view::CONSERVATIVE_LAYER.to_string());
             }
-            match args.rerun.sink_beside(&args.input)? {
-                Some(sink) => Some(crate::view::SharedRecorder::new(
-                    &sink,
+            let sink = args
+                .rerun
+                .sink_avoiding(std::slice::from_ref(&args.input), "the input log")?;
+            sink.map(|s| {
+                crate::view::SharedRecorder::new(
+                    &s,
                     crate::view::blueprint(&topics, &layers, &[meta.kind.name().to_string()]),
                     meta.limits,
-                )?),
-                None => None,
-            }
+                )
+            })
+            .transpose()?
         }
         false => None,
     };

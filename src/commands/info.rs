@@ -29,10 +29,10 @@
 
 use std::path::PathBuf;
 
-use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::log::describe::{stream_json, text};
 use crate::log::Log;
+use crate::log::ReadArgs;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -46,7 +46,7 @@ pub struct Args {
 }
 
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
-    let opts = args.read.to_options(ctx)?;
+    let opts = ctx.read_options(&args.read)?;
     let log = Log::open(&args.log)?;
     for w in log.warnings() {
         ctx.say(format!("warning: {}: {w}", args.log.display()));

@@ -54,6 +54,14 @@ impl Context {
         pb
     }
 
+    /// The reading options of a command's `ReadArgs` with the global ones.
+    pub fn read_options(
+        &self,
+        read: &crate::log::ReadArgs,
+    ) -> anyhow::Result<crate::log::ReadOptions> {
+        read.to_options(self.limits, self.strict, self.recover)
+    }
+
     /// A line for the user on stderr, unless `--quiet`.
     pub fn say(&self, text: impl AsRef<str>) {
         if !self.quiet {

@@ -15,10 +15,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 
-use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::baselines::Baseline;
 use crate::collision::CollisionMethod;
+use crate::log::ReadArgs;
 use crate::model::Preset;
 pub use crate::scoring::{csv, markdown, text_tables, ScoreReport, CSV_HEADER};
 use crate::scoring::{write_plots, ScoreOptions};
@@ -129,7 +129,7 @@ pub fn score(args: &Args, ctx: &Context) -> anyhow::Result<ScoreReport> {
             0
         },
         grid_latent: args.grid_latent,
-        read: args.read.to_options(ctx)?,
+        read: ctx.read_options(&args.read)?,
         limits_given: ctx.limits,
         strict: ctx.strict,
     };

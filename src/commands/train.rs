@@ -11,14 +11,14 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
-use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::log::interrupt;
+use crate::log::ReadArgs;
 use crate::model::augment::AugmentOptions;
 use crate::model::data::{DataOptions, TrainingSet};
 use crate::model::train::{
-    default_checkpoint_path, Event, LrSchedule, OutputPaths, Recipe, RunLimits, StopReason,
-    TrainConfig, Trainer,
+    default_checkpoint_path, parse_duration_s, Event, LrSchedule, OutputPaths, Recipe, RunLimits,
+    StopReason, TrainConfig, Trainer,
 };
 use crate::model::{InputHoles, ModelKind, Preset};
 
@@ -34,35 +34,6 @@ pub enum RecipeArg {
 pub enum ScheduleArg {
     Constant,
     Cosine,
-}
-
-/// A duration such as `45m`, `2h`, `1h30m`, `90s` or `600` (seconds), in seconds.
-pub fn parse_duration_s(text: &str) -> Result<f64, String> {
-    let bad = || format!("{text:?}: give a duration such as 45m, 2h, 1h30m or 90s");
-    let t = text.trim();
-    if let Ok(s) = t.parse::<f64>() {
-        return (s.is_finite() && s > 0.0).then_some(s).ok_or_else(bad);
-    }
-    let (mut total, mut number) = (0f64, String::new());
-    for c in t.chars() {
-        if c.is_ascii_digit() || c == '.' {
-            number.push(c);
-            continue;
-        }
-        let unit = match c {
-            'h' => 3600.0,
-            'm' => 60.0,
-            's' => 1.0,
-            _ => return Err(bad()),
-        };
-        let n: f64 = number.parse().map_err(|_| bad())?;
-        total += n * unit;
-        number.clear();
-    }
-    if !number.is_empty() || !total.is_finite() || total <= 0.0 {
-        return Err(bad());
-    }
-    Ok(total)
 }
 
 /// The recipe the command line asks for: `--recipe`'s defaults, each flag given overriding.
@@ -292,27 +263,6 @@ impl SynthArgs {
             ..d
         }
     }
-}
-
-/// Where `--rerun-save`/`--rerun-connect` stream the run; never onto the training data.
-#[cfg(feature = "rerun")]
-fn rerun_sink(args: &Args) -> anyhow::Result<Option<crate::view::Sink>> {
-    Ok(match (&args.rerun.rerun_save, &args.rerun.rerun_connect) {
-        (Some(p), _) => {
-            if let Some(d) = args.data.iter().find(|d| crate::view::same_file(p, d)) {
-                anyhow::bail!(
-                    "--rerun-save {}: that is training data ({}); dce never overwrites its input",
-                    p.display(),
-                    d.display()
-                );
-            }
-            Some(crate::view::Sink::Save(p.clone()))
-        }
-        (None, Some(url)) => Some(crate::view::Sink::Connect(
-            (!url.is_empty()).then(|| url.clone()),
-        )),
-        (None, None) => None,
-    })
 }
 
 /// What a training run did.
@@ -547,7 +497,7 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
     let data_options = DataOptions {
         read: crate::log::ReadOptions {
             limits: config.limits,
-            ..args.read.to_options(ctx)?
+            ..ctx.read_options(&args.read)?
         },
         kind: config.kind,
         test_fraction: config.test_fraction,
@@ -665,7 +615,7 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
     };
     args.rerun.check_available().map_err(anyhow::Error::msg)?;
     #[cfg(feature = "rerun")]
-    let mut stream = match rerun_sink(args)? {
+    let mut stream = match args.rerun.sink_avoiding(&args.data, "training data")? {
         Some(sink) => Some(
             crate::view::train::TrainStream::new(
                 &sink,
@@ -895,22 +845,4 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
         Outcome::Success
     };
     Ok((summary, outcome))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::parse_duration_s;
-
-    #[test]
-    fn durations_read_as_seconds() {
-        assert_eq!(parse_duration_s("45m"), Ok(2700.0));
-        assert_eq!(parse_duration_s("2h"), Ok(7200.0));
-        assert_eq!(parse_duration_s("1h30m"), Ok(5400.0));
-        assert_eq!(parse_duration_s("90s"), Ok(90.0));
-        assert_eq!(parse_duration_s("600"), Ok(600.0));
-        assert_eq!(parse_duration_s("1.5h"), Ok(5400.0));
-        for bad in ["", "m", "10x", "-5", "0", "5m3"] {
-            assert!(parse_duration_s(bad).is_err(), "{bad}");
-        }
-    }
 }

@@ -15,10 +15,10 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
-use super::args::ReadArgs;
 use super::{Context, Outcome};
 use crate::baselines::{baseline_input, Baseline};
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
+use crate::log::ReadArgs;
 use crate::log::{FrameItem, Log};
 use crate::model::{Model, ModelKind};
 use crate::view::compare::{Compared, Comparison, TruthQueue};
@@ -143,7 +143,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let robot = RobotShape::cube(radius).map_err(|e| anyhow::anyhow!("--robot-radius: {e}"))?;
 
     let log = Log::open(&args.log)?;
-    let mut read = args.read.to_options(ctx)?;
+    let mut read = ctx.read_options(&args.read)?;
     read.limits = limits;
     let streams = log.depth_streams(&read)?;
     log.check_intrinsics(&read)?;

@@ -28,8 +28,8 @@
 //!   a bag's pseudo-chunk is read by skipping the messages before it (convert bags to MCAP first
 //!   for fast shuffled reading).
 //!
-//! Also here: `Log::lost()` (what `--recover` went past), [`ReadOptions`] (what the commands'
-//! `ReadArgs` resolve to), `rewrite::copy` (record-for-record copy, for `dce convert`), and
+//! Also here: `Log::lost()` (what `--recover` went past), [`ReadArgs`] (the reading options every
+//! command flattens), `rewrite::copy` (record-for-record copy, for `dce convert`), and
 //! [`interrupt`] (Ctrl-C while writing leaves no partial file).
 //!
 //! Reading conventions:
@@ -52,6 +52,7 @@ use crate::depth::{DepthImage, PixelEncoding, RangeLimits};
 use crate::msg::{Header, ImageFamily};
 use crate::{Error, Result};
 
+pub mod args;
 pub mod convert;
 pub mod describe;
 pub mod discovery;
@@ -62,6 +63,7 @@ pub mod rewrite;
 pub(crate) mod scan;
 pub mod writer;
 
+pub use args::ReadArgs;
 pub use frames::FrameIter;
 pub use input::{Input, InputKind};
 pub use writer::LogWriter;

@@ -1250,6 +1250,35 @@ fn grow_latent(
         .collect()
 }
 
+/// A duration such as (`--time-budget`) `45m`, `2h`, `1h30m`, `90s` or `600` (seconds), in seconds.
+pub fn parse_duration_s(text: &str) -> Result<f64, String> {
+    let bad = || format!("{text:?}: give a duration such as 45m, 2h, 1h30m or 90s");
+    let t = text.trim();
+    if let Ok(s) = t.parse::<f64>() {
+        return (s.is_finite() && s > 0.0).then_some(s).ok_or_else(bad);
+    }
+    let (mut total, mut number) = (0f64, String::new());
+    for c in t.chars() {
+        if c.is_ascii_digit() || c == '.' {
+            number.push(c);
+            continue;
+        }
+        let unit = match c {
+            'h' => 3600.0,
+            'm' => 60.0,
+            's' => 1.0,
+            _ => return Err(bad()),
+        };
+        let n: f64 = number.parse().map_err(|_| bad())?;
+        total += n * unit;
+        number.clear();
+    }
+    if !number.is_empty() || !total.is_finite() || total <= 0.0 {
+        return Err(bad());
+    }
+    Ok(total)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1316,5 +1345,18 @@ mod tests {
         assert!(same(&a.decode(&mu_a).unwrap(), &b.decode(&z_b).unwrap()) < 1e-6);
         // and the new means are not copies of the old ones.
         assert!(same(&mu_b.narrow(1, 8, 8).unwrap(), &mu_a) > 0.0);
+    }
+
+    #[test]
+    fn durations_read_as_seconds() {
+        assert_eq!(parse_duration_s("45m"), Ok(2700.0));
+        assert_eq!(parse_duration_s("2h"), Ok(7200.0));
+        assert_eq!(parse_duration_s("1h30m"), Ok(5400.0));
+        assert_eq!(parse_duration_s("90s"), Ok(90.0));
+        assert_eq!(parse_duration_s("600"), Ok(600.0));
+        assert_eq!(parse_duration_s("1.5h"), Ok(5400.0));
+        for bad in ["", "m", "10x", "-5", "0", "5m3"] {
+            assert!(parse_duration_s(bad).is_err(), "{bad}");
+        }
     }
 }
