@@ -430,8 +430,8 @@ fn demo_runs_end_to_end_at_a_tiny_size() {
     );
     assert!(out.join("plots/table2_mse.png").exists());
     assert!(out.join("dce-64x36-32.safetensors").exists());
-    // The shipped models of samples/ (the latent-64 DCE and VAE, the latent-32 DCE) are scored
-    // on the same frames.
+    // The shipped models of samples/ (the latent-64 DCE and VAE, the DCEs of latent 32, 128
+    // and 256) are scored on the same frames.
     let shipped: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("score-shipped.json")).unwrap())
             .unwrap();
@@ -442,9 +442,9 @@ fn demo_runs_end_to_end_at_a_tiny_size() {
         .filter(|r| r["method"] == "dce")
         .map(|r| r["latent"].as_u64().unwrap())
         .collect();
-    assert_eq!(shipped["models"].as_array().unwrap().len(), 3, "{shipped}");
+    assert_eq!(shipped["models"].as_array().unwrap().len(), 5, "{shipped}");
     latents.sort();
-    assert_eq!(latents, [32, 64], "{shipped}");
+    assert_eq!(latents, [32, 64, 128, 256], "{shipped}");
     // With rerun built in, the demo also records; without it, it says nothing about rerun.
     assert_eq!(
         out.join("demo.rrd").exists(),

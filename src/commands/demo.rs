@@ -43,8 +43,12 @@ pub struct Args {
 /// The shipped models' file names in `samples/`.
 pub const SHIPPED_DCE: &str = "dce-small-64.safetensors";
 pub const SHIPPED_VAE: &str = "vae-small-64.safetensors";
-/// The latent-32 DCE, scored too where the folder has it.
-pub const SHIPPED_DCE_32: &str = "dce-small-32.safetensors";
+/// The DCEs of the other latent sizes, scored too where the folder has them.
+pub const SHIPPED_DCE_OTHERS: [&str; 3] = [
+    "dce-small-32.safetensors",
+    "dce-small-128.safetensors",
+    "dce-small-256.safetensors",
+];
 
 /// The folder of the shipped models: `--shipped`, else `samples/` in the working folder, else
 /// the source tree's (a binary built from it); `None` where neither holds them.
@@ -256,9 +260,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 &d.join(SHIPPED_DCE).display(),
                 &d.join(SHIPPED_VAE).display(),
             ]);
-            // The latent-32 DCE where the folder has it (an older samples folder has not).
+            // The DCEs of the other latent sizes where the folder has them (an older samples
+            // folder has not).
             command.extend(
-                Some(d.join(SHIPPED_DCE_32))
+                SHIPPED_DCE_OTHERS
+                    .iter()
+                    .map(|f| d.join(f))
                     .filter(|p| p.exists())
                     .map(|p| p.display().to_string()),
             );
