@@ -45,6 +45,20 @@ impl RerunArgs {
         Ok(())
     }
 
+    /// The recorder that the workers of a rewrite (`dce collide`, `dce encode`) of `input` share,
+    /// `None` when no sink was asked for; a `--rerun-save` onto `input` is refused.
+    #[cfg(feature = "rerun")]
+    pub fn recorder_beside(
+        &self,
+        input: &std::path::Path,
+        blueprint: rerun::blueprint::Blueprint,
+        limits: crate::RangeLimits,
+    ) -> crate::Result<Option<crate::view::SharedRecorder>> {
+        self.sink_avoiding(&[input.to_path_buf()], "the input log")?
+            .map(|sink| crate::view::SharedRecorder::new(&sink, blueprint, limits))
+            .transpose()
+    }
+
     /// The sink asked for (`None`: neither option), refusing a `--rerun-save` that names one of
     /// `inputs` (`what` they are, for the error: "the input log", "training data").
     #[cfg(feature = "rerun")]

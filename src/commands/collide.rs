@@ -124,17 +124,11 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     let recorder = match args.rerun.wanted() {
         true => {
             let topics = crate::view::depth_topics(&args.input, &opts)?;
-            let sink = args
-                .rerun
-                .sink_avoiding(std::slice::from_ref(&args.input), "the input log")?;
-            sink.map(|s| {
-                crate::view::SharedRecorder::new(
-                    &s,
-                    crate::view::blueprint(&topics, &[], &[]),
-                    limits,
-                )
-            })
-            .transpose()?
+            args.rerun.recorder_beside(
+                &args.input,
+                crate::view::blueprint(&topics, &[], &[]),
+                limits,
+            )?
         }
         false => None,
     };

@@ -225,10 +225,7 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     args.rerun.check_available().map_err(anyhow::Error::msg)?;
     // The reconstruction's entity under `T/camera` and what it is scored against, as in `dce view`.
     #[cfg(feature = "rerun")]
-    let (view_layer, view_truth) = match meta.kind {
-        crate::model::ModelKind::Dce => ("dce", crate::view::Truth::Collision),
-        crate::model::ModelKind::Vae => ("vae/recon", crate::view::Truth::Depth),
-    };
+    let (view_layer, view_truth) = crate::view::reconstruction_layer(meta.kind);
     #[cfg(feature = "rerun")]
     let recorder = match args.rerun.wanted() {
         true => {
@@ -241,17 +238,11 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
             if calibration.is_some() {
                 layers.push(crate::view::CONSERVATIVE_LAYER.to_string());
             }
-            let sink = args
-                .rerun
-                .sink_avoiding(std::slice::from_ref(&args.input), "the input log")?;
-            sink.map(|s| {
-                crate::view::SharedRecorder::new(
-                    &s,
-                    crate::view::blueprint(&topics, &layers, &[meta.kind.name().to_string()]),
-                    meta.limits,
-                )
-            })
-            .transpose()?
+            args.rerun.recorder_beside(
+                &args.input,
+                crate::view::blueprint(&topics, &layers, &[meta.kind.name().to_string()]),
+                meta.limits,
+            )?
         }
         false => None,
     };

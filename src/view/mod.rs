@@ -41,6 +41,15 @@ use crate::{DepthImage, Error, Intrinsics, PixelClass, RangeLimits, Result};
 pub mod compare;
 pub mod train;
 
+/// The entity (under `T/camera`) of a model's reconstruction, and what it is compared with: a
+/// DCE's against the collision image, a VAE's against the depth.
+pub fn reconstruction_layer(kind: crate::model::ModelKind) -> (&'static str, Truth) {
+    match kind {
+        crate::model::ModelKind::Dce => ("dce", Truth::Collision),
+        crate::model::ModelKind::Vae => ("vae/recon", Truth::Depth),
+    }
+}
+
 /// The entity (under `T/camera`) of a calibrated DCE's reconstruction less its margins.
 pub const CONSERVATIVE_LAYER: &str = "dce/conservative";
 /// The rerun application id of every dce recording.

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use super::{FrameView, Layer, Recorder, Sink, Truth, TRAIN_ROOT, TRAIN_SAMPLE_TOPIC};
+use super::{FrameView, Layer, Recorder, Sink, TRAIN_ROOT, TRAIN_SAMPLE_TOPIC};
 use crate::model::data::{Pair, TrainingSet};
 use crate::model::train::{Event, TrainConfig};
 use crate::model::{Model, ModelKind, ModelMeta};
@@ -44,7 +44,10 @@ impl TrainStream {
         })?;
         let target = sample.target(config.kind);
         let sample_target = crate::baselines::baseline_input(target, config.limits.max_m);
-        let blueprint = super::train_blueprint(layer_of(config.kind), config.kind.name());
+        let blueprint = super::train_blueprint(
+            super::reconstruction_layer(config.kind).0,
+            config.kind.name(),
+        );
         let rec = Recorder::new(sink, Some(blueprint), config.limits)?;
         Ok(TrainStream {
             rec,
@@ -113,10 +116,7 @@ impl TrainStream {
                     "training".into(),
                 );
                 let e = model.encode_one(&self.sample.depth)?;
-                let truth = match self.meta.kind {
-                    ModelKind::Dce => Truth::Collision,
-                    ModelKind::Vae => Truth::Depth,
-                };
+                let (layer, truth) = super::reconstruction_layer(self.meta.kind);
                 let s = &self.sample;
                 let view = FrameView {
                     topic: TRAIN_SAMPLE_TOPIC,
@@ -127,7 +127,7 @@ impl TrainStream {
                     collision: (self.meta.kind == ModelKind::Dce)
                         .then_some(self.sample_target.as_slice()),
                     layers: vec![Layer {
-                        name: layer_of(self.meta.kind).to_string(),
+                        name: layer.to_string(),
                         metres: &e.reconstruction_m,
                         truth,
                     }],
@@ -139,13 +139,5 @@ impl TrainStream {
             Event::Checkpoint { .. } | Event::Epoch(_) => {}
         }
         Ok(())
-    }
-}
-
-/// The entity of a model's reconstruction under `T/camera`, as `dce view` names it.
-fn layer_of(kind: ModelKind) -> &'static str {
-    match kind {
-        ModelKind::Dce => "dce",
-        ModelKind::Vae => "vae/recon",
     }
 }
