@@ -33,41 +33,9 @@ pub enum PixelClass {
     Invalid,
 }
 
-/// REP 118 depth pixel encodings.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub enum PixelEncoding {
-    /// `32FC1`: metres, NaN / +Inf = no return.
-    Float32Metres,
-    /// `16UC1`: millimetres, 0 = no data.
-    Uint16Millimetres,
-    /// `mono16`: millimetres, 0 = no data (same pixels as 16UC1).
-    Mono16Millimetres,
-}
-
-impl PixelEncoding {
-    /// Parses the ROS encoding string; `None` for non-depth encodings.
-    pub fn from_ros(name: &str) -> Option<Self> {
-        match name {
-            "32FC1" => Some(PixelEncoding::Float32Metres),
-            "16UC1" => Some(PixelEncoding::Uint16Millimetres),
-            "mono16" => Some(PixelEncoding::Mono16Millimetres),
-            _ => None,
-        }
-    }
-    pub fn ros_name(self) -> &'static str {
-        match self {
-            PixelEncoding::Float32Metres => "32FC1",
-            PixelEncoding::Uint16Millimetres => "16UC1",
-            PixelEncoding::Mono16Millimetres => "mono16",
-        }
-    }
-    pub fn bytes_per_pixel(self) -> usize {
-        match self {
-            PixelEncoding::Float32Metres => 4,
-            _ => 2,
-        }
-    }
-}
+/// REP 118 depth pixel encodings: wire names, so they live in [`crate::msg`] (the log layer
+/// parses them without calling up into the math).
+pub use crate::msg::PixelEncoding;
 
 /// A depth image in the canonical form described in the module docs. Row-major, `width * height`.
 #[derive(Debug, Clone, PartialEq)]
@@ -226,14 +194,9 @@ pub struct CollisionImage {
     pub depth_m: Vec<f32>,
 }
 
-/// 32FC1 little-endian pixel bytes (step = width * 4) of metres.
-pub fn encode_32fc1_le(metres: &[f32]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(metres.len() * 4);
-    for m in metres {
-        out.extend_from_slice(&m.to_le_bytes());
-    }
-    out
-}
+/// 32FC1 little-endian pixel bytes (step = width * 4) of metres: a wire format, in
+/// [`crate::msg`].
+pub use crate::msg::encode_32fc1_le;
 
 #[cfg(test)]
 mod tests {

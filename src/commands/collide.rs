@@ -123,7 +123,7 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     #[cfg(feature = "rerun")]
     let recorder = match args.rerun.wanted() {
         true => {
-            let topics = crate::view::depth_topics(&args.input, &opts)?;
+            let topics = crate::view::depth_topics(&crate::log::Log::open(&args.input)?, &opts)?;
             args.rerun.recorder_beside(
                 &args.input,
                 crate::view::blueprint(&topics, &[], &[]),

@@ -14,7 +14,7 @@ use anyhow::Context as _;
 
 use super::{Context, Outcome};
 use crate::log::ReadArgs;
-use crate::log::{rewrite, Derived};
+use crate::log::{rewrite, Derived, Input, InputKind, Log};
 use crate::model::{resize_nearest, Model};
 use crate::RangeLimits;
 
@@ -93,9 +93,11 @@ pub struct EncodeSummary {
 
 /// One log, or with a folder (prefix) as input every log under it ([`super::batch`]).
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
-    if !super::batch::is_batch(&args.input) {
+    // What the input is, decided here once and passed down: nothing below asks again.
+    let input = Input::resolve(&args.input);
+    if !matches!(&input, Ok(i) if i.kind() == InputKind::Folder) {
         super::batch::check_single(&args.batch)?;
-        let (outcome, value) = run_file(args, ctx)?;
+        let (outcome, value) = run_resolved(args, input, ctx)?;
         if args.json {
             println!("{}", serde_json::to_string_pretty(&value)?);
         }
@@ -128,14 +130,43 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         a.input = job.input.clone();
         a.output = job.output.clone();
         a.batch_record = Some(record);
-        run_file(&a, ctx)
+        run_resolved(&a, Input::resolve(&job.input), ctx)
     })
 }
 
-/// One log.
-pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_json::Value)> {
+/// One log, or the error of an input that is not there: a local one is refused by the check
+/// of the output against it, with the io error it always gave, before the model is read.
+fn run_resolved(
+    args: &Args,
+    input: crate::Result<Input>,
+    ctx: &Context,
+) -> anyhow::Result<(Outcome, serde_json::Value)> {
+    match input {
+        Ok(input) => run_file(args, &input, ctx),
+        Err(e) => {
+            rewrite::check_not_input(&args.input, &args.output)?;
+            Err(anyhow::Error::new(e).context(encoding(args)))
+        }
+    }
+}
+
+/// What an error of the rewrite (or of opening its input) happened in.
+fn encoding(args: &Args) -> String {
+    format!(
+        "encoding {} to {}",
+        args.input.display(),
+        args.output.display()
+    )
+}
+
+/// One log, `input` resolved from `args.input`.
+pub fn run_file(
+    args: &Args,
+    input: &Input,
+    ctx: &Context,
+) -> anyhow::Result<(Outcome, serde_json::Value)> {
     let started = Instant::now();
-    rewrite::check_not_input(&args.input, &args.output)?;
+    let output = rewrite::Output::new(input.location(), &args.output)?;
     let device = crate::model::pick_device(args.cpu);
     let model = Model::load_on(&args.model, &device)?;
     let meta = model.meta().clone();
@@ -156,7 +187,7 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     // A DCE's reconstruction beside collision images made for another robot or range would
     // invite a wrong comparison: say so (the latents themselves do not depend on them).
     if meta.kind == crate::model::ModelKind::Dce {
-        if let Some(record) = crate::model::data::collision_metadata(&args.input)? {
+        if let Some(record) = crate::log::summary_metadata(input, "dce.collision")? {
             let value = |k: &str| record.get(k).and_then(|v| v.parse::<f32>().ok());
             for (what, key, model_value) in [
                 ("robot radius", "robot_radius_m", meta.robot_radius_m),
@@ -223,13 +254,16 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
     let model_id = model.id().to_string();
     let with_recon = !args.no_recon;
     args.rerun.check_available().map_err(anyhow::Error::msg)?;
+    // Opened once, here (where the rewrite opened it before, so the errors come in the same
+    // order): the rerun blueprint's topics and the rewrite share its index.
+    let log = Log::open_input(input).with_context(|| encoding(args))?;
     // The reconstruction's entity under `T/camera` and what it is scored against, as in `dce view`.
     #[cfg(feature = "rerun")]
     let (view_layer, view_truth) = crate::view::reconstruction_layer(meta.kind);
     #[cfg(feature = "rerun")]
     let recorder = match args.rerun.wanted() {
         true => {
-            let topics = crate::view::depth_topics(&args.input, &opts)?;
+            let topics = crate::view::depth_topics(&log, &opts)?;
             let mut layers: Vec<String> = if with_recon {
                 vec![view_layer.to_string()]
             } else {
@@ -427,21 +461,15 @@ pub fn run_file(args: &Args, ctx: &Context) -> anyhow::Result<(Outcome, serde_js
         }
     };
     let summary = rewrite::rewrite_in_batches(
-        &args.input,
-        &args.output,
+        &log,
+        &output,
         &opts,
         &metadata,
         &transform,
         &after_batch,
         &progress,
     )
-    .with_context(|| {
-        format!(
-            "encoding {} to {}",
-            args.input.display(),
-            args.output.display()
-        )
-    })?;
+    .with_context(|| encoding(args))?;
     progress.finish_and_clear();
     #[cfg(feature = "rerun")]
     if let Some(rec) = recorder {

@@ -42,8 +42,7 @@ use std::sync::Arc;
 use super::scan::{CameraTrack, ImageMeta, Scan};
 use super::{DepthStream, IntrinsicsOverride, ReadOptions};
 use crate::camera::Intrinsics;
-use crate::depth::PixelEncoding;
-use crate::msg::{ImageChannel, ImageFamily};
+use crate::msg::{ImageChannel, ImageFamily, PixelEncoding};
 use crate::{Error, Result};
 
 /// Topic suffixes of dce's own image outputs, which discovery skips.

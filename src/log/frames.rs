@@ -8,7 +8,8 @@ use rayon::prelude::*;
 
 use super::discovery::StreamPlan;
 use super::{DepthFrame, FrameItem};
-use crate::depth::{DepthImage, PixelEncoding, RangeLimits};
+use crate::depth::{DepthImage, RangeLimits};
+use crate::msg::PixelEncoding;
 use crate::source::reader::{Group, RecordStream};
 use crate::source::records::Rec;
 use crate::{msg, Error, Result};

@@ -3,8 +3,9 @@
 //! storage. A command resolves its input where it starts ([`Input::resolve`]) and passes the
 //! [`Input`] down; [`crate::log::Log::open_input`] opens it by its kind without asking again.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
+use crate::storage::Location;
 use crate::{Error, Result};
 
 /// The kinds of input dce reads.
@@ -19,17 +20,18 @@ pub enum InputKind {
     Folder,
 }
 
-/// An input path with its kind.
+/// An input path with its kind and where it lives (local or an object in storage).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Input {
-    path: PathBuf,
+    at: Location,
     kind: InputKind,
 }
 
 impl Input {
     /// What `path` names. An error, naming the path, when nothing is there.
     pub fn resolve(path: &Path) -> Result<Input> {
-        let kind = crate::storage::kind(path)?;
+        let at = Location::of(path);
+        let kind = crate::storage::kind_at(&at)?;
         if kind == crate::storage::Kind::Missing {
             let why = if crate::storage::is_url(path) {
                 "no such object or prefix (HTTP 404)"
@@ -42,8 +44,8 @@ impl Input {
             ));
         }
         Ok(Input {
-            path: path.to_path_buf(),
             kind: Self::kind_of(path, kind == crate::storage::Kind::Folder),
+            at,
         })
     }
 
@@ -65,8 +67,14 @@ impl Input {
             && !is_bag_folder(path)
     }
 
+    /// The path or URL as given.
     pub fn path(&self) -> &Path {
-        &self.path
+        self.at.given()
+    }
+
+    /// Where the input lives: a local path, or an object in storage.
+    pub fn location(&self) -> &Location {
+        &self.at
     }
 
     pub fn kind(&self) -> InputKind {

@@ -44,12 +44,12 @@
 //! - Memory: one chunk (decompressed) per reader, and no record or chunk above 1 GiB is read.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 
 use crate::camera::Intrinsics;
-use crate::depth::{DepthImage, PixelEncoding, RangeLimits};
-use crate::msg::{Header, ImageFamily};
+use crate::depth::{DepthImage, RangeLimits};
+use crate::msg::{Header, ImageFamily, PixelEncoding};
 use crate::{Error, Result};
 
 pub mod args;
@@ -196,10 +196,74 @@ pub struct RewriteSummary {
     pub lost: Vec<String>,
 }
 
+/// A metadata record (`dce.collision`: how `dce collide` made a log's collision images, ...)
+/// of an MCAP input, found through its summary's metadata index without reading the data
+/// section. `None` for a bag, and for a log without a summary or without the record: a
+/// damaged summary is not this lookup's to report (reading the log names the damage).
+pub fn summary_metadata(
+    input: &Input,
+    name: &str,
+) -> Result<Option<std::collections::BTreeMap<String, String>>> {
+    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    use std::io::{Read, Seek, SeekFrom};
+    if input.kind() != InputKind::Mcap {
+        return Ok(None);
+    }
+    let path = input.path();
+    let mut f = crate::storage::open_at(input.location()).map_err(|e| Error::io(path, e))?;
+    let len = f.len().map_err(|e| Error::io(path, e))?;
+    let mut reader =
+        SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
+    while let Some(event) = reader.next_event() {
+        let Ok(event) = event else { return Ok(None) };
+        match event {
+            SummaryReadEvent::ReadRequest(n) => {
+                let read = f.read(reader.insert(n)).map_err(|e| Error::io(path, e))?;
+                reader.notify_read(read);
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                let pos = f.seek(to).map_err(|e| Error::io(path, e))?;
+                reader.notify_seeked(pos);
+            }
+        }
+    }
+    let Some(summary) = reader.finish() else {
+        return Ok(None);
+    };
+    for index in summary.metadata_indexes.iter().filter(|i| i.name == name) {
+        // A metadata record is small; refuse absurd index lengths rather than allocate them.
+        if index.length < 9
+            || index.length > (16 << 20)
+            || index.offset.saturating_add(index.length) > len
+        {
+            continue;
+        }
+        let mut buf = vec![0u8; index.length as usize];
+        f.seek(SeekFrom::Start(index.offset))
+            .and_then(|_| f.read_exact(&mut buf))
+            .map_err(|e| Error::io(path, e))?;
+        let body_len = u64::from_le_bytes([
+            buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8],
+        ]);
+        let Some(body) = buf
+            .get(9..)
+            .filter(|b| b.len() as u64 >= body_len)
+            .map(|b| &b[..body_len as usize])
+        else {
+            continue;
+        };
+        if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(buf[0], body) {
+            return Ok(Some(m.metadata));
+        }
+    }
+    Ok(None)
+}
+
 /// A log opened for reading: an MCAP file or a bag. Reading passes are independent; the index
 /// one full pass builds (channels, counts, camera info, chunks) is kept for later calls.
 pub struct Log {
-    path: PathBuf,
+    /// What was opened, as resolved once ([`Input::resolve`]).
+    input: Input,
     /// `Some` for bags: the source opened by `open`, taken by the first pass (later passes
     /// reopen the bag).
     source: Option<Mutex<Option<Box<dyn MessageSource>>>>,
@@ -212,7 +276,7 @@ pub struct Log {
 impl std::fmt::Debug for Log {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Log")
-            .field("path", &self.path)
+            .field("path", &self.path())
             .field("bag", &self.source.is_some())
             .finish()
     }
@@ -238,7 +302,7 @@ impl Log {
             None
         };
         Ok(Log {
-            path: path.to_path_buf(),
+            input: input.clone(),
             source,
             scan: Mutex::new(None),
             prefixes: Mutex::new(HashMap::new()),
@@ -253,7 +317,12 @@ impl Log {
     }
 
     pub fn path(&self) -> &Path {
-        &self.path
+        self.input.path()
+    }
+
+    /// The input this log was opened from: its kind and where it lives.
+    pub fn input(&self) -> &Input {
+        &self.input
     }
 
     /// Whether the log is a bag (read through [`MessageSource`]) rather than an MCAP file.
@@ -268,14 +337,14 @@ impl Log {
             .and_then(|m| m.lock().ok().and_then(|mut s| s.take()));
         match stored {
             Some(s) => Ok(s),
-            None => crate::bag::open(&self.path),
+            None => crate::bag::open(self.path()),
         }
     }
 
     /// A fresh pass over every record of the data section.
     pub(crate) fn stream(&self, recover: bool, want_attachments: bool) -> Result<RecordStream> {
         Ok(match &self.source {
-            None => RecordStream::Mcap(McapReader::new(&self.path, recover, want_attachments)?),
+            None => RecordStream::Mcap(McapReader::new(self.path(), recover, want_attachments)?),
             Some(_) => {
                 RecordStream::Source(SourceReader::new(self.take_source()?, recover, 0, None))
             }
@@ -294,7 +363,7 @@ impl Log {
         }
         let stream = self.stream(recover, false)?;
         let s = Arc::new(scan::build(
-            &self.path,
+            self.path(),
             stream,
             self.source.is_some(),
             recover,
@@ -327,7 +396,7 @@ impl Log {
     /// reading their frames fails with a message that says how to pass them.
     pub fn depth_streams(&self, opts: &ReadOptions) -> Result<Vec<DepthStream>> {
         let scan = self.scan(opts.recover)?;
-        Ok(discovery::depth_plans(&self.path, &scan, opts)?
+        Ok(discovery::depth_plans(self.path(), &scan, opts)?
             .iter()
             .map(|p| p.to_stream())
             .collect())
@@ -337,8 +406,8 @@ impl Log {
     /// them (what reading its frames would fail with).
     pub fn check_intrinsics(&self, opts: &ReadOptions) -> Result<()> {
         let scan = self.scan(opts.recover)?;
-        for p in discovery::depth_plans(&self.path, &scan, opts)? {
-            p.require_intrinsics(&self.path)?;
+        for p in discovery::depth_plans(self.path(), &scan, opts)? {
+            p.require_intrinsics(self.path())?;
         }
         Ok(())
     }
@@ -386,7 +455,7 @@ impl Log {
         opts: &ReadOptions,
     ) -> Result<FrameIter> {
         for p in &plans {
-            p.require_intrinsics(&self.path)?;
+            p.require_intrinsics(self.path())?;
         }
         let mut by_channel = HashMap::new();
         for p in plans {
@@ -396,7 +465,7 @@ impl Log {
             }
         }
         Ok(FrameIter {
-            path: self.path.clone(),
+            path: self.path().to_path_buf(),
             stream: self.stream(opts.recover, false)?,
             plans: by_channel,
             counters: HashMap::new(),
@@ -413,14 +482,14 @@ impl Log {
     /// intrinsics.
     pub fn frames(&self, opts: &ReadOptions) -> Result<FrameIter> {
         let scan = self.scan(opts.recover)?;
-        let plans = discovery::depth_plans(&self.path, &scan, opts)?;
+        let plans = discovery::depth_plans(self.path(), &scan, opts)?;
         self.frame_iter(plans, opts)
     }
 
     /// Streams the frames of the named image topics (any depth encoding), e.g. `<T>/collision`.
     pub fn image_frames(&self, topics: &[String], opts: &ReadOptions) -> Result<FrameIter> {
         let scan = self.scan(opts.recover)?;
-        let plans = discovery::image_plans(&self.path, &scan, topics, opts)?;
+        let plans = discovery::image_plans(self.path(), &scan, topics, opts)?;
         self.frame_iter(plans, opts)
     }
 
@@ -450,17 +519,17 @@ impl Log {
     ) -> Result<Vec<FrameItem>> {
         let scan = self.scan(opts.recover)?;
         let plans = if topics.is_empty() {
-            discovery::depth_plans(&self.path, &scan, opts)?
+            discovery::depth_plans(self.path(), &scan, opts)?
         } else {
-            discovery::image_plans(&self.path, &scan, topics, opts)?
+            discovery::image_plans(self.path(), &scan, topics, opts)?
         };
         for p in &plans {
-            p.require_intrinsics(&self.path)?;
+            p.require_intrinsics(self.path())?;
         }
         let Some(segment) = scan.segments.get(chunk) else {
             return Err(Error::usage(format!(
                 "{}: chunk {chunk} does not exist (the log has {} chunks)",
-                self.path.display(),
+                self.path().display(),
                 scan.segments.len()
             )));
         };
@@ -477,10 +546,10 @@ impl Log {
         let mut stream =
             match segment.loc {
                 SegmentLoc::Chunk { offset, index } => {
-                    RecordStream::Mcap(McapReader::at(&self.path, offset, index, opts.recover)?)
+                    RecordStream::Mcap(McapReader::at(self.path(), offset, index, opts.recover)?)
                 }
                 SegmentLoc::McapMessages { offset, .. } => {
-                    RecordStream::Mcap(McapReader::at(&self.path, offset, 0, opts.recover)?)
+                    RecordStream::Mcap(McapReader::at(self.path(), offset, 0, opts.recover)?)
                 }
                 SegmentLoc::SourceMessages { skip, count } => RecordStream::Source(
                     SourceReader::new(self.take_source()?, opts.recover, skip, Some(count as u64)),
@@ -536,7 +605,7 @@ impl Log {
         items.sort_by_key(time);
         items
             .into_iter()
-            .map(|i| frames::strictly(i, opts.strict, &self.path))
+            .map(|i| frames::strictly(i, opts.strict, self.path()))
             .collect()
     }
 }

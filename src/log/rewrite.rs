@@ -25,6 +25,7 @@ use super::writer::{mcap_err, OutputFile};
 use super::{DepthFrame, Derived, FrameItem, Log, ReadOptions, RewriteSummary};
 use crate::msg::{self, RawImage, SchemaKind};
 use crate::source::records::Rec;
+use crate::storage::Location;
 use crate::{Error, Result};
 
 /// Frames decoded and transformed together.
@@ -39,6 +40,9 @@ pub type Transform<'a> = &'a (dyn Fn(&DepthFrame) -> Result<Vec<Derived>> + Sync
 
 /// Rewrites `input` to `output` with the channels `transform` derives from each depth frame
 /// that `opts` selects, plus the `metadata` records given. See the module docs.
+///
+/// Takes paths, for callers that have not resolved them (tests, fuzzing, `dce collide`); a
+/// command that has opened its input passes the [`Log`] to [`rewrite_in_batches`].
 pub fn rewrite(
     input: &Path,
     output: &Path,
@@ -47,9 +51,10 @@ pub fn rewrite(
     transform: Transform<'_>,
     progress: &indicatif::ProgressBar,
 ) -> Result<RewriteSummary> {
+    let (log, output) = open(input, output)?;
     run(
-        input,
-        output,
+        &log,
+        &output,
         opts,
         metadata,
         Some((transform, &|| {})),
@@ -57,13 +62,13 @@ pub fn rewrite(
     )
 }
 
-/// [`rewrite`], calling `after_batch` once the frames of each batch are transformed and before
-/// the next batch's are: a transform whose state follows the log (an online margin) reads it
-/// per batch and updates it here, in log order, so the output does not depend on which
-/// worker finished first.
+/// [`rewrite`] of a log opened already to an output checked against it, calling `after_batch`
+/// once the frames of each batch are transformed and before the next batch's are: a transform
+/// whose state follows the log (an online margin) reads it per batch and updates it here, in
+/// log order, so the output does not depend on which worker finished first.
 pub fn rewrite_in_batches(
-    input: &Path,
-    output: &Path,
+    log: &Log,
+    output: &Output,
     opts: &ReadOptions,
     metadata: &[(String, BTreeMap<String, String>)],
     transform: Transform<'_>,
@@ -71,7 +76,7 @@ pub fn rewrite_in_batches(
     progress: &indicatif::ProgressBar,
 ) -> Result<RewriteSummary> {
     run(
-        input,
+        log,
         output,
         opts,
         metadata,
@@ -89,26 +94,62 @@ pub fn copy(
     metadata: &[(String, BTreeMap<String, String>)],
     progress: &indicatif::ProgressBar,
 ) -> Result<RewriteSummary> {
-    run(input, output, opts, metadata, None, progress)
+    let (log, output) = open(input, output)?;
+    run(&log, &output, opts, metadata, None, progress)
+}
+
+/// The path entry points' input and output: the output checked first, as it always was.
+fn open(input: &Path, output: &Path) -> Result<(Log, Output)> {
+    let output = Output::new(&Location::of(input), output)?;
+    Ok((Log::open(input)?, output))
+}
+
+/// An output path checked once against the input it is made from ([`Output::new`]), with where
+/// it lives (local file or object) decided: what the rewrite writes to.
+#[derive(Debug, Clone)]
+pub struct Output {
+    at: Location,
+}
+
+impl Output {
+    /// `output` as the output of a command reading `input`; refused when it is the input or
+    /// inside it (see [`check_not_input`]).
+    pub fn new(input: &Location, output: &Path) -> Result<Output> {
+        let output = Location::of(output);
+        check_locations(input, &output)?;
+        Ok(Output { at: output })
+    }
+
+    /// The path or URL as given.
+    pub fn path(&self) -> &Path {
+        self.at.given()
+    }
+
+    pub fn location(&self) -> &Location {
+        &self.at
+    }
 }
 
 /// Refuses to write over the input.
 pub fn check_not_input(input: &Path, output: &Path) -> Result<()> {
-    if crate::storage::is_remote(input) || crate::storage::is_remote(output) {
+    check_locations(&Location::of(input), &Location::of(output))
+}
+
+fn check_locations(input: &Location, output: &Location) -> Result<()> {
+    let (Some(input), Some(output)) = (input.local(), output.local()) else {
         // Object names have no aliases to resolve: the same URL is the same object.
-        let (i, o) = (input.to_string_lossy(), output.to_string_lossy());
+        let (i, o) = (
+            input.given().to_string_lossy(),
+            output.given().to_string_lossy(),
+        );
         if i == o || (i.ends_with('/') && o.starts_with(i.as_ref())) {
             return Err(Error::usage(format!(
                 "{}: the output is the input (or inside it); dce never overwrites its input, choose another output path",
-                output.display()
+                output.given().display()
             )));
         }
         return Ok(());
-    }
-    let (input, output) = (
-        &crate::storage::localize(input),
-        &crate::storage::localize(output),
-    );
+    };
     let canon_in = std::fs::canonicalize(input).map_err(|e| Error::io(input, e))?;
     let canon_out = match std::fs::canonicalize(output) {
         Ok(p) => Some(p),
@@ -172,9 +213,11 @@ struct State<'a> {
     progress_messages: bool,
 }
 
+/// The rewrite of `log` to `output`, both resolved by the caller: nothing here asks again
+/// what the input is or where the output goes.
 fn run(
-    input: &Path,
-    output: &Path,
+    log: &Log,
+    out_at: &Output,
     opts: &ReadOptions,
     metadata: &[(String, BTreeMap<String, String>)],
     transform: Option<(Transform<'_>, &(dyn Fn() + Sync))>,
@@ -184,8 +227,7 @@ fn run(
         Some((t, after)) => (Some(t), Some(after)),
         None => (None, None),
     };
-    check_not_input(input, output)?;
-    let log = Log::open(input)?;
+    let (input, output) = (log.path(), out_at.path());
     let scan = log.scan(opts.recover)?;
     let plans = match transform {
         Some(_) => discovery::depth_plans(input, &scan, opts)?,
@@ -214,7 +256,7 @@ fn run(
     };
     progress.set_length(total);
 
-    let (out, file) = OutputFile::create(output)?;
+    let (out, file) = OutputFile::create(out_at.location())?;
     let w = out
         .write_options(&scan.profile, &scan.library)
         .create(file)
@@ -444,7 +486,7 @@ fn process(
                     encoding: "32FC1".to_string(),
                     is_bigendian: false,
                     step: w * 4,
-                    data: crate::depth::encode_32fc1_le(&metres),
+                    data: msg::encode_32fc1_le(&metres),
                 };
                 out.push((
                     suffix,

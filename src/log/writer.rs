@@ -10,6 +10,7 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use crate::msg::{self, ImageFamily, SchemaKind};
+use crate::storage::Location;
 use crate::{Error, Result};
 
 /// Uncompressed bytes per chunk: a few 270x480 depth frames. Readers hold one chunk in memory.
@@ -104,13 +105,11 @@ pub(crate) struct OutputFile {
 
 impl OutputFile {
     /// Creates the temporary file (or starts the upload) for `target` and a buffered handle
-    /// to write it.
-    pub fn create(target: &Path) -> Result<(Self, Sink)> {
-        if crate::storage::is_remote(target) {
-            return Self::create_remote(target);
-        }
-        let local = crate::storage::localize(target);
-        let target = local.as_path();
+    /// to write it. Where the target lives was decided by whoever made the [`Location`].
+    pub fn create(target: &Location) -> Result<(Self, Sink)> {
+        let Some(target) = target.local() else {
+            return Self::create_remote(target.given());
+        };
         let dir = match target.parent() {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
             _ => PathBuf::from("."),
@@ -248,7 +247,7 @@ pub struct LogWriter {
 impl LogWriter {
     /// Starts a log at `path` with MCAP profile `profile` (`"ros2"`, `"ros1"`, or `""`).
     pub fn create(path: &Path, profile: &str) -> Result<Self> {
-        let (out, file) = OutputFile::create(path)?;
+        let (out, file) = OutputFile::create(&Location::of(path))?;
         let writer = out
             .write_options(profile, &library())
             .create(file)

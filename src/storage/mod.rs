@@ -73,6 +73,39 @@ pub fn localize(path: &Path) -> PathBuf {
     file_url_path(path).unwrap_or_else(|| path.to_path_buf())
 }
 
+/// A path or URL with where it lives decided once: a local path (a `file://` URL as the path
+/// it names) or an object in storage. Commands resolve their input ([`crate::log::Input`]) and
+/// output to one and pass it down, so the readers and writers below do not ask again.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Location {
+    given: PathBuf,
+    /// `None` for an object in storage.
+    local: Option<PathBuf>,
+}
+
+impl Location {
+    pub fn of(path: &Path) -> Location {
+        Location {
+            given: path.to_path_buf(),
+            local: (!is_remote(path)).then(|| localize(path)),
+        }
+    }
+
+    /// The path or URL as given (what messages name).
+    pub fn given(&self) -> &Path {
+        &self.given
+    }
+
+    /// The local path; `None` for an object in storage.
+    pub fn local(&self) -> Option<&Path> {
+        self.local.as_deref()
+    }
+
+    pub fn is_remote(&self) -> bool {
+        self.local.is_none()
+    }
+}
+
 /// The error a build without the `remote` feature gives for a URL.
 #[cfg(not(feature = "remote"))]
 fn no_remote(path: &Path) -> Error {
@@ -128,16 +161,21 @@ impl Seek for InputFile {
 /// Opens a file or an object for reading. The error is a plain io error (callers name the
 /// path): for an object, its text names the URL and the HTTP status.
 pub fn open(path: &Path) -> std::io::Result<InputFile> {
-    if !is_remote(path) {
-        return File::open(localize(path)).map(InputFile::Local);
+    open_at(&Location::of(path))
+}
+
+/// [`open`] of a [`Location`].
+pub fn open_at(at: &Location) -> std::io::Result<InputFile> {
+    if let Some(p) = at.local() {
+        return File::open(p).map(InputFile::Local);
     }
     #[cfg(feature = "remote")]
     {
-        remote::RangeReader::open(path).map(InputFile::Remote)
+        remote::RangeReader::open(at.given()).map(InputFile::Remote)
     }
     #[cfg(not(feature = "remote"))]
     {
-        Err(std::io::Error::other(no_remote(path).to_string()))
+        Err(std::io::Error::other(no_remote(at.given()).to_string()))
     }
 }
 
@@ -152,8 +190,12 @@ pub enum Kind {
 
 /// Whether `path` is a file, a folder (prefix) or nothing.
 pub fn kind(path: &Path) -> Result<Kind> {
-    if !is_remote(path) {
-        let p = localize(path);
+    kind_at(&Location::of(path))
+}
+
+/// [`kind`] of a [`Location`].
+pub fn kind_at(at: &Location) -> Result<Kind> {
+    if let Some(p) = at.local() {
         return Ok(if p.is_dir() {
             Kind::Folder
         } else if p.exists() {
@@ -164,11 +206,11 @@ pub fn kind(path: &Path) -> Result<Kind> {
     }
     #[cfg(feature = "remote")]
     {
-        remote::kind(path)
+        remote::kind(at.given())
     }
     #[cfg(not(feature = "remote"))]
     {
-        Err(no_remote(path))
+        Err(no_remote(at.given()))
     }
 }
 

@@ -131,22 +131,23 @@ pub fn child_path(topic: &str, rel: &str) -> EntityPath {
     EntityPath::new(parts)
 }
 
-/// A blueprint for `topics`, each showing `layers` (names under `T/camera`, as in [`Layer`]):
-/// per topic a grid of 2D views (depth, collision, each layer, then each error map), a 3D
-/// view of the point cloud with the camera, the latents and the score time series.
-/// The depth topics of the log at `path` that `opts` selects: the blueprint's columns of a
-/// command that streams as it rewrites the log.
+/// The depth topics of `log` that `opts` selects: the blueprint's columns of a command that
+/// streams as it rewrites the log. The command's open log, so the rewrite that follows reuses
+/// its index rather than reopening and scanning the file again.
 pub fn depth_topics(
-    path: &std::path::Path,
+    log: &crate::log::Log,
     opts: &crate::log::ReadOptions,
 ) -> crate::Result<Vec<String>> {
-    Ok(crate::log::Log::open(path)?
+    Ok(log
         .depth_streams(opts)?
         .into_iter()
         .map(|s| s.topic)
         .collect())
 }
 
+/// A blueprint for `topics`, each showing `layers` (names under `T/camera`, as in [`Layer`]):
+/// per topic a grid of 2D views (depth, collision, each layer, then each error map), a 3D
+/// view of the point cloud with the camera, the latents and the score time series.
 pub fn blueprint(topics: &[String], layers: &[String], latents: &[String]) -> Blueprint {
     let tabs: Vec<ContainerLike> = topics
         .iter()
