@@ -141,9 +141,21 @@ impl Encoder {
                 self.model_id()
             ))
         })?;
-        let at_input = self.decode_at_input(latent)?;
+        self.check_latent(latent)?;
+        let decoded = self
+            .model
+            .decode_with_lower(std::slice::from_ref(&latent.mean))?
+            .pop()
+            .unwrap_or(crate::model::Decoded {
+                reconstruction_m: Vec::new(),
+                lower_m: None,
+            });
         let (w, _) = self.model.input_size();
-        let conservative = calibration.conservative(&at_input, w as usize);
+        let conservative = calibration.conservative(
+            &decoded.reconstruction_m,
+            decoded.lower_m.as_deref(),
+            w as usize,
+        )?;
         Ok(self.resized(&conservative, width, height))
     }
 
@@ -170,7 +182,7 @@ impl Encoder {
         ))
     }
 
-    fn decode_at_input(&self, latent: &Latent) -> Result<Vec<f32>> {
+    fn check_latent(&self, latent: &Latent) -> Result<()> {
         if latent.model_id != self.model_id() {
             return Err(Error::usage(format!(
                 "a latent of model {} given to model {}: latents only decode with the model that made them",
@@ -178,6 +190,11 @@ impl Encoder {
                 self.model_id()
             )));
         }
+        Ok(())
+    }
+
+    fn decode_at_input(&self, latent: &Latent) -> Result<Vec<f32>> {
+        self.check_latent(latent)?;
         let mut out = self.model.decode(std::slice::from_ref(&latent.mean))?;
         Ok(out.pop().unwrap_or_default())
     }

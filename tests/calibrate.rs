@@ -192,7 +192,7 @@ fn calibrated_margins_keep_the_over_claim_rate_and_reach_encode_and_score() {
     for (r, s) in recon.iter().zip(&safe) {
         let (r, s) = (finite(r), finite(s));
         // The model's input size is the log's here: no resizing between the two.
-        let expected = c.conservative(&r, 64);
+        let expected = c.conservative(&r, None, 64).unwrap();
         for ((&r, &s), &e) in r.iter().zip(&s).zip(&expected) {
             assert!(s <= r + 1e-6, "conservative {s} above raw {r}");
             assert!((s - e).abs() < 1e-4, "{s} vs {e}");
@@ -264,4 +264,151 @@ fn calibrated_margins_keep_the_over_claim_rate_and_reach_encode_and_score() {
             < std::fs::metadata(&ckpt).unwrap().len()
     );
     Model::load(&p("t16.safetensors")).unwrap();
+}
+
+#[test]
+fn a_lower_quantile_head_is_fitted_alone_and_calibrated_by_every_rule() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    write_log(&p("train.mcap"), 0, 16, 64, 48, true);
+    write_log(&p("cal.mcap"), 40, 20, 64, 48, true);
+    write_log(&p("fresh.mcap"), 20, 8, 64, 48, true);
+    let (code, _, err) = dce(&[
+        "train",
+        s(&p("train.mcap")),
+        "--out",
+        s(&p("m.safetensors")),
+        "--preset",
+        "64x48",
+        "--latent",
+        "4",
+        "--batch",
+        "4",
+        "--max-steps",
+        "2",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    // Without a head, the rules that read one are refused with what to run.
+    let (code, _, err) = dce(&[
+        "calibrate",
+        s(&p("m.safetensors")),
+        s(&p("cal.mcap")),
+        "-o",
+        s(&p("x.safetensors")),
+        "--margins",
+        "scaled",
+        "-q",
+    ]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("--lower-quantile"), "{err}");
+    assert!(!p("x.safetensors").exists());
+    // The head fit: every tensor of the model stays as it was, four head tensors are added.
+    let (code, _, err) = dce(&[
+        "train",
+        s(&p("train.mcap")),
+        "--init",
+        s(&p("m.safetensors")),
+        "--lower-quantile",
+        "0.05",
+        "--out",
+        s(&p("q.safetensors")),
+        "--batch",
+        "4",
+        "--max-steps",
+        "3",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (before, after) = (
+        io::read(&p("m.safetensors")).unwrap(),
+        io::read(&p("q.safetensors")).unwrap(),
+    );
+    assert_eq!(after.lower_quantile(), Some(0.05));
+    assert_eq!(after.tensors.len(), before.tensors.len() + 4);
+    for (name, t) in &before.tensors {
+        let u = &after.tensors[name];
+        let d = (t - u).unwrap().abs().unwrap().max_all().unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{name} moved");
+    }
+    let head = &after.tensors["img_decoder.deconv7_lower.weight"];
+    let mean = &before.tensors["img_decoder.deconv7.weight"];
+    let d = (head - mean).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(
+        d.to_scalar::<f32>().unwrap() > 0.0,
+        "the head did not train"
+    );
+    // A head needs the model it sits on.
+    let (code, _, err) = dce(&[
+        "train",
+        s(&p("train.mcap")),
+        "--lower-quantile",
+        "0.05",
+        "--out",
+        s(&p("v.safetensors")),
+        "-q",
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--init"), "{err}");
+    // Each rule calibrates; auto tries all of them and keeps the lowest MSE.
+    for rule in ["band", "lower", "scaled", "auto"] {
+        let out = p(&format!("cal-{rule}.safetensors"));
+        let (code, stdout, err) = dce(&[
+            "calibrate",
+            s(&p("q.safetensors")),
+            s(&p("cal.mcap")),
+            "-o",
+            s(&out),
+            "--alpha",
+            "0.1",
+            "--margins",
+            rule,
+            "--json",
+            "-q",
+        ]);
+        assert_eq!(code, 0, "{rule}: {err}");
+        let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        let kept = summary["calibration"]["rule"].as_str().unwrap().to_string();
+        if rule == "auto" {
+            let trials = summary["inflate_trials"].as_array().unwrap();
+            assert_eq!(trials.len(), 6 * (1 + 1 + 3), "{summary}");
+            let best = trials
+                .iter()
+                .min_by(|a, b| {
+                    a["mse_255"]
+                        .as_f64()
+                        .unwrap()
+                        .total_cmp(&b["mse_255"].as_f64().unwrap())
+                })
+                .unwrap();
+            assert_eq!(kept, best["rule"].as_str().unwrap(), "{summary}");
+        } else {
+            assert_eq!(kept, rule);
+        }
+        assert!(summary["over_claim_calibrated"].as_f64().unwrap() <= 0.1 + 1e-3);
+        // The head travels with the calibrated file, and encode --conservative and score use it.
+        let m = Model::load(&out).unwrap();
+        assert!(m.network().has_lower_head());
+        let (code, _, err) = dce(&[
+            "encode",
+            s(&p("fresh.mcap")),
+            s(&p(&format!("enc-{rule}.mcap"))),
+            "--model",
+            s(&out),
+            "--conservative",
+            "-q",
+        ]);
+        assert_eq!(code, 0, "{rule}: {err}");
+        let (code, _, err) = dce(&[
+            "score",
+            s(&p("fresh.mcap")),
+            "--models",
+            s(&out),
+            "--baselines",
+            "none",
+            "--all",
+            "-q",
+        ]);
+        assert_eq!(code, 0, "{rule}: {err}");
+    }
 }

@@ -215,6 +215,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         small.fingerprint(),
         16,
         Inflate::Auto,
+        calibration::Margins::Auto,
     )
     .context("calibrating the fine-tuned model")?;
     pb.finish_and_clear();

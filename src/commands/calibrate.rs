@@ -9,7 +9,9 @@ use anyhow::Context as _;
 
 use super::{Context, Outcome};
 use crate::log::ReadArgs;
-use crate::model::calibration::{self, CalibrationReport, Inflate, DEFAULT_BAND_EDGES_M};
+use crate::model::calibration::{
+    self, CalibrationReport, Inflate, MarginRule, Margins, DEFAULT_BAND_EDGES_M,
+};
 use crate::model::data::{DataOptions, TrainingSet};
 use crate::model::io::{self, Precision};
 use crate::model::{Model, ModelKind};
@@ -37,6 +39,12 @@ pub struct Args {
     /// scored on the odd ones).
     #[arg(long, default_value = "auto", value_name = "PX|auto", value_parser = parse_inflate)]
     pub inflate: Inflate,
+    /// What the margins are taken from: `band` (one margin per band of the mean), `lower`
+    /// (the lower-quantile head's image less a margin per band), `scaled` (the mean less a
+    /// margin that scales with the head's gap to it), or `auto`: every rule the model can use
+    /// (band alone without a head), the lowest MSE on the odd frames kept.
+    #[arg(long, default_value = "auto", value_name = "RULE", value_parser = parse_margins)]
+    pub margins: Margins,
     /// Store the weights as float16 (half the size; computed in f32 when loaded).
     #[arg(long)]
     pub f16: bool,
@@ -45,6 +53,16 @@ pub struct Args {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+fn parse_margins(s: &str) -> Result<Margins, String> {
+    match s {
+        "auto" => Ok(Margins::Auto),
+        "band" => Ok(Margins::Rule(MarginRule::Band)),
+        "lower" => Ok(Margins::Rule(MarginRule::Lower)),
+        "scaled" => Ok(Margins::Rule(MarginRule::Scaled)),
+        _ => Err(format!("{s:?}: need band, lower, scaled or auto")),
+    }
 }
 
 fn parse_inflate(s: &str) -> Result<Inflate, String> {
@@ -135,6 +153,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         data.fingerprint(),
         16,
         args.inflate,
+        args.margins,
     )?;
     pb.finish_and_clear();
     let mut out_meta = file.meta.clone();
@@ -159,16 +178,22 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         100.0 * report.over_claim_calibrated
     ));
     for t in &report.inflate_trials {
+        let kept = t.rule == c.rule
+            && t.inflate_px == c.inflate_px
+            && t.scale_offset_m == c.scale_offset_m;
         ctx.say(format!(
-            "  inflate {:>2} px: MSE {:.0}, over-claim {:.1} % on the odd frames (margins from the even){}",
+            "  {:<6} inflate {:>2} px{}: MSE {:.0}, over-claim {:.1} % on the odd frames (margins from the even){}",
+            t.rule.name(),
             t.inflate_px,
+            t.scale_offset_m
+                .map_or(String::new(), |o| format!(", offset {o} m")),
             t.mse_255,
             100.0 * t.over_claim,
-            if t.inflate_px == c.inflate_px { "  <- kept" } else { "" }
+            if kept { "  <- kept" } else { "" }
         ));
     }
     if report.inflate_trials.is_empty() {
-        ctx.say(format!("  inflate {} px", c.inflate_px));
+        ctx.say(format!("  {} rule, inflate {} px", c.rule, c.inflate_px));
     }
     for (i, (&edge, (&margin, &pixels))) in c
         .band_edges_m
@@ -180,9 +205,18 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             .band_edges_m
             .get(i + 1)
             .map_or(format!("{} m", meta.limits.max_m), |e| format!("{e} m"));
-        ctx.say(format!(
-            "  predicted {edge}-{upper}: margin {margin:.3} m ({pixels} pixels)"
-        ));
+        ctx.say(match c.rule {
+            MarginRule::Scaled => format!(
+                "  predicted {edge}-{upper}: margin {margin:.3} x (mean - lower + {} m) ({pixels} pixels)",
+                c.scale_offset_m.unwrap_or(0.0)
+            ),
+            MarginRule::Lower => format!(
+                "  lower bound {edge}-{upper}: margin {margin:.3} m ({pixels} pixels)"
+            ),
+            MarginRule::Band => format!(
+                "  predicted {edge}-{upper}: margin {margin:.3} m ({pixels} pixels)"
+            ),
+        });
     }
     if args.json {
         println!(

@@ -298,17 +298,24 @@ pub fn run_file(
             let offset = online
                 .as_ref()
                 .and_then(|o| o.lock().ok().map(|o| o.clone()));
-            let conservative = calibration.as_ref().map(|c| {
-                let fixed = resize_nearest(
-                    &c.conservative(&e.reconstruction_m, model.input_size().0 as usize),
-                    model.input_size(),
-                    (frame.image.width, frame.image.height),
-                );
-                match &offset {
-                    Some(o) => o.apply(&fixed, &metres),
-                    None => fixed,
+            let conservative = match calibration.as_ref() {
+                Some(c) => {
+                    let fixed = resize_nearest(
+                        &c.conservative(
+                            &e.reconstruction_m,
+                            e.lower_m.as_deref(),
+                            model.input_size().0 as usize,
+                        )?,
+                        model.input_size(),
+                        (frame.image.width, frame.image.height),
+                    );
+                    Some(match &offset {
+                        Some(o) => o.apply(&fixed, &metres),
+                        None => fixed,
+                    })
                 }
-            });
+                None => None,
+            };
             if audit_on {
                 let truth = crate::collision::collision_image(
                     &frame.image,

@@ -165,6 +165,11 @@ pub struct Args {
     /// --latent grows the model: the new dimensions start unused and training puts them to work.
     #[arg(long, value_name = "MODEL.safetensors", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
+    /// Fit a lower-quantile head at this quantile (e.g. 0.05) on the --init DCE, whose weights
+    /// stay as they are: a per-pixel lower bound that `dce calibrate` turns into margins that
+    /// follow where the model is unsure.
+    #[arg(long, value_name = "TAU", requires = "init")]
+    pub lower_quantile: Option<f64>,
     /// Where to write checkpoints [default: MODEL.checkpoint.safetensors, or the --resume file].
     #[arg(long, value_name = "PATH")]
     pub checkpoint: Option<PathBuf>,
@@ -470,7 +475,12 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
                     args.synth
                         .spec(args.seed.unwrap_or(0), !args.data.is_empty())
                 }),
-                input_holes: args.input_holes.map_or(InputHoles::Fill, InputHoles::from),
+                // A head fit reads the frames as the model under it was trained to.
+                input_holes: match (args.lower_quantile, init_meta) {
+                    (Some(_), Some(m)) => m.input_holes,
+                    _ => args.input_holes.map_or(InputHoles::Fill, InputHoles::from),
+                },
+                lower_quantile: args.lower_quantile,
             }
         }
     };
@@ -723,18 +733,24 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
                 }
                 Event::Eval(e) => {
                     {
+                        let best = if e.best { ", best so far" } else { "" };
                         pb.suspend(|| {
-                            ctx.say(format!(
-                                "step {} ({} images): test loss {:.3} (reconstruction {:.3}, KL {:.1}), {} of {} latent dims active{}",
-                                e.eval_step,
-                                e.images_seen,
-                                e.test.loss,
-                                e.test.reconstruction,
-                                e.test.kl,
-                                e.active_dims,
-                                e.test.kl_per_dim.len(),
-                                if e.best { ", best so far" } else { "" }
-                            ))
+                            ctx.say(match config.lower_quantile {
+                                Some(tau) => format!(
+                                    "step {} ({} images): test pinball loss {:.3} of the lower-quantile head (tau {tau}){best}",
+                                    e.eval_step, e.images_seen, e.test.loss
+                                ),
+                                None => format!(
+                                    "step {} ({} images): test loss {:.3} (reconstruction {:.3}, KL {:.1}), {} of {} latent dims active{best}",
+                                    e.eval_step,
+                                    e.images_seen,
+                                    e.test.loss,
+                                    e.test.reconstruction,
+                                    e.test.kl,
+                                    e.active_dims,
+                                    e.test.kl_per_dim.len(),
+                                ),
+                            })
                         });
                     }
                 }

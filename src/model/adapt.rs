@@ -92,10 +92,11 @@ pub fn score(
         pb.inc(1);
         let truth = pair.collision.as_ref().unwrap_or(&pair.depth);
         let size = (truth.width, truth.height);
-        let recon = model.encode_one(&pair.depth)?.reconstruction_m;
-        raw.add_image(&resize_nearest(&recon, (w, h), size), &truth.depth_m)?;
+        let e = model.encode_one(&pair.depth)?;
+        let recon = &e.reconstruction_m;
+        raw.add_image(&resize_nearest(recon, (w, h), size), &truth.depth_m)?;
         if let Some(c) = &calibration {
-            let safe = c.conservative(&recon, w as usize);
+            let safe = c.conservative(recon, e.lower_m.as_deref(), w as usize)?;
             conservative.add_image(&resize_nearest(&safe, (w, h), size), &truth.depth_m)?;
         }
     }

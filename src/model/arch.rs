@@ -531,6 +531,28 @@ impl Architecture {
     }
 
     /// The bias of the decoder's last layer (whose sigmoid is the output).
+    /// The tensors of the lower-quantile head (`dce train --lower-quantile`): a second copy
+    /// of the decoder's last two layers, `deconv6` and `deconv7`, reading the same `deconv4`
+    /// features as the mean's. Two layers and not one, so the head sees a neighbourhood of
+    /// the scene wide enough to know where an edge or a thin obstacle makes the mean unsure.
+    pub fn lower_head_parameters(&self) -> Vec<ParameterSpec> {
+        let mut out = Vec::new();
+        for d in [&self.decoder.deconv6, &self.decoder.deconv7] {
+            let fan_in = d.out_channels * d.kernel * d.kernel;
+            out.push(ParameterSpec {
+                name: lower_head_name(d.name, "weight"),
+                shape: vec![d.in_channels, d.out_channels, d.kernel, d.kernel],
+                fan_in,
+            });
+            out.push(ParameterSpec {
+                name: lower_head_name(d.name, "bias"),
+                shape: vec![d.out_channels],
+                fan_in,
+            });
+        }
+        out
+    }
+
     pub fn output_bias_name(&self) -> String {
         format!("img_decoder.{}.bias", self.decoder.deconv7.name)
     }
@@ -573,6 +595,12 @@ impl Architecture {
 }
 
 /// One parameter tensor of the network.
+/// The state-dict name of a lower-quantile head tensor copying decoder layer `layer`
+/// (`img_decoder.deconv6_lower.weight`, ...).
+pub fn lower_head_name(layer: &str, what: &str) -> String {
+    format!("img_decoder.{layer}_lower.{what}")
+}
+
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ParameterSpec {
     /// The authors' state-dict name.

@@ -46,6 +46,78 @@ pub struct Calibration {
     /// takes before its margin (0: none; files from before inflation have none).
     #[serde(default)]
     pub inflate_px: u32,
+    /// What the margins are taken from (files from before the choice: [`MarginRule::Band`]).
+    #[serde(default)]
+    pub rule: MarginRule,
+    /// [`MarginRule::Scaled`]: metres added to the head's gap before it scales a margin, so a
+    /// pixel where mean and lower bound agree still gets some margin.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_offset_m: Option<f32>,
+}
+
+/// How a conservative image is made from a model's outputs; each is split conformal per band,
+/// and they differ in what they take the margin from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MarginRule {
+    /// The mean less one margin per band of its value: the same for every pixel of a band,
+    /// whether the model is sure there or not.
+    #[default]
+    Band,
+    /// The lower-quantile head's image less one margin per band of its value (one-sided
+    /// conformalised quantile regression, Romano et al. 2019): the head already lowers the
+    /// pixels where the model is unsure, the margin corrects its coverage on the user's data.
+    Lower,
+    /// The mean less `q_band * (mean - lower + offset)`: a margin that scales with the head's
+    /// gap to the mean (a normalised conformal score, as Angelopoulos et al. 2022 calibrate
+    /// learned quantiles), so sure pixels keep nearly all their free space.
+    Scaled,
+}
+
+impl MarginRule {
+    pub fn name(self) -> &'static str {
+        match self {
+            MarginRule::Band => "band",
+            MarginRule::Lower => "lower",
+            MarginRule::Scaled => "scaled",
+        }
+    }
+
+    /// Whether the rule reads the lower-quantile head's image.
+    pub fn needs_lower_head(self) -> bool {
+        self != MarginRule::Band
+    }
+}
+
+impl std::fmt::Display for MarginRule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One way of making margins that [`calibrate`] tries: a rule, an inflation radius and, for
+/// [`MarginRule::Scaled`], the offset.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Candidate {
+    rule: MarginRule,
+    inflate_px: u32,
+    offset_m: f32,
+}
+
+impl Candidate {
+    /// Per valid pixel, the value whose band it falls in and its conformal score (what must
+    /// stay below the margin for the pixel not to over-claim), from the model's mean and lower
+    /// images (already inflated) and the truth.
+    fn band_value_and_score(&self, mean_m: f32, lower_m: f32, truth_m: f32) -> (f32, f32) {
+        match self.rule {
+            MarginRule::Band => (mean_m, mean_m - truth_m),
+            MarginRule::Lower => (lower_m, lower_m - truth_m),
+            MarginRule::Scaled => (
+                mean_m,
+                (mean_m - truth_m) / ((mean_m - lower_m).max(0.0) + self.offset_m),
+            ),
+        }
+    }
 }
 
 impl Calibration {
@@ -64,14 +136,54 @@ impl Calibration {
     }
 
     /// The conservative image of a prediction (`width` pixels a row, at the model's input
-    /// size): inflated by [`Calibration::inflate_px`], then less its margins. What a planner
-    /// flies on.
-    pub fn conservative(&self, values_m: &[f32], width: usize) -> Vec<f32> {
-        let mut out = inflate(values_m, width, self.inflate_px as usize);
-        for v in &mut out {
-            *v = self.apply_margin(*v);
+    /// size): the mean (`mean_m`) or, as [`Calibration::rule`] says, the lower-quantile head's
+    /// image (`lower_m`) inflated by [`Calibration::inflate_px`], then less its margins. What a
+    /// planner flies on. An error when the rule needs the head's image and there is none.
+    pub fn conservative(
+        &self,
+        mean_m: &[f32],
+        lower_m: Option<&[f32]>,
+        width: usize,
+    ) -> Result<Vec<f32>> {
+        let r = self.inflate_px as usize;
+        let lower = match (self.rule.needs_lower_head(), lower_m) {
+            (false, _) => None,
+            (true, Some(l)) if l.len() == mean_m.len() => Some(inflate(l, width, r)),
+            (true, _) => {
+                return Err(Error::Model(format!(
+                    "the margins are of the {} rule, which reads the model's lower-quantile head, and there is no \
+                     head image of this frame's size",
+                    self.rule
+                )))
+            }
+        };
+        match (self.rule, lower) {
+            (MarginRule::Lower, Some(mut l)) => {
+                for v in &mut l {
+                    *v = self.apply_margin(*v);
+                }
+                Ok(l)
+            }
+            (MarginRule::Scaled, Some(l)) => {
+                let offset = self.scale_offset_m.unwrap_or(0.0);
+                let mut out = inflate(mean_m, width, r);
+                for (v, &lo) in out.iter_mut().zip(&l) {
+                    if v.is_nan() || *v <= 0.0 {
+                        continue;
+                    }
+                    let scale = (*v - lo).max(0.0) + offset;
+                    *v = (*v - self.margins_m[self.band_of(*v)] * scale).max(0.0);
+                }
+                Ok(out)
+            }
+            _ => {
+                let mut out = inflate(mean_m, width, r);
+                for v in &mut out {
+                    *v = self.apply_margin(*v);
+                }
+                Ok(out)
+            }
         }
-        out
     }
 
     /// Checks a calibration read from a file.
@@ -99,6 +211,13 @@ impl Calibration {
         }
         if !(self.alpha > 0.0 && self.alpha < 1.0) {
             return Err(format!("alpha {} must lie in (0, 1)", self.alpha));
+        }
+        if self.rule == MarginRule::Scaled
+            && !self
+                .scale_offset_m
+                .is_some_and(|c| c.is_finite() && c > 0.0)
+        {
+            return Err("the scaled rule needs a positive scale_offset_m".into());
         }
         Ok(())
     }
@@ -146,13 +265,19 @@ pub fn inflate(values_m: &[f32], width: usize, radius: usize) -> Vec<f32> {
     out
 }
 
-/// Accumulates `prediction - truth` residuals per band of prediction.
+/// Accumulates `prediction - truth` residuals per band of prediction (or, with
+/// [`Calibrator::add_scores`], any conformal score per band of any value).
 #[derive(Debug, Clone)]
 pub struct Calibrator {
     edges: Vec<f32>,
     bins: Vec<Vec<u64>>,
     frames: u64,
 }
+
+/// Calibrators of [`MarginRule::Scaled`] hold scores in units of the scale, not metres: the
+/// histogram is the same (1/1000 bins over +-12), a score beyond it counts as the largest,
+/// and a quantile that lands there gives the band no free space at all.
+const SCORE_OVERFLOW_MARGIN: f64 = 1e6;
 
 impl Calibrator {
     pub fn new(band_edges_m: &[f32]) -> Result<Self> {
@@ -194,6 +319,22 @@ impl Calibrator {
         }
         self.frames += 1;
         Ok(())
+    }
+
+    /// Adds one frame's conformal scores, each in the band of its value (`band_values[i]`);
+    /// non-finite entries are left out.
+    fn add_scores(&mut self, band_values: &[f32], scores: &[f32]) {
+        let nbins = self.bins[0].len();
+        for (&v, &r) in band_values.iter().zip(scores) {
+            if !(v.is_finite() && r.is_finite()) {
+                continue;
+            }
+            let band = band_index(&self.edges, v);
+            let r = (r as f64).clamp(-RESIDUAL_SPAN_M, RESIDUAL_SPAN_M);
+            let bin = (((r + RESIDUAL_SPAN_M) / BIN_M).ceil() as usize).min(nbins - 1);
+            self.bins[band][bin] += 1;
+        }
+        self.frames += 1;
     }
 
     /// Valid pixels added so far.
@@ -245,6 +386,8 @@ impl Calibrator {
             frames: self.frames,
             data: data.to_string(),
             inflate_px: 0,
+            rule: MarginRule::Band,
+            scale_offset_m: None,
         })
     }
 }
@@ -261,10 +404,14 @@ fn quantile_upper(bins: &[u64], alpha: f64) -> Option<f64> {
     for (i, &c) in bins.iter().enumerate() {
         seen += c;
         if seen >= rank {
+            // The last bin holds everything beyond the span: its true quantile is unknown.
+            if i + 1 == bins.len() {
+                return Some(SCORE_OVERFLOW_MARGIN);
+            }
             return Some(i as f64 * BIN_M - RESIDUAL_SPAN_M);
         }
     }
-    Some(RESIDUAL_SPAN_M)
+    Some(SCORE_OVERFLOW_MARGIN)
 }
 
 /// How [`calibrate`] picks the inflation radius.
@@ -277,11 +424,27 @@ pub enum Inflate {
     Px(u32),
 }
 
-/// One inflation radius tried by [`Inflate::Auto`]: its calibrated output on the frames that
+/// Which margin rules [`calibrate`] tries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Margins {
+    /// Every rule the model can use ([`MarginRule::Band`] alone without a lower-quantile
+    /// head); the lowest MSE on the held-out frames wins.
+    Auto,
+    /// This rule.
+    Rule(MarginRule),
+}
+
+/// Offsets, in metres, [`MarginRule::Scaled`] is tried with.
+pub const SCALE_OFFSET_CANDIDATES_M: [f32; 3] = [0.1, 0.3, 1.0];
+
+/// One way of making margins tried while choosing: its calibrated output on the frames that
 /// chose (margins from the other frames).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct InflateTrial {
+    pub rule: MarginRule,
     pub inflate_px: u32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scale_offset_m: Option<f32>,
     /// Per-pixel MSE on the paper's 0..255 scale.
     pub mse_255: f64,
     /// Share of valid pixels claiming more than 5 cm too much free space.
@@ -297,7 +460,7 @@ pub struct CalibrationReport {
     /// the 1 mm bins).
     pub over_claim_raw: f64,
     pub over_claim_calibrated: f64,
-    /// With [`Inflate::Auto`], every radius tried; empty with a fixed radius.
+    /// Every rule, radius and offset tried when there was a choice; empty otherwise.
     pub inflate_trials: Vec<InflateTrial>,
 }
 
@@ -313,10 +476,13 @@ pub fn min_frames(alpha: f64) -> u64 {
 /// Calibrates a DCE on (depth, collision image) pairs at the model's input size, in batches of
 /// `batch` frames (memory bounded by a batch, the histograms and `CHECK_FRAMES` frames).
 ///
-/// With [`Inflate::Auto`] the radius is chosen without touching the margins' guarantee much:
-/// each candidate's margins come from the even frames and are scored on odd frames (at most
-/// `CHECK_FRAMES`); the lowest MSE wins (ties: the smaller radius), and its final margins come
-/// from all frames. The choice looks at MSE only, never at which pixels over-claim.
+/// Where there is a choice (an [`Inflate::Auto`] radius, [`Margins::Auto`] on a model with a
+/// lower-quantile head), it is made without touching the margins' guarantee much: each
+/// candidate's margins come from the even frames and are scored on the odd frames (at most
+/// `CHECK_FRAMES`); the lowest MSE wins (ties: the first, the plain band rule and the smaller
+/// radius), and its final margins come from all frames. The choice looks at MSE only, never at
+/// which pixels over-claim.
+#[allow(clippy::too_many_arguments)]
 pub fn calibrate<I>(
     model: &super::Model,
     pairs: I,
@@ -325,26 +491,55 @@ pub fn calibrate<I>(
     data: &str,
     batch: usize,
     inflate: Inflate,
+    margins: Margins,
 ) -> Result<CalibrationReport>
 where
     I: IntoIterator<Item = Result<(crate::DepthImage, crate::DepthImage)>>,
 {
     model.require_kind(super::ModelKind::Dce, "dce calibrate")?;
-    let max = model.meta().limits.max_m;
-    let width = model.input_size().0 as usize;
+    let has_head = model.network().has_lower_head();
+    let rules: Vec<MarginRule> = match margins {
+        Margins::Rule(r) if r.needs_lower_head() && !has_head => {
+            return Err(Error::usage(format!(
+                "--margins {r} reads a lower-quantile head and this model has none: fit one first with \
+                 `dce train --init MODEL --lower-quantile 0.05 --synth ...`"
+            )))
+        }
+        Margins::Rule(r) => vec![r],
+        Margins::Auto if has_head => vec![MarginRule::Band, MarginRule::Lower, MarginRule::Scaled],
+        Margins::Auto => vec![MarginRule::Band],
+    };
     let radii: Vec<u32> = match inflate {
         Inflate::Auto => INFLATE_CANDIDATES_PX.to_vec(),
         Inflate::Px(r) => vec![r],
     };
-    let choose = radii.len() > 1;
+    let mut candidates = Vec::new();
+    for &rule in &rules {
+        for &inflate_px in &radii {
+            let offsets: &[f32] = match rule {
+                MarginRule::Scaled => &SCALE_OFFSET_CANDIDATES_M,
+                _ => &[0.0],
+            };
+            for &offset_m in offsets {
+                candidates.push(Candidate {
+                    rule,
+                    inflate_px,
+                    offset_m,
+                });
+            }
+        }
+    }
+    let max = model.meta().limits.max_m;
+    let width = model.input_size().0 as usize;
+    let choose = candidates.len() > 1;
     let fresh = || -> Result<Vec<Calibrator>> {
-        radii
+        candidates
             .iter()
             .map(|_| Calibrator::new(band_edges_m))
             .collect()
     };
-    // Per radius: the residuals of every frame (the final margins) and, when choosing, of the
-    // even frames alone (the margins each radius is tried with).
+    // Per candidate: the scores of every frame (the final margins) and, when choosing, of the
+    // even frames alone (the margins each candidate is tried with).
     let mut all = fresh()?;
     let mut even = if choose { fresh()? } else { Vec::new() };
     let mut kept = Kept::default();
@@ -354,24 +549,48 @@ where
             return Ok(());
         }
         let depths: Vec<crate::DepthImage> = pending.iter().map(|p| p.0.clone()).collect();
-        for (pred, (_, truth)) in model
-            .reconstruct(&depths)?
+        for (e, (_, truth)) in model
+            .encode_reconstruct(&depths)?
             .into_iter()
             .zip(pending.drain(..))
         {
             let truth = crate::baselines::baseline_input(&truth, max);
-            for (j, &r) in radii.iter().enumerate() {
-                let inflated = self::inflate(&pred, width, r as usize);
-                all[j].add(&inflated, &truth)?;
+            let (pred, lower) = (e.reconstruction_m, e.lower_m);
+            let mut inflated: Vec<(u32, Vec<f32>, Option<Vec<f32>>)> = Vec::new();
+            for (j, c) in candidates.iter().enumerate() {
+                if !inflated.iter().any(|(r, _, _)| *r == c.inflate_px) {
+                    let r = c.inflate_px as usize;
+                    inflated.push((
+                        c.inflate_px,
+                        self::inflate(&pred, width, r),
+                        lower.as_ref().map(|l| self::inflate(l, width, r)),
+                    ));
+                }
+                let (_, i, il) = inflated
+                    .iter()
+                    .find(|(r, _, _)| *r == c.inflate_px)
+                    .ok_or_else(|| Error::Model("calibration: inflated image missing".into()))?;
+                let (mut values, mut scores) =
+                    (Vec::with_capacity(i.len()), Vec::with_capacity(i.len()));
+                for (k, (&p, &t)) in i.iter().zip(&truth).enumerate() {
+                    if !(t > 0.0 && t.is_finite() && p.is_finite()) {
+                        continue;
+                    }
+                    let lo = il.as_ref().map_or(p, |l| l[k]);
+                    let (v, sc) = c.band_value_and_score(p, lo, t);
+                    values.push(v);
+                    scores.push(sc);
+                }
+                all[j].add_scores(&values, &scores);
                 if index.is_multiple_of(2) {
-                    if let Some(c) = even.get_mut(j) {
-                        c.add(&inflated, &truth)?;
+                    if let Some(cal) = even.get_mut(j) {
+                        cal.add_scores(&values, &scores);
                     }
                 }
             }
             kept.add_raw(&pred, &truth);
             if !choose || !index.is_multiple_of(2) {
-                kept.keep(pred, truth);
+                kept.keep(pred, lower, truth);
             }
             index += 1;
         }
@@ -393,31 +612,35 @@ where
              (ceil(1 / alpha) - 1); give more frames or a larger --alpha"
         )));
     }
+    let finish = |cal: &Calibrator, c: &Candidate| -> Result<Calibration> {
+        let mut margins = cal.finish(alpha, data)?;
+        margins.inflate_px = c.inflate_px;
+        margins.rule = c.rule;
+        margins.scale_offset_m = (c.rule == MarginRule::Scaled).then_some(c.offset_m);
+        Ok(margins)
+    };
     let mut inflate_trials = Vec::new();
+    let mut chosen = 0;
     if choose && !kept.sample.is_empty() && even[0].valid_pixels() > 0 {
-        for (c, &r) in even.iter().zip(&radii) {
-            let mut margins = c.finish(alpha, data)?;
-            margins.inflate_px = r;
-            let (mse_255, over_claim) = kept.score(&margins, width, max);
+        for (cal, c) in even.iter().zip(&candidates) {
+            let (mse_255, over_claim) = kept.score(&finish(cal, c)?, width, max)?;
             inflate_trials.push(InflateTrial {
-                inflate_px: r,
+                rule: c.rule,
+                inflate_px: c.inflate_px,
+                scale_offset_m: (c.rule == MarginRule::Scaled).then_some(c.offset_m),
                 mse_255,
                 over_claim,
             });
         }
-    }
-    let chosen = match inflate {
-        Inflate::Px(r) => r,
-        // The first of equal minima: the smaller radius.
-        Inflate::Auto => inflate_trials
+        // The first of equal minima: candidates run from the plain rule and the smallest radius.
+        chosen = inflate_trials
             .iter()
-            .min_by(|a, b| a.mse_255.total_cmp(&b.mse_255))
-            .map_or(0, |t| t.inflate_px),
-    };
-    let j = radii.iter().position(|&r| r == chosen).unwrap_or(0);
-    let mut calibration = all[j].finish(alpha, data)?;
-    calibration.inflate_px = chosen;
-    let (_, over_claim_calibrated) = kept.score(&calibration, width, max);
+            .enumerate()
+            .min_by(|a, b| a.1.mse_255.total_cmp(&b.1.mse_255))
+            .map_or(0, |(j, _)| j);
+    }
+    let calibration = finish(&all[chosen], &candidates[chosen])?;
+    let (_, over_claim_calibrated) = kept.score(&calibration, width, max)?;
     Ok(CalibrationReport {
         over_claim_raw: kept.raw_rate(),
         over_claim_calibrated,
@@ -432,10 +655,14 @@ where
 struct Kept {
     raw_over: u64,
     raw_valid: u64,
-    sample: Vec<(Vec<f32>, Vec<f32>)>,
+    sample: Vec<KeptFrame>,
 }
 
-/// Frames kept to score margins (memory: ~2 x 130 kB each at 240x135).
+/// One kept frame: the mean, the lower-quantile head's image (where the model has a head) and
+/// the truth, at the model's input size.
+type KeptFrame = (Vec<f32>, Option<Vec<f32>>, Vec<f32>);
+
+/// Frames kept to score margins (memory: ~3 x 130 kB each at 240x135).
 const CHECK_FRAMES: usize = 256;
 
 impl Kept {
@@ -449,9 +676,9 @@ impl Kept {
             }
         }
     }
-    fn keep(&mut self, p: Vec<f32>, t: Vec<f32>) {
+    fn keep(&mut self, p: Vec<f32>, lower: Option<Vec<f32>>, t: Vec<f32>) {
         if self.sample.len() < CHECK_FRAMES {
-            self.sample.push((p, t));
+            self.sample.push((p, lower, t));
         }
     }
     fn raw_rate(&self) -> f64 {
@@ -459,10 +686,10 @@ impl Kept {
     }
     /// The conservative output's MSE (0..255 at max range `max_m`) and over-claim rate on the
     /// kept frames.
-    fn score(&self, c: &Calibration, width: usize, max_m: f32) -> (f64, f64) {
+    fn score(&self, c: &Calibration, width: usize, max_m: f32) -> Result<(f64, f64)> {
         let (mut sse, mut over, mut valid) = (0f64, 0u64, 0u64);
-        for (p, t) in &self.sample {
-            for (&s, &t) in c.conservative(p, width).iter().zip(t) {
+        for (p, lower, t) in &self.sample {
+            for (&s, &t) in c.conservative(p, lower.as_deref(), width)?.iter().zip(t) {
                 if t > 0.0 {
                     valid += 1;
                     sse += (s as f64 - t as f64).powi(2);
@@ -474,7 +701,7 @@ impl Kept {
         }
         let n = valid.max(1) as f64;
         let to_255 = 255.0 / max_m as f64;
-        (sse / n * to_255 * to_255, over as f64 / n)
+        Ok((sse / n * to_255 * to_255, over as f64 / n))
     }
 }
 
@@ -585,7 +812,7 @@ mod tests {
             c
         };
         let over = |c: &Calibration| {
-            let out = c.conservative(&pred, w);
+            let out = c.conservative(&pred, None, w).unwrap();
             out.iter()
                 .zip(&truth)
                 .filter(|(&s, &t)| s > t + 0.05)
@@ -605,13 +832,79 @@ mod tests {
         );
         assert_eq!(over(&inflated), 0);
         let cost = |c: &Calibration| -> f32 {
-            c.conservative(&pred, w)
+            c.conservative(&pred, None, w)
+                .unwrap()
                 .iter()
                 .zip(&truth)
                 .map(|(s, t)| (s - t).powi(2))
                 .sum()
         };
         assert!(cost(&inflated) * 10.0 < cost(&plain));
+    }
+
+    #[test]
+    fn a_lower_head_that_knows_where_errors_are_buys_free_space() {
+        // Half the pixels are "sure" (residual U(-0.05, 0.05) m), half "unsure" (U(-2, 2) m),
+        // and the head's lower image sits 1 m under the mean where the model is unsure, 5 cm
+        // where it is sure. Band margins must pay the unsure pixels' errors everywhere; the
+        // scaled rule lowers the unsure pixels only, at the same over-claim.
+        let mut rng = crate::model::rng::Rng::derive(11, "heads", &[]);
+        let mut draw = |n: usize| {
+            let (mut p, mut l, mut t) = (Vec::new(), Vec::new(), Vec::new());
+            for i in 0..n {
+                let truth = 3.0 + rng.uniform() * 1.5;
+                let unsure = i % 2 == 0;
+                let r = if unsure {
+                    rng.uniform() * 4.0 - 2.0
+                } else {
+                    rng.uniform() * 0.1 - 0.05
+                };
+                let pred = truth + r;
+                t.push(truth as f32);
+                p.push(pred as f32);
+                l.push((pred - if unsure { 1.0 } else { 0.05 }) as f32);
+            }
+            (p, l, t)
+        };
+        let fit = |rule: MarginRule, p: &[f32], l: &[f32], t: &[f32]| {
+            let c = Candidate {
+                rule,
+                inflate_px: 0,
+                offset_m: 0.1,
+            };
+            let mut cal = Calibrator::new(&[0.0, 5.0]).unwrap();
+            let (v, sc): (Vec<f32>, Vec<f32>) = (0..p.len())
+                .map(|i| c.band_value_and_score(p[i], l[i], t[i]))
+                .unzip();
+            cal.add_scores(&v, &sc);
+            let mut m = cal.finish(0.05, "x").unwrap();
+            m.rule = rule;
+            m.scale_offset_m = (rule == MarginRule::Scaled).then_some(0.1);
+            m.check().unwrap();
+            m
+        };
+        let (p, l, t) = draw(40_000);
+        let (p2, l2, t2) = draw(40_000);
+        let mut mse = Vec::new();
+        for rule in [MarginRule::Band, MarginRule::Lower, MarginRule::Scaled] {
+            let c = fit(rule, &p, &l, &t);
+            let out = c.conservative(&p2, Some(&l2), p2.len()).unwrap();
+            let over =
+                out.iter().zip(&t2).filter(|(&s, &t)| s > t).count() as f64 / t2.len() as f64;
+            assert!((0.03..=0.06).contains(&over), "{rule}: over-claim {over}");
+            let e: f64 = out
+                .iter()
+                .zip(&t2)
+                .map(|(&s, &t)| ((s - t) as f64).powi(2))
+                .sum();
+            mse.push(e / t2.len() as f64);
+        }
+        // The scaled rule lowers the unsure pixels by their spread; the lower rule keeps its
+        // rate but pays the head's fixed gap, which here is no better than the band margins.
+        assert!(mse[2] < 0.75 * mse[0], "band / lower / scaled {mse:?}");
+        // A rule that reads the head refuses to run without its image.
+        let c = fit(MarginRule::Scaled, &p, &l, &t);
+        assert!(c.conservative(&p2, None, p2.len()).is_err());
     }
 
     #[test]

@@ -34,6 +34,9 @@ pub const SYNTH_KEY: &str = "dce.synth";
 pub const ADAPT_KEY: &str = "dce.adapt";
 /// Header key of what the network reads at invalid depth pixels (`fill` or `mark`).
 pub const INPUT_HOLES_KEY: &str = "dce.input_holes";
+/// Header key of the quantile a model's lower-quantile head was trained at (`dce train
+/// --lower-quantile`), e.g. `0.05`.
+pub const LOWER_QUANTILE_KEY: &str = "dce.lower_quantile";
 /// Header key of a checkpoint's training state (JSON).
 pub const CHECKPOINT_KEY: &str = "dce.checkpoint";
 
@@ -199,6 +202,46 @@ pub struct ModelFile {
 }
 
 impl ModelFile {
+    /// The tensors of the network `arch` in state-dict order, then those of the
+    /// lower-quantile head where the file has any of them (the network checks it has all).
+    pub fn network_tensors(&self, arch: &super::Architecture) -> Result<Vec<(String, Tensor)>> {
+        let mut out = arch
+            .parameters()
+            .into_iter()
+            .map(|s| {
+                self.tensors
+                    .get(&s.name)
+                    .map(|t| (s.name.clone(), t.clone()))
+                    .ok_or_else(|| {
+                        model_err(
+                            &self.path,
+                            format!(
+                                "tensor {} is missing (the header says a {} model, preset {}, latent {})",
+                                s.name,
+                                self.meta.kind,
+                                self.meta.preset.name(),
+                                self.meta.latent
+                            ),
+                        )
+                    })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        out.extend(
+            arch.lower_head_parameters()
+                .into_iter()
+                .filter_map(|s| self.tensors.get(&s.name).map(|t| (s.name, t.clone()))),
+        );
+        Ok(out)
+    }
+
+    /// The quantile the lower-quantile head was trained at (`dce.lower_quantile`), if the file
+    /// has a head.
+    pub fn lower_quantile(&self) -> Option<f64> {
+        self.header
+            .get(LOWER_QUANTILE_KEY)
+            .and_then(|v| v.parse::<f64>().ok())
+    }
+
     /// Writes the network's weights (no optimizer state or counters) with `meta` and this
     /// file's provenance (`dce.training_logs`) to `path`, in `precision`: a file to ship.
     pub fn write_weights_only(
@@ -207,23 +250,18 @@ impl ModelFile {
         meta: &ModelMeta,
         precision: Precision,
     ) -> Result<()> {
-        let tensors = meta
-            .architecture()?
-            .parameters()
-            .into_iter()
-            .map(|s| {
-                self.tensors
-                    .get(&s.name)
-                    .map(|t| (s.name.clone(), t.clone()))
-                    .ok_or_else(|| model_err(&self.path, format!("tensor {} is missing", s.name)))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let provenance: BTreeMap<String, String> =
-            [TRAINING_LOGS_KEY, INIT_MODEL_KEY, SYNTH_KEY, ADAPT_KEY]
-                .into_iter()
-                .filter_map(|key| self.header.get_key_value(key))
-                .map(|(k, v)| (k.clone(), v.clone()))
-                .collect();
+        let tensors = self.network_tensors(&meta.architecture()?)?;
+        let provenance: BTreeMap<String, String> = [
+            TRAINING_LOGS_KEY,
+            INIT_MODEL_KEY,
+            SYNTH_KEY,
+            ADAPT_KEY,
+            LOWER_QUANTILE_KEY,
+        ]
+        .into_iter()
+        .filter_map(|key| self.header.get_key_value(key))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
         write_as(path, meta, &tensors, &provenance, precision)
     }
 }

@@ -220,26 +220,23 @@ impl Model {
             .meta
             .architecture()
             .map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
-        let params = arch
-            .parameters()
+        let params = file
+            .network_tensors(&arch)?
             .into_iter()
-            .map(|s| {
-                let t = file.tensors.get(&s.name).ok_or_else(|| {
-                    Error::Model(format!(
-                        "{}: tensor {} is missing (the header says a {} model, preset {}, latent {})",
-                        path.display(),
-                        s.name,
-                        file.meta.kind,
-                        file.meta.preset.name(),
-                        file.meta.latent
-                    ))
-                })?;
-                Ok((s.name, t.to_device(device)?))
-            })
+            .map(|(n, t)| Ok((n, t.to_device(device)?)))
             .collect::<Result<Vec<_>>>()?;
         let net = Network::new(arch, params)
             .and_then(|n| n.with_logvar_bound(file.meta.logvar_bound))
             .map_err(|e| Error::Model(format!("{}: {e}", path.display())))?;
+        if let Some(c) = &file.meta.calibration {
+            if c.rule.needs_lower_head() && !net.has_lower_head() {
+                return Err(Error::Model(format!(
+                    "{}: its margins are of the {} rule, which reads a lower-quantile head, and the file has none",
+                    path.display(),
+                    c.rule
+                )));
+            }
+        }
         Ok(Model {
             meta: file.meta,
             net,
@@ -323,23 +320,46 @@ impl Model {
     /// Decodes latents (each of the model's latent size) to images in metres at the input size:
     /// collision images for a DCE, depth for a VAE.
     pub fn decode(&self, latents: &[Vec<f32>]) -> Result<Vec<Vec<f32>>> {
-        let l = self.meta.latent;
         let mut out = Vec::with_capacity(latents.len());
         for batch in latents.chunks(INFERENCE_BATCH) {
-            let mut flat = Vec::with_capacity(batch.len() * l);
-            for z in batch {
-                if z.len() != l {
-                    return Err(Error::usage(format!(
-                        "latent of {} numbers, the model's is {l}",
-                        z.len()
-                    )));
-                }
-                flat.extend_from_slice(z);
-            }
-            let z = Tensor::from_vec(flat, (batch.len(), l), &self.device)?;
-            out.extend(self.metres(&self.net.decode(&z)?)?);
+            out.extend(self.metres(&self.net.decode(&self.latent_tensor(batch)?)?)?);
         }
         Ok(out)
+    }
+
+    /// [`Model::decode`] with the lower-quantile head's image beside each (`None` without a
+    /// head): what margins that follow the model's uncertainty are made from.
+    pub fn decode_with_lower(&self, latents: &[Vec<f32>]) -> Result<Vec<Decoded>> {
+        let mut out = Vec::with_capacity(latents.len());
+        for batch in latents.chunks(INFERENCE_BATCH) {
+            let (mean, lower) = self.net.decode_with_lower(&self.latent_tensor(batch)?)?;
+            let mean = self.metres(&mean)?;
+            let mut lower = match lower {
+                Some(l) => self.metres(&l)?.into_iter().map(Some).collect(),
+                None => vec![None; mean.len()],
+            }
+            .into_iter();
+            out.extend(mean.into_iter().map(|reconstruction_m| Decoded {
+                reconstruction_m,
+                lower_m: lower.next().flatten(),
+            }));
+        }
+        Ok(out)
+    }
+
+    fn latent_tensor(&self, batch: &[Vec<f32>]) -> Result<Tensor> {
+        let l = self.meta.latent;
+        let mut flat = Vec::with_capacity(batch.len() * l);
+        for z in batch {
+            if z.len() != l {
+                return Err(Error::usage(format!(
+                    "latent of {} numbers, the model's is {l}",
+                    z.len()
+                )));
+            }
+            flat.extend_from_slice(z);
+        }
+        Ok(Tensor::from_vec(flat, (batch.len(), l), &self.device)?)
     }
 
     fn metres(&self, logits: &Tensor) -> Result<Vec<Vec<f32>>> {
@@ -368,10 +388,12 @@ impl Model {
     pub fn encode_one(&self, image: &DepthImage) -> Result<Encoded> {
         let x = self.input_tensor(std::slice::from_ref(image))?;
         let (m, lv) = self.net.encode(&x)?;
-        let reconstruction_m = self
-            .metres(&self.net.decode(&m)?)?
-            .pop()
-            .unwrap_or_default();
+        let (mean_logits, lower_logits) = self.net.decode_with_lower(&m)?;
+        let reconstruction_m = self.metres(&mean_logits)?.pop().unwrap_or_default();
+        let lower_m = match lower_logits {
+            Some(l) => self.metres(&l)?.pop(),
+            None => None,
+        };
         let mean = m.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?;
         let log_variance = lv
             .to_device(&Device::Cpu)?
@@ -381,6 +403,7 @@ impl Model {
             mean,
             log_variance,
             reconstruction_m,
+            lower_m,
         })
     }
 
@@ -389,7 +412,13 @@ impl Model {
         let mut out = Vec::with_capacity(images.len());
         for batch in images.chunks(INFERENCE_BATCH) {
             let (m, lv) = self.net.encode(&self.input_tensor(batch)?)?;
-            let recon = self.metres(&self.net.decode(&m)?)?;
+            let (mean_logits, lower_logits) = self.net.decode_with_lower(&m)?;
+            let recon = self.metres(&mean_logits)?;
+            let mut lower = match lower_logits {
+                Some(l) => self.metres(&l)?.into_iter().map(Some).collect(),
+                None => vec![None; recon.len()],
+            }
+            .into_iter();
             let m = m.to_device(&Device::Cpu)?.to_vec2::<f32>()?;
             let lv = lv.to_device(&Device::Cpu)?.to_vec2::<f32>()?;
             for ((mean, log_variance), reconstruction_m) in m.into_iter().zip(lv).zip(recon) {
@@ -397,11 +426,20 @@ impl Model {
                     mean,
                     log_variance,
                     reconstruction_m,
+                    lower_m: lower.next().flatten(),
                 });
             }
         }
         Ok(out)
     }
+}
+
+/// One latent through the decoder: the mean and, where the model has one, the lower-quantile
+/// head's image (metres at the input size, row-major).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decoded {
+    pub reconstruction_m: Vec<f32>,
+    pub lower_m: Option<Vec<f32>>,
 }
 
 /// One image through the model.
@@ -411,4 +449,7 @@ pub struct Encoded {
     pub log_variance: Vec<f32>,
     /// Metres at the model's input size, row-major.
     pub reconstruction_m: Vec<f32>,
+    /// The lower-quantile head's image (same size and units), where the model has a head:
+    /// a per-pixel lower bound on the free distance that is low where the model is unsure.
+    pub lower_m: Option<Vec<f32>>,
 }

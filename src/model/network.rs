@@ -87,6 +87,29 @@ impl Network {
             }
             checked.insert(spec.name, t);
         }
+        // The lower-quantile head is optional, but whole: all its tensors or none.
+        let head = arch.lower_head_parameters();
+        let present = head.iter().filter(|s| map.contains_key(&s.name)).count();
+        if present > 0 {
+            for spec in head {
+                let t = map.remove(&spec.name).ok_or_else(|| {
+                    Error::Model(format!(
+                        "tensor {} of the lower-quantile head is missing (the file has {present} of its 4)",
+                        spec.name
+                    ))
+                })?;
+                if t.dims() != spec.shape.as_slice() || t.dtype() != DType::F32 {
+                    return Err(Error::Model(format!(
+                        "tensor {} is {:?} {:?}, the lower-quantile head needs f32 {:?}",
+                        spec.name,
+                        t.dtype(),
+                        t.dims(),
+                        spec.shape
+                    )));
+                }
+                checked.insert(spec.name, t);
+            }
+        }
         if let Some(extra) = map.keys().min() {
             return Err(Error::Model(format!(
                 "tensor {extra} is not part of this network"
@@ -140,13 +163,22 @@ impl Network {
         &self.arch
     }
 
-    /// The parameters in state-dict order.
+    /// The parameters in state-dict order, then the lower-quantile head's where there is one.
     pub fn params(&self) -> Vec<(String, Tensor)> {
-        self.arch
-            .parameters()
+        let mut specs = self.arch.parameters();
+        specs.extend(self.arch.lower_head_parameters());
+        specs
             .into_iter()
             .filter_map(|s| self.params.get(&s.name).map(|t| (s.name, t.clone())))
             .collect()
+    }
+
+    /// Whether the network has a lower-quantile head ([`Network::decode_with_lower`]).
+    pub fn has_lower_head(&self) -> bool {
+        self.arch
+            .lower_head_parameters()
+            .iter()
+            .all(|s| self.params.contains_key(&s.name))
     }
 
     fn param(&self, name: &str) -> Result<&Tensor> {
@@ -176,8 +208,36 @@ impl Network {
     }
 
     fn deconv(&self, x: &Tensor, d: &DeconvSpec, act: Activation) -> Result<Tensor> {
-        let w = self.param(&format!("img_decoder.{}.weight", d.name))?;
-        let b = self.param(&format!("img_decoder.{}.bias", d.name))?;
+        self.deconv_with(
+            x,
+            d,
+            &format!("img_decoder.{}.weight", d.name),
+            &format!("img_decoder.{}.bias", d.name),
+            act,
+        )
+    }
+
+    /// `d`'s geometry with the lower-quantile head's copy of its weights.
+    fn deconv_lower(&self, x: &Tensor, d: &DeconvSpec, act: Activation) -> Result<Tensor> {
+        self.deconv_with(
+            x,
+            d,
+            &super::arch::lower_head_name(d.name, "weight"),
+            &super::arch::lower_head_name(d.name, "bias"),
+            act,
+        )
+    }
+
+    fn deconv_with(
+        &self,
+        x: &Tensor,
+        d: &DeconvSpec,
+        weight: &str,
+        bias: &str,
+        act: Activation,
+    ) -> Result<Tensor> {
+        let w = self.param(weight)?;
+        let b = self.param(bias)?;
         let geom = ConvGeom {
             stride: (d.stride, d.stride),
             padding: (d.padding, d.padding),
@@ -230,14 +290,33 @@ impl Network {
 
     fn decode_on_workers(&self, z: &Tensor) -> Result<Tensor> {
         let d = &self.arch.decoder;
+        let x = self.decoder_trunk(z)?;
+        let x = self.deconv(&x, &d.deconv6, Activation::Relu)?;
+        self.crop(self.deconv(&x, &d.deconv7, Activation::None)?)
+    }
+
+    /// The decoder up to `deconv4` (what the mean's last two layers and the lower-quantile
+    /// head both read).
+    fn decoder_trunk(&self, z: &Tensor) -> Result<Tensor> {
+        let d = &self.arch.decoder;
         let h = self.linear(z, "img_decoder", &d.dense, Activation::Relu)?;
         let mut x = self
             .linear(&h, "img_decoder", &d.dense1, Activation::None)?
             .reshape((z.dim(0)?, 128, d.grid.0, d.grid.1))?;
-        for layer in [&d.deconv1, &d.deconv2, &d.deconv4, &d.deconv6] {
+        for layer in [&d.deconv1, &d.deconv2, &d.deconv4] {
             x = self.deconv(&x, layer, Activation::Relu)?;
         }
-        let x = self.deconv(&x, &d.deconv7, Activation::None)?;
+        Ok(x)
+    }
+
+    fn lower_head(&self, trunk: &Tensor) -> Result<Tensor> {
+        let d = &self.arch.decoder;
+        let x = self.deconv_lower(trunk, &d.deconv6, Activation::Relu)?;
+        self.crop(self.deconv_lower(&x, &d.deconv7, Activation::None)?)
+    }
+
+    /// The decoder's output cropped to the input size.
+    fn crop(&self, x: Tensor) -> Result<Tensor> {
         let (h, w) = self.arch.input;
         let (oh, ow) = self.arch.decoder_output();
         if (oh, ow) == (h, w) {
@@ -245,6 +324,59 @@ impl Network {
         } else {
             Ok(x.narrow(2, 0, h)?.narrow(3, 0, w)?)
         }
+    }
+
+    /// Decoder: (N, L) latent -> the mean's logits and, where the network has a lower-quantile
+    /// head, the head's logits (each (N, 1, H, W)); the trunk runs once for both.
+    pub fn decode_with_lower(&self, z: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+        kernels::on_workers(|| {
+            let d = &self.arch.decoder;
+            let trunk = self.decoder_trunk(z)?;
+            let lower = if self.has_lower_head() {
+                Some(self.lower_head(&trunk)?)
+            } else {
+                None
+            };
+            let x = self.deconv(&trunk, &d.deconv6, Activation::Relu)?;
+            let mean = self.crop(self.deconv(&x, &d.deconv7, Activation::None)?)?;
+            Ok((mean, lower))
+        })
+    }
+
+    /// One training step of the lower-quantile head: the pinball loss at quantile `tau` of
+    /// its output against the targets, and its gradients. The encoder and the decoder's trunk
+    /// run as at inference (z = mean) and are cut from the graph: the head learns where the
+    /// model it sits on is unsure, without changing what that model says.
+    pub fn lower_loss_and_gradients(
+        &self,
+        x: &Tensor,
+        target: &Tensor,
+        tau: f64,
+    ) -> Result<(LossValues, GradStore)> {
+        let loss = self.lower_loss(x, target, tau)?;
+        let value = loss.to_scalar::<f32>()? as f64;
+        let values = LossValues {
+            total: value,
+            reconstruction: value,
+            kl: 0.0,
+        };
+        Ok((values, loss.backward()?))
+    }
+
+    /// The lower-quantile head's pinball loss of a batch (mean over images of the sum over valid
+    /// pixels), as [`Network::lower_loss_and_gradients`] trains it.
+    pub fn lower_loss(&self, x: &Tensor, target: &Tensor, tau: f64) -> Result<Tensor> {
+        if !self.has_lower_head() {
+            return Err(Error::Model(
+                "the network has no lower-quantile head to train".into(),
+            ));
+        }
+        kernels::on_workers(|| {
+            let (mean, _) = self.encode_on_workers(x)?;
+            let trunk = self.decoder_trunk(&mean.detach())?.detach();
+            let logits = self.lower_head(&trunk)?;
+            pinball_loss(&logits, target, tau)
+        })
     }
 
     /// The training loss of a batch. `eps` (N, L) is the reparameterisation noise
@@ -322,6 +454,26 @@ pub fn loss_from(
         kl,
         kl_per_dim,
     })
+}
+
+/// Per image, the sum over pixels with `target > 0` of the pinball (quantile) loss at `tau` of
+/// `sigmoid(logits)` against the target, then the mean over images. Its minimiser is the
+/// `tau` quantile of the target given the input: at a small `tau`, a lower bound.
+pub fn pinball_loss(logits: &Tensor, target: &Tensor, tau: f64) -> Result<Tensor> {
+    if !(tau > 0.0 && tau < 1.0) {
+        return Err(Error::usage(format!(
+            "quantile {tau}: need a number strictly between 0 and 1"
+        )));
+    }
+    let target = target.detach();
+    let mask = target.gt(0.0)?.to_dtype(logits.dtype())?;
+    // d = target - prediction; the loss is d * (tau - [d < 0]), whose slope in the prediction
+    // is 1 - tau above the target and -tau below it.
+    let d = ((&target - candle_nn::ops::sigmoid(logits)?)? * &mask)?;
+    let below = d.lt(0.0)?.to_dtype(logits.dtype())?.detach();
+    let slope = ((below * -1.0)? + tau)?;
+    let dims: Vec<usize> = (1..logits.rank()).collect();
+    Ok((d * slope)?.sum(dims)?.mean(0)?)
 }
 
 /// What the network reads where a depth pixel is invalid (a stereo shadow, a dark surface
@@ -519,6 +671,92 @@ pub fn step_noise(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A small network whose lower-quantile head starts as copies of the mean's last layers.
+    fn with_head(seed: u64) -> (Architecture, Vec<(String, Tensor)>) {
+        let arch = Architecture::derive(48, 64, 8).unwrap();
+        let mut params = Network::init_params(&arch, seed, &Device::Cpu).unwrap();
+        for layer in ["deconv6", "deconv7"] {
+            for what in ["weight", "bias"] {
+                let from = format!("img_decoder.{layer}.{what}");
+                let t = params
+                    .iter()
+                    .find(|(n, _)| *n == from)
+                    .unwrap()
+                    .1
+                    .copy()
+                    .unwrap();
+                params.push((super::super::arch::lower_head_name(layer, what), t));
+            }
+        }
+        (arch, params)
+    }
+
+    #[test]
+    fn a_lower_head_starts_at_the_mean_and_trains_alone() {
+        let (arch, params) = with_head(3);
+        let vars: Vec<(String, candle_core::Var)> = params
+            .iter()
+            .map(|(n, t)| (n.clone(), candle_core::Var::from_tensor(t).unwrap()))
+            .collect();
+        let net = Network::new(
+            arch.clone(),
+            vars.iter()
+                .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+                .collect(),
+        )
+        .unwrap();
+        assert!(net.has_lower_head());
+        let dev = Device::Cpu;
+        let x = Tensor::rand(0f32, 1f32, (2, 1, 48, 64), &dev).unwrap();
+        let t = Tensor::rand(0.1f32, 0.9f32, (2, 1, 48, 64), &dev).unwrap();
+        let (mean, _) = net.encode(&x).unwrap();
+        let (m, lower) = net.decode_with_lower(&mean).unwrap();
+        let d = (m - lower.unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0);
+        let (loss, grads) = net.lower_loss_and_gradients(&x, &t, 0.05).unwrap();
+        assert!(loss.total.is_finite() && loss.total > 0.0);
+        for (name, v) in &vars {
+            let has = grads.get(v.as_tensor()).is_some();
+            assert_eq!(has, name.contains("_lower."), "{name}: gradient {has}");
+        }
+        // Without all four head tensors the network is refused, naming the missing one.
+        let (arch, mut params) = with_head(3);
+        params.retain(|(n, _)| n != "img_decoder.deconv7_lower.bias");
+        let e = Network::new(arch, params).unwrap_err().to_string();
+        assert!(e.contains("deconv7_lower.bias"), "{e}");
+    }
+
+    #[test]
+    fn the_pinball_loss_is_least_at_the_quantile() {
+        // 100 targets 0.01..1.00: for a constant prediction the loss is least near the 10 %
+        // quantile at tau = 0.1, and pixels with target 0 (invalid) do not count.
+        let dev = Device::Cpu;
+        let mut values: Vec<f32> = (1..=100).map(|i| i as f32 / 100.0).collect();
+        values.extend([0.0; 20]);
+        let target = Tensor::from_vec(values, (1, 1, 1, 120), &dev).unwrap();
+        let best = (1..99)
+            .map(|i| i as f64 / 100.0)
+            .min_by(|&a, &b| {
+                let at = |p: f64| {
+                    let logit = (p / (1.0 - p)).ln() as f32;
+                    let l = Tensor::full(logit, (1, 1, 1, 120), &dev).unwrap();
+                    pinball_loss(&l, &target, 0.1)
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                };
+                at(a).total_cmp(&at(b))
+            })
+            .unwrap();
+        assert!((0.09..=0.11).contains(&best), "least at {best}");
+        assert!(pinball_loss(&target, &target, 1.0).is_err());
+    }
 
     #[test]
     fn filled_holes_take_the_values_around_them() {

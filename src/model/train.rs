@@ -57,6 +57,11 @@ pub struct TrainConfig {
     /// the choice read as [`InputHoles::legacy`].
     #[serde(default = "InputHoles::legacy")]
     pub input_holes: InputHoles,
+    /// Where set, the run fits only a lower-quantile head at this quantile (pinball loss) on
+    /// top of a trained DCE, whose weights stay as they are (`dce train --init MODEL
+    /// --lower-quantile TAU`).
+    #[serde(default)]
+    pub lower_quantile: Option<f64>,
 }
 
 /// How the learning rate moves over a run.
@@ -408,6 +413,18 @@ fn check_config(c: &TrainConfig) -> Result<Preset> {
             r.min_lr_ratio
         )));
     }
+    if let Some(tau) = c.lower_quantile {
+        if !(tau > 0.0 && tau < 0.5) {
+            return Err(Error::usage(format!(
+                "--lower-quantile {tau}: need a quantile between 0 and 0.5 (a lower bound, e.g. 0.05)"
+            )));
+        }
+        if c.kind != ModelKind::Dce {
+            return Err(Error::usage(
+                "--lower-quantile fits a head on a DCE's collision images; this run trains a vae",
+            ));
+        }
+    }
     Preset::parse(&c.preset).map_err(Error::usage)
 }
 
@@ -467,6 +484,33 @@ impl Trainer {
                     .ok_or_else(|| init_err(format!("tensor {} is missing", s.name)))
             })
             .collect::<Result<_>>()?;
+        // A run that changes the mean drops any lower-quantile head (it described the old
+        // mean); a head fit keeps the one `init` has or starts from copies of the mean's last
+        // two layers, so its first output is the mean's.
+        if config.lower_quantile.is_some() {
+            if grows {
+                return Err(Error::usage(
+                    "--lower-quantile fits a head on the model as it is; grow its latent in a run of its own first",
+                ));
+            }
+            params = init
+                .network_tensors(&arch)
+                .map_err(|e| init_err(e.to_string()))?;
+            if params.len() == arch.parameters().len() {
+                let d = &arch.decoder;
+                for layer in [&d.deconv6, &d.deconv7] {
+                    for what in ["weight", "bias"] {
+                        let from = format!("img_decoder.{}.{what}", layer.name);
+                        let t = params
+                            .iter()
+                            .find(|(n, _)| *n == from)
+                            .map(|(_, t)| t.copy())
+                            .ok_or_else(|| init_err(format!("tensor {from} is missing")))??;
+                        params.push((super::arch::lower_head_name(layer.name, what), t));
+                    }
+                }
+            }
+        }
         if grows {
             let fresh = Network::init_params(&arch, config.seed, &Device::Cpu)?;
             params = grow_latent(&from_arch, &arch, params, fresh)
@@ -499,17 +543,33 @@ impl Trainer {
         adam_state: Option<&HashMap<String, Tensor>>,
         device: &Device,
     ) -> Result<Self> {
-        let vars: Vec<(String, Var)> = params
-            .iter()
-            .map(|(n, t)| Ok((n.clone(), Var::from_tensor(&t.to_device(device)?)?)))
-            .collect::<Result<_>>()?;
-        let net = Network::new(
-            arch.clone(),
-            vars.iter()
-                .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
-                .collect(),
-        )?
-        .with_logvar_bound(config.recipe.logvar_bound)?;
+        // A head fit trains the head's tensors only; the rest are constants (no gradients, no
+        // optimizer state).
+        let head: Vec<String> = arch
+            .lower_head_parameters()
+            .into_iter()
+            .map(|s| s.name)
+            .collect();
+        let trains = |name: &str| config.lower_quantile.is_none() || head.iter().any(|h| h == name);
+        let mut vars: Vec<(String, Var)> = Vec::new();
+        let mut tensors: Vec<(String, Tensor)> = Vec::new();
+        for (n, t) in &params {
+            let t = t.to_device(device)?;
+            if trains(n) {
+                let v = Var::from_tensor(&t)?;
+                tensors.push((n.clone(), v.as_tensor().clone()));
+                vars.push((n.clone(), v));
+            } else {
+                tensors.push((n.clone(), t));
+            }
+        }
+        let net =
+            Network::new(arch.clone(), tensors)?.with_logvar_bound(config.recipe.logvar_bound)?;
+        if config.lower_quantile.is_some() && !net.has_lower_head() {
+            return Err(Error::Model(
+                "a lower-quantile fit needs the head's tensors".into(),
+            ));
+        }
         let mut adam = Adam::new(
             vars,
             AdamConfig {
@@ -550,22 +610,7 @@ impl Trainer {
         })?;
         let preset = check_config(&config)?;
         let arch = file.meta.architecture()?;
-        let params: Vec<(String, Tensor)> = arch
-            .parameters()
-            .into_iter()
-            .map(|s| {
-                file.tensors
-                    .get(&s.name)
-                    .map(|t| (s.name.clone(), t.clone()))
-                    .ok_or_else(|| {
-                        Error::Model(format!(
-                            "{}: tensor {} is missing",
-                            checkpoint.display(),
-                            s.name
-                        ))
-                    })
-            })
-            .collect::<Result<_>>()?;
+        let params = file.network_tensors(&arch)?;
         Self::assemble(
             config,
             state,
@@ -674,6 +719,9 @@ impl Trainer {
                 serde_json::to_string(spec).unwrap_or_default(),
             );
         }
+        if let Some(tau) = self.config.lower_quantile {
+            h.insert(io::LOWER_QUANTILE_KEY.to_string(), tau.to_string());
+        }
         h
     }
 
@@ -744,8 +792,16 @@ impl Trainer {
                     .collect(),
             };
             let (x, t) = self.tensors(&batch)?;
-            let loss = self.net.loss(&x, &t, None, weights)?;
             let k = pending.len() as f64;
+            if let Some(tau) = self.config.lower_quantile {
+                let pinball = self.net.lower_loss(&x, &t, tau)?.to_scalar::<f32>()? as f64;
+                sum += pinball * k;
+                rec += pinball * k;
+                n += pending.len() as u64;
+                pending.clear();
+                return Ok(());
+            }
+            let loss = self.net.loss(&x, &t, None, weights)?;
             sum += loss.total.to_scalar::<f32>()? as f64 * k;
             rec += loss.reconstruction.to_scalar::<f32>()? as f64 * k;
             kl += loss.kl.to_scalar::<f32>()? as f64 * k;
@@ -1015,8 +1071,9 @@ impl Trainer {
                     self.adam.set_learning_rate(lr);
                     // On rayon's workers, as encode and decode are (see kernels::on_workers).
                     let weights = self.loss_weights();
-                    let (loss, grads) = kernels::on_workers(|| {
-                        self.net.loss_and_gradients(&x, &t, Some(&eps), weights)
+                    let (loss, grads) = kernels::on_workers(|| match self.config.lower_quantile {
+                        Some(tau) => self.net.lower_loss_and_gradients(&x, &t, tau),
+                        None => self.net.loss_and_gradients(&x, &t, Some(&eps), weights),
                     })?;
                     let (total, rec, kl) = (loss.total, loss.reconstruction, loss.kl);
                     if !total.is_finite() {

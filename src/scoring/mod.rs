@@ -403,22 +403,31 @@ pub fn score(opts: &ScoreOptions, progress: &indicatif::ProgressBar) -> anyhow::
         let mut model_outputs: Vec<Vec<ModelOutput>> = Vec::with_capacity(setup.models.len());
         for (path, m) in &setup.models {
             let out = m
-                .reconstruct(&depths)
+                .encode_reconstruct(&depths)
                 .with_context(|| format!("running {}", path.display()))?;
             let calibration = m.meta().calibration.as_ref();
             model_outputs.push(
                 out.into_par_iter()
-                    .map(|o| ModelOutput {
-                        conservative: calibration.map(|c| {
-                            resize_nearest(
-                                &c.conservative(&o, m.input_size().0 as usize),
-                                m.input_size(),
-                                (w, h),
-                            )
-                        }),
-                        recon: resize_nearest(&o, m.input_size(), (w, h)),
+                    .map(|e| -> crate::Result<ModelOutput> {
+                        let o = &e.reconstruction_m;
+                        Ok(ModelOutput {
+                            conservative: match calibration {
+                                Some(c) => Some(resize_nearest(
+                                    &c.conservative(
+                                        o,
+                                        e.lower_m.as_deref(),
+                                        m.input_size().0 as usize,
+                                    )?,
+                                    m.input_size(),
+                                    (w, h),
+                                )),
+                                None => None,
+                            },
+                            recon: resize_nearest(o, m.input_size(), (w, h)),
+                        })
                     })
-                    .collect(),
+                    .collect::<crate::Result<Vec<_>>>()
+                    .with_context(|| format!("running {}", path.display()))?,
             );
         }
         let first_index = frames;

@@ -161,7 +161,11 @@ impl Comparison {
                 images.push((
                     CONSERVATIVE_LAYER.into(),
                     resize_nearest(
-                        &c.conservative(&e.reconstruction_m, m.input_size().0 as usize),
+                        &c.conservative(
+                            &e.reconstruction_m,
+                            e.lower_m.as_deref(),
+                            m.input_size().0 as usize,
+                        )?,
                         m.input_size(),
                         (w, h),
                     ),
