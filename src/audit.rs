@@ -9,6 +9,7 @@
 //! ([`BLOCK_FRAMES`]), never pixels. The rate reached on a log is flagged when its mean over
 //! blocks is above alpha by more than [`Z_FLAG`] standard errors of that mean.
 
+pub use crate::metrics::quantile;
 use crate::metrics::{LARGE_OVER_CLAIM_MARGIN_M, OVER_CLAIM_MARGIN_M};
 
 /// Consecutive frames that count as one sample of the over-claim rate.
@@ -178,17 +179,6 @@ pub struct LogAudit {
     /// Per band, the conservative image's rate (pooled over the log's pixels of that band).
     pub conservative_band_over_5cm: Vec<f64>,
     pub verdict: Verdict,
-}
-
-/// The `q` quantile (0..1) of `values` (nearest rank); 0 for none.
-pub fn quantile(values: &[f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return 0.0;
-    }
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
-    v[rank - 1]
 }
 
 /// Mean and standard error of the mean of `rates` taken in blocks of [`BLOCK_FRAMES`]

@@ -20,8 +20,7 @@ use crate::progress::Progress;
 use crate::shard::ShardSpec;
 use crate::storage;
 
-/// The metadata record a batch output carries (see the module docs).
-pub const META_BATCH: &str = "dce.batch";
+pub use crate::log::META_BATCH;
 
 /// Whether `input` is a folder (or prefix) of logs rather than one log (a ROS 2 bag folder is
 /// one log).

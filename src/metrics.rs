@@ -230,7 +230,7 @@ impl ErrorSums {
                 .collect(),
             over_claim_frame_p95: (!self.frame_over_claims.is_empty()).then(|| {
                 let rates: Vec<f64> = self.frame_over_claims.iter().map(|r| *r as f64).collect();
-                crate::audit::quantile(&rates, 0.95)
+                quantile(&rates, 0.95)
             }),
         }
     }
@@ -241,6 +241,17 @@ impl ErrorSummary {
     pub fn band_mae_m(&self, name: &str) -> Option<f64> {
         self.mae_by_band_m.get(name).copied().flatten()
     }
+}
+
+/// The `q` quantile (0..1) of `values` (nearest rank); 0 for none.
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    v[rank - 1]
 }
 
 #[cfg(test)]

@@ -52,7 +52,7 @@ pub fn convert_source(
 ) -> crate::Result<ConvertSummary> {
     let mut writer = LogWriter::create(output, source.profile())?;
     if let Some(record) = batch_record {
-        writer.write_metadata(crate::batch::META_BATCH, record)?;
+        writer.write_metadata(super::META_BATCH, record)?;
     }
     let mut summary = ConvertSummary {
         input: input.to_path_buf(),

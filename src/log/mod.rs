@@ -68,6 +68,10 @@ pub use frames::FrameIter;
 pub use input::{Input, InputKind};
 pub use writer::LogWriter;
 
+/// The metadata record an output of batch mode carries ([`crate::batch`]): which input,
+/// shard and job made it. Named here, below batch, because `dce convert` writes it too.
+pub const META_BATCH: &str = "dce.batch";
+
 use crate::source::reader::{self, GroupKind, McapReader, RecordStream, SourceReader};
 use crate::source::records;
 pub use crate::source::{MessageSource, SourceChannel, SourceMessage, SourceSchema};

@@ -24,6 +24,7 @@ pub mod calibration;
 pub mod data;
 pub mod io;
 pub mod network;
+pub mod pair;
 pub mod pth;
 pub mod rng;
 pub mod synth_data;

@@ -17,7 +17,7 @@ use std::sync::{Arc, OnceLock};
 
 use rayon::prelude::*;
 
-use super::data::{Pair, Split};
+use super::pair::{Pair, Split};
 use super::rng::Rng;
 use crate::collision::{collision_image, CollisionMethod, RobotShape};
 use crate::synth::{rng::hash3, FamilySet, SensorSet, Synth, SynthConfig, FRAMES_PER_SCENE};
