@@ -139,70 +139,6 @@ pub fn log_entries(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out.into_iter().collect())
 }
 
-/// The `dce.collision` metadata record of an MCAP log (how `dce collide` made its collision
-/// images: `robot_radius_m`, `method`, `min_range_m`, `max_range_m`, ...), found through the
-/// summary's metadata index; `None` for bags, logs without a summary or without the record.
-pub fn collision_metadata(
-    path: &Path,
-) -> Result<Option<std::collections::BTreeMap<String, String>>> {
-    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
-    use std::io::{Read, Seek, SeekFrom};
-    if crate::storage::is_dir(path) {
-        return Ok(None);
-    }
-    let mut f = crate::storage::open(path).map_err(|e| Error::io(path, e))?;
-    let len = f.len().map_err(|e| Error::io(path, e))?;
-    let mut reader =
-        SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
-    while let Some(event) = reader.next_event() {
-        let Ok(event) = event else { return Ok(None) };
-        match event {
-            SummaryReadEvent::ReadRequest(n) => {
-                let read = f.read(reader.insert(n)).map_err(|e| Error::io(path, e))?;
-                reader.notify_read(read);
-            }
-            SummaryReadEvent::SeekRequest(to) => {
-                let pos = f.seek(to).map_err(|e| Error::io(path, e))?;
-                reader.notify_seeked(pos);
-            }
-        }
-    }
-    let Some(summary) = reader.finish() else {
-        return Ok(None);
-    };
-    for index in summary
-        .metadata_indexes
-        .iter()
-        .filter(|i| i.name == "dce.collision")
-    {
-        // A metadata record is small; refuse absurd index lengths rather than allocate them.
-        if index.length < 9
-            || index.length > (16 << 20)
-            || index.offset.saturating_add(index.length) > len
-        {
-            continue;
-        }
-        let mut buf = vec![0u8; index.length as usize];
-        f.seek(SeekFrom::Start(index.offset))
-            .and_then(|_| f.read_exact(&mut buf))
-            .map_err(|e| Error::io(path, e))?;
-        let body_len = u64::from_le_bytes([
-            buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8],
-        ]);
-        let Some(body) = buf
-            .get(9..)
-            .filter(|b| b.len() as u64 >= body_len)
-            .map(|b| &b[..body_len as usize])
-        else {
-            continue;
-        };
-        if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(buf[0], body) {
-            return Ok(Some(m.metadata));
-        }
-    }
-    Ok(None)
-}
-
 /// The stored split of a dataset built by `dce dataset build` (its `dce.dataset` metadata
 /// record says so); `None` for any other log.
 fn stored_split_of(path: &Path) -> Result<Option<StoredSplit>> {
@@ -343,7 +279,7 @@ impl TrainingSet {
             }
             let chunks = log.chunk_count()?;
             let id = content_id(&path)?;
-            let collision = collision_metadata(&path)?;
+            let collision = crate::log::summary_metadata(log.input(), "dce.collision")?;
             let stored_split = stored_split_of(&path)?;
             sources.push(Source {
                 path,
