@@ -266,7 +266,7 @@ pub fn inflate(values_m: &[f32], width: usize, radius: usize) -> Vec<f32> {
 }
 
 /// Accumulates `prediction - truth` residuals per band of prediction (or, with
-/// [`Calibrator::add_scores`], any conformal score per band of any value).
+/// a conformal score of another rule, per band of the value that rule bands by).
 #[derive(Debug, Clone)]
 pub struct Calibrator {
     edges: Vec<f32>,

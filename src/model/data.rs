@@ -182,7 +182,7 @@ pub struct Source {
     /// The depth topics read (each with `<T>/collision` for a DCE).
     pub depth_topics: Vec<String>,
     pub chunks: usize,
-    /// The log's `dce.collision` record, if it has one ([`collision_metadata`]).
+    /// The log's `dce.collision` record, if it has one ([`crate::log::summary_metadata`]).
     pub collision: Option<std::collections::BTreeMap<String, String>>,
     /// For a dataset (`dce dataset build`): its stored split, see [`StoredSplit`].
     pub stored_split: Option<StoredSplit>,

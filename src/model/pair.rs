@@ -33,7 +33,7 @@ pub fn split_of(log_id: &[u8; 32], log_time_ns: u64, test_fraction: f64) -> Spli
 /// A depth frame and what the network should reconstruct from it.
 #[derive(Debug, Clone)]
 pub struct Pair {
-    /// Index into [`TrainingSet::sources`].
+    /// Index into [`super::data::TrainingSet::sources`] ([`super::synth_data::SYNTH_SOURCE`] for a synthetic pair).
     pub source: usize,
     pub topic: String,
     pub log_time_ns: u64,
