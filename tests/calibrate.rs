@@ -385,7 +385,10 @@ fn a_lower_quantile_head_is_fitted_alone_and_calibrated_by_every_rule() {
         } else {
             assert_eq!(kept, rule);
         }
-        assert!(summary["over_claim_calibrated"].as_f64().unwrap() <= 0.1 + 1e-3);
+        // Measured on the odd frames the choice was scored on (margins from all 20): alpha
+        // up to their sampling error.
+        let calibrated = summary["over_claim_calibrated"].as_f64().unwrap();
+        assert!(calibrated <= 0.13, "{rule}: {summary}");
         // The head travels with the calibrated file, and encode --conservative and score use it.
         let m = Model::load(&out).unwrap();
         assert!(m.network().has_lower_head());

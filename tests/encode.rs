@@ -288,8 +288,8 @@ fn synth_log(dir: &Path, name: &str, family: &str, seed: &str, frames: &str) -> 
 
 /// The yard-trained DCE of samples/ (a trained model: an untrained one's margins are the whole
 /// range) calibrated at alpha 10 % on 64 indoor frames, as `DIR/cal.safetensors`; returns the
-/// uncalibrated model's path.
-fn calibrated_on_indoor(dir: &Path) -> std::path::PathBuf {
+/// uncalibrated model's path. `promise` adds `dce calibrate` flags.
+fn calibrated_on_indoor(dir: &Path, promise: &[&str]) -> std::path::PathBuf {
     let shipped =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/dce-small-64-yard.safetensors");
     let cal = synth_log(dir, "cal", "indoor", "1", "64");
@@ -303,7 +303,10 @@ fn calibrated_on_indoor(dir: &Path) -> std::path::PathBuf {
         "--alpha",
         "0.1",
         "-q",
-    ]);
+    ]
+    .into_iter()
+    .chain(promise.iter().copied())
+    .collect::<Vec<_>>());
     assert_eq!(code, 0, "{err}");
     shipped
 }
@@ -314,7 +317,7 @@ fn the_audit_flags_a_shifted_log_and_stays_quiet_on_an_exchangeable_one() {
     let p = |n: &str| dir.path().join(n);
     // Audited on other indoor scenes and on a forest, where the yard model misses thin
     // branches (measured with these seeds: 7 % against alpha 10 %, and 23 %).
-    calibrated_on_indoor(dir.path());
+    calibrated_on_indoor(dir.path(), &[]);
     let same = synth_log(dir.path(), "same", "indoor", "2", "48");
     let shifted = synth_log(dir.path(), "shifted", "forest", "3", "48");
     let audit = |log: &Path, out: &str| {
@@ -443,7 +446,8 @@ fn the_online_margin_keeps_the_long_run_rate_near_alpha_when_the_scenes_change()
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n);
     // The log flies 48 indoor frames, then 48 in a forest.
-    let shipped = calibrated_on_indoor(dir.path());
+    // Per band, any excess: the margins the online mode was measured from (docs/models.md).
+    let shipped = calibrated_on_indoor(dir.path(), &["--allocate", "per-band", "--tolerance", "0"]);
     let a = synth_raw(dir.path(), "a", "indoor", "2", "48");
     let b = synth_raw(dir.path(), "b", "forest", "3", "48");
     concatenate(&p("changing-raw.mcap"), &[&a, &b]);

@@ -211,7 +211,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         &tuned,
         pairs,
         &DEFAULT_BAND_EDGES_M,
-        alpha,
+        calibration::Promise::new(alpha),
         small.fingerprint(),
         16,
         Inflate::Auto,

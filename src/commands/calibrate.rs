@@ -10,7 +10,8 @@ use anyhow::Context as _;
 use super::{Context, Outcome};
 use crate::log::ReadArgs;
 use crate::model::calibration::{
-    self, CalibrationReport, Inflate, MarginRule, Margins, DEFAULT_BAND_EDGES_M,
+    self, Allocation, CalibrationReport, Inflate, MarginRule, Margins, Promise,
+    DEFAULT_BAND_EDGES_M,
 };
 use crate::model::data::{DataOptions, TrainingSet};
 use crate::model::io::{self, Precision};
@@ -39,6 +40,16 @@ pub struct Args {
     /// scored on the odd ones).
     #[arg(long, default_value = "auto", value_name = "PX|auto", value_parser = parse_inflate)]
     pub inflate: Inflate,
+    /// The promise is about claims more than this many metres above the truth (the
+    /// over-claim dce scores and audits count).
+    #[arg(long, default_value_t = 0.05, value_name = "M")]
+    pub tolerance: f32,
+    /// How alpha is shared among the bands of predicted distance: `global` (at most alpha of
+    /// all pixels over-claim; each band's share chosen for the least squared error, so far,
+    /// heavy-tailed bands take more of it and near ones less) or `per-band` (every band at
+    /// most alpha).
+    #[arg(long, default_value = "global", value_name = "HOW", value_parser = parse_allocation)]
+    pub allocate: Allocation,
     /// What the margins are taken from: `band` (one margin per band of the mean), `lower`
     /// (the lower-quantile head's image less a margin per band), `scaled` (the mean less a
     /// margin that scales with the head's gap to it), or `auto`: every rule the model can use
@@ -53,6 +64,14 @@ pub struct Args {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+fn parse_allocation(s: &str) -> Result<Allocation, String> {
+    match s {
+        "global" => Ok(Allocation::Global),
+        "per-band" => Ok(Allocation::PerBand),
+        _ => Err(format!("{s:?}: need global or per-band")),
+    }
 }
 
 fn parse_margins(s: &str) -> Result<Margins, String> {
@@ -149,7 +168,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         &model,
         pairs,
         &edges,
-        args.alpha,
+        Promise {
+            alpha: args.alpha,
+            tolerance_m: args.tolerance,
+            allocation: args.allocate,
+        },
         data.fingerprint(),
         16,
         args.inflate,
@@ -169,11 +192,14 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     )?;
     let c = &report.calibration;
     ctx.say(format!(
-        "{} frame(s) of {} log(s) -> {}: alpha {}, over-claim (> 5 cm) {:.1} % raw, {:.1} % calibrated on these frames",
+        "{} frame(s) of {} log(s) -> {}: alpha {} ({}, claims more than {} m above the truth), over-claim (> 5 cm) \
+         {:.1} % raw, {:.1} % calibrated on these frames",
         c.frames,
         data.sources().len(),
         args.output.display(),
         c.alpha,
+        c.allocation.name(),
+        c.tolerance_m,
         100.0 * report.over_claim_raw,
         100.0 * report.over_claim_calibrated
     ));
@@ -201,20 +227,27 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         .zip(c.margins_m.iter().zip(&c.pixels))
         .enumerate()
     {
+        let level = c
+            .band_alpha
+            .as_ref()
+            .and_then(|l| l.get(i))
+            .map_or(String::new(), |a| {
+                format!(", over-claims {:.1} % of them", 100.0 * a)
+            });
         let upper = c
             .band_edges_m
             .get(i + 1)
             .map_or(format!("{} m", meta.limits.max_m), |e| format!("{e} m"));
         ctx.say(match c.rule {
             MarginRule::Scaled => format!(
-                "  predicted {edge}-{upper}: margin {margin:.3} x (mean - lower + {} m) ({pixels} pixels)",
+                "  predicted {edge}-{upper}: margin {margin:.3} x (mean - lower + {} m) ({pixels} pixels{level})",
                 c.scale_offset_m.unwrap_or(0.0)
             ),
             MarginRule::Lower => format!(
-                "  lower bound {edge}-{upper}: margin {margin:.3} m ({pixels} pixels)"
+                "  lower bound {edge}-{upper}: margin {margin:.3} m ({pixels} pixels{level})"
             ),
             MarginRule::Band => format!(
-                "  predicted {edge}-{upper}: margin {margin:.3} m ({pixels} pixels)"
+                "  predicted {edge}-{upper}: margin {margin:.3} m ({pixels} pixels{level})"
             ),
         });
     }

@@ -53,6 +53,63 @@ pub struct Calibration {
     /// pixel where mean and lower bound agree still gets some margin.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scale_offset_m: Option<f32>,
+    /// The promise is about claims more than this many metres above the truth (dce's
+    /// over-claim, 5 cm; files from before it: 0, any excess at all).
+    #[serde(default)]
+    pub tolerance_m: f32,
+    /// How alpha is shared among the bands (files from before the choice: per band).
+    #[serde(default)]
+    pub allocation: Allocation,
+    /// [`Allocation::Global`]: the over-claim rate each band was given on the calibration
+    /// pixels (their pixel-weighted mean is alpha); `None` where the global margins fell back
+    /// to per-band ones (scores beyond the histogram's span).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub band_alpha: Option<Vec<f64>>,
+}
+
+/// How a calibration shares its over-claim rate alpha among the bands of predicted distance.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Allocation {
+    /// Every band over-claims at most alpha: the far bands, whose errors have long tails, pay
+    /// wide margins on every pixel.
+    #[default]
+    PerBand,
+    /// At most alpha of all valid pixels over-claim, each band's share chosen to make the
+    /// conservative image's squared error least (a Lagrangian over the bands' margins): the
+    /// budget goes where a margin is expensive (far, heavy-tailed bands), and the near bands,
+    /// whose margins are cheap, keep to a rate well under alpha.
+    Global,
+}
+
+impl Allocation {
+    pub fn name(self) -> &'static str {
+        match self {
+            Allocation::PerBand => "per-band",
+            Allocation::Global => "global",
+        }
+    }
+}
+
+/// What a calibration promises: at most `alpha` of the pixels claim more than `tolerance_m`
+/// above the truth, shared among the bands as `allocation` says.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Promise {
+    pub alpha: f64,
+    pub tolerance_m: f32,
+    pub allocation: Allocation,
+}
+
+impl Promise {
+    /// dce's default: alpha of the pixels over-claiming by more than 5 cm (the over-claim every
+    /// score and audit counts), shared globally.
+    pub fn new(alpha: f64) -> Self {
+        Promise {
+            alpha,
+            tolerance_m: OVER_CLAIM_M,
+            allocation: Allocation::Global,
+        }
+    }
 }
 
 /// How a conservative image is made from a model's outputs; each is split conformal per band,
@@ -108,13 +165,20 @@ impl Candidate {
     /// Per valid pixel, the value whose band it falls in and its conformal score (what must
     /// stay below the margin for the pixel not to over-claim), from the model's mean and lower
     /// images (already inflated) and the truth.
-    fn band_value_and_score(&self, mean_m: f32, lower_m: f32, truth_m: f32) -> (f32, f32) {
+    /// `tolerance_m` is the excess the promise allows (see [`Promise`]).
+    fn band_value_and_score(
+        &self,
+        mean_m: f32,
+        lower_m: f32,
+        truth_m: f32,
+        tolerance_m: f32,
+    ) -> (f32, f32) {
         match self.rule {
-            MarginRule::Band => (mean_m, mean_m - truth_m),
-            MarginRule::Lower => (lower_m, lower_m - truth_m),
+            MarginRule::Band => (mean_m, mean_m - truth_m - tolerance_m),
+            MarginRule::Lower => (lower_m, lower_m - truth_m - tolerance_m),
             MarginRule::Scaled => (
                 mean_m,
-                (mean_m - truth_m) / ((mean_m - lower_m).max(0.0) + self.offset_m),
+                (mean_m - truth_m - tolerance_m) / ((mean_m - lower_m).max(0.0) + self.offset_m),
             ),
         }
     }
@@ -211,6 +275,19 @@ impl Calibration {
         }
         if !(self.alpha > 0.0 && self.alpha < 1.0) {
             return Err(format!("alpha {} must lie in (0, 1)", self.alpha));
+        }
+        if let Some(levels) = &self.band_alpha {
+            if levels.len() != n || levels.iter().any(|a| !(0.0..=1.0).contains(a)) {
+                return Err(format!(
+                    "band_alpha {levels:?}: need one rate in [0, 1] per band ({n})"
+                ));
+            }
+        }
+        if !(self.tolerance_m.is_finite() && self.tolerance_m >= 0.0) {
+            return Err(format!(
+                "tolerance_m {}: need metres >= 0",
+                self.tolerance_m
+            ));
         }
         if self.rule == MarginRule::Scaled
             && !self
@@ -388,7 +465,96 @@ impl Calibrator {
             inflate_px: 0,
             rule: MarginRule::Band,
             scale_offset_m: None,
+            tolerance_m: 0.0,
+            allocation: Allocation::PerBand,
+            band_alpha: None,
         })
+    }
+
+    /// The margins of `promise`: [`Calibrator::finish`] per band, or with
+    /// [`Allocation::Global`] the margins that make the summed squared error of the
+    /// conservative scores least while at most alpha of all pixels stay above their margin.
+    ///
+    /// For a Lagrange multiplier mu each band takes, among the upper edges of its bins (and
+    /// 0), the margin m minimising sum (score - m)^2 + mu * #(score > m); the pixels above
+    /// their margin fall as mu grows, and mu is the smallest (by bisection) that brings them to
+    /// alpha * (pixels + 1) - 1 or fewer, the split-conformal count.
+    pub fn finish_promise(&self, promise: Promise, data: &str) -> Result<Calibration> {
+        let mut c = self.finish(promise.alpha, data)?;
+        c.tolerance_m = promise.tolerance_m;
+        c.allocation = promise.allocation;
+        if promise.allocation == Allocation::PerBand {
+            return Ok(c);
+        }
+        let total: u64 = self.bins.iter().map(|b| b.iter().sum::<u64>()).sum();
+        let allowed = promise.alpha * (total + 1) as f64 - 1.0;
+        let value = |i: usize| i as f64 * BIN_M - RESIDUAL_SPAN_M;
+        // Per band: totals of count, score and score^2 (each bin at its upper edge).
+        let sums: Vec<(f64, f64, f64)> = self
+            .bins
+            .iter()
+            .map(|b| {
+                b.iter()
+                    .enumerate()
+                    .fold((0.0, 0.0, 0.0), |(n, s, s2), (i, &c)| {
+                        let (c, x) = (c as f64, value(i));
+                        (n + c, s + c * x, s2 + c * x * x)
+                    })
+            })
+            .collect();
+        let choose = |mu: f64| -> (Vec<f64>, Vec<u64>) {
+            let mut margins = Vec::with_capacity(self.bins.len());
+            let mut over = Vec::with_capacity(self.bins.len());
+            for (b, &(n, s, s2)) in self.bins.iter().zip(&sums) {
+                // From the top bin down: `above` pixels lie above the margin being tried. The
+                // top bin holds every score beyond the span, so no finite margin covers it.
+                let (mut best, mut best_m, mut best_over) = (f64::INFINITY, 0.0, 0u64);
+                let last = b.len() - 1;
+                let mut above = b[last];
+                for i in (0..last).rev() {
+                    let m = value(i);
+                    if m < 0.0 {
+                        break;
+                    }
+                    let cost = s2 - 2.0 * m * s + m * m * n + mu * above as f64;
+                    if cost < best {
+                        (best, best_m, best_over) = (cost, m, above);
+                    }
+                    above += b[i];
+                }
+                margins.push(best_m);
+                over.push(best_over);
+            }
+            (margins, over)
+        };
+        let fits = |mu: f64| choose(mu).1.iter().sum::<u64>() as f64 <= allowed.max(0.0);
+        let (mut lo, mut hi) = (0.0f64, 1.0f64);
+        while !fits(hi) && hi < 1e12 {
+            (lo, hi) = (hi, hi * 4.0);
+        }
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if fits(mid) {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        if !fits(hi) {
+            // Scores beyond the histogram's span (an untrained model, a tiny scale) leave no
+            // finite margins within the budget: the per-band margins keep the promise (each
+            // band at alpha), with margins that clear the whole range where they must.
+            return Ok(c);
+        }
+        let (margins, over) = choose(hi);
+        c.margins_m = margins.iter().map(|&m| m.max(0.0) as f32).collect();
+        c.band_alpha = Some(
+            over.iter()
+                .zip(&c.pixels)
+                .map(|(&o, &n)| if n > 0 { o as f64 / n as f64 } else { 0.0 })
+                .collect(),
+        );
+        Ok(c)
     }
 }
 
@@ -487,7 +653,7 @@ pub fn calibrate<I>(
     model: &super::Model,
     pairs: I,
     band_edges_m: &[f32],
-    alpha: f64,
+    promise: Promise,
     data: &str,
     batch: usize,
     inflate: Inflate,
@@ -497,6 +663,8 @@ where
     I: IntoIterator<Item = Result<(crate::DepthImage, crate::DepthImage)>>,
 {
     model.require_kind(super::ModelKind::Dce, "dce calibrate")?;
+    let alpha = promise.alpha;
+    let tolerance = promise.tolerance_m;
     let has_head = model.network().has_lower_head();
     let rules: Vec<MarginRule> = match margins {
         Margins::Rule(r) if r.needs_lower_head() && !has_head => {
@@ -577,7 +745,7 @@ where
                         continue;
                     }
                     let lo = il.as_ref().map_or(p, |l| l[k]);
-                    let (v, sc) = c.band_value_and_score(p, lo, t);
+                    let (v, sc) = c.band_value_and_score(p, lo, t, tolerance);
                     values.push(v);
                     scores.push(sc);
                 }
@@ -613,7 +781,7 @@ where
         )));
     }
     let finish = |cal: &Calibrator, c: &Candidate| -> Result<Calibration> {
-        let mut margins = cal.finish(alpha, data)?;
+        let mut margins = cal.finish_promise(promise, data)?;
         margins.inflate_px = c.inflate_px;
         margins.rule = c.rule;
         margins.scale_offset_m = (c.rule == MarginRule::Scaled).then_some(c.offset_m);
@@ -874,7 +1042,7 @@ mod tests {
             };
             let mut cal = Calibrator::new(&[0.0, 5.0]).unwrap();
             let (v, sc): (Vec<f32>, Vec<f32>) = (0..p.len())
-                .map(|i| c.band_value_and_score(p[i], l[i], t[i]))
+                .map(|i| c.band_value_and_score(p[i], l[i], t[i], 0.0))
                 .unzip();
             cal.add_scores(&v, &sc);
             let mut m = cal.finish(0.05, "x").unwrap();
@@ -905,6 +1073,91 @@ mod tests {
         // A rule that reads the head refuses to run without its image.
         let c = fit(MarginRule::Scaled, &p, &l, &t);
         assert!(c.conservative(&p2, None, p2.len()).is_err());
+    }
+
+    #[test]
+    fn a_global_allocation_keeps_the_total_rate_and_spends_it_where_margins_cost() {
+        // Near band: residuals U(-0.1, 0.1) m; far band: long-tailed (a tenth of its pixels
+        // 0-4 m over). Per band, the far band's 95 % margin covers its tail on every pixel;
+        // globally, the far band takes more of the 5 % and the near band keeps to less.
+        let mut rng = crate::model::rng::Rng::derive(5, "global", &[]);
+        let mut draw = |n: usize| {
+            let (mut p, mut t) = (Vec::new(), Vec::new());
+            for i in 0..n {
+                let near = i % 2 == 0;
+                let truth = if near { 1.5 } else { 6.0 };
+                let r = if near {
+                    rng.uniform() * 0.2 - 0.1
+                } else if rng.uniform() < 0.1 {
+                    rng.uniform() * 4.0
+                } else {
+                    rng.uniform() * 0.2 - 0.1
+                };
+                t.push(truth as f32);
+                p.push((truth + r) as f32);
+            }
+            (p, t)
+        };
+        let (p, t) = draw(40_000);
+        let mut cal = Calibrator::new(&[0.0, 5.0]).unwrap();
+        cal.add(&p, &t).unwrap();
+        let (p2, t2) = draw(40_000);
+        let run = |allocation| {
+            let promise = Promise {
+                alpha: 0.05,
+                tolerance_m: 0.0,
+                allocation,
+            };
+            let c = cal.finish_promise(promise, "x").unwrap();
+            c.check().unwrap();
+            let out = c.conservative(&p2, None, p2.len()).unwrap();
+            let over = |near: bool| {
+                let idx: Vec<usize> = (0..t2.len()).filter(|i| (i % 2 == 0) == near).collect();
+                idx.iter().filter(|&&i| out[i] > t2[i]).count() as f64 / idx.len() as f64
+            };
+            let all = out.iter().zip(&t2).filter(|(&s, &t)| s > t).count() as f64 / t2.len() as f64;
+            let sse: f64 = out
+                .iter()
+                .zip(&t2)
+                .map(|(&s, &t)| ((s - t) as f64).powi(2))
+                .sum();
+            (c, all, over(true), over(false), sse)
+        };
+        let (per_band, all_b, near_b, far_b, sse_b) = run(Allocation::PerBand);
+        let (global, all_g, near_g, far_g, sse_g) = run(Allocation::Global);
+        assert!(per_band.band_alpha.is_none());
+        assert!(near_b < 0.06 && far_b < 0.06, "per band {near_b} {far_b}");
+        assert!(
+            (0.035..=0.06).contains(&all_g),
+            "global rate {all_g} (per band {all_b})"
+        );
+        assert!(
+            near_g < near_b && far_g > far_b,
+            "near {near_g} far {far_g}"
+        );
+        let levels = global.band_alpha.clone().unwrap();
+        assert!(levels[0] < 0.05 && levels[1] > 0.05, "{levels:?}");
+        assert!(sse_g < 0.7 * sse_b, "global {sse_g} per band {sse_b}");
+        // A tolerance lowers every per-band margin by that much.
+        let tol = Promise {
+            alpha: 0.05,
+            tolerance_m: 0.05,
+            allocation: Allocation::PerBand,
+        };
+        let mut shifted = Calibrator::new(&[0.0, 5.0]).unwrap();
+        let c = Candidate {
+            rule: MarginRule::Band,
+            inflate_px: 0,
+            offset_m: 0.0,
+        };
+        let (v, sc): (Vec<f32>, Vec<f32>) = (0..p.len())
+            .map(|i| c.band_value_and_score(p[i], p[i], t[i], 0.05))
+            .unzip();
+        shifted.add_scores(&v, &sc);
+        let with_tol = shifted.finish_promise(tol, "x").unwrap();
+        for (a, b) in per_band.margins_m.iter().zip(&with_tol.margins_m) {
+            assert!((a - b - 0.05).abs() < 0.002, "{a} vs {b}");
+        }
     }
 
     #[test]
