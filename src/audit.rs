@@ -203,6 +203,17 @@ pub fn block_mean(rates: &[f64]) -> (f64, f64, usize) {
 impl LogAudit {
     /// Sums `frames` (in log order) against the promise `alpha` (a calibrated model's).
     pub fn of(frames: &[FrameAudit], alpha: Option<f64>, band_edges_m: &[f32]) -> Self {
+        Self::of_bands(frames, alpha, None, band_edges_m)
+    }
+
+    /// [`LogAudit::of`] for a calibration that gave each band its own rate (a global
+    /// allocation's `band_alpha`): a flagged log names the bands above their own rate.
+    pub fn of_bands(
+        frames: &[FrameAudit],
+        alpha: Option<f64>,
+        band_alpha: Option<&[f64]>,
+        band_edges_m: &[f32],
+    ) -> Self {
         let mean = |v: &[f64]| {
             if v.is_empty() {
                 0.0
@@ -253,7 +264,8 @@ impl LogAudit {
                                 .map(|o| o.band_over_5cm[b])
                                 .collect();
                             let (m, se, n) = block_mean(&rates);
-                            n >= MIN_BLOCKS && m > alpha && (se == 0.0 || (m - alpha) / se > Z_FLAG)
+                            let level = band_alpha.and_then(|l| l.get(b)).copied().unwrap_or(alpha);
+                            n >= MIN_BLOCKS && m > level && (se == 0.0 || (m - level) / se > Z_FLAG)
                         })
                         .collect();
                     Verdict::Exceeded { z, bands: flagged }
@@ -357,6 +369,14 @@ mod tests {
         }
         assert!((a.conservative_over_5cm.unwrap() - 0.12).abs() < 0.01);
         assert_eq!(a.band_name(1), "2-5 m");
+        // A global allocation that gave the 2-5 m band 20 %: the log is still above alpha, and
+        // no band is above its own rate.
+        let levels = [0.01, 0.2, 0.01];
+        let a = LogAudit::of_bands(&shifted, Some(0.05), Some(&levels), &DEFAULT_BAND_EDGES_M);
+        match &a.verdict {
+            Verdict::Exceeded { bands, .. } => assert!(bands.is_empty(), "{bands:?}"),
+            v => panic!("{v:?}"),
+        }
         // Too few frames to judge; no calibration, no promise.
         let a = LogAudit::of(&shifted[..10], Some(0.05), &DEFAULT_BAND_EDGES_M);
         assert_eq!(a.verdict, Verdict::TooFewFrames { blocks: 2 });

@@ -489,7 +489,12 @@ pub fn run_file(
         let mut all = audits.into_inner().unwrap_or_default();
         all.sort_by(|a, b| (a.0, &a.1).cmp(&(b.0, &b.1)));
         let frames: Vec<_> = all.into_iter().map(|(_, _, a)| a).collect();
-        crate::audit::LogAudit::of(&frames, calibration.as_ref().map(|c| c.alpha), &band_edges)
+        crate::audit::LogAudit::of_bands(
+            &frames,
+            calibration.as_ref().map(|c| c.alpha),
+            calibration.as_ref().and_then(|c| c.band_alpha.as_deref()),
+            &band_edges,
+        )
     });
     let online = online.and_then(|o| o.into_inner().ok());
     let out = EncodeSummary {
