@@ -23,7 +23,7 @@ use super::elementwise::Act;
 use super::im2col::{col2im_add, col2im_add_rs, gemm_raw, im2col, im2col_rs, sgemm, Mat, Patch};
 use super::isa::Isa;
 use super::micro::{self, Table};
-use super::storage::slice_of;
+use super::storage::{par_new, par_zeros, slice_of};
 
 /// Bytes of column matrix per tile: about a quarter of this machine's 4 MiB L2 per core.
 const TILE_BYTES: usize = 1 << 20;
@@ -519,7 +519,7 @@ fn matmul_col2im_tiles(
             // SAFETY: n*il is a whole number of planes, and every plane was just filled.
             unsafe { assume_written(v) }
         }
-        _ => vec![0f32; n * il],
+        _ => par_zeros(n * il),
     };
     if n == 0 || il == 0 {
         return out;
@@ -745,17 +745,19 @@ fn matmul_col2im_direct(
             })
         })
         .collect();
-    let mut padded = vec![0f32; n * o * plane];
-    padded
-        .par_chunks_mut(plane)
-        .enumerate()
-        .for_each(|(i, dst)| {
-            let src = &grid[i * g..(i + 1) * g];
-            for (y, row) in src.chunks_exact(p.ow).enumerate() {
-                let at = (y + pad_y) * wp + pad_x;
-                dst[at..at + p.ow].copy_from_slice(row);
+    // Each plane zeroed and filled by one task (a serial zeroing of the whole buffer first
+    // was a memset on one thread).
+    let padded = par_new(n * o * plane, plane, |start, dst| {
+        dst.fill(MaybeUninit::new(0.0));
+        let i = start / plane.max(1);
+        let src = &grid[i * g..(i + 1) * g];
+        for (y, row) in src.chunks_exact(p.ow.max(1)).enumerate() {
+            let at = (y + pad_y) * wp + pad_x;
+            for (d, v) in dst[at..at + p.ow].iter_mut().zip(row) {
+                *d = MaybeUninit::new(*v);
             }
-        });
+        }
+    });
     let mut out = unwritten_vec(n * il);
     let out_ptr = SendPtr(out.as_mut_ptr() as *mut f32);
     items.par_iter().for_each(|&(ni, pi, q0)| {
@@ -823,7 +825,8 @@ fn matmul_col2im_direct(
 }
 
 /// `dW (O x K) = sum_n grid[n] (O x G) * im2col(image[n])^T`. The work is split into fixed,
-/// ordered parts (one per thread) and the parts summed in order, so results are reproducible.
+/// ordered parts (one or two per thread) and the parts summed in order, so results are
+/// reproducible for a given number of threads.
 pub(crate) fn patches_weight_grad(
     isa: Isa,
     p: &Patch,
@@ -837,8 +840,17 @@ pub(crate) fn patches_weight_grad(
     let rows = (TILE_BYTES / (k * p.ow * 4).max(1)).clamp(1, p.oh.max(1));
     let tiles = p.oh.div_ceil(rows);
     let items = n * tiles;
-    let parts = rayon::current_num_threads().min(items).max(1);
     let per_gemm = images_per_gemm(p, k);
+    // Two parts per thread where the partial sums are small (their reduction costs little):
+    // with one part each, a thread whose core is taken for a while (another tenant, another
+    // process) holds up the other, which has nothing left to take over.
+    let threads = rayon::current_num_threads();
+    let per_thread = if threads > 1 && per_gemm == 1 && o * k * 4 <= 256 * 1024 {
+        2
+    } else {
+        1
+    };
+    let parts = (threads * per_thread).min(items).max(1);
     let partials: Vec<Vec<f32>> = (0..parts)
         .into_par_iter()
         .map(|part| {
@@ -1058,52 +1070,66 @@ impl ConvOp {
         }
     }
 
-    /// Gradients of x and w (each only when it takes part in backprop).
+    /// Gradients of x, w and b (each only when it takes part in backprop). The input gradient
+    /// runs beside the weight and bias gradients (`rayon::join`): each alone leaves a thread
+    /// idle at its ends (the small layers have too few tiles for two), together they share
+    /// the threads; each sum is computed as before, so the results are the same bits.
     fn grads(
         &self,
         x: &Tensor,
         w: &Tensor,
+        b: Option<&Tensor>,
         grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let p = self.patch;
         let o = self.grid_channels;
         let n = x.dim(0)?;
-        with_f32(grad, |dy| {
-            let dx = if x.track_op() {
-                let v = with_f32(w, |ws| {
-                    Ok(match self.dir {
-                        Direction::Forward => matmul_col2im(self.isa, &p, n, dy, ws, o, None, None),
-                        Direction::Transposed => {
-                            patches_matmul(self.isa, &p, n, dy, ws, o, None, None)
-                        }
-                    })
-                })?;
-                Some(Tensor::from_vec(v, x.shape(), x.device())?)
-            } else {
-                None
-            };
-            let dw = if w.track_op() {
-                let v = with_f32(x, |xs| {
-                    Ok(match self.dir {
-                        Direction::Forward => patches_weight_grad(self.isa, &p, n, xs, dy, o),
-                        Direction::Transposed => patches_weight_grad(self.isa, &p, n, dy, xs, o),
-                    })
-                })?;
-                Some(Tensor::from_vec(v, w.shape(), w.device())?)
-            } else {
-                None
-            };
-            Ok((dx, dw))
+        let grad = grad.contiguous()?;
+        let (x, w) = (x.contiguous()?, w.contiguous()?);
+        with_f32(&grad, |dy| {
+            with_f32(&x, |xs| {
+                with_f32(&w, |ws| {
+                    let dx = || -> Option<Vec<f32>> {
+                        x.track_op().then(|| match self.dir {
+                            Direction::Forward => {
+                                matmul_col2im(self.isa, &p, n, dy, ws, o, None, None)
+                            }
+                            Direction::Transposed => {
+                                patches_matmul(self.isa, &p, n, dy, ws, o, None, None)
+                            }
+                        })
+                    };
+                    let dw_db = || -> (Option<Vec<f32>>, Option<Vec<f32>>) {
+                        let dw = w.track_op().then(|| match self.dir {
+                            Direction::Forward => patches_weight_grad(self.isa, &p, n, xs, dy, o),
+                            Direction::Transposed => {
+                                patches_weight_grad(self.isa, &p, n, dy, xs, o)
+                            }
+                        });
+                        let db = b.filter(|b| b.track_op()).map(|_| {
+                            let (c, g) = match self.dir {
+                                Direction::Forward => (o, p.grid()),
+                                Direction::Transposed => (p.c, p.h * p.w),
+                            };
+                            bias_grad(n, c, g, dy)
+                        });
+                        (dw, db)
+                    };
+                    let (dx, (dw, db)) = rayon::join(dx, dw_db);
+                    let dx = dx
+                        .map(|v| Tensor::from_vec(v, x.shape(), x.device()))
+                        .transpose()?;
+                    let dw = dw
+                        .map(|v| Tensor::from_vec(v, w.shape(), w.device()))
+                        .transpose()?;
+                    let db = match (b, db) {
+                        (Some(b), Some(v)) => Some(Tensor::from_vec(v, b.shape(), b.device())?),
+                        _ => None,
+                    };
+                    Ok((dx, dw, db))
+                })
+            })
         })
-    }
-
-    fn bias_grad(&self, b: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        if !b.track_op() {
-            return Ok(None);
-        }
-        let (n, c, h, w) = grad.dims4()?;
-        let v = with_f32(grad, |dy| Ok(bias_grad(n, c, h * w, dy)))?;
-        Ok(Some(Tensor::from_vec(v, c, b.device())?))
     }
 
     fn name_of(&self) -> &'static str {
@@ -1136,7 +1162,8 @@ impl CustomOp2 for ConvOp {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        self.grads(x, w, &self.pre_act_grad(res, grad)?)
+        let (dx, dw, _) = self.grads(x, w, None, &self.pre_act_grad(res, grad)?)?;
+        Ok((dx, dw))
     }
 }
 
@@ -1165,9 +1192,7 @@ impl CustomOp3 for ConvOp {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let grad = self.pre_act_grad(res, grad)?;
-        let (dx, dw) = self.grads(x, w, &grad)?;
-        Ok((dx, dw, self.bias_grad(b, &grad)?))
+        self.grads(x, w, Some(b), &self.pre_act_grad(res, grad)?)
     }
 }
 

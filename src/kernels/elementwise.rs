@@ -6,9 +6,11 @@
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-const CHUNK: usize = 1 << 15;
+use std::mem::MaybeUninit;
 
-use super::storage::slice_of as slice;
+use super::storage::{par_new, slice_of as slice};
+
+const CHUNK: usize = 1 << 15;
 
 /// Runs `f` on the f32 contents of `t` (made contiguous first when needed).
 fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
@@ -20,29 +22,21 @@ fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     f(slice(cpu, l, "kernels")?)
 }
 
-fn map1(x: &[f32], f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
-    let mut out = vec![0f32; x.len()];
-    out.par_chunks_mut(CHUNK)
-        .zip(x.par_chunks(CHUNK))
-        .for_each(|(o, x)| {
-            for (o, &x) in o.iter_mut().zip(x) {
-                *o = f(x);
-            }
-        });
-    out
+fn map1(x: &[f32], f: impl Fn(f32) -> f32 + Sync + Send) -> Vec<f32> {
+    par_new(x.len(), CHUNK, |start, o| {
+        for (o, &x) in o.iter_mut().zip(&x[start..]) {
+            *o = MaybeUninit::new(f(x));
+        }
+    })
 }
 
-fn map2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
-    let mut out = vec![0f32; a.len()];
-    out.par_chunks_mut(CHUNK)
-        .zip(a.par_chunks(CHUNK))
-        .zip(b.par_chunks(CHUNK))
-        .for_each(|((o, a), b)| {
-            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-                *o = f(a, b);
-            }
-        });
-    out
+fn map2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync + Send) -> Vec<f32> {
+    assert_eq!(a.len(), b.len());
+    par_new(a.len(), CHUNK, |start, o| {
+        for ((o, &a), &b) in o.iter_mut().zip(&a[start..]).zip(&b[start..]) {
+            *o = MaybeUninit::new(f(a, b));
+        }
+    })
 }
 
 fn is_fast(t: &Tensor) -> bool {
@@ -356,19 +350,17 @@ impl CustomOp2 for MaskedSse {
         let v = with_f32(logits, |l| {
             with_f32(target, |t| {
                 let per = l.len().checked_div(n).unwrap_or(0);
-                let mut out = vec![0f32; l.len()];
-                out.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, o)| {
-                    let start = ci * CHUNK;
+                let out = par_new(l.len(), CHUNK, |start, o| {
                     for (j, o) in o.iter_mut().enumerate() {
                         let i = start + j;
                         let tv = t[i];
-                        *o = if tv > 0.0 {
+                        *o = MaybeUninit::new(if tv > 0.0 {
                             let s = sigmoid(l[i]);
                             let e = s - tv;
                             2.0 * g[i / per] * side_weight(e, self.over_weight) * e * s * (1.0 - s)
                         } else {
                             0.0
-                        };
+                        });
                     }
                 });
                 Ok(out)
