@@ -62,7 +62,7 @@ pub enum Command {
     Dataset(crate::commands::dataset::DatasetCommand),
     /// Train a collision encoder (DCE) or a vanilla VAE.
     Train(Box<crate::commands::train::Args>),
-    /// Store free-space margins in a DCE model (split conformal, per distance band).
+    /// Store free-space margins in a DCE model (split conformal, by band of predicted distance).
     Calibrate(crate::commands::calibrate::Args),
     /// Fit a DCE to your own logs without labels: fine-tune, calibrate and score on separate parts of their frames.
     Adapt(crate::commands::adapt::Args),

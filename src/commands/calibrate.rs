@@ -28,7 +28,8 @@ pub struct Args {
     /// The calibrated model file to write (replaced atomically if it exists).
     #[arg(short = 'o', long = "out", value_name = "OUT.safetensors")]
     pub output: PathBuf,
-    /// The share of valid pixels allowed to claim more free space than the truth, per band.
+    /// The share of valid pixels allowed to claim more free space than the truth (by more than
+    /// --tolerance; over all pixels, or in each band with --allocate per-band).
     #[arg(long, default_value_t = 0.05, value_name = "RATE")]
     pub alpha: f64,
     /// Lower edges of the bands of predicted distance, metres, from 0.
