@@ -302,6 +302,76 @@ impl LogAudit {
     }
 }
 
+/// What an audit says in words: summary lines, and a warning when the margins do not hold.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AuditReport {
+    pub lines: Vec<String>,
+    pub warning: Option<String>,
+}
+
+impl LogAudit {
+    /// The audit of `input` encoded with `model` in words, as `dce encode --audit` prints it:
+    /// the rates, and for a flagged log a warning naming the log, the bands and the command
+    /// to recalibrate with.
+    pub fn report(&self, input: &std::path::Path, model: &std::path::Path) -> AuditReport {
+        let a = self;
+        let pct = |v: f64| format!("{:.1} %", v * 100.0);
+        let mut lines = vec![format!(
+            "audit of {} against its exact collision images ({} frames): the reconstruction claims free space that is not \
+             there on {} of pixels by > 5 cm (95th percentile of frames {}), {} by > 0.5 m",
+            input.display(),
+            a.frames,
+            pct(a.reconstruction_over_5cm),
+            pct(a.reconstruction_over_5cm_p95),
+            pct(a.reconstruction_over_50cm)
+        )];
+        if let (Some(c), Some(alpha)) = (a.conservative_over_5cm, a.alpha) {
+            // One block has no spread to estimate a sampling error from.
+            let error = match a.conservative_standard_error.filter(|e| e.is_finite()) {
+                Some(e) => format!("+- {} over blocks of {BLOCK_FRAMES} frames; ", pct(e)),
+                None => String::new(),
+            };
+            lines.push(format!(
+                "audit: the conservative image over-claims on {} of pixels by > 5 cm ({error}95th \
+                 percentile of frames {}); the model promises at most {}",
+                pct(c),
+                pct(a.conservative_over_5cm_p95.unwrap_or(0.0)),
+                pct(alpha)
+            ));
+        }
+        let mut warning = None;
+        match &a.verdict {
+            Verdict::Exceeded { z, bands } => {
+                let bands: Vec<String> = bands
+                    .iter()
+                    .map(|&b| format!("{} ({})", a.band_name(b), pct(a.conservative_band_over_5cm[b])))
+                    .collect();
+                warning = Some(format!(
+                    "warning: {}: the margins of {} do not hold on this log: over-claim {} against alpha {}, {:.1} \
+                     standard errors above it{}. This log is unlike the calibration logs; recalibrate on logs like \
+                     it: dce calibrate {} LOGS_LIKE_THIS -o CALIBRATED.safetensors",
+                    input.display(),
+                    model.display(),
+                    pct(a.conservative_over_5cm.unwrap_or(0.0)),
+                    pct(a.alpha.unwrap_or(0.0)),
+                    z,
+                    if bands.is_empty() {
+                        String::new()
+                    } else {
+                        format!(", in bands {}", bands.join(", "))
+                    },
+                    model.display()
+                ));
+            }
+            Verdict::TooFewFrames { blocks } => lines.push(format!(
+                "audit: {blocks} block(s) of {BLOCK_FRAMES} frames are too few to judge whether the margins hold here"
+            )),
+            Verdict::Holds { .. } | Verdict::NoPromise => {}
+        }
+        AuditReport { lines, warning }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

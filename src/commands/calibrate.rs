@@ -10,8 +10,7 @@ use anyhow::Context as _;
 use super::{Context, Outcome};
 use crate::log::ReadArgs;
 use crate::model::calibration::{
-    self, Allocation, CalibrationReport, Inflate, MarginRule, Margins, Promise,
-    DEFAULT_BAND_EDGES_M,
+    self, Allocation, CalibrationReport, Inflate, Margins, Promise, DEFAULT_BAND_EDGES_M,
 };
 use crate::model::data::{DataOptions, TrainingSet};
 use crate::model::io::{self, Precision};
@@ -39,7 +38,7 @@ pub struct Args {
     /// before the margins (a square minimum filter), or `auto`: try 0, 1, 2, 4, 8 and 16 and
     /// keep the one whose calibrated output has the lowest MSE (margins from the even frames,
     /// scored on the odd ones).
-    #[arg(long, default_value = "auto", value_name = "PX|auto", value_parser = parse_inflate)]
+    #[arg(long, default_value = "auto", value_name = "PX|auto", value_parser = str::parse::<Inflate>)]
     pub inflate: Inflate,
     /// The promise is about claims more than this many metres above the truth (the
     /// over-claim dce scores and audits count).
@@ -49,13 +48,13 @@ pub struct Args {
     /// all pixels over-claim; each band's share chosen for the least squared error, so far,
     /// heavy-tailed bands take more of it and near ones less) or `per-band` (every band at
     /// most alpha).
-    #[arg(long, default_value = "global", value_name = "HOW", value_parser = parse_allocation)]
+    #[arg(long, default_value = "global", value_name = "HOW", value_parser = str::parse::<Allocation>)]
     pub allocate: Allocation,
     /// What the margins are taken from: `band` (one margin per band of the mean), `lower`
     /// (the lower-quantile head's image less a margin per band), `scaled` (the mean less a
     /// margin that scales with the head's gap to it), or `auto`: every rule the model can use
     /// (band alone without a head), the lowest MSE on the odd frames kept.
-    #[arg(long, default_value = "auto", value_name = "RULE", value_parser = parse_margins)]
+    #[arg(long, default_value = "auto", value_name = "RULE", value_parser = str::parse::<Margins>)]
     pub margins: Margins,
     /// Store the weights as float16 (half the size; computed in f32 when loaded).
     #[arg(long)]
@@ -65,34 +64,6 @@ pub struct Args {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
-}
-
-fn parse_allocation(s: &str) -> Result<Allocation, String> {
-    match s {
-        "global" => Ok(Allocation::Global),
-        "per-band" => Ok(Allocation::PerBand),
-        _ => Err(format!("{s:?}: need global or per-band")),
-    }
-}
-
-fn parse_margins(s: &str) -> Result<Margins, String> {
-    match s {
-        "auto" => Ok(Margins::Auto),
-        "band" => Ok(Margins::Rule(MarginRule::Band)),
-        "lower" => Ok(Margins::Rule(MarginRule::Lower)),
-        "scaled" => Ok(Margins::Rule(MarginRule::Scaled)),
-        _ => Err(format!("{s:?}: need band, lower, scaled or auto")),
-    }
-}
-
-fn parse_inflate(s: &str) -> Result<Inflate, String> {
-    match s {
-        "auto" => Ok(Inflate::Auto),
-        _ => s
-            .parse::<u32>()
-            .map(Inflate::Px)
-            .map_err(|_| format!("{s:?}: need a radius in pixels (0, 1, 2, ...) or auto")),
-    }
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -222,35 +193,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     if report.inflate_trials.is_empty() {
         ctx.say(format!("  {} rule, inflate {} px", c.rule, c.inflate_px));
     }
-    for (i, (&edge, (&margin, &pixels))) in c
-        .band_edges_m
-        .iter()
-        .zip(c.margins_m.iter().zip(&c.pixels))
-        .enumerate()
-    {
-        let level = c
-            .band_alpha
-            .as_ref()
-            .and_then(|l| l.get(i))
-            .map_or(String::new(), |a| {
-                format!(", over-claims {:.1} % of them", 100.0 * a)
-            });
-        let upper = c
-            .band_edges_m
-            .get(i + 1)
-            .map_or(format!("{} m", meta.limits.max_m), |e| format!("{e} m"));
-        ctx.say(match c.rule {
-            MarginRule::Scaled => format!(
-                "  predicted {edge}-{upper}: margin {margin:.3} x (mean - lower + {} m) ({pixels} pixels{level})",
-                c.scale_offset_m.unwrap_or(0.0)
-            ),
-            MarginRule::Lower => format!(
-                "  lower bound {edge}-{upper}: margin {margin:.3} m ({pixels} pixels{level})"
-            ),
-            MarginRule::Band => format!(
-                "  predicted {edge}-{upper}: margin {margin:.3} m ({pixels} pixels{level})"
-            ),
-        });
+    for line in c.describe_bands(meta.limits.max_m) {
+        ctx.say(format!("  {line}"));
     }
     if args.json {
         println!(

@@ -559,62 +559,11 @@ pub fn run_file(
 /// The audit in words: the rates reached and, when a calibrated model's promise does not hold
 /// on this log, which bands and what to run.
 fn say_audit(ctx: &Context, args: &Args, a: &crate::audit::LogAudit) {
-    use crate::audit::Verdict;
-    let pct = |v: f64| format!("{:.1} %", v * 100.0);
-    ctx.say(format!(
-        "audit of {} against its exact collision images ({} frames): the reconstruction claims free space that is not \
-         there on {} of pixels by > 5 cm (95th percentile of frames {}), {} by > 0.5 m",
-        args.input.display(),
-        a.frames,
-        pct(a.reconstruction_over_5cm),
-        pct(a.reconstruction_over_5cm_p95),
-        pct(a.reconstruction_over_50cm)
-    ));
-    if let (Some(c), Some(alpha)) = (a.conservative_over_5cm, a.alpha) {
-        // One block has no spread to estimate a sampling error from.
-        let error = match a.conservative_standard_error.filter(|e| e.is_finite()) {
-            Some(e) => format!(
-                "+- {} over blocks of {} frames; ",
-                pct(e),
-                crate::audit::BLOCK_FRAMES
-            ),
-            None => String::new(),
-        };
-        ctx.say(format!(
-            "audit: the conservative image over-claims on {} of pixels by > 5 cm ({error}95th \
-             percentile of frames {}); the model promises at most {}",
-            pct(c),
-            pct(a.conservative_over_5cm_p95.unwrap_or(0.0)),
-            pct(alpha)
-        ));
+    let report = a.report(&args.input, &args.model);
+    for line in report.lines {
+        ctx.say(line);
     }
-    match &a.verdict {
-        Verdict::Exceeded { z, bands } => {
-            let bands: Vec<String> = bands
-                .iter()
-                .map(|&b| format!("{} ({})", a.band_name(b), pct(a.conservative_band_over_5cm[b])))
-                .collect();
-            ctx.warn(format!(
-                "warning: {}: the margins of {} do not hold on this log: over-claim {} against alpha {}, {:.1} standard \
-                 errors above it{}. This log is unlike the calibration logs; recalibrate on logs like it: \
-                 dce calibrate {} LOGS_LIKE_THIS -o CALIBRATED.safetensors",
-                args.input.display(),
-                args.model.display(),
-                pct(a.conservative_over_5cm.unwrap_or(0.0)),
-                pct(a.alpha.unwrap_or(0.0)),
-                z,
-                if bands.is_empty() {
-                    String::new()
-                } else {
-                    format!(", in bands {}", bands.join(", "))
-                },
-                args.model.display()
-            ));
-        }
-        Verdict::TooFewFrames { blocks } => ctx.say(format!(
-            "audit: {blocks} block(s) of {} frames are too few to judge whether the margins hold here",
-            crate::audit::BLOCK_FRAMES
-        )),
-        Verdict::Holds { .. } | Verdict::NoPromise => {}
+    if let Some(w) = report.warning {
+        ctx.warn(w);
     }
 }

@@ -250,6 +250,38 @@ impl Calibration {
         }
     }
 
+    /// One line per band: its range (up to `max_range_m`), margin, calibration pixels and,
+    /// for a global allocation, the share of them the band was let over-claim.
+    pub fn describe_bands(&self, max_range_m: f32) -> Vec<String> {
+        let c = self;
+        (0..c.band_edges_m.len())
+            .map(|i| {
+                let (edge, margin, pixels) = (c.band_edges_m[i], c.margins_m[i], c.pixels[i]);
+                let level = c
+                    .band_alpha
+                    .as_ref()
+                    .and_then(|l| l.get(i))
+                    .map_or(String::new(), |a| format!(", over-claims {:.1} % of them", 100.0 * a));
+                let upper = c
+                    .band_edges_m
+                    .get(i + 1)
+                    .map_or(format!("{max_range_m} m"), |e| format!("{e} m"));
+                match c.rule {
+                    MarginRule::Scaled => format!(
+                        "predicted {edge}-{upper}: margin {margin:.3} x (mean - lower + {} m) ({pixels} pixels{level})",
+                        c.scale_offset_m.unwrap_or(0.0)
+                    ),
+                    MarginRule::Lower => format!(
+                        "lower bound {edge}-{upper}: margin {margin:.3} m ({pixels} pixels{level})"
+                    ),
+                    MarginRule::Band => format!(
+                        "predicted {edge}-{upper}: margin {margin:.3} m ({pixels} pixels{level})"
+                    ),
+                }
+            })
+            .collect()
+    }
+
     /// Checks a calibration read from a file.
     pub fn check(&self) -> std::result::Result<(), String> {
         let n = self.band_edges_m.len();
@@ -598,6 +630,43 @@ pub enum Margins {
     Auto,
     /// This rule.
     Rule(MarginRule),
+}
+
+impl std::str::FromStr for Inflate {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "auto" => Ok(Inflate::Auto),
+            _ => s
+                .parse::<u32>()
+                .map(Inflate::Px)
+                .map_err(|_| format!("{s:?}: need a radius in pixels (0, 1, 2, ...) or auto")),
+        }
+    }
+}
+
+impl std::str::FromStr for Margins {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "auto" => Ok(Margins::Auto),
+            "band" => Ok(Margins::Rule(MarginRule::Band)),
+            "lower" => Ok(Margins::Rule(MarginRule::Lower)),
+            "scaled" => Ok(Margins::Rule(MarginRule::Scaled)),
+            _ => Err(format!("{s:?}: need band, lower, scaled or auto")),
+        }
+    }
+}
+
+impl std::str::FromStr for Allocation {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "global" => Ok(Allocation::Global),
+            "per-band" => Ok(Allocation::PerBand),
+            _ => Err(format!("{s:?}: need global or per-band")),
+        }
+    }
 }
 
 /// Offsets, in metres, [`MarginRule::Scaled`] is tried with.
