@@ -146,10 +146,7 @@ impl Encoder {
             .model
             .decode_with_lower(std::slice::from_ref(&latent.mean))?
             .pop()
-            .unwrap_or(crate::model::Decoded {
-                reconstruction_m: Vec::new(),
-                lower_m: None,
-            });
+            .unwrap_or_default();
         let (w, _) = self.model.input_size();
         let conservative = calibration.conservative(
             &decoded.reconstruction_m,

@@ -130,74 +130,32 @@ impl Histogram {
 /// Every metadata record of an MCAP file (name -> map; a repeated name keeps the first), read
 /// through the summary's metadata index without decoding messages.
 pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, BTreeMap<String, String>>> {
-    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
-    use std::io::{Read, Seek, SeekFrom};
+    use crate::log::{read_indexed_metadata, read_summary, IndexedMetadata};
     let mut f = crate::storage::open(path).map_err(|e| Error::io(path, e))?;
     let len = f.len().map_err(|e| Error::io(path, e))?;
-    let mut reader =
-        SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
-    while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| Error::log(path, format!("reading the summary: {e}")))?;
-        match event {
-            SummaryReadEvent::ReadRequest(n) => {
-                let read = f.read(reader.insert(n)).map_err(|e| Error::io(path, e))?;
-                reader.notify_read(read);
-            }
-            SummaryReadEvent::SeekRequest(to) => {
-                let pos = f.seek(to).map_err(|e| Error::io(path, e))?;
-                reader.notify_seeked(pos);
-            }
-        }
-    }
-    let summary = reader
-        .finish()
+    let summary = read_summary(&mut f, len, path)?
+        .map_err(|e| Error::log(path, format!("reading the summary: {e}")))?
         .ok_or_else(|| Error::log(path, "no summary section (not a finished dce dataset)"))?;
     let mut out = BTreeMap::new();
     for index in &summary.metadata_indexes {
-        // A metadata record is small; refuse absurd index lengths rather than allocate them.
-        if index.length < 9
-            || index.length > (16 << 20)
-            || index.offset.saturating_add(index.length) > len
-        {
-            return Err(Error::log(
-                path,
-                format!("metadata index {:?}: bad offset/length", index.name),
-            ));
-        }
-        let mut buf = vec![0u8; index.length as usize];
-        f.seek(SeekFrom::Start(index.offset))
-            .and_then(|_| f.read_exact(&mut buf))
-            .map_err(|e| Error::io(path, e))?;
-        let body_len = u64::from_le_bytes([
-            buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8],
-        ]);
-        let body = buf
-            .get(9..)
-            .filter(|b| b.len() as u64 >= body_len)
-            .map(|b| &b[..body_len as usize])
-            .ok_or_else(|| {
-                Error::log(
-                    path,
-                    format!(
-                        "metadata {:?} at byte {}: truncated",
-                        index.name, index.offset
-                    ),
-                )
-            })?;
-        match mcap::parse_record(buf[0], body) {
-            Ok(mcap::records::Record::Metadata(m)) => {
+        let what = match read_indexed_metadata(&mut f, index, len, path)? {
+            IndexedMetadata::Record(m) => {
                 out.entry(m.name).or_insert(m.metadata);
+                continue;
             }
-            _ => {
-                return Err(Error::log(
-                    path,
-                    format!(
-                        "metadata {:?} at byte {}: not a metadata record",
-                        index.name, index.offset
-                    ),
-                ))
+            IndexedMetadata::BadBounds => {
+                format!("metadata index {:?}: bad offset/length", index.name)
             }
-        }
+            IndexedMetadata::Truncated => format!(
+                "metadata {:?} at byte {}: truncated",
+                index.name, index.offset
+            ),
+            IndexedMetadata::NotMetadata => format!(
+                "metadata {:?} at byte {}: not a metadata record",
+                index.name, index.offset
+            ),
+        };
+        return Err(Error::log(path, what));
     }
     Ok(out)
 }

@@ -208,59 +208,93 @@ pub fn summary_metadata(
     input: &Input,
     name: &str,
 ) -> Result<Option<std::collections::BTreeMap<String, String>>> {
-    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
-    use std::io::{Read, Seek, SeekFrom};
     if input.kind() != InputKind::Mcap {
         return Ok(None);
     }
     let path = input.path();
     let mut f = crate::storage::open_at(input.location()).map_err(|e| Error::io(path, e))?;
     let len = f.len().map_err(|e| Error::io(path, e))?;
+    let Ok(Some(summary)) = read_summary(&mut f, len, path)? else {
+        return Ok(None);
+    };
+    for index in summary.metadata_indexes.iter().filter(|i| i.name == name) {
+        if let IndexedMetadata::Record(m) = read_indexed_metadata(&mut f, index, len, path)? {
+            return Ok(Some(m.metadata));
+        }
+    }
+    Ok(None)
+}
+
+/// The summary section of an MCAP file of `len` bytes, read through `f` with the sans-io
+/// reader (it seeks to the summary and reads only that). The outer error is I/O; the inner
+/// one a summary that does not parse; `Ok(Ok(None))`: the file has no summary.
+pub(crate) fn read_summary<F: std::io::Read + std::io::Seek>(
+    f: &mut F,
+    len: u64,
+    path: &Path,
+) -> Result<std::result::Result<Option<mcap::Summary>, mcap::McapError>> {
+    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
     let mut reader =
         SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
     while let Some(event) = reader.next_event() {
-        let Ok(event) = event else { return Ok(None) };
         match event {
-            SummaryReadEvent::ReadRequest(n) => {
+            Err(e) => return Ok(Err(e)),
+            Ok(SummaryReadEvent::ReadRequest(n)) => {
                 let read = f.read(reader.insert(n)).map_err(|e| Error::io(path, e))?;
                 reader.notify_read(read);
             }
-            SummaryReadEvent::SeekRequest(to) => {
+            Ok(SummaryReadEvent::SeekRequest(to)) => {
                 let pos = f.seek(to).map_err(|e| Error::io(path, e))?;
                 reader.notify_seeked(pos);
             }
         }
     }
-    let Some(summary) = reader.finish() else {
-        return Ok(None);
-    };
-    for index in summary.metadata_indexes.iter().filter(|i| i.name == name) {
-        // A metadata record is small; refuse absurd index lengths rather than allocate them.
-        if index.length < 9
-            || index.length > (16 << 20)
-            || index.offset.saturating_add(index.length) > len
-        {
-            continue;
-        }
-        let mut buf = vec![0u8; index.length as usize];
-        f.seek(SeekFrom::Start(index.offset))
-            .and_then(|_| f.read_exact(&mut buf))
-            .map_err(|e| Error::io(path, e))?;
-        let body_len = u64::from_le_bytes([
-            buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8],
-        ]);
-        let Some(body) = buf
-            .get(9..)
-            .filter(|b| b.len() as u64 >= body_len)
-            .map(|b| &b[..body_len as usize])
-        else {
-            continue;
-        };
-        if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(buf[0], body) {
-            return Ok(Some(m.metadata));
-        }
+    Ok(Ok(reader.finish()))
+}
+
+/// What a summary's metadata index entry pointed at.
+pub(crate) enum IndexedMetadata {
+    Record(mcap::records::Metadata),
+    /// Offset and length outside the file, or absurd for a metadata record.
+    BadBounds,
+    /// The record is shorter than its own length says.
+    Truncated,
+    /// The bytes there are not a metadata record.
+    NotMetadata,
+}
+
+/// Reads the metadata record a summary's index entry points at in a file of `len` bytes.
+pub(crate) fn read_indexed_metadata<F: std::io::Read + std::io::Seek>(
+    f: &mut F,
+    index: &mcap::records::MetadataIndex,
+    len: u64,
+    path: &Path,
+) -> Result<IndexedMetadata> {
+    // A metadata record is small; refuse absurd index lengths rather than allocate them.
+    if index.length < 9
+        || index.length > (16 << 20)
+        || index.offset.saturating_add(index.length) > len
+    {
+        return Ok(IndexedMetadata::BadBounds);
     }
-    Ok(None)
+    let mut buf = vec![0u8; index.length as usize];
+    f.seek(std::io::SeekFrom::Start(index.offset))
+        .and_then(|_| f.read_exact(&mut buf))
+        .map_err(|e| Error::io(path, e))?;
+    let body_len = u64::from_le_bytes([
+        buf[1], buf[2], buf[3], buf[4], buf[5], buf[6], buf[7], buf[8],
+    ]);
+    let Some(body) = buf
+        .get(9..)
+        .filter(|b| b.len() as u64 >= body_len)
+        .map(|b| &b[..body_len as usize])
+    else {
+        return Ok(IndexedMetadata::Truncated);
+    };
+    Ok(match mcap::parse_record(buf[0], body) {
+        Ok(mcap::records::Record::Metadata(m)) => IndexedMetadata::Record(m),
+        _ => IndexedMetadata::NotMetadata,
+    })
 }
 
 /// A log opened for reading: an MCAP file or a bag. Reading passes are independent; the index

@@ -416,32 +416,31 @@ impl Calibrator {
                 truth_m.len()
             )));
         }
-        let nbins = self.bins[0].len();
         for (&p, &t) in predicted_m.iter().zip(truth_m) {
-            if !(t > 0.0 && t.is_finite() && p.is_finite()) {
-                continue;
+            if t > 0.0 && t.is_finite() && p.is_finite() {
+                self.count(p, p as f64 - t as f64);
             }
-            let band = band_index(&self.edges, p);
-            let r = (p as f64 - t as f64).clamp(-RESIDUAL_SPAN_M, RESIDUAL_SPAN_M);
-            let bin = (((r + RESIDUAL_SPAN_M) / BIN_M).ceil() as usize).min(nbins - 1);
-            self.bins[band][bin] += 1;
         }
         self.frames += 1;
         Ok(())
     }
 
+    /// One score into the histogram of the band of `band_value` (clamped to the span).
+    fn count(&mut self, band_value: f32, score: f64) {
+        let nbins = self.bins[0].len();
+        let band = band_index(&self.edges, band_value);
+        let r = score.clamp(-RESIDUAL_SPAN_M, RESIDUAL_SPAN_M);
+        let bin = (((r + RESIDUAL_SPAN_M) / BIN_M).ceil() as usize).min(nbins - 1);
+        self.bins[band][bin] += 1;
+    }
+
     /// Adds one frame's conformal scores, each in the band of its value (`band_values[i]`);
     /// non-finite entries are left out.
     fn add_scores(&mut self, band_values: &[f32], scores: &[f32]) {
-        let nbins = self.bins[0].len();
         for (&v, &r) in band_values.iter().zip(scores) {
-            if !(v.is_finite() && r.is_finite()) {
-                continue;
+            if v.is_finite() && r.is_finite() {
+                self.count(v, r as f64);
             }
-            let band = band_index(&self.edges, v);
-            let r = (r as f64).clamp(-RESIDUAL_SPAN_M, RESIDUAL_SPAN_M);
-            let bin = (((r + RESIDUAL_SPAN_M) / BIN_M).ceil() as usize).min(nbins - 1);
-            self.bins[band][bin] += 1;
         }
         self.frames += 1;
     }
@@ -793,35 +792,31 @@ where
         {
             let truth = crate::baselines::baseline_input(&truth, max);
             let (pred, lower) = (e.reconstruction_m, e.lower_m);
-            let mut inflated: Vec<(u32, Vec<f32>, Option<Vec<f32>>)> = Vec::new();
-            for (j, c) in candidates.iter().enumerate() {
-                if !inflated.iter().any(|(r, _, _)| *r == c.inflate_px) {
-                    let r = c.inflate_px as usize;
-                    inflated.push((
-                        c.inflate_px,
-                        self::inflate(&pred, width, r),
-                        lower.as_ref().map(|l| self::inflate(l, width, r)),
-                    ));
-                }
-                let (_, i, il) = inflated
+            // Each radius inflates the images once; its candidates (rules, offsets) share them.
+            for &r in &radii {
+                let i = self::inflate(&pred, width, r as usize);
+                let il = lower.as_ref().map(|l| self::inflate(l, width, r as usize));
+                for (j, c) in candidates
                     .iter()
-                    .find(|(r, _, _)| *r == c.inflate_px)
-                    .ok_or_else(|| Error::Model("calibration: inflated image missing".into()))?;
-                let (mut values, mut scores) =
-                    (Vec::with_capacity(i.len()), Vec::with_capacity(i.len()));
-                for (k, (&p, &t)) in i.iter().zip(&truth).enumerate() {
-                    if !(t > 0.0 && t.is_finite() && p.is_finite()) {
-                        continue;
+                    .enumerate()
+                    .filter(|(_, c)| c.inflate_px == r)
+                {
+                    let (mut values, mut scores) =
+                        (Vec::with_capacity(i.len()), Vec::with_capacity(i.len()));
+                    for (k, (&p, &t)) in i.iter().zip(&truth).enumerate() {
+                        if !(t > 0.0 && t.is_finite() && p.is_finite()) {
+                            continue;
+                        }
+                        let lo = il.as_ref().map_or(p, |l| l[k]);
+                        let (v, sc) = c.band_value_and_score(p, lo, t, tolerance);
+                        values.push(v);
+                        scores.push(sc);
                     }
-                    let lo = il.as_ref().map_or(p, |l| l[k]);
-                    let (v, sc) = c.band_value_and_score(p, lo, t, tolerance);
-                    values.push(v);
-                    scores.push(sc);
-                }
-                all[j].add_scores(&values, &scores);
-                if index.is_multiple_of(2) {
-                    if let Some(cal) = even.get_mut(j) {
-                        cal.add_scores(&values, &scores);
+                    all[j].add_scores(&values, &scores);
+                    if index.is_multiple_of(2) {
+                        if let Some(cal) = even.get_mut(j) {
+                            cal.add_scores(&values, &scores);
+                        }
                     }
                 }
             }

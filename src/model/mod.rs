@@ -335,17 +335,22 @@ impl Model {
         for batch in latents.chunks(INFERENCE_BATCH) {
             let (mean, lower) = self.net.decode_with_lower(&self.latent_tensor(batch)?)?;
             let mean = self.metres(&mean)?;
-            let mut lower = match lower {
-                Some(l) => self.metres(&l)?.into_iter().map(Some).collect(),
-                None => vec![None; mean.len()],
-            }
-            .into_iter();
+            let mut lower = self.lower_metres(lower, mean.len())?.into_iter();
             out.extend(mean.into_iter().map(|reconstruction_m| Decoded {
                 reconstruction_m,
                 lower_m: lower.next().flatten(),
             }));
         }
         Ok(out)
+    }
+
+    /// The lower-quantile head's images of a batch of `n` in metres, or `n` times `None`
+    /// without a head.
+    fn lower_metres(&self, logits: Option<Tensor>, n: usize) -> Result<Vec<Option<Vec<f32>>>> {
+        Ok(match logits {
+            Some(l) => self.metres(&l)?.into_iter().map(Some).collect(),
+            None => vec![None; n],
+        })
     }
 
     fn latent_tensor(&self, batch: &[Vec<f32>]) -> Result<Tensor> {
@@ -391,10 +396,7 @@ impl Model {
         let (m, lv) = self.net.encode(&x)?;
         let (mean_logits, lower_logits) = self.net.decode_with_lower(&m)?;
         let reconstruction_m = self.metres(&mean_logits)?.pop().unwrap_or_default();
-        let lower_m = match lower_logits {
-            Some(l) => self.metres(&l)?.pop(),
-            None => None,
-        };
+        let lower_m = self.lower_metres(lower_logits, 1)?.pop().flatten();
         let mean = m.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?;
         let log_variance = lv
             .to_device(&Device::Cpu)?
@@ -415,11 +417,7 @@ impl Model {
             let (m, lv) = self.net.encode(&self.input_tensor(batch)?)?;
             let (mean_logits, lower_logits) = self.net.decode_with_lower(&m)?;
             let recon = self.metres(&mean_logits)?;
-            let mut lower = match lower_logits {
-                Some(l) => self.metres(&l)?.into_iter().map(Some).collect(),
-                None => vec![None; recon.len()],
-            }
-            .into_iter();
+            let mut lower = self.lower_metres(lower_logits, recon.len())?.into_iter();
             let m = m.to_device(&Device::Cpu)?.to_vec2::<f32>()?;
             let lv = lv.to_device(&Device::Cpu)?.to_vec2::<f32>()?;
             for ((mean, log_variance), reconstruction_m) in m.into_iter().zip(lv).zip(recon) {
@@ -437,7 +435,7 @@ impl Model {
 
 /// One latent through the decoder: the mean and, where the model has one, the lower-quantile
 /// head's image (metres at the input size, row-major).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct Decoded {
     pub reconstruction_m: Vec<f32>,
     pub lower_m: Option<Vec<f32>>,

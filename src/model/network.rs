@@ -22,6 +22,8 @@ pub struct Network {
     /// Where set, the encoder's log-variance is bounded softly to (-b, b) as `b * tanh(x / b)`
     /// (a model trained that way records it: `dce.logvar_bound`).
     logvar_bound: Option<f64>,
+    /// Whether `params` holds a lower-quantile head (checked whole in [`Network::new`]).
+    lower_head: bool,
 }
 
 /// What the training loss weighs, besides the network's outputs.
@@ -119,6 +121,7 @@ impl Network {
             arch,
             params: checked,
             logvar_bound: None,
+            lower_head: present > 0,
         })
     }
 
@@ -175,10 +178,7 @@ impl Network {
 
     /// Whether the network has a lower-quantile head ([`Network::decode_with_lower`]).
     pub fn has_lower_head(&self) -> bool {
-        self.arch
-            .lower_head_parameters()
-            .iter()
-            .all(|s| self.params.contains_key(&s.name))
+        self.lower_head
     }
 
     fn param(&self, name: &str) -> Result<&Tensor> {
