@@ -445,9 +445,8 @@ fn concatenate(out: &Path, parts: &[&Path]) {
 fn the_online_margin_keeps_the_long_run_rate_near_alpha_when_the_scenes_change() {
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n);
-    // The log flies 48 indoor frames, then 48 in a forest.
-    // Per band, any excess: the margins the online mode was measured from (docs/models.md).
-    let shipped = calibrated_on_indoor(dir.path(), &["--allocate", "per-band", "--tolerance", "0"]);
+    // The log flies 48 indoor frames, then 48 in a forest; the margins keep the default promise.
+    let shipped = calibrated_on_indoor(dir.path(), &[]);
     let a = synth_raw(dir.path(), "a", "indoor", "2", "48");
     let b = synth_raw(dir.path(), "b", "forest", "3", "48");
     concatenate(&p("changing-raw.mcap"), &[&a, &b]);
@@ -478,7 +477,8 @@ fn the_online_margin_keeps_the_long_run_rate_near_alpha_when_the_scenes_change()
         assert_eq!(code, 0, "{err}");
         serde_json::from_str::<serde_json::Value>(&stdout).unwrap()
     };
-    // Measured with these seeds: 15 % with the fixed margins, 10.4 % online (alpha 10 %).
+    // Measured with these seeds (alpha 10 %): 17.3 % with the fixed margins; online at 1, 2, 3,
+    // 5, 8 m per unit: 11.2, 10.7, 10.5, 10.3, 10.2 %.
     let fixed = run(&[]);
     let fixed_rate = fixed["audit"]["conservative_over_5cm"].as_f64().unwrap();
     assert!(fixed_rate > 0.12, "{}", fixed["audit"]);
@@ -490,7 +490,7 @@ fn the_online_margin_keeps_the_long_run_rate_near_alpha_when_the_scenes_change()
         online["online_margin"]
     );
     assert_eq!(online["online_margin"]["updates"], 96);
-    // Every record says the offset its frame used; the first batch of 16 frames uses none.
+    // Every record says the offset its frame used; the first frame uses none.
     let msgs = messages(&p("out.mcap"));
     let offsets: Vec<f64> = msgs["/camera/depth/image_raw/audit"]
         .iter()
@@ -502,11 +502,10 @@ fn the_online_margin_keeps_the_long_run_rate_near_alpha_when_the_scenes_change()
         .collect();
     assert_eq!(offsets.len(), 96);
     assert_eq!(offsets[0], 0.0);
-    // The offset moves between batches of frames only, and does move.
-    for batch in offsets.chunks(16) {
-        assert!(batch.iter().all(|o| *o == batch[0]), "{offsets:?}");
-    }
-    assert!(offsets.iter().any(|o| *o != 0.0));
+    // It moves after every frame (by rate x (over-claim - alpha), never exactly 0 here) and
+    // so follows the shift at once: it ends above where it stood in the indoor half.
+    assert!(offsets.windows(2).all(|w| w[0] != w[1]), "{offsets:?}");
+    assert!(offsets[95] > offsets[47], "{offsets:?}");
     // The same run again gives the same bytes (updates in log order, not in finishing order).
     let first = std::fs::read(p("out.mcap")).unwrap();
     run(&["--adaptive"]);

@@ -46,10 +46,10 @@ pub struct Args {
     #[arg(long, conflicts_with = "no_recon")]
     pub audit: bool,
     /// With --conservative: follow the stream's shift with an online margin (adaptive conformal
-    /// inference): after each batch of frames the margin offset moves by RATE metres times each
-    /// frame's audited over-claim minus alpha, so the long-run rate stays near alpha. Implies
-    /// --audit.
-    #[arg(long, value_name = "RATE_M", requires = "conservative", num_args = 0..=1, default_missing_value = "1")]
+    /// inference): after each frame the margin offset moves by RATE metres times its audited
+    /// over-claim minus alpha, so the long-run rate stays near alpha. Frames are then taken one
+    /// at a time, as a robot would. Implies --audit.
+    #[arg(long, value_name = "RATE_M", requires = "conservative", num_args = 0..=1, default_missing_value = "3")]
     pub adaptive: Option<f64>,
     /// Encode on the CPU even when dce was built with CUDA and a GPU is there.
     #[arg(long)]
@@ -238,8 +238,8 @@ pub fn run_file(
     // (log time, topic, audit) of every frame, in whatever order the workers finish.
     let audits: std::sync::Mutex<Vec<(u64, String, crate::audit::FrameAudit)>> =
         std::sync::Mutex::new(Vec::new());
-    // The online margin: read by every frame of a batch, updated after it in log order from
-    // the batch's audits (`pending`).
+    // The online margin: read by a frame, updated from its audit (`pending`) before the next
+    // frame is transformed (batches of one frame).
     let online = match (args.adaptive, &calibration) {
         (Some(rate), Some(c)) => Some(std::sync::Mutex::new(crate::audit::OnlineMargin::new(
             c.alpha,
@@ -473,7 +473,15 @@ pub fn run_file(
         &opts,
         &metadata,
         &transform,
-        &after_batch,
+        // The online margin follows every frame; fixed margins leave frames in parallel batches.
+        rewrite::Batches {
+            frames: if online.is_some() {
+                1
+            } else {
+                rewrite::BATCH_FRAMES
+            },
+            after: &after_batch,
+        },
         &progress,
     )
     .with_context(|| encoding(args))?;

@@ -57,22 +57,36 @@ pub fn rewrite(
         &output,
         opts,
         metadata,
-        Some((transform, &|| {})),
+        Some((
+            transform,
+            Batches {
+                frames: BATCH_FRAMES,
+                after: &|| {},
+            },
+        )),
         progress,
     )
 }
 
-/// [`rewrite`] of a log opened already to an output checked against it, calling `after_batch`
-/// once the frames of each batch are transformed and before the next batch's are: a transform
-/// whose state follows the log (an online margin) reads it per batch and updates it here, in
-/// log order, so the output does not depend on which worker finished first.
+/// How a rewrite hands frames to its transform: in batches of at most `frames` frames (at
+/// least 1), calling `after` once the frames of each batch are transformed and before the next
+/// batch's are. A transform whose state follows the log (an online margin) reads it per batch
+/// and updates it in `after`, in log order, so the output does not depend on which worker
+/// finished first; batches of one frame make that state follow every frame, as a robot's would.
+#[derive(Clone, Copy)]
+pub struct Batches<'a> {
+    pub frames: usize,
+    pub after: &'a (dyn Fn() + Sync),
+}
+
+/// [`rewrite`] of a log opened already to an output checked against it, in `batches`.
 pub fn rewrite_in_batches(
     log: &Log,
     output: &Output,
     opts: &ReadOptions,
     metadata: &[(String, BTreeMap<String, String>)],
     transform: Transform<'_>,
-    after_batch: &(dyn Fn() + Sync),
+    batches: Batches<'_>,
     progress: &indicatif::ProgressBar,
 ) -> Result<RewriteSummary> {
     run(
@@ -80,7 +94,7 @@ pub fn rewrite_in_batches(
         output,
         opts,
         metadata,
-        Some((transform, after_batch)),
+        Some((transform, batches)),
         progress,
     )
 }
@@ -220,12 +234,12 @@ fn run(
     out_at: &Output,
     opts: &ReadOptions,
     metadata: &[(String, BTreeMap<String, String>)],
-    transform: Option<(Transform<'_>, &(dyn Fn() + Sync))>,
+    transform: Option<(Transform<'_>, Batches<'_>)>,
     progress: &indicatif::ProgressBar,
 ) -> Result<RewriteSummary> {
-    let (transform, after_batch) = match transform {
-        Some((t, after)) => (Some(t), Some(after)),
-        None => (None, None),
+    let (transform, max_frames, after_batch) = match transform {
+        Some((t, b)) => (Some(t), b.frames.max(1), Some(b.after)),
+        None => (None, BATCH_FRAMES, None),
     };
     let (input, output) = (log.path(), out_at.path());
     let scan = log.scan(opts.recover)?;
@@ -338,7 +352,7 @@ fn run(
                         }
                         _ => batch.push(Item::Copy(rec)),
                     }
-                    if batch_frames >= BATCH_FRAMES || batch_bytes >= BATCH_BYTES {
+                    if batch_frames >= max_frames || batch_bytes >= BATCH_BYTES {
                         if !send(std::mem::take(&mut batch))? {
                             return Ok(());
                         }
