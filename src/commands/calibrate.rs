@@ -28,7 +28,8 @@ pub struct Args {
     #[arg(short = 'o', long = "out", value_name = "OUT.safetensors")]
     pub output: PathBuf,
     /// The share of valid pixels allowed to claim more free space than the truth (by more than
-    /// --tolerance; over all pixels, or in each band with --allocate per-band).
+    /// --tolerance; of a new frame's pixels in expectation, or in each band with --allocate
+    /// per-band).
     #[arg(long, default_value_t = 0.05, value_name = "RATE")]
     pub alpha: f64,
     /// Lower edges of the bands of predicted distance, metres, from 0.
@@ -44,10 +45,10 @@ pub struct Args {
     /// over-claim dce scores and audits count).
     #[arg(long, default_value_t = 0.05, value_name = "M")]
     pub tolerance: f32,
-    /// How alpha is shared among the bands of predicted distance: `global` (at most alpha of
-    /// all pixels over-claim; each band's share chosen for the least squared error, so far,
-    /// heavy-tailed bands take more of it and near ones less) or `per-band` (every band at
-    /// most alpha).
+    /// How alpha is shared among the bands of predicted distance: `global` (at most alpha of a
+    /// frame's pixels over-claim, by conformal risk control over frames; each band's share
+    /// chosen for the least squared error, so far, heavy-tailed bands take more of it and near
+    /// ones less) or `per-band` (every band at most alpha of its pixels).
     #[arg(long, default_value = "global", value_name = "HOW", value_parser = str::parse::<Allocation>)]
     pub allocate: Allocation,
     /// What the margins are taken from: `band` (one margin per band of the mean), `lower`

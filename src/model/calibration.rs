@@ -75,8 +75,9 @@ pub enum Allocation {
     /// wide margins on every pixel.
     #[default]
     PerBand,
-    /// At most alpha of all valid pixels over-claim, each band's share chosen to make the
-    /// conservative image's squared error least (a Lagrangian over the bands' margins): the
+    /// At most alpha of a new frame's valid pixels over-claim in expectation (conformal risk
+    /// control over frames, [`Calibrator::finish_promise`]), each band's share chosen to make
+    /// the conservative image's squared error least (a Lagrangian over the bands' margins): the
     /// budget goes where a margin is expensive (far, heavy-tailed bands), and the near bands,
     /// whose margins are cheap, keep to a rate well under alpha.
     Global,
@@ -380,6 +381,10 @@ pub fn inflate(values_m: &[f32], width: usize, radius: usize) -> Vec<f32> {
 pub struct Calibrator {
     edges: Vec<f32>,
     bins: Vec<Vec<u64>>,
+    /// The same histograms with each pixel weighted by 1 / (its frame's counted pixels): a
+    /// bin's weight is how many frames' worth of pixels it holds, so the weight above a margin
+    /// is the sum over frames of each frame's share above it.
+    frame_weights: Vec<Vec<f64>>,
     frames: u64,
 }
 
@@ -402,6 +407,7 @@ impl Calibrator {
         Ok(Calibrator {
             edges: band_edges_m.to_vec(),
             bins: vec![vec![0; nbins]; band_edges_m.len()],
+            frame_weights: vec![vec![0.0; nbins]; band_edges_m.len()],
             frames: 0,
         })
     }
@@ -416,30 +422,40 @@ impl Calibrator {
                 truth_m.len()
             )));
         }
+        let valid = |(&p, &t): (&f32, &f32)| t > 0.0 && t.is_finite() && p.is_finite();
+        let n = predicted_m
+            .iter()
+            .zip(truth_m)
+            .filter(|&x| valid(x))
+            .count();
         for (&p, &t) in predicted_m.iter().zip(truth_m) {
-            if t > 0.0 && t.is_finite() && p.is_finite() {
-                self.count(p, p as f64 - t as f64);
+            if valid((&p, &t)) {
+                self.count(p, p as f64 - t as f64, 1.0 / n as f64);
             }
         }
         self.frames += 1;
         Ok(())
     }
 
-    /// One score into the histogram of the band of `band_value` (clamped to the span).
-    fn count(&mut self, band_value: f32, score: f64) {
+    /// One score into the histogram of the band of `band_value` (clamped to the span), with
+    /// its frame's weight.
+    fn count(&mut self, band_value: f32, score: f64, frame_weight: f64) {
         let nbins = self.bins[0].len();
         let band = band_index(&self.edges, band_value);
         let r = score.clamp(-RESIDUAL_SPAN_M, RESIDUAL_SPAN_M);
         let bin = (((r + RESIDUAL_SPAN_M) / BIN_M).ceil() as usize).min(nbins - 1);
         self.bins[band][bin] += 1;
+        self.frame_weights[band][bin] += frame_weight;
     }
 
     /// Adds one frame's conformal scores, each in the band of its value (`band_values[i]`);
     /// non-finite entries are left out.
     fn add_scores(&mut self, band_values: &[f32], scores: &[f32]) {
+        let valid = |(&v, &r): (&f32, &f32)| v.is_finite() && r.is_finite();
+        let n = band_values.iter().zip(scores).filter(|&x| valid(x)).count();
         for (&v, &r) in band_values.iter().zip(scores) {
-            if v.is_finite() && r.is_finite() {
-                self.count(v, r as f64);
+            if valid((&v, &r)) {
+                self.count(v, r as f64, 1.0 / n as f64);
             }
         }
         self.frames += 1;
@@ -504,12 +520,17 @@ impl Calibrator {
 
     /// The margins of `promise`: [`Calibrator::finish`] per band, or with
     /// [`Allocation::Global`] the margins that make the summed squared error of the
-    /// conservative scores least while at most alpha of all pixels stay above their margin.
+    /// conservative scores least while a new frame's expected share of pixels above their
+    /// margin is at most alpha.
     ///
+    /// The promise is over frames, not pixels: the pixels of a frame are far from
+    /// exchangeable (one missed wall is thousands of them), frames of a log more nearly so.
+    /// Each frame's loss is its share of pixels above their margin (at most 1), and conformal
+    /// risk control (Angelopoulos et al. 2022) bounds a new exchangeable frame's expected loss
+    /// by alpha when the calibration frames' losses sum to alpha * (frames + 1) - 1 or less.
     /// For a Lagrange multiplier mu each band takes, among the upper edges of its bins (and
-    /// 0), the margin m minimising sum (score - m)^2 + mu * #(score > m); the pixels above
-    /// their margin fall as mu grows, and mu is the smallest (by bisection) that brings them to
-    /// alpha * (pixels + 1) - 1 or fewer, the split-conformal count.
+    /// 0), the margin m minimising sum (score - m)^2 + mu * (frames' worth of pixels above m);
+    /// the loss falls as mu grows, and mu is the smallest (by bisection) that meets the bound.
     pub fn finish_promise(&self, promise: Promise, data: &str) -> Result<Calibration> {
         let mut c = self.finish(promise.alpha, data)?;
         c.tolerance_m = promise.tolerance_m;
@@ -517,8 +538,7 @@ impl Calibrator {
         if promise.allocation == Allocation::PerBand {
             return Ok(c);
         }
-        let total: u64 = self.bins.iter().map(|b| b.iter().sum::<u64>()).sum();
-        let allowed = promise.alpha * (total + 1) as f64 - 1.0;
+        let allowed = promise.alpha * (self.frames + 1) as f64 - 1.0;
         let value = |i: usize| i as f64 * BIN_M - RESIDUAL_SPAN_M;
         // Per band: totals of count, score and score^2 (each bin at its upper edge).
         let sums: Vec<(f64, f64, f64)> = self
@@ -533,32 +553,39 @@ impl Calibrator {
                     })
             })
             .collect();
-        let choose = |mu: f64| -> (Vec<f64>, Vec<u64>) {
+        // Per band: the margin, the pixels above it and their frames' worth.
+        let choose = |mu: f64| -> (Vec<f64>, Vec<u64>, f64) {
             let mut margins = Vec::with_capacity(self.bins.len());
             let mut over = Vec::with_capacity(self.bins.len());
-            for (b, &(n, s, s2)) in self.bins.iter().zip(&sums) {
-                // From the top bin down: `above` pixels lie above the margin being tried. The
-                // top bin holds every score beyond the span, so no finite margin covers it.
-                let (mut best, mut best_m, mut best_over) = (f64::INFINITY, 0.0, 0u64);
+            let mut loss = 0.0;
+            for ((b, w), &(n, s, s2)) in self.bins.iter().zip(&self.frame_weights).zip(&sums) {
+                // From the top bin down: `above` pixels (`above_w` frames' worth) lie above the
+                // margin being tried. The top bin holds every score beyond the span, so no
+                // finite margin covers it.
+                let (mut best, mut best_m, mut best_over, mut best_w) =
+                    (f64::INFINITY, 0.0, 0u64, 0.0);
                 let last = b.len() - 1;
-                let mut above = b[last];
+                let (mut above, mut above_w) = (b[last], w[last]);
                 for i in (0..last).rev() {
                     let m = value(i);
                     if m < 0.0 {
                         break;
                     }
-                    let cost = s2 - 2.0 * m * s + m * m * n + mu * above as f64;
+                    let cost = s2 - 2.0 * m * s + m * m * n + mu * above_w;
                     if cost < best {
-                        (best, best_m, best_over) = (cost, m, above);
+                        (best, best_m, best_over, best_w) = (cost, m, above, above_w);
                     }
                     above += b[i];
+                    above_w += w[i];
                 }
                 margins.push(best_m);
                 over.push(best_over);
+                loss += best_w;
             }
-            (margins, over)
+            (margins, over, loss)
         };
-        let fits = |mu: f64| choose(mu).1.iter().sum::<u64>() as f64 <= allowed.max(0.0);
+        // The weights are sums of 1/n: allow their rounding, never a whole pixel's share.
+        let fits = |mu: f64| choose(mu).2 <= allowed.max(0.0) + 1e-9;
         let (mut lo, mut hi) = (0.0f64, 1.0f64);
         while !fits(hi) && hi < 1e12 {
             (lo, hi) = (hi, hi * 4.0);
@@ -577,7 +604,7 @@ impl Calibrator {
             // band at alpha), with margins that clear the whole range where they must.
             return Ok(c);
         }
-        let (margins, over) = choose(hi);
+        let (margins, over, _) = choose(hi);
         c.margins_m = margins.iter().map(|&m| m.max(0.0) as f32).collect();
         c.band_alpha = Some(
             over.iter()
@@ -1164,7 +1191,10 @@ mod tests {
         };
         let (p, t) = draw(40_000);
         let mut cal = Calibrator::new(&[0.0, 5.0]).unwrap();
-        cal.add(&p, &t).unwrap();
+        // 100 frames of 400 pixels: the promise is over frames.
+        for (pf, tf) in p.chunks(400).zip(t.chunks(400)) {
+            cal.add(pf, tf).unwrap();
+        }
         let (p2, t2) = draw(40_000);
         let run = |allocation| {
             let promise = Promise {
@@ -1222,6 +1252,59 @@ mod tests {
         for (a, b) in per_band.margins_m.iter().zip(&with_tol.margins_m) {
             assert!((a - b - 0.05).abs() < 0.002, "{a} vs {b}");
         }
+    }
+
+    #[test]
+    fn the_global_promise_holds_for_the_mean_frame_not_only_the_pooled_pixels() {
+        // Half the frames are close-ups: 50 valid pixels, a third of them 0-2 m over. The
+        // other half: 5,000 valid pixels within 5 cm. Pooled over pixels the close-ups are 1 %
+        // of the data; a robot meets them every other frame.
+        let mut rng = crate::model::rng::Rng::derive(7, "frames", &[]);
+        let mut frame = |i: usize| {
+            let close = i % 2 == 0;
+            let n = if close { 50 } else { 5000 };
+            let (mut p, mut t) = (Vec::with_capacity(n), Vec::with_capacity(n));
+            for _ in 0..n {
+                let truth = if close { 1.0 } else { 4.0 };
+                let r = if close && rng.uniform() < 1.0 / 3.0 {
+                    rng.uniform() * 2.0
+                } else {
+                    rng.uniform() * 0.1 - 0.05
+                };
+                t.push(truth as f32);
+                p.push((truth + r) as f32);
+            }
+            (p, t)
+        };
+        let mut cal = Calibrator::new(&[0.0, 2.0]).unwrap();
+        for i in 0..200 {
+            let (p, t) = frame(i);
+            cal.add(&p, &t).unwrap();
+        }
+        let promise = Promise {
+            alpha: 0.1,
+            tolerance_m: 0.0,
+            allocation: Allocation::Global,
+        };
+        let c = cal.finish_promise(promise, "x").unwrap();
+        let (mut frame_mean, mut over, mut pixels) = (0.0, 0usize, 0usize);
+        for i in 1000..1400 {
+            let (p, t) = frame(i);
+            let out = c.conservative(&p, None, p.len()).unwrap();
+            let o = out.iter().zip(&t).filter(|(&s, &t)| s > t).count();
+            frame_mean += o as f64 / t.len() as f64 / 400.0;
+            (over, pixels) = (over + o, pixels + t.len());
+        }
+        assert!(frame_mean <= 0.1 + 0.01, "mean frame {frame_mean}");
+        // The close-up band spends the budget; pooled over pixels the rate is far below alpha.
+        assert!(
+            (over as f64 / pixels as f64) < 0.02,
+            "pooled {over}/{pixels}"
+        );
+        assert!(
+            frame_mean > 0.06,
+            "mean frame {frame_mean}: the budget is used"
+        );
     }
 
     #[test]
