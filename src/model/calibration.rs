@@ -1261,7 +1261,7 @@ mod tests {
         // of the data; a robot meets them every other frame.
         let mut rng = crate::model::rng::Rng::derive(7, "frames", &[]);
         let mut frame = |i: usize| {
-            let close = i % 2 == 0;
+            let close = i.is_multiple_of(2);
             let n = if close { 50 } else { 5000 };
             let (mut p, mut t) = (Vec::with_capacity(n), Vec::with_capacity(n));
             for _ in 0..n {
