@@ -422,43 +422,41 @@ impl Calibrator {
                 truth_m.len()
             )));
         }
-        let valid = |(&p, &t): (&f32, &f32)| t > 0.0 && t.is_finite() && p.is_finite();
-        let n = predicted_m
-            .iter()
-            .zip(truth_m)
-            .filter(|&x| valid(x))
-            .count();
-        for (&p, &t) in predicted_m.iter().zip(truth_m) {
-            if valid((&p, &t)) {
-                self.count(p, p as f64 - t as f64, 1.0 / n as f64);
-            }
-        }
-        self.frames += 1;
+        self.add_frame(
+            predicted_m
+                .iter()
+                .zip(truth_m)
+                .filter(|(p, t)| **t > 0.0 && t.is_finite() && p.is_finite())
+                .map(|(&p, &t)| (p, p as f64 - t as f64)),
+        );
         Ok(())
     }
 
-    /// One score into the histogram of the band of `band_value` (clamped to the span), with
-    /// its frame's weight.
-    fn count(&mut self, band_value: f32, score: f64, frame_weight: f64) {
+    /// One frame's (band value, score) pairs, valid ones only: each is counted with the
+    /// frame's weight, 1 / (the frame's pairs).
+    fn add_frame(&mut self, pairs: impl Iterator<Item = (f32, f64)> + Clone) {
+        let frame_weight = 1.0 / pairs.clone().count() as f64;
         let nbins = self.bins[0].len();
-        let band = band_index(&self.edges, band_value);
-        let r = score.clamp(-RESIDUAL_SPAN_M, RESIDUAL_SPAN_M);
-        let bin = (((r + RESIDUAL_SPAN_M) / BIN_M).ceil() as usize).min(nbins - 1);
-        self.bins[band][bin] += 1;
-        self.frame_weights[band][bin] += frame_weight;
+        for (band_value, score) in pairs {
+            let band = band_index(&self.edges, band_value);
+            let r = score.clamp(-RESIDUAL_SPAN_M, RESIDUAL_SPAN_M);
+            let bin = (((r + RESIDUAL_SPAN_M) / BIN_M).ceil() as usize).min(nbins - 1);
+            self.bins[band][bin] += 1;
+            self.frame_weights[band][bin] += frame_weight;
+        }
+        self.frames += 1;
     }
 
     /// Adds one frame's conformal scores, each in the band of its value (`band_values[i]`);
     /// non-finite entries are left out.
     fn add_scores(&mut self, band_values: &[f32], scores: &[f32]) {
-        let valid = |(&v, &r): (&f32, &f32)| v.is_finite() && r.is_finite();
-        let n = band_values.iter().zip(scores).filter(|&x| valid(x)).count();
-        for (&v, &r) in band_values.iter().zip(scores) {
-            if valid((&v, &r)) {
-                self.count(v, r as f64, 1.0 / n as f64);
-            }
-        }
-        self.frames += 1;
+        self.add_frame(
+            band_values
+                .iter()
+                .zip(scores)
+                .filter(|(v, r)| v.is_finite() && r.is_finite())
+                .map(|(&v, &r)| (v, r as f64)),
+        );
     }
 
     /// Valid pixels added so far.
