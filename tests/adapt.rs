@@ -98,6 +98,74 @@ fn adapt_fine_tunes_calibrates_and_scores_on_separate_parts() {
 }
 
 #[test]
+fn adapt_without_fine_tune_calibrates_on_one_part_and_scores_on_the_other() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    write_log(&p("a.mcap"), 0, 60, 64, 48, true);
+    write_untrained_64x48(&p("m.safetensors"), ModelKind::Dce);
+    let (code, stdout, err) = dce(&[
+        "adapt",
+        s(&p("m.safetensors")),
+        s(&p("a.mcap")),
+        "-o",
+        s(&p("cal.safetensors")),
+        "--time-budget",
+        "0",
+        "--calibration-fraction",
+        "0.5",
+        "--test-fraction",
+        "0.5",
+        "--alpha",
+        "0.1",
+        "--json",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert!(summary["training"].is_null(), "{summary}");
+    let prov = &summary["provenance"];
+    let part = |k: &str| prov["frames"][k].as_u64().unwrap();
+    assert_eq!(part("fine_tune"), 0);
+    assert_eq!(part("calibration") + part("test"), 60);
+    assert!(part("calibration") > 15 && part("test") > 15, "{prov}");
+    // The same weights on the same test frames: the raw scores agree; the margins keep alpha.
+    assert_eq!(prov["before"]["raw"], prov["after"]["raw"]);
+    let safe = prov["after"]["conservative"]["over_claim"]
+        .as_f64()
+        .unwrap();
+    assert!(safe <= prov["after"]["raw"]["over_claim"].as_f64().unwrap());
+    let (from, to) = (
+        io::read(&p("m.safetensors")).unwrap(),
+        io::read(&p("cal.safetensors")).unwrap(),
+    );
+    assert_eq!(from.tensors.len(), to.tensors.len());
+    for (name, t) in &from.tensors {
+        let diff = (t - &to.tensors[name]).unwrap().abs().unwrap();
+        let max: f32 = diff
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert_eq!(max, 0.0, "{name}");
+    }
+    assert_eq!(to.meta.calibration.as_ref().unwrap().alpha, 0.1);
+    // Not trained on the log, so `dce calibrate` may take it again.
+    let sha = format!("{:x}", Sha256::digest(std::fs::read(p("a.mcap")).unwrap()));
+    assert!(!to
+        .header
+        .get(io::TRAINING_LOGS_KEY)
+        .is_some_and(|l| l.contains(&sha)));
+    let mut left: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["a.mcap", "cal.safetensors", "m.safetensors"]);
+}
+
+#[test]
 fn adapt_refuses_what_it_cannot_do_clearly() {
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n);
@@ -144,6 +212,16 @@ fn adapt_refuses_what_it_cannot_do_clearly() {
         e.contains("--resume") && e.contains("out.finetune.checkpoint.safetensors"),
         "{e}"
     );
+    let e = run(&[
+        s(&p("m.safetensors")),
+        s(&p("a.mcap")),
+        "-o",
+        &out,
+        "--resume",
+        "--time-budget",
+        "0",
+    ]);
+    assert!(e.contains("no fine-tune to continue"), "{e}");
     // 20 frames hold about 4 calibration frames: alpha 1 % needs 99.
     let e = run(&[
         s(&p("m.safetensors")),

@@ -6,7 +6,8 @@
 //! fine-tuned on the first part for the time budget (`dce train --init`), calibrated on the
 //! second (`dce calibrate`), and scored on the test part again; the adapted model is written
 //! with its provenance (`dce.adapt`: the logs' SHA-256s, the parts, both scores). An
-//! interrupted run continues with `--resume`.
+//! interrupted run continues with `--resume`. With `--time-budget 0` MODEL's own weights are
+//! calibrated on one part and scored on the other: margins fitted to the robot's scenes.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -19,9 +20,9 @@ use super::{Context, Outcome};
 use crate::metrics::ErrorSummary;
 use crate::model::adapt::{part_of, score, Part, PartCounts, Provenance};
 use crate::model::calibration::{self, Inflate, DEFAULT_BAND_EDGES_M};
-use crate::model::data::{content_id_hex, DataOptions, Split, TrainingSet};
+use crate::model::data::{content_id_hex, DataOptions, TrainingSet};
 use crate::model::io::{self, Precision};
-use crate::model::train::parse_duration_s;
+use crate::model::train::parse_budget_s;
 use crate::model::{Model, ModelKind};
 
 /// Header key of an adapted model's provenance (JSON, [`Provenance`]).
@@ -38,8 +39,9 @@ pub struct Args {
     /// The adapted model to write (replaced atomically if it exists).
     #[arg(short = 'o', long = "out", value_name = "ADAPTED.safetensors")]
     pub output: PathBuf,
-    /// Fine-tuning time (`90s`, `10m`, `1h`).
-    #[arg(long, value_name = "DURATION", value_parser = parse_duration_s, default_value = "10m")]
+    /// Fine-tuning time (`90s`, `10m`, `1h`), or `0`: no fine-tune, only margins calibrated on
+    /// part of the logs and scored on the rest (the fractions may then sum to 1).
+    #[arg(long, value_name = "DURATION", value_parser = parse_budget_s, default_value = "10m")]
     pub time_budget: f64,
     /// Share of the frames held out to calibrate the adapted model's margins.
     #[arg(long, value_name = "F", default_value_t = 0.2)]
@@ -77,7 +79,10 @@ struct Summary<'a> {
     output_id: String,
     provenance: &'a Provenance,
     alpha: f64,
-    training: &'a TrainSummary,
+    /// The margins and what was tried for them, as `dce calibrate --json` gives them.
+    calibration: &'a calibration::CalibrationReport,
+    /// `None` with `--time-budget 0`.
+    training: Option<&'a TrainSummary>,
     seconds: f64,
 }
 
@@ -97,10 +102,14 @@ fn finetune_paths(output: &Path) -> (PathBuf, PathBuf) {
 pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     let (cal, test) = (args.calibration_fraction, args.test_fraction);
-    if !(cal > 0.0 && test > 0.0 && cal + test < 1.0) {
+    let tune = args.time_budget > 0.0;
+    if !(cal > 0.0 && test > 0.0 && (cal + test < 1.0 || !tune && cal + test <= 1.0)) {
         anyhow::bail!(
-            "--calibration-fraction {cal} and --test-fraction {test}: need both above 0 and together below 1 (the rest fine-tunes)"
+            "--calibration-fraction {cal} and --test-fraction {test}: need both above 0 and together below 1 (the rest fine-tunes), or at most 1 with --time-budget 0"
         );
+    }
+    if args.resume && !tune {
+        anyhow::bail!("--resume with --time-budget 0: there is no fine-tune to continue");
     }
     for input in std::iter::once(&args.model).chain(&args.logs) {
         crate::log::rewrite::check_not_input(input, &args.output)?;
@@ -130,7 +139,8 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                     ..Default::default()
                 },
                 kind: ModelKind::Dce,
-                test_fraction: cal + test,
+                // Only the fine-tune reads the split; the parts are chosen by `part` below.
+                test_fraction: if cal + test < 1.0 { cal + test } else { 0.0 },
                 resize_to,
             },
         )
@@ -161,7 +171,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         ctx,
         "score MODEL",
     )?;
-    if counts.test == 0 || counts.calibration == 0 || counts.fine_tune == 0 {
+    if counts.test == 0 || counts.calibration == 0 || tune && counts.fine_tune == 0 {
         anyhow::bail!(
             "{} frame(s) split into {} to fine-tune, {} to calibrate and {} to test: every part needs frames (more logs, or other fractions)",
             counts.fine_tune + counts.calibration + counts.test,
@@ -188,14 +198,18 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     ));
 
     // Fine-tune: `dce train` on the fine-tune part (its training split at this test fraction).
-    let training = fine_tune(args, ctx, &finetuned, &checkpoint)?;
+    // Without one, MODEL's own weights (and training logs) are calibrated.
+    let training = tune
+        .then(|| fine_tune(args, ctx, &finetuned, &checkpoint))
+        .transpose()?;
+    let weights = if tune { &finetuned } else { &args.model };
 
     // Calibrate on the calibration part.
-    let tuned = Model::load(&finetuned)?;
+    let tuned = Model::load(weights)?;
     let small = open(Some(tuned.input_size())).context("opening the logs")?;
     let pb = ctx.progress(None, "calibrate");
     let pairs = small
-        .pairs(Some(Split::Test))
+        .pairs(None)
         .filter(|p| {
             p.as_ref()
                 .map_or(true, |p| part(p.source, p.log_time_ns) == Part::Calibration)
@@ -240,18 +254,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         before,
         after,
     };
-    let mut file = io::read(&finetuned)?;
+    let mut file = io::read(weights)?;
     file.header
         .insert(ADAPT_KEY.into(), serde_json::to_string(&provenance)?);
-    file.write_weights_only(
-        &args.output,
-        &adapted_meta,
-        if args.f16 {
-            Precision::F16
-        } else {
-            Precision::F32
-        },
-    )?;
+    file.write_weights_only(&args.output, &adapted_meta, Precision::f16_if(args.f16))?;
     let output_id = io::model_id(
         &std::fs::read(&args.output)
             .with_context(|| format!("reading {}", args.output.display()))?,
@@ -293,17 +299,20 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
                 output_id,
                 provenance: &provenance,
                 alpha,
-                training: &training,
+                calibration: &report,
+                training: training.as_ref(),
                 seconds: started.elapsed().as_secs_f64(),
             })?
         );
     }
     let stats = full.stats();
-    Ok(if stats.skipped_frames > 0 || training.skipped_frames > 0 {
-        Outcome::LostData
-    } else {
-        Outcome::Success
-    })
+    Ok(
+        if stats.skipped_frames > 0 || training.is_some_and(|t| t.skipped_frames > 0) {
+            Outcome::LostData
+        } else {
+            Outcome::Success
+        },
+    )
 }
 
 /// `dce train --init MODEL` (or `--resume` its checkpoint) on the fine-tune part.

@@ -154,15 +154,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     pb.finish_and_clear();
     let mut out_meta = file.meta.clone();
     out_meta.calibration = Some(report.calibration.clone());
-    file.write_weights_only(
-        &args.output,
-        &out_meta,
-        if args.f16 {
-            Precision::F16
-        } else {
-            Precision::F32
-        },
-    )?;
+    file.write_weights_only(&args.output, &out_meta, Precision::f16_if(args.f16))?;
     let c = &report.calibration;
     ctx.say(format!(
         "{} frame(s) of {} log(s) -> {}: alpha {} ({}, claims more than {} m above the truth), over-claim (> 5 cm) \

@@ -33,15 +33,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         meta.input_holes = rule.into();
     }
     // Provenance travels with the weights; the checkpoint's state does not.
-    file.write_weights_only(
-        &args.output,
-        &meta,
-        if args.f16 {
-            Precision::F16
-        } else {
-            Precision::F32
-        },
-    )?;
+    file.write_weights_only(&args.output, &meta, Precision::f16_if(args.f16))?;
     let size = std::fs::metadata(&args.output)
         .map(|m| m.len())
         .unwrap_or(0);

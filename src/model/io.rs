@@ -342,6 +342,17 @@ pub enum Precision {
     F16,
 }
 
+impl Precision {
+    /// [`Precision::F16`] when a `--f16` flag is set.
+    pub fn f16_if(f16: bool) -> Self {
+        if f16 {
+            Precision::F16
+        } else {
+            Precision::F32
+        }
+    }
+}
+
 fn tensor_bytes(t: &Tensor, precision: Precision) -> Result<(Dtype, Vec<usize>, Vec<u8>)> {
     let shape = t.dims().to_vec();
     let flat = t.to_device(&Device::Cpu)?.flatten_all()?;

@@ -1336,6 +1336,14 @@ pub fn parse_duration_s(text: &str) -> Result<f64, String> {
     Ok(total)
 }
 
+/// [`parse_duration_s`], or `0` (`0s`, `0m`, `0h`): no time at all.
+pub fn parse_budget_s(text: &str) -> Result<f64, String> {
+    match text.trim().trim_end_matches(['s', 'm', 'h']).parse::<f64>() {
+        Ok(z) if z == 0.0 => Ok(0.0),
+        _ => parse_duration_s(text),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1415,5 +1423,10 @@ mod tests {
         for bad in ["", "m", "10x", "-5", "0", "5m3"] {
             assert!(parse_duration_s(bad).is_err(), "{bad}");
         }
+        for zero in ["0", "0s", "0m", " 0 "] {
+            assert_eq!(parse_budget_s(zero), Ok(0.0), "{zero}");
+        }
+        assert_eq!(parse_budget_s("10m"), Ok(600.0));
+        assert!(parse_budget_s("-0.5m").is_err() && parse_budget_s("s").is_err());
     }
 }
