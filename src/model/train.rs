@@ -1339,7 +1339,7 @@ pub fn parse_duration_s(text: &str) -> Result<f64, String> {
 /// [`parse_duration_s`], or `0` (`0s`, `0m`, `0h`): no time at all.
 pub fn parse_budget_s(text: &str) -> Result<f64, String> {
     match text.trim().trim_end_matches(['s', 'm', 'h']).parse::<f64>() {
-        Ok(z) if z == 0.0 => Ok(0.0),
+        Ok(0.0) => Ok(0.0),
         _ => parse_duration_s(text),
     }
 }
