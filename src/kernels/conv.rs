@@ -1331,6 +1331,82 @@ mod tests {
         }
     }
 
+    #[test]
+    fn the_weight_gradient_matches_its_definition_on_ragged_geometries() {
+        let mut seed = 5u64;
+        let mut next = move |m: usize| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as usize % m
+        };
+        for case in 0..60 {
+            let (kh, kw) = (1 + next(6), 1 + next(6));
+            let (sh, sw) = (1 + next(4), 1 + next(4));
+            let (ph, pw) = (next(kh), next(kw));
+            let (c, o, n) = (1 + next(5), 1 + next(19), 1 + next(5));
+            let (ah, aw) = (next(ph + 1), next(pw + 1));
+            let (h, w) = (kh + next(20), kw + next(40));
+            let p = Patch {
+                c,
+                h,
+                w,
+                kh,
+                kw,
+                sh,
+                sw,
+                ph,
+                pw,
+                oh: (h + ph + ah - kh) / sh + 1,
+                ow: (w + pw + aw - kw) / sw + 1,
+            };
+            let (k, g) = (p.k(), p.grid());
+            let image: Vec<f32> = (0..n * p.image_len())
+                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
+                .collect();
+            let grid: Vec<f32> = (0..n * o * g)
+                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
+                .collect();
+            // Small grids (several images per GEMM) and large ones (tiles of rows), every stride.
+            // dW[oi][tap] = sum over images and grid positions of grid * the tap's input.
+            let mut want = vec![0f64; o * k];
+            for ni in 0..n {
+                for oi in 0..o {
+                    for oy in 0..p.oh {
+                        for ox in 0..p.ow {
+                            let gv = grid[(ni * o + oi) * g + oy * p.ow + ox] as f64;
+                            for ci in 0..c {
+                                for ky in 0..kh {
+                                    for kx in 0..kw {
+                                        let (iy, ix) = (oy * sh + ky, ox * sw + kx);
+                                        if iy < ph || ix < pw || iy - ph >= h || ix - pw >= w {
+                                            continue;
+                                        }
+                                        let v = image
+                                            [ni * p.image_len() + (ci * h + iy - ph) * w + ix - pw]
+                                            as f64;
+                                        want[oi * k + (ci * kh + ky) * kw + kx] += gv * v;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            for isa in Isa::available() {
+                let got = patches_weight_grad(isa, &p, n, &image, &grid, o);
+                assert_eq!(got.len(), want.len());
+                for (i, (gv, wv)) in got.iter().zip(&want).enumerate() {
+                    // Sums of n * g products of numbers below 1 in f32.
+                    assert!(
+                        (*gv as f64 - wv).abs() < 1e-5 * (n * g) as f64 * (1.0 + wv.abs()),
+                        "case {case} {isa} {p:?} n {n} o {o} at {i}: {gv} vs {wv}"
+                    );
+                }
+            }
+        }
+    }
+
     /// col2im(W^T * grid) by its definition, in f64: every grid position scatters its taps.
     fn naive_scatter(
         p: &Patch,
