@@ -243,6 +243,10 @@ pub struct SynthArgs {
     /// (4x the work at 2) [default: 1].
     #[arg(long, value_name = "S", requires = "synth")]
     pub synth_render_scale: Option<u32>,
+    /// Training items per rendered pair, 1, 2 or 4: each pair, then its left-right mirror, in
+    /// turn (rendering is most of a synthetic run's work) [default: 1].
+    #[arg(long, value_name = "N", requires = "synth")]
+    pub synth_echo: Option<u32>,
 }
 
 impl SynthArgs {
@@ -260,6 +264,7 @@ impl SynthArgs {
             frames_per_epoch: self.synth_epoch.unwrap_or(d.frames_per_epoch),
             test_frames: self.synth_test_frames.unwrap_or(d.test_frames),
             render_scale: self.synth_render_scale.unwrap_or(d.render_scale),
+            echo: self.synth_echo.unwrap_or(d.echo),
             share: match (self.synth_share, with_logs) {
                 (Some(s), _) => s,
                 (None, true) => 0.5,

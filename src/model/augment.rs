@@ -40,7 +40,8 @@ pub fn principal_point_centred(k: &Intrinsics) -> bool {
     (k.cx - (k.width as f64 - 1.0) / 2.0).abs() <= 1.0 && (k.cx - k.width as f64 / 2.0).abs() <= 1.0
 }
 
-fn flip_rows(img: &mut DepthImage) {
+/// Mirrors every row (left-right).
+pub(crate) fn flip_rows(img: &mut DepthImage) {
     let w = img.width as usize;
     if w == 0 {
         return;

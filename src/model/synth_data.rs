@@ -56,10 +56,21 @@ pub struct SynthSpec {
     /// input than of the truth.
     #[serde(default = "one")]
     pub render_scale: u32,
+    /// Training items each rendered pair serves (1, 2 or 4): the pair and its left-right mirror
+    /// (the same camera seeing the mirrored scene, whose collision image is the mirrored one; a
+    /// plain repeat where the principal point is off centre), taking turns, all in the same
+    /// shuffled block. Rendering is most of a synthetic run's work. Left out of the JSON at 1,
+    /// so that the streams (and fingerprints) of runs from before it stay what they were.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub echo: u32,
 }
 
 fn one() -> u32 {
     1
+}
+
+fn is_one(n: &u32) -> bool {
+    *n == 1
 }
 
 impl SynthSpec {
@@ -76,6 +87,7 @@ impl SynthSpec {
             test_frames: 256,
             share: 1.0,
             render_scale: 1,
+            echo: 1,
         }
     }
 
@@ -92,6 +104,12 @@ impl SynthSpec {
             return Err(Error::usage(format!(
                 "--synth-render-scale {}: need 1 to 8",
                 self.render_scale
+            )));
+        }
+        if ![1, 2, 4].contains(&self.echo) {
+            return Err(Error::usage(format!(
+                "--synth-echo {}: need 1, 2 or 4",
+                self.echo
             )));
         }
         if self.frames_per_epoch == 0 || self.test_frames == 0 {
@@ -215,10 +233,27 @@ impl SynthSource {
             .collect()
     }
 
-    /// Training block `block`, in its drawn order (its items are `block * BLOCK ..`).
+    /// Training block `block`, in its drawn order (its items are `block * BLOCK ..`): the pairs
+    /// of `SCENES_PER_BLOCK / echo` scenes, each `echo` times ([`SynthSpec::echo`]).
     pub fn train_block(&self, block: u64) -> Vec<Pair> {
-        let first = block * SCENES_PER_BLOCK;
-        let mut pairs = self.scenes(&self.train, first..first + SCENES_PER_BLOCK, Split::Train);
+        let echo = self.spec.echo.max(1) as u64;
+        let scenes = SCENES_PER_BLOCK / echo;
+        let first = block * scenes;
+        let fresh = self.scenes(&self.train, first..first + scenes, Split::Train);
+        let mut pairs = Vec::with_capacity(BLOCK as usize);
+        for pair in fresh {
+            for copy in 1..echo {
+                let mut p = pair.clone();
+                if copy % 2 == 1 && super::augment::principal_point_centred(&p.intrinsics) {
+                    super::augment::flip_rows(&mut p.depth);
+                    if let Some(c) = p.collision.as_mut() {
+                        super::augment::flip_rows(c);
+                    }
+                }
+                pairs.push(p);
+            }
+            pairs.push(pair);
+        }
         Rng::derive(self.spec.seed, "synth-block", &[block]).shuffle(&mut pairs);
         for (i, p) in pairs.iter_mut().enumerate() {
             p.log_time_ns = block * BLOCK + i as u64;
@@ -315,6 +350,73 @@ mod tests {
             RangeLimits::default(),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn an_echoed_block_holds_each_pair_and_its_mirror_from_half_the_scenes() {
+        let spec = SynthSpec {
+            test_frames: 6,
+            echo: 2,
+            ..SynthSpec::training(3)
+        };
+        let s =
+            SynthSource::new(spec.clone(), (64, 36), Some(0.2), RangeLimits::default()).unwrap();
+        let a = s.train_block(5);
+        assert_eq!(a.len(), BLOCK as usize);
+        let again = SynthSource::new(spec, (64, 36), Some(0.2), RangeLimits::default())
+            .unwrap()
+            .train_block(5);
+        for (x, y) in a.iter().zip(&again) {
+            assert_eq!(x.depth.depth_m, y.depth.depth_m);
+        }
+        // Every pair has its mirror in the block (depth and collision image alike): at most
+        // half the block is fresh.
+        let mirror = |img: &crate::DepthImage| {
+            let mut m = img.clone();
+            crate::model::augment::flip_rows(&mut m);
+            m.depth_m
+        };
+        let centred = a
+            .iter()
+            .filter(|p| crate::model::augment::principal_point_centred(&p.intrinsics))
+            .count();
+        assert!(centred > 0);
+        for p in &a {
+            let partner = a
+                .iter()
+                .filter(|q| q.depth.depth_m == mirror(&p.depth))
+                .count();
+            if crate::model::augment::principal_point_centred(&p.intrinsics) {
+                assert!(partner >= 1);
+                let q = a
+                    .iter()
+                    .find(|q| q.depth.depth_m == mirror(&p.depth))
+                    .unwrap();
+                assert_eq!(
+                    q.collision.as_ref().map(|c| c.depth_m.clone()),
+                    p.collision.as_ref().map(mirror)
+                );
+            }
+        }
+        let distinct: std::collections::HashSet<Vec<u32>> = a
+            .iter()
+            .map(|p| p.depth.depth_m.iter().map(|v| v.to_bits()).collect())
+            .collect();
+        assert!(distinct.len() <= BLOCK as usize && distinct.len() >= BLOCK as usize / 2);
+        let items: Vec<u64> = a.iter().map(|p| p.log_time_ns).collect();
+        assert_eq!(items, (5 * BLOCK..6 * BLOCK).collect::<Vec<_>>());
+        // At echo 1 the spec reads as before the option (the same data fingerprint on resume).
+        let plain = serde_json::to_string(&SynthSpec::training(3)).unwrap();
+        assert!(!plain.contains("echo"), "{plain}");
+        assert!(serde_json::to_string(&s.spec)
+            .unwrap()
+            .contains("\"echo\":2"));
+        let bad = SynthSpec {
+            echo: 3,
+            ..SynthSpec::training(3)
+        };
+        let e = SynthSource::new(bad, (64, 36), Some(0.2), RangeLimits::default()).unwrap_err();
+        assert!(e.to_string().contains("--synth-echo 3"), "{e}");
     }
 
     #[test]
