@@ -283,7 +283,22 @@ pub fn run_file(
     let transform = |frame: &crate::log::DepthFrame| -> crate::Result<Vec<Derived>> {
         let mut out = Vec::with_capacity(2);
         if with_recon {
-            let e = model.encode_one(&frame.image)?;
+            // The audit's truth needs only the depth: it is made beside the network's pass.
+            let (e, truth) = rayon::join(
+                || model.encode_one(&frame.image),
+                || {
+                    audit_on.then(|| {
+                        crate::collision::collision_image(
+                            &frame.image,
+                            &frame.intrinsics,
+                            &robot,
+                            crate::collision::CollisionMethod::Exact,
+                            meta.limits,
+                        )
+                    })
+                },
+            );
+            let e = e?;
             out.push(Derived::Latent {
                 suffix: "latent".into(),
                 model_id: model_id.clone(),
@@ -316,14 +331,7 @@ pub fn run_file(
                 }
                 None => None,
             };
-            if audit_on {
-                let truth = crate::collision::collision_image(
-                    &frame.image,
-                    &frame.intrinsics,
-                    &robot,
-                    crate::collision::CollisionMethod::Exact,
-                    meta.limits,
-                );
+            if let Some(truth) = truth {
                 let audit = crate::audit::FrameAudit {
                     reconstruction: crate::audit::OverClaim::of(
                         &metres,
@@ -427,14 +435,8 @@ pub fn run_file(
     record.insert("preset".to_string(), meta.preset.name());
     record.insert("latent".to_string(), meta.latent.to_string());
     record.insert("training_data".to_string(), meta.training_data.clone());
-    record.insert(
-        "reconstruction".to_string(),
-        if with_recon {
-            recon_suffix.clone()
-        } else {
-            "none".into()
-        },
-    );
+    let recon = with_recon.then(|| recon_suffix.clone());
+    record.insert("reconstruction".to_string(), recon.unwrap_or("none".into()));
     if let Some(c) = &calibration {
         record.insert(
             "conservative".to_string(),
