@@ -742,7 +742,8 @@ fn the_dce_recipe_warms_up_decays_and_clips() {
 fn a_time_budget_ends_the_run_and_keep_best_keeps_the_best_evaluation() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("ten.mcap");
-    // Twenty frames: the hash split leaves some in the test split to evaluate on.
+    // Twenty frames: the hash split leaves some in the test split to evaluate on. An evaluation
+    // after every step, so that a slow or loaded machine still makes several in 2 s.
     write_log(&log, 0, 20, 64, 48, true);
     let out = dir.path().join("m.safetensors");
     let jsonl = dir.path().join("m.jsonl");
@@ -751,7 +752,7 @@ fn a_time_budget_ends_the_run_and_keep_best_keeps_the_best_evaluation() {
         "--time-budget",
         "2s",
         "--eval-every",
-        "3",
+        "1",
         "--keep-best",
         "--epochs",
         "100000",
