@@ -1210,6 +1210,45 @@ pub(crate) fn apply(op: ConvOp, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> R
 mod tests {
     use super::*;
 
+    /// The tests' random numbers: a 64-bit LCG, `next(m)` in `0..m`.
+    fn lcg(mut seed: u64) -> impl FnMut(usize) -> usize {
+        move |m| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as usize % m
+        }
+    }
+
+    /// `len` values in [-1, 1], in steps of 1/1000.
+    fn values(next: &mut impl FnMut(usize) -> usize, len: usize) -> Vec<f32> {
+        (0..len).map(|_| next(2001) as f32 / 1000.0 - 1.0).collect()
+    }
+
+    /// The patch of a `c x h x w` image padded by `(ph, pw)` before it and `(ah, aw)` after.
+    fn padded_patch(
+        c: usize,
+        (h, w): (usize, usize),
+        (kh, kw): (usize, usize),
+        (sh, sw): (usize, usize),
+        (ph, pw): (usize, usize),
+        (ah, aw): (usize, usize),
+    ) -> Patch {
+        Patch {
+            c,
+            h,
+            w,
+            kh,
+            kw,
+            sh,
+            sw,
+            ph,
+            pw,
+            oh: (h + ph + ah - kh) / sh + 1,
+            ow: (w + pw + aw - kw) / sw + 1,
+        }
+    }
+
     /// The convolution by its definition, in f64.
     fn naive(p: &Patch, n: usize, image: &[f32], w: &[f32], o: usize, bias: &[f32]) -> Vec<f64> {
         let mut out = vec![0f64; n * o * p.grid()];
@@ -1248,13 +1287,7 @@ mod tests {
 
     #[test]
     fn both_paths_match_the_definition_on_ragged_geometries() {
-        let mut seed = 11u64;
-        let mut next = move |m: usize| {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (seed >> 33) as usize % m
-        };
+        let mut next = lcg(11);
         for case in 0..80 {
             let (kh, kw) = (1 + next(5), 1 + next(5));
             let (sh, sw) = (1 + next(4), 1 + next(4));
@@ -1271,26 +1304,10 @@ mod tests {
                     .saturating_sub(pw + aw)
                     .max(1)
             };
-            let p = Patch {
-                c,
-                h,
-                w,
-                kh,
-                kw,
-                sh,
-                sw,
-                ph,
-                pw,
-                oh: (h + ph + ah - kh) / sh + 1,
-                ow: (w + pw + aw - kw) / sw + 1,
-            };
-            let image: Vec<f32> = (0..n * p.image_len())
-                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
-                .collect();
-            let wt: Vec<f32> = (0..o * p.k())
-                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
-                .collect();
-            let bias: Vec<f32> = (0..o).map(|_| next(2001) as f32 / 1000.0 - 1.0).collect();
+            let p = padded_patch(c, (h, w), (kh, kw), (sh, sw), (ph, pw), (ah, aw));
+            let image = values(&mut next, n * p.image_len());
+            let wt = values(&mut next, o * p.k());
+            let bias = values(&mut next, o);
             let want = naive(&p, n, &image, &wt, o, &bias);
             let check = |got: &[f32], path: &str| {
                 assert_eq!(got.len(), want.len());
@@ -1333,13 +1350,7 @@ mod tests {
 
     #[test]
     fn the_weight_gradient_matches_its_definition_on_ragged_geometries() {
-        let mut seed = 5u64;
-        let mut next = move |m: usize| {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (seed >> 33) as usize % m
-        };
+        let mut next = lcg(5);
         for case in 0..60 {
             let (kh, kw) = (1 + next(6), 1 + next(6));
             let (sh, sw) = (1 + next(4), 1 + next(4));
@@ -1347,26 +1358,10 @@ mod tests {
             let (c, o, n) = (1 + next(5), 1 + next(19), 1 + next(5));
             let (ah, aw) = (next(ph + 1), next(pw + 1));
             let (h, w) = (kh + next(20), kw + next(40));
-            let p = Patch {
-                c,
-                h,
-                w,
-                kh,
-                kw,
-                sh,
-                sw,
-                ph,
-                pw,
-                oh: (h + ph + ah - kh) / sh + 1,
-                ow: (w + pw + aw - kw) / sw + 1,
-            };
+            let p = padded_patch(c, (h, w), (kh, kw), (sh, sw), (ph, pw), (ah, aw));
             let (k, g) = (p.k(), p.grid());
-            let image: Vec<f32> = (0..n * p.image_len())
-                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
-                .collect();
-            let grid: Vec<f32> = (0..n * o * g)
-                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
-                .collect();
+            let image = values(&mut next, n * p.image_len());
+            let grid = values(&mut next, n * o * g);
             // Small grids (several images per GEMM) and large ones (tiles of rows), every stride.
             // dW[oi][tap] = sum over images and grid positions of grid * the tap's input.
             let mut want = vec![0f64; o * k];
@@ -1452,13 +1447,7 @@ mod tests {
 
     #[test]
     fn transposed_paths_match_the_definition_on_every_instruction_set() {
-        let mut seed = 23u64;
-        let mut next = move |m: usize| {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (seed >> 33) as usize % m
-        };
+        let mut next = lcg(23);
         let mut direct_cases = 0;
         for case in 0..60 {
             let (kh, kw) = (1 + next(6), 1 + next(6));
@@ -1492,13 +1481,9 @@ mod tests {
                 oh: gh,
                 ow: gw,
             };
-            let grid: Vec<f32> = (0..n * o * p.grid())
-                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
-                .collect();
-            let wt: Vec<f32> = (0..o * p.k())
-                .map(|_| next(2001) as f32 / 1000.0 - 1.0)
-                .collect();
-            let bias: Vec<f32> = (0..c).map(|_| next(2001) as f32 / 1000.0 - 1.0).collect();
+            let grid = values(&mut next, n * o * p.grid());
+            let wt = values(&mut next, o * p.k());
+            let bias = values(&mut next, c);
             let want = naive_scatter(&p, n, &grid, &wt, o, &bias);
             for isa in Isa::available() {
                 let direct = scatter_direct_suits(&p, o, isa);
