@@ -14,7 +14,8 @@ use std::arch::x86_64::*;
 
 use super::micro::{Rows, BLOCK_COLS, PREFETCH_ROWS};
 
-/// `dst (m x n, row stride dst_rs) = [dst +] A * B`, where `A(i, l) = a[i * a_rs + l * a_cs]`
+/// `dst (m x n, row stride dst_rs) = [dst +] A * B`, where
+/// `A(i, l) = a[a_rows.offset(i) + l * a_cs]`
 /// and `B(l, j) = b[rows.offset(l) + j]`.
 ///
 /// # Safety
@@ -23,7 +24,7 @@ use super::micro::{Rows, BLOCK_COLS, PREFETCH_ROWS};
 /// or `b`.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
+pub(crate) unsafe fn sgemm_b_rows<A: Rows, B: Rows>(
     m: usize,
     n: usize,
     k: usize,
@@ -31,7 +32,7 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
     dst_rs: usize,
     accumulate: bool,
     a: *const f32,
-    a_rs: usize,
+    a_rows: A,
     a_cs: usize,
     b: *const f32,
     rows: B,
@@ -40,7 +41,7 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
         k,
         dst_rs,
         accumulate,
-        a_rs,
+        a_rows,
         a_cs,
         rows,
     };
@@ -54,13 +55,13 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
             // SAFETY: rows [i, i + R) of A and dst lie inside m rows, columns [j, j + width)
             // inside n (the caller's contract).
             i += unsafe {
-                let (d, a, b) = (dst.add(i * dst_rs + j), a.add(i * a_rs), b.add(j));
+                let (d, b) = (dst.add(i * dst_rs + j), b.add(j));
                 match (m - i, width == BLOCK_COLS) {
-                    (8.., true) => op.block::<8, true>(width, d, a, b),
-                    (8.., false) => op.block::<8, false>(width, d, a, b),
-                    (4..=7, _) => op.block::<4, false>(width, d, a, b),
-                    (2..=3, _) => op.block::<2, false>(width, d, a, b),
-                    _ => op.block::<1, false>(width, d, a, b),
+                    (8.., true) => op.block::<8, true>(width, d, a, i, b),
+                    (8.., false) => op.block::<8, false>(width, d, a, i, b),
+                    (4..=7, _) => op.block::<4, false>(width, d, a, i, b),
+                    (2..=3, _) => op.block::<2, false>(width, d, a, i, b),
+                    _ => op.block::<1, false>(width, d, a, i, b),
                 }
             };
         }
@@ -70,16 +71,16 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
 
 /// The strides and flags shared by every block of one product.
 #[derive(Clone, Copy)]
-struct Operands<B> {
+struct Operands<A, B> {
     k: usize,
     dst_rs: usize,
     accumulate: bool,
-    a_rs: usize,
+    a_rows: A,
     a_cs: usize,
     rows: B,
 }
 
-impl<B: Rows> Operands<B> {
+impl<A: Rows, B: Rows> Operands<A, B> {
     /// One `R x width` block (width <= 48; all 48 when `FULL`), summed over all of k in
     /// registers.
     #[target_feature(enable = "avx512f")]
@@ -89,6 +90,7 @@ impl<B: Rows> Operands<B> {
         width: usize,
         dst: *mut f32,
         a: *const f32,
+        i0: usize,
         b: *const f32,
     ) -> usize {
         let lanes = |v: usize| -> __mmask16 {
@@ -116,6 +118,9 @@ impl<B: Rows> Operands<B> {
                 }
             }
         }
+        // Where each of the panel's rows of A starts.
+        let arow: [*const f32; R] =
+            std::array::from_fn(|r| a.wrapping_add(self.a_rows.offset(i0 + r)));
         for l in 0..self.k {
             // SAFETY: row l of B at this block's columns.
             let bp = unsafe { b.add(self.rows.offset(l)) };
@@ -127,7 +132,7 @@ impl<B: Rows> Operands<B> {
             let bv = [load(bp, 0), load(bp, 1), load(bp, 2)];
             for (r, row) in acc.iter_mut().enumerate() {
                 // SAFETY: A(r, l) of this panel.
-                let av = _mm512_set1_ps(unsafe { *a.add(r * self.a_rs + l * self.a_cs) });
+                let av = _mm512_set1_ps(unsafe { *arow[r].add(l * self.a_cs) });
                 for (x, bv) in row.iter_mut().zip(bv) {
                     *x = _mm512_fmadd_ps(av, bv, *x);
                 }

@@ -22,7 +22,7 @@ use rayon::prelude::*;
 use super::elementwise::Act;
 use super::im2col::{col2im_add, col2im_add_rs, gemm_raw, im2col, im2col_rs, sgemm, Mat, Patch};
 use super::isa::Isa;
-use super::micro::{self, Table};
+use super::micro::{self, Strided, Table};
 use super::storage::{par_new, par_zeros, slice_of};
 
 /// Bytes of column matrix per tile: about a quarter of this machine's 4 MiB L2 per core.
@@ -373,7 +373,7 @@ fn patches_matmul_direct(
                             g,
                             false,
                             w[o0 * k..].as_ptr(),
-                            k,
+                            Strided(k),
                             1,
                             phases.as_ptr().add(oy * ph.wq),
                             Table(taps.as_ptr()),
@@ -414,7 +414,7 @@ fn patches_matmul_direct(
                     wide,
                     false,
                     w[o0 * k..].as_ptr(),
-                    k,
+                    Strided(k),
                     1,
                     phases.as_ptr().add(j0),
                     Table(taps.as_ptr()),
@@ -787,7 +787,7 @@ fn matmul_col2im_direct(
                         wide,
                         false,
                         packed[pi].as_ptr(),
-                        kp,
+                        Strided(kp),
                         1,
                         padded.as_ptr().add(ni * o * plane + (q0 - ph.qy.0) * wp),
                         Table(taps[pi].as_ptr()),
@@ -837,10 +837,13 @@ pub(crate) fn patches_weight_grad(
 ) -> Vec<f32> {
     let (k, g, il) = (p.k(), p.grid(), p.image_len());
     assert!(image.len() >= n * il && grid.len() >= n * o * g);
+    let per_gemm = images_per_gemm(p, k);
+    if per_gemm == 1 && weight_grad_direct_suits(p, o, isa) {
+        return patches_weight_grad_direct(isa, p, n, image, grid, o);
+    }
     let rows = (TILE_BYTES / (k * p.ow * 4).max(1)).clamp(1, p.oh.max(1));
     let tiles = p.oh.div_ceil(rows);
     let items = n * tiles;
-    let per_gemm = images_per_gemm(p, k);
     // Two parts per thread where the partial sums are small (their reduction costs little):
     // with one part each, a thread whose core is taken for a while (another tenant, another
     // process) holds up the other, which has nothing left to take over.
@@ -926,6 +929,121 @@ pub(crate) fn patches_weight_grad(
             .for_each(|(t, v)| *t += *v);
     }
     total
+}
+
+/// Whether [`patches_weight_grad_direct`] runs `p` with `o` grid channels on `isa`: the
+/// phases fit as for the forward pass, the grid's channels fill the kernel's column blocks
+/// (16 on AVX2 and NEON; the 48 of AVX-512 would leave lanes idle at 16 to 128 channels), and
+/// there are taps enough: on a one-channel image (conv0's 25 taps, deconv7's 16) the column
+/// matrix is small and im2col + gemm ran 10-20 % faster.
+fn weight_grad_direct_suits(p: &Patch, o: usize, isa: Isa) -> bool {
+    direct_suits(p, isa) && o.is_multiple_of(micro::register_cols(isa)) && p.k() >= MIN_DIRECT_TAPS
+}
+
+/// Taps below which the weight gradient keeps im2col (see [`weight_grad_direct_suits`]).
+const MIN_DIRECT_TAPS: usize = 64;
+
+/// [`patches_weight_grad`] without a column matrix, as the transpose of
+/// [`patches_matmul_direct`]: `dW^T (K x O) = sum_n taps(image_n) (K x wide) * grid_n^T
+/// (wide x O)`, where tap l's row is the contiguous run of the image's stride phases that the
+/// forward pass reads for it and `grid_n^T` is the grid laid out position by position on the
+/// wide grid (zero on the taps' reach past each row). The kernel reads the taps' rows in place
+/// through the same table, sums over positions in registers with the channels as columns, and
+/// writes K x O once per image: no im2col, no packing. Ordered parts per thread, as the im2col
+/// path's, so results are reproducible for a given number of threads.
+fn patches_weight_grad_direct(
+    isa: Isa,
+    p: &Patch,
+    n: usize,
+    image: &[f32],
+    grid: &[f32],
+    o: usize,
+) -> Vec<f32> {
+    let (k, g, il) = (p.k(), p.grid(), p.image_len());
+    let ph = Phases::of(p);
+    let taps = ph.taps(p);
+    let wide = p.oh * ph.wq;
+    // Positions per kernel call: the call's taps (k x slice) and grid (slice x o) within a
+    // quarter of L2, which every panel of taps and block of channels passes over again. One
+    // call over the whole grid streamed them from L3 where the image is large and k small
+    // (conv0: 25 taps over 8,000 positions).
+    let slice = (TILE_BYTES / 4 / 4 / (k + o)).clamp(64, wide.max(64));
+    let threads = rayon::current_num_threads();
+    // Two parts per thread where the partial sums are small, for the reason the im2col path
+    // gives.
+    let per_thread = if threads > 1 && o * k * 4 <= 256 * 1024 {
+        2
+    } else {
+        1
+    };
+    let parts = (threads * per_thread).min(n).max(1);
+    let partials: Vec<Vec<f32>> = (0..parts)
+        .into_par_iter()
+        .map(|part| {
+            let mut acc_t = vec![0f32; k * o];
+            let mut grid_t = vec![0f32; wide * o];
+            let mut phases = unwritten_vec(ph.len(p));
+            for ni in part * n / parts..(part + 1) * n / parts {
+                ph.split(p, &image[ni * il..(ni + 1) * il], &mut phases);
+                // Position (oy, ox) of channel oi at row oy * wq + ox; the reach columns keep
+                // the zeros they were made with.
+                let src = &grid[ni * o * g..(ni + 1) * o * g];
+                for oy in 0..p.oh {
+                    for ox in 0..p.ow {
+                        let row = &mut grid_t[(oy * ph.wq + ox) * o..(oy * ph.wq + ox + 1) * o];
+                        for (oi, v) in row.iter_mut().enumerate() {
+                            *v = src[oi * g + oy * p.ow + ox];
+                        }
+                    }
+                }
+                // SAFETY: split writes every float of the phases.
+                let planes =
+                    unsafe { &*(phases.as_slice() as *const [MaybeUninit<f32>] as *const [f32]) };
+                for j0 in (0..wide).step_by(slice) {
+                    // SAFETY: isa was checked (weight_grad_direct_suits). A(l, j) =
+                    // planes[taps[l] + j0 + j] for j0 + j < wide: the reads of the forward
+                    // direct path; B is rows j0.. of grid_t (wide x o); acc_t is k x o; taps is
+                    // a Table::padded over k offsets.
+                    let ran = unsafe {
+                        micro::sgemm_b_rows(
+                            isa,
+                            k,
+                            o,
+                            slice.min(wide - j0),
+                            acc_t.as_mut_ptr(),
+                            o,
+                            ni > part * n / parts || j0 > 0,
+                            planes.as_ptr().add(j0),
+                            Table(taps.as_ptr()),
+                            1,
+                            grid_t.as_ptr().add(j0 * o),
+                            Strided(o),
+                        )
+                    };
+                    assert!(
+                        ran,
+                        "weight_grad_direct_suits admits only paths with a micro-kernel"
+                    );
+                }
+            }
+            acc_t
+        })
+        .collect();
+    let mut iter = partials.into_iter();
+    let mut total_t = iter.next().unwrap_or_else(|| vec![0f32; k * o]);
+    for part in iter {
+        total_t
+            .par_iter_mut()
+            .zip(part.par_iter())
+            .for_each(|(t, v)| *t += *v);
+    }
+    let mut dw = vec![0f32; o * k];
+    for (l, row) in total_t.chunks_exact(o.max(1)).enumerate() {
+        for (oi, v) in row.iter().enumerate() {
+            dw[oi * k + l] = *v;
+        }
+    }
+    dw
 }
 
 /// `db[o] = sum over images and grid positions of grid[n, o, :]` (f64 accumulation).
@@ -1363,31 +1481,7 @@ mod tests {
             let image = values(&mut next, n * p.image_len());
             let grid = values(&mut next, n * o * g);
             // Small grids (several images per GEMM) and large ones (tiles of rows), every stride.
-            // dW[oi][tap] = sum over images and grid positions of grid * the tap's input.
-            let mut want = vec![0f64; o * k];
-            for ni in 0..n {
-                for oi in 0..o {
-                    for oy in 0..p.oh {
-                        for ox in 0..p.ow {
-                            let gv = grid[(ni * o + oi) * g + oy * p.ow + ox] as f64;
-                            for ci in 0..c {
-                                for ky in 0..kh {
-                                    for kx in 0..kw {
-                                        let (iy, ix) = (oy * sh + ky, ox * sw + kx);
-                                        if iy < ph || ix < pw || iy - ph >= h || ix - pw >= w {
-                                            continue;
-                                        }
-                                        let v = image
-                                            [ni * p.image_len() + (ci * h + iy - ph) * w + ix - pw]
-                                            as f64;
-                                        want[oi * k + (ci * kh + ky) * kw + kx] += gv * v;
-                                    }
-                                }
-                            }
-                        }
-                    }
-                }
-            }
+            let want = naive_weight_grad(&p, n, &image, &grid, o);
             for isa in Isa::available() {
                 let got = patches_weight_grad(isa, &p, n, &image, &grid, o);
                 assert_eq!(got.len(), want.len());
@@ -1400,6 +1494,79 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// dW[oi][tap] by its definition, in f64: the sum over images and grid positions of the
+    /// grid times the tap's input.
+    fn naive_weight_grad(p: &Patch, n: usize, image: &[f32], grid: &[f32], o: usize) -> Vec<f64> {
+        let (k, g, il) = (p.k(), p.grid(), p.image_len());
+        let mut want = vec![0f64; o * k];
+        for ni in 0..n {
+            for oi in 0..o {
+                for oy in 0..p.oh {
+                    for ox in 0..p.ow {
+                        let gv = grid[(ni * o + oi) * g + oy * p.ow + ox] as f64;
+                        for ci in 0..p.c {
+                            for ky in 0..p.kh {
+                                for kx in 0..p.kw {
+                                    let (iy, ix) = (oy * p.sh + ky, ox * p.sw + kx);
+                                    if iy < p.ph
+                                        || ix < p.pw
+                                        || iy - p.ph >= p.h
+                                        || ix - p.pw >= p.w
+                                    {
+                                        continue;
+                                    }
+                                    let v = image
+                                        [ni * il + (ci * p.h + iy - p.ph) * p.w + ix - p.pw]
+                                        as f64;
+                                    want[oi * k + (ci * p.kh + ky) * p.kw + kx] += gv * v;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        want
+    }
+
+    #[test]
+    fn the_direct_weight_gradient_matches_its_definition_where_it_runs() {
+        let mut next = lcg(11);
+        let mut ran = 0;
+        for case in 0..24 {
+            let (kh, kw) = (3 + next(3), 3 + next(3));
+            let (sh, sw) = (1 + next(2), 1 + next(2));
+            let (ph, pw) = (next(kh), next(kw));
+            let (c, o, n) = (8 + next(4), 16 * (1 + next(3)), 1 + next(4));
+            let (ah, aw) = (next(ph + 1), next(pw + 1));
+            let (h, w) = (kh + 22 + next(20), kw + 24 + next(40));
+            let p = padded_patch(c, (h, w), (kh, kw), (sh, sw), (ph, pw), (ah, aw));
+            let image = values(&mut next, n * p.image_len());
+            let grid = values(&mut next, n * o * p.grid());
+            let want = naive_weight_grad(&p, n, &image, &grid, o);
+            for isa in Isa::available() {
+                if images_per_gemm(&p, p.k()) != 1 || !weight_grad_direct_suits(&p, o, isa) {
+                    continue;
+                }
+                ran += 1;
+                let got = patches_weight_grad_direct(isa, &p, n, &image, &grid, o);
+                assert_eq!(got, patches_weight_grad(isa, &p, n, &image, &grid, o));
+                for (i, (gv, wv)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (*gv as f64 - wv).abs() < 1e-5 * (n * p.grid()) as f64 * (1.0 + wv.abs()),
+                        "case {case} {isa} {p:?} n {n} o {o} at {i}: {gv} vs {wv}"
+                    );
+                }
+            }
+        }
+        // Every case has a grid past GROUP_COLS and channels in whole 16-column blocks.
+        let sixteen = Isa::available()
+            .into_iter()
+            .filter(|i| i.has_micro_kernel() && micro::register_cols(*i) == 16)
+            .count();
+        assert!(ran >= 24 * sixteen, "the direct path ran on {ran} cases");
     }
 
     /// col2im(W^T * grid) by its definition, in f64: every grid position scatters its taps.

@@ -329,7 +329,7 @@ pub(crate) unsafe fn gemm_raw(
                 dst_rs,
                 accumulate,
                 a.0,
-                a.1,
+                super::micro::Strided(a.1),
                 a.2,
                 b.0,
                 super::micro::Strided(b.1),

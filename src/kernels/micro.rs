@@ -13,6 +13,15 @@ use super::isa::Isa;
 /// convolution's in-place rows).
 pub(crate) const BLOCK_COLS: usize = 48;
 
+/// Columns of one register block of `isa`'s kernel: a product whose n is a multiple of this
+/// has no ragged block.
+pub(crate) fn register_cols(isa: Isa) -> usize {
+    match isa {
+        Isa::Avx512 => BLOCK_COLS,
+        _ => 16,
+    }
+}
+
 /// How many rows of B ahead of the sum to prefetch.
 pub(crate) const PREFETCH_ROWS: usize = 8;
 
@@ -65,7 +74,8 @@ impl Rows for Table {
 }
 
 /// `dst (m x n, row stride dst_rs) = [dst +] A * B` on `isa`'s kernel, where
-/// `A(i, l) = a[i * a_rs + l * a_cs]` and `B(l, j) = b[rows.offset(l) + j]`. Returns false
+/// `A(i, l) = a[a_rows.offset(i) + l * a_cs]` and `B(l, j) = b[rows.offset(l) + j]`: A's rows
+/// strided (weights) or from a table (taps, for the weight gradient), B's the same. Returns false
 /// (and touches nothing) when `isa` has no such kernel ([`Isa::has_micro_kernel`]).
 ///
 /// # Safety
@@ -74,7 +84,7 @@ impl Rows for Table {
 /// overlap `a` or `b`.
 #[allow(clippy::too_many_arguments)]
 #[inline]
-pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
+pub(crate) unsafe fn sgemm_b_rows<A: Rows, B: Rows>(
     isa: Isa,
     m: usize,
     n: usize,
@@ -83,7 +93,7 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
     dst_rs: usize,
     accumulate: bool,
     a: *const f32,
-    a_rs: usize,
+    a_rows: A,
     a_cs: usize,
     b: *const f32,
     rows: B,
@@ -92,15 +102,15 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
     match isa {
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => unsafe {
-            super::avx512::sgemm_b_rows(m, n, k, dst, dst_rs, accumulate, a, a_rs, a_cs, b, rows)
+            super::avx512::sgemm_b_rows(m, n, k, dst, dst_rs, accumulate, a, a_rows, a_cs, b, rows)
         },
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe {
-            super::avx2::sgemm_b_rows(m, n, k, dst, dst_rs, accumulate, a, a_rs, a_cs, b, rows)
+            super::avx2::sgemm_b_rows(m, n, k, dst, dst_rs, accumulate, a, a_rows, a_cs, b, rows)
         },
         #[cfg(target_arch = "aarch64")]
         Isa::Neon => unsafe {
-            super::neon::sgemm_b_rows(m, n, k, dst, dst_rs, accumulate, a, a_rs, a_cs, b, rows)
+            super::neon::sgemm_b_rows(m, n, k, dst, dst_rs, accumulate, a, a_rows, a_cs, b, rows)
         },
         _ => return false,
     }
@@ -134,7 +144,7 @@ mod tests {
     }
 
     #[test]
-    fn every_kernel_here_matches_a_plain_sum_on_ragged_shapes_both_layouts_and_accumulating() {
+    fn every_kernel_here_matches_a_plain_sum_on_ragged_shapes_every_layout_and_accumulating() {
         let isas: Vec<Isa> = Isa::available()
             .into_iter()
             .filter(|i| i.has_micro_kernel())
@@ -159,13 +169,20 @@ mod tests {
             (32, 97, 160),
             (17, 200, 1),
             (5, 53, 12),
+            // Long sums.
+            (7, 33, 300),
+            (6, 16, 129),
         ] {
             let b_rs = n + 3;
             let b: Vec<f32> = (0..k * b_rs).map(|_| next()).collect();
             let a_rows: Vec<f32> = (0..m * k).map(|_| next()).collect();
-            // A stored row-major (weights O x K) and column-major (transposed weights).
-            for (a_rs, a_cs) in [(k, 1), (1, m)] {
-                let a: Vec<f32> = if a_cs == 1 {
+            // A stored row-major (weights O x K), column-major (transposed weights), and with
+            // its rows found through a table (the weight gradient's taps), here in reverse.
+            let reversed: Vec<usize> = (0..m).rev().map(|i| i * k).collect();
+            for (a_rs, a_cs, table) in [(k, 1, false), (1, m, false), (k, 1, true)] {
+                let a: Vec<f32> = if table {
+                    a_rows.chunks(k.max(1)).rev().flatten().copied().collect()
+                } else if a_cs == 1 {
                     a_rows.clone()
                 } else {
                     let mut t = vec![0f32; m * k];
@@ -176,28 +193,47 @@ mod tests {
                     }
                     t
                 };
-                let want = naive(m, n, k, &a, a_rs, a_cs, &b, b_rs);
+                let want = naive(m, n, k, &a_rows, k, 1, &b, b_rs);
                 for accumulate in [false, true] {
                     for &isa in &isas {
                         let dst_rs = n + 5;
                         let start: Vec<f32> = (0..m * dst_rs).map(|_| next()).collect();
                         let mut dst = start.clone();
                         // SAFETY: isa is available; all operands sized for their strides.
+                        let (d, ap, bp) = (dst.as_mut_ptr(), a.as_ptr(), b.as_ptr());
                         let ran = unsafe {
-                            sgemm_b_rows(
-                                isa,
-                                m,
-                                n,
-                                k,
-                                dst.as_mut_ptr(),
-                                dst_rs,
-                                accumulate,
-                                a.as_ptr(),
-                                a_rs,
-                                a_cs,
-                                b.as_ptr(),
-                                Strided(b_rs),
-                            )
+                            if table {
+                                let rows = Table(reversed.as_ptr());
+                                sgemm_b_rows(
+                                    isa,
+                                    m,
+                                    n,
+                                    k,
+                                    d,
+                                    dst_rs,
+                                    accumulate,
+                                    ap,
+                                    rows,
+                                    a_cs,
+                                    bp,
+                                    Strided(b_rs),
+                                )
+                            } else {
+                                sgemm_b_rows(
+                                    isa,
+                                    m,
+                                    n,
+                                    k,
+                                    d,
+                                    dst_rs,
+                                    accumulate,
+                                    ap,
+                                    Strided(a_rs),
+                                    a_cs,
+                                    bp,
+                                    Strided(b_rs),
+                                )
+                            }
                         };
                         assert!(ran, "{isa} has a micro-kernel");
                         for i in 0..m {
@@ -244,7 +280,7 @@ mod tests {
                 2,
                 false,
                 a.as_ptr(),
-                2,
+                Strided(2),
                 1,
                 b.as_ptr(),
                 Strided(2),

@@ -11,7 +11,8 @@ use super::micro::Rows;
 /// Columns per register block: four 4-lane vectors.
 const COLS: usize = 16;
 
-/// `dst (m x n, row stride dst_rs) = [dst +] A * B`, where `A(i, l) = a[i * a_rs + l * a_cs]`
+/// `dst (m x n, row stride dst_rs) = [dst +] A * B`, where
+/// `A(i, l) = a[a_rows.offset(i) + l * a_cs]`
 /// and `B(l, j) = b[rows.offset(l) + j]`.
 ///
 /// # Safety
@@ -20,7 +21,7 @@ const COLS: usize = 16;
 /// or `b`.
 #[target_feature(enable = "neon")]
 #[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
+pub(crate) unsafe fn sgemm_b_rows<A: Rows, B: Rows>(
     m: usize,
     n: usize,
     k: usize,
@@ -28,7 +29,7 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
     dst_rs: usize,
     accumulate: bool,
     a: *const f32,
-    a_rs: usize,
+    a_rows: A,
     a_cs: usize,
     b: *const f32,
     rows: B,
@@ -37,7 +38,7 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
         k,
         dst_rs,
         accumulate,
-        a_rs,
+        a_rows,
         a_cs,
         rows,
     };
@@ -49,13 +50,13 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
             // SAFETY: rows [i, i + R) of A and dst lie inside m rows, columns [j, j + width)
             // inside n (the caller's contract).
             i += unsafe {
-                let (d, a, b) = (dst.add(i * dst_rs + j), a.add(i * a_rs), b.add(j));
+                let (d, b) = (dst.add(i * dst_rs + j), b.add(j));
                 match (m - i, width == COLS) {
-                    (6.., true) => op.block::<6, true>(width, d, a, b),
-                    (6.., false) => op.block::<6, false>(width, d, a, b),
-                    (4..=5, _) => op.block::<4, false>(width, d, a, b),
-                    (2..=3, _) => op.block::<2, false>(width, d, a, b),
-                    _ => op.block::<1, false>(width, d, a, b),
+                    (6.., true) => op.block::<6, true>(width, d, a, i, b),
+                    (6.., false) => op.block::<6, false>(width, d, a, i, b),
+                    (4..=5, _) => op.block::<4, false>(width, d, a, i, b),
+                    (2..=3, _) => op.block::<2, false>(width, d, a, i, b),
+                    _ => op.block::<1, false>(width, d, a, i, b),
                 }
             };
         }
@@ -65,11 +66,11 @@ pub(crate) unsafe fn sgemm_b_rows<B: Rows>(
 
 /// The strides and flags shared by every block of one product.
 #[derive(Clone, Copy)]
-struct Operands<B> {
+struct Operands<A, B> {
     k: usize,
     dst_rs: usize,
     accumulate: bool,
-    a_rs: usize,
+    a_rows: A,
     a_cs: usize,
     rows: B,
 }
@@ -104,7 +105,7 @@ unsafe fn load4<const FULL: bool>(p: *const f32, width: usize) -> [float32x4_t; 
     }
 }
 
-impl<B: Rows> Operands<B> {
+impl<A: Rows, B: Rows> Operands<A, B> {
     /// One `R x width` block (width <= 16; all 16 when `FULL`), summed over all of k in
     /// registers.
     #[target_feature(enable = "neon")]
@@ -114,6 +115,7 @@ impl<B: Rows> Operands<B> {
         width: usize,
         dst: *mut f32,
         a: *const f32,
+        i0: usize,
         b: *const f32,
     ) -> usize {
         let mut acc = [[vdupq_n_f32(0.0); 4]; R];
@@ -123,12 +125,15 @@ impl<B: Rows> Operands<B> {
                 *row = unsafe { load4::<FULL>(dst.add(r * self.dst_rs), width) };
             }
         }
+        // Where each of the panel's rows of A starts.
+        let arow: [*const f32; R] =
+            std::array::from_fn(|r| a.wrapping_add(self.a_rows.offset(i0 + r)));
         for l in 0..self.k {
             // SAFETY: row l of B at this block's columns.
             let bv = unsafe { load4::<FULL>(b.add(self.rows.offset(l)), width) };
             for (r, row) in acc.iter_mut().enumerate() {
                 // SAFETY: A(r, l) of this panel.
-                let av = unsafe { *a.add(r * self.a_rs + l * self.a_cs) };
+                let av = unsafe { *arow[r].add(l * self.a_cs) };
                 for (x, bv) in row.iter_mut().zip(bv) {
                     *x = vfmaq_n_f32(*x, bv, av);
                 }

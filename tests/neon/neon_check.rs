@@ -4,8 +4,9 @@
 //! (`libstd-rust-dev:arm64`) and run under `qemu-aarch64`: no rustup target is needed, so CI
 //! can run it with Debian's packages only. Not part of `cargo test` (the file compiles only for
 //! aarch64). The shapes are ragged on purpose: partial row and column blocks, sums of 1 to 160
-//! terms, both weight layouts, accumulating or not, and B read through a strided layout and
-//! through a table of arbitrary row offsets (the direct convolutions' taps).
+//! terms, A row-major, column-major or its rows from a table (the weight gradient's taps),
+//! accumulating or not, and B read through a strided layout and through a table of arbitrary
+//! row offsets (the direct convolutions' taps).
 #![allow(dead_code)]
 
 mod micro {
@@ -17,6 +18,14 @@ mod micro {
 
 #[path = "../../src/kernels/neon.rs"]
 mod neon;
+
+#[derive(Clone, Copy)]
+struct Strided(usize);
+impl micro::Rows for Strided {
+    fn offset(&self, l: usize) -> usize {
+        l * self.0
+    }
+}
 
 #[derive(Clone, Copy)]
 struct Table(*const usize);
@@ -59,7 +68,11 @@ fn check(rng: &mut Lcg, offsets: &dyn Fn(usize, usize) -> Vec<usize>) -> usize {
         let b_len = offs.iter().max().unwrap() + n;
         let b: Vec<f32> = (0..b_len).map(|_| rng.next()).collect();
         let a: Vec<f32> = (0..m * k).map(|_| rng.next()).collect();
-        for (a_rs, a_cs) in [(k, 1), (1, m)] {
+        // A row-major (weights), column-major (transposed weights), and rows from a table in
+        // reverse order (the taps of the weight gradient).
+        let reversed: Vec<usize> = (0..m).rev().map(|i| i * k).collect();
+        for (a_rs, a_cs, a_table) in [(k, 1, false), (1, m, false), (k, 1, true)] {
+            let a_row = |i: usize| if a_table { reversed[i] } else { i * a_rs };
             for accumulate in [false, true] {
                 let dst_rs = n + 5;
                 let start: Vec<f32> = (0..m * dst_rs).map(|_| rng.next()).collect();
@@ -67,19 +80,35 @@ fn check(rng: &mut Lcg, offsets: &dyn Fn(usize, usize) -> Vec<usize>) -> usize {
                 // SAFETY: every index the kernel reads lies inside a, b (max offset + n) and
                 // dst (m rows of dst_rs >= n).
                 unsafe {
-                    neon::sgemm_b_rows(
-                        m,
-                        n,
-                        k,
-                        dst.as_mut_ptr(),
-                        dst_rs,
-                        accumulate,
-                        a.as_ptr(),
-                        a_rs,
-                        a_cs,
-                        b.as_ptr(),
-                        Table(offs.as_ptr()),
-                    )
+                    if a_table {
+                        neon::sgemm_b_rows(
+                            m,
+                            n,
+                            k,
+                            dst.as_mut_ptr(),
+                            dst_rs,
+                            accumulate,
+                            a.as_ptr(),
+                            Table(reversed.as_ptr()),
+                            a_cs,
+                            b.as_ptr(),
+                            Table(offs.as_ptr()),
+                        )
+                    } else {
+                        neon::sgemm_b_rows(
+                            m,
+                            n,
+                            k,
+                            dst.as_mut_ptr(),
+                            dst_rs,
+                            accumulate,
+                            a.as_ptr(),
+                            Strided(a_rs),
+                            a_cs,
+                            b.as_ptr(),
+                            Table(offs.as_ptr()),
+                        )
+                    }
                 };
                 for i in 0..m {
                     for j in 0..dst_rs {
@@ -89,14 +118,14 @@ fn check(rng: &mut Lcg, offsets: &dyn Fn(usize, usize) -> Vec<usize>) -> usize {
                             continue;
                         }
                         let mut want: f64 = (0..k)
-                            .map(|l| a[i * a_rs + l * a_cs] as f64 * b[offs[l] + j] as f64)
+                            .map(|l| a[a_row(i) + l * a_cs] as f64 * b[offs[l] + j] as f64)
                             .sum();
                         if accumulate {
                             want += start[i * dst_rs + j] as f64;
                         }
                         assert!(
                             (got - want).abs() < 1e-4 * (1.0 + want.abs()),
-                            "{m}x{n}x{k} a({a_rs},{a_cs}) acc {accumulate}: ({i},{j}) {got} vs {want}"
+                            "{m}x{n}x{k} a({a_rs},{a_cs},{a_table}) acc {accumulate}: ({i},{j}) {got} vs {want}"
                         );
                         checked += 1;
                     }
