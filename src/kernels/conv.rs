@@ -1477,7 +1477,7 @@ mod tests {
             let (ah, aw) = (next(ph + 1), next(pw + 1));
             let (h, w) = (kh + next(20), kw + next(40));
             let p = padded_patch(c, (h, w), (kh, kw), (sh, sw), (ph, pw), (ah, aw));
-            let (k, g) = (p.k(), p.grid());
+            let g = p.grid();
             let image = values(&mut next, n * p.image_len());
             let grid = values(&mut next, n * o * g);
             // Small grids (several images per GEMM) and large ones (tiles of rows), every stride.
