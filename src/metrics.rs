@@ -78,6 +78,10 @@ pub struct ErrorSums {
     pub large_over_claims: u64,
     pub band_pixels: [u64; 3],
     pub band_sum_abs_m: [f64; 3],
+    /// Sum of the signed errors (prediction - truth) per band: above zero the method claims
+    /// more free space than there is on the band's pixels on average, below it less.
+    #[serde(default)]
+    pub band_sum_error_m: [f64; 3],
     /// Each frame's own over-claim rate (> [`OVER_CLAIM_MARGIN_M`]), for the spread over frames
     /// (a robot lives frame by frame); frames without a valid pixel are left out.
     #[serde(default)]
@@ -100,6 +104,10 @@ pub struct ErrorSummary {
     /// Band name ("0-2", "2-5", "5-10") to MAE in metres, for each of [`DISTANCE_BANDS`]
     /// (the names sort in distance order).
     pub mae_by_band_m: BTreeMap<String, Option<f64>>,
+    /// Band name to the mean signed error (prediction - truth) in metres: where a method errs
+    /// towards claiming free space (above zero) or towards caution (below).
+    #[serde(default)]
+    pub bias_by_band_m: BTreeMap<String, Option<f64>>,
     /// Band name to how many valid pixels fell in it.
     pub band_pixels: BTreeMap<String, u64>,
     /// 95th percentile over frames of each frame's over-claim rate (> 5 cm).
@@ -121,6 +129,7 @@ impl ErrorSums {
             large_over_claims: 0,
             band_pixels: [0; 3],
             band_sum_abs_m: [0.0; 3],
+            band_sum_error_m: [0.0; 3],
             frame_over_claims: Vec::new(),
         }
     }
@@ -161,6 +170,7 @@ impl ErrorSums {
             let b = band_of(t);
             self.band_pixels[b] += 1;
             self.band_sum_abs_m[b] += abs;
+            self.band_sum_error_m[b] += error;
         }
         let valid = self.valid_pixels - valid_before;
         if valid > 0 {
@@ -192,6 +202,7 @@ impl ErrorSums {
         for b in 0..DISTANCE_BANDS.len() {
             self.band_pixels[b] += other.band_pixels[b];
             self.band_sum_abs_m[b] += other.band_sum_abs_m[b];
+            self.band_sum_error_m[b] += other.band_sum_error_m[b];
         }
         self.frame_over_claims
             .extend_from_slice(&other.frame_over_claims);
@@ -203,6 +214,16 @@ impl ErrorSums {
         let per_pixel = |sum: f64| (self.valid_pixels > 0).then(|| sum / self.valid_pixels as f64);
         let mse_m2 = per_pixel(self.sum_squared_m2);
         let to_255 = 255.0 / self.max_range_m as f64;
+        let by_band = |sums: &[f64; 3]| -> BTreeMap<String, Option<f64>> {
+            DISTANCE_BANDS
+                .iter()
+                .enumerate()
+                .map(|(b, band)| {
+                    let n = self.band_pixels[b];
+                    (band.name.to_string(), (n > 0).then(|| sums[b] / n as f64))
+                })
+                .collect()
+        };
         ErrorSummary {
             images: self.images,
             valid_pixels: self.valid_pixels,
@@ -212,17 +233,8 @@ impl ErrorSums {
             image_sse_unit: (self.images > 0).then(|| self.sum_image_sse_unit / self.images as f64),
             over_claim: per_pixel(self.over_claims as f64),
             over_claim_0_5m: per_pixel(self.large_over_claims as f64),
-            mae_by_band_m: DISTANCE_BANDS
-                .iter()
-                .enumerate()
-                .map(|(b, band)| {
-                    let n = self.band_pixels[b];
-                    (
-                        band.name.to_string(),
-                        (n > 0).then(|| self.band_sum_abs_m[b] / n as f64),
-                    )
-                })
-                .collect(),
+            mae_by_band_m: by_band(&self.band_sum_abs_m),
+            bias_by_band_m: by_band(&self.band_sum_error_m),
             band_pixels: DISTANCE_BANDS
                 .iter()
                 .enumerate()

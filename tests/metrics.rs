@@ -132,8 +132,33 @@ fn merging_equals_adding_everything_to_one() {
         if let (Some(p), Some(q)) = (x.band_mae_m(band.name), y.band_mae_m(band.name)) {
             assert!(close(p, q));
         }
+        let bias = |s: &dce::metrics::ErrorSummary| s.bias_by_band_m[band.name];
+        assert_eq!(bias(&x).is_some(), bias(&y).is_some());
+        if let (Some(p), Some(q)) = (bias(&x), bias(&y)) {
+            assert!(close(p, q));
+        }
     }
     assert!(a.merge(&ErrorSums::new(20.0)).is_err());
+}
+
+#[test]
+fn bias_by_band_keeps_the_sign_that_mae_loses() {
+    let mut sums = ErrorSums::new(10.0);
+    // Near pixels (truth 1 m) claimed 0.5 m too far and 0.1 m too near: bias +0.2, MAE 0.3;
+    // far pixels (truth 8 m) claimed 2 m too near: bias -2, MAE 2.
+    sums.add_image(&[1.5, 0.9, 6.0, 6.0], &[1.0, 1.0, 8.0, 8.0])
+        .unwrap();
+    let s = sums.summary();
+    assert!(close(s.bias_by_band_m["0-2"].unwrap(), 0.2));
+    assert!(close(s.band_mae_m("0-2").unwrap(), 0.3));
+    assert!(close(s.bias_by_band_m["5-10"].unwrap(), -2.0));
+    assert!(close(s.band_mae_m("5-10").unwrap(), 2.0));
+    assert!(s.bias_by_band_m["2-5"].is_none());
+    // Sums written before the field existed read as no bias.
+    let mut old = serde_json::to_value(&sums).unwrap();
+    old.as_object_mut().unwrap().remove("band_sum_error_m");
+    let back: ErrorSums = serde_json::from_value(old).unwrap();
+    assert_eq!(back.band_sum_error_m, [0.0; 3]);
 }
 
 #[test]

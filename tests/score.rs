@@ -262,6 +262,13 @@ fn json_csv_markdown_and_plots() {
             );
             let bands = r["mae_by_band_m"].as_object().unwrap();
             assert_eq!(bands.keys().collect::<Vec<_>>(), vec!["0-2", "2-5", "5-10"]);
+            // Each band's bias lies within its MAE (|mean error| <= mean |error|).
+            let bias = r["bias_by_band_m"].as_object().unwrap();
+            for (band, mae) in bands {
+                if let (Some(b), Some(m)) = (bias[band].as_f64(), mae.as_f64()) {
+                    assert!(b.abs() <= m + 1e-9, "{table} {band}: bias {b}, MAE {m}");
+                }
+            }
             assert_eq!(r["frames"], 6);
         }
     }

@@ -88,7 +88,7 @@ pub fn paper_mse_255(table: u8, method: &str, latent: usize) -> Option<f64> {
 
 /// The columns of `--csv`, in order.
 pub const CSV_HEADER: &str =
-    "table,method,latent,model,frames,valid_pixels,mse_255,mse_m2,mae_m,image_sse_unit,over_claim,over_claim_0_5m,mae_0_2_m,mae_2_5_m,mae_5_10_m,paper_mse_255";
+    "table,method,latent,model,frames,valid_pixels,mse_255,mse_m2,mae_m,image_sse_unit,over_claim,over_claim_0_5m,mae_0_2_m,mae_2_5_m,mae_5_10_m,paper_mse_255,bias_0_2_m,bias_2_5_m,bias_5_10_m";
 
 /// One table row: a method at one latent size.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -116,6 +116,10 @@ pub struct Row {
     pub over_claim_frame_p95: Option<f64>,
     /// MAE in metres by distance band of the truth: "0-2", "2-5", "5-10".
     pub mae_by_band_m: BTreeMap<String, Option<f64>>,
+    /// Mean signed error (prediction - truth) in metres by the same bands: above zero the
+    /// method claims more free space than there is there on average.
+    #[serde(default)]
+    pub bias_by_band_m: BTreeMap<String, Option<f64>>,
     /// The paper's MSE for this method and latent size, where it has one.
     pub paper_mse_255: Option<f64>,
 }
@@ -502,6 +506,7 @@ pub fn score(opts: &ScoreOptions, progress: &indicatif::ProgressBar) -> anyhow::
             over_claim_0_5m: summary.over_claim_0_5m,
             over_claim_frame_p95: summary.over_claim_frame_p95,
             mae_by_band_m: summary.mae_by_band_m,
+            bias_by_band_m: summary.bias_by_band_m,
         }
     };
     let (w, h) = size.unwrap_or((0, 0));
@@ -735,6 +740,14 @@ fn fmt_opt(v: Option<f64>, decimals: usize) -> String {
     }
 }
 
+/// A signed value with its sign always shown (+0.120, -0.950).
+fn fmt_signed(v: Option<f64>, decimals: usize) -> String {
+    match v {
+        Some(x) => format!("{x:+.decimals$}"),
+        None => "-".into(),
+    }
+}
+
 fn fmt_percent(v: Option<f64>) -> String {
     match v {
         Some(x) => format!("{:.2} %", x * 100.0),
@@ -782,6 +795,9 @@ fn table_lines(rows: &[Row], report: &ScoreReport, with_robot_columns: bool) -> 
         for b in DISTANCE_BANDS {
             header.push(format!("MAE {} m", b.name));
         }
+        for b in DISTANCE_BANDS {
+            header.push(format!("bias {} m", b.name));
+        }
     }
     lines.push(header);
     for r in rows {
@@ -800,6 +816,12 @@ fn table_lines(rows: &[Row], report: &ScoreReport, with_robot_columns: bool) -> 
             line.push(fmt_percent(r.over_claim_0_5m));
             for b in DISTANCE_BANDS {
                 line.push(fmt_opt(r.mae_by_band_m.get(b.name).copied().flatten(), 3));
+            }
+            for b in DISTANCE_BANDS {
+                line.push(fmt_signed(
+                    r.bias_by_band_m.get(b.name).copied().flatten(),
+                    3,
+                ));
             }
         }
         lines.push(line);
@@ -949,9 +971,13 @@ pub fn csv(report: &ScoreReport) -> String {
                 .iter()
                 .map(|b| num(r.mae_by_band_m.get(b.name).copied().flatten()))
                 .collect();
+            let bias: Vec<String> = DISTANCE_BANDS
+                .iter()
+                .map(|b| num(r.bias_by_band_m.get(b.name).copied().flatten()))
+                .collect();
             let _ = writeln!(
                 out,
-                "{table},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                "{table},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
                 csv_field(&r.method),
                 r.latent,
                 csv_field(r.model.as_deref().unwrap_or("")),
@@ -964,7 +990,8 @@ pub fn csv(report: &ScoreReport) -> String {
                 num(r.over_claim),
                 num(r.over_claim_0_5m),
                 bands.join(","),
-                num(r.paper_mse_255)
+                num(r.paper_mse_255),
+                bias.join(",")
             );
         }
     }
