@@ -31,6 +31,7 @@ fn write_model(path: &Path, kind: ModelKind, width: u32, height: u32, latent: us
         logvar_bound: None,
         calibration: None,
         input_holes: dce::model::InputHoles::Fill,
+        target_scale: 1.0,
     };
     io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
 }

@@ -140,6 +140,7 @@ fn what_the_encoder_cannot_do_is_a_clear_error() {
             logvar_bound: None,
             calibration: None,
             input_holes: dce::model::InputHoles::Fill,
+            target_scale: 1.0,
         };
         let path = dir.path().join(name);
         io::write(&path, &meta, &params, &BTreeMap::new()).unwrap();

@@ -194,6 +194,7 @@ fn write_model(path: &Path) {
         logvar_bound: None,
         calibration: None,
         input_holes: dce::model::InputHoles::Fill,
+        target_scale: 1.0,
     };
     io::write(path, &meta, &params, &Default::default()).unwrap();
 }

@@ -32,6 +32,7 @@ fn meta(kind: ModelKind, preset: Preset, latent: usize) -> ModelMeta {
         calibration: None,
         // The paper's rule: the PyTorch references read -1 at holes.
         input_holes: dce::model::InputHoles::Mark,
+        target_scale: 1.0,
     }
 }
 
@@ -233,7 +234,7 @@ fn loss_is_the_masked_sum_plus_weighted_kl() {
         &Device::Cpu,
     )
     .unwrap();
-    let mut target = network::target_values(&depth, 10.0);
+    let mut target = network::target_values(&depth, 10.0, 1.0);
     for t in target.iter_mut().step_by(3) {
         *t = 0.0; // ignored by the loss
     }

@@ -142,6 +142,7 @@ fn model_file(path: &Path, kind: ModelKind, latent: usize) {
         logvar_bound: None,
         calibration: None,
         input_holes: dce::model::InputHoles::Fill,
+        target_scale: 1.0,
     };
     io::write(path, &meta, &params, &BTreeMap::new()).unwrap();
 }

@@ -724,7 +724,7 @@ fn the_dce_recipe_warms_up_decays_and_clips() {
     let (mut sum, mut n) = (0f64, 0u64);
     for pair in set.pairs(Some(Split::Train)) {
         let pair = pair.unwrap();
-        for v in dce::model::network::target_values(pair.target(ModelKind::Dce), 10.0) {
+        for v in dce::model::network::target_values(pair.target(ModelKind::Dce), 10.0, 1.0) {
             if v > 0.0 {
                 sum += v as f64;
                 n += 1;
@@ -916,6 +916,83 @@ fn init_fine_tunes_from_a_models_weights_and_keeps_its_provenance() {
     );
     assert_eq!(code, 2, "{err}");
     assert!(!p("bad.safetensors").exists());
+}
+
+#[test]
+fn a_target_scale_travels_in_the_model_and_its_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    write_log(&p("log.mcap"), 0, 8, 64, 48, true);
+    let run = |out: &str, extra: &[&str]| {
+        let (log, out) = (p("log.mcap"), p(out));
+        let mut args = vec![
+            "train",
+            s(&log),
+            "--out",
+            s(&out),
+            "--batch",
+            "4",
+            "--preset",
+            "64x48",
+            "--latent",
+            "8",
+            "--max-steps",
+            "2",
+            "-q",
+        ];
+        args.extend_from_slice(extra);
+        let (code, _, err) = dce(&args);
+        (code, err)
+    };
+    let (code, err) = run("a.safetensors", &["--target-scale", "0.95"]);
+    assert_eq!(code, 0, "{err}");
+    let a = dce::model::io::read(&p("a.safetensors")).unwrap();
+    assert_eq!(a.meta.target_scale, 0.95);
+    assert_eq!(a.header[dce::model::io::TARGET_SCALE_KEY], "0.95");
+    // Every reconstruction is read back within max range.
+    let frames: Vec<dce::DepthImage> = (0..2)
+        .map(|k| dce::DepthImage {
+            width: 64,
+            height: 48,
+            depth_m: (0..64 * 48)
+                .map(|i| 0.5 + ((i + k) % 97) as f32 * 0.1)
+                .collect(),
+        })
+        .collect();
+    let model = Model::load(&p("a.safetensors")).unwrap();
+    for r in model.reconstruct(&frames).unwrap() {
+        assert!(r.iter().all(|&v| (0.0..=a.meta.limits.max_m).contains(&v)));
+    }
+
+    // Fine-tuning keeps the scale the weights were trained to; a model at 1 says nothing.
+    let a_path = s(&p("a.safetensors")).to_string();
+    let (code, err) = run("b.safetensors", &["--init", &a_path]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(
+        dce::model::io::read(&p("b.safetensors"))
+            .unwrap()
+            .meta
+            .target_scale,
+        0.95
+    );
+    let (code, err) = run("c.safetensors", &[]);
+    assert_eq!(code, 0, "{err}");
+    let c = dce::model::io::read(&p("c.safetensors")).unwrap();
+    assert_eq!(c.meta.target_scale, 1.0);
+    assert!(!c.header.contains_key(dce::model::io::TARGET_SCALE_KEY));
+
+    // Out of range, or against the checkpoint a run resumes: refused, nothing written.
+    let (code, err) = run("d.safetensors", &["--target-scale", "0.4"]);
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("--target-scale") && err.contains("0.4"),
+        "{err}"
+    );
+    let ckpt = s(&p("a.checkpoint.safetensors")).to_string();
+    let (code, err) = run("d.safetensors", &["--resume", &ckpt, "--target-scale", "1"]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("differs from the checkpoint's 0.95"), "{err}");
+    assert!(!p("d.safetensors").exists());
 }
 
 /// Synthetic-only arguments at a tiny size: epochs of 16 pairs, 4 test pairs.

@@ -388,6 +388,7 @@ fn tiny_models(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
             logvar_bound: None,
             calibration: None,
             input_holes: dce::model::InputHoles::Fill,
+            target_scale: 1.0,
         };
         let path = dir.join(format!("{}.safetensors", kind.name()));
         io::write(&path, &meta, &params, &BTreeMap::new()).unwrap();

@@ -78,6 +78,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         calibration: None,
         // The paper's preprocessing, which a PyTorch checkpoint of its network was trained with.
         input_holes: crate::model::InputHoles::Mark,
+        target_scale: 1.0,
     };
     let params = imported.network.params();
     io::write(&args.output, &meta, &params, &BTreeMap::new())?;

@@ -188,6 +188,13 @@ pub struct Args {
     /// its checkpoint's].
     #[arg(long, value_enum, value_name = "RULE")]
     pub input_holes: Option<super::args::InputHolesArg>,
+    /// Where max range sits on the output sigmoid, above 0.5 and at most 1: targets are value /
+    /// max range x S, outputs are read back divided by S and clipped at max range. At 1 (the
+    /// paper's) free space out to max range needs an infinite logit and trained models stop
+    /// short of it; 0.95 puts it at a logit of 2.9 (docs/training.md) [default: the --init
+    /// model's, else 1; a resumed run keeps its checkpoint's].
+    #[arg(long, value_name = "S")]
+    pub target_scale: Option<f32>,
     /// Share of frames in the test split (by a hash of log and log time) [default: 0.15].
     #[arg(long, value_name = "F")]
     pub test_fraction: Option<f64>,
@@ -486,9 +493,36 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
                     _ => args.input_holes.map_or(InputHoles::Fill, InputHoles::from),
                 },
                 lower_quantile: args.lower_quantile,
+                // A head fit shares the decoder's scale; otherwise the flag, or what the
+                // starting weights were trained to.
+                target_scale: match (args.lower_quantile, init_meta) {
+                    (Some(_), Some(m)) => m.target_scale,
+                    _ => args
+                        .target_scale
+                        .or(init_meta.map(|m| m.target_scale))
+                        .unwrap_or(1.0),
+                },
             }
         }
     };
+    if let Some(s) = args.target_scale {
+        crate::model::network::check_target_scale(s)
+            .map_err(|e| anyhow::anyhow!("--target-scale: {e}"))?;
+        if args.lower_quantile.is_some() && config.target_scale != s {
+            anyhow::bail!(
+                "--target-scale {s} with --lower-quantile: the head reads the --init model's decoder, whose scale is {}",
+                config.target_scale
+            );
+        }
+    }
+    if let (Some(t), Some(asked)) = (&trainer, args.target_scale) {
+        if t.config().target_scale != asked {
+            anyhow::bail!(
+                "--target-scale {asked} differs from the checkpoint's {}: a resumed run keeps its settings",
+                t.config().target_scale
+            );
+        }
+    }
     if let (Some(t), true) = (&trainer, args.synth.given()) {
         let asked = args.synth.spec(t.config().seed, !args.data.is_empty());
         if t.config().synth.as_ref() != Some(&asked) {

@@ -37,6 +37,9 @@ pub const INPUT_HOLES_KEY: &str = "dce.input_holes";
 /// Header key of the quantile a model's lower-quantile head was trained at (`dce train
 /// --lower-quantile`), e.g. `0.05`.
 pub const LOWER_QUANTILE_KEY: &str = "dce.lower_quantile";
+/// Header key of where max range sits on the output sigmoid (`dce train --target-scale`);
+/// written only when it is not 1.
+pub const TARGET_SCALE_KEY: &str = "dce.target_scale";
 /// Header key of a checkpoint's training state (JSON).
 pub const CHECKPOINT_KEY: &str = "dce.checkpoint";
 
@@ -74,6 +77,9 @@ impl ModelMeta {
             m.insert("dce.logvar_bound".into(), b.to_string());
         }
         m.insert(INPUT_HOLES_KEY.into(), self.input_holes.name().into());
+        if self.target_scale != 1.0 {
+            m.insert(TARGET_SCALE_KEY.into(), self.target_scale.to_string());
+        }
         if let Some(c) = &self.calibration {
             m.insert(
                 CALIBRATION_KEY.into(),
@@ -152,6 +158,14 @@ impl ModelMeta {
                         format!("{INPUT_HOLES_KEY} = {v:?}: expected fill or mark"),
                     )
                 })?,
+            },
+            target_scale: match header.get(TARGET_SCALE_KEY) {
+                None => 1.0,
+                Some(_) => {
+                    let s = num(TARGET_SCALE_KEY)? as f32;
+                    crate::model::network::check_target_scale(s).map_err(|e| model_err(path, e))?;
+                    s
+                }
             },
             calibration: match header.get(CALIBRATION_KEY) {
                 None => None,

@@ -152,6 +152,9 @@ pub struct ModelMeta {
     /// What the network reads at invalid depth pixels (`dce.input_holes`; files that do not
     /// say were trained with [`InputHoles::Mark`]).
     pub input_holes: InputHoles,
+    /// Where max range sits on the output sigmoid (`dce.target_scale`, 1 in files that do not
+    /// say: the paper's): see [`network::target_values`].
+    pub target_scale: f32,
 }
 
 impl ModelMeta {
@@ -372,11 +375,15 @@ impl Model {
         let probs = candle_nn::ops::sigmoid(logits)?
             .flatten_from(1)?
             .to_device(&Device::Cpu)?;
-        let max = self.meta.limits.max_m;
+        let (max, scale) = (self.meta.limits.max_m, self.meta.target_scale);
         Ok(probs
             .to_vec2::<f32>()?
             .into_iter()
-            .map(|v| v.into_iter().map(|p| p * max).collect())
+            .map(|v| {
+                v.into_iter()
+                    .map(|p| network::unit_metres(p, max, scale))
+                    .collect()
+            })
             .collect())
     }
 

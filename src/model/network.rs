@@ -616,22 +616,45 @@ pub fn fill_holes(values: &mut [f32], width: usize, height: usize) {
 }
 
 /// Training target from a collision image (DCE) or the depth image itself (VAE), in the
-/// canonical depth form: value clipped to `max_range_m` and divided by it; no return = 1;
-/// invalid = 0 (ignored by the loss).
-pub fn target_values(image: &DepthImage, max_range_m: f32) -> Vec<f32> {
+/// canonical depth form: value clipped to `max_range_m` and divided by it, times `scale`; no
+/// return = `scale`; invalid = 0 (ignored by the loss).
+///
+/// `scale` is where max range sits on the output sigmoid. At 1 (the paper's) the free space
+/// out to max range, a fifth of the pixels of a warehouse aisle, is a target the sigmoid only
+/// reaches at an infinite logit, where its gradient has died: trained models stop 1.5 m short
+/// of it (the shipped DCE 64: bias -1.6 m on the shift set's max-range pixels). Below 1 it is
+/// a finite logit (0.95: 2.9), and [`unit_metres`] reads the output back, clipped at max range.
+pub fn target_values(image: &DepthImage, max_range_m: f32, scale: f32) -> Vec<f32> {
     image
         .depth_m
         .iter()
         .map(|&d| {
             if d == f32::INFINITY {
-                1.0
+                scale
             } else if d > 0.0 {
-                d.min(max_range_m) / max_range_m
+                d.min(max_range_m) / max_range_m * scale
             } else {
                 0.0
             }
         })
         .collect()
+}
+
+/// A network output on the sigmoid's (0, 1) as metres: the inverse of [`target_values`],
+/// clipped at max range.
+pub fn unit_metres(p: f32, max_range_m: f32, scale: f32) -> f32 {
+    (p / scale).min(1.0) * max_range_m
+}
+
+/// Target scales dce trains and reads: (0.5, 1].
+pub fn check_target_scale(scale: f32) -> std::result::Result<(), String> {
+    if scale > 0.5 && scale <= 1.0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "target scale {scale}: need a number above 0.5 and at most 1 (where max range sits on the output sigmoid)"
+        ))
+    }
 }
 
 /// Stacks per-image values (each `height * width`) into an (N, 1, H, W) tensor.
@@ -772,6 +795,31 @@ mod tests {
         }
         fill_holes(&mut block, 8, 8);
         assert!(block.iter().all(|&v| (v - 0.25).abs() < 1e-6), "{block:?}");
+    }
+
+    #[test]
+    fn a_target_scale_below_one_puts_max_range_on_a_finite_logit_and_reads_it_back() {
+        let image = DepthImage {
+            width: 4,
+            height: 1,
+            depth_m: vec![5.0, f32::INFINITY, 0.0, 12.0],
+        };
+        assert_eq!(target_values(&image, 10.0, 1.0), vec![0.5, 1.0, 0.0, 1.0]);
+        let scaled = target_values(&image, 10.0, 0.95);
+        assert_eq!(scaled, vec![0.475, 0.95, 0.0, 0.95]);
+        // Read back: the targets give the metres they came from; outputs above the scale are
+        // max range, not beyond it.
+        let back: Vec<f32> = scaled.iter().map(|&p| unit_metres(p, 10.0, 0.95)).collect();
+        assert!(
+            (back[0] - 5.0).abs() < 1e-5 && back[1] == 10.0 && back[3] == 10.0,
+            "{back:?}"
+        );
+        assert_eq!(unit_metres(0.99, 10.0, 0.95), 10.0);
+        assert_eq!(unit_metres(0.5, 10.0, 1.0), 5.0);
+        for bad in [0.5, 0.0, 1.01, f32::NAN] {
+            assert!(check_target_scale(bad).is_err(), "{bad}");
+        }
+        assert!(check_target_scale(0.95).is_ok() && check_target_scale(1.0).is_ok());
     }
 
     #[test]

@@ -62,6 +62,18 @@ pub struct TrainConfig {
     /// --lower-quantile TAU`).
     #[serde(default)]
     pub lower_quantile: Option<f64>,
+    /// Where max range sits on the output sigmoid ([`network::target_values`]); left out of the
+    /// JSON at 1, so checkpoints from before it existed resume unchanged.
+    #[serde(default = "unit_scale", skip_serializing_if = "is_unit_scale")]
+    pub target_scale: f32,
+}
+
+fn unit_scale() -> f32 {
+    1.0
+}
+
+fn is_unit_scale(s: &f32) -> bool {
+    *s == 1.0
 }
 
 /// How the learning rate moves over a run.
@@ -656,6 +668,7 @@ impl Trainer {
             logvar_bound: self.config.recipe.logvar_bound,
             calibration: None,
             input_holes: self.config.input_holes,
+            target_scale: self.config.target_scale,
         }
     }
 
@@ -667,7 +680,8 @@ impl Trainer {
         let (mut sum, mut n) = (0f64, 0u64);
         for pair in data.pairs(Some(Split::Train)).take(pairs) {
             let pair = pair?;
-            for v in network::target_values(pair.target(self.config.kind), max) {
+            let scale = self.config.target_scale;
+            for v in network::target_values(pair.target(self.config.kind), max, scale) {
                 if v > 0.0 {
                     sum += v as f64;
                     n += 1;
@@ -788,7 +802,10 @@ impl Trainer {
                     .collect(),
                 targets: pending
                     .iter()
-                    .map(|p| network::target_values(p.target(self.config.kind), max))
+                    .map(|p| {
+                        let scale = self.config.target_scale;
+                        network::target_values(p.target(self.config.kind), max, scale)
+                    })
                     .collect(),
             };
             let (x, t) = self.tensors(&batch)?;
@@ -1248,7 +1265,7 @@ fn prepare(config: &TrainConfig, pair: Pair, epoch: u64, position: u64) -> (Vec<
     }
     (
         network::input_values(&input, max, config.input_holes),
-        network::target_values(&target, max),
+        network::target_values(&target, max, config.target_scale),
     )
 }
 
