@@ -190,9 +190,9 @@ pub struct Args {
     pub input_holes: Option<super::args::InputHolesArg>,
     /// Where max range sits on the output sigmoid, above 0.5 and at most 1: targets are value /
     /// max range x S, outputs are read back divided by S and clipped at max range. At 1 (the
-    /// paper's) free space out to max range needs an infinite logit and trained models stop
-    /// short of it; 0.95 puts it at a logit of 2.9 (docs/training.md) [default: the --init
-    /// model's, else 1; a resumed run keeps its checkpoint's].
+    /// paper's) free space out to max range is the sigmoid's asymptote; 0.95 puts it at a logit
+    /// of 2.9 (docs/training.md) [default: the --init model's, else 1; a resumed run keeps its
+    /// checkpoint's].
     #[arg(long, value_name = "S")]
     pub target_scale: Option<f32>,
     /// Share of frames in the test split (by a hash of log and log time) [default: 0.15].

@@ -620,10 +620,9 @@ pub fn fill_holes(values: &mut [f32], width: usize, height: usize) {
 /// return = `scale`; invalid = 0 (ignored by the loss).
 ///
 /// `scale` is where max range sits on the output sigmoid. At 1 (the paper's) the free space
-/// out to max range, a fifth of the pixels of a warehouse aisle, is a target the sigmoid only
-/// reaches at an infinite logit, where its gradient has died: trained models stop 1.5 m short
-/// of it (the shipped DCE 64: bias -1.6 m on the shift set's max-range pixels). Below 1 it is
-/// a finite logit (0.95: 2.9), and [`unit_metres`] reads the output back, clipped at max range.
+/// out to max range, a fifth of the pixels of a warehouse aisle, is the sigmoid's asymptote,
+/// reached only at an infinite logit where its gradient has died. Below 1 it is a finite logit
+/// (0.95: 2.9), and [`unit_metres`] reads the output back, clipped at max range.
 pub fn target_values(image: &DepthImage, max_range_m: f32, scale: f32) -> Vec<f32> {
     image
         .depth_m
