@@ -844,16 +844,7 @@ pub(crate) fn patches_weight_grad(
     let rows = (TILE_BYTES / (k * p.ow * 4).max(1)).clamp(1, p.oh.max(1));
     let tiles = p.oh.div_ceil(rows);
     let items = n * tiles;
-    // Two parts per thread where the partial sums are small (their reduction costs little):
-    // with one part each, a thread whose core is taken for a while (another tenant, another
-    // process) holds up the other, which has nothing left to take over.
-    let threads = rayon::current_num_threads();
-    let per_thread = if threads > 1 && per_gemm == 1 && o * k * 4 <= 256 * 1024 {
-        2
-    } else {
-        1
-    };
-    let parts = (threads * per_thread).min(items).max(1);
+    let parts = weight_grad_parts(o * k, per_gemm == 1, items);
     let partials: Vec<Vec<f32>> = (0..parts)
         .into_par_iter()
         .map(|part| {
@@ -920,8 +911,28 @@ pub(crate) fn patches_weight_grad(
             acc
         })
         .collect();
+    sum_in_order(partials, o * k)
+}
+
+/// Parts a weight gradient of `len` floats is split into over `items` (images or tiles): two
+/// per thread where `two` allows and the partial sums are small (their reduction costs
+/// little): with one part each, a thread whose core is taken for a while (another tenant,
+/// another process) holds up the other, which has nothing left to take over.
+fn weight_grad_parts(len: usize, two: bool, items: usize) -> usize {
+    let threads = rayon::current_num_threads();
+    let per_thread = if threads > 1 && two && len * 4 <= 256 * 1024 {
+        2
+    } else {
+        1
+    };
+    (threads * per_thread).min(items).max(1)
+}
+
+/// The parts' partial sums added in their order (reproducible for a given number of parts),
+/// or `len` zeros without a part.
+fn sum_in_order(partials: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
     let mut iter = partials.into_iter();
-    let mut total = iter.next().unwrap_or_else(|| vec![0f32; o * k]);
+    let mut total = iter.next().unwrap_or_else(|| vec![0f32; len]);
     for part in iter {
         total
             .par_iter_mut()
@@ -968,15 +979,7 @@ fn patches_weight_grad_direct(
     // call over the whole grid streamed them from L3 where the image is large and k small
     // (conv0: 25 taps over 8,000 positions).
     let slice = (TILE_BYTES / 4 / 4 / (k + o)).clamp(64, wide.max(64));
-    let threads = rayon::current_num_threads();
-    // Two parts per thread where the partial sums are small, for the reason the im2col path
-    // gives.
-    let per_thread = if threads > 1 && o * k * 4 <= 256 * 1024 {
-        2
-    } else {
-        1
-    };
-    let parts = (threads * per_thread).min(n).max(1);
+    let parts = weight_grad_parts(o * k, true, n);
     let partials: Vec<Vec<f32>> = (0..parts)
         .into_par_iter()
         .map(|part| {
@@ -1029,14 +1032,7 @@ fn patches_weight_grad_direct(
             acc_t
         })
         .collect();
-    let mut iter = partials.into_iter();
-    let mut total_t = iter.next().unwrap_or_else(|| vec![0f32; k * o]);
-    for part in iter {
-        total_t
-            .par_iter_mut()
-            .zip(part.par_iter())
-            .for_each(|(t, v)| *t += *v);
-    }
+    let total_t = sum_in_order(partials, k * o);
     let mut dw = vec![0f32; o * k];
     for (l, row) in total_t.chunks_exact(o.max(1)).enumerate() {
         for (oi, v) in row.iter().enumerate() {
