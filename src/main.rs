@@ -1,6 +1,7 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    dce::kernels::no_spinning_candle_workers();
     let code = dce::cli::Cli::parse().run();
     // What a run cost in object storage reads (for measuring; see docs/object-storage.md).
     #[cfg(feature = "remote")]

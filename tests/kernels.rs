@@ -759,4 +759,35 @@ fn bench_reports_flops_and_the_share_of_the_measured_peak() {
     let p = peak["gflops"].as_f64().unwrap();
     // A real network step cannot beat a loop of nothing but FMAs.
     assert!(p > 0.0 && gflops < p, "{r}");
+    // dce keeps candle's elementwise workers from spinning unless the user asks otherwise.
+    let want = std::env::var(dce::kernels::CANDLE_SPIN_VAR).unwrap_or_else(|_| "0".into());
+    assert_eq!(r["candle_spin_limit"], want.as_str(), "{r}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_dce"))
+        .args([
+            "bench",
+            "--preset",
+            "64x48",
+            "--latent",
+            "8",
+            "--batch",
+            "2",
+            "--steps",
+            "1",
+            "--runs",
+            "1",
+            "--no-layers",
+            "--no-torch",
+            "--json",
+            "-q",
+        ])
+        .env(dce::kernels::CANDLE_SPIN_VAR, "1000")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["candle_spin_limit"], "1000", "{r}");
 }

@@ -170,6 +170,13 @@ pub struct Report {
     /// This CPU's f32 peak on `threads` threads, measured with an FMA loop of the kernels'
     /// path ([`crate::kernels::peak`]); `None` on a GPU.
     pub peak: Option<crate::kernels::peak::PeakFlops>,
+    /// The same loop on one thread, right after: on a shared machine (a cloud VM) the cores a
+    /// process is given can fall below its threads for minutes, and `peak` over this says how
+    /// many there were.
+    pub peak_one_thread: Option<crate::kernels::peak::PeakFlops>,
+    /// `CANDLE_BARRIER_POOL_SPIN_LIMIT` as this run had it (`dce` sets "0" unless the user
+    /// set it: [`crate::kernels::no_spinning_candle_workers`]); `None`: candle's default spin.
+    pub candle_spin_limit: Option<String>,
 }
 
 impl Report {
@@ -335,6 +342,8 @@ pub fn report(args: &BenchOptions, progress: &dyn Progress) -> anyhow::Result<Re
             Duration::from_millis(1500),
         )
     });
+    let peak_one_thread = (!args.cuda && rayon::current_num_threads() > 1)
+        .then(|| crate::kernels::peak::measure(kernels, 1, Duration::from_millis(500)));
     let of = |torch: bool| -> Option<NetworkFigures> {
         Some(NetworkFigures {
             train_images_per_s: figures(&train, torch)?,
@@ -348,6 +357,8 @@ pub fn report(args: &BenchOptions, progress: &dyn Progress) -> anyhow::Result<Re
         torch_gflops: torch.as_ref().map(|t| NetworkGflops::of(t, &flops)),
         flops,
         peak,
+        peak_one_thread,
+        candle_spin_limit: std::env::var(crate::kernels::CANDLE_SPIN_VAR).ok(),
         kernels,
         torch_cpu_capability,
         device: crate::model::device_name(&dev),

@@ -171,6 +171,24 @@ pub fn render(r: &Report) -> String {
                 .collect::<Vec<_>>()
                 .join(" + ")
         );
+        if let Some(one) = r.peak_one_thread.as_ref().filter(|o| o.gflops > 0.0) {
+            let cores = p.gflops / one.gflops;
+            let _ = writeln!(
+                s,
+                "  {:.2}x the loop on one thread ({:.1} GFLOP/s){}",
+                cores,
+                one.gflops,
+                if cores < 0.8 * p.threads as f64 {
+                    format!(
+                        ": this process had about {cores:.1} cores' worth of the {} it asked for \
+                         while it measured (other processes, or a shared machine), so the figures above may be low",
+                        p.threads
+                    )
+                } else {
+                    String::new()
+                }
+            );
+        }
     }
     let share = |g: &NetworkGflops| r.peak_share(g);
     let cell = |g: f64, sh: Option<f64>| match sh {

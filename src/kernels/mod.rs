@@ -206,6 +206,25 @@ pub(crate) fn keep_freed_memory() {
     }
 }
 
+/// The variable candle reads, once, for how long its elementwise workers spin between ops.
+pub const CANDLE_SPIN_VAR: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
+
+/// Lets candle's elementwise workers sleep as soon as an op is done, unless the user has set
+/// [`CANDLE_SPIN_VAR`]. Call at the start of a process, before any thread starts (it sets a
+/// variable of the process's environment) and before the first tensor op; `dce`'s `main` does.
+///
+/// candle runs its elementwise ops on a pool of its own (threads - 1 workers, beside rayon's),
+/// whose workers spin 25,000 pauses after every op before they sleep. The convolutions run on
+/// rayon's workers, as many as there are cores, so between ops a spinning candle worker takes
+/// a core from them: with two threads a training step on the small preset ran 12 % faster
+/// without the spin (median of 6 alternating pairs, `docs/performance.md`), and one thread
+/// has no candle workers at all.
+pub fn no_spinning_candle_workers() {
+    if std::env::var_os(CANDLE_SPIN_VAR).is_none() {
+        std::env::set_var(CANDLE_SPIN_VAR, "0");
+    }
+}
+
 /// Runs `f` on one of rayon's worker threads (directly when already on one).
 ///
 /// A parallel loop started from outside the pool hands its work to the workers and puts the
