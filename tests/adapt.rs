@@ -163,6 +163,41 @@ fn adapt_without_fine_tune_calibrates_on_one_part_and_scores_on_the_other() {
         .collect();
     left.sort();
     assert_eq!(left, ["a.mcap", "cal.safetensors", "m.safetensors"]);
+
+    // The margins' options are `dce calibrate`'s, and reach the adapted model.
+    let (code, _, err) = dce(&[
+        "adapt",
+        s(&p("m.safetensors")),
+        s(&p("a.mcap")),
+        "-o",
+        s(&p("band.safetensors")),
+        "--time-budget",
+        "0",
+        "--calibration-fraction",
+        "0.5",
+        "--test-fraction",
+        "0.5",
+        "--alpha",
+        "0.1",
+        "--allocate",
+        "per-band",
+        "--inflate",
+        "0",
+        "--bands",
+        "0,2,5",
+        "--tolerance",
+        "0.1",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let c = io::read(&p("band.safetensors"))
+        .unwrap()
+        .meta
+        .calibration
+        .unwrap();
+    assert_eq!(c.allocation, dce::model::calibration::Allocation::PerBand);
+    assert_eq!((c.inflate_px, c.tolerance_m), (0, 0.1));
+    assert_eq!(c.band_edges_m, [0.0, 2.0, 5.0]);
 }
 
 #[test]

@@ -15,11 +15,12 @@ use std::time::Instant;
 use anyhow::Context as _;
 use clap::Parser as _;
 
+use super::args::MarginArgs;
 use super::train::TrainSummary;
 use super::{Context, Outcome};
 use crate::metrics::ErrorSummary;
 use crate::model::adapt::{part_of, score, Part, PartCounts, Provenance};
-use crate::model::calibration::{self, Inflate, DEFAULT_BAND_EDGES_M};
+use crate::model::calibration;
 use crate::model::data::{content_id_hex, DataOptions, TrainingSet};
 use crate::model::io::{self, Precision};
 use crate::model::train::parse_budget_s;
@@ -52,6 +53,9 @@ pub struct Args {
     /// Over-claim rate the margins promise [default: MODEL's, else 0.05].
     #[arg(long, value_name = "RATE")]
     pub alpha: Option<f64>,
+    /// The margins, as `dce calibrate` makes them.
+    #[command(flatten)]
+    pub margin: MarginArgs,
     /// Fine-tuning learning rate.
     #[arg(long, default_value_t = 1e-4)]
     pub lr: f64,
@@ -224,12 +228,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     let report = calibration::calibrate(
         &tuned,
         pairs,
-        &DEFAULT_BAND_EDGES_M,
-        calibration::Promise::new(alpha),
+        &args.margin.band_edges_m(),
+        args.margin.promise(alpha),
         small.fingerprint(),
         16,
-        Inflate::Auto,
-        calibration::Margins::Auto,
+        args.margin.inflate,
+        args.margin.margins,
     )
     .context("calibrating the fine-tuned model")?;
     pb.finish_and_clear();

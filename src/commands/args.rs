@@ -4,6 +4,8 @@
 
 use clap::Args;
 
+use crate::model::calibration::{Allocation, Inflate, Margins, Promise, DEFAULT_BAND_EDGES_M};
+
 /// `--rerun-save FILE.rrd` / `--rerun-connect [URL]`: stream what a command computes to the
 /// rerun viewer as it goes, with the entities and timelines of `dce view` (`dce::view`).
 #[derive(Debug, Clone, Default, Args)]
@@ -165,5 +167,55 @@ mod tests {
                 );
             }
         }
+    }
+}
+
+/// How `dce calibrate` and `dce adapt` turn calibration frames into margins: the bands, the
+/// inflation, the promise's tolerance and allocation, and the rule (all but alpha, whose
+/// default differs between the two).
+#[derive(Debug, Clone, Args)]
+pub struct MarginArgs {
+    /// Lower edges of the bands of predicted distance, metres, from 0.
+    #[arg(long, value_delimiter = ',', value_name = "M,M,...")]
+    pub bands: Option<Vec<f32>>,
+    /// Spread each predicted obstacle over this many pixels of the model's input around it
+    /// before the margins (a square minimum filter), or `auto`: try 0, 1, 2, 4, 8 and 16 and
+    /// keep the one whose calibrated output has the lowest MSE (margins from the even frames,
+    /// scored on the odd ones).
+    #[arg(long, default_value = "auto", value_name = "PX|auto", value_parser = str::parse::<Inflate>)]
+    pub inflate: Inflate,
+    /// The promise is about claims more than this many metres above the truth (the
+    /// over-claim dce scores and audits count).
+    #[arg(long, default_value_t = 0.05, value_name = "M")]
+    pub tolerance: f32,
+    /// How alpha is shared among the bands of predicted distance: `global` (at most alpha of a
+    /// frame's pixels over-claim, by conformal risk control over frames; each band's share
+    /// chosen for the least squared error, so far, heavy-tailed bands take more of it and near
+    /// ones less) or `per-band` (every band at most alpha of its pixels).
+    #[arg(long, default_value = "global", value_name = "HOW", value_parser = str::parse::<Allocation>)]
+    pub allocate: Allocation,
+    /// What the margins are taken from: `band` (one margin per band of the mean), `lower`
+    /// (the lower-quantile head's image less a margin per band), `scaled` (the mean less a
+    /// margin that scales with the head's gap to it), or `auto`: every rule the model can use
+    /// (band alone without a head), the lowest MSE on the odd frames kept.
+    #[arg(long, default_value = "auto", value_name = "RULE", value_parser = str::parse::<Margins>)]
+    pub margins: Margins,
+}
+
+impl MarginArgs {
+    /// The promise these options make at `alpha`.
+    pub fn promise(&self, alpha: f64) -> Promise {
+        Promise {
+            alpha,
+            tolerance_m: self.tolerance,
+            allocation: self.allocate,
+        }
+    }
+
+    /// The band edges asked for, or dce's default.
+    pub fn band_edges_m(&self) -> Vec<f32> {
+        self.bands
+            .clone()
+            .unwrap_or_else(|| DEFAULT_BAND_EDGES_M.to_vec())
     }
 }

@@ -7,11 +7,10 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
+use super::args::MarginArgs;
 use super::{Context, Outcome};
 use crate::log::ReadArgs;
-use crate::model::calibration::{
-    self, Allocation, CalibrationReport, Inflate, Margins, Promise, DEFAULT_BAND_EDGES_M,
-};
+use crate::model::calibration::{self, CalibrationReport};
 use crate::model::data::{DataOptions, TrainingSet};
 use crate::model::io::{self, Precision};
 use crate::model::{Model, ModelKind};
@@ -32,31 +31,8 @@ pub struct Args {
     /// per-band).
     #[arg(long, default_value_t = 0.05, value_name = "RATE")]
     pub alpha: f64,
-    /// Lower edges of the bands of predicted distance, metres, from 0.
-    #[arg(long, value_delimiter = ',', value_name = "M,M,...")]
-    pub bands: Option<Vec<f32>>,
-    /// Spread each predicted obstacle over this many pixels of the model's input around it
-    /// before the margins (a square minimum filter), or `auto`: try 0, 1, 2, 4, 8 and 16 and
-    /// keep the one whose calibrated output has the lowest MSE (margins from the even frames,
-    /// scored on the odd ones).
-    #[arg(long, default_value = "auto", value_name = "PX|auto", value_parser = str::parse::<Inflate>)]
-    pub inflate: Inflate,
-    /// The promise is about claims more than this many metres above the truth (the
-    /// over-claim dce scores and audits count).
-    #[arg(long, default_value_t = 0.05, value_name = "M")]
-    pub tolerance: f32,
-    /// How alpha is shared among the bands of predicted distance: `global` (at most alpha of a
-    /// frame's pixels over-claim, by conformal risk control over frames; each band's share
-    /// chosen for the least squared error, so far, heavy-tailed bands take more of it and near
-    /// ones less) or `per-band` (every band at most alpha of its pixels).
-    #[arg(long, default_value = "global", value_name = "HOW", value_parser = str::parse::<Allocation>)]
-    pub allocate: Allocation,
-    /// What the margins are taken from: `band` (one margin per band of the mean), `lower`
-    /// (the lower-quantile head's image less a margin per band), `scaled` (the mean less a
-    /// margin that scales with the head's gap to it), or `auto`: every rule the model can use
-    /// (band alone without a head), the lowest MSE on the odd frames kept.
-    #[arg(long, default_value = "auto", value_name = "RULE", value_parser = str::parse::<Margins>)]
-    pub margins: Margins,
+    #[command(flatten)]
+    pub margin: MarginArgs,
     /// Store the weights as float16 (half the size; computed in f32 when loaded).
     #[arg(long)]
     pub f16: bool,
@@ -125,10 +101,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
     {
         anyhow::bail!("{m}: calibrate on collision images made like the model's training data");
     }
-    let edges = args
-        .bands
-        .clone()
-        .unwrap_or_else(|| DEFAULT_BAND_EDGES_M.to_vec());
+    let edges = args.margin.band_edges_m();
     let pb = ctx.progress(None, "calibrate");
     let pairs = data.pairs(None).map(|p| {
         pb.inc(1);
@@ -141,15 +114,11 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         &model,
         pairs,
         &edges,
-        Promise {
-            alpha: args.alpha,
-            tolerance_m: args.tolerance,
-            allocation: args.allocate,
-        },
+        args.margin.promise(args.alpha),
         data.fingerprint(),
         16,
-        args.inflate,
-        args.margins,
+        args.margin.inflate,
+        args.margin.margins,
     )?;
     pb.finish_and_clear();
     let mut out_meta = file.meta.clone();
