@@ -29,6 +29,8 @@ fn compare(image: &CollisionImage, truth: &CollisionImage, max_range_m: f32) -> 
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    // Before any thread starts: candle's elementwise workers sleep between ops.
+    dce::kernels::no_spinning_candle_workers();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let [model, log] = args.as_slice() else {
         return Err("usage: encode_log MODEL.safetensors LOG.mcap".into());
