@@ -103,23 +103,29 @@ fn adapt_without_fine_tune_calibrates_on_one_part_and_scores_on_the_other() {
     let p = |n: &str| dir.path().join(n);
     write_log(&p("a.mcap"), 0, 60, 64, 48, true);
     write_untrained_64x48(&p("m.safetensors"), ModelKind::Dce);
-    let (code, stdout, err) = dce(&[
-        "adapt",
-        s(&p("m.safetensors")),
-        s(&p("a.mcap")),
-        "-o",
-        s(&p("cal.safetensors")),
-        "--time-budget",
-        "0",
-        "--calibration-fraction",
-        "0.5",
-        "--test-fraction",
-        "0.5",
-        "--alpha",
-        "0.1",
-        "--json",
-        "-q",
-    ]);
+    // Margins only, on halves of the log, at alpha 10 %, then `extra`.
+    let margins_only = |out: &str, extra: &[&str]| {
+        let (m, a, o) = (p("m.safetensors"), p("a.mcap"), p(out));
+        let mut args = vec![
+            "adapt",
+            s(&m),
+            s(&a),
+            "-o",
+            s(&o),
+            "--time-budget",
+            "0",
+            "--calibration-fraction",
+            "0.5",
+            "--test-fraction",
+            "0.5",
+            "--alpha",
+            "0.1",
+            "-q",
+        ];
+        args.extend_from_slice(extra);
+        dce(&args)
+    };
+    let (code, stdout, err) = margins_only("cal.safetensors", &["--json"]);
     assert_eq!(code, 0, "{err}");
     let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert!(summary["training"].is_null(), "{summary}");
@@ -165,30 +171,19 @@ fn adapt_without_fine_tune_calibrates_on_one_part_and_scores_on_the_other() {
     assert_eq!(left, ["a.mcap", "cal.safetensors", "m.safetensors"]);
 
     // The margins' options are `dce calibrate`'s, and reach the adapted model.
-    let (code, _, err) = dce(&[
-        "adapt",
-        s(&p("m.safetensors")),
-        s(&p("a.mcap")),
-        "-o",
-        s(&p("band.safetensors")),
-        "--time-budget",
-        "0",
-        "--calibration-fraction",
-        "0.5",
-        "--test-fraction",
-        "0.5",
-        "--alpha",
-        "0.1",
-        "--allocate",
-        "per-band",
-        "--inflate",
-        "0",
-        "--bands",
-        "0,2,5",
-        "--tolerance",
-        "0.1",
-        "-q",
-    ]);
+    let (code, _, err) = margins_only(
+        "band.safetensors",
+        &[
+            "--allocate",
+            "per-band",
+            "--inflate",
+            "0",
+            "--bands",
+            "0,2,5",
+            "--tolerance",
+            "0.1",
+        ],
+    );
     assert_eq!(code, 0, "{err}");
     let c = io::read(&p("band.safetensors"))
         .unwrap()

@@ -721,10 +721,11 @@ fn small_grids_batched_per_gemm_match_candle() {
     }
 }
 
-/// `dce bench` states the work of a step and the share of this CPU's measured peak it reaches.
-#[test]
-fn bench_reports_flops_and_the_share_of_the_measured_peak() {
-    let (code, stdout, err) = crate::support::dce(&[
+/// A `dce bench` of a tiny network, whole-network figures only, as JSON; `spin` sets candle's
+/// spin limit in its environment.
+fn tiny_bench(spin: Option<&str>) -> serde_json::Value {
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_dce"));
+    cmd.args([
         "bench",
         "--preset",
         "64x48",
@@ -741,8 +742,22 @@ fn bench_reports_flops_and_the_share_of_the_measured_peak() {
         "--json",
         "-q",
     ]);
-    assert_eq!(code, 0, "{err}");
-    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    if let Some(v) = spin {
+        cmd.env(dce::kernels::CANDLE_SPIN_VAR, v);
+    }
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// `dce bench` states the work of a step and the share of this CPU's measured peak it reaches.
+#[test]
+fn bench_reports_flops_and_the_share_of_the_measured_peak() {
+    let r = tiny_bench(None);
     let arch = dce::model::Architecture::derive(48, 64, 8).unwrap();
     let macs = arch.forward_macs();
     assert_eq!(r["flops"]["encode"].as_u64(), Some(2 * macs.encoder));
@@ -762,32 +777,6 @@ fn bench_reports_flops_and_the_share_of_the_measured_peak() {
     // dce keeps candle's elementwise workers from spinning unless the user asks otherwise.
     let want = std::env::var(dce::kernels::CANDLE_SPIN_VAR).unwrap_or_else(|_| "0".into());
     assert_eq!(r["candle_spin_limit"], want.as_str(), "{r}");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_dce"))
-        .args([
-            "bench",
-            "--preset",
-            "64x48",
-            "--latent",
-            "8",
-            "--batch",
-            "2",
-            "--steps",
-            "1",
-            "--runs",
-            "1",
-            "--no-layers",
-            "--no-torch",
-            "--json",
-            "-q",
-        ])
-        .env(dce::kernels::CANDLE_SPIN_VAR, "1000")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = tiny_bench(Some("1000"));
     assert_eq!(r["candle_spin_limit"], "1000", "{r}");
 }
