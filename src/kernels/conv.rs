@@ -262,6 +262,11 @@ impl Phases {
     /// (qy * sh + py - ph, qx * sw + px - pw), zero outside the image.
     fn split(&self, p: &Patch, img: &[f32], out: &mut [MaybeUninit<f32>]) {
         let (plane_in, plane) = (p.h * p.w, self.plane());
+        // Columns qx of each column phase px whose image column qx * sw + px - pw is inside
+        // [0, w).
+        let cols: Vec<(usize, usize)> = (0..p.sw)
+            .map(|px| Patch::range(p.w, p.sw, p.pw, px, self.wq))
+            .collect();
         // Channels in parallel: at batch 1 this pass would otherwise run on one thread.
         let per_channel = p.sh * p.sw * plane;
         out[..p.c * per_channel]
@@ -269,33 +274,30 @@ impl Phases {
             .enumerate()
             .for_each(|(c, planes)| {
                 let src = &img[c * plane_in..(c + 1) * plane_in];
+                // Row by row of the image, every column phase of it while it is in L1.
                 for py in 0..p.sh {
-                    for px in 0..p.sw {
-                        let base = (py * p.sw + px) * plane;
-                        let dst = &mut planes[base..base + plane];
-                        // Columns qx whose image column qx * sw + px - pw is inside [0, w).
-                        let (xlo, xhi) = Patch::range(p.w, p.sw, p.pw, px, self.wq);
-                        for (qy, d) in dst.chunks_exact_mut(self.wq).enumerate() {
-                            let iy = (qy * p.sh + py)
-                                .checked_sub(p.ph)
-                                .filter(|&iy| iy < p.h && xlo < xhi);
-                            let Some(iy) = iy else {
+                    for qy in 0..self.hq {
+                        let iy = (qy * p.sh + py).checked_sub(p.ph).filter(|&iy| iy < p.h);
+                        for (px, &(xlo, xhi)) in cols.iter().enumerate() {
+                            let base = (py * p.sw + px) * plane + qy * self.wq;
+                            let d = &mut planes[base..base + self.wq];
+                            let Some(iy) = iy.filter(|_| xlo < xhi) else {
                                 d.fill(MaybeUninit::new(0.0));
                                 continue;
                             };
                             d[..xlo].fill(MaybeUninit::new(0.0));
                             d[xhi..].fill(MaybeUninit::new(0.0));
-                            let row = &src[iy * p.w + xlo * p.sw + px - p.pw..(iy + 1) * p.w];
+                            let from = iy * p.w + xlo * p.sw + px - p.pw;
                             let d = &mut d[xlo..xhi];
+                            // The strides of the network, as constants: the compiler turns
+                            // them into vector shuffles; `step_by` stayed a scalar loop (8 % of
+                            // a training step's samples went to this pass).
                             match p.sw {
-                                1 => {
-                                    for (o, s) in d.iter_mut().zip(row) {
-                                        *o = MaybeUninit::new(*s);
-                                    }
-                                }
-                                _ => {
-                                    for (o, s) in d.iter_mut().zip(row.iter().step_by(p.sw)) {
-                                        *o = MaybeUninit::new(*s);
+                                1 => copy_every::<1>(d, &src[from..]),
+                                2 => copy_every::<2>(d, &src[from..]),
+                                s => {
+                                    for (o, v) in d.iter_mut().zip(src[from..].iter().step_by(s)) {
+                                        *o = MaybeUninit::new(*v);
                                     }
                                 }
                             }
@@ -304,6 +306,19 @@ impl Phases {
                 }
             });
     }
+}
+
+/// `dst[i] = src[i * S]` for every i of `dst`.
+#[inline(always)]
+fn copy_every<const S: usize>(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
+    let Some((last, head)) = dst.split_last_mut() else {
+        return;
+    };
+    let n = head.len();
+    for (o, run) in head.iter_mut().zip(src[..n * S].chunks_exact(S)) {
+        *o = MaybeUninit::new(run[0]);
+    }
+    *last = MaybeUninit::new(src[n * S]);
 }
 
 /// [`patches_matmul`] without a column matrix. Each image is split into its stride phases
@@ -1360,6 +1375,50 @@ mod tests {
             pw,
             oh: (h + ph + ah - kh) / sh + 1,
             ow: (w + pw + aw - kw) / sw + 1,
+        }
+    }
+
+    /// Every float of the stride phases is the image at its definition's place, or zero
+    /// outside the image, for strides 1 to 3 (the stride-specialised copies and the generic
+    /// one) and paddings on either side.
+    #[test]
+    fn phases_hold_the_image_at_their_definition() {
+        let mut next = lcg(11);
+        for case in 0..200 {
+            let (sh, sw) = (1 + next(3), 1 + next(3));
+            let (kh, kw) = (1 + next(5), 1 + next(5));
+            let (ph, pw) = (next(kh), next(kw));
+            let (h, w) = (kh + next(9), kw + next(13));
+            let c = 1 + next(3);
+            let p = padded_patch(c, (h, w), (kh, kw), (sh, sw), (ph, pw), (next(2), next(2)));
+            let image = values(&mut next, c * h * w);
+            let phases = Phases::of(&p);
+            let mut out = unwritten_vec(phases.len(&p));
+            phases.split(&p, &image, &mut out);
+            // SAFETY: split writes every float (checked below against the definition).
+            let out = unsafe { assume_written(out) };
+            let plane = phases.plane();
+            for ci in 0..c {
+                for py in 0..sh {
+                    for px in 0..sw {
+                        for qy in 0..phases.hq {
+                            for qx in 0..phases.wq {
+                                let (iy, ix) = (qy * sh + py, qx * sw + px);
+                                let want = if iy < ph || ix < pw || iy - ph >= h || ix - pw >= w {
+                                    0.0
+                                } else {
+                                    image[(ci * h + iy - ph) * w + ix - pw]
+                                };
+                                let at = ((ci * sh + py) * sw + px) * plane + qy * phases.wq + qx;
+                                assert_eq!(
+                                    out[at], want,
+                                    "case {case}: {p:?}, channel {ci}, phase ({py}, {px}), ({qy}, {qx})"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
         }
     }
 
