@@ -2,8 +2,9 @@
 
 Reads a JSON object {"batch": N, "runs": R, "layers": [...]} on stdin, where each layer is what
 `dce::kernels::bench::LayerSpec` serialises to, and prints one JSON object per layer:
-{"name", "forward_ms", "backward_ms"} (medians; backward = the backward of sum(y) through a
-graph built once, with the input gradient only where the layer needs one, as in training).
+{"name", "forward_ms", "backward_ms"} (medians; backward = the backward of y from a fixed random
+upstream gradient, as dce times it, through a graph built once, with the input gradient only
+where the layer needs one, as in training).
 """
 import json
 import sys
@@ -46,12 +47,13 @@ def main():
 
         # The backward alone, through a graph built once (as dce times it): a difference of two
         # noisy timings (forward+backward minus forward) came out at zero under load.
-        loss = fn(x).sum()
+        y = fn(x)
+        upstream = torch.randn_like(y)
 
         def backward():
             for t in (x, wt, b):
                 t.grad = None
-            loss.backward(retain_graph=True)
+            y.backward(upstream, retain_graph=True)
 
         bwd = median_ms(backward, runs)
         print(json.dumps({"name": l["name"], "forward_ms": fwd, "backward_ms": bwd}), flush=True)

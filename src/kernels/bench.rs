@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use candle_core::{Device, Result, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp1, Device, Layout, Result, Shape, Tensor, Var};
 
 use super::{reference, ConvGeom};
 use crate::bench_util::{measure, Timing};
@@ -184,8 +184,13 @@ fn time_layer_on_workers(
     if let Some(e) = err {
         return Err(e);
     }
-    // The backward of sum(y): the upstream gradient is ones, the layer's own backward dominates.
-    let loss = forward(&input)?.sum_all()?;
+    // The backward of the layer from a fixed random upstream gradient, as the next layer hands
+    // it over in training. Through `sum(y)` the gradient would be a broadcast of ones, which
+    // candle materialises element by element on one thread: 15 ms of conv0's 19 at the small
+    // preset, none of it the layer's.
+    let y = forward(&input)?;
+    let upstream = Tensor::randn(0f32, 1f32, y.shape(), &dev)?;
+    let loss = y.apply_op1(Upstream(upstream))?;
     let mut err = None;
     let bwd = measure(runs, budget, || match loss.backward() {
         Ok(g) => drop(g),
@@ -198,6 +203,32 @@ fn time_layer_on_workers(
         forward: fwd,
         backward: bwd,
     })
+}
+
+/// A scalar whose gradient with respect to its input is a given tensor: `sum(y * g)`, with `g`
+/// handed back as it is (contiguous) by the backward.
+struct Upstream(Tensor);
+
+impl CustomOp1 for Upstream {
+    fn name(&self) -> &'static str {
+        "bench-upstream"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let y = super::storage::slice_of(s, l, self.name())?;
+        let g = self.0.flatten_all()?.to_vec1::<f32>()?;
+        let dot: f64 = y
+            .iter()
+            .zip(&g)
+            .map(|(a, b)| (*a as f64) * (*b as f64))
+            .sum();
+        Ok((CpuStorage::F32(vec![dot as f32]), Shape::from(())))
+    }
+
+    // The loss is the graph's root: its own gradient is 1.
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, _grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(self.0.clone()))
+    }
 }
 
 /// The kernels' parts for one layer, in ms (median): forward, input gradient, weight gradient,
