@@ -212,9 +212,22 @@ fn patches_matmul_im2col(
 /// Whether [`patches_matmul_direct`] runs `p` on `isa`.
 fn direct_suits(p: &Patch, isa: Isa) -> bool {
     // The phases of one image must stay in L2 while the taps read them: past that (conv0_1,
-    // 4.4 MB) the scattered reads of 288 taps ran 10-25 % slower than im2col's tiles.
-    isa.has_micro_kernel() && Phases::of(p).len(p) * 4 <= 2 * TILE_BYTES
+    // 4.4 MB) the scattered reads of 288 taps ran 10-25 % slower than im2col's tiles (AVX-512),
+    // and the batch-1 encode 2-3 % slower on Zen 2.
+    phases_fit(p, isa, 2 * TILE_BYTES)
 }
+
+fn phases_fit(p: &Patch, isa: Isa, max_bytes: usize) -> bool {
+    isa.has_micro_kernel() && Phases::of(p).len(p) * 4 <= max_bytes
+}
+
+/// The largest stride phases of one image the direct weight gradient takes. Its kernel sums
+/// over a slice of positions at a time, so the phases need not stay in L2: on a 2-core Zen 2
+/// (512 KiB of L2 per core, AVX2) the paper preset's large layers ran faster direct than
+/// through im2col + gemm, conv0_1 (4.4 MB of phases) 1.4x and deconv6 (9 MB) 1.8x (kernel
+/// parts timed alone, 2 threads); training at the paper preset 1.07x. The limit bounds the
+/// per-image buffer for large inputs.
+const WEIGHT_GRAD_MAX_PHASES_BYTES: usize = 16 << 20;
 
 /// A convolution's input split into its stride phases and zero-padded, so that every tap reads
 /// a contiguous run of the grid (see [`patches_matmul_direct`]).
@@ -958,12 +971,14 @@ fn sum_in_order(partials: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
 }
 
 /// Whether [`patches_weight_grad_direct`] runs `p` with `o` grid channels on `isa`: the
-/// phases fit as for the forward pass, the grid's channels fill the kernel's column blocks
+/// phases fit ([`WEIGHT_GRAD_MAX_PHASES_BYTES`]), the grid's channels fill the kernel's column blocks
 /// (16 on AVX2 and NEON; the 48 of AVX-512 would leave lanes idle at 16 to 128 channels), and
 /// there are taps enough: on a one-channel image (conv0's 25 taps, deconv7's 16) the column
 /// matrix is small and im2col + gemm ran 10-20 % faster.
 fn weight_grad_direct_suits(p: &Patch, o: usize, isa: Isa) -> bool {
-    direct_suits(p, isa) && o.is_multiple_of(micro::register_cols(isa)) && p.k() >= MIN_DIRECT_TAPS
+    phases_fit(p, isa, WEIGHT_GRAD_MAX_PHASES_BYTES)
+        && o.is_multiple_of(micro::register_cols(isa))
+        && p.k() >= MIN_DIRECT_TAPS
 }
 
 /// Taps below which the weight gradient keeps im2col (see [`weight_grad_direct_suits`]).
