@@ -393,6 +393,33 @@ fn adam_first_step_by_hand() {
 }
 
 #[test]
+fn gradient_norm_covers_every_parameter_with_a_gradient() {
+    // sqrt(3^2 + 4^2 + 12^2) = 13 over two parameters, one a transposed (strided) view; the
+    // third has no gradient and counts for nothing.
+    let dev = Device::Cpu;
+    let a = Var::from_vec(vec![0f32; 2], 2, &dev).unwrap();
+    let b = Var::from_vec(vec![0f32; 4], (2, 2), &dev).unwrap();
+    let c = Var::from_vec(vec![0f32; 1], 1, &dev).unwrap();
+    let opt = Adam::new(
+        vec![
+            ("a".into(), a.clone()),
+            ("b".into(), b.clone()),
+            ("c".into(), c),
+        ],
+        AdamConfig::default(),
+    )
+    .unwrap();
+    let mut grads = GradStore::default();
+    grads.insert(
+        a.as_tensor(),
+        Tensor::from_vec(vec![3f32, 0.0], 2, &dev).unwrap(),
+    );
+    let gb = Tensor::from_vec(vec![0f32, 4.0, -12.0, 0.0], (2, 2), &dev).unwrap();
+    grads.insert(b.as_tensor(), gb.t().unwrap());
+    assert_eq!(opt.grad_norm(&grads).unwrap(), 13.0);
+}
+
+#[test]
 fn adam_state_round_trip_resumes_bit_for_bit() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("state.safetensors");
