@@ -152,7 +152,7 @@ impl Adam {
         let mut sum = 0f64;
         for p in &self.params {
             if let Some(g) = grads.get(p.var.as_tensor()) {
-                let g = g.to_dtype(DType::F32)?.contiguous()?;
+                let g = g.to_dtype(DType::F32)?;
                 let squares = |v: &[f32]| {
                     v.par_chunks(CHUNK)
                         .map(|c| c.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>())
@@ -162,15 +162,10 @@ impl Adam {
                 };
                 // On the CPU the gradient is read where it lies: a copy of every gradient per
                 // step (17 MB for the small preset's network) bought nothing.
-                let (storage, layout) = g.storage_and_layout();
-                sum += match &*storage {
-                    candle_core::Storage::Cpu(cpu) => {
-                        squares(super::storage::slice_of(cpu, layout, "gradient norm")?)
-                    }
-                    _ => {
-                        drop(storage);
-                        squares(&g.flatten_all()?.to_vec1::<f32>()?)
-                    }
+                sum += if g.device().is_cpu() {
+                    super::storage::with_f32(&g, |v| Ok(squares(v)))?
+                } else {
+                    squares(&g.flatten_all()?.to_vec1::<f32>()?)
                 };
             }
         }

@@ -216,12 +216,12 @@ impl CustomOp1 for Upstream {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let y = super::storage::slice_of(s, l, self.name())?;
-        let g = self.0.flatten_all()?.to_vec1::<f32>()?;
-        let dot: f64 = y
-            .iter()
-            .zip(&g)
-            .map(|(a, b)| (*a as f64) * (*b as f64))
-            .sum();
+        let dot: f64 = super::storage::with_f32(&self.0, |g| {
+            Ok(y.iter()
+                .zip(g)
+                .map(|(a, b)| (*a as f64) * (*b as f64))
+                .sum())
+        })?;
         Ok((CpuStorage::F32(vec![dot as f32]), Shape::from(())))
     }
 

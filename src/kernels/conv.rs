@@ -23,7 +23,7 @@ use super::elementwise::Act;
 use super::im2col::{col2im_add, col2im_add_rs, gemm_raw, im2col, im2col_rs, sgemm, Mat, Patch};
 use super::isa::Isa;
 use super::micro::{self, Strided, Table};
-use super::storage::{par_new, par_zeros, slice_of};
+use super::storage::{par_new, par_zeros, slice_of, with_f32};
 
 /// Bytes of column matrix per tile: about a quarter of this machine's 4 MiB L2 per core.
 const TILE_BYTES: usize = 1 << 20;
@@ -1119,16 +1119,6 @@ pub(crate) struct ConvOp {
     pub act: Option<Act>,
     /// The kernels' instruction set (supported by this CPU).
     pub isa: Isa,
-}
-
-/// Runs `f` on the f32 contents of `t` (made contiguous first when needed).
-fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
-    let t = t.contiguous()?;
-    let (s, l) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(cpu) = &*s else {
-        bail!("kernels: CPU tensor expected")
-    };
-    f(slice_of(cpu, l, "kernels")?)
 }
 
 impl ConvOp {

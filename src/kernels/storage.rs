@@ -3,7 +3,7 @@
 
 use std::mem::MaybeUninit;
 
-use candle_core::{bail, CpuStorage, Layout, Result};
+use candle_core::{bail, CpuStorage, Layout, Result, Tensor};
 use rayon::prelude::*;
 
 /// The f32 contents of a contiguous CPU operand; `what` names it in the error.
@@ -15,6 +15,16 @@ pub(super) fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<
         bail!("{what}: contiguous tensor expected")
     };
     Ok(&v[a..b])
+}
+
+/// Runs `f` on the f32 contents of the CPU tensor `t` (made contiguous first when needed).
+pub(super) fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*s else {
+        bail!("kernels: CPU tensor expected")
+    };
+    f(slice_of(cpu, l, "kernels")?)
 }
 
 /// `len` floats written by `fill(start, part)` for consecutive parts of `chunk` floats (part
