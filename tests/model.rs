@@ -44,14 +44,25 @@ fn close(a: f32, b: f32, tol: f32) -> bool {
 fn check_parity(model: &Model, expected: &HashMap<String, Tensor>, tol: f32) {
     let (w, h) = model.input_size();
     let images: Vec<DepthImage> = (0..2).map(|i| formula_depth(w, h, i)).collect();
-    let encoded = model.encode_reconstruct(&images).unwrap();
+    // Both as one batch and one image at a time: a batch smaller than the thread pool runs
+    // each residual block's two branches side by side (`Network::encode`).
+    let batched = model.encode_reconstruct(&images).unwrap();
+    let alone = images
+        .iter()
+        .flat_map(|im| model.encode_reconstruct(std::slice::from_ref(im)).unwrap());
+    let encoded: Vec<_> = batched
+        .into_iter()
+        .enumerate()
+        .chain(alone.enumerate())
+        .collect();
     let mean = expected["mean"].to_vec2::<f32>().unwrap();
     let logvar = expected["logvar"].to_vec2::<f32>().unwrap();
     let index = expected["recon_index"].to_vec1::<i64>().unwrap();
     let recon = expected["recon"].to_vec2::<f32>().unwrap();
     let sums = expected["recon_sum"].to_vec1::<f64>().unwrap();
     let max_m = model.meta().limits.max_m;
-    for (i, e) in encoded.iter().enumerate() {
+    for (i, e) in &encoded {
+        let i = *i;
         for (j, (a, b)) in e.mean.iter().zip(&mean[i]).enumerate() {
             assert!(
                 close(*a, *b, tol),

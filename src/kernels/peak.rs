@@ -196,10 +196,12 @@ mod tests {
         for isa in [Isa::Portable, selected] {
             let p = measure(isa, 1, Duration::from_millis(30));
             assert_eq!(p.per_thread_gflops.len(), 1);
-            // More than a 100 MHz scalar core, less than a 10 GHz core with four 512-bit FMA
-            // units.
+            // Positive and less than a 10 GHz core with four 512-bit FMA units. No tighter
+            // floor: the loop is timed by the wall clock, and on a loaded machine the scheduler
+            // can take most of its 30 ms (0.07 GFLOP/s for the portable loop of a test build
+            // beside two training runs and a build).
             let max = 10.0 * 4.0 * 16.0 * 2.0;
-            assert!(p.gflops > 0.1 && p.gflops < max, "{isa:?}: {p:?}");
+            assert!(p.gflops > 0.0 && p.gflops < max, "{isa:?}: {p:?}");
         }
         let two = measure(selected, 2, Duration::from_millis(30));
         assert_eq!(two.per_thread_gflops.len(), 2);
