@@ -726,26 +726,66 @@ fn matmul_col2im_direct(
     let wp = phases.iter().map(|ph| ph.qx.1).max().unwrap_or(0).max(p.ow) + pad_x;
     let hp = phases.iter().map(|ph| ph.qy.1).max().unwrap_or(0).max(p.oh) + pad_y + 1;
     let plane = hp * wp;
-    // Sub-kernels, packed per phase as (image channel) x (grid channel, ty, tx).
-    let packed: Vec<Vec<f32>> = phases
+    // Sub-kernels, packed as A's rows: image channel c's row holds, phase after phase, that
+    // phase's (grid channel, ty, tx) weights, so phase pi's A starts at its offset in row 0 and
+    // steps a whole row per image channel. Packed phase by phase on one thread, deconv4's 74k
+    // weights took ~250 us at batch 1 (median, 2-core Zen 2), more than half as long as its
+    // sums; as below, ~90 us.
+    let phase_taps: Vec<Vec<usize>> = phases
         .iter()
         .map(|ph| {
-            let kp = o * ph.ty * ph.tx;
-            let mut a = vec![0f32; c_img * kp];
-            for c in 0..c_img {
-                for ci in 0..o {
-                    for ty in 0..ph.ty {
-                        for tx in 0..ph.tx {
-                            let (ky, kx) = (ph.ry + ty * p.sh, ph.rx + tx * p.sw);
-                            a[c * kp + (ci * ph.ty + ty) * ph.tx + tx] =
-                                w[ci * k + c * khw + ky * p.kw + kx];
-                        }
-                    }
-                }
-            }
-            a
+            (0..ph.ty)
+                .flat_map(|ty| (0..ph.tx).map(move |tx| (ty, tx)))
+                .map(|(ty, tx)| (ph.ry + ty * p.sh) * p.kw + ph.rx + tx * p.sw)
+                .collect()
         })
         .collect();
+    let phase_at: Vec<usize> = phase_taps
+        .iter()
+        .scan(0, |at, t| {
+            let start = *at;
+            *at += o * t.len();
+            Some(start)
+        })
+        .collect();
+    let row_len = o * phase_taps.iter().map(Vec::len).sum::<usize>();
+    // Each kernel tap's place in a row for grid channel 0, and its phase's taps per grid
+    // channel (the step between grid channels); taps of phases without positions go nowhere.
+    let places: Vec<(usize, usize, usize)> = phase_taps
+        .iter()
+        .zip(&phase_at)
+        .flat_map(|(t, &at)| {
+            t.iter()
+                .enumerate()
+                .map(move |(j, &e)| (e, at + j, t.len()))
+        })
+        .collect();
+    // The weights are read in their own order, a grid channel's row after another: read
+    // column-wise, as the rows are written, each cache line of them came from memory on its
+    // own (deconv4's 295 KB are cold at every decode).
+    let mut packed = unwritten_vec(c_img * row_len);
+    let packed_ptr = SendPtr(packed.as_mut_ptr() as *mut f32);
+    let parts = rayon::current_num_threads().clamp(1, o.max(1));
+    let per_part = o.div_ceil(parts);
+    (0..parts).into_par_iter().for_each(|part| {
+        // The closure must capture the whole SendPtr (which is Send), not its raw field.
+        #[allow(clippy::redundant_locals)]
+        let packed_ptr = packed_ptr;
+        for ci in (part * per_part).min(o)..((part + 1) * per_part).min(o) {
+            for c in 0..c_img {
+                let kernel = &w[ci * k + c * khw..][..khw];
+                let row = c * row_len;
+                for &(e, at, t) in &places {
+                    // SAFETY: row c, phase slot at + ci * t < row_len; each (c, ci, tap) is
+                    // one float, written by the part that holds ci alone.
+                    unsafe { *packed_ptr.0.add(row + at + ci * t) = kernel[e] };
+                }
+            }
+        }
+    });
+    // SAFETY: every row holds, per phase, o grid channels x that phase's taps, and each
+    // (c, ci, tap) was written above.
+    let packed = unsafe { assume_written(packed) };
     let taps: Vec<Vec<usize>> = phases
         .iter()
         .map(|ph| {
@@ -814,8 +854,8 @@ fn matmul_col2im_direct(
                         dst.as_mut_ptr(),
                         wide,
                         false,
-                        packed[pi].as_ptr(),
-                        Strided(kp),
+                        packed[phase_at[pi]..].as_ptr(),
+                        Strided(row_len),
                         1,
                         padded.as_ptr().add(ni * o * plane + (q0 - ph.qy.0) * wp),
                         Table(taps[pi].as_ptr()),
