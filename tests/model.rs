@@ -61,8 +61,7 @@ fn check_parity(model: &Model, expected: &HashMap<String, Tensor>, tol: f32) {
     let recon = expected["recon"].to_vec2::<f32>().unwrap();
     let sums = expected["recon_sum"].to_vec1::<f64>().unwrap();
     let max_m = model.meta().limits.max_m;
-    for (i, e) in &encoded {
-        let i = *i;
+    for &(i, ref e) in &encoded {
         for (j, (a, b)) in e.mean.iter().zip(&mean[i]).enumerate() {
             assert!(
                 close(*a, *b, tol),

@@ -731,33 +731,27 @@ fn matmul_col2im_direct(
     // steps a whole row per image channel. Packed phase by phase on one thread, deconv4's 74k
     // weights took ~250 us at batch 1 (median, 2-core Zen 2), more than half as long as its
     // sums; as below, ~90 us.
-    let phase_taps: Vec<Vec<usize>> = phases
+    let phase_at: Vec<usize> = phases
         .iter()
-        .map(|ph| {
-            (0..ph.ty)
-                .flat_map(|ty| (0..ph.tx).map(move |tx| (ty, tx)))
-                .map(|(ty, tx)| (ph.ry + ty * p.sh) * p.kw + ph.rx + tx * p.sw)
-                .collect()
-        })
-        .collect();
-    let phase_at: Vec<usize> = phase_taps
-        .iter()
-        .scan(0, |at, t| {
+        .scan(0, |at, ph| {
             let start = *at;
-            *at += o * t.len();
+            *at += o * ph.ty * ph.tx;
             Some(start)
         })
         .collect();
-    let row_len = o * phase_taps.iter().map(Vec::len).sum::<usize>();
-    // Each kernel tap's place in a row for grid channel 0, and its phase's taps per grid
-    // channel (the step between grid channels); taps of phases without positions go nowhere.
-    let places: Vec<(usize, usize, usize)> = phase_taps
+    let row_len = o * phases.iter().map(|ph| ph.ty * ph.tx).sum::<usize>();
+    // Each kernel tap (ky * kw + kx), its place in a row for grid channel 0, and its phase's
+    // taps per grid channel (the step between grid channels); taps of phases without positions
+    // go nowhere.
+    let places: Vec<(usize, usize, usize)> = phases
         .iter()
         .zip(&phase_at)
-        .flat_map(|(t, &at)| {
-            t.iter()
-                .enumerate()
-                .map(move |(j, &e)| (e, at + j, t.len()))
+        .flat_map(|(ph, &at)| {
+            let t = ph.ty * ph.tx;
+            (0..t).map(move |j| {
+                let (ty, tx) = (j / ph.tx, j % ph.tx);
+                ((ph.ry + ty * p.sh) * p.kw + ph.rx + tx * p.sw, at + j, t)
+            })
         })
         .collect();
     // The weights are read in their own order, a grid channel's row after another: read
