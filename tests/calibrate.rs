@@ -415,3 +415,96 @@ fn a_lower_quantile_head_is_fitted_alone_and_calibrated_by_every_rule() {
         assert_eq!(code, 0, "{rule}: {err}");
     }
 }
+
+#[test]
+fn a_lower_quantile_head_trained_jointly_moves_the_mean_and_the_head() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    write_log(&p("train.mcap"), 0, 16, 64, 48, true);
+    let (code, _, err) = dce(&[
+        "train",
+        s(&p("train.mcap")),
+        "--out",
+        s(&p("m.safetensors")),
+        "--preset",
+        "64x48",
+        "--latent",
+        "4",
+        "--batch",
+        "4",
+        "--max-steps",
+        "2",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    // --lower-joint is a way of training a head: without one it is refused by clap.
+    let (code, _, err) = dce(&[
+        "train",
+        s(&p("train.mcap")),
+        "--init",
+        s(&p("m.safetensors")),
+        "--lower-joint",
+        "--out",
+        s(&p("x.safetensors")),
+        "-q",
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--lower-quantile"), "{err}");
+    assert!(!p("x.safetensors").exists());
+    let (code, _, err) = dce(&[
+        "train",
+        s(&p("train.mcap")),
+        "--init",
+        s(&p("m.safetensors")),
+        "--lower-quantile",
+        "0.1",
+        "--lower-joint",
+        "--out",
+        s(&p("j.safetensors")),
+        "--metrics",
+        s(&p("j.jsonl")),
+        "--test-fraction",
+        "0.25",
+        "--batch",
+        "4",
+        "--max-steps",
+        "3",
+        "--eval-every",
+        "1",
+        "--lr",
+        "1e-2",
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (before, after) = (
+        io::read(&p("m.safetensors")).unwrap(),
+        io::read(&p("j.safetensors")).unwrap(),
+    );
+    assert_eq!(after.lower_quantile(), Some(0.1));
+    assert_eq!(after.tensors.len(), before.tensors.len() + 4);
+    let moved = |a: &candle_core::Tensor, b: &candle_core::Tensor| {
+        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+        d.to_scalar::<f32>().unwrap() > 0.0
+    };
+    // Every layer trains: the encoder's first, the mean's last, and the head, which started
+    // as a copy of the mean's last layer and no longer is one.
+    for name in ["encoder.conv0.weight", "img_decoder.deconv7.weight"] {
+        assert!(moved(&before.tensors[name], &after.tensors[name]), "{name}");
+    }
+    let head = &after.tensors["img_decoder.deconv7_lower.weight"];
+    assert!(moved(head, &after.tensors["img_decoder.deconv7.weight"]));
+    // The test evaluations report the head's pinball loss as part of the total.
+    let metrics = std::fs::read_to_string(p("j.jsonl")).unwrap();
+    let eval: serde_json::Value = metrics
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v.get("eval_step").is_some())
+        .expect("an evaluation line");
+    let test = &eval["test"];
+    let pinball = test["pinball"].as_f64().unwrap();
+    assert!(pinball > 0.0, "{eval}");
+    assert!(
+        test["loss"].as_f64().unwrap() > test["reconstruction"].as_f64().unwrap() + pinball * 0.99,
+        "{eval}"
+    );
+}

@@ -166,10 +166,14 @@ pub struct Args {
     #[arg(long, value_name = "MODEL.safetensors", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
     /// Fit a lower-quantile head at this quantile (e.g. 0.05) on the --init DCE, whose weights
-    /// stay as they are: a per-pixel lower bound that `dce calibrate` turns into margins that
-    /// follow where the model is unsure.
+    /// stay as they are (unless --lower-joint): a per-pixel lower bound that `dce calibrate`
+    /// turns into margins that follow where the model is unsure.
     #[arg(long, value_name = "TAU", requires = "init")]
     pub lower_quantile: Option<f64>,
+    /// With --lower-quantile: train the whole network, the mean's loss plus the head's pinball
+    /// loss, so that the layers both read learn where the mean is unsure (the mean changes too).
+    #[arg(long, requires = "lower_quantile")]
+    pub lower_joint: bool,
     /// Where to write checkpoints [default: MODEL.checkpoint.safetensors, or the --resume file].
     #[arg(long, value_name = "PATH")]
     pub checkpoint: Option<PathBuf>,
@@ -493,6 +497,7 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
                     _ => args.input_holes.map_or(InputHoles::Fill, InputHoles::from),
                 },
                 lower_quantile: args.lower_quantile,
+                lower_joint: args.lower_joint,
                 // A head fit shares the decoder's scale; otherwise the flag, or what the
                 // starting weights were trained to.
                 target_scale: match (args.lower_quantile, init_meta) {
@@ -775,6 +780,15 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
                         let best = if e.best { ", best so far" } else { "" };
                         pb.suspend(|| {
                             ctx.say(match config.lower_quantile {
+                                Some(tau) if config.lower_joint => format!(
+                                    "step {} ({} images): test loss {:.3} (reconstruction {:.3}, KL {:.1}, pinball {:.3} of the lower-quantile head at tau {tau}){best}",
+                                    e.eval_step,
+                                    e.images_seen,
+                                    e.test.loss,
+                                    e.test.reconstruction,
+                                    e.test.kl,
+                                    e.test.pinball.unwrap_or(f64::NAN),
+                                ),
                                 Some(tau) => format!(
                                     "step {} ({} images): test pinball loss {:.3} of the lower-quantile head (tau {tau}){best}",
                                     e.eval_step, e.images_seen, e.test.loss

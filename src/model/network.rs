@@ -382,6 +382,60 @@ impl Network {
         })
     }
 
+    /// The mean's training loss and the lower-quantile head's pinball loss at `tau` of one
+    /// batch, from one pass: both heads read the same trunk, and gradients of their sum reach
+    /// every weight (`dce train --lower-quantile TAU --lower-joint`). A head fitted on a frozen
+    /// trunk could only read features made for the mean, and did not sort pixels by risk
+    /// (docs/models.md); trained together, the shared layers can carry what the head needs.
+    pub fn joint_loss(
+        &self,
+        x: &Tensor,
+        target: &Tensor,
+        eps: Option<&Tensor>,
+        weights: LossWeights,
+        tau: f64,
+    ) -> Result<(Loss, Tensor)> {
+        if !self.has_lower_head() {
+            return Err(Error::Model(
+                "the network has no lower-quantile head to train".into(),
+            ));
+        }
+        kernels::on_workers(|| {
+            let (mean, logvar) = self.encode_on_workers(x)?;
+            let z = match eps {
+                Some(eps) => (&mean + (eps * (&logvar * 0.5)?.exp()?)?)?,
+                None => mean.clone(),
+            };
+            let d = &self.arch.decoder;
+            let trunk = self.decoder_trunk(&z)?;
+            let lower = self.lower_head(&trunk)?;
+            let h = self.deconv(&trunk, &d.deconv6, Activation::Relu)?;
+            let logits = self.crop(self.deconv(&h, &d.deconv7, Activation::None)?)?;
+            let loss = loss_from(&logits, target, &mean, &logvar, weights, &self.arch)?;
+            Ok((loss, pinball_loss(&lower, target, tau)?))
+        })
+    }
+
+    /// One joint training step ([`Network::joint_loss`]): the total is the mean's total plus
+    /// the pinball loss, the reconstruction and KL are the mean's.
+    pub fn joint_loss_and_gradients(
+        &self,
+        x: &Tensor,
+        target: &Tensor,
+        eps: Option<&Tensor>,
+        weights: LossWeights,
+        tau: f64,
+    ) -> Result<(LossValues, GradStore)> {
+        let (loss, pinball) = self.joint_loss(x, target, eps, weights, tau)?;
+        let total = (&loss.total + &pinball)?;
+        let values = LossValues {
+            total: total.to_scalar::<f32>()? as f64,
+            reconstruction: loss.reconstruction.to_scalar::<f32>()? as f64,
+            kl: loss.kl.to_scalar::<f32>()? as f64,
+        };
+        Ok((values, total.backward()?))
+    }
+
     /// The training loss of a batch. `eps` (N, L) is the reparameterisation noise
     /// (z = mean + eps * exp(log_variance / 2)); `None` decodes the mean, as at inference.
     pub fn loss(

@@ -62,6 +62,10 @@ pub struct TrainConfig {
     /// --lower-quantile TAU`).
     #[serde(default)]
     pub lower_quantile: Option<f64>,
+    /// With `lower_quantile`: train every weight on the mean's loss plus the head's pinball
+    /// loss (`--lower-joint`), instead of the head alone on a frozen model.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub lower_joint: bool,
     /// Where max range sits on the output sigmoid ([`network::target_values`]); left out of the
     /// JSON at 1, so checkpoints from before it existed resume unchanged.
     #[serde(default = "unit_scale", skip_serializing_if = "is_unit_scale")]
@@ -212,6 +216,9 @@ pub struct TestLoss {
     pub kl: f64,
     /// Mean KL per latent dimension (nats): dimensions near 0 carry nothing.
     pub kl_per_dim: Vec<f64>,
+    /// A joint run's lower-quantile head: its mean pinball loss (part of `loss`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pinball: Option<f64>,
 }
 
 impl TestLoss {
@@ -436,6 +443,10 @@ fn check_config(c: &TrainConfig) -> Result<Preset> {
                 "--lower-quantile fits a head on a DCE's collision images; this run trains a vae",
             ));
         }
+    } else if c.lower_joint {
+        return Err(Error::usage(
+            "--lower-joint trains a lower-quantile head with the mean: give --lower-quantile TAU",
+        ));
     }
     Preset::parse(&c.preset).map_err(Error::usage)
 }
@@ -562,7 +573,9 @@ impl Trainer {
             .into_iter()
             .map(|s| s.name)
             .collect();
-        let trains = |name: &str| config.lower_quantile.is_none() || head.iter().any(|h| h == name);
+        let trains = |name: &str| {
+            config.lower_quantile.is_none() || config.lower_joint || head.iter().any(|h| h == name)
+        };
         let mut vars: Vec<(String, Var)> = Vec::new();
         let mut tensors: Vec<(String, Tensor)> = Vec::new();
         for (n, t) in &params {
@@ -784,6 +797,7 @@ impl Trainer {
     /// and the number of test pairs.
     pub fn evaluate(&self, data: &TrainingSet) -> Result<(Option<TestLoss>, u64)> {
         let (mut sum, mut rec, mut kl, mut n) = (0.0, 0.0, 0.0, 0u64);
+        let mut pinball_sum = 0.0;
         let mut per_dim = vec![0f64; self.config.latent];
         let weights = LossWeights {
             beta: self.config.beta,
@@ -810,7 +824,17 @@ impl Trainer {
             };
             let (x, t) = self.tensors(&batch)?;
             let k = pending.len() as f64;
-            if let Some(tau) = self.config.lower_quantile {
+            let joint = match self.config.lower_quantile {
+                Some(tau) if self.config.lower_joint => {
+                    let (loss, pinball) = self.net.joint_loss(&x, &t, None, weights, tau)?;
+                    let pinball = pinball.to_scalar::<f32>()? as f64;
+                    pinball_sum += pinball * k;
+                    sum += pinball * k;
+                    Some(loss)
+                }
+                _ => None,
+            };
+            if let (Some(tau), None) = (self.config.lower_quantile, &joint) {
                 let pinball = self.net.lower_loss(&x, &t, tau)?.to_scalar::<f32>()? as f64;
                 sum += pinball * k;
                 rec += pinball * k;
@@ -818,7 +842,10 @@ impl Trainer {
                 pending.clear();
                 return Ok(());
             }
-            let loss = self.net.loss(&x, &t, None, weights)?;
+            let loss = match joint {
+                Some(loss) => loss,
+                None => self.net.loss(&x, &t, None, weights)?,
+            };
             sum += loss.total.to_scalar::<f32>()? as f64 * k;
             rec += loss.reconstruction.to_scalar::<f32>()? as f64 * k;
             kl += loss.kl.to_scalar::<f32>()? as f64 * k;
@@ -846,6 +873,7 @@ impl Trainer {
                 reconstruction: rec / n_f,
                 kl: kl / n_f,
                 kl_per_dim: per_dim.iter().map(|v| v / n_f).collect(),
+                pinball: self.config.lower_joint.then_some(pinball_sum / n_f),
             }),
             n,
         ))
@@ -1089,6 +1117,10 @@ impl Trainer {
                     // On rayon's workers, as encode and decode are (see kernels::on_workers).
                     let weights = self.loss_weights();
                     let (loss, grads) = kernels::on_workers(|| match self.config.lower_quantile {
+                        Some(tau) if self.config.lower_joint => {
+                            self.net
+                                .joint_loss_and_gradients(&x, &t, Some(&eps), weights, tau)
+                        }
                         Some(tau) => self.net.lower_loss_and_gradients(&x, &t, tau),
                         None => self.net.loss_and_gradients(&x, &t, Some(&eps), weights),
                     })?;
