@@ -57,6 +57,59 @@ fn same_seed_same_frames_whatever_the_threads_and_order() {
 }
 
 #[test]
+fn a_scaled_world_is_the_same_world_at_another_size() {
+    let base = Synth::new(SynthConfig {
+        families: dce::synth::FamilySet::parse("training").unwrap(),
+        hfov_range_deg: Some((60.0, 110.0)),
+        ..*small(5).config()
+    })
+    .unwrap();
+    let scaled = |range| {
+        Synth::new(SynthConfig {
+            scale_range: Some(range),
+            ..*base.config()
+        })
+        .unwrap()
+    };
+    let twice = scaled((2.0, 2.0));
+    let mut hits = 0;
+    for (a, b) in base.frames(0, 10).zip(twice.frames(0, 10)) {
+        assert_eq!(b.pose.position, a.pose.position * 2.0);
+        for (&d, &e) in a.image.depth_m.iter().zip(&b.image.depth_m) {
+            if d.is_finite() && d * 2.0 <= FAR_M {
+                assert_eq!(e, d * 2.0);
+                hits += 1;
+            } else {
+                assert!(e.is_infinite(), "{d} -> {e}");
+            }
+        }
+    }
+    assert!(hits > 10_000, "{hits}");
+    // A range: one factor per scene, inside it, spread over it; everything else the scene
+    // draws is what it draws without a range.
+    let ranged = scaled((0.5, 2.0));
+    let factors: Vec<f32> = (0..64).map(|e| ranged.conditions(e).scale).collect();
+    assert!(
+        factors.iter().all(|s| (0.5..=2.0).contains(s)),
+        "{factors:?}"
+    );
+    assert!(factors.iter().any(|&s| s < 0.7) && factors.iter().any(|&s| s > 1.4));
+    for e in 0..64 {
+        let (a, b) = (base.conditions(e), ranged.conditions(e));
+        assert_eq!(a.scale, 1.0);
+        assert_eq!(
+            (a.family, a.sensor, a.intrinsics),
+            (b.family, b.sensor, b.intrinsics)
+        );
+    }
+    assert!(Synth::new(SynthConfig {
+        scale_range: Some((2.0, 1.0)),
+        ..*base.config()
+    })
+    .is_err());
+}
+
+#[test]
 fn different_seeds_differ() {
     let a = small(1).frame(0);
     let b = small(2).frame(0);
@@ -334,6 +387,7 @@ fn synth_refuses_bad_options_and_leaves_nothing() {
         (vec!["--width", "0"], "width"),
         (vec!["--hfov", "200"], "--hfov"),
         (vec!["--topic", "no_slash"], "--topic"),
+        (vec!["--scale-range", "3-1"], "--scale-range"),
     ] {
         let out = dir.path().join("bad.mcap");
         let o = std::process::Command::new(exe)
@@ -429,6 +483,8 @@ fn families_sensors_and_camera_ranges_reach_the_log() {
             "stereo,tof",
             "--hfov-range",
             "60-110",
+            "--scale-range",
+            "0.6-1.8",
             "-q",
         ])
         .output()
@@ -443,6 +499,7 @@ fn families_sensors_and_camera_ranges_reach_the_log() {
         families: FamilySet::parse("indoor,warehouse").unwrap(),
         sensors: Some(SensorSet::parse("stereo,tof").unwrap()),
         hfov_range_deg: Some((60.0, 110.0)),
+        scale_range: Some((0.6, 1.8)),
         ..SynthConfig::default()
     })
     .unwrap();

@@ -58,12 +58,29 @@ pub struct Args {
     /// pixel aspect as a 16:9, 16:10 or 4:3 camera resized to --width x --height; replaces --hfov.
     #[arg(long, value_name = "LOW-HIGH", value_parser = parse_degree_range)]
     pub hfov_range: Option<(f64, f64)>,
+    /// Scale each scene's world (its geometry and the camera's path) by a factor drawn
+    /// log-uniformly from LOW-HIGH, e.g. 0.6-1.8: rooms, aisles and trees in sizes their family
+    /// does not make [default: as generated].
+    #[arg(long, value_name = "LOW-HIGH", value_parser = parse_scale_range)]
+    pub scale_range: Option<(f64, f64)>,
     /// Image topic; camera info goes to `camera_info` in the same namespace.
     #[arg(long, default_value = "/camera/depth/image_raw")]
     pub topic: String,
     /// Print a JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+/// `0.6-1.8` -> (0.6, 1.8): a world scale range.
+pub fn parse_scale_range(text: &str) -> Result<(f64, f64), String> {
+    let bad = || format!("{text:?}: expected LOW-HIGH scale factors, e.g. 0.6-1.8");
+    let (a, b) = text.split_once('-').ok_or_else(bad)?;
+    let lo: f64 = a.trim().parse().map_err(|_| bad())?;
+    let hi: f64 = b.trim().parse().map_err(|_| bad())?;
+    if !(lo >= 0.1 && hi <= 10.0 && lo <= hi) {
+        return Err(format!("{text:?}: need 0.1 <= LOW <= HIGH <= 10"));
+    }
+    Ok((lo, hi))
 }
 
 /// `60-110` -> (60, 110).
@@ -105,6 +122,7 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         sensors: args.sensor,
         hfov_range_deg: args.hfov_range,
         quantise_mm_share: 0.0,
+        scale_range: args.scale_range,
     };
     let pixel_encoding = match args.encoding {
         Encoding::Float32 => PixelEncoding::Float32Metres,

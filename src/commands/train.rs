@@ -258,6 +258,10 @@ pub struct SynthArgs {
     /// turn (rendering is most of a synthetic run's work) [default: 1].
     #[arg(long, value_name = "N", requires = "synth")]
     pub synth_echo: Option<u32>,
+    /// Scale each synthetic scene's world (geometry and camera path, not the robot) by a factor
+    /// drawn log-uniformly from LOW-HIGH, e.g. 0.6-1.8 [default: as generated].
+    #[arg(long, value_name = "LOW-HIGH", requires = "synth", value_parser = crate::commands::synth::parse_scale_range)]
+    pub synth_scale: Option<(f64, f64)>,
 }
 
 impl SynthArgs {
@@ -276,6 +280,7 @@ impl SynthArgs {
             test_frames: self.synth_test_frames.unwrap_or(d.test_frames),
             render_scale: self.synth_render_scale.unwrap_or(d.render_scale),
             echo: self.synth_echo.unwrap_or(d.echo),
+            scale_range: self.synth_scale,
             share: match (self.synth_share, with_logs) {
                 (Some(s), _) => s,
                 (None, true) => 0.5,
@@ -708,8 +713,14 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
         match data.synth_spec() {
             None => format!("{} log(s)", data.sources().len()),
             Some(s) if data.sources().is_empty() => format!(
-                "fresh synthetic frames ({}; sensors {}; {}-{} deg)",
-                s.families, s.sensors, s.hfov_range_deg.0, s.hfov_range_deg.1
+                "fresh synthetic frames ({}; sensors {}; {}-{} deg{})",
+                s.families,
+                s.sensors,
+                s.hfov_range_deg.0,
+                s.hfov_range_deg.1,
+                s.scale_range
+                    .map(|(lo, hi)| format!("; worlds scaled {lo}-{hi}x"))
+                    .unwrap_or_default()
             ),
             Some(s) => format!(
                 "{} log(s) and {:.0} % fresh synthetic frames ({}; sensors {})",

@@ -63,6 +63,10 @@ pub struct SynthSpec {
     /// so that the streams (and fingerprints) of runs from before it stay what they were.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub echo: u32,
+    /// Per scene, the world scaled by a factor from this range ([`SynthConfig::scale_range`]);
+    /// left out of the JSON when unset, as `echo` is at 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_range: Option<(f64, f64)>,
 }
 
 fn one() -> u32 {
@@ -88,6 +92,7 @@ impl SynthSpec {
             share: 1.0,
             render_scale: 1,
             echo: 1,
+            scale_range: None,
         }
     }
 
@@ -162,6 +167,7 @@ impl SynthSource {
             sensors: Some(sensors),
             hfov_range_deg: Some(spec.hfov_range_deg),
             quantise_mm_share: spec.quantise_mm_share,
+            scale_range: spec.scale_range,
         };
         Ok(SynthSource {
             train: Synth::new(config(spec.seed))?,

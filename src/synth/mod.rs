@@ -56,6 +56,11 @@ pub struct SynthConfig {
     pub hfov_range_deg: Option<(f64, f64)>,
     /// Share of episodes whose depth is rounded to millimetres (a 16UC1 camera).
     pub quantise_mm_share: f32,
+    /// Per episode, the whole world (its geometry and the camera's path) scaled by a factor
+    /// drawn log-uniformly from this range, while the robot keeps its size: corridors, aisles,
+    /// trees and rooms in sizes beyond their generator's own, and the clean depth times the
+    /// factor (exactly what rendering the scaled world gives). `None`: as generated.
+    pub scale_range: Option<(f64, f64)>,
 }
 
 /// What an episode is made of besides its scene: drawn per episode from the config.
@@ -65,6 +70,8 @@ pub struct Conditions {
     pub sensor: Option<SensorModel>,
     pub intrinsics: Intrinsics,
     pub quantise_mm: bool,
+    /// The world's scale ([`SynthConfig::scale_range`]); 1 as generated.
+    pub scale: f32,
 }
 
 impl Default for SynthConfig {
@@ -80,6 +87,7 @@ impl Default for SynthConfig {
             sensors: None,
             hfov_range_deg: None,
             quantise_mm_share: 0.0,
+            scale_range: None,
         }
     }
 }
@@ -108,6 +116,17 @@ impl SynthFrame {
             height: self.image.height,
             depth_m,
         }
+    }
+}
+
+/// A clean depth of the world scaled by `scale`: hits move out or in by the factor, a hit
+/// pushed beyond [`FAR_M`] becomes no return as it would have rendered.
+fn scale_depth(depth_m: f32, scale: f32) -> f32 {
+    let d = depth_m * scale;
+    if d.is_finite() && d <= FAR_M {
+        d
+    } else {
+        f32::INFINITY
     }
 }
 
@@ -140,6 +159,13 @@ impl Synth {
                 )));
             }
         }
+        if let Some((lo, hi)) = config.scale_range {
+            if !(lo >= 0.1 && hi <= 10.0 && lo <= hi) {
+                return Err(Error::usage(format!(
+                    "world scale range {lo}-{hi}: need 0.1 <= low <= high <= 10"
+                )));
+            }
+        }
         let intrinsics = Intrinsics::from_hfov(config.width, config.height, config.hfov_deg);
         Ok(Synth { config, intrinsics })
     }
@@ -168,11 +194,17 @@ impl Synth {
             }
         };
         let quantise_mm = c.quantise_mm_share > 0.0 && rng.chance(c.quantise_mm_share);
+        // Drawn last, so that configurations without a range draw what they always drew.
+        let scale = match c.scale_range {
+            None => 1.0,
+            Some((lo, hi)) => (lo.ln() + (hi.ln() - lo.ln()) * rng.unit() as f64).exp() as f32,
+        };
         Conditions {
             family,
             sensor,
             intrinsics,
             quantise_mm,
+            scale,
         }
     }
 
@@ -203,10 +235,16 @@ impl Synth {
 
     /// Frame `index` of `episode`, which must be episode `index / FRAMES_PER_SCENE`.
     pub fn frame_in(&self, episode: &Episode, index: u64) -> SynthFrame {
-        let pose = episode.poses[(index % FRAMES_PER_SCENE) as usize];
+        let mut pose = episode.poses[(index % FRAMES_PER_SCENE) as usize];
         let cond = self.conditions(index / FRAMES_PER_SCENE);
         let k = cond.intrinsics;
-        let clean = render(&episode.scene, &pose, &k, FAR_M);
+        let mut clean = render(&episode.scene, &pose, &k, FAR_M);
+        if cond.scale != 1.0 {
+            pose.position *= cond.scale;
+            for d in &mut clean.depth_m {
+                *d = scale_depth(*d, cond.scale);
+            }
+        }
         let seed = self.config.seed;
         let image = match (&cond.sensor, &self.config.noise) {
             (Some(sensor), _) => sensor.apply(&clean, &k, seed, index, cond.quantise_mm),

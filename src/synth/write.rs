@@ -136,6 +136,9 @@ pub fn write_log(opts: &LogOptions, progress: &dyn Progress) -> anyhow::Result<W
     if let Some((lo, hi)) = config.hfov_range_deg {
         about.insert("hfov_range_deg".into(), format!("{lo}-{hi}"));
     }
+    if let Some((lo, hi)) = config.scale_range {
+        about.insert("scale_range".into(), format!("{lo}-{hi}"));
+    }
     log.write_metadata("dce.synth", &about)?;
 
     let started = Instant::now();
