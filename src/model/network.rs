@@ -181,6 +181,16 @@ impl Network {
         self.lower_head
     }
 
+    fn require_lower_head(&self) -> Result<()> {
+        if self.lower_head {
+            Ok(())
+        } else {
+            Err(Error::Model(
+                "the network has no lower-quantile head to train".into(),
+            ))
+        }
+    }
+
     fn param(&self, name: &str) -> Result<&Tensor> {
         self.params
             .get(name)
@@ -292,9 +302,13 @@ impl Network {
     }
 
     fn decode_on_workers(&self, z: &Tensor) -> Result<Tensor> {
+        self.mean_head(&self.decoder_trunk(z)?)
+    }
+
+    /// The mean's last two layers, on the trunk's output.
+    fn mean_head(&self, trunk: &Tensor) -> Result<Tensor> {
         let d = &self.arch.decoder;
-        let x = self.decoder_trunk(z)?;
-        let x = self.deconv(&x, &d.deconv6, Activation::Relu)?;
+        let x = self.deconv(trunk, &d.deconv6, Activation::Relu)?;
         self.crop(self.deconv(&x, &d.deconv7, Activation::None)?)
     }
 
@@ -333,16 +347,13 @@ impl Network {
     /// head, the head's logits (each (N, 1, H, W)); the trunk runs once for both.
     pub fn decode_with_lower(&self, z: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
         kernels::on_workers(|| {
-            let d = &self.arch.decoder;
             let trunk = self.decoder_trunk(z)?;
             let lower = if self.has_lower_head() {
                 Some(self.lower_head(&trunk)?)
             } else {
                 None
             };
-            let x = self.deconv(&trunk, &d.deconv6, Activation::Relu)?;
-            let mean = self.crop(self.deconv(&x, &d.deconv7, Activation::None)?)?;
-            Ok((mean, lower))
+            Ok((self.mean_head(&trunk)?, lower))
         })
     }
 
@@ -369,11 +380,7 @@ impl Network {
     /// The lower-quantile head's pinball loss of a batch (mean over images of the sum over valid
     /// pixels), as [`Network::lower_loss_and_gradients`] trains it.
     pub fn lower_loss(&self, x: &Tensor, target: &Tensor, tau: f64) -> Result<Tensor> {
-        if !self.has_lower_head() {
-            return Err(Error::Model(
-                "the network has no lower-quantile head to train".into(),
-            ));
-        }
+        self.require_lower_head()?;
         kernels::on_workers(|| {
             let (mean, _) = self.encode_on_workers(x)?;
             let trunk = self.decoder_trunk(&mean.detach())?.detach();
@@ -395,22 +402,12 @@ impl Network {
         weights: LossWeights,
         tau: f64,
     ) -> Result<(Loss, Tensor)> {
-        if !self.has_lower_head() {
-            return Err(Error::Model(
-                "the network has no lower-quantile head to train".into(),
-            ));
-        }
+        self.require_lower_head()?;
         kernels::on_workers(|| {
             let (mean, logvar) = self.encode_on_workers(x)?;
-            let z = match eps {
-                Some(eps) => (&mean + (eps * (&logvar * 0.5)?.exp()?)?)?,
-                None => mean.clone(),
-            };
-            let d = &self.arch.decoder;
-            let trunk = self.decoder_trunk(&z)?;
+            let trunk = self.decoder_trunk(&sample(&mean, &logvar, eps)?)?;
             let lower = self.lower_head(&trunk)?;
-            let h = self.deconv(&trunk, &d.deconv6, Activation::Relu)?;
-            let logits = self.crop(self.deconv(&h, &d.deconv7, Activation::None)?)?;
+            let logits = self.mean_head(&trunk)?;
             let loss = loss_from(&logits, target, &mean, &logvar, weights, &self.arch)?;
             Ok((loss, pinball_loss(&lower, target, tau)?))
         })
@@ -446,11 +443,7 @@ impl Network {
         weights: LossWeights,
     ) -> Result<Loss> {
         let (mean, logvar) = self.encode(x)?;
-        let z = match eps {
-            Some(eps) => (&mean + (eps * (&logvar * 0.5)?.exp()?)?)?,
-            None => mean.clone(),
-        };
-        let logits = self.decode(&z)?;
+        let logits = self.decode(&sample(&mean, &logvar, eps)?)?;
         loss_from(&logits, target, &mean, &logvar, weights, &self.arch)
     }
 }
@@ -486,6 +479,15 @@ impl Network {
         };
         Ok((values, loss.total.backward()?))
     }
+}
+
+/// The latent a batch decodes: z = mean + eps * exp(log_variance / 2), or the mean without
+/// noise (as at inference).
+fn sample(mean: &Tensor, logvar: &Tensor, eps: Option<&Tensor>) -> Result<Tensor> {
+    Ok(match eps {
+        Some(eps) => (mean + (eps * (logvar * 0.5)?.exp()?)?)?,
+        None => mean.clone(),
+    })
 }
 
 /// A residual block's two branches, side by side when `side_by_side` (`rayon::join`), else one
