@@ -1117,3 +1117,81 @@ fn synthetic_training_draws_fresh_pairs_resumes_at_the_same_pair_and_mixes_with_
         assert!(err.contains(needle), "{needle}: {err}");
     }
 }
+
+#[test]
+fn validation_logs_are_evaluated_and_pick_the_model_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    let (train, val) = (p("train.mcap"), p("val.mcap"));
+    write_log(&train, 0, 20, 64, 48, true);
+    write_log(&val, 50, 6, 64, 48, true);
+    let (out, jsonl) = (p("m.safetensors"), p("m.jsonl"));
+    let (ckpt, other, other_jsonl) = (
+        p("m.checkpoint.safetensors"),
+        p("x.safetensors"),
+        p("x.jsonl"),
+    );
+    let mut args = train_args(&train, &out, &jsonl);
+    args.extend([
+        "--validation",
+        s(&val),
+        "--max-steps",
+        "6",
+        "--eval-every",
+        "2",
+        "--keep-best",
+        "--lr",
+        "3e-3",
+        "--json",
+    ]);
+    let (code, stdout, err) = dce(&args);
+    assert_eq!(code, 0, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&jsonl)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|v: &serde_json::Value| v.get("eval_step").is_some())
+        .collect();
+    assert!(lines.len() >= 3, "{lines:?}");
+    // Every evaluation has both losses; `best` follows the validation loss, not the test loss.
+    let mut low = f64::INFINITY;
+    for v in &lines {
+        assert_eq!(v["validation_pairs"].as_u64(), Some(6), "{v}");
+        let val = v["validation"]["loss"].as_f64().unwrap();
+        assert!(v["test"]["loss"].as_f64().unwrap().is_finite());
+        assert_eq!(v["best"].as_bool().unwrap(), val < low, "{lines:?}");
+        low = low.min(val);
+    }
+    assert_eq!(summary["best_test_loss"].as_f64().unwrap(), low);
+    // `dce curves` draws the validation loss beside the test loss.
+    let png = p("curves.png");
+    let (code, stdout, err) = dce(&["curves", s(&jsonl), "-o", s(&png), "--json", "-q"]);
+    assert_eq!(code, 0, "{err}");
+    let curves: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let first = &curves["m"][0];
+    assert_eq!(
+        first["validation_loss"], lines[0]["validation"]["loss"],
+        "{curves}"
+    );
+    assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    // The checkpoint remembers the validation logs: a resume must name them again.
+    let mut resume = vec!["train", "--resume", s(&ckpt), "--out", s(&out), "-q"];
+    resume.extend(["--max-steps", "8", s(&train)]);
+    let (code, _, err) = dce(&resume);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("--validation"), "{err}");
+    resume.extend(["--validation", s(&val)]);
+    let (code, _, err) = dce(&resume);
+    assert_eq!(code, 0, "{err}");
+    // A training log is not a validation log.
+    let mut args = train_args(&train, &other, &other_jsonl);
+    args.extend(["--validation", s(&train), "--max-steps", "1"]);
+    let (code, _, err) = dce(&args);
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("train.mcap") && err.contains("never sees"),
+        "{err}"
+    );
+    assert!(!other.exists());
+}

@@ -1,5 +1,6 @@
 //! `dce curves RUN.jsonl... -o curves.png`: learning curves of training runs (the test loss of
-//! every evaluation written by `dce train --metrics`, against images seen), one line per run.
+//! every evaluation written by `dce train --metrics`, against images seen), one line per run,
+//! and a dashed one for the loss on its validation logs where it had them (`--validation`).
 
 use std::path::PathBuf;
 
@@ -73,27 +74,46 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| path.display().to_string());
+        let x = |p: &CurvePoint| match args.x {
+            XAxis::Images => p.images_seen as f64,
+            XAxis::Steps => p.step as f64,
+            XAxis::Minutes => p.train_seconds / 60.0,
+        };
         chart.series.push(Series {
             name: name.clone(),
             points: points
                 .iter()
                 .map(|p| {
-                    let x = match args.x {
-                        XAxis::Images => p.images_seen as f64,
-                        XAxis::Steps => p.step as f64,
-                        XAxis::Minutes => p.train_seconds / 60.0,
-                    };
                     let y = if args.reconstruction {
                         p.test_reconstruction
                     } else {
                         p.test_loss
                     };
-                    (x, y)
+                    (x(p), y)
                 })
                 .collect(),
             dashed: false,
             colour: None,
         });
+        let validation: Vec<(f64, f64)> = points
+            .iter()
+            .filter_map(|p| {
+                let y = if args.reconstruction {
+                    p.validation_reconstruction
+                } else {
+                    p.validation_loss
+                };
+                Some((x(p), y?))
+            })
+            .collect();
+        if !validation.is_empty() {
+            chart.series.push(Series {
+                name: format!("{name} (validation)"),
+                points: validation,
+                dashed: true,
+                colour: None,
+            });
+        }
         all.push((name, points));
     }
     chart.render().write_png(&args.output)?;

@@ -174,6 +174,12 @@ pub struct Args {
     /// loss, so that the layers both read learn where the mean is unsure (the mean changes too).
     #[arg(long, requires = "lower_quantile")]
     pub lower_joint: bool,
+    /// Logs from `dce collide` to evaluate on at every evaluation besides the test split (none
+    /// of them training data): their loss goes to --metrics (`validation`), and --keep-best
+    /// keeps the model that did best on them. E.g. your robot's own logs while training on
+    /// --synth, or a scene family the run does not train on.
+    #[arg(long, value_name = "LOG", num_args = 1..)]
+    pub validation: Vec<PathBuf>,
     /// Where to write checkpoints [default: MODEL.checkpoint.safetensors, or the --resume file].
     #[arg(long, value_name = "PATH")]
     pub checkpoint: Option<PathBuf>,
@@ -503,6 +509,7 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
                 },
                 lower_quantile: args.lower_quantile,
                 lower_joint: args.lower_joint,
+                validation_logs: Vec::new(),
                 // A head fit shares the decoder's scale; otherwise the flag, or what the
                 // starting weights were trained to.
                 target_scale: match (args.lower_quantile, init_meta) {
@@ -566,9 +573,9 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
         if config.synth.is_none() {
             anyhow::bail!("no training logs given, and the checkpoint's run had no --synth data");
         }
-        TrainingSet::without_logs(data_options)
+        TrainingSet::without_logs(data_options.clone())
     } else {
-        TrainingSet::open(&args.data, data_options)
+        TrainingSet::open(&args.data, data_options.clone())
     }
     .context("opening the training data")?;
     data.check_test_fraction(args.test_fraction)?;
@@ -665,6 +672,38 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
             t
         }
     };
+    if !args.validation.is_empty() || trainer.validates() {
+        if args.validation.is_empty() {
+            anyhow::bail!(
+                "the checkpoint's run validates on {} log(s): give them again with --validation",
+                trainer.config().validation_logs.len()
+            );
+        }
+        let validation = TrainingSet::open(
+            &args.validation,
+            DataOptions {
+                test_fraction: 0.0,
+                ..data_options
+            },
+        )
+        .context("opening the --validation logs")?;
+        if config.kind == ModelKind::Dce {
+            if let Some(m) = validation
+                .collision_mismatches(
+                    config.robot_radius_m,
+                    config.collision_method.as_deref(),
+                    config.limits,
+                )
+                .into_iter()
+                .next()
+            {
+                anyhow::bail!(
+                    "--validation {m}: validate on collision images made like the training data"
+                );
+            }
+        }
+        trainer.set_validation(validation)?;
+    }
     let limits = RunLimits {
         max_steps: args.max_steps,
         time_budget_s: args.time_budget,
@@ -788,7 +827,19 @@ pub fn train(args: &Args, ctx: &Context) -> anyhow::Result<(TrainSummary, Outcom
                 }
                 Event::Eval(e) => {
                     {
-                        let best = if e.best { ", best so far" } else { "" };
+                        let best = format!(
+                            "{}{}",
+                            e.validation
+                                .as_ref()
+                                .map(|v| format!(
+                                    "; validation loss {:.3} (reconstruction {:.3}, {} pairs)",
+                                    v.loss,
+                                    v.reconstruction,
+                                    e.validation_pairs.unwrap_or(0)
+                                ))
+                                .unwrap_or_default(),
+                            if e.best { ", best so far" } else { "" }
+                        );
                         pb.suspend(|| {
                             ctx.say(match config.lower_quantile {
                                 Some(tau) if config.lower_joint => format!(

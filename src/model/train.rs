@@ -66,6 +66,10 @@ pub struct TrainConfig {
     /// loss (`--lower-joint`), instead of the head alone on a frozen model.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub lower_joint: bool,
+    /// Content ids (SHA-256, hex) of the validation logs (`--validation`): evaluated at every
+    /// evaluation, and what `--keep-best` selects on. A resumed run needs the same logs.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub validation_logs: Vec<String>,
     /// Where max range sits on the output sigmoid ([`network::target_values`]); left out of the
     /// JSON at 1, so checkpoints from before it existed resume unchanged.
     #[serde(default = "unit_scale", skip_serializing_if = "is_unit_scale")]
@@ -193,8 +197,8 @@ pub struct TrainState {
     /// Seconds spent in training steps in all (what `--time-budget` counts).
     #[serde(default)]
     pub train_seconds: f64,
-    /// The best test loss of any evaluation so far and the step it was reached at
-    /// (`--keep-best` writes that model).
+    /// The best test loss of any evaluation so far (the validation loss, with validation
+    /// logs) and the step it was reached at (`--keep-best` writes that model).
     #[serde(default)]
     pub best_test_loss: Option<f64>,
     #[serde(default)]
@@ -277,6 +281,11 @@ pub struct EvalMetrics {
     pub test: TestLoss,
     pub active_dims: usize,
     pub test_pairs: u64,
+    /// The loss on the validation logs (`--validation`), where given: what `best` is judged by.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub validation: Option<TestLoss>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub validation_pairs: Option<u64>,
     /// This evaluation is the best so far.
     pub best: bool,
 }
@@ -303,6 +312,11 @@ pub struct CurvePoint {
     pub train_seconds: f64,
     pub test_loss: f64,
     pub test_reconstruction: f64,
+    /// The validation logs' loss and reconstruction (`--validation`), where the run had them.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub validation_loss: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub validation_reconstruction: Option<f64>,
 }
 
 /// The evaluations of a `--metrics` file in order (lines that are not evaluations, and lines
@@ -318,6 +332,10 @@ pub fn learning_curve(metrics_jsonl: &str) -> Vec<CurvePoint> {
                 train_seconds: v.get("train_seconds")?.as_f64()?,
                 test_loss: v.get("test")?.get("loss")?.as_f64()?,
                 test_reconstruction: v.get("test")?.get("reconstruction")?.as_f64()?,
+                validation_loss: v.get("validation").and_then(|t| t.get("loss")?.as_f64()),
+                validation_reconstruction: v
+                    .get("validation")
+                    .and_then(|t| t.get("reconstruction")?.as_f64()),
             })
         })
         .collect()
@@ -382,6 +400,8 @@ pub struct Trainer {
     net: Network,
     adam: Adam,
     device: Device,
+    /// Logs evaluated besides the test split ([`Trainer::set_validation`]).
+    validation: Option<TrainingSet>,
 }
 
 struct Batch {
@@ -613,6 +633,7 @@ impl Trainer {
             net,
             adam,
             device: device.clone(),
+            validation: None,
         })
     }
 
@@ -793,9 +814,60 @@ impl Trainer {
         }
     }
 
+    /// Evaluates on the frames of `validation` (logs from `dce collide`, none of them training
+    /// data) at every evaluation besides the test split, and judges the best evaluation (what
+    /// `--keep-best` keeps) by their loss: a model for the user's own scenes picked on them,
+    /// or a campaign's checkpoints picked on a family it does not train on. The logs' content
+    /// ids are recorded in the config; a resumed run must be given the same ones.
+    pub fn set_validation(&mut self, validation: TrainingSet) -> Result<()> {
+        let ids: Vec<String> = validation
+            .sources()
+            .iter()
+            .map(|s| super::data::content_id_hex(&s.id))
+            .collect();
+        let resumed = self.state.step > 0 || self.state.epoch > 0;
+        if resumed && self.config.validation_logs != ids {
+            return Err(Error::usage(format!(
+                "--validation: the checkpoint's run validated on {} log(s) ({}), these are {} ({}): a resumed run keeps its validation logs",
+                self.config.validation_logs.len(),
+                self.config.validation_logs.iter().map(|i| short(i)).collect::<Vec<_>>().join(", "),
+                ids.len(),
+                ids.iter().map(|i| short(i)).collect::<Vec<_>>().join(", "),
+            )));
+        }
+        if let Some((s, _)) = validation
+            .sources()
+            .iter()
+            .zip(&ids)
+            .find(|(_, id)| self.state.training_logs.contains(id))
+        {
+            return Err(Error::usage(format!(
+                "--validation {}: the model trains (or was trained) on this log; validate on logs it never sees",
+                s.path.display()
+            )));
+        }
+        self.config.validation_logs = ids;
+        self.validation = Some(validation);
+        Ok(())
+    }
+
+    /// Whether the run's checkpoint says it validates on logs ([`Trainer::set_validation`]).
+    pub fn validates(&self) -> bool {
+        !self.config.validation_logs.is_empty()
+    }
+
     /// Mean losses over the test split (z = mean, the full beta), `None` without test pairs,
     /// and the number of test pairs.
     pub fn evaluate(&self, data: &TrainingSet) -> Result<(Option<TestLoss>, u64)> {
+        self.evaluate_on(data, Some(Split::Test))
+    }
+
+    /// [`Trainer::evaluate`] over the pairs of `split` (`None`: every pair).
+    fn evaluate_on(
+        &self,
+        data: &TrainingSet,
+        split: Option<Split>,
+    ) -> Result<(Option<TestLoss>, u64)> {
         let (mut sum, mut rec, mut kl, mut n) = (0.0, 0.0, 0.0, 0u64);
         let mut pinball_sum = 0.0;
         let mut per_dim = vec![0f64; self.config.latent];
@@ -856,7 +928,7 @@ impl Trainer {
             pending.clear();
             Ok(())
         };
-        for pair in data.pairs(Some(Split::Test)) {
+        for pair in data.pairs(split) {
             pending.push(pair?);
             if pending.len() == self.config.batch {
                 run(&mut pending)?;
@@ -966,9 +1038,21 @@ impl Trainer {
         let Some(test) = test else {
             return Ok(None);
         };
-        let best = self.state.best_test_loss.is_none_or(|b| test.loss < b);
+        let (validation, validation_pairs) = match &self.validation {
+            Some(v) => match self.evaluate_on(v, None)? {
+                (Some(loss), n) => (Some(loss), Some(n)),
+                (None, _) => {
+                    return Err(Error::usage(
+                        "--validation: no frame of the validation logs could be read as a pair",
+                    ))
+                }
+            },
+            None => (None, None),
+        };
+        let judged = validation.as_ref().map_or(test.loss, |v| v.loss);
+        let best = self.state.best_test_loss.is_none_or(|b| judged < b);
         if best {
-            self.state.best_test_loss = Some(test.loss);
+            self.state.best_test_loss = Some(judged);
             self.state.best_step = Some(self.state.step);
             if limits.keep_best {
                 self.save_model(&paths.model)?;
@@ -981,6 +1065,8 @@ impl Trainer {
             active_dims: test.active_dims(),
             test,
             test_pairs,
+            validation,
+            validation_pairs,
             best,
         }))
     }
