@@ -79,18 +79,12 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
             XAxis::Steps => p.step as f64,
             XAxis::Minutes => p.train_seconds / 60.0,
         };
+        let r = args.reconstruction;
         chart.series.push(Series {
             name: name.clone(),
             points: points
                 .iter()
-                .map(|p| {
-                    let y = if args.reconstruction {
-                        p.test_reconstruction
-                    } else {
-                        p.test_loss
-                    };
-                    (x(p), y)
-                })
+                .map(|p| (x(p), pick(r, p.test_loss, p.test_reconstruction)))
                 .collect(),
             dashed: false,
             colour: None,
@@ -98,12 +92,10 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         let validation: Vec<(f64, f64)> = points
             .iter()
             .filter_map(|p| {
-                let y = if args.reconstruction {
-                    p.validation_reconstruction
-                } else {
-                    p.validation_loss
-                };
-                Some((x(p), y?))
+                Some((
+                    x(p),
+                    pick(r, p.validation_loss, p.validation_reconstruction)?,
+                ))
             })
             .collect();
         if !validation.is_empty() {
@@ -127,4 +119,14 @@ pub fn run(args: &Args, ctx: &Context) -> anyhow::Result<Outcome> {
         println!("{}", serde_json::to_string_pretty(&map)?);
     }
     Ok(Outcome::Success)
+}
+
+/// The loss or its reconstruction part (`--reconstruction`), for the test split's figures and
+/// the validation logs' (which a run may not have).
+fn pick<T>(reconstruction: bool, loss: T, reconstruction_loss: T) -> T {
+    if reconstruction {
+        reconstruction_loss
+    } else {
+        loss
+    }
 }

@@ -71,12 +71,16 @@ pub struct Args {
     pub json: bool,
 }
 
+/// `LOW-HIGH` -> (LOW, HIGH), `None` where it is not two numbers around a dash.
+fn split_range(text: &str) -> Option<(f64, f64)> {
+    let (a, b) = text.split_once('-')?;
+    Some((a.trim().parse().ok()?, b.trim().parse().ok()?))
+}
+
 /// `0.6-1.8` -> (0.6, 1.8): a world scale range.
 pub fn parse_scale_range(text: &str) -> Result<(f64, f64), String> {
-    let bad = || format!("{text:?}: expected LOW-HIGH scale factors, e.g. 0.6-1.8");
-    let (a, b) = text.split_once('-').ok_or_else(bad)?;
-    let lo: f64 = a.trim().parse().map_err(|_| bad())?;
-    let hi: f64 = b.trim().parse().map_err(|_| bad())?;
+    let (lo, hi) = split_range(text)
+        .ok_or_else(|| format!("{text:?}: expected LOW-HIGH scale factors, e.g. 0.6-1.8"))?;
     if !(lo >= 0.1 && hi <= 10.0 && lo <= hi) {
         return Err(format!("{text:?}: need 0.1 <= LOW <= HIGH <= 10"));
     }
@@ -85,10 +89,8 @@ pub fn parse_scale_range(text: &str) -> Result<(f64, f64), String> {
 
 /// `60-110` -> (60, 110).
 pub fn parse_degree_range(text: &str) -> Result<(f64, f64), String> {
-    let bad = || format!("{text:?}: expected LOW-HIGH in degrees, e.g. 60-110");
-    let (a, b) = text.split_once('-').ok_or_else(bad)?;
-    let lo: f64 = a.trim().parse().map_err(|_| bad())?;
-    let hi: f64 = b.trim().parse().map_err(|_| bad())?;
+    let (lo, hi) = split_range(text)
+        .ok_or_else(|| format!("{text:?}: expected LOW-HIGH in degrees, e.g. 60-110"))?;
     if !(lo > 1.0 && hi < 179.0 && lo <= hi) {
         return Err(format!("{text:?}: need 1 < LOW <= HIGH < 179 degrees"));
     }

@@ -827,12 +827,13 @@ impl Trainer {
             .collect();
         let resumed = self.state.step > 0 || self.state.epoch > 0;
         if resumed && self.config.validation_logs != ids {
+            let list = |ids: &[String]| ids.iter().map(|i| short(i)).collect::<Vec<_>>().join(", ");
             return Err(Error::usage(format!(
                 "--validation: the checkpoint's run validated on {} log(s) ({}), these are {} ({}): a resumed run keeps its validation logs",
                 self.config.validation_logs.len(),
-                self.config.validation_logs.iter().map(|i| short(i)).collect::<Vec<_>>().join(", "),
+                list(&self.config.validation_logs),
                 ids.len(),
-                ids.iter().map(|i| short(i)).collect::<Vec<_>>().join(", "),
+                list(&ids),
             )));
         }
         if let Some((s, _)) = validation
@@ -896,27 +897,24 @@ impl Trainer {
             };
             let (x, t) = self.tensors(&batch)?;
             let k = pending.len() as f64;
-            let joint = match self.config.lower_quantile {
-                Some(tau) if self.config.lower_joint => {
+            let loss = match (self.config.lower_quantile, self.config.lower_joint) {
+                (None, _) => self.net.loss(&x, &t, None, weights)?,
+                (Some(tau), true) => {
                     let (loss, pinball) = self.net.joint_loss(&x, &t, None, weights, tau)?;
                     let pinball = pinball.to_scalar::<f32>()? as f64;
                     pinball_sum += pinball * k;
                     sum += pinball * k;
-                    Some(loss)
+                    loss
                 }
-                _ => None,
-            };
-            if let (Some(tau), None) = (self.config.lower_quantile, &joint) {
-                let pinball = self.net.lower_loss(&x, &t, tau)?.to_scalar::<f32>()? as f64;
-                sum += pinball * k;
-                rec += pinball * k;
-                n += pending.len() as u64;
-                pending.clear();
-                return Ok(());
-            }
-            let loss = match joint {
-                Some(loss) => loss,
-                None => self.net.loss(&x, &t, None, weights)?,
+                // A head fit: the head's pinball loss is the whole loss.
+                (Some(tau), false) => {
+                    let pinball = self.net.lower_loss(&x, &t, tau)?.to_scalar::<f32>()? as f64;
+                    sum += pinball * k;
+                    rec += pinball * k;
+                    n += pending.len() as u64;
+                    pending.clear();
+                    return Ok(());
+                }
             };
             sum += loss.total.to_scalar::<f32>()? as f64 * k;
             rec += loss.reconstruction.to_scalar::<f32>()? as f64 * k;
