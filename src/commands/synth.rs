@@ -46,8 +46,9 @@ pub struct Args {
     /// `--sensor` is the fuller model.
     #[arg(long, conflicts_with = "sensor")]
     pub noise: bool,
-    /// Scene families, one drawn per scene: yard, forest, indoor, urban, wires, warehouse
-    /// (comma-separated), `training` (all but the held-out warehouse) or `all`.
+    /// Scene families, one drawn per scene: yard, forest, indoor, urban, wires, warehouse,
+    /// scaffold (comma-separated), `training` (all but the held-out warehouse and scaffold) or
+    /// `all`.
     #[arg(long, value_name = "FAMILIES", default_value = "yard", value_parser = crate::synth::FamilySet::parse)]
     pub family: crate::synth::FamilySet,
     /// Sensor models, one drawn per scene: ideal, stereo, tof (comma-separated), `training`

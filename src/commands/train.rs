@@ -237,7 +237,8 @@ pub struct SynthArgs {
     /// run is synthetic only.
     #[arg(long)]
     pub synth: bool,
-    /// Scene families to draw from [default: training = all but the held-out warehouse].
+    /// Scene families to draw from [default: training = all but the held-out warehouse and
+    /// scaffold].
     #[arg(long, value_name = "FAMILIES", requires = "synth", value_parser = crate::synth::FamilySet::parse)]
     pub synth_family: Option<crate::synth::FamilySet>,
     /// Sensor models to draw from [default: training = ideal, stereo; not the held-out tof].

@@ -10,6 +10,10 @@
 //! - `warehouse`: aisles between pallet racks (thin uprights, beams, loads), a high ceiling.
 //!   **Held out**: no training mix draws it ([`FamilySet::TRAINING`]); it makes the shift
 //!   benchmark (docs/synth.md).
+//! - `scaffold`: a building site: scaffolding along an unfinished concrete frame, shoring props
+//!   under its slabs, starter bars, material stacks, mesh site fences. **Held out** too, for
+//!   validation (`dce train --validation`): a second unseen family to pick checkpoints on, so
+//!   that the shift benchmark stays out of every choice.
 
 use std::f32::consts::{FRAC_PI_2, PI, TAU};
 
@@ -28,16 +32,18 @@ pub enum SceneFamily {
     Urban,
     Wires,
     Warehouse,
+    Scaffold,
 }
 
 impl SceneFamily {
-    pub const ALL: [SceneFamily; 6] = [
+    pub const ALL: [SceneFamily; 7] = [
         SceneFamily::Yard,
         SceneFamily::Forest,
         SceneFamily::Indoor,
         SceneFamily::Urban,
         SceneFamily::Wires,
         SceneFamily::Warehouse,
+        SceneFamily::Scaffold,
     ];
 
     pub fn name(self) -> &'static str {
@@ -48,6 +54,7 @@ impl SceneFamily {
             SceneFamily::Urban => "urban",
             SceneFamily::Wires => "wires",
             SceneFamily::Warehouse => "warehouse",
+            SceneFamily::Scaffold => "scaffold",
         }
     }
 
@@ -68,6 +75,7 @@ impl SceneFamily {
             SceneFamily::Urban => urban(rng),
             SceneFamily::Wires => wires(rng),
             SceneFamily::Warehouse => warehouse(rng),
+            SceneFamily::Scaffold => scaffold(rng),
         }
     }
 }
@@ -77,9 +85,10 @@ impl SceneFamily {
 pub struct FamilySet(u8);
 
 impl FamilySet {
-    /// What `dce train --synth` draws from by default: every family but the held-out warehouse.
-    pub const TRAINING: FamilySet = FamilySet(0b01_1111);
-    pub const ALL: FamilySet = FamilySet(0b11_1111);
+    /// What `dce train --synth` draws from by default: every family but the held-out ones
+    /// (warehouse for the shift benchmark, scaffold for validation).
+    pub const TRAINING: FamilySet = FamilySet(0b001_1111);
+    pub const ALL: FamilySet = FamilySet(0b111_1111);
 
     pub fn single(f: SceneFamily) -> Self {
         FamilySet(f.bit())
@@ -650,6 +659,39 @@ fn sagging_wire(
 }
 
 /// Thin things: power lines, chain-link mesh fences, guy wires, netting, a few poles and trees.
+/// A chain-link mesh fence centred at local `(x, y)`, turned by `turn` from across the path:
+/// posts every 2.5 m at most, a grid of 3 mm wires `cell` metres apart.
+fn mesh_fence(
+    l: &Local,
+    (x, y): (Real, Real),
+    turn: Real,
+    len: Real,
+    h: Real,
+    cell: Real,
+) -> Vec<Primitive> {
+    let (s, c) = turn.sin_cos();
+    let along = |t: Real| (x - s * t, y + c * t);
+    let mut parts = Vec::new();
+    let posts = (len / 2.5).ceil() as u32;
+    for k in 0..=posts {
+        let (px, py) = along(-len / 2.0 + len * k as Real / posts as Real);
+        parts.push(l.capsule((px, py, 0.0), (px, py, h), 0.03));
+    }
+    let (ax, ay) = along(-len / 2.0);
+    let (bx, by) = along(len / 2.0);
+    let rows = ((h / cell) as u32).min(30);
+    for k in 1..=rows {
+        let z = k as Real * h / rows as Real;
+        parts.push(l.capsule((ax, ay, z), (bx, by, z), 0.003));
+    }
+    let cols = ((len / cell) as u32).min(80);
+    for k in 0..=cols {
+        let (px, py) = along(-len / 2.0 + len * k as Real / cols as Real);
+        parts.push(l.capsule((px, py, 0.0), (px, py, h), 0.003));
+    }
+    parts
+}
+
 fn wires(rng: &mut SplitMix64) -> Episode {
     let poses = camera_path(rng, &PathStyle::OUTDOOR);
     let positions: Vec<Vector> = poses.iter().map(|p| p.position).collect();
@@ -693,27 +735,7 @@ fn wires(rng: &mut SplitMix64) -> Episode {
         let len = rng.range(3.0, 10.0);
         let h = rng.range(1.0, 2.5);
         let cell = rng.range(0.08, 0.35);
-        let (s, c) = turn.sin_cos();
-        let along = |t: Real| (x - s * t, y + c * t);
-        let mut parts = Vec::new();
-        let posts = (len / 2.5).ceil() as u32;
-        for k in 0..=posts {
-            let (px, py) = along(-len / 2.0 + len * k as Real / posts as Real);
-            parts.push(l.capsule((px, py, 0.0), (px, py, h), 0.03));
-        }
-        let (ax, ay) = along(-len / 2.0);
-        let (bx, by) = along(len / 2.0);
-        let rows = ((h / cell) as u32).min(30);
-        for k in 1..=rows {
-            let z = k as Real * h / rows as Real;
-            parts.push(l.capsule((ax, ay, z), (bx, by, z), 0.003));
-        }
-        let cols = ((len / cell) as u32).min(80);
-        for k in 0..=cols {
-            let (px, py) = along(-len / 2.0 + len * k as Real / cols as Real);
-            parts.push(l.capsule((px, py, 0.0), (px, py, h), 0.003));
-        }
-        placer.add_if_clear(parts);
+        placer.add_if_clear(mesh_fence(&l, (x, y), turn, len, h, cell));
     }
     for _ in 0..count(rng, d, 8.0) {
         placer.place_with(rng, start, heading, None, 18.0, generate::pole);
@@ -868,6 +890,221 @@ fn warehouse(rng: &mut SplitMix64) -> Episode {
     }
 }
 
+/// A building site: scaffolding (tubes of 24 mm radius, ledgers, transoms, braces, boards,
+/// guardrails) along an unfinished concrete frame (columns, slabs open at the sides, starter
+/// bars on top), shoring props under the slabs, material stacks, mesh site fences. The path
+/// runs along the scaffold, heads at it, or flies in under the first slab among the props.
+fn scaffold(rng: &mut SplitMix64) -> Episode {
+    let storey = rng.range(2.8, 3.6);
+    let storeys = rng.int(1, 4);
+    let mode = rng.int(0, 2); // 0: along the scaffold, 1: heading at it, 2: under the slab
+    let poses = camera_path(
+        rng,
+        &PathStyle {
+            height_m: if mode == 2 {
+                (0.5, storey - 0.9)
+            } else {
+                (0.5, 3.0)
+            },
+            yaw_rate: 0.05,
+            climb_m: 0.05,
+            floor_m: 0.3,
+            ceiling_m: if mode == 2 {
+                storey - 0.6
+            } else {
+                Real::INFINITY
+            },
+        },
+    );
+    let positions: Vec<Vector> = poses.iter().map(|p| p.position).collect();
+    let (start, heading, _) = start_of(&poses);
+    let mut placer = Placer::new(&positions);
+    let d = density(rng);
+    // The site's own frame: x along the facade, y from the facade's near side into the frame.
+    // Heading at it, the site turns a quarter so that its y runs along the path.
+    let jitter = rng.range(-0.4, 0.4);
+    let (site_yaw, side) = match mode {
+        1 => (heading - FRAC_PI_2 + jitter * 0.5, 1.0),
+        _ => (heading + jitter, if rng.chance(0.5) { 1.0 } else { -1.0 }),
+    };
+    let site = Local::of(start, site_yaw);
+    let (x0, x1) = match mode {
+        1 => {
+            let half = rng.range(8.0, 18.0);
+            (-half, half)
+        }
+        _ => (-4.0, rng.range(15.0, 35.0)),
+    };
+    let gap = rng.range(0.8, 3.5);
+    let width = rng.range(0.7, 1.1);
+    let (frame_y0, frame_y1) = match mode {
+        2 => (-rng.range(4.0, 10.0), rng.range(4.0, 10.0)),
+        _ => {
+            let near = gap + width + 0.3;
+            (near, near + rng.range(8.0, 16.0))
+        }
+    };
+    let y = |v: Real| side * v;
+    // The concrete frame: columns on a grid, one slab per storey, starter bars on top.
+    let mut parts = Vec::new();
+    let (sx, sy) = (rng.range(4.0, 6.5), rng.range(4.0, 6.5));
+    let top = storeys as Real * storey;
+    let mut cx = x0 + 0.5;
+    while cx < x1 {
+        let mut cy = frame_y0 + 0.2;
+        while cy < frame_y1 {
+            parts.push(site.cuboid((cx, y(cy), top / 2.0), (0.15, 0.15, top / 2.0), 0.0));
+            if rng.chance(0.6) {
+                for (bx, by) in [(-0.1, -0.1), (-0.1, 0.1), (0.1, -0.1), (0.1, 0.1)] {
+                    let h = rng.range(0.5, 1.2);
+                    parts.push(site.capsule(
+                        (cx + bx, y(cy + by), top),
+                        (cx + bx, y(cy + by), top + h),
+                        0.006,
+                    ));
+                }
+            }
+            cy += sy;
+        }
+        cx += sx;
+    }
+    for k in 1..=storeys {
+        parts.push(site.cuboid(
+            (
+                (x0 + x1) / 2.0,
+                y((frame_y0 + frame_y1) / 2.0),
+                k as Real * storey - 0.125,
+            ),
+            ((x1 - x0) / 2.0, (frame_y1 - frame_y0) / 2.0, 0.125),
+            0.0,
+        ));
+    }
+    placer.add_clear(parts);
+    // Shoring props under the first slab: a forest of thin tubes, each kept clear of the path.
+    for _ in 0..count(rng, d, if mode == 2 { 60.0 } else { 25.0 }) {
+        let px = rng.range(x0, x1);
+        let py = rng.range(frame_y0, frame_y1);
+        let r = rng.range(0.02, 0.03);
+        placer.add_if_clear(vec![site.capsule(
+            (px, y(py), 0.0),
+            (px, y(py), storey - 0.25),
+            r,
+        )]);
+    }
+    // The scaffold between the path and the frame: two rows of standards, a lift every 2 m.
+    if mode != 2 {
+        let bay = rng.range(2.0, 2.6);
+        let lifts = ((top + 1.0) / 2.0).ceil() as u32;
+        let height = lifts as Real * 2.0 + 1.0;
+        let (y_near, y_far) = (gap, gap + width);
+        let tube = 0.024;
+        let mut parts = Vec::new();
+        let bays = ((x1 - x0) / bay) as u32;
+        let x_end = x0 + bays as Real * bay;
+        for b in 0..=bays {
+            let x = x0 + b as Real * bay;
+            for row in [y_near, y_far] {
+                parts.push(site.capsule((x, y(row), 0.0), (x, y(row), height), tube));
+            }
+            for k in 1..=lifts {
+                let z = k as Real * 2.0;
+                parts.push(site.capsule((x, y(y_near), z), (x, y(y_far), z), tube));
+            }
+            // Face braces on the path's side, zig-zag, on some bays.
+            if b < bays && rng.chance(0.5) {
+                for k in 0..lifts {
+                    let z = k as Real * 2.0;
+                    let (xa, xb) = if k % 2 == 0 {
+                        (x, x + bay)
+                    } else {
+                        (x + bay, x)
+                    };
+                    parts.push(site.capsule((xa, y(y_near), z), (xb, y(y_near), z + 2.0), tube));
+                }
+            }
+        }
+        for k in 1..=lifts {
+            let z = k as Real * 2.0;
+            for row in [y_near, y_far] {
+                parts.push(site.capsule((x0, y(row), z), (x_end, y(row), z), tube));
+            }
+            // Guardrails at the path's side; boards on most lifts.
+            for rail in [0.5, 1.0] {
+                parts.push(site.capsule(
+                    (x0, y(y_near), z + rail),
+                    (x_end, y(y_near), z + rail),
+                    tube,
+                ));
+            }
+            if rng.chance(0.7) {
+                parts.push(site.cuboid(
+                    ((x0 + x_end) / 2.0, y(gap + width / 2.0), z + 0.05),
+                    ((x_end - x0) / 2.0, width / 2.0, 0.025),
+                    0.0,
+                ));
+            }
+        }
+        placer.add_clear(parts);
+    }
+    // On the ground: material stacks, pipe bundles, site fences.
+    for _ in 0..count(rng, d, 8.0) {
+        placer.place_with(rng, start, heading, None, 14.0, material_stack);
+    }
+    for _ in 0..count(rng, d, 2.0) {
+        let x = rng.range(2.0, 14.0);
+        let fy = rng.range(-8.0, 8.0);
+        let turn = rng.range(-1.2, 1.2);
+        let l = Local::of(start, heading);
+        let len = rng.range(3.5, 10.5);
+        let h = rng.range(1.8, 2.2);
+        let cell = rng.range(0.1, 0.3);
+        placer.add_if_clear(mesh_fence(&l, (x, fy), turn, len, h, cell));
+    }
+    near_ahead(rng, &mut placer, start, heading, 0.6, |rng, at, out| {
+        if rng.chance(0.5) {
+            // A lone prop or standard, floor to head height and beyond.
+            let h = rng.range(2.0, 4.0);
+            out.push(Primitive::capsule(at, at + Vector::new(0.0, 0.0, h), 0.024));
+        } else {
+            material_stack(rng, at, out)
+        }
+    });
+    Episode {
+        scene: Scene::new(placer.primitives, true),
+        poses,
+    }
+}
+
+/// A pallet with a stacked load, or a bundle of pipes lying on timber bearers.
+fn material_stack(rng: &mut SplitMix64, at: Vector, out: &mut Vec<Primitive>) {
+    let yaw = rng.range(0.0, PI);
+    let l = Local::of(at, yaw);
+    if rng.chance(0.5) {
+        let (hx, hy) = (rng.range(0.4, 0.6), rng.range(0.4, 0.6));
+        let h = rng.range(0.3, 1.5);
+        out.push(l.cuboid((0.0, 0.0, 0.07), (hx, hy, 0.07), 0.0));
+        out.push(l.cuboid(
+            (0.0, 0.0, 0.14 + h / 2.0),
+            (hx * 0.95, hy * 0.95, h / 2.0),
+            0.0,
+        ));
+    } else {
+        let r = rng.range(0.03, 0.12);
+        let len = rng.range(2.0, 6.0);
+        for bx in [-len / 3.0, len / 3.0] {
+            out.push(l.cuboid((bx, 0.0, 0.05), (0.05, 0.6, 0.05), 0.0));
+        }
+        let per_row = rng.int(3, 7);
+        for row in 0..rng.int(1, 3) {
+            for k in 0..per_row.saturating_sub(row) {
+                let py = (k as Real - (per_row - row) as Real / 2.0 + 0.5) * 2.0 * r;
+                let pz = 0.1 + r + row as Real * 1.7 * r;
+                out.push(l.capsule((-len / 2.0, py, pz), (len / 2.0, py, pz), r));
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -913,7 +1150,7 @@ mod tests {
     }
 
     #[test]
-    fn indoor_and_warehouse_have_a_roof_and_the_outdoor_families_see_sky() {
+    fn indoor_and_warehouse_have_a_roof_and_the_outdoor_families_and_the_site_see_sky() {
         let sky = |family: SceneFamily| {
             (0..8)
                 .map(|i| {
@@ -938,6 +1175,25 @@ mod tests {
             "wires sky {}",
             sky(SceneFamily::Wires)
         );
+        // The building site is open to the sky, under its slabs too (open sides).
+        let site = sky(SceneFamily::Scaffold);
+        assert!((0.05..0.7).contains(&site), "scaffold sky {site}");
+    }
+
+    #[test]
+    fn the_building_site_is_a_lattice_of_thin_tubes() {
+        // What makes it a validation family for thin-obstacle risk: every episode has tubes of
+        // scaffold or prop size (radius at most 3 cm), dozens of them.
+        for i in 0..12 {
+            let ep = SceneFamily::Scaffold.episode(&mut SplitMix64::new(900 + i));
+            let tubes = ep
+                .scene
+                .primitives()
+                .iter()
+                .filter(|p| matches!(p, Primitive::Capsule(c) if c.radius <= 0.03))
+                .count();
+            assert!(tubes >= 20, "episode {i}: {tubes} thin tubes");
+        }
     }
 
     #[test]
@@ -949,16 +1205,18 @@ mod tests {
         let s = FamilySet::parse("forest, indoor").unwrap();
         assert_eq!(s.names(), vec!["forest", "indoor"]);
         assert!(!FamilySet::TRAINING.contains(SceneFamily::Warehouse));
-        assert_eq!(FamilySet::ALL.families().len(), 6);
+        assert!(!FamilySet::TRAINING.contains(SceneFamily::Scaffold));
+        assert_eq!(FamilySet::ALL.families().len(), 7);
         let e = FamilySet::parse("moon").unwrap_err();
         assert!(e.contains("moon") && e.contains("warehouse"), "{e}");
         // pick is uniform over the members.
-        let mut counts = [0u32; 6];
+        let mut counts = [0u32; 7];
         let mut rng = SplitMix64::new(1);
         for _ in 0..6000 {
             counts[FamilySet::TRAINING.pick(rng.next_u64()) as usize] += 1;
         }
         assert_eq!(counts[SceneFamily::Warehouse as usize], 0);
+        assert_eq!(counts[SceneFamily::Scaffold as usize], 0);
         assert!(
             counts[..5].iter().all(|c| (1000..1400).contains(c)),
             "{counts:?}"
