@@ -20,8 +20,14 @@
 use crate::metrics::OVER_CLAIM_MARGIN_M as OVER_CLAIM_M;
 use crate::{Error, Result};
 
-/// Default band edges of predicted distance, in metres (the last band runs to the max range).
-pub const DEFAULT_BAND_EDGES_M: [f32; 8] = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 7.0, 9.0];
+/// Default band edges of predicted distance, in metres (the last band runs to the max range):
+/// half-metre bands near the robot, metre bands beyond, and two thin ones just under the default
+/// max range of 10 m, where the sky and open space sit (a far band mixing them with real
+/// obstacles at 9 m makes every open pixel pay the obstacles' margin). The finer bands gave
+/// 2-3 % lower conservative MSE than whole metres on every log tried (docs/models.md).
+pub const DEFAULT_BAND_EDGES_M: [f32; 15] = [
+    0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 9.5, 9.8,
+];
 
 /// Residual histogram resolution and span: 1 mm bins over +-`RESIDUAL_SPAN_M`.
 const BIN_M: f64 = 0.001;
