@@ -78,8 +78,9 @@ fn is_one(n: &u32) -> bool {
 }
 
 impl SynthSpec {
-    /// The training defaults: every family but the held-out warehouse and scaffold, ideal and stereo depth
-    /// (not the held-out time-of-flight), 60-110 degrees, half the scenes in millimetres.
+    /// The training defaults: every family but the held-out warehouse and scaffold, ideal and
+    /// stereo depth (not the held-out time-of-flight), 60-110 degrees, half the scenes in
+    /// millimetres.
     pub fn training(seed: u64) -> Self {
         SynthSpec {
             families: FamilySet::TRAINING.to_string(),

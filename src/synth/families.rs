@@ -658,7 +658,6 @@ fn sagging_wire(
         .collect()
 }
 
-/// Thin things: power lines, chain-link mesh fences, guy wires, netting, a few poles and trees.
 /// A chain-link mesh fence centred at local `(x, y)`, turned by `turn` from across the path:
 /// posts every 2.5 m at most, a grid of 3 mm wires `cell` metres apart.
 fn mesh_fence(
@@ -692,6 +691,7 @@ fn mesh_fence(
     parts
 }
 
+/// Thin things: power lines, chain-link mesh fences, guy wires, netting, a few poles and trees.
 fn wires(rng: &mut SplitMix64) -> Episode {
     let poses = camera_path(rng, &PathStyle::OUTDOOR);
     let positions: Vec<Vector> = poses.iter().map(|p| p.position).collect();
@@ -897,11 +897,16 @@ fn warehouse(rng: &mut SplitMix64) -> Episode {
 fn scaffold(rng: &mut SplitMix64) -> Episode {
     let storey = rng.range(2.8, 3.6);
     let storeys = rng.int(1, 4);
-    let mode = rng.int(0, 2); // 0: along the scaffold, 1: heading at it, 2: under the slab
+    let path = match rng.int(0, 2) {
+        0 => SitePath::Along,
+        1 => SitePath::HeadingAt,
+        _ => SitePath::UnderSlab,
+    };
+    let under = path == SitePath::UnderSlab;
     let poses = camera_path(
         rng,
         &PathStyle {
-            height_m: if mode == 2 {
+            height_m: if under {
                 (0.5, storey - 0.9)
             } else {
                 (0.5, 3.0)
@@ -909,27 +914,23 @@ fn scaffold(rng: &mut SplitMix64) -> Episode {
             yaw_rate: 0.05,
             climb_m: 0.05,
             floor_m: 0.3,
-            ceiling_m: if mode == 2 {
-                storey - 0.6
-            } else {
-                Real::INFINITY
-            },
+            ceiling_m: if under { storey - 0.6 } else { Real::INFINITY },
         },
     );
     let positions: Vec<Vector> = poses.iter().map(|p| p.position).collect();
-    let (start, heading, _) = start_of(&poses);
+    let (start, heading, l) = start_of(&poses);
     let mut placer = Placer::new(&positions);
     let d = density(rng);
     // The site's own frame: x along the facade, y from the facade's near side into the frame.
     // Heading at it, the site turns a quarter so that its y runs along the path.
     let jitter = rng.range(-0.4, 0.4);
-    let (site_yaw, side) = match mode {
-        1 => (heading - FRAC_PI_2 + jitter * 0.5, 1.0),
+    let (site_yaw, side) = match path {
+        SitePath::HeadingAt => (heading - FRAC_PI_2 + jitter * 0.5, 1.0),
         _ => (heading + jitter, if rng.chance(0.5) { 1.0 } else { -1.0 }),
     };
     let site = Local::of(start, site_yaw);
-    let (x0, x1) = match mode {
-        1 => {
+    let (x0, x1) = match path {
+        SitePath::HeadingAt => {
             let half = rng.range(8.0, 18.0);
             (-half, half)
         }
@@ -937,8 +938,8 @@ fn scaffold(rng: &mut SplitMix64) -> Episode {
     };
     let gap = rng.range(0.8, 3.5);
     let width = rng.range(0.7, 1.1);
-    let (frame_y0, frame_y1) = match mode {
-        2 => (-rng.range(4.0, 10.0), rng.range(4.0, 10.0)),
+    let (frame_y0, frame_y1) = match path {
+        SitePath::UnderSlab => (-rng.range(4.0, 10.0), rng.range(4.0, 10.0)),
         _ => {
             let near = gap + width + 0.3;
             (near, near + rng.range(8.0, 16.0))
@@ -981,7 +982,7 @@ fn scaffold(rng: &mut SplitMix64) -> Episode {
     }
     placer.add_clear(parts);
     // Shoring props under the first slab: a forest of thin tubes, each kept clear of the path.
-    for _ in 0..count(rng, d, if mode == 2 { 60.0 } else { 25.0 }) {
+    for _ in 0..count(rng, d, if under { 60.0 } else { 25.0 }) {
         let px = rng.range(x0, x1);
         let py = rng.range(frame_y0, frame_y1);
         let r = rng.range(0.02, 0.03);
@@ -992,7 +993,7 @@ fn scaffold(rng: &mut SplitMix64) -> Episode {
         )]);
     }
     // The scaffold between the path and the frame: two rows of standards, a lift every 2 m.
-    if mode != 2 {
+    if !under {
         let bay = rng.range(2.0, 2.6);
         let lifts = ((top + 1.0) / 2.0).ceil() as u32;
         let height = lifts as Real * 2.0 + 1.0;
@@ -1054,7 +1055,6 @@ fn scaffold(rng: &mut SplitMix64) -> Episode {
         let x = rng.range(2.0, 14.0);
         let fy = rng.range(-8.0, 8.0);
         let turn = rng.range(-1.2, 1.2);
-        let l = Local::of(start, heading);
         let len = rng.range(3.5, 10.5);
         let h = rng.range(1.8, 2.2);
         let cell = rng.range(0.1, 0.3);
@@ -1073,6 +1073,17 @@ fn scaffold(rng: &mut SplitMix64) -> Episode {
         scene: Scene::new(placer.primitives, true),
         poses,
     }
+}
+
+/// Where a building site's camera path runs.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum SitePath {
+    /// Beside the scaffold, along the facade.
+    Along,
+    /// Towards the scaffold, head on.
+    HeadingAt,
+    /// Under the first slab, among the shoring props.
+    UnderSlab,
 }
 
 /// A pallet with a stacked load, or a bundle of pipes lying on timber bearers.
